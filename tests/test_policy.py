@@ -202,7 +202,7 @@ def test_sample_errors(chain_sol):
         chain_sol.sample(30)
     with pytest.raises(ValueError, match="out of range"):
         chain_sol.sample(-1)
-    with pytest.raises(ValueError, match="max_steps must be >= 0"):
+    with pytest.raises(ValueError, match="max_steps must be an integer >= 0"):
         chain_sol.sample(3, max_steps=-1)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from numba import njit
 
 _NEG_INF = -np.inf
+_EPS8 = 8 * np.finfo(np.float64).eps  #: a change of log z below this times |log z| is rounding
 
 
 @njit(cache=True, nogil=True)
@@ -161,7 +162,8 @@ def rescaled_gauss_seidel(pptr, pind, plog, logdiag, logb, u, tol, max_iter, tra
     ``u`` must be a lower bound of the solution (a sub-solution): then ``y >= 1`` only grows, and
     ``phi`` is re-centred (``phi += log y``) whenever ``y`` exceeds ``1e100`` after a sweep.
     Every update is a sum of non-negative terms, so the iteration is monotone and element-wise
-    accurate. Stops when the largest relative change of a sweep is ``<= tol``.
+    accurate. Stops when the largest relative change of a sweep is ``<= tol``; changes below
+    ``8 eps |phi_k|``, the rounding of ``log z`` itself (values beyond about ``1e15``), count as none.
 
     ``u`` (log z) is updated in place. Returns ``(n_sweeps, status)``: status 1 converged,
     0 ran out of sweeps, 2 stopped because a single sweep would overflow ``y`` (the bound was
@@ -191,7 +193,8 @@ def rescaled_gauss_seidel(pptr, pind, plog, logdiag, logb, u, tol, max_iter, tra
                 status = 2
                 break
             d = abs(new - y[k])
-            if d > change * new:
+            # a change below the rounding of log z itself (|phi| > 1e15 or so) is no change
+            if d > change * new and d > _EPS8 * abs(phi[k]) * new:
                 change = d / new
             y[k] = new
             big = max(big, new)

@@ -30,7 +30,7 @@ def support_order(indptr: np.ndarray, indices: np.ndarray, logb: np.ndarray, max
     """Rows with ``x > 0`` (a path to some ``b > 0``), ordered by hop distance to it; with
     ``max_hops``, only those within that many hops. ``transpose``: the structure's transpose
     from :func:`lmdp._kernels.transpose_structure`, when many searches share it."""
-    hops = -1 if max_hops is None else min(int(max_hops), n)  # no path has more hops than states
+    hops = -1 if max_hops is None else min(int(max_hops), logb.size)  # no path has more hops than states
     src, passable = logb > -np.inf, np.ones(logb.size, np.bool_)
     if transpose is None:
         return _kernels.reverse_bfs_order(indptr, indices, src, passable, hops)
@@ -69,14 +69,15 @@ def solve_positive_system(
     u = np.full(order.size, -np.inf)
     if not _kernels.log_sweep(pptr, pind, plog, logdiag, lb, u):
         raise ValueError("the value is unbounded: some state has q_i * P_ii >= 1 (a rewarding self-loop)")
-    trace = np.zeros(max_iter)
+    trace = np.zeros(min(max_iter, 1024))  # grown as sweeps are made, never max_iter up front
     total = 0
     status = 0
     chunk = max_iter if callback is None else 10
     while total < max_iter and status != 1:
-        k, status = _kernels.rescaled_gauss_seidel(
-            pptr, pind, plog, logdiag, lb, u, tol, min(chunk, max_iter - total), trace[total:]
-        )
+        k_max = min(chunk, max_iter - total, 1 << 16)
+        if trace.size < total + k_max + 1:
+            trace = np.concatenate([trace, np.zeros(max(trace.size, k_max + 1))])
+        k, status = _kernels.rescaled_gauss_seidel(pptr, pind, plog, logdiag, lb, u, tol, k_max, trace[total:])
         total += k
         if status == 2:  # the bound is far below the solution somewhere: lift it in log form first
             _kernels.log_sweep(pptr, pind, plog, logdiag, lb, u)

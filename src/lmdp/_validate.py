@@ -105,3 +105,19 @@ def check_count(name: str, v, lo: int) -> int:
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < lo:
         raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     return int(v)
+
+
+def check_state(name: str, s, n: int) -> int:
+    """``s`` as a state index in ``[0, n)``: an integer (Python or numpy, or a 0-d integer array).
+
+    Floats (even ``2.0``), bools, None and NaN are a ``TypeError``: a state is never rounded or
+    taken from a truth value. Negative indices are a ``ValueError`` like any other index out of
+    range, never counted from the end.
+    """
+    if isinstance(s, np.ndarray) and s.ndim == 0:
+        s = s[()]
+    if isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer state index, got {s!r} ({type(s).__name__})")
+    if not 0 <= s < n:
+        raise ValueError(f"{name} {int(s)} is out of range: states are numbered 0 to {n - 1}")
+    return int(s)

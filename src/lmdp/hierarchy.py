@@ -23,6 +23,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ._positive import solve_basis, solve_positive_system, support_order
+from ._validate import check_count, check_state
 from .model import LMDP
 from .multitask import MultitaskLMDP, task_sources
 from .policy import controlled_policy
@@ -360,12 +361,7 @@ class HierarchicalLMDP:
         t0 = time.perf_counter()
         rng = np.random.default_rng(seed)
         base = self.base
-        r_T = base.rewards[base.T] if r_T is None else np.asarray(r_T, dtype=np.float64)
-        if start is None:
-            start = getattr(getattr(self, "grid", None), "start", None)
-        if start is None:
-            raise ValueError("no start state: pass start=")
-        state = int(start)
+        r_T, state = _run_inputs(self, r_T, start, max_steps)
         r_S = [np.full(layer.n_subtasks, self.initial_subtask_reward) for layer in self.layers]
         sol = self._solve_layer(0, r_T, r_S[0])
         pi = sol.policy()
@@ -394,6 +390,29 @@ class HierarchicalLMDP:
         total = float(np.sum(base.rewards[traj]))
         reached = bool(base.terminal[state] and np.isfinite(base.rewards[state]) and base.rewards[state] > -np.inf)
         return HierarchyRun(traj, events, total, reached, steps, time.perf_counter() - t0)
+
+
+def _run_inputs(h, r_T, start, max_steps) -> tuple[np.ndarray, int]:
+    """The checked inputs of ``run``: terminal rewards of the base model's shape and a start state
+    (the grid's ``X`` when not given); ``max_steps`` a count >= 0."""
+    base = h.base
+    check_count("max_steps", max_steps, 0)
+    if r_T is None:
+        r_T = base.rewards[base.T]
+    else:
+        try:
+            r_T = np.asarray(r_T, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"r_T must be an array of {base.T.size} numbers (one per terminal state)") from None
+        if r_T.shape != (base.T.size,):
+            raise ValueError(f"r_T must have shape ({base.T.size},) (one reward per terminal state), got {r_T.shape}")
+        if np.any(np.isnan(r_T)) or np.any(r_T == np.inf):
+            raise ValueError("r_T must not contain NaN or +inf")
+    if start is None:
+        start = getattr(getattr(h, "grid", None), "start", None)
+        if start is None:
+            raise ValueError("no start state: pass start= (the map has no 'X')")
+    return r_T, check_state("start", start, base.n_states)
 
 
 # ---------------------------------------------------------------------------- local (scalable) form
@@ -525,10 +544,7 @@ class LocalHierarchicalLMDP:
         t0 = time.perf_counter()
         rng = np.random.default_rng(seed)
         base, aug = self.base, self.aug
-        r_T = base.rewards[base.T] if r_T is None else np.asarray(r_T, dtype=np.float64)
-        start = getattr(getattr(self, "grid", None), "start", None) if start is None else start
-        if start is None:
-            raise ValueError("no start state: pass start=")
+        r_T, start = _run_inputs(self, r_T, start, max_steps)
         n0 = base.n_states
         tpos = np.full(aug.n_states, -1)
         tpos[aug.T] = np.arange(aug.T.size)

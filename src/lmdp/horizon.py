@@ -59,8 +59,10 @@ class FiniteHorizonSolution:
         """Sample ``start, s_1, ..., s_k`` following ``pi_t``; stops at a terminal state or at ``horizon``."""
         from .policy import sample_trajectory
 
+        from ._validate import check_state
+
         rng = np.random.default_rng(rng)
-        path = [int(start)]
+        path = [check_state("start", start, self.model.n_states)]
         for t in range(self.horizon):
             s = path[-1]
             if self.model.terminal[s]:

@@ -631,8 +631,8 @@ class MultitaskLMDP:
         if check:
             valued = _valued_mask(task)
             u_N = np.where(valued, u_N, -np.inf)
-            residual, underflow = _residual(task, u_N, valued, 1.0)
-            if self._truncated and residual > ACCEPT_RESIDUAL:
+            residual, relative, underflow = _residual(task, u_N, valued, 1.0)
+            if self._truncated and relative > ACCEPT_RESIDUAL:
                 warnings.warn(
                     f"the truncated basis ({self.info.method}) misses this task (blend residual {residual:.3g}): "
                     "it puts little weight near some states; solving it flat instead",
@@ -641,7 +641,7 @@ class MultitaskLMDP:
                 )
                 return solve(task)
         else:
-            residual, underflow = float("nan"), 0
+            residual, relative, underflow = float("nan"), float("nan"), 0
         u = np.empty(m.n_states)
         u[m.N] = u_N
         u[m.T] = u_T
@@ -651,7 +651,7 @@ class MultitaskLMDP:
         V[m.T] = r
         for a in (z, V):
             a.setflags(write=False)
-        ok = bool(self.info.converged and (not check or residual <= ACCEPT_RESIDUAL))
+        ok = bool(self.info.converged and (not check or relative <= ACCEPT_RESIDUAL))
         return Solution(task, z, V, ok, 0, residual, np.zeros(0), "multitask", time.perf_counter() - t0, None,
                         underflow)
 

@@ -10,6 +10,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import _kernels
+from ._validate import check_count, check_state
 from .model import LMDP
 
 __all__ = ["controlled_policy", "most_likely_path", "sample_trajectory"]
@@ -68,16 +69,23 @@ def sample_trajectory(
     ndarray of int
         The visited states, ``start`` first.
     """
-    n = policy.shape[0]
-    start = int(start)
-    if not 0 <= start < n:
-        raise ValueError(f"start state {start} is out of range [0, {n})")
-    if max_steps < 0:
-        raise ValueError(f"max_steps must be >= 0, got {max_steps}")
+    start = check_state("start", start, policy.shape[0])
+    max_steps = check_count("max_steps", max_steps, 0)
     rng = np.random.default_rng(rng)
     cum = _kernels.row_cumsum(policy.indptr, policy.data)
-    u = rng.random(int(max_steps))
-    return _kernels.sample_path(policy.indptr, policy.indices, cum, np.asarray(stop, dtype=np.bool_), start, u)
+    stop = np.asarray(stop, dtype=np.bool_)
+    # Uniforms are drawn in growing chunks, not max_steps of them up front: a 6-step path with
+    # max_steps=10**12 costs 6 draws' memory. Consecutive draws continue one stream, so the path
+    # equals the one from a single draw of max_steps uniforms (same seed, same path).
+    parts, s, left, chunk = [np.array([start], dtype=np.int64)], start, max_steps, 64
+    while left > 0 and not stop[s]:
+        k = min(chunk, left)
+        path = _kernels.sample_path(policy.indptr, policy.indices, cum, stop, s, rng.random(k))
+        parts.append(path[1:])
+        s, left, chunk = int(path[-1]), left - (path.size - 1), min(2 * chunk, 1 << 20)
+        if path.size - 1 < k:  # stopped inside the chunk
+            break
+    return np.concatenate(parts)
 
 
 def most_likely_path(policy: sp.csr_matrix, start: int, targets: np.ndarray) -> np.ndarray:

@@ -17,22 +17,32 @@ The methods (``method=``):
 - ``"newton"``: Newton's method on the log-domain Bellman equation ``log z = log(Q Lambda z)``
   (3.1.16, 3.2.5); each step solves a sparse system in the (well-scaled) controlled dynamics,
   i.e. soft policy iteration. Element-wise accurate; also solves the discounted form (3.1.22).
-- ``"auto"``: ``stable`` unless the rewards are weak (``max_i q_i sum_j Lambda_ij > 0.9``: the
+- ``"auto"``: ``direct`` when the rewards are weak (``max_i q_i sum_j Lambda_ij > 0.9``: the
   controlled walk is diffusive and Gauss-Seidel needs many sweeps), the system has at most
-  20,000 non-terminal states and ``z`` stays representable: then ``direct``, checked on its
-  element-wise residual and replaced by ``stable`` if that exceeds 1e-9. ``newton`` for the
-  discounted form. Measured on a 2-core machine: the `paper` map 0.13 ms (stable) against
-  0.32 ms (direct); a 100 x 100 grid 3 ms against 27 ms; a 1 x 1000 corridor with step
-  reward -0.1, 0.9 ms (direct) against 3.9 ms (stable, 756 sweeps).
+  20,000 non-terminal states and no terminal ``z`` overflows; its element-wise residual is
+  checked (underflow shows there). Otherwise ``stable``, watched: every 10 sweeps the
+  contraction per sweep ``rho`` is estimated from the observed changes, and when the sweeps
+  still needed (until a change of ``tol * (1 - rho)``, which bounds the error by ``tol``) would
+  exceed ``max(2000, 20 sqrt(n))``, ``auto`` stops it and factorizes instead: ``direct`` where
+  the current iterate (a lower bound) shows that ``z`` is representable, ``newton`` (started
+  from that iterate) otherwise. ``newton`` for the discounted form. Measured on a 2-core
+  machine: the `paper` map 0.13 ms (stable) against 0.32 ms (direct); a 100 x 100 grid 3 ms
+  against 27 ms; a 1 x 1000 corridor with step reward -0.1, 0.9 ms (direct) against 3.9 ms
+  (stable, 756 sweeps); a 1 x 5000 corridor at temperature 1e4: stable would need about 10^6
+  sweeps, ``auto`` stops it after 100 and solves directly in 40 ms.
 
 Every method reports the same residual: the largest element-wise residual of the Bellman
 equation in log form, ``max_i |log z_i - log (Q Lambda z)_i|``, over the states with a finite
-value (``inf`` where ``z`` underflowed to 0 although the value is finite).
+value (``inf`` where ``z`` underflowed to 0 although the value is finite). ``converged`` judges
+it relative to the magnitude of the value: ``|log z_i - log (Q Lambda z)_i| <= 1e-6 max(1,
+|log z_i|)``, so that values near ``1e10`` (where one ulp of ``log z`` is ``2e-6``) are not
+reported unconverged.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Callable
@@ -56,10 +66,13 @@ DENSE_LIMIT = 600
 AUTO_DIRECT_LIMIT = 20_000
 #: ... and only when Z-iteration's per-step factor bound ``max q_i sum_j Lambda_ij`` exceeds this.
 AUTO_GROWTH = 0.9
-#: ``Solution.converged`` also requires the element-wise log-domain residual to be at most this.
+#: ``Solution.converged`` also requires every log-domain residual to be at most this times
+#: ``max(1, |log z_i|)``.
 ACCEPT_RESIDUAL = 1e-6
-#: ``auto`` falls back from ``direct`` to ``stable`` when the log-domain residual exceeds this.
+#: ``auto`` falls back from ``direct`` when a log-domain residual exceeds this (relative as above).
 AUTO_RESIDUAL = 1e-9
+#: ``auto`` stops ``stable`` when it predicts more sweeps than ``max(AUTO_SWEEPS, 20 sqrt(n))``.
+AUTO_SWEEPS = 2000
 #: log(z) below this is at risk of underflow in z-space methods (exp(-700) ~ 1e-304).
 _LOG_Z_FLOOR = -700.0
 
@@ -80,8 +93,9 @@ class Solution:
         Optimal value, ``temperature * log z``, computed in log form (``-inf`` where no
         rewarding terminal state can be reached).
     converged : bool
-        Whether the method met its tolerance *and* the element-wise residual is at most
-        ``ACCEPT_RESIDUAL`` (1e-6): a norm-wise stopping rule alone is no accuracy claim.
+        Whether the method met its tolerance *and* every element-wise residual is at most
+        ``ACCEPT_RESIDUAL`` (1e-6) times ``max(1, |log z_i|)``: a norm-wise stopping rule alone
+        is no accuracy claim.
     n_iter : int
         Iterations (sweeps, Newton steps, Krylov iterations; 1 for ``direct``).
     residual : float
@@ -207,7 +221,18 @@ def _notify(callback: Callback | None, k: int, value: float) -> bool:
     return bool(callback is not None and callback(k, value))
 
 
+def _check_z_space(model: LMDP, method: str) -> None:
+    """Refuse a z-space method where ``z_T`` or a coefficient ``q_i Lambda_ij`` overflows."""
+    s = model.log_system
+    hi = max(float(np.max(s.logb, initial=-np.inf)), float(np.max(s.logdata, initial=-np.inf)))
+    if hi > -_LOG_Z_FLOOR:
+        raise ValueError(f"method {method!r} works with z itself, and z or q * Lambda reaches exp({hi:.4g}), beyond "
+                         "the double range (rewards / temperature too large): use method='stable' or 'newton', "
+                         "which work in log form")
+
+
 def _direct(model: LMDP, **_) -> _Raw:
+    _check_z_space(model, "direct")
     M = model.system_matrix()
     b = model.system_rhs()
     m = b.size
@@ -224,6 +249,7 @@ def _direct(model: LMDP, **_) -> _Raw:
 
 
 def _power(model: LMDP, *, tol, max_iter, callback, **_) -> _Raw:
+    _check_z_space(model, "power")
     M = model.system_matrix()
     b = model.system_rhs()
     z = np.ones(b.size)
@@ -243,6 +269,7 @@ def _power(model: LMDP, *, tol, max_iter, callback, **_) -> _Raw:
 
 
 def _krylov(model: LMDP, *, tol, max_iter, callback, **_) -> _Raw:
+    _check_z_space(model, "krylov")
     M = model.system_matrix()
     b = model.system_rhs()
     m = b.size
@@ -270,17 +297,25 @@ def _stable(model: LMDP, *, tol, max_iter, callback, **_) -> _Raw:
     return _Raw(res.log_x, res.converged, res.n_iter, res.trace)
 
 
-def _newton(model: LMDP, *, tol, max_iter, callback, gamma: float = 1.0, **_) -> _Raw:
+def _newton(model: LMDP, *, tol, max_iter, callback, gamma: float = 1.0, u0: np.ndarray | None = None,
+            **_) -> _Raw:
     """Newton's method on ``F(u) = u - G(u)``, ``G(u) = log(b + Q Lambda_NN exp(gamma u))``.
 
-    ``G`` is convex and increasing, so from the first step on the iterates are sub-solutions
-    rising monotonically to the solution (soft policy iteration). The Jacobian ``I - gamma pi_NN``
-    uses the controlled dynamics ``pi`` (entries in [0, 1]): nothing underflows.
+    ``G`` is convex and increasing, so from a sub-solution the iterates rise monotonically to
+    the solution (soft policy iteration). Each step evaluates the current soft policy ``pi``
+    (3.1.13) exactly: it solves ``(I - gamma pi_NN) u' = G(u) - gamma pi_NN u`` for the new
+    iterate itself, not for the step ``u' - u``. Both are Newton's step; this form keeps the
+    rounding of ``pi`` (relative ``eps |u|``) from being multiplied by the step's size, which
+    decides the answer when a lower bound is ``1e9`` below the solution (a state next to a
+    terminal of reward ``-1e9``). ``pi`` has entries in [0, 1]: nothing underflows. ``u0`` is a
+    sub-solution to start from (``stable``'s iterate when ``auto`` switches).
     """
     s = model.log_system
     logb = model.log_rhs(gamma)
     m = logb.size
-    if gamma == 1.0:
+    if u0 is not None:
+        u = np.array(u0, dtype=np.float64)
+    elif gamma == 1.0:
         u = _lower_bound(model)
         if u is None:
             raise ValueError("the value is unbounded: some state has q_i * P_ii >= 1 (a rewarding self-loop)")
@@ -305,44 +340,169 @@ def _newton(model: LMDP, *, tol, max_iter, callback, gamma: float = 1.0, **_) ->
     keep = (pos[rows] >= 0) & (pos[s.indices] >= 0)
     r_k, c_k = pos[rows[keep]], pos[s.indices[keep]]
     I = sp.identity(fin.size, format="csc")
+    step = np.inf
     for k in range(1, max_iter + 1):
         _kernels.log_bellman(s.indptr, s.indices, s.logdata, logb, u, gamma, G)
         F = G[fin] - u[fin]
-        err = float(np.max(np.abs(F), initial=0.0))
+        err = float(np.max(np.abs(F) / np.maximum(1.0, np.abs(u[fin])), initial=0.0))
         trace.append(err)
-        if err <= tol:
+        if not np.isfinite(err):
+            break  # a step went wrong: stop, converged=False
+        # A small residual alone is no small error where the chain mixes slowly (the error is the
+        # residual times the expected time to exit); after a step of size d the error is O(d^2).
+        if err == 0.0 or (err <= tol and step <= np.sqrt(tol)):
             converged = True
             break
         if _notify(callback, k, err):
             break
-        with np.errstate(invalid="ignore", under="ignore"):
-            w = np.exp(s.logdata[keep] + gamma * u[s.indices[keep]] - G[rows[keep]])
-        J = I - gamma * sp.csc_matrix((w, (r_k, c_k)), shape=(fin.size, fin.size))
-        delta = spla.spsolve(J, F) if fin.size > 1 else F / J.toarray().ravel()
-        u[fin] += delta
+        W, rhs = _soft_policy(s.logdata[keep], u[s.indices[keep]] * gamma - G[rows[keep]], r_k, c_k,
+                              logb[fin] - G[fin], G[fin], fin.size)
+        J = I - gamma * W
+        if fin.size > 1:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", spla.MatrixRankWarning)
+                try:
+                    new = spla.spsolve(J, rhs)
+                except spla.MatrixRankWarning:
+                    break  # the policy's chain does not end in floating point: stop, converged=False
+        else:
+            new = rhs / J.toarray().ravel()
+        if not np.all(np.isfinite(new)):
+            break
+        step = float(np.max(np.abs(new - u[fin]) / np.maximum(1.0, np.abs(u[fin])), initial=0.0))
+        u[fin] = new
     return _Raw(u, converged, len(trace), np.asarray(trace))
+
+
+def _soft_policy(l, gu_minus_G, r_k, c_k, logb_minus_G, G, m):
+    """The soft policy of a Newton step and the right side of its evaluation.
+
+    ``log pi_ij = l_ij + gamma u_j - G_i`` (and ``logb_i - G_i`` for the exit into ``T``) are
+    renormalised per row, so that each row sums to one to rounding although ``G`` carries the
+    rounding of ``|u|``; ``c_i = sum_j pi_ij (l_ij - log pi_ij) + pi_iT (logb_i - log pi_iT)``
+    is summed from the moderate terms ``G_i - gamma u_j``, never from ``G_i - sum pi u``.
+    Returns ``(pi_NN as CSC, c)``.
+    """
+    with np.errstate(invalid="ignore", under="ignore", over="ignore"):
+        lw = l + gu_minus_G
+        lw_T = logb_minus_G
+        S = np.bincount(r_k, weights=np.exp(lw), minlength=m) + np.exp(lw_T)
+        log_S = np.log(S)
+        lw = lw - log_S[r_k]
+        lw_T = lw_T - log_S
+        w, w_T = np.exp(lw), np.exp(lw_T)
+        # l - log pi = G - gamma u_j + log S (edges); logb - log pi_T = G + log S (the exit)
+        c = np.bincount(r_k, weights=np.where(w > 0, w * (log_S[r_k] - gu_minus_G), 0.0), minlength=m)
+        c += np.where(w_T > 0, w_T * (G + log_S), 0.0)
+    return sp.csc_matrix((w, (r_k, c_k)), shape=(m, m)), c
 
 
 _IMPL = {"direct": _direct, "power": _power, "krylov": _krylov, "stable": _stable, "newton": _newton}
 _DEFAULT_MAX_ITER = {"direct": 1, "power": 100_000, "krylov": 1_000, "stable": 100_000, "newton": 100}
 
 
-def _choose(model: LMDP, discount) -> str:
-    """The method ``auto`` runs (see the module notes for the measurements behind it)."""
-    if discount is not None:
-        return "newton"
+def _direct_worthwhile(model: LMDP) -> bool:
+    """Whether ``auto`` tries ``direct`` first: weak rewards (a diffusive walk), a small system and
+    no terminal ``z`` or coefficient out of the double range (underflow of ``z_N`` shows in the
+    residual check)."""
+    m = model.log_system.logb.size
+    if m == 0 or m > AUTO_DIRECT_LIMIT or _log_growth(model) <= np.log(AUTO_GROWTH):
+        return False
+    return _z_in_range(model)
+
+
+def _sweep_budget(m: int) -> float:
+    """Sweeps of ``stable`` that cost about as much as the few sparse factorizations of ``newton``."""
+    return max(float(AUTO_SWEEPS), 20.0 * np.sqrt(m))
+
+
+class _SlowWatch:
+    """A ``stable`` callback: stops the sweeps once their predicted number exceeds the budget.
+
+    From the changes ``c_k`` it is shown every 10 sweeps it estimates the contraction per sweep
+    ``rho`` over the last 50 (or the sweeps so far, from 30); the sweeps still needed are those
+    until ``c <= tol (1 - rho)``, the change at which the remaining error ``c rho / (1 - rho)``
+    is below ``tol``.
+    """
+
+    def __init__(self, tol: float, budget: float, user: Callback | None):
+        self.tol, self.budget, self.user = tol, budget, user
+        self.seen: list[tuple[int, float]] = []
+        self.slow = False
+
+    def rho(self) -> float:
+        """The contraction per sweep over the last window (1 when it cannot tell)."""
+        if len(self.seen) < 4:
+            return 1.0
+        k1, c1 = self.seen[-1]
+        back = min(5, len(self.seen) - 1)
+        k0, c0 = self.seen[-1 - back]
+        if not (0 < c1 < c0 and np.isfinite(c0)):
+            return 1.0
+        return float((c1 / c0) ** (1.0 / (k1 - k0)))
+
+    def predicted(self) -> float:
+        """Predicted total sweeps of the run (inf when not contracting)."""
+        k, c = self.seen[-1]
+        rho = self.rho()
+        if rho >= 1.0:
+            return np.inf
+        target = self.tol * (1.0 - rho)
+        return k + max(0.0, np.log(target / c) / np.log(rho)) if c > target else float(k)
+
+    def __call__(self, k: int, change: float) -> bool:
+        if _notify(self.user, k, change):
+            return True
+        self.seen.append((k, change))
+        if len(self.seen) >= 4 and self.predicted() > self.budget:
+            self.slow = True
+            return True
+        return False
+
+    def accurate(self, raw: _Raw) -> bool:
+        """After a run that met ``tol``: whether its last change also bounds the error by ``tol``."""
+        if raw.trace.size < 40:
+            return True  # fast enough that the change is the error
+        c = raw.trace[-30:]
+        c = c[np.isfinite(c) & (c > 0)]
+        if c.size < 2 or c[-1] >= c[0]:
+            return True
+        rho = float((c[-1] / c[0]) ** (1.0 / (c.size - 1)))
+        return c[-1] * rho / (1.0 - rho) <= 10 * self.tol
+
+
+def _auto(model: LMDP, *, tol: float, max_iter: int | None, callback: Callback | None) -> tuple[str, _Raw]:
+    """The first-exit method of ``auto`` and its result (see the module notes)."""
+    tried_direct = False
+    if _direct_worthwhile(model):
+        raw = _direct(model)
+        if _relative_residual(model, raw.u_N, _valued_mask(model), 1.0) <= AUTO_RESIDUAL:
+            return "direct", raw
+        tried_direct = True
+    m = model.N.size
+    watch = _SlowWatch(tol, min(_sweep_budget(m), max_iter or np.inf), callback)
+    raw = _stable(model, tol=tol, max_iter=max_iter or _DEFAULT_MAX_ITER["stable"], callback=watch)
+    if raw.converged and watch.accurate(raw):
+        return "stable", raw
+    if not watch.slow and not raw.converged:
+        return "stable", raw  # the user's callback stopped it, or max_iter was met
+    # ``stable`` would take too long: factorize. ``direct`` costs one factorization, ``newton`` a
+    # few (from stable's iterate, a lower bound: a sub-solution).
+    if not tried_direct and _z_in_range(model):
+        d = _direct(model)
+        if _relative_residual(model, d.u_N, _valued_mask(model), 1.0) <= AUTO_RESIDUAL:
+            return "direct", _Raw(d.u_N, True, raw.n_iter + 1, raw.trace)
+    n = _newton(model, tol=tol, max_iter=_DEFAULT_MAX_ITER["newton"], callback=callback, u0=raw.u_N)
+    return "newton", _Raw(n.u_N, n.converged, raw.n_iter + n.n_iter, np.concatenate([raw.trace, n.trace]))
+
+
+def _z_in_range(model: LMDP) -> bool:
+    """Whether the terminal ``z`` and the coefficients ``q_i Lambda_ij`` are doubles (not over- or
+    underflowing): then ``direct`` can only fail by ``z_N`` underflowing, which its residual shows."""
     s = model.log_system
-    if s.logb.size > AUTO_DIRECT_LIMIT or _log_growth(model) <= np.log(AUTO_GROWTH):
-        return "stable"
-    u = _lower_bound(model)
-    if u is None:
-        return "stable"  # raises the unbounded-value error there
-    lo = float(np.min(u[np.isfinite(u)], initial=0.0))
     u_T = model.rewards[model.T] / model.temperature
     hi = float(np.max(u_T[np.isfinite(u_T)], initial=0.0))
-    if lo < _LOG_Z_FLOOR or hi > -_LOG_Z_FLOOR or float(np.min(s.logdata, initial=0.0)) < _LOG_Z_FLOOR:
-        return "stable"
-    return "direct"
+    return hi <= -_LOG_Z_FLOOR and float(np.min(s.logdata, initial=0.0)) >= _LOG_Z_FLOOR
 
 
 def _log_growth(model: LMDP) -> float:
@@ -433,19 +593,15 @@ def solve(
     if max_iter is not None and (int(max_iter) != max_iter or max_iter < 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
     t0 = time.perf_counter()
-    chosen = _choose(model, discount) if method == "auto" else method
-    if discount is not None and chosen == "power":
-        impl = _discounted_power
+    if method == "auto" and discount is None:
+        chosen, raw = _auto(model, tol=tol, max_iter=None if max_iter is None else int(max_iter), callback=callback)
     else:
-        impl = _IMPL[chosen]
-    iters = int(max_iter) if max_iter is not None else _DEFAULT_MAX_ITER[chosen]
-    raw = impl(model, tol=float(tol), max_iter=iters, callback=callback, gamma=gamma)
+        chosen = "newton" if method == "auto" else method
+        impl = _discounted_power if discount is not None and chosen == "power" else _IMPL[chosen]
+        iters = int(max_iter) if max_iter is not None else _DEFAULT_MAX_ITER[chosen]
+        raw = impl(model, tol=tol, max_iter=iters, callback=callback, gamma=gamma)
     valued = _valued_mask(model) if discount is None else np.isfinite(raw.u_N)
-    residual, underflow = _residual(model, raw.u_N, valued, gamma)
-    if method == "auto" and chosen == "direct" and not residual <= AUTO_RESIDUAL:
-        chosen = "stable"  # z underflowed or lost accuracy after all
-        raw = _stable(model, tol=float(tol), max_iter=_DEFAULT_MAX_ITER["stable"], callback=callback)
-        residual, underflow = _residual(model, raw.u_N, valued, gamma)
+    residual, relative, underflow = _residual(model, raw.u_N, valued, gamma)
     u = np.empty(model.n_states)
     u[model.N] = raw.u_N
     u[model.T] = model.rewards[model.T] / model.temperature
@@ -453,12 +609,16 @@ def solve(
     seconds = time.perf_counter() - t0
     with np.errstate(under="ignore", over="ignore"):
         z = np.exp(u)
-    V = u * model.temperature
+        V = u * model.temperature
     V[model.T] = model.rewards[model.T]  # exactly, not (r / tau) * tau
+    lost = np.flatnonzero(np.isfinite(u) & ~np.isfinite(V))
+    if lost.size:
+        raise ValueError(f"the value overflows the double range in {lost.size} states (temperature "
+                         f"{model.temperature:g} times log z): use a smaller temperature")
     for arr in (z, V):
         arr.setflags(write=False)
     return Solution(
-        model=model, z=z, V=V, converged=bool(raw.converged and residual <= ACCEPT_RESIDUAL), n_iter=raw.n_iter,
+        model=model, z=z, V=V, converged=bool(raw.converged and relative <= ACCEPT_RESIDUAL), n_iter=raw.n_iter,
         residual=residual,
         trace=raw.trace, method=chosen, seconds=seconds, discount=discount, underflow=underflow,
     )
@@ -470,16 +630,24 @@ def _valued_mask(model: LMDP) -> np.ndarray:
     return mask
 
 
-def _residual(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) -> tuple[float, int]:
+def _residual(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) -> tuple[float, float, int]:
+    """``(residual, relative, underflow)``: the largest log-domain Bellman residual over the valued
+    states, the largest of ``|u_i - G_i| / max(1, |u_i|)``, and the valued states whose ``u`` is
+    not finite (both residuals ``inf`` then)."""
     s = model.log_system
     G = _kernels.log_bellman(s.indptr, s.indices, s.logdata, model.log_rhs(gamma), np.where(valued, u_N, -np.inf), gamma,
                              np.empty(u_N.size))
     lost = valued & ~np.isfinite(u_N)
     if lost.any():
-        return float("inf"), int(lost.sum())
+        return float("inf"), float("inf"), int(lost.sum())
     if not valued.any():
-        return 0.0, 0
-    return float(np.max(np.abs(u_N[valued] - G[valued]))), 0
+        return 0.0, 0.0, 0
+    d = np.abs(u_N[valued] - G[valued])
+    return float(np.max(d)), float(np.max(d / np.maximum(1.0, np.abs(u_N[valued])))), 0
+
+
+def _relative_residual(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) -> float:
+    return _residual(model, u_N, valued, gamma)[1]
 
 
 def _discounted_power(model: LMDP, *, tol, max_iter, callback, gamma, **_) -> _Raw:

@@ -6,7 +6,7 @@ import numpy as np
 from numba import njit
 
 from .._kernels import draw_entry as sample_row  # noqa: F401 - the loops' name for it
-from .._validate import check_count, check_number
+from .._validate import check_count, check_number, check_state
 from ..mdp import MDP
 
 
@@ -22,9 +22,7 @@ def as_mdp(env, start: int | None) -> tuple[MDP, int]:
         raise ValueError(f"expected an MDP or a domain with to_mdp(), got {type(env).__name__}")
     if start is None:
         raise ValueError("no start state: pass start= (the map has no 'X')")
-    start = int(start)
-    if not 0 <= start < mdp.n_states:
-        raise ValueError(f"start state {start} is out of range [0, {mdp.n_states})")
+    start = check_state("start", start, mdp.n_states)
     if mdp.terminal[start]:
         raise ValueError(f"start state {start} is terminal")
     return mdp, start

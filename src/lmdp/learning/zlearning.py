@@ -49,7 +49,7 @@ from numba import njit
 
 from .._kernels import row_cumsum
 from ..model import LMDP
-from .._validate import check_count
+from .._validate import check_count, check_state
 from ._env import sample_row
 from ._rng import new_state, uniform
 
@@ -389,11 +389,12 @@ def _schedule(alpha, c) -> tuple[int, float, float]:
 
 def _as_lmdp(env, start):
     if isinstance(env, LMDP):
-        return env, start
+        return env, (None if start is None else check_state("start", start, env.n_states))
     if hasattr(env, "to_lmdp"):
         if start is None:
             start = getattr(env, "start", None)
-        return env.to_lmdp(), start
+        model = env.to_lmdp()
+        return model, (None if start is None else check_state("start", start, model.n_states))
     raise ValueError(f"expected an LMDP or a domain with to_lmdp(), got {type(env).__name__}")
 
 
