@@ -322,8 +322,26 @@ def test_an_output_that_cannot_be_written_is_refused_before_the_work(capsys, tmp
     assert code == 2 and ("folder" in err) and len(err.strip().splitlines()) == 1 and out == ""
 
 
+@pytest.mark.parametrize("argv", [
+    ["learn", "paper", "--episodes", "1000000000000", "--quiet"],
+    ["learn", "paper", "--episodes", "99999999999999999999999", "--quiet"],
+    ["run", "paper", "--max-steps", "-1"],
+    ["run", "paper", "--agent", "hlmdp", "--max-steps", "-1"],
+    ["paper", "--runs", "0", "--out", "never"],
+])
+def test_bad_counts_are_one_line_errors_before_the_work(capsys, argv):
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "must be an integer from" in err and "dimension" not in err
+
+
+@pytest.mark.parametrize("value", ["1e308", "inf", "nan", "0", "-1", "x"])
+def test_a_temperature_that_loses_the_rewards_is_one_line_error(capsys, value):
+    code, out, err = run(capsys, "solve", "paper", "--temperature", value)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "temperature" in err and "Warning" not in err
+
+
 def test_huge_counts_are_one_line_errors(capsys):
-    code, _, err = run(capsys, "learn", "paper", "--episodes", "1000000000000", "--quiet")
-    assert code == 2 and "memory" in err and len(err.strip().splitlines()) == 1
     code, _, err = run(capsys, "sweep", "--seeds", "0-99999999999999", "--out", "x.csv")
     assert code == 2 and "at most" in err

@@ -16,6 +16,9 @@ import numpy as np
 
 from . import _kernels
 
+#: :func:`sweep_budget` is never below this many sweeps.
+SWEEPS = 2000
+
 
 @dataclass
 class PositiveSolution:
@@ -89,6 +92,67 @@ def solve_positive_system(
     log_x = np.full(logb.size, -np.inf)
     log_x[order] = u
     return PositiveSolution(log_x, bool(converged), total, trace[:total].copy())
+
+
+def sweep_budget(m: int) -> float:
+    """Sweeps of rescaled Gauss-Seidel that cost about as much as the few sparse factorizations of ``newton``."""
+    return max(float(SWEEPS), 20.0 * np.sqrt(m))
+
+
+class SlowWatch:
+    """A ``stable`` callback: stops the sweeps once their predicted number exceeds the budget.
+
+    From the changes ``c_k`` it is shown every 10 sweeps it estimates the contraction per sweep
+    ``rho`` over the last 50 (from the 4th report on); the sweeps still needed are those until
+    ``c <= tol (1 - rho)``, the change at which the remaining error ``c rho / (1 - rho)`` is
+    below ``tol``. Changes that do not shrink count as unknown until a quarter of the budget is
+    spent, then as never ending.
+    """
+
+    def __init__(self, tol: float, budget: float, user: Callable[[int, float], 'bool | None'] | None):
+        self.tol, self.budget, self.user = tol, budget, user
+        self.seen: list[tuple[int, float]] = []
+        self.slow = False
+
+    def rho(self) -> float:
+        """The contraction per sweep over the last window (1 when it cannot tell)."""
+        if len(self.seen) < 4:
+            return 1.0
+        k1, c1 = self.seen[-1]
+        back = min(5, len(self.seen) - 1)
+        k0, c0 = self.seen[-1 - back]
+        if not (0 < c1 < c0 and np.isfinite(c0)):
+            return 1.0
+        return float((c1 / c0) ** (1.0 / (k1 - k0)))
+
+    def predicted(self) -> float:
+        """Predicted total sweeps of the run (inf when not contracting)."""
+        k, c = self.seen[-1]
+        rho = self.rho()
+        if rho >= 1.0:
+            return np.inf if k >= 0.25 * self.budget else 0.0
+        target = self.tol * (1.0 - rho)
+        return k + max(0.0, np.log(target / c) / np.log(rho)) if c > target else float(k)
+
+    def __call__(self, k: int, change: float) -> bool:
+        if self.user is not None and self.user(k, change):
+            return True
+        self.seen.append((k, change))
+        if len(self.seen) >= 4 and self.predicted() > self.budget:
+            self.slow = True
+            return True
+        return False
+
+    def accurate(self, trace: np.ndarray) -> bool:
+        """After a run that met ``tol``: whether its last change also bounds the error by ``tol``."""
+        if trace.size < 40:
+            return True  # fast enough that the change is the error
+        c = trace[-30:]
+        c = c[np.isfinite(c) & (c > 0)]
+        if c.size < 2 or c[-1] >= c[0]:
+            return True
+        rho = float((c[-1] / c[0]) ** (1.0 / (c.size - 1)))
+        return c[-1] * rho / (1.0 - rho) <= 10 * self.tol
 
 
 @dataclass

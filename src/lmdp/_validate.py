@@ -42,8 +42,27 @@ def as_csr(P, name: str, shape: tuple[int, int] | None = None) -> sp.csr_matrix:
     return M
 
 
-def check_stochastic(P: sp.csr_matrix, name: str = "P") -> None:
-    """Raise ValueError naming the first bad entries unless ``P`` (canonical CSR) is row-stochastic."""
+def input_eps(P) -> float:
+    """The machine epsilon of ``P``'s own floating dtype (float64's for integers and objects)."""
+    dt = getattr(P, "dtype", None)
+    if dt is None:
+        try:
+            dt = np.asarray(P).dtype
+        except (TypeError, ValueError):
+            dt = None
+    if dt is not None and np.issubdtype(dt, np.floating):
+        return float(np.finfo(dt).eps)
+    return float(np.finfo(np.float64).eps)
+
+
+def check_stochastic(P: sp.csr_matrix, name: str = "P", eps: float | None = None) -> None:
+    """Raise ValueError naming the first bad entries unless ``P`` (canonical CSR) is row-stochastic.
+
+    ``eps`` is the precision the probabilities were given in (:func:`input_eps`): rows must sum
+    to one within ``max(ROW_SUM_TOL, 4 * longest row * eps)``, and rows given in less than
+    double precision (float32: 1/3 is 0.3333333433) are then divided by their sums once, so that
+    the float64 model is stochastic to double precision.
+    """
     data = P.data
     rows = np.repeat(np.arange(P.shape[0]), np.diff(P.indptr))
     for what, mask in (("NaN", np.isnan(data)), ("infinite", np.isinf(data)), ("negative", data < 0)):
@@ -54,12 +73,18 @@ def check_stochastic(P: sp.csr_matrix, name: str = "P") -> None:
                 + ", ".join(f"({i}, {j})" for i, j in zip(rows[k[:5]], P.indices[k[:5]]))
             )
     sums = np.bincount(rows, weights=data, minlength=P.shape[0])
-    bad = np.flatnonzero(np.abs(sums - 1.0) > ROW_SUM_TOL)
+    eps64 = float(np.finfo(np.float64).eps)
+    eps = eps64 if eps is None else max(float(eps), eps64)
+    longest = int(np.diff(P.indptr).max(initial=1))
+    tol = max(ROW_SUM_TOL, 4.0 * longest * eps)
+    bad = np.flatnonzero(np.abs(sums - 1.0) > tol)
     if bad.size:
         raise ValueError(
-            f"{name} is not row-stochastic: {bad.size} rows do not sum to 1 (tolerance {ROW_SUM_TOL:g}), "
+            f"{name} is not row-stochastic: {bad.size} rows do not sum to 1 (tolerance {tol:g}), "
             f"first: {first(bad)} (sums {', '.join(f'{s:.12g}' for s in sums[bad[:5]])})"
         )
+    if eps > eps64 and data.size:
+        P.data /= sums[rows]
 
 
 def check_mask(mask, n: int, name: str = "terminal") -> np.ndarray:

@@ -31,6 +31,32 @@ def _seed(text: str) -> int:
     return value
 
 
+def _temperature(text: str) -> float:
+    """An argparse type: a positive finite temperature."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    return value
+
+
+def _count(lo: int, hi: int):
+    """An argparse type: an integer in ``[lo, hi]`` (``hi`` keeps arrays of that length in memory)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be an integer from {lo} to {hi:,}, got {text}")
+        return value
+
+    parse.__name__ = "count"
+    return parse
+
+
 def load_grid(spec: str, **params):
     """A grid world from a map file path, a built-in map name or map text (:meth:`GridWorld.load`)."""
     from .domains import GridWorld
@@ -59,8 +85,19 @@ def _cmd_solve(args) -> int:
     goal_mask = np.zeros(model.n_states, dtype=bool)
     goal_mask[grid.goals] = True
     finite = bool(np.isfinite(sol.V[s]))
-    steps = float(sol.expected_steps()[s]) if finite else float("nan")
-    p_goal = float(sol.absorption_probability(goal_mask)[s]) if finite else 0.0
+    notes = []
+    if not sol.converged:
+        notes.append(f"the {sol.method} solver did not converge (residual {sol.residual:.3g} after {sol.n_iter} "
+                     "iterations): the values may be inaccurate; try --method newton or direct")
+    steps, p_goal = float("nan"), (float("nan") if finite else 0.0)
+    if finite:  # secondary statistics: a failure here never loses the values
+        try:
+            steps = float(sol.expected_steps()[s])
+            p_goal = float(sol.absorption_probability(goal_mask)[s])
+        except ValueError as exc:
+            notes.append(f"expected steps and P(reach goal) not computed: {exc}")
+    for note in notes:
+        print(f"lmdp: warning: {note}", file=sys.stderr)
     report = {
         "map": args.map,
         "shape": list(grid.shape),
@@ -457,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp_.add_argument("map", metavar="MAP_OR_NAME", help="a map file (.txt) or a built-in map name, e.g. paper")
         sp_.add_argument("--method", default="auto", choices=METHODS, help="solver (default: auto)")
         sp_.add_argument("--tol", type=float, default=1e-10, help="solver tolerance (default: 1e-10)")
-        sp_.add_argument("--temperature", type=float, default=1.0, help="LMDP temperature (default: 1)")
+        sp_.add_argument("--temperature", type=_temperature, default=1.0, help="LMDP temperature (default: 1)")
 
     def scale_out(sp_):
         g = sp_.add_mutually_exclusive_group()
@@ -486,14 +523,14 @@ def build_parser() -> argparse.ArgumentParser:
                                     "optimum.")
     le.add_argument("map", metavar="MAP_OR_NAME", help="a map file, a built-in map name, or taxi")
     le.add_argument("--agent", choices=("q", "z", "maxq"), default="q", help="the learner (default: q)")
-    le.add_argument("--episodes", type=int, default=2500,
+    le.add_argument("--episodes", type=_count(1, 10**8), default=2500,
                     help="episodes for q and maxq (default: 2500, as in the essay)")
-    le.add_argument("--samples", type=int, default=200_000, help="transitions for z (default: 200000)")
+    le.add_argument("--samples", type=_count(1, 10**10), default=200_000, help="transitions for z (default: 200000)")
     le.add_argument("--sampling", choices=("greedy", "passive"), default="greedy",
                     help="z: sample from the current greedy policy with importance weights, or from P "
                          "(default: greedy)")
     le.add_argument("--seed", type=_seed, default=0, help="random seed, a non-negative integer (default: 0)")
-    le.add_argument("--temperature", type=float, default=1.0, help="LMDP temperature for --agent z (default: 1)")
+    le.add_argument("--temperature", type=_temperature, default=1.0, help="LMDP temperature for --agent z (default: 1)")
     le.add_argument("--json", action="store_true", help="print a JSON object instead of text")
     le.add_argument("--quiet", action="store_true", help="no progress bar on stderr (q, z)")
     le.set_defaults(func=_cmd_learn)
@@ -503,7 +540,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "paper.md (the table, with the essay's times), paper.json and the figures "
                                     "5.1-5.8 as PNG files into OUT.")
     pa.add_argument("--out", default="results", help="output folder (default: results)")
-    pa.add_argument("--runs", type=int, default=100, help="runs per method (default: 100)")
+    pa.add_argument("--runs", type=_count(1, 10**6), default=100, help="runs per method (default: 100)")
     pa.add_argument("--seed", type=_seed, default=0, help="seed of the first run (default: 0)")
     pa.add_argument("--quiet", action="store_true", help="no progress on stderr")
     pa.set_defaults(func=_cmd_paper)
@@ -514,9 +551,9 @@ def build_parser() -> argparse.ArgumentParser:
     ru.add_argument("map", metavar="MAP_OR_NAME", help="a map file (.txt) or a built-in map name")
     ru.add_argument("--agent", choices=("lmdp", "hlmdp", "q"), default="lmdp", help="default: lmdp")
     ru.add_argument("--seed", type=_seed, default=0, help="random seed, a non-negative integer (default: 0)")
-    ru.add_argument("--episodes", type=int, default=2500, help="Q-learning episodes (default: 2500)")
-    ru.add_argument("--max-steps", type=int, default=10_000, help="longest episode (default: 10000)")
-    ru.add_argument("--temperature", type=float, default=1.0, help="LMDP temperature (default: 1)")
+    ru.add_argument("--episodes", type=_count(1, 10**8), default=2500, help="Q-learning episodes (default: 2500)")
+    ru.add_argument("--max-steps", type=_count(0, 10**12), default=10_000, help="longest episode (default: 10000)")
+    ru.add_argument("--temperature", type=_temperature, default=1.0, help="LMDP temperature (default: 1)")
     scale_out(ru)
     ru.set_defaults(func=_cmd_run)
 
@@ -527,7 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
     ba.add_argument("map", metavar="MAP_OR_NAME", help="a map file (.txt) or a built-in map name")
     ba.add_argument("--out", required=True, metavar="FILE.npz", help="where to save the basis")
     ba.add_argument("--tol", type=float, default=1e-10, help="solver tolerance (default: 1e-10)")
-    ba.add_argument("--temperature", type=float, default=1.0, help="LMDP temperature (default: 1)")
+    ba.add_argument("--temperature", type=_temperature, default=1.0, help="LMDP temperature (default: 1)")
     tr = ba.add_mutually_exclusive_group()
     tr.add_argument("--margin", type=float, default=None, help="competitive truncation, in nats (see presolve)")
     tr.add_argument("--radius", type=int, default=None, help="truncate every task to RADIUS hops")
@@ -547,8 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                                               "(default: 1)")
     sw.add_argument("--seeds", type=_seed_list, default=[0], help="e.g. 0-9 or 0,3,5 (default: 0)")
     sw.add_argument("--agents", default="lmdp,hlmdp,q", help="comma-separated from lmdp, hlmdp, q (default: all)")
-    sw.add_argument("--episodes", type=int, default=2500, help="Q-learning episodes (default: 2500)")
-    sw.add_argument("--max-steps", type=int, default=10_000, help="longest LMDP/HLMDP episode (default: 10000)")
+    sw.add_argument("--episodes", type=_count(1, 10**8), default=2500, help="Q-learning episodes (default: 2500)")
+    sw.add_argument("--max-steps", type=_count(0, 10**12), default=10_000, help="longest LMDP/HLMDP episode (default: 10000)")
     sw.add_argument("--out", required=True, metavar="FILE", help="the table: .csv or .parquet")
     sw.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     scale_out(sw)
@@ -568,21 +605,24 @@ def build_parser() -> argparse.ArgumentParser:
     common(pl)
     pl.add_argument("--out", required=True, metavar="FILE", help="the figure file: .png, .pdf or .svg")
     pl.add_argument("--seed", type=_seed, default=0, help="first random seed, a non-negative integer (default: 0)")
-    pl.add_argument("--samples", type=int, default=None,
+    pl.add_argument("--samples", type=_count(1, 10**4), default=None,
                     help="trajectories to sample (trajectories) or seeds (learning); default 5")
-    pl.add_argument("--episodes", type=int, default=1000,
+    pl.add_argument("--episodes", type=_count(1, 10**8), default=1000,
                     help="Q-learning episodes per seed (learning; default: 1000)")
-    pl.add_argument("--layers", type=int, default=2, help="subtask layers (hierarchy; default: 2)")
+    pl.add_argument("--layers", type=_count(1, 20), default=2, help="subtask layers (hierarchy; default: 2)")
     pl.set_defaults(func=_cmd_plot)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``lmdp`` console command."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
         return args.func(args)
+    except KeyboardInterrupt:
+        print("lmdp: interrupted", file=sys.stderr)
+        return 130
     except (ValueError, OSError, ImportError, PresolveError) as exc:
         print(f"lmdp: error: {exc}", file=sys.stderr)
         return 2
@@ -590,8 +630,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lmdp: error: not enough memory for these sizes ({type(exc).__name__}: {exc}); use smaller "
               "counts", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # pragma: no cover
-        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

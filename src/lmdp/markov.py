@@ -20,7 +20,7 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 from scipy.sparse.linalg import splu
 
-from ._validate import ROW_SUM_TOL, check_stochastic
+from ._validate import ROW_SUM_TOL, check_stochastic, input_eps
 from ._validate import as_csr as _as_csr
 from ._validate import first as _first
 
@@ -66,10 +66,11 @@ class MarkovChain:
     """
 
     def __init__(self, P):
+        eps = input_eps(P)
         P = _as_csr(P, "P")
         if P.shape[0] == 0:
             raise ValueError("P has no states")
-        check_stochastic(P)
+        check_stochastic(P, eps=eps)
         self.P: sp.csr_matrix = P
         self.n_states: int = P.shape[0]
 

@@ -12,7 +12,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._validate import as_csr as _as_csr
-from ._validate import check_mask, check_stochastic, positions as _positions
+from ._validate import check_mask, check_stochastic, input_eps, positions as _positions
 from ._validate import first as _first
 
 __all__ = ["MDP"]
@@ -89,6 +89,8 @@ class MDP:
         if sp.issparse(P) or (isinstance(P, np.ndarray) and P.ndim == 2):
             raise ValueError("P must be a sequence of per-action (S, S) matrices or an (A, S, S) array")
         try:
+            P = list(P)
+            eps = [input_eps(Pa) for Pa in P]
             mats = [_as_csr(Pa, f"P[{a}]") for a, Pa in enumerate(P)]
         except TypeError:
             raise ValueError("P must be a sequence of per-action (S, S) matrices or an (A, S, S) array") from None
@@ -98,7 +100,7 @@ class MDP:
         for a, Pa in enumerate(mats):
             if Pa.shape != (S, S):
                 raise ValueError(f"P[{a}] has shape {Pa.shape}, expected ({S}, {S}) like P[0]")
-            check_stochastic(Pa, f"P[{a}]")
+            check_stochastic(Pa, f"P[{a}]", eps=eps[a])
         return mats
 
     @staticmethod

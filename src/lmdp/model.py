@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._validate import as_csr as _as_csr
-from ._validate import check_mask, check_stochastic, positions as _positions
+from ._validate import check_mask, check_stochastic, input_eps, positions as _positions
 from ._validate import first as _first
 
 __all__ = ["LMDP"]
@@ -51,7 +51,10 @@ class LMDP:
     ----------
     P : scipy.sparse matrix or array_like, shape (n, n)
         Passive (uncontrolled) dynamics; row ``i`` is the distribution of the next state from
-        state ``i``. Must be row-stochastic; terminal rows must be absorbing.
+        state ``i``. Must be row-stochastic; terminal rows must be absorbing. Any real
+        dtype: converted to float64 once, rows checked to the precision of the given dtype
+        (``max(1e-9, 4 * longest row * eps)``), and rows given in less than double precision
+        (float32, float16) divided by their sums after the check.
     rewards : array_like, shape (n,)
         State rewards ``r(s)``. ``-inf`` is allowed (``q = 0``: the state is never entered by
         the optimal policy); NaN and ``+inf`` are not.
@@ -86,6 +89,7 @@ class LMDP:
     """
 
     def __init__(self, P, rewards, terminal, *, temperature: float = 1.0, transition_rewards=None):
+        eps = input_eps(P)
         P = _as_csr(P, "P")
         n = P.shape[0]
         if n == 0:
@@ -103,7 +107,17 @@ class LMDP:
                 f"rewards / temperature overflows in {bad.size} states (temperature {self.temperature:g}), first: "
                 f"{_first(bad)}; use a larger temperature"
             )
-        check_stochastic(P)
+        small = np.finfo(np.float64).tiny  # below it a double keeps fewer than 53 bits
+        tiny = np.flatnonzero(np.isfinite(self.rewards) & (self.rewards != 0)
+                              & ((scaled == 0) | ((np.abs(scaled) < small) & (np.abs(self.rewards) >= small))))
+        if tiny.size:
+            r_min = float(np.min(np.abs(self.rewards[tiny])))
+            raise ValueError(
+                f"temperature {self.temperature:g} is too large for these rewards: reward / temperature "
+                f"underflows in {tiny.size} states (first: {_first(tiny)}), so the rewards would be lost; use a "
+                f"temperature below {r_min / np.finfo(np.float64).tiny:.3g}"
+            )
+        check_stochastic(P, eps=eps)
         self.N = np.flatnonzero(~self.terminal)
         self.T = np.flatnonzero(self.terminal)
         self._check_absorbing()

@@ -53,7 +53,7 @@ import scipy.sparse.linalg as spla
 
 from . import _kernels
 from .model import LMDP
-from ._positive import solve_positive_system
+from ._positive import SlowWatch, solve_positive_system, sweep_budget
 from .policy import controlled_policy, sample_trajectory
 
 __all__ = ["Solution", "solve", "METHODS"]
@@ -71,8 +71,6 @@ AUTO_GROWTH = 0.9
 ACCEPT_RESIDUAL = 1e-6
 #: ``auto`` falls back from ``direct`` when a log-domain residual exceeds this (relative as above).
 AUTO_RESIDUAL = 1e-9
-#: ``auto`` stops ``stable`` when it predicts more sweeps than ``max(AUTO_SWEEPS, 20 sqrt(n))``.
-AUTO_SWEEPS = 2000
 #: log(z) below this is at risk of underflow in z-space methods (exp(-700) ~ 1e-304).
 _LOG_Z_FLOOR = -700.0
 
@@ -411,66 +409,6 @@ def _direct_worthwhile(model: LMDP) -> bool:
     return _z_in_range(model)
 
 
-def _sweep_budget(m: int) -> float:
-    """Sweeps of ``stable`` that cost about as much as the few sparse factorizations of ``newton``."""
-    return max(float(AUTO_SWEEPS), 20.0 * np.sqrt(m))
-
-
-class _SlowWatch:
-    """A ``stable`` callback: stops the sweeps once their predicted number exceeds the budget.
-
-    From the changes ``c_k`` it is shown every 10 sweeps it estimates the contraction per sweep
-    ``rho`` over the last 50 (or the sweeps so far, from 30); the sweeps still needed are those
-    until ``c <= tol (1 - rho)``, the change at which the remaining error ``c rho / (1 - rho)``
-    is below ``tol``.
-    """
-
-    def __init__(self, tol: float, budget: float, user: Callback | None):
-        self.tol, self.budget, self.user = tol, budget, user
-        self.seen: list[tuple[int, float]] = []
-        self.slow = False
-
-    def rho(self) -> float:
-        """The contraction per sweep over the last window (1 when it cannot tell)."""
-        if len(self.seen) < 4:
-            return 1.0
-        k1, c1 = self.seen[-1]
-        back = min(5, len(self.seen) - 1)
-        k0, c0 = self.seen[-1 - back]
-        if not (0 < c1 < c0 and np.isfinite(c0)):
-            return 1.0
-        return float((c1 / c0) ** (1.0 / (k1 - k0)))
-
-    def predicted(self) -> float:
-        """Predicted total sweeps of the run (inf when not contracting)."""
-        k, c = self.seen[-1]
-        rho = self.rho()
-        if rho >= 1.0:
-            return np.inf
-        target = self.tol * (1.0 - rho)
-        return k + max(0.0, np.log(target / c) / np.log(rho)) if c > target else float(k)
-
-    def __call__(self, k: int, change: float) -> bool:
-        if _notify(self.user, k, change):
-            return True
-        self.seen.append((k, change))
-        if len(self.seen) >= 4 and self.predicted() > self.budget:
-            self.slow = True
-            return True
-        return False
-
-    def accurate(self, raw: _Raw) -> bool:
-        """After a run that met ``tol``: whether its last change also bounds the error by ``tol``."""
-        if raw.trace.size < 40:
-            return True  # fast enough that the change is the error
-        c = raw.trace[-30:]
-        c = c[np.isfinite(c) & (c > 0)]
-        if c.size < 2 or c[-1] >= c[0]:
-            return True
-        rho = float((c[-1] / c[0]) ** (1.0 / (c.size - 1)))
-        return c[-1] * rho / (1.0 - rho) <= 10 * self.tol
-
-
 def _auto(model: LMDP, *, tol: float, max_iter: int | None, callback: Callback | None) -> tuple[str, _Raw]:
     """The first-exit method of ``auto`` and its result (see the module notes)."""
     tried_direct = False
@@ -480,9 +418,9 @@ def _auto(model: LMDP, *, tol: float, max_iter: int | None, callback: Callback |
             return "direct", raw
         tried_direct = True
     m = model.N.size
-    watch = _SlowWatch(tol, min(_sweep_budget(m), max_iter or np.inf), callback)
+    watch = SlowWatch(tol, min(sweep_budget(m), max_iter or np.inf), callback)
     raw = _stable(model, tol=tol, max_iter=max_iter or _DEFAULT_MAX_ITER["stable"], callback=watch)
-    if raw.converged and watch.accurate(raw):
+    if raw.converged and watch.accurate(raw.trace):
         return "stable", raw
     if not watch.slow and not raw.converged:
         return "stable", raw  # the user's callback stopped it, or max_iter was met
