@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 import lmdp
 from lmdp.domains import GridWorld, MapError
+from lmdp.domains.gridworld import LEGEND
 
 # ---------------------------------------------------------------------------- helpers
 MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))
@@ -343,6 +344,109 @@ def test_from_file_not_found(tmp_path):
 
 def test_utf8_bom_is_ignored():
     assert rows_of(GridWorld.from_text("\ufeffX$")) == ["X$"]
+
+
+# Whitespace, control characters and other bytes that are not map characters are named where they are
+# (file:line:column and the character shown with repr), never blamed on the next line as a ragged row.
+@pytest.mark.parametrize(
+    "data, line, column, char, reason",
+    [
+        (b"X.. \n...\n..$\n", 1, 4, " ", "trailing whitespace ' ' (a space) after the last cell"),
+        (b"X..\n... \n..$\n", 2, 4, " ", "trailing whitespace ' ' (a space) after the last cell"),
+        (b"X..  \n...  \n..$  \n", 1, 4, " ", "trailing whitespace ' ' (a space) after the last cell"),
+        (b"X..\t\n...\n..$\n", 1, 4, "\t", r"trailing whitespace '\t' (a tab) after the last cell"),
+        (b"X..\xc2\xa0\n...\n..$\n", 1, 4, "\xa0", r"trailing whitespace '\xa0' (U+00A0 NO-BREAK SPACE) after"),
+        (b"X..\r\r\n...\r\n..$\r\n", 1, 4, "\r", r"trailing whitespace '\r' (a carriage return not followed by"),
+        (b"X. .\n....\n...$\n", 1, 3, " ", r"unknown character ' ' (a space; allowed: . # O $ X S)"),
+        (b"X\t.\n...\n..$\n", 1, 2, "\t", r"unknown character '\t' (a tab; allowed"),
+        (b"X..\x00\n...\n..$\n", 1, 4, "\x00", r"unknown character '\x00' (a NUL byte; allowed"),
+        (b"; t\nX..\n.\x00.\n..$\n", 3, 2, "\x00", r"unknown character '\x00' (a NUL byte; allowed"),
+        (b"X..\n...\x1b\n..$\n", 2, 4, "\x1b", r"unknown character '\x1b' (control character U+001B; allowed"),
+        (b"X..\n..\x7f\n..$\n", 2, 3, "\x7f", r"unknown character '\x7f' (control character U+007F; allowed"),
+        (b"X..\r...\r..$\r", 1, 4, "\r", r"unknown character '\r' (a carriage return not followed by a line feed"),
+        (b"X..\n\xef\xbb\xbf...\n..$\n", 2, 1, "\ufeff", r"unknown character '\ufeff' (a byte-order mark"),
+        ("X..\u2028...\n..$\n".encode(), 1, 4, "\u2028", r"unknown character '\u2028' (U+2028 LINE SEPARATOR"),
+        (b"X..\n   \n..$\n", 2, 1, " ", "blank line inside the map: only whitespace, first ' ' (a space)"),
+        (b"X..\n\x0b\n..$\n", 2, 1, "\x0b", r"blank line inside the map: only whitespace, first '\x0b'"),
+        (b"X.q\n..\n..$\n", 1, 3, "q", "unknown character 'q' (allowed"),  # before the ragged row below it
+    ],
+)
+def test_bad_characters_are_reported_where_they_are(tmp_path, data, line, column, char, reason):
+    path = tmp_path / "m.txt"
+    path.write_bytes(data)
+    for read, source in ((lambda: GridWorld.from_file(path), str(path)),
+                         (lambda: GridWorld.from_text(data.decode("utf-8")), "<text>")):
+        with pytest.raises(MapError) as info:
+            read()
+        e = info.value
+        assert (e.source, e.line, e.column, e.char) == (source, line, column, char)
+        assert str(e).startswith(f"{source}:{line}:{column}: {reason}")
+        assert "ragged" not in str(e) and "\n" not in str(e)
+
+
+def test_earliest_problem_wins_over_a_later_bad_character():
+    with pytest.raises(MapError, match="ragged row") as info:
+        GridWorld.from_text("X..\n..\n..q\n")
+    assert (info.value.line, info.value.column) == (2, 3)
+
+
+@given(rows=map_rows(), data=st.data())
+def test_an_inserted_non_map_character_is_named_at_its_place(rows, data):
+    """Any character that is not a map character, put anywhere in a valid map, is the error reported."""
+    r = data.draw(st.integers(0, len(rows) - 1), label="row")
+    c = data.draw(st.integers(0, len(rows[r])), label="column")
+    # '\n' splits the row, ';' at a row's start makes a comment line, '\r' at its end is a CRLF ending
+    ch = data.draw(st.characters(blacklist_characters="".join(LEGEND) + "\n;\r"), label="char")
+    bad = rows.copy()
+    bad[r] = rows[r][:c] + ch + rows[r][c:]
+    text = "; title\n" + "\n".join(bad) + "\n"
+    with pytest.raises(MapError) as info:
+        GridWorld.from_text(text, source="m.txt")
+    e = info.value
+    assert (e.line, e.column, e.char) == (r + 2, c + 1, ch)
+    assert str(e).startswith(f"m.txt:{r + 2}:{c + 1}: ") and "ragged" not in str(e)
+    assert repr(ch) in str(e)
+
+
+@pytest.mark.parametrize(
+    "data, reason",
+    [
+        (b"", "empty map: no rows of cells (the text is empty)"),
+        (b"  \n\t\n \r\n", "empty map: no rows of cells (only whitespace)"),
+        (b"\xef\xbb\xbf", "empty map: no rows of cells (the text is empty)"),
+        (b"; a title\n\n", "empty map: no rows of cells (only comments and blank lines)"),
+    ],
+)
+def test_empty_and_whitespace_files(tmp_path, data, reason):
+    path = tmp_path / "e.txt"
+    path.write_bytes(data)
+    with pytest.raises(MapError) as info:
+        GridWorld.from_file(path)
+    assert str(info.value) == f"{path}: {reason}"
+    assert (info.value.line, info.value.column, info.value.char) == (None, None, None)
+
+
+def test_crlf_bom_and_surrounding_whitespace_lines_are_read(tmp_path):
+    path = tmp_path / "ok.txt"
+    path.write_bytes(b"\xef\xbb\xbf; t\r\n \t\r\nX.O\r\n..$\r\n\r\n  \r\n")
+    g = GridWorld.from_file(path)
+    assert rows_of(g) == ["X.O", "..$"] and g.title == "t"
+    path.write_bytes(b"X.O\r\n..$\n")  # mixed line endings
+    assert rows_of(GridWorld.from_file(path)) == ["X.O", "..$"]
+
+
+def test_utf16_file_is_named_as_utf16(tmp_path):
+    path = tmp_path / "u16.txt"
+    path.write_bytes("X.$\n".encode("utf-16"))
+    with pytest.raises(MapError, match=r"^.*:1:1: invalid UTF-8 byte 0xff at byte offset 0 \(the file starts "
+                                       r"with a UTF-16 byte-order mark; maps are UTF-8\)$"):
+        GridWorld.from_file(path)
+
+
+def test_array_cells_name_bad_characters_readably():
+    with pytest.raises(MapError, match=r"^<array>:1:2: unknown character '\\x00' \(a NUL byte; allowed") as info:
+        GridWorld(np.array([["X", "\x00", "$"]]))
+    assert info.value.char == "\x00"
 
 
 @given(rows=map_rows(), comments=st.lists(st.text(st.characters(blacklist_categories=("Cs", "Cc", "Zl", "Zp")),

@@ -16,11 +16,16 @@ A map is text, one character per cell::
 ``S``   a subtask state of the hierarchical method; a free cell for flat methods
 ======  ===================================================================
 
-Leading lines starting with ``;`` are comments (the first one is the title). The passive
-dynamics of a free cell are uniform over staying (weight ``stay_weight``) and each move up,
-down, left or right that the border and the obstacles allow (weight 1); a blocked move is
-dropped, not turned into a stay. Chapter 5 gives every step (moving or staying) the reward
--1, a hole -inf and the goal +10: these are the defaults.
+Leading lines starting with ``;`` are comments (the first one is the title). Map files are
+UTF-8; lines end with ``\n`` or ``\r\n``, a leading byte-order mark is skipped and blank
+lines around the map are ignored. A row holds map characters only and nothing is stripped
+from it: trailing whitespace, a space or tab inside a row, a control character (``'\x00'``)
+or any other character is an error at its line and column.
+
+The passive dynamics of a free cell are uniform over staying (weight ``stay_weight``) and
+each move up, down, left or right that the border and the obstacles allow (weight 1); a
+blocked move is dropped, not turned into a stay. Chapter 5 gives every step (moving or
+staying) the reward -1, a hole -inf and the goal +10: these are the defaults.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from __future__ import annotations
 import errno
 import math
 import operator
+import unicodedata
 from importlib import resources
 from os import PathLike, fsdecode
 from pathlib import Path
@@ -144,6 +150,38 @@ def _cell(name: str, cell, shape: tuple[int, int]) -> tuple[int, int]:
     return r, c
 
 
+_SPECIAL = {
+    " ": "a space",
+    "\t": "a tab",
+    "\r": "a carriage return not followed by a line feed",
+    "\x00": "a NUL byte",
+    _BOM: "a byte-order mark not at the start of the text",
+}
+
+
+def _describe(ch: str) -> str | None:
+    """A few words on a character that does not show itself (``' '``, ``'\\x1b'``), else None."""
+    if ch in _SPECIAL:
+        return _SPECIAL[ch]
+    if unicodedata.category(ch) == "Cc":
+        return f"control character U+{ord(ch):04X}"
+    if not ch.isprintable() or ch.isspace():
+        name = unicodedata.name(ch, "")
+        return f"U+{ord(ch):04X} {name}".rstrip()
+    return None
+
+
+def _unknown(ch: str) -> str:
+    """The reason of a MapError for a character that is not a map character."""
+    what = _describe(ch)
+    return f"unknown character {ch!r} ({what + '; ' if what else ''}allowed: {' '.join(LEGEND)})"
+
+
+def _whitespace(ch: str) -> str:
+    """``' ' (a space)``: a whitespace character and what it is."""
+    return f"{ch!r} ({_describe(ch) or 'whitespace'})"
+
+
 def _decode(data: bytes, source: str) -> str:
     """UTF-8 text of ``data``; a bad byte is reported at its line and (character) column."""
     try:
@@ -152,15 +190,24 @@ def _decode(data: bytes, source: str) -> str:
         k = exc.start
         line_start = data.rfind(b"\n", 0, k) + 1
         prefix = data[line_start:k].decode("utf-8").removeprefix(_BOM if line_start == 0 else "")
+        hint = ""
+        if data.startswith((b"\xff\xfe", b"\xfe\xff")):
+            hint = " (the file starts with a UTF-16 byte-order mark; maps are UTF-8)"
         raise MapError(
-            f"invalid UTF-8 byte 0x{data[k]:02x} at byte offset {k}",
+            f"invalid UTF-8 byte 0x{data[k]:02x} at byte offset {k}{hint}",
             source=source, line=data.count(b"\n", 0, k) + 1, column=len(prefix) + 1,
         ) from None
 
 
 def _parse(text: str, source: str) -> tuple[np.ndarray, tuple[str, ...], int]:
-    """The cells of a map text, its comment lines and the line number of its first row."""
-    lines = [line.removesuffix("\r") for line in text.removeprefix(_BOM).split("\n")]
+    """The cells of a map text, its comment lines and the line number of its first row.
+
+    The first problem in reading order is reported: a character that is not a map character
+    (trailing whitespace, a blank line of whitespace inside the map, anything else) where it
+    is, or a row whose length differs from the first row's.
+    """
+    body = text.removeprefix(_BOM)
+    lines = [line.removesuffix("\r") for line in body.split("\n")]
     comments = []
     first = 0
     while first < len(lines) and (lines[first].startswith(COMMENT) or not lines[first].strip()):
@@ -172,16 +219,39 @@ def _parse(text: str, source: str) -> tuple[np.ndarray, tuple[str, ...], int]:
         end -= 1
     rows = lines[first:end]
     if not rows:
-        raise MapError("empty map: no rows of cells", source=source)
+        why = ("the text is empty" if not body else "only comments and blank lines" if comments
+               else "only whitespace")
+        raise MapError(f"empty map: no rows of cells ({why})", source=source)
     width = len(rows[0])
-    for r, row in enumerate(rows):
-        if len(row) != width:
-            raise MapError(
-                f"ragged row: {len(row)} cells where the first row (line {first + 1}) has {width}",
-                source=source, line=first + r + 1, column=min(len(row), width) + 1,
-                char=row[width] if len(row) > width else None,
-            )
+    lengths = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
     codes = np.frombuffer("".join(rows).encode("utf-32-le", "surrogatepass"), dtype="<u4")
+    invalid = ~np.isin(codes, _CODES)
+    ragged = np.flatnonzero(lengths != width)
+    # the first of: a bad character, the first ragged row (at the column where it stops matching)
+    bad_at = None
+    if invalid.any():
+        k = int(invalid.argmax())
+        r = int(np.searchsorted(np.cumsum(lengths), k, side="right"))
+        bad_at = (r, k - int(lengths[:r].sum()))
+    if ragged.size:
+        r = int(ragged[0])
+        rag_at = (r, min(len(rows[r]), width))
+        if bad_at is None or rag_at < bad_at:
+            row = rows[r]
+            shape = ("a blank line inside the map," if not row else f"{len(row)} cells") + \
+                f" where the first row (line {first + 1}) has {width}"
+            raise MapError(f"ragged row: {shape}", source=source, line=first + r + 1, column=rag_at[1] + 1,
+                           char=row[width] if len(row) > width else None)
+    if bad_at is not None:
+        r, c = bad_at
+        row = rows[r]
+        ch = row[c]
+        if row[c:].isspace():
+            reason = (f"blank line inside the map: only whitespace, first {_whitespace(ch)}" if c == 0
+                      else f"trailing whitespace {_whitespace(ch)} after the last cell")
+        else:
+            reason = _unknown(ch)
+        raise MapError(reason, source=source, line=first + r + 1, column=c + 1, char=ch)
     return codes.reshape(len(rows), width).view(_CHARS), tuple(comments), first + 1
 
 
@@ -301,8 +371,7 @@ class GridWorld:
         if bad.size:
             r, c = divmod(int(bad[0]), a.shape[1])
             ch = chr(int(codes[r, c]))
-            raise MapError(f"unknown character {ch!r} (allowed: {' '.join(LEGEND)})",
-                           source=source, line=first_line + r, column=c + 1, char=ch)
+            raise MapError(_unknown(ch), source=source, line=first_line + r, column=c + 1, char=ch)
         xs = np.flatnonzero(codes == ord(START))
         if xs.size > 1:
             (r0, c0), (r1, c1) = divmod(int(xs[0]), a.shape[1]), divmod(int(xs[1]), a.shape[1])
@@ -322,7 +391,8 @@ class GridWorld:
         ----------
         text : str
             The map: optional leading ``;`` comment lines, then rows of equal length.
-            Blank lines around the map and CRLF line endings are accepted.
+            Blank lines around the map, CRLF line endings and a leading byte-order mark
+            are accepted; nothing is stripped from a row (trailing whitespace is an error).
         source : str, optional
             Name used in error messages. Default ``"<text>"``.
         **params
@@ -337,8 +407,10 @@ class GridWorld:
         ------
         MapError
             For an empty map, a ragged row (at the line of the first row whose length
-            differs, the column where it ends), an unknown character, several ``X`` or no
-            ``$``.
+            differs, the column where it ends), a character that is not a map character
+            (trailing whitespace, a line of whitespace inside the map, a tab, a control
+            character or any other; at its line and column, shown with ``repr``), several
+            ``X`` or no ``$``. The first problem in reading order is the one reported.
         TypeError
             If ``text`` is not a string.
 
@@ -373,8 +445,8 @@ class GridWorld:
         FileNotFoundError
             If there is no such file.
         MapError
-            For a byte that is not UTF-8 (at its line and column) and every error of
-            :meth:`from_text`; the source is ``path``.
+            For a byte that is not UTF-8 (at its line and column; a UTF-16 file is named as
+            such) and every error of :meth:`from_text`; the source is ``path``.
         """
         name = fsdecode(path)
         try:
