@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -10,7 +12,7 @@ from hypothesis import strategies as st
 from scipy.special import logsumexp
 
 from lmdp.domains import GridWorld
-from lmdp.embed import EmbeddingReport, decode, embed, evaluate_policy
+from lmdp.embed import DECODE_RTOL, EmbeddingReport, EmbeddingWarning, decode, embed, evaluate_policy
 from lmdp.mdp import MDP
 from lmdp.model import LMDP
 from lmdp.planning import policy_iteration, value_iteration
@@ -89,7 +91,7 @@ def test_one_state_two_actions_closed_form():
     # actions to two terminal states with costs 1 and 2: q - m_1 = 1, q - m_2 = 2, e^m1 + e^m2 = 1
     P = [np.array([[0, 1, 0], [0, 1, 0], [0, 0, 1.0]]), np.array([[0, 0, 1], [0, 1, 0], [0, 0, 1.0]])]
     mdp = MDP(P, R=[[-1.0, -2.0], [0, 0], [0, 0]], terminal=[False, True, True])
-    model, rep = embed(mdp, return_report=True)
+    model, rep = embed(mdp, temperature=1.0, return_report=True)
     e = np.e
     np.testing.assert_allclose(model.P.toarray()[0], [0, e / (1 + e), 1 / (1 + e)], rtol=1e-14)
     q = 1 - np.log(1 + 1 / e)
@@ -134,7 +136,7 @@ def test_tiny_passive_probabilities_move_into_transition_rewards():
     # a cost gap of 2000 nats: p(2) = e^-2000 underflows; the LMDP keeps it as a transition reward
     P = [np.array([[0, 1, 0], [0, 1, 0], [0, 0, 1.0]]), np.array([[0, 0, 1], [0, 1, 0], [0, 0, 1.0]])]
     mdp = MDP(P, R=[[-1.0, -2001.0], [0, 0], [0, 0]], terminal=[False, True, True])
-    model, rep = embed(mdp, return_report=True)
+    model, rep = embed(mdp, temperature=1.0, return_report=True)
     assert rep.rescaled.tolist() == [0] and rep.exact.all()
     assert model.transition_rewards is not None
     logL = model.log_Lambda_data[model.P.indptr[0]:model.P.indptr[1]]
@@ -204,8 +206,8 @@ def test_a_cost_offset_moves_q_and_not_p(seed, shift):
     R2 = R.copy()
     R2[:4] += shift
     mdp2 = MDP(list(P), R2, mdp.terminal, discount=0.9)
-    m1, r1 = embed(mdp, return_report=True)
-    m2, r2 = embed(mdp2, return_report=True)
+    m1, r1 = embed(mdp, temperature=1.0, return_report=True)
+    m2, r2 = embed(mdp2, temperature=1.0, return_report=True)
     np.testing.assert_allclose(log_passive(m2), log_passive(m1), atol=1e-9 * (1 + abs(shift)))
     np.testing.assert_allclose(r2.state_cost[:4], r1.state_cost[:4] - shift, atol=1e-9 * (1 + abs(shift)))
 
@@ -226,9 +228,9 @@ def test_offset_changes_values_by_a_constant_only(seed, tau):
 @given(seed=st.integers(0, 2**32 - 1), A=st.integers(1, 4))
 def test_kl_and_greedy_rules_agree_where_exact(seed, A):
     mdp, P, R = random_mdp(seed, 5, 1, A, max_support=5)
-    model, rep = embed(mdp, return_report=True)
+    model, rep = embed(mdp, temperature=1.0, return_report=True)
     sol = solve(model, discount=rep.discount)
-    a_kl, a_gr = decode(sol, mdp), decode(sol, mdp, rule="greedy")
+    a_kl, a_gr = decode(sol, mdp, check=False), decode(sol, mdp, rule="greedy", check=False)
     V = np.asarray(sol.V)
     Q = mdp.R + 0.9 * (mdp.P_stack @ V).reshape(mdp.n_states, A)
     ex = rep.exact & ~mdp.terminal
@@ -278,8 +280,161 @@ def test_gymnasium_frozenlake_embeds_and_decodes():
     model, rep = embed(mdp, temperature=0.05, return_report=True)
     assert rep.inexact.size == 0 and rep.offset < 0
     sol = solve(model, discount=rep.discount)
-    V = evaluate_policy(mdp, decode(sol, mdp))
+    V = evaluate_policy(mdp, decode(sol, mdp, start=0))
     assert 0.5 < V[0] <= value_iteration(mdp).V[0] + 1e-12
+
+
+# ---------------------------------------------------------------------------- the temperature
+def frozenlake(discount, **kw):
+    gym = pytest.importorskip("gymnasium")
+    from lmdp.interop import from_gymnasium, start_distribution
+
+    env = gym.make("FrozenLake-v1", **kw)
+    return from_gymnasium(env, discount=discount), start_distribution(env)
+
+
+@pytest.mark.parametrize("kw, optimum", [({}, "0.1805"), ({"map_name": "8x8"}, "0.04825")])
+def test_frozenlake_at_temperature_1_warns(kw, optimum):
+    # the trap: tau = 1 prices a nat of control at the goal's reward; the policy never arrives
+    mdp, d0 = frozenlake(0.95, **kw)
+    sol = solve(embed(mdp, temperature=1.0), discount=0.95)
+    with pytest.warns(EmbeddingWarning, match=rf"worth -?\S+ at the start states against the MDP's optimum {optimum} "
+                                               r".*100\.0% of \|optimum\|.*smaller temperature"):
+        pol = decode(sol, mdp, start=d0)
+    assert abs(evaluate_policy(mdp, pol)[0]) < 1e-12
+    with pytest.warns(EmbeddingWarning, match="temperature 1 is a loose relaxation"):
+        decode(sol, mdp)  # the default start: every non-terminal state
+    with pytest.warns(EmbeddingWarning):
+        decode(sol, mdp, rule="greedy", start=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        decode(sol, mdp, check=False)
+
+
+@pytest.mark.parametrize("discount, rel", [(0.95, 1e-9), (0.99, 0.03)])
+def test_frozenlake_default_temperature_decodes_near_the_optimum(discount, rel):
+    mdp, d0 = frozenlake(discount)
+    opt = value_iteration(mdp, tol=1e-12).V[0]
+    model, rep = embed(mdp, start=d0, return_report=True)
+    assert rep.search and rep.temperature in [t for t, _ in rep.search]
+    assert rep.search[0][0] == pytest.approx(np.ptp(mdp.R[mdp.N]))  # the first rung: the reward range, 1/3
+    assert rep.temperature < 0.2
+    assert rep.optimal_value == pytest.approx(opt, rel=1e-8)
+    sol = solve(model, discount=rep.discount)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pol = decode(sol, mdp, start=d0)
+    V0 = evaluate_policy(mdp, pol)[0]
+    assert V0 == pytest.approx(rep.decoded_value, rel=1e-12)
+    assert opt * (1 - rel) <= V0 <= opt + 1e-12
+    if discount == 0.95:
+        assert V0 == pytest.approx(0.1805, abs=5e-5)
+
+
+def test_a_decoded_policy_within_the_tolerance_does_not_warn():
+    # FrozenLake 8x8, gamma 0.95: the best temperature found decodes 2.3 % below the optimum
+    mdp, d0 = frozenlake(0.95, map_name="8x8")
+    model, rep = embed(mdp, start=0, return_report=True)
+    assert 0 < rep.optimal_value - rep.decoded_value <= DECODE_RTOL * rep.optimal_value
+    assert len(rep.search) == 2 * 6 + 1 + 2 * 3  # no rung optimal: the ladder and three refinements
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        decode(solve(model, discount=0.95), mdp, start=0)
+
+
+@pytest.mark.parametrize("discount", [0.95, 1.0])
+def test_no_warning_where_the_embedding_is_fine(discount):
+    mdp = GridWorld.from_text(GRID).to_mdp(discount=discount)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for tau in (0.1, "auto"):
+            model, rep = embed(mdp, temperature=tau, return_report=True)
+            pol = decode(solve(model, discount=rep.discount), mdp)
+            np.testing.assert_allclose(evaluate_policy(mdp, pol), value_iteration(mdp).V, atol=1e-9)
+    # the default stopped at the first rung whose policy is optimal
+    assert rep.decoded_value == rep.optimal_value
+    assert np.isfinite(rep.search[-1][1]) and rep.temperature == rep.search[-1][0]
+
+
+def test_cliffwalking_default_temperature_is_optimal_and_silent():
+    gym = pytest.importorskip("gymnasium")
+    from lmdp.interop import from_gymnasium
+
+    mdp = from_gymnasium(gym.make("CliffWalking-v1"), discount=0.99)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model, rep = embed(mdp, return_report=True)
+        pol = decode(solve(model, discount=0.99), mdp)
+    np.testing.assert_allclose(evaluate_policy(mdp, pol), value_iteration(mdp, tol=1e-12).V, atol=1e-8)
+    # tau = 1 decodes a policy that walks off the cliff from the start: -100 against -12.25
+    sol = solve(embed(mdp, temperature=1.0), discount=0.99)
+    with pytest.warns(EmbeddingWarning, match=r"worth -100 at the start states against the MDP's optimum -12\.25"):
+        decode(sol, mdp, start=36)
+
+
+def test_auto_skips_unbounded_temperatures():
+    # undiscounted paper grid: tau >= 1 / log 5 makes the first-exit LMDP unbounded; smaller ones work
+    g = GridWorld.named("paper")
+    mdp = g.to_mdp()
+    model, rep = embed(mdp, start=g.start, return_report=True)
+    taus = np.array([t for t, _ in rep.search])
+    vals = np.array([v for _, v in rep.search])
+    assert np.isnan(vals[taus > 1 / np.log(5)]).all() and rep.temperature < 1 / np.log(5)
+    assert np.all(np.diff(taus) < 0)  # largest first
+    assert rep.discount is None and rep.decoded_value == rep.optimal_value == value_iteration(mdp).V[g.start]
+    with pytest.raises(ValueError, match="unbounded first-exit LMDP"):
+        embed(mdp, temperature=1.0)
+
+
+def test_slippery_paper_grid_warns_at_every_temperature():
+    # no temperature decodes the slippery grid well (the LMDP can avoid the holes no action avoids)
+    g = GridWorld.named("paper")
+    mdp = g.to_mdp(slip=0.1, discount=0.95)
+    model, rep = embed(mdp, start=g.start, return_report=True)
+    assert rep.decoded_value < rep.optimal_value * (1 + DECODE_RTOL)  # values are negative
+    assert max(v for _, v in rep.search) == rep.decoded_value
+    with pytest.warns(EmbeddingWarning, match="if it chose this one, no temperature tried decodes better"):
+        decode(solve(model, discount=0.95), mdp, start=g.start)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_auto_temperature_scales_with_the_rewards(seed):
+    # R -> c R with tau -> c tau is the same embedding scaled by c: the same search, the same policy
+    mdp, P, R = random_mdp(seed, 5, 1, 3, max_support=3)
+    mdp2 = MDP(list(P), 10.0 * R, mdp.terminal, discount=0.9)
+    m1, r1 = embed(mdp, return_report=True)
+    m2, r2 = embed(mdp2, return_report=True)
+    assert r2.temperature == pytest.approx(10.0 * r1.temperature, rel=1e-12)
+    assert len(r2.search) == len(r1.search)
+    assert r2.decoded_value == pytest.approx(10.0 * r1.decoded_value, rel=1e-9)
+    assert r2.optimal_value == pytest.approx(10.0 * r1.optimal_value, rel=1e-9)
+    p1 = decode(solve(m1, discount=0.9), mdp, check=False)  # (seed 0 decodes 77 % short at every temperature)
+    p2 = decode(solve(m2, discount=0.9), mdp2, check=False)
+    np.testing.assert_allclose(evaluate_policy(mdp2, p2), evaluate_policy(mdp2, p1), atol=1e-9)
+
+
+def test_start_weights():
+    mdp, _, _ = random_mdp(3, 4, 1, 2)
+    a = embed(mdp, start=2, return_report=True)[1]
+    b = embed(mdp, start=[2, 2], return_report=True)[1]
+    c = embed(mdp, start=np.eye(5)[2], return_report=True)[1]
+    assert a.temperature == b.temperature == c.temperature and a.decoded_value == b.decoded_value == c.decoded_value
+    V = evaluate_policy(mdp, decode(solve(embed(mdp, start=2), discount=0.9), mdp, start=2))
+    assert V[2] == pytest.approx(a.decoded_value, rel=1e-12)
+    for bad in (-1, 5, [], [0.5], np.zeros(5), -np.eye(5)[0], True, "0", np.ones((5, 1))):
+        with pytest.raises(ValueError, match="start"):
+            embed(mdp, start=bad)
+        with pytest.raises(ValueError, match="start"):
+            decode(solve(embed(mdp, temperature=1.0), discount=0.9), mdp, start=bad)
+    with pytest.raises(ValueError, match="start"):
+        embed(mdp, temperature=1.0, start=7)  # checked even where unused
+
+
+def test_embedding_warning_is_exported():
+    import lmdp
+
+    assert lmdp.EmbeddingWarning is EmbeddingWarning and issubclass(EmbeddingWarning, UserWarning)
+    assert "EmbeddingWarning" in lmdp.__all__
 
 
 # ---------------------------------------------------------------------------- evaluate_policy
@@ -325,7 +480,7 @@ def test_embed_rejects_non_mdps(bad):
         embed(bad)
 
 
-@pytest.mark.parametrize("tau", [0, -1, np.nan, np.inf, "warm", True])
+@pytest.mark.parametrize("tau", [0, -1, np.nan, np.inf, "warm", "AUTO", True, None])
 def test_embed_rejects_bad_temperatures(tau):
     with pytest.raises(ValueError, match="temperature"):
         embed(small_mdp(), temperature=tau)
@@ -342,6 +497,9 @@ def test_undiscounted_embedding_with_rebates_is_rejected():
     # tau * KL(p_a || p) = log 3 per step forever, so the first-exit LMDP is unbounded
     g = GridWorld.from_text("X...$", step_reward=0.0)
     with pytest.raises(ValueError, match="unbounded first-exit LMDP.*discount < 1"):
+        embed(g.to_mdp(), temperature=1.0)
+    # at every temperature: the default search says so
+    with pytest.raises(ValueError, match=r"unbounded first-exit LMDP.*discount < 1.*temperature='auto' tried 13 temperatures"):
         embed(g.to_mdp())
     model, rep = embed(g.to_mdp(discount=0.9), return_report=True)
     assert rep.offset < 0 and rep.discount == 0.9 and model.rewards[model.N].max() < 0
@@ -384,5 +542,7 @@ def test_report_repr_and_decode_on_terminals():
     mdp = GridWorld.named("tiny").to_mdp(slip=0.1, discount=0.9)
     model, rep = embed(mdp, return_report=True)
     assert repr(rep).startswith("EmbeddingReport(states=9, inexact=0/7")
-    pol = decode(solve(model, discount=0.9), mdp)
+    assert f"temperature={rep.temperature:.4g} (auto: {len(rep.search)} tried" in repr(rep)
+    assert "auto" not in repr(embed(mdp, temperature=0.5, return_report=True)[1])
+    pol = decode(solve(model, discount=0.9), mdp, check=False)
     assert pol.dtype == np.int64 and pol[mdp.terminal].tolist() == [0, 0]

@@ -5,7 +5,7 @@ The public names live here; implementations are in their own modules.
 
 from .convergence import convergence_rate
 from .domains import GridWorld, MapError, Taxi
-from .embed import EmbeddingReport, decode, embed
+from .embed import EmbeddingReport, EmbeddingWarning, decode, embed
 from .hierarchy import HierarchicalLMDP, LocalHierarchicalLMDP
 from .horizon import FiniteHorizonSolution, solve_finite_horizon
 from .interop import from_gymnasium
@@ -26,6 +26,7 @@ __all__ = [
     "MDP",
     "METHODS",
     "EmbeddingReport",
+    "EmbeddingWarning",
     "FiniteHorizonSolution",
     "FormatError",
     "GridWorld",

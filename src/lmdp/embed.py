@@ -11,13 +11,15 @@ control ``u = p_a = P(.|s, a)``, costs exactly what it costs in the MDP:
 (with temperature ``tau``, ``q(s) + tau KL(p_a || p) = l(s, a)``). The LMDP is then a relaxation of the MDP (every MDP action is a feasible control at the same
 cost), solved by one linear system, and its policy is mapped back to actions by
 :func:`decode`. :func:`evaluate_policy` gives the exact value of the decoded policy on the MDP.
+By default :func:`embed` chooses ``tau`` from the MDP's rewards (a short search, see its notes),
+and :func:`decode` warns (:class:`EmbeddingWarning`) when its policy is far from the MDP optimum.
 """
 
 from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -28,15 +30,30 @@ from ._validate import check_number
 from ._validate import first as _first
 from .mdp import MDP
 from .model import LMDP
-from .solve import Solution
+from .planning import policy_iteration, value_iteration
+from .solve import Solution, solve
 
-__all__ = ["EmbeddingReport", "embed", "decode", "evaluate_policy"]
+__all__ = ["EmbeddingReport", "EmbeddingWarning", "embed", "decode", "evaluate_policy"]
 
 #: Passive log-probabilities below this (``exp`` would be subnormal or 0) are carried by
 #: transition rewards on a uniform passive row instead (see :func:`embed`, notes).
 LOG_FLOOR = -700.0
 #: Relative cut-off of singular values in the per-state least-squares problems.
 RCOND = 1e-10
+#: :func:`decode` warns (:class:`EmbeddingWarning`) when the decoded policy's value at the start
+#: states falls short of the MDP's optimum by more than this fraction of ``|optimum|``.
+DECODE_RTOL = 0.05
+#: ``temperature="auto"``: rungs from the MDP's reward range down this many decades,
+LADDER_DECADES = 6
+#: this many rungs a decade,
+LADDER_PER_DECADE = 2
+#: then this many refinements around the best rung, each at half the previous spacing.
+LADDER_REFINE = 3
+
+
+class EmbeddingWarning(UserWarning):
+    """The policy decoded from an LMDP is far from the MDP's optimum (see :func:`decode`): the
+    embedding's temperature prices control too high (or too low) for the MDP's rewards."""
 
 
 @njit(cache=True, nogil=True)
@@ -304,9 +321,20 @@ class EmbeddingReport:
         uniform passive row there and carries ``tau * log(p / uniform)`` as transition
         rewards, which is the same LMDP (3.2.4) without underflow.
     seconds : float
-        Wall-clock time of :func:`embed`.
+        Wall-clock time of :func:`embed` (with ``temperature="auto"``, of the whole search).
     tol : float
         The tolerance behind ``exact``.
+    search : tuple of (float, float)
+        ``temperature="auto"``: the ``(temperature, value)`` pairs tried, in order, where
+        ``value`` is the decoded policy's value at the start states (``nan`` where that
+        temperature gives no embedding, e.g. an unbounded first-exit LMDP). Empty when the
+        temperature was given.
+    decoded_value : float
+        ``temperature="auto"``: the value at the start states of the policy decoded at the
+        chosen temperature (``rule="kl"``); ``nan`` when the temperature was given.
+    optimal_value : float
+        ``temperature="auto"``: the MDP's optimal value at the start states; ``nan`` when the
+        temperature was given.
     """
 
     state_cost: np.ndarray = field(repr=False)
@@ -321,6 +349,9 @@ class EmbeddingReport:
     rescaled: np.ndarray = field(repr=False)
     seconds: float
     tol: float
+    search: tuple = ()
+    decoded_value: float = float("nan")
+    optimal_value: float = float("nan")
 
     @property
     def inexact(self) -> np.ndarray:
@@ -355,7 +386,10 @@ class EmbeddingReport:
             f"single_successor={self.single_successor.size}, dominated={int(self.dominated.sum())}, "
             f"max_residual={self.max_residual:.3g}, "
             f"discount={self.discount}, offset={self.offset:g}, rescaled={self.rescaled.size}, "
-            f"seconds={self.seconds:.4g})"
+            f"temperature={self.temperature:.4g}"
+            + (f" (auto: {len(self.search)} tried, decoded {self.decoded_value:.4g}, optimal {self.optimal_value:.4g})"
+               if self.search else "")
+            + f", seconds={self.seconds:.4g})"
         )
 
 
@@ -368,22 +402,31 @@ def _check_mdp(mdp, what: str) -> MDP:
     return mdp
 
 
-def embed(mdp: MDP, *, temperature: float = 1.0, tol: float = 1e-9, prune_dominated: bool = True,
-          return_report: bool = False):
+def embed(mdp: MDP, *, temperature: float | str = "auto", tol: float = 1e-9, prune_dominated: bool = True,
+          start=None, return_report: bool = False):
     """Embed an MDP in an LMDP (Todorov 2009): passive dynamics and state costs per state.
 
     Parameters
     ----------
     mdp : MDP
         The MDP; its expected rewards ``R(s, a)`` become the costs ``l(s, a) = -R(s, a)``.
-    temperature : float, optional
-        The LMDP's temperature ``tau`` (KL is priced ``tau`` reward units per nat). Default 1.
+    temperature : float or "auto", optional
+        The LMDP's temperature ``tau`` (KL is priced ``tau`` reward units per nat). Default
+        ``"auto"``: chosen from the MDP's reward scale by a short search that embeds, solves and
+        decodes at a few temperatures and keeps the one whose decoded policy is best (see the
+        notes, *Temperature*). A number embeds at that temperature only (no search, no solve);
+        ``temperature=1`` is the former default.
     tol : float, optional
         A state is *exact* when ``residual <= tol * (1 + max_a |l(s, a)|)``. Default 1e-9.
     prune_dominated : bool, optional
         Leave out of (E1) every action whose transition equals another action's and costs more
         (a wall bump with a penalty, Taxi's illegal pick-up): it is never strictly optimal, and
         its cheaper twin offers the same transition. Default True; False fits every action.
+    start : int, array_like of int, or array_like of float with shape (S,), optional
+        Where ``temperature="auto"`` compares decoded policies: one state, several states (equal
+        weights) or a distribution over states (gymnasium's,
+        :func:`lmdp.interop.start_distribution`). Default: every non-terminal state (that can
+        end, undiscounted) with equal weight. Checked but unused when the temperature is given.
     return_report : bool, optional
         Also return an :class:`EmbeddingReport`.
 
@@ -396,8 +439,9 @@ def embed(mdp: MDP, *, temperature: float = 1.0, tol: float = 1e-9, prune_domina
     Raises
     ------
     ValueError
-        For an ``mdp`` that is not an :class:`MDP`, a bad temperature or tolerance, or an
-        undiscounted MDP whose embedding is an unbounded first-exit LMDP (see the notes).
+        For an ``mdp`` that is not an :class:`MDP`, a bad temperature, tolerance or ``start``, or
+        an undiscounted MDP whose embedding is an unbounded first-exit LMDP (see the notes; with
+        ``temperature="auto"``, at every temperature tried).
 
     Notes
     -----
@@ -448,14 +492,40 @@ def embed(mdp: MDP, *, temperature: float = 1.0, tol: float = 1e-9, prune_domina
     rewards are then shifted by a constant ``offset`` (see :class:`EmbeddingReport`), which
     changes no policy.
 
-    *Temperature.* ``tau`` (default 1, Todorov's choice in cost units) prices a nat of control
-    in reward units. The relaxation is loose where ``tau KL(p_a || p)`` is large against the
-    task's rewards: with ``gamma = 0.99`` and ``tau = 1`` the "indecision reward" summed over
-    the horizon outweighs FrozenLake's goal and the paper grid's, and the decoded policy never
-    arrives. As ``tau -> 0`` a deterministic MDP's LMDP tends to the MDP itself (every
-    successor can be chosen at its action's cost), and the decoded policy becomes optimal;
-    for stochastic MDPs the LMDP stays optimistic (it can avoid an outcome that every action
-    risks). ``benchmarks/bench_embed.py`` measures both.
+    *Temperature.* ``tau`` prices a nat of control in reward units. The relaxation is loose
+    where ``tau KL(p_a || p)`` is large against the task's rewards: with ``tau = 1`` (Todorov's
+    choice in cost units, and this function's default before ``"auto"``) the "indecision
+    reward" summed over the horizon outweighs FrozenLake's goal (reward 1) and the paper grid's,
+    and the decoded policy never arrives (FrozenLake 4x4 at ``gamma = 0.95``: value 0 against
+    the optimum 0.1805). As ``tau -> 0`` a deterministic MDP's LMDP tends to the MDP itself
+    (every successor can be chosen at its action's cost), and the decoded policy becomes
+    optimal; for stochastic MDPs the LMDP stays optimistic (it can avoid an outcome that every
+    action risks), and the decoded policy's value is not monotone in ``tau`` (FrozenLake 4x4 at
+    ``gamma = 0.99`` decodes best for ``tau`` in about 0.03-0.06 and worse below).
+
+    So ``temperature="auto"`` searches. With ``r`` the range ``max R - min R`` of the expected
+    rewards ``R(s, a)`` over the non-terminal states (``max |R|`` if that is 0, and 1 if both
+    are), it tries ``tau_k = r 10^(-k/2)`` for ``k = 0, 1, ..., 12`` (half-decade rungs from
+    ``r`` down six decades: ``LADDER_PER_DECADE``, ``LADDER_DECADES``), largest first. At each
+    it solves the LMDP (:func:`lmdp.solve`, ``discount=`` the MDP's when below 1), decodes
+    (``rule="kl"``) and evaluates the policy exactly (:func:`evaluate_policy`). It stops at the
+    first temperature whose policy is optimal on the MDP (greedy on its own value, to ``1e-9``
+    relative). Otherwise it keeps the temperature whose policy has the largest value at
+    ``start`` and refines around the best so far three times (``LADDER_REFINE``), at
+    ``tau 10^(+-1/4)``, then ``10^(+-1/8)``, then ``10^(+-1/16)``: the decoded value is a step
+    function of ``tau``, and the good steps can be narrow (FrozenLake 8x8 at ``gamma = 0.99``:
+    2.8 % short of the optimum at ``tau = 0.028``, 8 % at ``0.033``, nothing at ``0.045``). Ties
+    go to the larger temperature, or to a policy optimal everywhere; temperatures whose embedding
+    is an unbounded first-exit LMDP are skipped. Scaling every reward by ``c > 0`` scales every
+    temperature tried by ``c`` and changes no decoded policy (the embedding at ``c tau`` of
+    ``c R`` is the one at ``tau`` of ``R``, its values times ``c``). It costs at most 19
+    embed-solve-decode-evaluate rounds (often a few) and, when no rung is optimal, one policy
+    iteration (started from the best policy) for the optimum; pass a number to embed once. The
+    report's ``search``, ``decoded_value`` and ``optimal_value`` say what it found.
+    ``benchmarks/bench_embed.py`` compares it with fixed temperatures.
+
+    Whatever the temperature, :func:`decode` warns (:class:`EmbeddingWarning`) when the policy
+    it returns is more than ``DECODE_RTOL`` (5 %) short of the MDP's optimum at the start states.
 
     References
     ----------
@@ -470,18 +540,40 @@ def embed(mdp: MDP, *, temperature: float = 1.0, tol: float = 1e-9, prune_domina
     >>> import numpy as np, lmdp
     >>> P = [np.array([[0, 1, 0], [0, 1, 0], [0, 0, 1.]]), np.array([[0, 0, 1], [0, 1, 0], [0, 0, 1.]])]
     >>> mdp = lmdp.MDP(P, R=[[-1.0, -2.0], [0, 0], [0, 0]], terminal=[False, True, True])
-    >>> model, rep = embed(mdp, return_report=True)
+    >>> model, rep = embed(mdp, temperature=1.0, return_report=True)
     >>> model.P[0].toarray().round(4), round(-float(model.rewards[0]), 4), rep.inexact.tolist()
     (array([[0.    , 0.7311, 0.2689]]), 0.6867, [])
+
+    The default searches; here its first rung, the reward range 1, already decodes optimally:
+
+    >>> rep = embed(mdp, return_report=True)[1]
+    >>> rep.temperature, rep.search, rep.decoded_value == rep.optimal_value
+    (1.0, ((1.0, -1.0),), True)
     """
     t0 = time.perf_counter()
     mdp = _check_mdp(mdp, "embed")
-    tau = check_number("temperature", temperature, 0.0, np.inf, lo_open=True)
-    if not np.isfinite(tau):
-        raise ValueError(f"temperature must be a positive finite number, got {temperature!r}")
     tol = check_number("tol", tol, 0.0, np.inf, lo_open=True)
     if not np.isfinite(tol):
         raise ValueError(f"tol must be a positive finite number, got {tol!r}")
+    if isinstance(temperature, str):
+        if temperature != "auto":
+            raise ValueError(f"temperature must be a positive finite number or 'auto', got {temperature!r}")
+        d0 = _start_weights(mdp, start)
+        model, rep = _search(mdp, d0, tol, bool(prune_dominated))
+    else:
+        tau = check_number("temperature", temperature, 0.0, np.inf, lo_open=True)
+        if not np.isfinite(tau):
+            raise ValueError(f"temperature must be a positive finite number or 'auto', got {temperature!r}")
+        if start is not None:
+            _start_weights(mdp, start)  # checked, though only the search uses it
+        model, rep = _embed_at(mdp, tau, tol, bool(prune_dominated))
+    rep = replace(rep, seconds=time.perf_counter() - t0)
+    return (model, rep) if return_report else model
+
+
+def _embed_at(mdp: MDP, tau: float, tol: float, prune_dominated: bool) -> tuple[LMDP, EmbeddingReport]:
+    """The embedding at one temperature (the body of :func:`embed`)."""
+    t0 = time.perf_counter()
     S, A, g = mdp.n_states, mdp.n_actions, mdp.discount
     st = mdp.P_stack
     U = mdp.union_graph()
@@ -544,7 +636,189 @@ def embed(mdp: MDP, *, temperature: float = 1.0, tol: float = 1e-9, prune_domina
         terminal=terminal, discount=g if g < 1.0 else None, offset=offset, temperature=tau, rescaled=rescaled,
         seconds=time.perf_counter() - t0, tol=tol,
     )
-    return (model, rep) if return_report else model
+    return model, rep
+
+
+# ---------------------------------------------------------------------------- temperature search
+def _start_weights(mdp: MDP, start) -> np.ndarray:
+    """``start`` as weights over the states summing to 1 (all 0 when no state qualifies)."""
+    S = mdp.n_states
+    if start is None:
+        live = ~mdp.terminal & ~mdp.dead
+        n = int(live.sum())
+        return live / n if n else np.zeros(S)
+    what = (f"start must be a state index, an array of state indices in [0, {S}) or a distribution over "
+            f"the {S} states")
+    if isinstance(start, (bool, np.bool_)):
+        raise ValueError(f"{what}, got {start!r}")
+    try:
+        arr = np.asarray(start)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}, got {start!r}") from None
+    if arr.dtype.kind in "iu":
+        idx = arr.ravel().astype(np.int64)
+        if idx.size == 0 or idx.min() < 0 or idx.max() >= S:
+            raise ValueError(f"{what}, got {start!r}")
+        w = np.bincount(idx, minlength=S).astype(np.float64)
+        return w / w.sum()
+    if arr.dtype.kind == "f" and arr.shape == (S,):
+        if not np.all(np.isfinite(arr)) or arr.min() < 0 or arr.sum() <= 0:
+            raise ValueError("a start distribution must be finite and non-negative, with a positive sum")
+        return arr / arr.sum()
+    raise ValueError(f"{what}, got an array of shape {arr.shape} and dtype {arr.dtype}")
+
+
+def _at(d0: np.ndarray, V: np.ndarray) -> float:
+    """``d0 . V`` over the support of ``d0`` (so that ``0 * -inf`` elsewhere does not count)."""
+    m = d0 > 0
+    if not m.any():
+        return 0.0
+    with np.errstate(invalid="ignore"):
+        return float(d0[m] @ V[m])
+
+
+def _is_optimal(mdp: MDP, V: np.ndarray) -> bool:
+    """Whether a policy of value ``V`` is optimal: no action improves on ``V`` by more than ``1e-9``
+    relative (exact for discounted MDPs; undiscounted, for policies of finite value)."""
+    live = ~mdp.terminal & ~mdp.dead
+    if not live.any():
+        return True
+    Vl = V[live]
+    if not np.all(np.isfinite(Vl)):
+        return False
+    with np.errstate(invalid="ignore"):
+        Q = mdp.q_values(V)
+    gain = np.nanmax(Q[live], axis=1) - Vl
+    return bool(np.max(gain) <= 1e-9 * (1.0 + np.abs(Vl).max()))
+
+
+def _optimal_values(mdp: MDP, policy: np.ndarray, V: np.ndarray) -> np.ndarray | None:
+    """The MDP's optimal values: policy iteration from ``policy`` where its value is finite, else from
+    the default proper policy, else value iteration; None when none of them converges."""
+    live = ~mdp.terminal & ~mdp.dead
+    starts = ([policy] if np.all(np.isfinite(V[live])) else []) + [None]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for p0 in starts:
+            try:
+                res = policy_iteration(mdp, policy=p0)
+            except ValueError:
+                continue
+            if res.converged and np.all(np.isfinite(res.V[live])):
+                return np.asarray(res.V)
+        try:
+            res = value_iteration(mdp, max_iter=10_000)
+        except ValueError:
+            return None
+    return np.asarray(res.V) if res.converged else None
+
+
+def _ladder(mdp: MDP) -> np.ndarray:
+    """The temperatures ``temperature="auto"`` tries first: ``r 10^(-k/2)``, ``k = 0..2 LADDER_DECADES``."""
+    R = mdp.R[mdp.N]
+    r = float(np.ptp(R)) if R.size else 0.0
+    if not r > 0.0:
+        r = float(np.abs(R).max(initial=0.0)) or 1.0
+    return r * 10.0 ** (-np.arange(LADDER_PER_DECADE * LADDER_DECADES + 1) / LADDER_PER_DECADE)
+
+
+@dataclass
+class _Rung:
+    tau: float
+    model: LMDP
+    rep: EmbeddingReport
+    policy: np.ndarray
+    V: np.ndarray
+    value: float
+    optimal: bool
+
+
+def _rung(mdp: MDP, tau: float, tol: float, prune: bool, d0: np.ndarray):
+    """Embed, solve, decode and evaluate at ``tau``: a :class:`_Rung`, or the exception that stopped it."""
+    try:
+        model, rep = _embed_at(mdp, tau, tol, prune)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sol = solve(model, discount=rep.discount)
+            pol = decode(sol, mdp, check=False)
+            V = evaluate_policy(mdp, pol)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        return exc
+    value = _at(d0, V)
+    return _Rung(tau, model, rep, pol, V, -np.inf if np.isnan(value) else value, _is_optimal(mdp, V))
+
+
+def _better(a: float, b: float) -> bool:
+    return a > b + 1e-12 * (1.0 + abs(b)) if np.isfinite(b) else a > b
+
+
+def _search(mdp: MDP, d0: np.ndarray, tol: float, prune: bool) -> tuple[LMDP, EmbeddingReport]:
+    """``temperature="auto"`` (see :func:`embed`, notes): the ladder, then two refinements."""
+    ladder = _ladder(mdp)
+    tried: list[tuple[float, float]] = []
+    best: _Rung | None = None
+    last_exc: Exception | None = None
+
+    def attempt(tau: float) -> bool:
+        nonlocal best, last_exc
+        r = _rung(mdp, float(tau), tol, prune, d0)
+        if isinstance(r, Exception):
+            tried.append((float(tau), float("nan")))
+            last_exc = r
+            return False
+        tried.append((float(tau), r.value))
+        # better at the start states, or as good there and optimal everywhere
+        if best is None or _better(r.value, best.value) or (
+                r.optimal and not best.optimal and not _better(best.value, r.value)):
+            best = r
+        return r.optimal
+
+    done = any(attempt(tau) for tau in ladder)  # stops at the first optimal rung
+    if not done and best is not None:
+        for level in range(1, LADDER_REFINE + 1):
+            step = 1.0 / (LADDER_PER_DECADE * 2**level)
+            centre = best.tau
+            if attempt(centre * 10.0**step) or attempt(centre * 10.0**-step):
+                break
+    if best is None:
+        raise ValueError(
+            f"{last_exc} [temperature='auto' tried {len(tried)} temperatures from {ladder[0]:g} down to "
+            f"{ladder[-1]:g}; none gave a solvable embedding]"
+        ) from None
+    if best.optimal:
+        optimum = best.value
+    else:
+        Vstar = _optimal_values(mdp, best.policy, best.V)
+        optimum = _at(d0, Vstar) if Vstar is not None else float("nan")
+    rep = replace(best.rep, search=tuple(tried), decoded_value=best.value, optimal_value=optimum)
+    return best.model, rep
+
+
+def _warn_if_far(mdp: MDP, action: np.ndarray, d0: np.ndarray, tau: float) -> None:
+    """:class:`EmbeddingWarning` when the decoded policy is far from the MDP optimum at ``d0``."""
+    V = evaluate_policy(mdp, action)
+    if _is_optimal(mdp, V):
+        return
+    Vstar = _optimal_values(mdp, action, V)
+    if Vstar is None:
+        return
+    v, opt = _at(d0, V), _at(d0, Vstar)
+    if not np.isfinite(opt):
+        return
+    gap = np.inf if np.isnan(v) else opt - v
+    if gap <= DECODE_RTOL * abs(opt) + 1e-9 * (1.0 + abs(opt)):
+        return
+    rel = gap / abs(opt) if opt != 0 else np.inf
+    warnings.warn(
+        f"the decoded policy is worth {v:.4g} at the start states against the MDP's optimum {opt:.4g} "
+        f"(short by {gap:.3g}, {rel:.1%} of |optimum|, more than {DECODE_RTOL:.0%}): the LMDP at temperature "
+        f"{tau:g} is a loose relaxation of this MDP (usually because its KL price outweighs the rewards). "
+        "Embed with a smaller temperature: embed(mdp) with the default temperature='auto' searches for the best "
+        "one (the report's search lists what it tried; if it chose this one, no temperature tried decodes "
+        "better, and the MDP's own optimal policy, lmdp.policy_iteration(mdp).policy, is the answer)",
+        EmbeddingWarning,
+        stacklevel=3,
+    )
 
 
 def _solution_gamma(solution: Solution, mdp: MDP) -> float:
@@ -565,7 +839,7 @@ def _solution_gamma(solution: Solution, mdp: MDP) -> float:
     return 1.0
 
 
-def decode(solution: Solution, mdp: MDP, *, rule: str = "kl") -> np.ndarray:
+def decode(solution: Solution, mdp: MDP, *, rule: str = "kl", start=None, check: bool = True) -> np.ndarray:
     """Map the LMDP's optimal policy back to one MDP action per state.
 
     Parameters
@@ -581,6 +855,14 @@ def decode(solution: Solution, mdp: MDP, *, rule: str = "kl") -> np.ndarray:
         ``"greedy"``: the action that is greedy on the MDP with the LMDP's value,
         ``argmax_a R(s, a) + gamma sum_s' P(s'|s, a) V_LMDP(s')`` (one step of policy
         improvement on the LMDP's value; invariant to the embedding's ``offset``).
+    start : int, array_like of int, or array_like of float with shape (S,), optional
+        Where ``check`` compares the decoded policy with the MDP's optimum: as in :func:`embed`
+        (one state, several states with equal weights, or a distribution). Default: every
+        non-terminal state (that can end, undiscounted) with equal weight.
+    check : bool, optional
+        Evaluate the decoded policy on the MDP and warn when it is far from optimal (see Warns).
+        Default True; False skips the evaluation (one sparse solve, and a policy iteration when
+        the policy is not optimal).
 
     Returns
     -------
@@ -592,8 +874,22 @@ def decode(solution: Solution, mdp: MDP, *, rule: str = "kl") -> np.ndarray:
     Raises
     ------
     ValueError
-        For a wrong type, mismatched state counts, an unknown rule, or a solution whose
-        discount differs from the MDP's.
+        For a wrong type, mismatched state counts, an unknown rule, a bad ``start``, or a
+        solution whose discount differs from the MDP's.
+
+    Warns
+    -----
+    EmbeddingWarning
+        With ``check``, when the decoded policy's value at the start states,
+        ``V_pi = sum_s d0(s) V_pi(s)`` (:func:`evaluate_policy`), falls short of the MDP's optimum
+        ``V* = sum_s d0(s) V*(s)`` (policy iteration started from the decoded policy) by more than
+        ``DECODE_RTOL * |V*|`` (5 %, plus ``1e-9 (1 + |V*|)`` for round-off). The message gives
+        both values and the gap. The usual cause is a temperature too high for the rewards
+        (FrozenLake at ``temperature=1``): embed with a smaller one, or with the default
+        ``temperature="auto"``. Where that search already chose the temperature, no temperature
+        it tried decodes better (a stochastic MDP the LMDP relaxes loosely) and the MDP's own
+        optimal policy is the answer. Nothing is checked where the optimum at the start states is
+        not finite.
 
     Notes
     -----
@@ -629,16 +925,28 @@ def decode(solution: Solution, mdp: MDP, *, rule: str = "kl") -> np.ndarray:
         raise ValueError(f"the solution has {model.n_states} states but the MDP has {mdp.n_states}")
     if rule not in ("kl", "greedy"):
         raise ValueError(f"unknown rule {rule!r}; choose 'kl' or 'greedy'")
+    d0 = _start_weights(mdp, start)
     g = _solution_gamma(solution, mdp)
+    action = _decode_greedy(solution, mdp, g) if rule == "greedy" else _decode_by_kl(solution, mdp, g)
+    if check:
+        _warn_if_far(mdp, action, d0, float(model.temperature))
+    return action
+
+
+def _decode_greedy(solution: Solution, mdp: MDP, g: float) -> np.ndarray:
     S, A = mdp.n_states, mdp.n_actions
-    if rule == "greedy":
-        V = np.asarray(solution.V, dtype=np.float64)
-        with np.errstate(invalid="ignore"):
-            Q = mdp.R + g * (mdp.P_stack @ V).reshape(S, A)
-        Q = np.where(np.isnan(Q), -np.inf, Q)
-        out = np.argmax(Q, axis=1)
-        out[mdp.terminal] = 0
-        return out.astype(np.int64)
+    V = np.asarray(solution.V, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        Q = mdp.R + g * (mdp.P_stack @ V).reshape(S, A)
+    Q = np.where(np.isnan(Q), -np.inf, Q)
+    out = np.argmax(Q, axis=1)
+    out[mdp.terminal] = 0
+    return out.astype(np.int64)
+
+
+def _decode_by_kl(solution: Solution, mdp: MDP, g: float) -> np.ndarray:
+    S, A = mdp.n_states, mdp.n_actions
+    model = solution.model
     st = mdp.P_stack
     L = model.P
     u = np.asarray(solution.log_z, dtype=np.float64) * g
