@@ -18,7 +18,7 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "convergence_rate": "convergence",
     "GridWorld": "domains", "MapError": "domains", "Taxi": "domains",
-    "EmbeddingReport": "embed", "decode": "embed", "embed": "embed",
+    "EmbeddingReport": "embed", "EmbeddingWarning": "embed", "decode": "embed", "embed": "embed",
     "HierarchicalLMDP": "hierarchy", "LocalHierarchicalLMDP": "hierarchy",
     "FiniteHorizonSolution": "horizon", "solve_finite_horizon": "horizon",
     "from_gymnasium": "interop",
@@ -67,7 +67,7 @@ sys.modules[__name__].__class__ = _Package
 if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, imported eagerly
     from .convergence import convergence_rate
     from .domains import GridWorld, MapError, Taxi
-    from .embed import EmbeddingReport, decode, embed
+    from .embed import EmbeddingReport, EmbeddingWarning, decode, embed
     from .hierarchy import HierarchicalLMDP, LocalHierarchicalLMDP
     from .horizon import FiniteHorizonSolution, solve_finite_horizon
     from .interop import from_gymnasium
