@@ -345,3 +345,77 @@ def test_a_temperature_that_loses_the_rewards_is_one_line_error(capsys, value):
 def test_huge_counts_are_one_line_errors(capsys):
     code, _, err = run(capsys, "sweep", "--seeds", "0-99999999999999", "--out", "x.csv")
     assert code == 2 and "at most" in err
+
+
+def _wait_for_library(pid: int, name: str, timeout: float = 60.0) -> None:
+    """Wait until the process has mapped a shared library whose path contains ``name``."""
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            with open(f"/proc/{pid}/maps") as f:
+                if name in f.read():
+                    return
+        except OSError:
+            return
+        time.sleep(0.002)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/maps")
+@pytest.mark.parametrize("phase", ["importing numpy", "importing numba", "working"])
+def test_ctrl_c_at_any_time_is_one_line_and_exit_130(phase):
+    """A SIGINT while numpy, scipy and numba import (the first second or so) or while the work
+    runs: always exit code 130 and one line on stderr, never a traceback."""
+    import signal
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "lmdp", "learn", "paper", "--episodes", "50000000", "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if phase == "importing numpy":
+        _wait_for_library(proc.pid, "_multiarray_umath")
+    else:
+        _wait_for_library(proc.pid, "numba")
+        time.sleep(1.5 if phase == "working" else 0.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (proc.returncode, err)
+    assert err == "lmdp: interrupted\n" and out == ""
+
+
+def test_python_m_lmdp_is_the_command():
+    proc = subprocess.run([sys.executable, "-m", "lmdp", "--version"], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.startswith("lmdp ")
+
+
+def test_solve_warns_when_the_solver_did_not_converge(capsys, monkeypatch):
+    import importlib
+
+    solve_module = importlib.import_module("lmdp.solve")
+    real = solve_module.solve
+    monkeypatch.setattr(solve_module, "solve", lambda model, **kw: real(model, max_iter=3, **kw))
+    code, out, err = run(capsys, "solve", "X" + "." * 300 + "$", "--temperature", "1e4", "--method", "stable")
+    assert code == 0 and "value of start" in out
+    assert err.startswith("lmdp: warning: the stable solver did not converge") and len(err.splitlines()) == 1
+
+
+def test_solve_keeps_the_values_when_a_secondary_statistic_fails(capsys, monkeypatch):
+    from lmdp.solve import Solution
+
+    def fail(self):
+        raise ValueError("the absorbing-chain system is singular")
+
+    monkeypatch.setattr(Solution, "expected_steps", fail)
+    code, out, err = run(capsys, "solve", "paper")
+    assert code == 0 and "value of start" in out and "expected steps    nan" in out
+    assert "expected steps and P(reach goal) not computed" in err
+
+
+def test_solve_at_a_temperature_where_the_walk_mixes_slowly(capsys, tmp_path):
+    f = tmp_path / "corr.txt"
+    f.write_text("X" + "." * 4998 + "$\n")
+    code, out, err = run(capsys, "solve", str(f), "--temperature", "10000", "--json")
+    assert code == 0 and err == "", err
+    rep = json.loads(out)
+    assert rep["converged"] and rep["value_of_start"] == pytest.approx(-858950.3756, rel=1e-9)
+    assert rep["expected_steps"] > 1e5 and rep["probability_of_goal"] == pytest.approx(1.0)

@@ -7,7 +7,7 @@ import scipy.sparse as sp
 import pytest
 
 from lmdp.domains import GridWorld
-from lmdp.hierarchy import HierarchicalLMDP, augment, higher_layer, place_subtasks
+from lmdp.hierarchy import HierarchicalLMDP, LocalHierarchicalLMDP, augment, higher_layer, place_subtasks
 
 
 def test_augment_adds_absorbing_subtask_states():
@@ -177,3 +177,32 @@ def test_local_hierarchy_same_seed_same_run():
     np.testing.assert_array_equal(a.trajectory, b.trajectory)
     with pytest.raises(ValueError, match="radius"):
         LocalHierarchicalLMDP(GridWorld.named("tiny").to_lmdp(), [0], radius=0)
+
+
+@pytest.fixture(scope="module")
+def tiny_hierarchies():
+    g = GridWorld.named("paper")
+    return [HierarchicalLMDP.from_grid(g).presolve(), LocalHierarchicalLMDP.from_grid(g).presolve()]
+
+
+@pytest.mark.parametrize("start, error, match", [
+    (-5, ValueError, "out of range"), (10**9, ValueError, "out of range"), (2.5, TypeError, "integer"),
+    (True, TypeError, "integer"), (np.nan, TypeError, "integer"),
+])
+def test_run_checks_its_start(tiny_hierarchies, start, error, match):
+    for h in tiny_hierarchies:
+        with pytest.raises(error, match=match):
+            h.run(start=start)
+
+
+def test_run_checks_max_steps_and_r_T(tiny_hierarchies):
+    for h in tiny_hierarchies:
+        n_T = h.base.T.size
+        with pytest.raises(ValueError, match="max_steps must be an integer >= 0"):
+            h.run(max_steps=-1)
+        with pytest.raises(ValueError, match=rf"r_T must have shape \({n_T},\)"):
+            h.run(np.zeros(n_T + 1))
+        with pytest.raises(ValueError, match="NaN"):
+            h.run(np.full(n_T, np.nan))
+        r = h.run(max_steps=0)
+        assert r.trajectory.tolist() == [h.grid.start] and r.steps == 0

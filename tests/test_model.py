@@ -375,3 +375,39 @@ def test_complex_matrix_and_boolean_temperature_are_refused():
         LMDP(np.array([[1 + 1j, 0], [0, 1]]), [-1.0, 0.0], [False, True])
     with pytest.raises(ValueError, match="temperature"):
         LMDP(np.eye(2), [-1.0, 0.0], [False, True], temperature=True)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float16])
+def test_low_precision_P_is_accepted_at_its_precision(dtype):
+    """Rows of 1/3 in float32 sum to 1.0000000298: within float32's precision, so accepted, and
+    renormalised once in float64; the solution equals the float64 model's."""
+    P64 = np.array([[1 / 3, 1 / 3, 1 / 3], [0, 1, 0], [0, 0, 1]])
+    r, term = [-1.0, 0.0, -5.0], [False, True, True]
+    m = LMDP(P64.astype(dtype), r, term)
+    assert m.P.dtype == np.float64
+    np.testing.assert_allclose(np.asarray(m.P.sum(axis=1)).ravel(), 1.0, rtol=0, atol=1e-15)
+    from lmdp.solve import solve
+
+    np.testing.assert_allclose(solve(m).V, solve(LMDP(P64, r, term)).V, rtol=1e-12)
+    if dtype == np.float32:  # scipy.sparse has no float16
+        np.testing.assert_array_equal(LMDP(sp.csr_matrix(P64.astype(dtype)), r, term).P.toarray(), m.P.toarray())
+
+
+def test_low_precision_rows_that_really_do_not_sum_to_one_are_refused():
+    P = np.array([[0.3, 0.3, 0.401], [0, 1, 0], [0, 0, 1]], dtype=np.float32)
+    with pytest.raises(ValueError, match="not row-stochastic"):
+        LMDP(P, [-1.0, 0.0, 0.0], [False, True, True])
+    with pytest.raises(ValueError, match="not row-stochastic"):  # float64 keeps its 1e-9 tolerance
+        LMDP(np.array([[0.5, 0.5 + 1e-8], [0.0, 1.0]]), [-1.0, 0.0], [False, True])
+
+
+@pytest.mark.parametrize("temperature", [1e308, 1e300])
+def test_a_temperature_that_loses_the_rewards_is_refused(temperature):
+    P = np.array([[0.5, 0.5], [0.0, 1.0]])
+    with pytest.raises(ValueError, match="temperature .* too large"):
+        LMDP(P, [-1e-10, 0.0], [False, True], temperature=temperature)
+
+
+def test_rewards_in_the_underflow_range_are_the_user_s_own():
+    P = np.array([[0.5, 0.5], [0.0, 1.0]])
+    LMDP(P, [-5e-324, 0.0], [False, True], temperature=2.0)  # already subnormal: nothing lost by dividing

@@ -260,3 +260,32 @@ def test_most_likely_path_through_probability_one_moves_and_edge_cases():
 def test_most_likely_path_of_a_solved_chain(chain_sol):
     path = most_likely_path(chain_sol.policy(), 5, chain_sol.model.terminal)
     np.testing.assert_array_equal(path, [5, 4, 3, 2, 1, 0])
+
+
+@pytest.mark.parametrize("start", [2.5, 2.0, True, np.bool_(False), None, np.nan, "3", [3]])
+def test_sample_refuses_a_start_that_is_not_an_integer(chain_sol, start):
+    with pytest.raises(TypeError, match="start must be an integer state index"):
+        chain_sol.sample(start)
+
+
+def test_sample_takes_numpy_integers(chain_sol):
+    for s in (np.int64(5), np.int32(5), np.array(5)):
+        np.testing.assert_array_equal(chain_sol.sample(s, rng=1), chain_sol.sample(5, rng=1))
+
+
+def test_sample_draws_as_it_goes_and_equals_one_draw(chain_sol):
+    """max_steps=10**12 allocates nothing up front; the path is the one a single draw of
+    max_steps uniforms gives (the chunks continue one stream)."""
+    from lmdp import _kernels
+
+    pol = chain_sol.policy()
+    cum = _kernels.row_cumsum(pol.indptr, pol.data)
+    term = chain_sol.model.terminal
+    for seed in range(8):
+        for steps in (10**12, 5_000, 70, 64, 1):
+            path = chain_sol.sample(29, rng=seed, max_steps=steps)
+            one = _kernels.sample_path(pol.indptr, pol.indices, cum, term, 29,
+                                       np.random.default_rng(seed).random(min(steps, 5_000)))
+            if steps >= 5_000:
+                assert term[path[-1]]  # it ended long before the draws ran out
+            np.testing.assert_array_equal(path, one, err_msg=f"seed {seed}, max_steps {steps}")

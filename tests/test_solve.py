@@ -457,3 +457,89 @@ def test_temperature_too_small_for_the_rewards():
 def test_solve_needs_an_lmdp():
     with pytest.raises(ValueError, match="lmdp.LMDP"):
         solve(np.eye(2))
+
+
+# ------------------------------------------------------------------ slow mixing, extreme rewards
+@pytest.mark.parametrize("length, tau", [(5000, 1e4), (5000, 1e5), (5000, 1e6), (1000, 1e4)])
+def test_auto_converges_where_the_walk_mixes_slowly(length, tau):
+    """A corridor at a high temperature: Gauss-Seidel would need ~10^6 sweeps; ``auto`` must still
+    return the closed-form value, converged (stable alone stopped at 100,000 sweeps 8% off)."""
+    m = corridor(length, 5, tau)
+    sol = solve(m)
+    V = corridor_exact_V(length, tau)
+    assert sol.converged and sol.method in ("direct", "newton")
+    rel = np.abs(sol.V[:length] - V) / np.maximum(np.abs(V), 1.0)
+    assert rel.max() <= 1e-8, (sol.method, rel.max())
+
+
+def _open_grid(rows, cols, tau):
+    from lmdp import GridWorld
+
+    text = "\n".join(["X" + "." * (cols - 1)] + ["." * cols] * (rows - 2) + ["." * (cols - 1) + "$"])
+    return GridWorld.load(text, temperature=tau)
+
+
+def test_auto_stops_slow_sweeps_on_a_large_model_and_factorizes():
+    """30 x 1000 (more states than auto solves directly up front) at T = 1e5: the sweep watch
+    stops ``stable`` early and factorizes; the value equals a direct solve."""
+    m = _open_grid(30, 1000, 1e5).to_lmdp()
+    sol = solve(m)
+    ref_V = solve(m, method="direct").V
+    assert sol.converged and sol.method in ("direct", "newton")
+    assert sol.n_iter < 1000  # stable's sweeps before the watch gave up, plus the factorization
+    fin = np.isfinite(ref_V)
+    np.testing.assert_allclose(sol.V[fin], ref_V[fin], rtol=1e-9)
+
+
+def test_auto_says_when_it_did_not_converge():
+    m = _open_grid(30, 1000, 1e5).to_lmdp()
+    sol = solve(m, max_iter=5)
+    assert not sol.converged and sol.n_iter <= 5
+
+
+def test_newton_cannot_be_fooled_by_a_lower_bound_far_below_the_solution():
+    """A hole of reward -1e9 beside the start puts the first lower bound 1e9 below the value:
+    Newton's step must not carry rounding of that size (it gave NaN in 7 of 9 states)."""
+    from lmdp import GridWorld
+
+    for name, hole in (("tiny", -1e9), ("paper", -1e10), ("paper", -1e15)):
+        m = GridWorld.named(name, hole_reward=hole).to_lmdp()
+        ref_V = solve(m, method="stable").V
+        sol = solve(m, method="newton")
+        assert sol.converged and not np.any(np.isnan(sol.V)), (name, hole)
+        assert_values_match(sol.V, ref_V, rtol=1e-9, what=f"{name} hole {hole}")
+
+
+@pytest.mark.parametrize("goal", [1e10, 1e12, 1e17, 1e200])
+def test_converged_is_judged_relative_to_the_size_of_the_value(goal):
+    """Values near 1e10 carry a residual of one ulp of log z (2e-6): still converged; from 1e17
+    on, ``stable`` must not run all its sweeps on changes below the rounding of log z."""
+    from lmdp import GridWorld
+
+    m = GridWorld.named("paper", goal_reward=goal).to_lmdp()
+    for method in ("auto", "stable", "newton"):
+        sol = solve(m, method=method)
+        assert sol.converged, (method, sol)
+        assert sol.n_iter < 100, (method, sol)
+        fin = np.isfinite(sol.V)
+        near = fin & (sol.V > 0)  # the goal and every state that reaches it (holes pay -100 once)
+        assert np.all(np.abs(sol.V[near] - goal) <= 1e-9 * goal + 1e3)
+
+
+@pytest.mark.parametrize("method", ["direct", "power", "krylov"])
+def test_z_space_methods_refuse_z_beyond_the_double_range(method):
+    from lmdp import GridWorld
+
+    m = GridWorld.named("paper", goal_reward=1e4).to_lmdp()
+    with pytest.raises(ValueError, match="double range"):
+        solve(m, method=method)
+
+
+def test_a_huge_max_iter_allocates_nothing_up_front():
+    from lmdp import GridWorld
+
+    m = GridWorld.named("paper").to_lmdp()
+    for method in ("stable", "power", "newton"):
+        sol = solve(m, method=method, max_iter=10**18)
+        assert sol.trace.size == sol.n_iter < 1000
+        assert sol.converged or method == "power"  # power stops norm-wise on z of about e^-40

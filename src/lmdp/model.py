@@ -107,15 +107,16 @@ class LMDP:
                 f"rewards / temperature overflows in {bad.size} states (temperature {self.temperature:g}), first: "
                 f"{_first(bad)}; use a larger temperature"
             )
-        small = np.finfo(np.float64).tiny  # below it a double keeps fewer than 53 bits
-        tiny = np.flatnonzero(np.isfinite(self.rewards) & (self.rewards != 0)
-                              & ((scaled == 0) | ((np.abs(scaled) < small) & (np.abs(self.rewards) >= small))))
-        if tiny.size:
-            r_min = float(np.min(np.abs(self.rewards[tiny])))
+        # The largest reward of ordinary size (not itself near the underflow range) must stay a
+        # normal double once divided by the temperature: else the rewards are lost to rounding.
+        small = np.finfo(np.float64).tiny
+        fin_r = np.abs(self.rewards[np.isfinite(self.rewards)])
+        r_max = float(fin_r.max(initial=0.0))
+        if r_max >= small * 2.0**52 and r_max / self.temperature < small:
             raise ValueError(
-                f"temperature {self.temperature:g} is too large for these rewards: reward / temperature "
-                f"underflows in {tiny.size} states (first: {_first(tiny)}), so the rewards would be lost; use a "
-                f"temperature below {r_min / np.finfo(np.float64).tiny:.3g}"
+                f"temperature {self.temperature:g} is too large for these rewards: the largest, {r_max:g}, divided "
+                f"by the temperature underflows, so the rewards would be lost; use a temperature below "
+                f"{r_max / small:.3g}"
             )
         check_stochastic(P, eps=eps)
         self.N = np.flatnonzero(~self.terminal)
