@@ -327,3 +327,10 @@ def test_huge_counts_are_one_line_errors(capsys):
     assert code == 2 and "memory" in err and len(err.strip().splitlines()) == 1
     code, _, err = run(capsys, "sweep", "--seeds", "0-99999999999999", "--out", "x.csv")
     assert code == 2 and "at most" in err
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/sys"), reason="Linux /sys")
+def test_an_unwritable_output_is_named_as_given(capsys):
+    code, out, err = run(capsys, "basis", "tiny", "--out", "/sys/x.npz", "--quiet")
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "/sys" in err and ".tmp" not in err and ".x.npz" not in err

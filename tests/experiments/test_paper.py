@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from lmdp.cli import main
+from lmdp.experiments import paper
 from lmdp.experiments.paper import ESSAY_SECONDS, FIGURES
 
 
@@ -33,3 +36,38 @@ def test_run_command_draws_an_episode(capsys):
         assert main(["run", "paper", "--agent", agent, "--seed", "1"]) == 0
         out = capsys.readouterr().out
         assert "reaches the goal" in out and "does not" not in out and "*" in out
+
+
+def _snapshot(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def _interrupt_after_one_figure(out, *args):
+    (out / FIGURES["5.1"]).write_bytes(b"a new figure")
+    raise KeyboardInterrupt
+
+
+def test_an_interrupted_paper_run_leaves_the_previous_results_whole(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "results"
+    out.mkdir()
+    for name in list(FIGURES.values()) + ["paper.md", "paper.json", "notes.txt"]:
+        (out / name).write_bytes(f"previous {name}".encode())
+    before = _snapshot(out)
+    monkeypatch.setattr(paper, "_figures", _interrupt_after_one_figure)
+    assert main(["paper", "--out", str(out), "--runs", "1", "--quiet"]) == 130
+    assert _snapshot(out) == before  # not a new paper.md beside the old figures
+    assert [p.name for p in tmp_path.iterdir()] == ["results"]  # no temporary folder left
+
+
+def test_an_interrupted_first_paper_run_leaves_no_folder(tmp_path, monkeypatch):
+    monkeypatch.setattr(paper, "_figures", _interrupt_after_one_figure)
+    with pytest.raises(KeyboardInterrupt):
+        paper.run_paper(tmp_path / "results", runs=1, episodes=10)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_paper_run_into_a_file_fails_before_the_runs(tmp_path, monkeypatch):
+    (tmp_path / "results").write_text("x")
+    monkeypatch.setattr(paper, "q_learning", lambda *a, **k: pytest.fail("ran the experiment"))
+    with pytest.raises(NotADirectoryError, match="results"):
+        paper.run_paper(tmp_path / "results", runs=1)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._files import atomic_write_text
+from .._files import atomic_folder, atomic_write_text, check_folder_destination
 from ..convergence import convergence_rate
 from ..domains import GridWorld
 from ..hierarchy import HierarchicalLMDP
@@ -83,7 +83,9 @@ def run_paper(out_dir="results", *, runs: int = 100, seed: int = 0, episodes: in
     Parameters
     ----------
     out_dir : path
-        Folder for the files (created).
+        Folder for the files (created). Its files are replaced as a set: an interrupted or
+        failed run leaves the folder as it was (and no folder where there was none), files
+        of other names in it are kept (see :func:`lmdp._files.atomic_folder`).
     runs : int
         Runs per method (the essay: 100).
     seed : int
@@ -101,7 +103,7 @@ def run_paper(out_dir="results", *, runs: int = 100, seed: int = 0, episodes: in
         raise ValueError(f"runs must be a positive integer, got {runs!r}")
     t_all = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_folder_destination(out)  # a file in the way fails now, not after the runs
     grid = GridWorld.named("paper")
     text = grid.to_text()
     rewards = grid.to_lmdp().rewards
@@ -155,10 +157,12 @@ def run_paper(out_dir="results", *, runs: int = 100, seed: int = 0, episodes: in
         for m, s in stats.items()
     }
     md = _markdown(table, runs, episodes)
-    files = [atomic_write_text(out / "paper.md", md),
-             atomic_write_text(out / "paper.json", json.dumps({"runs": runs, "seed": seed, "episodes": episodes,
-                                                                "table": table}, indent=2) + "\n")]
-    files += _figures(out, grid, q_first, lmdp_first, h_first)
+    with atomic_folder(out) as tmp:  # every file or none: written into a new folder that replaces out whole
+        written = [atomic_write_text(tmp / "paper.md", md),
+                   atomic_write_text(tmp / "paper.json", json.dumps({"runs": runs, "seed": seed, "episodes": episodes,
+                                                                     "table": table}, indent=2) + "\n")]
+        written += _figures(tmp, grid, q_first, lmdp_first, h_first)
+    files = [out / p.name for p in written]
     return PaperResult(table, md, files, int(runs), time.perf_counter() - t_all)
 
 
