@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import pickle
@@ -580,3 +581,157 @@ def test_saving_through_a_symlink_replaces_its_target(tmp_path):
     link.symlink_to(target)
     save(link, GridWorld.named("paper").to_lmdp())
     assert link.is_symlink() and load(link).n_states == load(target).n_states == 165
+
+
+# ---------------------------------------------------------------------------- declared sizes checked first
+def write_zip(path: Path, meta: dict, arrays: dict, *, huge=None, sizes=None) -> Path:
+    """An archive as np.savez_compressed writes it; ``huge=(name, n)`` writes ``name`` as ``n`` zeros
+    (float64, streamed: never held in memory); ``sizes={member: size}`` sets the uncompressed size the
+    central directory declares."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+        with zf.open("__meta__.npy", "w", force_zip64=True) as fh:
+            np.lib.format.write_array(fh, np.array(json.dumps(meta)))
+        for name, a in arrays.items():
+            with zf.open(name + ".npy", "w", force_zip64=True) as fh:
+                if huge and name == huge[0]:
+                    np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False,
+                                                              "shape": (huge[1],)})
+                    zeros, left = bytes(1 << 20), huge[1] * 8
+                    while left:
+                        fh.write(zeros[: min(left, len(zeros))])
+                        left -= min(left, len(zeros))
+                else:
+                    np.lib.format.write_array(fh, a)
+        for member, size in (sizes or {}).items():
+            zf.getinfo(member).file_size = size
+    return path
+
+
+def meta_and_arrays(path: Path):
+    with np.load(path, allow_pickle=False) as f:
+        return json.loads(f["__meta__"].item()), {k: f[k] for k in f.files if k != "__meta__"}
+
+
+def peak_bytes(fn) -> int:
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        fn()
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    return peak
+
+
+def test_an_array_larger_than_the_model_allows_is_refused_before_it_is_read(tmp_path, good):
+    meta, arrays = meta_and_arrays(good)
+    meta["arrays"]["P.data"]["shape"] = [2_000_000]  # 16 MB of zeros for a model of 165 states
+    bad = write_zip(tmp_path / "bad.npz", meta, arrays, huge=("P.data", 2_000_000))
+    assert bad.stat().st_size < 100_000
+
+    def load_it():
+        with pytest.raises(FormatError, match=r"bad\.npz: corrupted \(array 'P\.data' declares 2,000,000 entries, "
+                                              r"at most 27,225 for 165 states\)"):
+            load(bad)
+
+    assert peak_bytes(load_it) < 4_000_000
+
+
+def test_a_zip_bomb_consistent_with_its_metadata_is_checked_without_allocating_it(tmp_path):
+    n = 3100  # a model whose P may hold 9.6 million entries: a 72 MB P.data is within what it allows
+    P = sp.diags([np.full(n - 1, 1.0)], [1], shape=(n, n), format="lil")
+    P[n - 1, n - 1] = 1.0
+    m = LMDP(sp.csr_matrix(P), np.r_[np.full(n - 1, -1.0), 0.0], np.r_[np.zeros(n - 1, bool), True])
+    meta, arrays = meta_and_arrays(save(tmp_path / "chain", m))
+    meta["arrays"]["P.data"]["shape"] = [9_000_000]
+    bad = write_zip(tmp_path / "bomb.npz", meta, arrays, huge=("P.data", 9_000_000))
+    assert bad.stat().st_size < 200_000  # 72 MB of arrays in a file of ~100 kB
+
+    def load_it():
+        with pytest.raises(FormatError, match=r"bomb\.npz: truncated or corrupted \(checksum mismatch; its arrays "
+                                              r"declare [\d,]+ bytes in a file of [\d,]+, checked before reading"):
+            load(bad)
+
+    assert peak_bytes(load_it) < 16_000_000
+
+
+@pytest.mark.parametrize("member, extra", [("rewards.npy", 2**40), ("rewards.npy", 8), ("__meta__.npy", 2**40)],
+                         ids=["beyond-deflate", "beyond-header", "meta"])
+def test_a_member_whose_declared_size_cannot_be_true_is_refused(tmp_path, good, member, extra):
+    meta, arrays = meta_and_arrays(good)
+    with zipfile.ZipFile(good) as zf:
+        size = zf.getinfo(member).file_size
+    bad = write_zip(tmp_path / "bad.npz", meta, arrays, sizes={member: size + extra})
+    name = member[: -len(".npy")]
+    with pytest.raises(FormatError, match=rf"bad\.npz: .*{name}.* declares {size + extra:,} bytes"):
+        load(bad)
+
+
+def test_oversized_metadata_is_refused(tmp_path, good):
+    meta, arrays = meta_and_arrays(good)
+    meta["padding"] = " " * 1_100_000  # 4.4 MB as a numpy unicode string
+    bad = write_zip(tmp_path / "bad.npz", meta, arrays)
+    with pytest.raises(FormatError, match=r"bad\.npz: corrupted \(__meta__ declares [\d,]+ bytes, more than"):
+        load(bad)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: small_model(transition_rewards=True),
+    lambda: solve(GridWorld.named("paper").to_lmdp()),
+    lambda: GridWorld.named("paper").to_mdp(slip=0.1),
+    lambda: MultitaskLMDP(GridWorld.named("paper").to_lmdp()).presolve(),
+    lambda: MultitaskLMDP(GridWorld.named("paper").to_lmdp()).presolve(margin=20),
+], ids=["lmdp", "solution", "mdp", "basis", "margin-basis"])
+def test_the_streamed_checksum_is_the_checksum(tmp_path, monkeypatch, make):
+    """Every file is checked by streaming (thresholds 0): good files load, and an array whose bytes
+    changed is refused before any array is read."""
+    monkeypatch.setattr(lio, "_STREAM_FIRST_BYTES", -1)
+    monkeypatch.setattr(lio, "_STREAM_FIRST_RATIO", 0)
+    obj = make()
+    path = save(tmp_path / "x", obj)
+    assert type(load(path)) is type(obj)
+    meta, arrays = meta_and_arrays(path)
+    name = max(arrays, key=lambda k: arrays[k].nbytes)
+    arrays[name] = arrays[name].copy(order="K")
+    arrays[name].reshape(-1, order="A")[0] += 1
+    bad = write_zip(tmp_path / "bad.npz", meta, arrays)
+    reads = []
+    real = np.lib.npyio.NpzFile.__getitem__
+    monkeypatch.setattr(np.lib.npyio.NpzFile, "__getitem__", lambda f, k: reads.append(k) or real(f, k))
+    with pytest.raises(FormatError, match="checksum mismatch; .* checked before reading them"):
+        load(bad)
+    assert reads == ["__meta__"]
+
+
+# ---------------------------------------------------------------------------- names that name no file
+@pytest.mark.parametrize("name, message", [
+    ("", "save: the file name is empty"),
+    (".", "save: '.' names a folder, not a file"),
+    ("..", "save: '..' names a folder, not a file"),
+    ("/", "save: '/' names a folder, not a file"),
+    ("out/", "save: 'out/' ends with a path separator; name a file in that folder, e.g. 'out/model.npz'"),
+])
+def test_a_name_that_is_no_file_is_a_one_line_error(tmp_path, monkeypatch, name, message):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError) as info:
+        save(name, small_model())
+    assert str(info.value) == message
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_load_of_an_empty_name(tmp_path):
+    with pytest.raises(ValueError, match="^load: the file name is empty$"):
+        load("")
+
+
+def test_an_unwritable_folder_is_named_as_given(tmp_path, monkeypatch):
+    import tempfile as tf
+
+    def refuse(*args, dir=None, prefix="", suffix="", **kw):
+        raise PermissionError(errno.EACCES, "Permission denied", os.path.join(dir, prefix + "abcdefgh" + suffix))
+
+    monkeypatch.setattr(tf, "mkstemp", refuse)
+    with pytest.raises(PermissionError) as info:
+        save(tmp_path / "x.npz", small_model())
+    assert str(info.value) == f"[Errno {errno.EACCES}] Permission denied: '{tmp_path / 'x.npz'}'"

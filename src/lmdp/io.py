@@ -55,13 +55,21 @@ MB) - transition matrices repeat few probabilities on regular index patterns - a
 time. ``compressed=False`` is the faster choice for large dense bases. :func:`load` reads
 either.
 
-Writes are atomic: the archive goes to a temporary file in the target's folder, is fsynced
-and renamed over the target, so an interrupted or failed save leaves the previous file
-intact and no temporary file behind. Loads check, in this order: that the file is a zip
-archive, the ``__meta__`` entry, ``format``, ``format_version`` (a newer one is refused with
-both versions named), ``kind``, the list of arrays, each array's header against the
-metadata (before reading it), the checksum, the shapes each kind needs, and finally the
-object's own validation. Every failure is a :class:`FormatError` naming the file.
+Writes are atomic: the archive goes to a temporary file ``.{name}.{pid}.{random}.tmp`` in the
+target's folder, is fsynced and renamed over the target, so an interrupted or failed save
+(an exception, Ctrl-C, SIGTERM) leaves the previous file intact and no temporary file behind;
+a temporary that a killed save (SIGKILL) left is removed by the next save to the same path
+once its process is gone (see :mod:`lmdp._files`). Loads check, in this order: that the file
+is a zip archive, the ``__meta__`` entry (its declared size and header first), ``format``,
+``format_version`` (a newer one is refused with both versions named), ``kind``, the list of
+arrays; then, before any array is read, each array's declared shape against what the attrs
+allow (``n_states`` fixes ``rewards`` and bounds ``P.data``, for instance), its zip member's
+declared sizes (stored, or no more than deflate can expand) and its header against the
+metadata and the member's size; a file whose arrays declare more than 64 MiB and 20 times
+the file's size has its checksum verified by streaming before anything is allocated (a small
+crafted file cannot make a load take gigabytes); then the arrays are read, and the checksum,
+the shapes each kind needs and finally the object's own validation are checked. Every failure
+is a :class:`FormatError` naming the file.
 
 Examples
 --------
@@ -116,6 +124,15 @@ _CLASSES = {"LMDP": LMDP, "MDP": MDP, "Solution": Solution, "MultitaskLMDP": Mul
 _READ_ERRORS = (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, KeyError, IndexError, TypeError,
                 struct.error, UnicodeDecodeError, OverflowError, NotImplementedError, SyntaxError, tokenize.TokenError,
                 RuntimeError, MemoryError)  # RuntimeError: zip "encrypted" flag, RecursionError (nested JSON)
+#: Most bytes the ``__meta__`` member may hold (what save writes is a few kB).
+_META_MAX_BYTES = 4 << 20
+#: Most bytes deflate gives back per compressed byte (zlib's limit is about 1032), with some slack.
+_DEFLATE_MAX_RATIO = 1032
+#: A file whose arrays declare more bytes than this in all, and more than ``_STREAM_FIRST_RATIO``
+#: times the file's size, has its checksum verified by streaming its members through the hash
+#: before any array is allocated.
+_STREAM_FIRST_BYTES = 64 << 20
+_STREAM_FIRST_RATIO = 20
 _ARTICLE = {"LMDP": "an", "MDP": "an", "Solution": "a", "MultitaskLMDP": "a"}
 _DTYPES = {"f8": ("<f8",), "int": ("<i4", "<i8"), "bool": ("|b1",)}
 
@@ -153,14 +170,17 @@ def save(file, obj, *, compressed: bool = True) -> Path:
     TypeError
         For an object of another type, or a file object instead of a path.
     ValueError
-        For a MultitaskLMDP whose presolved basis is incomplete (its ``log Z_N`` does not
-        hold one finite-or-``-inf`` column per basis task, or its presolve info is missing).
+        For a name that names no file (empty, ``.``, ``..``, ``/``, or ending in a path
+        separator), and for a MultitaskLMDP whose presolved basis is incomplete (its
+        ``log Z_N`` does not hold one finite-or-``-inf`` column per basis task, or its
+        presolve info is missing).
 
     Notes
     -----
     The archive is written to a temporary file in the same folder, fsynced and renamed over
-    ``file`` (:func:`os.replace`): an interrupted or failed save leaves the previous file as it
-    was and removes the temporary one. See the module notes for the format.
+    ``file`` (:func:`os.replace`): an interrupted or failed save (SIGTERM included) leaves the
+    previous file as it was and removes the temporary one; an error names ``file``, not the
+    temporary. See the module notes for the format.
 
     Examples
     --------
@@ -177,6 +197,7 @@ def save(file, obj, *, compressed: bool = True) -> Path:
     if isinstance(file, (LMDP, MDP, Solution, MultitaskLMDP)) and isinstance(obj, (str, os.PathLike)):
         raise TypeError("lmdp.save(file, obj): the file comes first, as in numpy.save and scipy.sparse.save_npz")
     path = _as_path(file, "save")
+    _check_name(file, path, "save")
     if not path.name.endswith(".npz"):
         path = path.with_name(path.name + ".npz")
     kind, attrs, arrays = _encode(obj)
@@ -209,6 +230,20 @@ def _as_path(file, what: str) -> Path:
         f"{what}: file must be a str or os.PathLike, got {type(file).__name__} "
         "(file objects are not supported: saves are atomic renames of a file next to the target)"
     )
+
+
+def _check_name(file, path: Path, what: str) -> None:
+    """Refuse a file name that names no file: empty, ``.``, ``..``, ``/`` or ending in a separator."""
+    text = os.fspath(file)
+    if isinstance(text, bytes):
+        text = os.fsdecode(text)
+    if text == "":
+        raise ValueError(f"{what}: the file name is empty")
+    if path.name in ("", ".", ".."):
+        raise ValueError(f"{what}: {text!r} names a folder, not a file")
+    if text.endswith(("/", os.sep)) or (os.altsep and text.endswith(os.altsep)):
+        raise ValueError(f"{what}: {text!r} ends with a path separator; name a file in that folder, "
+                         f"e.g. {text + 'model.npz'!r}")
 
 
 def _canonical(a) -> np.ndarray:
@@ -337,12 +372,17 @@ def _order(a: np.ndarray) -> str:
     return "F" if a.flags.f_contiguous and not a.flags.c_contiguous else "C"
 
 
+def _array_tag(name: str, dtype: str, shape, order: str) -> bytes:
+    """What the checksum hashes before an array's bytes."""
+    return b"\0" + f"{name}\0{dtype}\0{','.join(map(str, shape))}\0{order}\0".encode("utf-8")
+
+
 def _checksum(meta: dict, arrays: dict[str, np.ndarray]) -> str:
     h = hashlib.sha256(_dumps_canonical(meta))
     for name in sorted(arrays):
         a = arrays[name]
         order = _order(a)
-        h.update(b"\0" + f"{name}\0{a.dtype.str}\0{','.join(map(str, a.shape))}\0{order}\0".encode("utf-8"))
+        h.update(_array_tag(name, a.dtype.str, a.shape, order))
         flat = np.ascontiguousarray(a.T if order == "F" else a)  # a view: the memory as it is
         h.update(flat.reshape(-1).view(np.uint8))
     return h.hexdigest()
@@ -379,7 +419,7 @@ def load(file, *, kind=None):
     FileNotFoundError
         When there is no such file.
     ValueError
-        For an unknown ``kind``.
+        For an unknown ``kind`` or an empty file name.
 
     Examples
     --------
@@ -402,8 +442,11 @@ def load(file, *, kind=None):
     """
     want = _kind_name(kind)
     path = _as_path(file, "load")
+    if os.fspath(file) in ("", b""):
+        raise ValueError("load: the file name is empty")
     with open(path, "rb") as fh:
         head = fh.read(8)
+        size = os.fstat(fh.fileno()).st_size
     _check_magic(path, head)
     try:
         npz = np.load(path, allow_pickle=False)
@@ -413,7 +456,7 @@ def load(file, *, kind=None):
         raise FormatError(f"{path}: not an lmdp file (not a .npz archive)")
     with npz:
         try:
-            meta, arrays = _read(path, npz, want)
+            meta, arrays = _read(path, npz, want, size)
         except FormatError:
             raise
         except _READ_ERRORS as exc:
@@ -449,12 +492,13 @@ def _check_magic(path: Path, head: bytes) -> None:
         raise FormatError(f"{path}: not an lmdp file (not a .npz zip archive)")
 
 
-def _read(path: Path, npz, want: str | None) -> tuple[dict, dict[str, np.ndarray]]:
+def _read(path: Path, npz, want: str | None, size: int) -> tuple[dict, dict[str, np.ndarray]]:
+    """The metadata and the arrays, every declared size checked before anything is allocated."""
     names = set(npz.files)
     if META not in names:
         listing = ", ".join(sorted(names)[:8]) or "none"
         raise FormatError(f"{path}: not an lmdp file (no {META} entry; arrays: {listing})")
-    meta = _read_meta(path, npz)
+    meta = _read_meta(path, npz, size)
     listed = meta["arrays"]
     present = names - {META}
     missing = sorted(set(listed) - present)
@@ -466,14 +510,31 @@ def _read(path: Path, npz, want: str | None) -> tuple[dict, dict[str, np.ndarray
     kind = meta["kind"]
     if want is not None and kind != want:
         raise FormatError(f"{path}: holds {_ARTICLE[kind]} {kind}, not {_ARTICLE[want]} {want}")
-    members = set(npz.zip.namelist())
-    arrays = {}
+    zf = npz.zip
+    members = set(zf.namelist())
+    bounds, shapes = _bounds(meta)
+    layout, total = {}, 0
     for name in sorted(listed):
         spec = listed[name]
         member = name + ".npy"
         if member not in members:
             raise FormatError(f"{path}: corrupted (array {name!r} is not a .npy member)")
-        _check_header(path, npz.zip, member, name, spec)
+        if name in shapes and tuple(spec["shape"]) != shapes[name]:
+            raise FormatError(f"{path}: corrupted (array {name!r} has shape {tuple(spec['shape'])}, "
+                              f"expected {shapes[name]})")
+        if name in bounds and math.prod(spec["shape"]) > bounds[name][0]:
+            raise FormatError(f"{path}: corrupted (array {name!r} declares {math.prod(spec['shape']):,} entries, "
+                              f"{bounds[name][1]})")
+        info = _check_member(path, zf, member, name, size)
+        layout[name] = _check_header(path, zf, member, name, spec)
+        total += info.file_size
+    if total > _STREAM_FIRST_BYTES and total > _STREAM_FIRST_RATIO * size and \
+            not _streamed_checksum_ok(meta, zf, layout):
+        raise FormatError(f"{path}: truncated or corrupted (checksum mismatch; its arrays declare {total:,} bytes "
+                          f"in a file of {size:,}, checked before reading them)")
+    arrays = {}
+    for name in sorted(listed):
+        spec = listed[name]
         a = npz[name]
         if not isinstance(a, np.ndarray) or a.dtype.str != spec["dtype"] or list(a.shape) != spec["shape"] \
                 or _order(a) != spec["order"]:
@@ -482,7 +543,18 @@ def _read(path: Path, npz, want: str | None) -> tuple[dict, dict[str, np.ndarray
     return meta, arrays
 
 
-def _read_meta(path: Path, npz) -> dict:
+def _read_meta(path: Path, npz, size: int) -> dict:
+    member = META + ".npy"
+    info = _check_member(path, npz.zip, member, META, size)
+    if info.file_size > _META_MAX_BYTES:
+        raise FormatError(f"{path}: corrupted ({META} declares {info.file_size:,} bytes, more than the "
+                          f"{_META_MAX_BYTES:,} of any lmdp metadata)")
+    try:
+        shape, _, dtype, _ = _npy_header(npz.zip, member)
+    except ValueError as exc:
+        raise FormatError(f"{path}: corrupted ({META}: {exc})") from exc
+    if dtype.kind != "U" or shape != ():
+        raise FormatError(f"{path}: not an lmdp file ({META} is not a JSON string)")
     raw = npz[META]
     if not isinstance(raw, np.ndarray) or raw.dtype.kind != "U" or raw.ndim != 0:
         raise FormatError(f"{path}: not an lmdp file ({META} is not a JSON string)")
@@ -518,8 +590,27 @@ def _read_meta(path: Path, npz) -> dict:
     return meta
 
 
-def _check_header(path: Path, zf: zipfile.ZipFile, member: str, name: str, spec: dict) -> None:
-    """Compare a member's .npy header with the metadata before numpy allocates the array."""
+def _check_member(path: Path, zf: zipfile.ZipFile, member: str, name: str, size: int) -> zipfile.ZipInfo:
+    """Refuse a zip member whose declared sizes cannot be true, before decompressing any of it."""
+    info = zf.getinfo(member)
+    if info.compress_type == zipfile.ZIP_STORED:
+        if info.compress_size != info.file_size:
+            raise FormatError(f"{path}: corrupted (array {name!r}: its stored member declares {info.file_size:,} "
+                              f"bytes in {info.compress_size:,})")
+    elif info.compress_type == zipfile.ZIP_DEFLATED:
+        if info.file_size > _DEFLATE_MAX_RATIO * info.compress_size + 1024:
+            raise FormatError(f"{path}: corrupted (array {name!r}: its member declares {info.file_size:,} bytes "
+                              f"from {info.compress_size:,} compressed ones, more than deflate can give)")
+    else:
+        raise FormatError(f"{path}: not an lmdp file (array {name!r} uses zip compression method "
+                          f"{info.compress_type}; lmdp files are stored or deflated)")
+    if info.header_offset + info.compress_size > size:
+        raise FormatError(f"{path}: truncated or corrupted (array {name!r} ends past the end of the file)")
+    return info
+
+
+def _npy_header(zf: zipfile.ZipFile, member: str) -> tuple[tuple, bool, np.dtype, int]:
+    """The shape, Fortran flag, dtype and header length of a .npy member, reading only its header."""
     fmt = np.lib.format
     with zf.open(member) as fh:
         version = fmt.read_magic(fh)
@@ -528,7 +619,19 @@ def _check_header(path: Path, zf: zipfile.ZipFile, member: str, name: str, spec:
         elif version == (2, 0):
             shape, fortran, dtype = fmt.read_array_header_2_0(fh)
         else:
-            raise FormatError(f"{path}: corrupted (array {name!r} has .npy version {version})")
+            raise ValueError(f".npy version {version}")
+        return shape, fortran, dtype, fh.tell()
+
+
+def _check_header(path: Path, zf: zipfile.ZipFile, member: str, name: str, spec: dict) -> tuple[int, int]:
+    """Compare a member's .npy header with the metadata and with the member's size before numpy
+    allocates the array; the header's length and the array's bytes."""
+    try:
+        shape, fortran, dtype, header = _npy_header(zf, member)
+    except ValueError as exc:
+        if str(exc).startswith(".npy version"):
+            raise FormatError(f"{path}: corrupted (array {name!r} has {exc})") from exc
+        raise
     if dtype.hasobject:
         raise FormatError(f"{path}: not an lmdp file (array {name!r} holds Python objects)")
     order = "F" if fortran else "C"
@@ -537,8 +640,87 @@ def _check_header(path: Path, zf: zipfile.ZipFile, member: str, name: str, spec:
             f"{path}: corrupted (array {name!r} is {dtype.str} {tuple(shape)} in {order} order, "
             f"the metadata says {spec['dtype']} {tuple(spec['shape'])} in {spec['order']} order)"
         )
-    if math.prod(shape) * dtype.itemsize > zf.getinfo(member).file_size:
+    nbytes = math.prod(shape) * dtype.itemsize
+    stored = zf.getinfo(member).file_size
+    if header + nbytes > stored:
         raise FormatError(f"{path}: truncated or corrupted (array {name!r} is larger than its archive member)")
+    if header + nbytes < stored:
+        raise FormatError(f"{path}: corrupted (array {name!r}: its member declares {stored:,} bytes, its header "
+                          f"{header + nbytes:,})")
+    return header, nbytes
+
+
+def _bounds(meta: dict) -> tuple[dict[str, tuple[int, str]], dict[str, tuple[int, ...]]]:
+    """What the attrs say of each array's size (states, actions, tasks): the most entries it may
+    have, with the reason in words, and, for the arrays whose shape they fix, that shape. Arrays
+    without such a bound, and attrs that are malformed (the decoder names them), are left out."""
+    out: dict[str, tuple[int, str]] = {}
+    exact: dict[str, tuple[int, ...]] = {}
+
+    def count(attrs, key):
+        v = attrs.get(key) if isinstance(attrs, dict) else None
+        return v if isinstance(v, int) and not isinstance(v, bool) and v >= 1 else None
+
+    def bound(names, n, why, fixed=False):
+        for name in names:
+            out[name] = (n, f"at most {n:,} for {why}")
+            if fixed:
+                exact[name] = (n,)
+
+    def lmdp(attrs, prefix):
+        n = count(attrs, "n_states")
+        if n is not None:
+            for m in ("P", "R"):
+                bound([f"{prefix}{m}.shape"], 2, "a sparse matrix's shape", True)
+                bound([f"{prefix}{m}.indptr"], n + 1, f"{n:,} states", True)
+                bound([f"{prefix}{m}.data", f"{prefix}{m}.indices"], n * n, f"{n:,} states")
+            bound([prefix + "rewards", prefix + "terminal"], n, f"{n:,} states", True)
+        return n
+
+    kind, attrs = meta["kind"], meta["attrs"]
+    if kind == "LMDP":
+        lmdp(attrs, "")
+    elif kind == "Solution":
+        n = lmdp(attrs.get("model"), "model.")
+        if n is not None:
+            bound(["z", "V"], n, f"{n:,} states", True)
+    elif kind == "MultitaskLMDP":
+        n, K = lmdp(attrs.get("model"), "model."), count(attrs, "n_tasks")
+        if n is not None and K is not None:
+            why = f"{n:,} states and {K:,} tasks"
+            bound(["Q_T", "log_Z_N", "log_Z_N.data", "log_Z_N.indices"], n * K, why)
+            bound(["log_Z_N.indptr"], n + 1, f"{n:,} states")  # n + 1 is an upper bound: non-terminal states
+    elif kind == "MDP":
+        S, A = count(attrs, "n_states"), count(attrs, "n_actions")
+        if S is not None and A is not None:
+            why = f"{S:,} states and {A:,} actions"
+            bound(["P_stack.shape"], 2, "a sparse matrix's shape", True)
+            bound(["P_stack.indptr"], S * A + 1, why, True)
+            bound(["P_stack.data", "P_stack.indices", "R_stack"], S * A * S, why)
+            bound(["terminal"], S, f"{S:,} states", True)
+    return out, exact
+
+
+def _streamed_checksum_ok(meta: dict, zf: zipfile.ZipFile, layout: dict[str, tuple[int, int]]) -> bool:
+    """The checksum of the members' bytes as they stream out of the archive, holding 1 MiB at a time."""
+    try:
+        h = hashlib.sha256(_dumps_canonical(meta))
+    except (TypeError, ValueError):
+        return False
+    listed = meta["arrays"]
+    for name in sorted(listed):
+        spec = listed[name]
+        header, left = layout[name]
+        h.update(_array_tag(name, spec["dtype"], spec["shape"], spec["order"]))
+        with zf.open(name + ".npy") as fh:
+            fh.read(header)
+            while left:
+                chunk = fh.read(min(left, 1 << 20))
+                if not chunk:
+                    return False
+                h.update(chunk)
+                left -= len(chunk)
+    return h.hexdigest() == meta["sha256"]
 
 
 def _checksum_ok(meta: dict, arrays: dict) -> bool:
