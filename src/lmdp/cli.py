@@ -501,7 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     pa = sub.add_parser("paper", help="the essay's chapter-5 experiment: table and figures",
                         description="Run Q-learning, LMDP and HLMDP on the paper map, RUNS times each; write "
                                     "paper.md (the table, with the essay's times), paper.json and the figures "
-                                    "5.1-5.8 as PNG files into OUT.")
+                                    "5.1-5.8 as PNG files into OUT, as a set: an interrupted run leaves OUT as it "
+                                    "was (other files in it are kept).")
     pa.add_argument("--out", default="results", help="output folder (default: results)")
     pa.add_argument("--runs", type=int, default=100, help="runs per method (default: 100)")
     pa.add_argument("--seed", type=_seed, default=0, help="seed of the first run (default: 0)")
