@@ -545,6 +545,8 @@ def _read(path: Path, npz, want: str | None, size: int) -> tuple[dict, dict[str,
 
 def _read_meta(path: Path, npz, size: int) -> dict:
     member = META + ".npy"
+    if member not in npz.zip.namelist():
+        raise FormatError(f"{path}: not an lmdp file ({META} is not a JSON string)")
     info = _check_member(path, npz.zip, member, META, size)
     if info.file_size > _META_MAX_BYTES:
         raise FormatError(f"{path}: corrupted ({META} declares {info.file_size:,} bytes, more than the "
