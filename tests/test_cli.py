@@ -419,3 +419,10 @@ def test_solve_at_a_temperature_where_the_walk_mixes_slowly(capsys, tmp_path):
     rep = json.loads(out)
     assert rep["converged"] and rep["value_of_start"] == pytest.approx(-858950.3756, rel=1e-9)
     assert rep["expected_steps"] > 1e5 and rep["probability_of_goal"] == pytest.approx(1.0)
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/sys"), reason="Linux /sys")
+def test_an_unwritable_output_is_named_as_given(capsys):
+    code, out, err = run(capsys, "basis", "tiny", "--out", "/sys/x.npz", "--quiet")
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "/sys" in err and ".tmp" not in err and ".x.npz" not in err
