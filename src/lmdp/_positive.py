@@ -50,6 +50,8 @@ def solve_positive_system(
     max_iter: int = 100_000,
     callback: Callable[[int, float], "bool | None"] | None = None,
     order: np.ndarray | None = None,
+    every: int = 10,
+    first: int | None = None,
 ) -> PositiveSolution:
     """Solve ``x = A x + b`` with ``log A`` in CSR (``logdata``) and ``log b``, in log form.
 
@@ -59,6 +61,10 @@ def solve_positive_system(
     rescaled sweep overflow (the bound far too low somewhere), a log-domain sweep lifts the
     bound first. Rows without
     a path to ``b > 0`` get ``log x = -inf`` exactly.
+
+    ``callback(k, change)`` is called after ``first`` sweeps (default ``every``), then every
+    ``every`` sweeps (each call restarts the compiled loop, which rescales the system: about two
+    sweeps' work); returning True stops.
 
     Raises
     ------
@@ -75,9 +81,13 @@ def solve_positive_system(
     trace = np.zeros(min(max_iter, 1024))  # grown as sweeps are made, never max_iter up front
     total = 0
     status = 0
-    chunk = max_iter if callback is None else 10
+    chunk = max_iter if callback is None else every
+    if callback is not None and first is not None:
+        chunk = first
     while total < max_iter and status != 1:
         k_max = min(chunk, max_iter - total, 1 << 16)
+        if callback is not None:
+            chunk = every
         if trace.size < total + k_max + 1:
             trace = np.concatenate([trace, np.zeros(max(trace.size, k_max + 1))])
         k, status = _kernels.rescaled_gauss_seidel(pptr, pind, plog, logdiag, lb, u, tol, k_max, trace[total:])
@@ -102,8 +112,8 @@ def sweep_budget(m: int) -> float:
 class SlowWatch:
     """A ``stable`` callback: stops the sweeps once their predicted number exceeds the budget.
 
-    From the changes ``c_k`` it is shown every 10 sweeps it estimates the contraction per sweep
-    ``rho`` over the last 50 (from the 4th report on); the sweeps still needed are those until
+    From the changes ``c_k`` it is shown (every ``every`` sweeps) it estimates the contraction per
+    sweep ``rho`` over the last five reports (from the 4th report on); the sweeps still needed are those until
     ``c <= tol (1 - rho)``, the change at which the remaining error ``c rho / (1 - rho)`` is
     below ``tol``. Changes that do not shrink count as unknown until a quarter of the budget is
     spent, then as never ending.
@@ -111,6 +121,10 @@ class SlowWatch:
 
     def __init__(self, tol: float, budget: float, user: Callable[[int, float], 'bool | None'] | None):
         self.tol, self.budget, self.user = tol, budget, user
+        #: sweeps before the first report and between reports: the user's callback is promised
+        #: every 10; else most models end within the first 200 and the restarts of the compiled
+        #: loop (two sweeps' work each) stay near 4% of the rest
+        self.first, self.every = (10, 10) if user is not None else (200, 50)
         self.seen: list[tuple[int, float]] = []
         self.slow = False
 

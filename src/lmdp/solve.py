@@ -288,10 +288,10 @@ def _krylov(model: LMDP, *, tol, max_iter, callback, **_) -> _Raw:
     return _Raw(_from_z(z), info == 0, len(trace), np.asarray(trace))
 
 
-def _stable(model: LMDP, *, tol, max_iter, callback, **_) -> _Raw:
+def _stable(model: LMDP, *, tol, max_iter, callback, every: int = 10, first: int | None = None, **_) -> _Raw:
     s = model.log_system
     res = solve_positive_system(s.indptr, s.indices, s.logdata, s.logb, tol=tol, max_iter=max_iter,
-                                callback=callback, order=model.valued_order)
+                                callback=callback, order=model.valued_order, every=every, first=first)
     return _Raw(res.log_x, res.converged, res.n_iter, res.trace)
 
 
@@ -419,7 +419,8 @@ def _auto(model: LMDP, *, tol: float, max_iter: int | None, callback: Callback |
         tried_direct = True
     m = model.N.size
     watch = SlowWatch(tol, min(sweep_budget(m), max_iter or np.inf), callback)
-    raw = _stable(model, tol=tol, max_iter=max_iter or _DEFAULT_MAX_ITER["stable"], callback=watch)
+    raw = _stable(model, tol=tol, max_iter=max_iter or _DEFAULT_MAX_ITER["stable"], callback=watch,
+                  every=watch.every, first=watch.first)
     if raw.converged and watch.accurate(raw.trace):
         return "stable", raw
     if not watch.slow and not raw.converged:
