@@ -146,3 +146,31 @@ def check_state(name: str, s, n: int) -> int:
     if not 0 <= s < n:
         raise ValueError(f"{name} {int(s)} is out of range: states are numbered 0 to {n - 1}")
     return int(s)
+
+
+def resolve_rng(rng=None, seed=None, *, where: str) -> np.random.Generator:
+    """``numpy.random.default_rng(rng)``: the ``rng`` keyword of SPEC 7 (None, an int seed, a
+    SeedSequence or a Generator), with the older ``seed=`` keyword folded in (DeprecationWarning).
+
+    ``where`` names the function in the messages.
+    """
+    if seed is not None:
+        if rng is not None:
+            raise TypeError(f"{where}: give rng= only (seed= is its deprecated name)")
+        import warnings
+
+        warnings.warn(f"{where}: seed= is deprecated, use rng= (a seed or a numpy.random.Generator)",
+                      DeprecationWarning, stacklevel=3)
+        rng = seed
+    if isinstance(rng, (bool, np.bool_)) or not (rng is None or isinstance(rng, (int, np.integer, np.random.Generator,
+                                                                                  np.random.SeedSequence))):
+        raise TypeError(f"{where}: rng must be None, an integer seed, a SeedSequence or a numpy.random.Generator, "
+                        f"got {type(rng).__name__}")
+    if isinstance(rng, (int, np.integer)) and rng < 0:
+        raise ValueError(f"{where}: a seed must be >= 0, got {rng}")
+    return np.random.default_rng(rng)
+
+
+def seed_of(gen: np.random.Generator) -> int:
+    """A 63-bit integer seed drawn from ``gen``, for compiled loops with a generator of their own."""
+    return int(gen.integers(0, 2**63 - 1))
