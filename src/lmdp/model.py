@@ -14,6 +14,7 @@ from typing import NamedTuple
 import numpy as np
 import scipy.sparse as sp
 
+from ._logspace import inverse_index, segment_logsumexp
 from ._validate import as_csr as _as_csr
 from ._validate import check_mask, check_stochastic, input_eps, positions as _positions
 from ._validate import first as _first
@@ -295,8 +296,7 @@ class LMDP:
         u = self.rewards / self.temperature
         rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(P.indptr))
         logc = u[rows] + self.log_Lambda_data  # log(q_i Lambda_ij)
-        pos = np.full(n, -1, dtype=np.int64)
-        pos[self.N] = np.arange(self.N.size)
+        pos = inverse_index(self.N, n)
         from_N = ~self.terminal[rows]
         to_N = ~self.terminal[P.indices]
         with np.errstate(invalid="ignore"):
@@ -310,8 +310,7 @@ class LMDP:
         logdata = logc[kN]
         # Lambda_NT z_T part, kept per edge so that the discounted form can use z_T^gamma
         kT = from_N & ~to_N
-        tpos = np.full(n, -1, dtype=np.int64)
-        tpos[self.T] = np.arange(self.T.size)
+        tpos = inverse_index(self.T, n)
         self._terminal_edges = TerminalEdges(pos[rows[kT]], tpos[P.indices[kT]], logc[kT])
         logb = self.log_rhs(1.0)
         return LogSystem(indptr, indices.astype(np.int64), logdata, logb)
@@ -364,19 +363,8 @@ class LMDP:
         if gamma == 1.0 and "log_system" in self.__dict__:
             return self.log_system.logb
         e = self.terminal_edges
-        r = e.rows
         vals = e.logc + gamma * (self.rewards[self.T] / self.temperature)[e.cols]
-        logb = np.full(self.N.size, -np.inf)
-        if vals.size:
-            mx = np.full(self.N.size, -np.inf)
-            np.maximum.at(mx, r, vals)
-            fin = np.isfinite(mx)
-            acc = np.zeros(self.N.size)
-            with np.errstate(invalid="ignore"):
-                np.add.at(acc, r, np.exp(vals - mx[r]))
-            with np.errstate(divide="ignore"):
-                logb[fin] = mx[fin] + np.log(acc[fin])
-        return logb
+        return segment_logsumexp(vals, e.rows, self.N.size)
 
     def system_matrix(self) -> sp.csr_matrix:
         """``Q_N Lambda_NN`` as CSR over N (the iteration matrix of 3.1.21; entries may underflow)."""

@@ -52,6 +52,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import _kernels
+from ._logspace import inverse_index
 from .model import LMDP
 from ._positive import SlowWatch, solve_positive_system, sweep_budget
 from .policy import controlled_policy, sample_trajectory
@@ -333,8 +334,7 @@ def _newton(model: LMDP, *, tol, max_iter, callback, gamma: float = 1.0, u0: np.
     G = np.empty(m)
     trace = []
     converged = False
-    pos = np.full(m, -1)
-    pos[fin] = np.arange(fin.size)
+    pos = inverse_index(fin, m)
     keep = (pos[rows] >= 0) & (pos[s.indices] >= 0)
     r_k, c_k = pos[rows[keep]], pos[s.indices[keep]]
     I = sp.identity(fin.size, format="csc")

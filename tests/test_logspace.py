@@ -1,0 +1,52 @@
+"""The shared log-space helpers against scipy.special.logsumexp."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.special import logsumexp
+
+from lmdp._logspace import inverse_index, segment_logsumexp, segment_max
+
+finite_or_neg_inf = st.one_of(st.floats(-1e300, 1e300), st.just(-np.inf))
+
+
+def reference(values, segments, n, weights=None):
+    out = np.full(n, -np.inf)
+    for k in range(n):
+        sel = segments == k
+        if not sel.any():
+            continue
+        v = values[sel]
+        b = None if weights is None else weights[sel]
+        if np.all(np.isneginf(v)) or (b is not None and not np.any(b[np.isfinite(v)] > 0)):
+            continue
+        out[k] = logsumexp(v, b=b)
+    return out
+
+
+@given(st.lists(st.tuples(finite_or_neg_inf, st.integers(0, 4)), max_size=30), st.booleans())
+def test_segment_logsumexp_matches_scipy(terms, weighted):
+    values = np.array([t[0] for t in terms], dtype=np.float64)
+    segments = np.array([t[1] for t in terms], dtype=np.int64)
+    weights = np.linspace(0.0, 2.0, values.size) if weighted else None
+    with np.errstate(all="raise"):  # no warning: nothing over- or underflows
+        got = segment_logsumexp(values, segments, 6, weights=weights)
+    np.testing.assert_allclose(got, reference(values, segments, 6, weights), rtol=1e-12, atol=0)
+
+
+def test_segment_logsumexp_edge_cases():
+    v = np.array([-np.inf, 0.0, 1e300, 1e300, -1e300, -np.inf])
+    s = np.array([0, 1, 2, 2, 3, 3])
+    got = segment_logsumexp(v, s, 5)
+    assert got[0] == -np.inf and got[1] == 0.0 and got[4] == -np.inf  # all -inf, one term, empty
+    assert got[2] == pytest.approx(1e300 + np.log(2.0), rel=1e-15) and got[3] == -1e300
+    assert segment_logsumexp(np.zeros(0), np.zeros(0, np.int64), 3).tolist() == [-np.inf] * 3
+
+
+def test_segment_max_and_inverse_index():
+    assert segment_max(np.array([1.0, 5.0, -2.0]), np.array([0, 0, 2]), 3).tolist() == [5.0, -np.inf, -2.0]
+    pos = inverse_index(np.array([4, 1]), 6)
+    assert pos.tolist() == [-1, 1, -1, -1, 0, -1] and pos.dtype == np.int64
