@@ -289,3 +289,11 @@ def test_sample_draws_as_it_goes_and_equals_one_draw(chain_sol):
             if steps >= 5_000:
                 assert term[path[-1]]  # it ended long before the draws ran out
             np.testing.assert_array_equal(path, one, err_msg=f"seed {seed}, max_steps {steps}")
+
+
+def test_sample_refuses_a_walk_that_cannot_end_instead_of_filling_memory():
+    P = np.array([[0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.0, 0.0, 1.0]])
+    sol = solve(LMDP(P, [-1.0, -1.0, 0.0], [False, False, True]))
+    with pytest.raises(ValueError, match="can never reach a terminal state"):
+        sol.sample(0, max_steps=10**12)
+    assert len(sol.sample(0, max_steps=1000, rng=0)) == 1001  # a small budget is walked to its end

@@ -486,7 +486,7 @@ def test_auto_stops_slow_sweeps_on_a_large_model_and_factorizes():
     sol = solve(m)
     ref_V = solve(m, method="direct").V
     assert sol.converged and sol.method in ("direct", "newton")
-    assert sol.n_iter < 1000  # stable's sweeps before the watch gave up, plus the factorization
+    assert sol.n_iter < 20_000  # stable's sweeps before the watch gave up, plus the factorization
     fin = np.isfinite(ref_V)
     np.testing.assert_allclose(sol.V[fin], ref_V[fin], rtol=1e-9)
 
@@ -543,3 +543,34 @@ def test_a_huge_max_iter_allocates_nothing_up_front():
         sol = solve(m, method=method, max_iter=10**18)
         assert sol.trace.size == sol.n_iter < 1000
         assert sol.converged or method == "power"  # power stops norm-wise on z of about e^-40
+
+
+def test_huge_values_on_a_slowly_mixing_walk_are_accurate_beyond_rounding():
+    """Goal reward 1e11 on a 300-cell corridor at T = 1e3: |log z| = 1e8, and a residual of a
+    million ulps times the exit time once gave V[0] - V[-2] 46% wrong with converged=True."""
+    from lmdp import GridWorld
+
+    def corridor_grid(goal):
+        return GridWorld.load("X" + "." * 298 + "$", temperature=1e3, goal_reward=goal).to_lmdp()
+
+    ref = solve(corridor_grid(0.0), method="direct").V  # one goal: V(goal G) = V(goal 0) + G exactly
+    gap = ref[0] - ref[-2]
+    for method in ("auto", "stable", "newton"):
+        sol = solve(corridor_grid(1e11), method=method)
+        assert sol.converged, method
+        assert abs((sol.V[0] - sol.V[-2]) - gap) <= 1e-4 * abs(gap), (method, sol.V[0] - sol.V[-2], gap)
+
+
+def test_auto_on_a_reward_that_overflows_z_uses_a_log_method():
+    m = LMDP(np.array([[0.0, 1.0], [0.0, 1.0]]), np.array([710.0, 0.0]), np.array([False, True]))
+    sol = solve(m)
+    assert sol.converged and sol.V.tolist() == [710.0, 0.0]
+
+
+def test_watch_takes_a_run_that_ended_at_the_rounding_floor_as_exact():
+    from lmdp._positive import SlowWatch
+
+    w = SlowWatch(1e-10, 2000, None)
+    assert w.accurate(np.r_[np.geomspace(1.0, 1e-7, 60), 0.0])  # the last change is below rounding
+    assert not w.accurate(np.geomspace(1.0, 1e-10, 5000))  # rho = 0.9954: the error is 216 tol
+    assert w.accurate(np.geomspace(1.0, 1e-11, 60))  # rho = 0.65: the change is the error

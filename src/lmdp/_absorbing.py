@@ -28,7 +28,8 @@ def _solve(policy: sp.csr_matrix, S: np.ndarray, b: np.ndarray) -> np.ndarray:
     watch = SlowWatch(tol, sweep_budget(m), None)
     with np.errstate(divide="ignore"):
         res = solve_positive_system(A.indptr.astype(np.int64), A.indices.astype(np.int64), np.log(A.data),
-                                    np.log(b), tol=tol, max_iter=int(sweep_budget(m)), callback=watch)
+                                    np.log(b), tol=tol, max_iter=int(sweep_budget(m)), callback=watch,
+                                    every=watch.every, first=watch.first)
     if res.converged and watch.accurate(res.trace):
         return np.exp(res.log_x)
     reach = res.log_x > -np.inf  # rows that reach b > 0 (the rest are 0 exactly)

@@ -52,6 +52,7 @@ def solve_positive_system(
     order: np.ndarray | None = None,
     every: int = 10,
     first: int | None = None,
+    x0: np.ndarray | None = None,
 ) -> PositiveSolution:
     """Solve ``x = A x + b`` with ``log A`` in CSR (``logdata``) and ``log b``, in log form.
 
@@ -62,7 +63,8 @@ def solve_positive_system(
     bound first. Rows without
     a path to ``b > 0`` get ``log x = -inf`` exactly.
 
-    ``callback(k, change)`` is called after ``first`` sweeps (default ``every``), then every
+    ``x0`` (``log x``, indexed like ``logb``) is a lower bound to start from, e.g. an earlier
+    run's result (every iterate is one). ``callback(k, change)`` is called after ``first`` sweeps (default ``every``), then every
     ``every`` sweeps (each call restarts the compiled loop, which rescales the system: about two
     sweeps' work); returning True stops.
 
@@ -75,7 +77,7 @@ def solve_positive_system(
         order = support_order(indptr, indices, logb)
     pptr, pind, plog, logdiag = _kernels.permute_system(indptr, indices, logdata, order)
     lb = logb[order]
-    u = np.full(order.size, -np.inf)
+    u = np.full(order.size, -np.inf) if x0 is None else np.array(x0, dtype=np.float64)[order]
     if not _kernels.log_sweep(pptr, pind, plog, logdiag, lb, u):
         raise ValueError("the value is unbounded: some state has q_i * P_ii >= 1 (a rewarding self-loop)")
     trace = np.zeros(min(max_iter, 1024))  # grown as sweeps are made, never max_iter up front
@@ -104,8 +106,20 @@ def solve_positive_system(
     return PositiveSolution(log_x, bool(converged), total, trace[:total].copy())
 
 
-def sweep_budget(m: int) -> float:
-    """Sweeps of rescaled Gauss-Seidel that cost about as much as the few sparse factorizations of ``newton``."""
+#: Systems up to this size may be factorized when their sweeps would take too long; above it a
+#: sparse factorization can cost far more than the sweeps (the fill of a 3-D grid: 2 GB at 85,000
+#: states), and the sweeps go on to ``max_iter`` unless they would not end by then.
+FACTOR_LIMIT = 20_000
+
+
+def sweep_budget(m: int, max_iter: int = 100_000) -> float:
+    """Sweeps of rescaled Gauss-Seidel worth making before a factorization of an ``m``-state system.
+
+    Up to :data:`FACTOR_LIMIT` states, about the cost of the few sparse factorizations of
+    ``newton`` on a grid, ``max(2000, 20 sqrt(m))``; above it ``max_iter``.
+    """
+    if m > FACTOR_LIMIT:
+        return float(max_iter)
     return max(float(SWEEPS), 20.0 * np.sqrt(m))
 
 
@@ -122,9 +136,9 @@ class SlowWatch:
     def __init__(self, tol: float, budget: float, user: Callable[[int, float], 'bool | None'] | None):
         self.tol, self.budget, self.user = tol, budget, user
         #: sweeps before the first report and between reports: the user's callback is promised
-        #: every 10; else most models end within the first 200 and the restarts of the compiled
-        #: loop (two sweeps' work each) stay near 4% of the rest
-        self.first, self.every = (10, 10) if user is not None else (200, 50)
+        #: every 10; else most models end within the first 200, and a restart of the compiled
+        #: loop every 100 (each costs about 8 sweeps on a 300 x 300 grid) adds about 3%
+        self.first, self.every = (10, 10) if user is not None else (200, 100)
         self.seen: list[tuple[int, float]] = []
         self.slow = False
 
@@ -157,16 +171,24 @@ class SlowWatch:
             return True
         return False
 
-    def accurate(self, trace: np.ndarray) -> bool:
-        """After a run that met ``tol``: whether its last change also bounds the error by ``tol``."""
-        if trace.size < 40:
-            return True  # fast enough that the change is the error
+    @staticmethod
+    def rho_of(trace: np.ndarray) -> float:
+        """The contraction per sweep over the last 30 sweeps of a run (0 when it cannot tell)."""
         c = trace[-30:]
         c = c[np.isfinite(c) & (c > 0)]
         if c.size < 2 or c[-1] >= c[0]:
-            return True
-        rho = float((c[-1] / c[0]) ** (1.0 / (c.size - 1)))
-        return c[-1] * rho / (1.0 - rho) <= 10 * self.tol
+            return 0.0
+        return float((c[-1] / c[0]) ** (1.0 / (c.size - 1)))
+
+    def accurate(self, trace: np.ndarray) -> bool:
+        """After a run that met ``tol``: whether its last change also bounds the error by ``tol``.
+
+        A last change of exactly 0 (every change below the rounding of ``log x``) is exact.
+        """
+        if trace.size < 40 or trace[-1] == 0.0:
+            return True  # fast enough that the change is the error, or converged to rounding
+        rho = self.rho_of(trace)
+        return rho == 0.0 or trace[-1] * rho / (1.0 - rho) <= 10 * self.tol
 
 
 @dataclass

@@ -74,6 +74,8 @@ def sample_trajectory(
     rng = np.random.default_rng(rng)
     cum = _kernels.row_cumsum(policy.indptr, policy.data)
     stop = np.asarray(stop, dtype=np.bool_)
+    if max_steps > _CHECK_ENDS_ABOVE:
+        _check_walk_can_end(policy, start, stop, max_steps)
     # Uniforms are drawn in growing chunks, not max_steps of them up front: a 6-step path with
     # max_steps=10**12 costs 6 draws' memory. Consecutive draws continue one stream, so the path
     # equals the one from a single draw of max_steps uniforms (same seed, same path).
@@ -86,6 +88,22 @@ def sample_trajectory(
         if path.size - 1 < k:  # stopped inside the chunk
             break
     return np.concatenate(parts)
+
+
+#: ``sample_trajectory`` checks that a walk can end before it may take more steps than this.
+_CHECK_ENDS_ABOVE = 10_000_000
+
+
+def _check_walk_can_end(policy: sp.csr_matrix, start: int, stop: np.ndarray, max_steps: int) -> None:
+    """Refuse a walk that can never enter ``stop`` and so would fill ``max_steps`` states of memory."""
+    from scipy.sparse.csgraph import breadth_first_order
+
+    seen = breadth_first_order(policy, start, directed=True, return_predecessors=False)
+    if not stop[seen].any():
+        raise ValueError(
+            f"the walk from state {start} can never reach a terminal state, so it would take all max_steps="
+            f"{max_steps:,} steps ({8 * (max_steps + 1) / 2**30:.3g} GiB of states): give a smaller max_steps"
+        )
 
 
 def most_likely_path(policy: sp.csr_matrix, start: int, targets: np.ndarray) -> np.ndarray:

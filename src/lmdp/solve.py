@@ -34,9 +34,10 @@ The methods (``method=``):
 Every method reports the same residual: the largest element-wise residual of the Bellman
 equation in log form, ``max_i |log z_i - log (Q Lambda z)_i|``, over the states with a finite
 value (``inf`` where ``z`` underflowed to 0 although the value is finite). ``converged`` judges
-it relative to the magnitude of the value: ``|log z_i - log (Q Lambda z)_i| <= 1e-6 max(1,
-|log z_i|)``, so that values near ``1e10`` (where one ulp of ``log z`` is ``2e-6``) are not
-reported unconverged.
+what lies beyond the rounding of the value itself: ``|log z_i - log (Q Lambda z)_i| <= 1e-6 +
+64 eps |log z_i|``, so that values near ``1e10`` (where one ulp of ``log z`` is ``2e-6``) are
+not reported unconverged, while a residual of ``1e-2`` at ``|log z| = 1e8`` (a million ulps)
+is.
 """
 
 from __future__ import annotations
@@ -67,11 +68,13 @@ DENSE_LIMIT = 600
 AUTO_DIRECT_LIMIT = 20_000
 #: ... and only when Z-iteration's per-step factor bound ``max q_i sum_j Lambda_ij`` exceeds this.
 AUTO_GROWTH = 0.9
-#: ``Solution.converged`` also requires every log-domain residual to be at most this times
-#: ``max(1, |log z_i|)``.
+#: ``Solution.converged`` also requires every log-domain residual to be at most this beyond the
+#: rounding of ``log z`` (``ROUNDING * |log z_i|``).
 ACCEPT_RESIDUAL = 1e-6
-#: ``auto`` falls back from ``direct`` when a log-domain residual exceeds this (relative as above).
+#: ``auto`` falls back from ``direct`` when a log-domain residual exceeds this (beyond rounding).
 AUTO_RESIDUAL = 1e-9
+#: The rounding of ``log z_i`` and of its Bellman update: 64 ulps of ``|log z_i|``.
+ROUNDING = 64 * np.finfo(np.float64).eps
 #: log(z) below this is at risk of underflow in z-space methods (exp(-700) ~ 1e-304).
 _LOG_Z_FLOOR = -700.0
 
@@ -93,8 +96,8 @@ class Solution:
         rewarding terminal state can be reached).
     converged : bool
         Whether the method met its tolerance *and* every element-wise residual is at most
-        ``ACCEPT_RESIDUAL`` (1e-6) times ``max(1, |log z_i|)``: a norm-wise stopping rule alone
-        is no accuracy claim.
+        ``ACCEPT_RESIDUAL`` (1e-6) beyond the rounding of ``log z_i`` (64 ulps): a norm-wise
+        stopping rule alone is no accuracy claim.
     n_iter : int
         Iterations (sweeps, Newton steps, Krylov iterations; 1 for ``direct``).
     residual : float
@@ -222,8 +225,7 @@ def _notify(callback: Callback | None, k: int, value: float) -> bool:
 
 def _check_z_space(model: LMDP, method: str) -> None:
     """Refuse a z-space method where ``z_T`` or a coefficient ``q_i Lambda_ij`` overflows."""
-    s = model.log_system
-    hi = max(float(np.max(s.logb, initial=-np.inf)), float(np.max(s.logdata, initial=-np.inf)))
+    hi = _log_z_peak(model)
     if hi > -_LOG_Z_FLOOR:
         raise ValueError(f"method {method!r} works with z itself, and z or q * Lambda reaches exp({hi:.4g}), beyond "
                          "the double range (rewards / temperature too large): use method='stable' or 'newton', "
@@ -289,10 +291,11 @@ def _krylov(model: LMDP, *, tol, max_iter, callback, **_) -> _Raw:
     return _Raw(_from_z(z), info == 0, len(trace), np.asarray(trace))
 
 
-def _stable(model: LMDP, *, tol, max_iter, callback, every: int = 10, first: int | None = None, **_) -> _Raw:
+def _stable(model: LMDP, *, tol, max_iter, callback, every: int = 10, first: int | None = None,
+            u0: np.ndarray | None = None, **_) -> _Raw:
     s = model.log_system
     res = solve_positive_system(s.indptr, s.indices, s.logdata, s.logb, tol=tol, max_iter=max_iter,
-                                callback=callback, order=model.valued_order, every=every, first=first)
+                                callback=callback, order=model.valued_order, every=every, first=first, x0=u0)
     return _Raw(res.log_x, res.converged, res.n_iter, res.trace)
 
 
@@ -342,7 +345,7 @@ def _newton(model: LMDP, *, tol, max_iter, callback, gamma: float = 1.0, u0: np.
     for k in range(1, max_iter + 1):
         _kernels.log_bellman(s.indptr, s.indices, s.logdata, logb, u, gamma, G)
         F = G[fin] - u[fin]
-        err = float(np.max(np.abs(F) / np.maximum(1.0, np.abs(u[fin])), initial=0.0))
+        err = float(np.max(np.abs(F) - ROUNDING * np.abs(u[fin]), initial=0.0))  # beyond rounding
         trace.append(err)
         if not np.isfinite(err):
             break  # a step went wrong: stop, converged=False
@@ -367,7 +370,7 @@ def _newton(model: LMDP, *, tol, max_iter, callback, gamma: float = 1.0, u0: np.
             new = rhs / J.toarray().ravel()
         if not np.all(np.isfinite(new)):
             break
-        step = float(np.max(np.abs(new - u[fin]) / np.maximum(1.0, np.abs(u[fin])), initial=0.0))
+        step = float(np.max(np.abs(new - u[fin]) - ROUNDING * np.abs(u[fin]), initial=0.0))
         u[fin] = new
     return _Raw(u, converged, len(trace), np.asarray(trace))
 
@@ -414,14 +417,26 @@ def _auto(model: LMDP, *, tol: float, max_iter: int | None, callback: Callback |
     tried_direct = False
     if _direct_worthwhile(model):
         raw = _direct(model)
-        if _relative_residual(model, raw.u_N, _valued_mask(model), 1.0) <= AUTO_RESIDUAL:
+        if _beyond_rounding(model, raw.u_N, _valued_mask(model), 1.0) <= AUTO_RESIDUAL:
             return "direct", raw
         tried_direct = True
     m = model.N.size
-    watch = SlowWatch(tol, min(sweep_budget(m), max_iter or np.inf), callback)
-    raw = _stable(model, tol=tol, max_iter=max_iter or _DEFAULT_MAX_ITER["stable"], callback=watch,
-                  every=watch.every, first=watch.first)
-    if raw.converged and watch.accurate(raw.trace):
+    watch = SlowWatch(tol, sweep_budget(m, max_iter or _DEFAULT_MAX_ITER["stable"]), callback)
+    limit = max_iter or _DEFAULT_MAX_ITER["stable"]
+    raw = _stable(model, tol=tol, max_iter=limit, callback=watch, every=watch.every, first=watch.first)
+    if raw.converged and not watch.accurate(raw.trace):
+        # met tol, but at this contraction a change of tol leaves an error of tol / (1 - rho):
+        # sweep on from where it stopped (a lower bound) to tol (1 - rho), if that fits the budget
+        rho = watch.rho_of(raw.trace)
+        more = np.log(1.0 - rho) / np.log(rho) if 0.0 < rho < 1.0 else np.inf
+        if raw.n_iter + more <= min(watch.budget, limit):
+            again = _stable(model, tol=tol * (1.0 - rho), max_iter=max(1, limit - raw.n_iter), callback=callback,
+                            u0=raw.u_N)
+            raw = _Raw(again.u_N, again.converged, raw.n_iter + again.n_iter, np.concatenate([raw.trace, again.trace]))
+        else:
+            watch.slow = True
+            raw = _Raw(raw.u_N, False, raw.n_iter, raw.trace)
+    if raw.converged:
         return "stable", raw
     if not watch.slow and not raw.converged:
         return "stable", raw  # the user's callback stopped it, or max_iter was met
@@ -429,19 +444,26 @@ def _auto(model: LMDP, *, tol: float, max_iter: int | None, callback: Callback |
     # few (from stable's iterate, a lower bound: a sub-solution).
     if not tried_direct and _z_in_range(model):
         d = _direct(model)
-        if _relative_residual(model, d.u_N, _valued_mask(model), 1.0) <= AUTO_RESIDUAL:
+        if _beyond_rounding(model, d.u_N, _valued_mask(model), 1.0) <= AUTO_RESIDUAL:
             return "direct", _Raw(d.u_N, True, raw.n_iter + 1, raw.trace)
     n = _newton(model, tol=tol, max_iter=_DEFAULT_MAX_ITER["newton"], callback=callback, u0=raw.u_N)
     return "newton", _Raw(n.u_N, n.converged, raw.n_iter + n.n_iter, np.concatenate([raw.trace, n.trace]))
 
 
 def _z_in_range(model: LMDP) -> bool:
-    """Whether the terminal ``z`` and the coefficients ``q_i Lambda_ij`` are doubles (not over- or
-    underflowing): then ``direct`` can only fail by ``z_N`` underflowing, which its residual shows."""
+    """Whether ``z_T``, the terminal part ``b`` and the coefficients ``q_i Lambda_ij`` are doubles
+    (not over- or underflowing): then ``direct`` can only fail by ``z_N`` underflowing, which its
+    residual shows."""
+    s = model.log_system
+    return _log_z_peak(model) <= -_LOG_Z_FLOOR and float(np.min(s.logdata, initial=0.0)) >= _LOG_Z_FLOOR
+
+
+def _log_z_peak(model: LMDP) -> float:
+    """The largest ``log`` of ``z_T``, ``b_i`` or ``q_i Lambda_ij``: above ~709 they overflow."""
     s = model.log_system
     u_T = model.rewards[model.T] / model.temperature
-    hi = float(np.max(u_T[np.isfinite(u_T)], initial=0.0))
-    return hi <= -_LOG_Z_FLOOR and float(np.min(s.logdata, initial=0.0)) >= _LOG_Z_FLOOR
+    return max(float(np.max(u_T[np.isfinite(u_T)], initial=-np.inf)), float(np.max(s.logb, initial=-np.inf)),
+               float(np.max(s.logdata, initial=-np.inf)))
 
 
 def _log_growth(model: LMDP) -> float:
@@ -540,7 +562,7 @@ def solve(
         iters = int(max_iter) if max_iter is not None else _DEFAULT_MAX_ITER[chosen]
         raw = impl(model, tol=tol, max_iter=iters, callback=callback, gamma=gamma)
     valued = _valued_mask(model) if discount is None else np.isfinite(raw.u_N)
-    residual, relative, underflow = _residual(model, raw.u_N, valued, gamma)
+    residual, beyond, underflow = _residual(model, raw.u_N, valued, gamma)
     u = np.empty(model.n_states)
     u[model.N] = raw.u_N
     u[model.T] = model.rewards[model.T] / model.temperature
@@ -557,7 +579,7 @@ def solve(
     for arr in (z, V):
         arr.setflags(write=False)
     return Solution(
-        model=model, z=z, V=V, converged=bool(raw.converged and relative <= ACCEPT_RESIDUAL), n_iter=raw.n_iter,
+        model=model, z=z, V=V, converged=bool(raw.converged and beyond <= ACCEPT_RESIDUAL), n_iter=raw.n_iter,
         residual=residual,
         trace=raw.trace, method=chosen, seconds=seconds, discount=discount, underflow=underflow,
     )
@@ -570,9 +592,11 @@ def _valued_mask(model: LMDP) -> np.ndarray:
 
 
 def _residual(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) -> tuple[float, float, int]:
-    """``(residual, relative, underflow)``: the largest log-domain Bellman residual over the valued
-    states, the largest of ``|u_i - G_i| / max(1, |u_i|)``, and the valued states whose ``u`` is
-    not finite (both residuals ``inf`` then)."""
+    """``(residual, beyond_rounding, underflow)``: the largest log-domain Bellman residual over
+    the valued states; the largest part of a residual beyond the rounding of ``log z`` itself,
+    ``max_i (|u_i - G_i| - ROUNDING |u_i|)`` (what ``converged`` judges: a residual of a few
+    ulps of a value near 1e10 is 2e-6, and no method can do better); and the valued states whose
+    ``u`` is not finite (both residuals ``inf`` then)."""
     s = model.log_system
     G = _kernels.log_bellman(s.indptr, s.indices, s.logdata, model.log_rhs(gamma), np.where(valued, u_N, -np.inf), gamma,
                              np.empty(u_N.size))
@@ -582,10 +606,11 @@ def _residual(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) ->
     if not valued.any():
         return 0.0, 0.0, 0
     d = np.abs(u_N[valued] - G[valued])
-    return float(np.max(d)), float(np.max(d / np.maximum(1.0, np.abs(u_N[valued])))), 0
+    return float(np.max(d)), float(np.max(d - ROUNDING * np.abs(u_N[valued]), initial=0.0)), 0
 
 
-def _relative_residual(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) -> float:
+def _beyond_rounding(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) -> float:
+    """The largest residual beyond the rounding of ``log z`` (see :func:`_residual`)."""
     return _residual(model, u_N, valued, gamma)[1]
 
 
