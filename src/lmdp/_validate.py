@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Union
+
 import numpy as np
 import scipy.sparse as sp
+
+#: What the ``rng`` keyword takes (SPEC 7): None, an integer seed, a SeedSequence or a Generator.
+RNGLike = Union[np.random.Generator, np.random.SeedSequence, int, None]
 
 #: Rows of a transition matrix must sum to one within this tolerance.
 ROW_SUM_TOL = 1e-9

@@ -10,8 +10,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 
 from . import _kernels
+from ._validate import RNGLike
 from .model import LMDP
 from .policy import controlled_policy
 
@@ -55,7 +57,7 @@ class FiniteHorizonSolution:
             raise ValueError(f"t must be in [0, {self.horizon}), got {t}")
         return controlled_policy(self.model, self.V[t + 1] / self.model.temperature)
 
-    def sample(self, start: int, *, rng=None) -> np.ndarray:
+    def sample(self, start: int, *, rng: RNGLike = None) -> np.ndarray:
         """Sample ``start, s_1, ..., s_k`` following ``pi_t``; stops at a terminal state or at ``horizon``."""
         from .policy import sample_trajectory
 
@@ -72,7 +74,7 @@ class FiniteHorizonSolution:
         return np.asarray(path, dtype=np.int64)
 
 
-def solve_finite_horizon(model: LMDP, horizon: int, *, final=None) -> FiniteHorizonSolution:
+def solve_finite_horizon(model: LMDP, horizon: int, *, final: ArrayLike | None = None) -> FiniteHorizonSolution:
     """Solve the finite-horizon LMDP (3.1.23) by backward recursion in log form.
 
     Parameters

@@ -10,6 +10,7 @@ from __future__ import annotations
 import operator
 import warnings
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -55,7 +56,7 @@ def _index(x, what: str) -> int:
         raise ValueError(f"{what} must be an integer, got {x!r}") from None
 
 
-def start_distribution(env) -> np.ndarray | None:
+def start_distribution(env: Any) -> np.ndarray | None:
     """The start-state distribution of a toy-text environment, or None if it does not say.
 
     Parameters
@@ -85,7 +86,7 @@ def start_distribution(env) -> np.ndarray | None:
     return d
 
 
-def from_gymnasium(env, *, discount: float = 1.0) -> MDP:
+def from_gymnasium(env: Any, *, discount: float = 1.0) -> MDP:
     """The MDP of a tabular gymnasium environment (FrozenLake, CliffWalking, Taxi).
 
     Parameters

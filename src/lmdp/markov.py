@@ -17,6 +17,7 @@ from numbers import Integral
 
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 from scipy.sparse import csgraph
 from scipy.sparse.linalg import splu
 
@@ -65,7 +66,7 @@ class MarkovChain:
     [0.86, 0.14]
     """
 
-    def __init__(self, P):
+    def __init__(self, P: ArrayLike | sp.spmatrix) -> None:
         eps = input_eps(P)
         P = _as_csr(P, "P")
         if P.shape[0] == 0:
@@ -81,7 +82,7 @@ class MarkovChain:
         )
 
     # ------------------------------------------------------------------ n-step distribution
-    def distribution(self, initial, n: int) -> np.ndarray:
+    def distribution(self, initial: int | ArrayLike, n: int) -> np.ndarray:
         """The distribution ``lambda^T P^n`` after ``n`` steps from ``lambda = initial``.
 
         Parameters
@@ -474,7 +475,7 @@ class MarkovChain:
         out[closed] = 1.0 / self._class_stationary[closed]
         return out
 
-    def mean_first_passage_times(self, target) -> np.ndarray:
+    def mean_first_passage_times(self, target: int | ArrayLike) -> np.ndarray:
         """Expected hitting time ``m_i = E[min{t >= 0 : X_t in A} | X_0 = i]`` of a target set ``A``.
 
         Parameters

@@ -10,6 +10,8 @@ from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
+from collections.abc import Sequence
+from numpy.typing import ArrayLike
 
 from ._validate import as_csr as _as_csr
 from ._validate import check_mask, check_stochastic, input_eps, positions as _positions
@@ -60,7 +62,7 @@ class MDP:
     (2, 2)
     """
 
-    def __init__(self, P, R, terminal, *, discount: float = 1.0):
+    def __init__(self, P: Sequence | np.ndarray, R: ArrayLike, terminal: ArrayLike, *, discount: float = 1.0) -> None:
         mats = self._check_P(P)
         S, A = mats[0].shape[0], len(mats)
         self.n_states, self.n_actions = S, A

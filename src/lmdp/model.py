@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 
 from ._logspace import inverse_index, segment_logsumexp
 from ._validate import as_csr as _as_csr
@@ -89,7 +90,8 @@ class LMDP:
     (2, [0], [1])
     """
 
-    def __init__(self, P, rewards, terminal, *, temperature: float = 1.0, transition_rewards=None):
+    def __init__(self, P: ArrayLike | sp.spmatrix, rewards: ArrayLike, terminal: ArrayLike, *, temperature: float = 1.0,
+                 transition_rewards: sp.spmatrix | ArrayLike | None = None) -> None:
         eps = input_eps(P)
         P = _as_csr(P, "P")
         n = P.shape[0]
@@ -322,7 +324,7 @@ class LMDP:
             self.log_system  # noqa: B018 - computes the terminal edges
         return self._terminal_edges
 
-    def with_terminal_rewards(self, r_T) -> LMDP:
+    def with_terminal_rewards(self, r_T: ArrayLike) -> LMDP:
         """The same model with other terminal rewards (a new task of section 4.1), without re-validation.
 
         Terminal rewards cannot make a valid model invalid, so ``P``, the blocks and the

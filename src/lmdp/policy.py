@@ -10,7 +10,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import _kernels
-from ._validate import check_count, check_state
+from ._validate import RNGLike, check_count, check_state
 from .model import LMDP
 
 __all__ = ["controlled_policy", "most_likely_path", "sample_trajectory"]
@@ -47,7 +47,7 @@ def controlled_policy(model: LMDP, log_z: np.ndarray, *, gamma: float = 1.0) -> 
 
 
 def sample_trajectory(
-    policy: sp.csr_matrix, start: int, stop: np.ndarray, *, rng=None, max_steps: int = 10_000
+    policy: sp.csr_matrix, start: int, stop: np.ndarray, *, rng: RNGLike = None, max_steps: int = 10_000
 ) -> np.ndarray:
     """Sample a state trajectory from a row-stochastic CSR matrix.
 

@@ -51,11 +51,13 @@ from typing import Callable
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from numpy.typing import ArrayLike
 
 from . import _kernels
 from ._logspace import inverse_index
 from .model import LMDP
 from ._positive import SlowWatch, solve_positive_system, sweep_budget
+from ._validate import RNGLike
 from .policy import controlled_policy, sample_trajectory
 
 __all__ = ["Solution", "solve", "METHODS"]
@@ -141,7 +143,7 @@ class Solution:
         """Optimal controlled transitions (3.1.13) as CSR with ``P``'s sparsity pattern."""
         return self._policy
 
-    def sample(self, start: int, *, rng=None, max_steps: int = 10_000) -> np.ndarray:
+    def sample(self, start: int, *, rng: RNGLike = None, max_steps: int = 10_000) -> np.ndarray:
         """Sample a trajectory of the optimal policy (3.1.13) from ``start`` until a terminal state.
 
         Parameters
@@ -169,7 +171,7 @@ class Solution:
 
         return expected_steps(self._policy, self.model.terminal, np.isfinite(self.V))
 
-    def absorption_probability(self, targets) -> np.ndarray:
+    def absorption_probability(self, targets: ArrayLike) -> np.ndarray:
         """Probability of ending in the terminal states ``targets`` (a mask) under the optimal policy."""
         from ._absorbing import absorption_probability
 
