@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+from lmdp.basis import Exact, OnDask, Truncated, presolve
 from lmdp.domains import GridWorld
 from lmdp.hierarchy import HierarchicalLMDP, LocalHierarchicalLMDP
 from lmdp.multitask import MultitaskLMDP
@@ -39,12 +40,14 @@ def test_the_cluster_has_two_worker_processes(client):
     assert len(pids) == 2 and os.getpid() not in pids
 
 
-@pytest.mark.parametrize("kw", [{}, {"margin": 20.0}, {"radius": 15}])
-def test_distributed_basis_equals_the_serial_one(client, kw):
+@pytest.mark.parametrize("cut", [None, Truncated(margin=20.0), Truncated(radius=15)], ids=repr)
+def test_distributed_basis_equals_the_serial_one(client, cut):
     m = goals_grid(40, 16, seed=1).to_lmdp()
-    serial = MultitaskLMDP(m).presolve(method="stable", **kw)
-    dist = MultitaskLMDP(m).presolve(client=client, blocks=5, **kw)
+    serial = MultitaskLMDP(presolve(m, Exact("stable") if cut is None else cut))
+    dist = MultitaskLMDP(presolve(m, OnDask(client, blocks=5, truncation=cut)))
     assert "2 Dask workers" in dist.info.method and dist.info.converged
+    assert dist.basis.dask_workers == 2 and dist.basis.strategy == serial.basis.strategy
+    assert type(dist.basis.log_Z_N) is type(serial.basis.log_Z_N)  # a truncated basis comes back as entries
     F, D = serial.log_Z_N, dist.log_Z_N
     np.testing.assert_array_equal(np.isfinite(F), np.isfinite(D))
     fin = np.isfinite(F)
@@ -53,17 +56,21 @@ def test_distributed_basis_equals_the_serial_one(client, kw):
 
 def test_a_basis_kept_on_the_cluster_blends_there(client):
     m = goals_grid(30, 9, seed=2).to_lmdp()
-    serial = MultitaskLMDP(m).presolve(method="stable")
-    kept = MultitaskLMDP(m).presolve(client=client, keep="dask")
+    serial = MultitaskLMDP(presolve(m, Exact("stable")))
+    kept = MultitaskLMDP(presolve(m, OnDask(client, keep="dask")))
     import dask.array as da
 
     assert kept.on_cluster and isinstance(kept.log_Z_N, da.Array) and kept.log_Z_N.shape == serial.log_Z_N.shape
     r_T = np.random.default_rng(0).uniform(-3, 3, m.T.size)
     np.testing.assert_allclose(kept.solve_task(r_T).V, serial.solve_task(r_T).V, rtol=1e-12)
+    on_cluster = kept.basis
     np.testing.assert_array_equal(kept.gather().log_Z_N, serial.log_Z_N)
-    assert not kept.on_cluster
+    assert not kept.on_cluster and on_cluster.on_cluster  # the object holds the gathered basis, a new value
+    assert not on_cluster.gather().on_cluster
     with pytest.raises(ValueError, match="keep"):
-        MultitaskLMDP(m).presolve(keep="dask")  # no client
+        OnDask(client, keep="disk")
+    with pytest.raises(ValueError, match="workers"):
+        presolve(m, OnDask(client), workers=2)
 
 
 def test_hierarchies_presolve_on_the_cluster(client):
@@ -75,23 +82,24 @@ def test_hierarchies_presolve_on_the_cluster(client):
     h2 = HierarchicalLMDP.from_grid(GridWorld.named("paper")).presolve(client=client)
     for l1, l2 in zip(h1.layers, h2.layers):
         np.testing.assert_allclose(l2.multitask.log_Z_N, l1.multitask.log_Z_N, rtol=1e-12)
-    assert h2.run(seed=0).reached_goal
+    assert h2.run(rng=0).reached_goal
 
 
 def test_a_worker_killed_mid_presolve_is_replaced_and_the_basis_is_complete(client):
     m = goals_grid(120, 24, seed=3).to_lmdp()
-    serial = MultitaskLMDP(m).presolve(method="stable")
+    serial = presolve(m, Exact("stable"))
     pids = client.run(os.getpid)
     killed = []
 
-    def kill_one(done, total):
+    def kill_one(progress):
+        done = progress.done
         if not killed:  # a worker with blocks of this presolve assigned: they must be run again
             busy = [w for w, keys in client.processing().items() if any("lmdp-basis" in str(k) for k in keys)]
             assert busy, "every block finished before the kill: make the problem larger"
             os.kill(pids[busy[0]], signal.SIGKILL)
             killed.append(done)
 
-    dist = MultitaskLMDP(m).presolve(client=client, blocks=12, callback=kill_one)
+    dist = presolve(m, OnDask(client, blocks=12), callback=kill_one)
     assert killed and killed[0] < 12
     np.testing.assert_allclose(dist.log_Z_N, serial.log_Z_N, rtol=1e-12)
     client.wait_for_workers(2, timeout=60)
@@ -99,8 +107,8 @@ def test_a_worker_killed_mid_presolve_is_replaced_and_the_basis_is_complete(clie
 
 def test_a_basis_kept_on_the_cluster_survives_the_loss_of_a_worker(client):
     m = goals_grid(40, 12, seed=4).to_lmdp()
-    serial = MultitaskLMDP(m).presolve(method="stable")
-    kept = MultitaskLMDP(m).presolve(client=client, keep="dask", blocks=6)
+    serial = MultitaskLMDP(presolve(m, Exact("stable")))
+    kept = MultitaskLMDP(presolve(m, OnDask(client, keep="dask", blocks=6)))
     victim = sorted(client.nthreads())[0]
     os.kill(client.run(os.getpid, workers=[victim])[victim], signal.SIGKILL)
     deadline = time.monotonic() + 30
@@ -130,11 +138,20 @@ def test_a_presolve_that_loses_its_workers_stores_nothing():
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
 
-        with pytest.raises(PresolveError, match="no basis was stored"):
-            mt.presolve(client=c, blocks=12, callback=kill_all)
+        with pytest.raises(PresolveError, match="no basis was stored"), pytest.warns(DeprecationWarning):
+            mt.presolve(client=c, blocks=12, callback=kill_all)  # the older in-place form: left as it was
     assert mt.info is None
     with pytest.raises(ValueError, match="call presolve"):
         mt.log_Z_N  # noqa: B018
+
+
+def test_the_deprecated_presolve_on_a_client_warns_and_equals_the_new_one(client):
+    m = goals_grid(20, 6, seed=5).to_lmdp()
+    with pytest.warns(DeprecationWarning, match="lmdp.OnDask"):
+        old = MultitaskLMDP(m).presolve(client=client, margin=15.0, blocks=3)
+    new = presolve(m, OnDask(client, blocks=3, truncation=Truncated(margin=15.0)))
+    assert old.basis.strategy == new.strategy and old.info.method == "stable (margin 15) on 2 Dask workers"
+    np.testing.assert_array_equal(old.log_Z_N, new.toarray())
 
 
 def test_cluster_arguments_are_checked():
@@ -154,7 +171,7 @@ def test_cluster_arguments_are_checked():
 def test_serial_presolve_imports_nothing_of_dask():
     code = ("import sys, lmdp\n"
             "m = lmdp.GridWorld.named('paper').to_lmdp()\n"
-            "lmdp.MultitaskLMDP(m).presolve(method='stable')\n"
+            "lmdp.MultitaskLMDP(lmdp.presolve(m, lmdp.Exact('stable')))\n"
             "lmdp.HierarchicalLMDP.from_grid(lmdp.GridWorld.named('paper')).presolve()\n"
             "bad = [k for k in sys.modules if k.split('.')[0] in ('dask', 'distributed')]\n"
             "assert not bad, bad\n")

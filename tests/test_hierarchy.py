@@ -60,7 +60,7 @@ def paper_h():
 
 
 def test_hlmdp_reaches_the_goal_on_paper(paper_h):
-    runs = [paper_h.run(seed=s) for s in range(100)]
+    runs = [paper_h.run(rng=s) for s in range(100)]
     assert sum(r.reached_goal for r in runs) >= 99  # measured: 100 of 100
     assert all(r.trajectory[0] == paper_h.grid.start for r in runs)
     assert any(r.events for r in runs)  # the layer above is consulted
@@ -69,7 +69,7 @@ def test_hlmdp_reaches_the_goal_on_paper(paper_h):
 
 
 def test_same_seed_same_run(paper_h):
-    a, b = paper_h.run(seed=3), paper_h.run(seed=3)
+    a, b = paper_h.run(rng=3), paper_h.run(rng=3)
     np.testing.assert_array_equal(a.trajectory, b.trajectory)
     assert a.events == b.events
 
@@ -78,7 +78,7 @@ def test_three_layer_stack_runs_and_reaches_the_goal():
     g = GridWorld.named("rooms4")
     h = HierarchicalLMDP.from_grid(g, layers=2).presolve()
     assert len(h.layers) == 2
-    runs = [h.run(seed=s) for s in range(10)]
+    runs = [h.run(rng=s) for s in range(10)]
     assert all(r.reached_goal for r in runs)
 
 
@@ -112,14 +112,14 @@ def test_hlmdp_crosses_a_rooms_map(mode):
     g = GridWorld.rooms(8, 6, seed=2)
     h = HierarchicalLMDP.from_grid(g, subtask_rewards=mode).presolve()  # subtasks at the doorways
     assert h.layers[0].n_subtasks == len(g.subtasks)
-    runs = [h.run(seed=s) for s in range(10)]
+    runs = [h.run(rng=s) for s in range(10)]
     assert all(r.reached_goal for r in runs)  # measured: 20 of 20 for both modes
 
 
 def test_shuttling_without_forgetting_is_possible():
     g = GridWorld.rooms(4, 5, seed=0)
     h = HierarchicalLMDP.from_grid(g, subtask_rewards="policy", forget_visited=False).presolve()
-    runs = [h.run(seed=s, max_steps=3000) for s in range(10)]
+    runs = [h.run(rng=s, max_steps=3000) for s in range(10)]
     ks = [e[2] for e in max(runs, key=lambda r: len(r.events)).events]
     # some run goes back and forth between two subtasks: A, B, A, B
     assert any(ks[i] == ks[i + 2] and ks[i + 1] == ks[i + 3] for i in range(len(ks) - 3))
@@ -159,7 +159,7 @@ def test_local_hierarchy_follows_the_optimal_policy(name):
 
     g = GridWorld.named("paper") if name == "paper" else GridWorld.rooms(10, 9, seed=3)
     h = LocalHierarchicalLMDP.from_grid(g).presolve()
-    runs = [h.run(seed=s) for s in range(20)]
+    runs = [h.run(rng=s) for s in range(20)]
     assert all(r.reached_goal for r in runs)  # measured: 20 of 20 on both
     flat = solve(g.to_lmdp())
     flat_len = np.mean([len(flat.sample(g.start, rng=s)) - 1 for s in range(200)])
@@ -173,7 +173,7 @@ def test_local_hierarchy_same_seed_same_run():
     from lmdp.hierarchy import LocalHierarchicalLMDP
 
     h = LocalHierarchicalLMDP.from_grid(GridWorld.rooms(4, 5, seed=0)).presolve()
-    a, b = h.run(seed=5), h.run(seed=5)
+    a, b = h.run(rng=5), h.run(rng=5)
     np.testing.assert_array_equal(a.trajectory, b.trajectory)
     with pytest.raises(ValueError, match="radius"):
         LocalHierarchicalLMDP(GridWorld.named("tiny").to_lmdp(), [0], radius=0)
@@ -206,3 +206,75 @@ def test_run_checks_max_steps_and_r_T(tiny_hierarchies):
             h.run(np.full(n_T, np.nan))
         r = h.run(max_steps=0)
         assert r.trajectory.tolist() == [h.grid.start] and r.steps == 0
+
+
+# ---------------------------------------------------------------------------- the interface both share
+def test_both_hierarchies_share_presolve_and_run():
+    import inspect
+
+    for name in ("presolve", "run"):
+        a = inspect.signature(getattr(HierarchicalLMDP, name))
+        b = inspect.signature(getattr(LocalHierarchicalLMDP, name))
+        assert a == b, name
+    run = inspect.signature(HierarchicalLMDP.run).parameters
+    assert run["rng"].default is None and run["max_steps"].default == 100_000 and run["seed"].default is None
+    assert inspect.signature(HierarchicalLMDP.presolve).parameters["tol"].default == 1e-11
+
+
+@pytest.mark.parametrize("cls", [HierarchicalLMDP, LocalHierarchicalLMDP])
+def test_run_before_presolve_is_an_error_and_never_presolves(cls):
+    g = GridWorld.named("paper")
+    h = cls.from_grid(g)
+    assert h.grid is g and not h.is_presolved and h.bases == () and h.presolve_seconds is None
+    with pytest.raises(ValueError, match=r"not presolved: call presolve\(\) first"):
+        h.run(rng=0)
+    assert not h.is_presolved  # run did not presolve behind the user's back
+    assert h.presolve() is h and h.is_presolved and len(h.bases) >= 1
+    assert all(b.converged for b in h.bases)
+    assert h.run(rng=0).reached_goal
+
+
+def test_the_local_basis_exists_with_the_object_and_says_when_it_is_not_solved():
+    h = LocalHierarchicalLMDP.from_grid(GridWorld.named("paper"))
+    assert h.basis is None
+    for attr in ("log_Z", "basis_entries", "presolve_converged"):
+        with pytest.raises(ValueError, match="call presolve"):
+            getattr(h, attr)
+    h.presolve()
+    assert h.basis.truncated and h.basis.strategy.radius == h.radius
+    assert h.basis_entries == h.log_Z.nnz == h.basis.entries and h.presolve_converged
+
+
+@pytest.mark.parametrize("cls", [HierarchicalLMDP, LocalHierarchicalLMDP])
+def test_rng_is_reproducible_and_seed_is_its_deprecated_name(cls):
+    h = cls.from_grid(GridWorld.rooms(4, 5, seed=0)).presolve()
+    a, b = h.run(rng=7), h.run(rng=np.random.default_rng(7))
+    np.testing.assert_array_equal(a.trajectory, b.trajectory)
+    with pytest.warns(DeprecationWarning, match="seed= is deprecated, use rng="):
+        c = h.run(seed=7)
+    np.testing.assert_array_equal(a.trajectory, c.trajectory)
+    with pytest.raises(TypeError, match="rng= only"):
+        h.run(rng=1, seed=1)
+
+
+@pytest.mark.parametrize("cls", [HierarchicalLMDP, LocalHierarchicalLMDP])
+def test_presolve_reports_progress_per_layer(cls):
+    from lmdp._callbacks import Progress
+
+    seen = []
+    h = cls.from_grid(GridWorld.named("paper"), **({"layers": 2} if cls is HierarchicalLMDP else {}))
+    h.presolve(callback=seen.append, workers=1)
+    assert all(isinstance(p, Progress) and p.stage == "presolve" for p in seen)
+    # log-domain solves report their blocks; an exact layer solved by one LU reports nothing
+    assert cls is HierarchicalLMDP or {p.detail for p in seen} == {"layer 1 of 1"}
+    with pytest.raises(ValueError, match="not both"):
+        h.presolve(workers=1, client=object())
+
+
+def test_a_hierarchy_built_by_hand_takes_its_grid_in_the_constructor():
+    g = GridWorld.named("paper")
+    m = g.to_lmdp()
+    sites = [g.state_of(r, c) for r, c in g.subtasks]
+    h = HierarchicalLMDP(m, [sites], grid=g).presolve()
+    assert h.run(rng=1).trajectory[0] == g.start
+    assert HierarchicalLMDP(m, [sites]).grid is None

@@ -10,6 +10,7 @@ import stat
 import tempfile
 import warnings
 import zipfile
+from dataclasses import replace
 from io import BytesIO
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from hypothesis import strategies as st
 
 import lmdp.io as lio
 from conftest import lmdp_cases
+from lmdp.basis import Basis, Exact, Truncated, presolve
 from lmdp.domains import GridWorld, Taxi
 from lmdp.io import FORMAT_VERSION, FormatError, load, save
 from lmdp.mdp import MDP
@@ -172,7 +174,7 @@ def test_solution_round_trip(tmp_path, model, kwargs):
 
 def test_solution_with_nan_residual_and_transition_rewards(tmp_path):
     m = small_model(transition_rewards=True)
-    mt = MultitaskLMDP(m).presolve()
+    mt = MultitaskLMDP(presolve(m))
     sol = mt.solve_task([0.5, -1.0], check=False)
     assert np.isnan(sol.residual)
     assert_same_solution(sol, load(save(tmp_path / "s", sol)))
@@ -180,7 +182,7 @@ def test_solution_with_nan_residual_and_transition_rewards(tmp_path):
 
 def test_multitask_round_trip_solves_the_same_tasks(tmp_path, grid):
     m = grid.to_lmdp()
-    mt = MultitaskLMDP(m).presolve()
+    mt = MultitaskLMDP(presolve(m))
     back = load(save(tmp_path / "mt", mt), kind="MultitaskLMDP")
     assert type(back) is MultitaskLMDP
     assert_same_lmdp(mt.model, back.model)
@@ -196,7 +198,7 @@ def test_multitask_round_trip_solves_the_same_tasks(tmp_path, grid):
 
 def test_multitask_custom_basis_round_trip(tmp_path):
     m = small_model()
-    mt = MultitaskLMDP(m, basis=np.array([[1.0, 0.5, 0.0], [0.0, 0.5, 2.0]])).presolve(method="stable")
+    mt = MultitaskLMDP(presolve(m, Exact("stable"), Q_T=np.array([[1.0, 0.5, 0.0], [0.0, 0.5, 2.0]])))
     back = load(save(tmp_path / "mt", mt, compressed=False))
     np.testing.assert_array_equal(mt.Q_T, back.Q_T)
     np.testing.assert_array_equal(mt.log_Z_N, back.log_Z_N)
@@ -208,19 +210,21 @@ def test_multitask_not_presolved_round_trip(tmp_path, model):
     back = load(save(tmp_path / "mt", mt))
     with pytest.raises(ValueError, match="presolve"):
         back.log_Z_N  # noqa: B018
-    assert back.info is None
-    np.testing.assert_array_equal(back.presolve().log_Z_N, mt.presolve().log_Z_N)
+    assert back.info is None and back.basis is None
+    with pytest.warns(DeprecationWarning):  # the in-place presolve of the older API still works on it
+        np.testing.assert_array_equal(back.presolve().log_Z_N, presolve(model).log_Z_N)
 
 
 def test_truncated_basis_stays_truncated(tmp_path):
     grid = GridWorld.open(12, 12, goal=(0, 0))
     m = grid.to_lmdp()
-    mt = MultitaskLMDP(m).presolve(radius=3)
+    mt = MultitaskLMDP(presolve(m, Truncated(radius=3)))
     back = load(save(tmp_path / "mt", mt))
     assert back.info == mt.info and "radius" in back.info.method
-    assert getattr(back, "_truncated", False) == getattr(mt, "_truncated", False)
+    assert back.is_truncated and back.basis.strategy == Truncated(radius=3)
     with np.load(tmp_path / "mt.npz") as f:
-        assert json.loads(f["__meta__"].item())["attrs"]["truncated"] is True
+        stored = json.loads(f["__meta__"].item())["attrs"]["basis"]
+    assert stored["strategy"] == {"kind": "Truncated", "margin": None, "radius": 3}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         a, b = mt.solve_task(m.rewards[m.T]), back.solve_task(m.rewards[m.T])
@@ -231,32 +235,93 @@ def test_truncated_basis_stays_truncated(tmp_path):
 def test_a_margin_basis_is_saved_by_its_entries(tmp_path):
     grid = GridWorld.open(30, 30, goal=(0, 0))
     m = grid.to_lmdp()
-    mt = MultitaskLMDP(m).presolve(margin=10)
+    mt = MultitaskLMDP(presolve(m, Truncated(margin=10)))
     back = load(save(tmp_path / "mt", mt))
     assert back.log_Z_N_entries is not None and back.is_truncated
     np.testing.assert_array_equal(back.log_Z_N, mt.log_Z_N)
     with np.load(tmp_path / "mt.npz") as f:
         assert "log_Z_N" not in f.files and "log_Z_N.data" in f.files
-        assert json.loads(f["__meta__"].item())["attrs"]["storage"] == "entries"
+        assert json.loads(f["__meta__"].item())["attrs"]["basis"]["storage"] == "entries"
 
 
-def test_incomplete_basis_is_not_saved(tmp_path, model):
-    mt = MultitaskLMDP(model).presolve()
-    full = mt._log_Z_N
-    target = tmp_path / "mt.npz"
-    save(target, MultitaskLMDP(model))  # an older, complete file
-    before = target.read_bytes()
-    mt._log_Z_N = full[:, :0]  # as if presolve had stopped before the first column
-    with pytest.raises(ValueError, match="incomplete.*shape"):
-        save(target, mt)
-    mt._log_Z_N = np.where(np.arange(full.shape[1]) == 0, np.nan, full)
-    with pytest.raises(ValueError, match="incomplete.*NaN"):
-        save(target, mt)
-    mt._log_Z_N, mt.info = full, None
-    with pytest.raises(ValueError, match="incomplete.*info"):
-        save(target, mt)
-    assert target.read_bytes() == before
-    assert [p.name for p in tmp_path.iterdir()] == ["mt.npz"]
+@pytest.mark.parametrize("strategy", [Exact(), Exact("stable"), Truncated(margin=20), Truncated(radius=4)], ids=repr)
+def test_basis_round_trip_keeps_every_public_field(tmp_path, model, strategy):
+    b = presolve(model, strategy)
+    back = load(save(tmp_path / "b", b), kind=Basis)
+    assert type(back) is Basis and type(back.log_Z_N) is type(b.log_Z_N)
+    for name in ("strategy", "method", "tol", "converged", "unconverged", "sweeps", "entries", "seconds",
+                 "dask_workers", "description", "memory_bytes", "truncated", "identity"):
+        assert getattr(back, name) == getattr(b, name), name
+    np.testing.assert_array_equal(back.toarray(), b.toarray())
+    assert_same_lmdp(b.model, back.model)
+    with pytest.raises(FormatError, match="holds a Basis, not a MultitaskLMDP"):
+        load(tmp_path / "b.npz", kind="MultitaskLMDP")
+
+
+DATA = Path(__file__).parent / "data"
+
+
+@pytest.mark.parametrize("name, strategy, method", [
+    ("v1_exact", Exact(), "direct"), ("v1_margin", Truncated(margin=20), "stable"),
+    ("v1_radius", Truncated(radius=3), "stable"), ("v1_tasks", Exact("stable"), "stable"),
+])
+def test_files_of_format_1_still_load(tmp_path, name, strategy, method):
+    """Fixtures written by lmdp 0.1.0 (format version 1): the same basis as a presolve today."""
+    with np.load(DATA / f"{name}.npz") as f:
+        assert json.loads(f["__meta__"].item())["format_version"] == 1
+    mt = load(DATA / f"{name}.npz", kind=MultitaskLMDP)
+    b = mt.basis
+    assert b.strategy == strategy and b.method == method and b.converged
+    assert b.tol is None and b.sweeps is None and b.unconverged == 0  # not recorded in format 1
+    fresh = presolve(mt.model, strategy, Q_T=b.Q_T)
+    np.testing.assert_allclose(b.toarray(), fresh.toarray(), rtol=1e-9)
+    assert b.entries == fresh.entries and mt.info.method == MultitaskLMDP(fresh).info.method
+    again = load(save(tmp_path / "again", mt))  # written back in today's format
+    np.testing.assert_array_equal(again.log_Z_N, mt.log_Z_N)
+    assert again.basis.strategy == b.strategy
+
+
+def test_an_unsolved_file_of_format_1_loads_without_a_basis():
+    mt = load(DATA / "v1_unsolved.npz")
+    assert mt.basis is None and mt.identity and mt.n_tasks == 2
+
+
+def test_a_format_1_basis_with_a_bad_method_is_a_format_error(tmp_path):
+    def edit(meta):
+        meta["attrs"]["info"]["method"] = "stable (width 3)"
+        return meta
+
+    with pytest.raises(FormatError, match="a truncated basis of method 'stable \\(width 3\\)'"):
+        load(rewrite(DATA / "v1_radius.npz", tmp_path / "bad.npz", meta=edit))
+
+
+def test_a_stored_basis_that_does_not_validate_is_a_format_error(tmp_path, model):
+    path = save(tmp_path / "b", presolve(model))
+
+    def edit(meta):
+        meta["attrs"]["basis"]["strategy"] = {"kind": "Truncated", "margin": None, "radius": None}
+        return meta
+
+    with pytest.raises(FormatError, match="the stored basis strategy does not validate: Truncated needs"):
+        load(rewrite(path, tmp_path / "bad.npz", meta=edit))
+
+    def edit_kind(meta):
+        meta["attrs"]["basis"]["strategy"] = {"kind": "Guess"}
+        return meta
+
+    with pytest.raises(FormatError, match="unknown basis strategy 'Guess'"):
+        load(rewrite(path, tmp_path / "bad2.npz", meta=edit_kind))
+
+
+def test_an_incomplete_basis_cannot_be_made_so_cannot_be_saved(model):
+    b = presolve(model)
+    full = b.log_Z_N
+    with pytest.raises(ValueError, match="not a basis of this model: shape"):
+        replace(b, log_Z_N=full[:, :0])  # as if presolve had stopped before the first column
+    with pytest.raises(ValueError, match="not a basis of this model: NaN"):
+        replace(b, log_Z_N=np.where(np.arange(full.shape[1]) == 0, np.nan, full))
+    with pytest.raises(ValueError, match="not a basis of this model: shape"):
+        replace(b, model=GridWorld.named("tiny").to_lmdp())
 
 
 @settings(max_examples=25, deadline=None)
@@ -528,7 +593,7 @@ def test_metadata_array_list_must_match_the_archive(tmp_path, good):
 
 
 def test_type_errors(tmp_path, model):
-    with pytest.raises(TypeError, match="saves LMDP, MDP, Solution, MultitaskLMDP; got dict"):
+    with pytest.raises(TypeError, match="saves LMDP, MDP, Solution, Basis, MultitaskLMDP; got dict"):
         save(tmp_path / "x", {})
     with pytest.raises(TypeError, match="the file comes first"):
         save(model, tmp_path / "x")
@@ -565,7 +630,7 @@ def test_a_zip_member_flagged_encrypted_is_a_format_error(tmp_path):
 
 def test_a_margin_basis_loaded_back_blends_like_the_original(tmp_path):
     m = GridWorld.named("paper").to_lmdp()
-    mt = MultitaskLMDP(m).presolve(margin=20)
+    mt = MultitaskLMDP(presolve(m, Truncated(margin=20)))
     back = load(save(tmp_path / "mt", mt))
     assert back.log_Z_N_entries is not None and mt.n_tasks > 1
     r_T = np.random.default_rng(0).uniform(-3, 3, m.T.size)
@@ -680,8 +745,8 @@ def test_oversized_metadata_is_refused(tmp_path, good):
     lambda: small_model(transition_rewards=True),
     lambda: solve(GridWorld.named("paper").to_lmdp()),
     lambda: GridWorld.named("paper").to_mdp(slip=0.1),
-    lambda: MultitaskLMDP(GridWorld.named("paper").to_lmdp()).presolve(),
-    lambda: MultitaskLMDP(GridWorld.named("paper").to_lmdp()).presolve(margin=20),
+    lambda: MultitaskLMDP(presolve(GridWorld.named("paper").to_lmdp())),
+    lambda: MultitaskLMDP(presolve(GridWorld.named("paper").to_lmdp(), Truncated(margin=20))),
 ], ids=["lmdp", "solution", "mdp", "basis", "margin-basis"])
 def test_the_streamed_checksum_is_the_checksum(tmp_path, monkeypatch, make):
     """Every file is checked by streaming (thresholds 0): good files load, and an array whose bytes

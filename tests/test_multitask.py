@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,10 +11,16 @@ import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from lmdp.basis import Exact, Truncated, presolve
 from lmdp.domains import GridWorld
 from lmdp.model import LMDP
 from lmdp.multitask import BlendWarning, MultitaskLMDP
 from lmdp.solve import solve
+
+
+def composed(model, strategy=Exact(), **kw) -> MultitaskLMDP:
+    """What ``MultitaskLMDP(model).presolve(...)`` made before: a basis, then its composition."""
+    return MultitaskLMDP(presolve(model, strategy, **kw))
 
 
 def random_model(seed: int, n: int, n_T: int) -> LMDP:
@@ -33,7 +40,7 @@ def random_model(seed: int, n: int, n_T: int) -> LMDP:
 def test_blended_task_equals_blend_of_solutions(seed, n, n_T, data):
     n_T = min(n_T, n - 1)
     m = random_model(seed, n, n_T)
-    mt = MultitaskLMDP(m).presolve()
+    mt = composed(m)
     r_T = np.array(data.draw(st.lists(st.floats(-3, 3), min_size=n_T, max_size=n_T)))
     sol = mt.solve_task(r_T)
     ref = solve(m.with_terminal_rewards(r_T), method="newton", tol=1e-14)
@@ -48,7 +55,7 @@ def test_blended_task_equals_blend_of_solutions(seed, n, n_T, data):
 def test_paper_task_equals_direct_solve_and_new_tasks():
     g = GridWorld.named("paper")
     m = g.to_lmdp()
-    mt = MultitaskLMDP(m).presolve()
+    mt = composed(m)
     assert mt.info.n_tasks == m.T.size and mt.info.converged
     ref = solve(m, method="newton", tol=1e-14)
     fin = np.isfinite(ref.V)
@@ -62,7 +69,7 @@ def test_presolve_stays_accurate_where_z_underflows():
     # a corridor of 2,000 cells with a goal at each end: each basis column spans ~exp(-4000)
     g = GridWorld.from_text("$" + "." * 2000 + "$")
     m = g.to_lmdp()
-    mt = MultitaskLMDP(m).presolve()
+    mt = composed(m)
     assert mt.info.method in ("stable", "direct+stable")
     assert np.all(np.isfinite(mt.log_Z_N))
     for r_T in ([10.0, -np.inf], [-np.inf, 3.0], [1.0, 2.0]):
@@ -74,7 +81,7 @@ def test_presolve_stays_accurate_where_z_underflows():
 
 def test_direct_presolve_underflows_and_says_so():
     g = GridWorld.from_text("$" + "." * 2000 + "$")
-    mt = MultitaskLMDP(g.to_lmdp()).presolve(method="direct")
+    mt = composed(g.to_lmdp(), Exact("direct"))
     assert mt.info.method == "direct"
     assert np.any(np.isinf(mt.log_Z_N))  # z lost: what "auto" repairs
 
@@ -82,7 +89,7 @@ def test_direct_presolve_underflows_and_says_so():
 def test_blend_outside_span_warns_and_nnls_is_non_negative():
     m = random_model(1, 6, 3)
     basis = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])  # a 2-dimensional span in R^3
-    mt = MultitaskLMDP(m, basis=basis).presolve()
+    mt = composed(m, Q_T=basis)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         w, res = mt.blend(np.array([2.0, 3.0, 5.0]))  # in the span: no warning
@@ -98,7 +105,7 @@ def test_blend_outside_span_warns_and_nnls_is_non_negative():
 
 def test_truncated_basis_keeps_the_peaks():
     g = GridWorld.from_text("$" + "." * 300 + "$")
-    mt = MultitaskLMDP(g.to_lmdp()).presolve()
+    mt = composed(g.to_lmdp())
     Zs = mt.truncated(1e-12)
     assert sp.issparse(Zs) and Zs.nnz < mt.log_Z_N.size / 2
     dense = mt.Z_N
@@ -113,11 +120,11 @@ def test_truncated_basis_keeps_the_peaks():
         (lambda mt: mt.blend(np.ones(3), method="svd"), "unknown blend method"),
         (lambda mt: mt.solve_task(np.full(3, -np.inf)), "rewards no terminal"),
         (lambda mt: mt.solve_task(np.ones(2)), "r_T must have shape"),
-        (lambda mt: mt.presolve(method="lu"), "unknown presolve method"),
+        (lambda mt: Exact("lu"), "unknown presolve method"),
     ],
 )
 def test_errors(call, match):
-    mt = MultitaskLMDP(random_model(2, 6, 3)).presolve()
+    mt = composed(random_model(2, 6, 3))
     with pytest.raises(ValueError, match=match):
         call(mt)
 
@@ -132,26 +139,10 @@ def test_constructor_errors():
         MultitaskLMDP(m).log_Z_N  # noqa: B018
 
 
-def test_radius_truncates_each_basis_task_to_its_neighbourhood():
-    g = GridWorld.from_text("$" + "." * 400 + "$")
-    m = g.to_lmdp()
-    full = MultitaskLMDP(m).presolve()
-    local = MultitaskLMDP(m).presolve(radius=50)
-    assert local.info.method == "stable (radius 50)"
-    L, F = local.log_Z_N, full.log_Z_N
-    # column 0 is the left goal's task: finite within 50 hops of it, -inf beyond
-    assert np.all(np.isfinite(L[:50, 0])) and np.all(np.isneginf(L[60:, 0]))
-    # well inside the neighbourhood the truncation is invisible
-    np.testing.assert_allclose(L[:25, 0], F[:25, 0], rtol=1e-9)
-    assert np.all(L[:50, 0] <= F[:50, 0] + 1e-9)  # cut paths only lower the value
-    with pytest.raises(ValueError, match="radius"):
-        MultitaskLMDP(m).presolve(radius=-1)
-
-
 def test_terminal_rewards_of_very_different_sizes_blend_exactly():
     g = GridWorld.from_text("$" + "." * 2000 + "$")
     m = g.to_lmdp()
-    mt = MultitaskLMDP(m).presolve()
+    mt = composed(m)
     r_T = np.array([1000.0, 0.0])  # q_T = (e^1000, 1): the second weight underflows next to the first
     sol = mt.solve_task(r_T)
     ref = solve(m.with_terminal_rewards(r_T), method="stable", tol=1e-13)
@@ -160,7 +151,7 @@ def test_terminal_rewards_of_very_different_sizes_blend_exactly():
 
 def test_unchecked_blend_equals_checked():
     m = GridWorld.named("paper").to_lmdp()
-    mt = MultitaskLMDP(m).presolve()
+    mt = composed(m)
     r_T = m.rewards[m.T]
     a, b = mt.solve_task(r_T), mt.solve_task(r_T, check=False)
     np.testing.assert_array_equal(np.isfinite(a.V), np.isfinite(b.V))
@@ -175,26 +166,9 @@ def goals_grid(size: int, k: int, seed: int) -> GridWorld:
     return GridWorld.from_text("\n".join("".join(r) for r in cells))
 
 
-@pytest.mark.parametrize("seed", [0, 4])
-def test_margin_truncation_error_is_bounded_by_the_margin_times_z_all(seed):
-    m = goals_grid(40, 10, seed=seed).to_lmdp()
-    full = MultitaskLMDP(m).presolve(method="stable", tol=1e-13)
-    margin = 20.0
-    cut = MultitaskLMDP(m).presolve(margin=margin, tol=1e-13)
-    assert cut.info.method == "stable (margin 20)"
-    assert cut.info.entries < 0.7 * full.info.entries  # it does truncate
-    F, L = full.log_Z_N, cut.log_Z_N
-    log_all = np.logaddexp.reduce(F, axis=1)
-    gap = np.exp(F - log_all[:, None]) - np.exp(L - log_all[:, None])  # (z_k - z_k^trunc) / z_all
-    assert gap.min() >= -1e-12  # truncation only removes paths
-    # the region test works on lower bounds: beyond it z_k exceeds the floor by a small factor
-    # (2-4 measured on grids; 10 without the second pass against the solved region)
-    assert gap.max() <= 8 * np.exp(-margin)
-
-
 def test_margin_basis_composes_tasks_that_weight_every_region():
     m = goals_grid(60, 12, seed=5).to_lmdp()
-    mt = MultitaskLMDP(m).presolve(margin=50)
+    mt = composed(m, Truncated(margin=50))
     r_T = np.random.default_rng(0).uniform(-5, 10, m.T.size)
     with warnings.catch_warnings():
         warnings.simplefilter("error", BlendWarning)
@@ -206,7 +180,7 @@ def test_margin_basis_composes_tasks_that_weight_every_region():
 
 def test_margin_basis_solves_a_task_it_cannot_compose_flat_with_a_warning():
     m = goals_grid(60, 12, seed=5).to_lmdp()
-    mt = MultitaskLMDP(m).presolve(margin=10)
+    mt = composed(m, Truncated(margin=10))
     r_T = np.full(m.T.size, -np.inf)
     r_T[0] = 0.0  # one goal alone: far from it, the truncated column is all there is, and it is 0
     with pytest.warns(BlendWarning, match="truncated basis"):
@@ -214,20 +188,20 @@ def test_margin_basis_solves_a_task_it_cannot_compose_flat_with_a_warning():
     ref = solve(m.with_terminal_rewards(r_T), method="stable", tol=1e-13)
     np.testing.assert_allclose(sol.V, ref.V, rtol=1e-9)
     with pytest.raises(ValueError, match="margin"):
-        MultitaskLMDP(m).presolve(margin=-1)
+        Truncated(margin=-1)
 
 
 def test_threads_give_the_same_basis_as_one():
     m = goals_grid(30, 7, seed=6).to_lmdp()
-    one = MultitaskLMDP(m).presolve(method="stable", workers=1).log_Z_N
-    two = MultitaskLMDP(m).presolve(method="stable", workers=2).log_Z_N
+    one = composed(m, Exact("stable"), workers=1).log_Z_N
+    two = composed(m, Exact("stable"), workers=2).log_Z_N
     np.testing.assert_array_equal(one, two)
 
 
-@pytest.mark.parametrize("kw", [{"method": "stable"}, {"margin": 15.0}, {"radius": 6}])
-def test_info_counts_the_entries_that_are_not_zero(kw):  # counted by the kernel, checked here
-    mt = MultitaskLMDP(goals_grid(20, 5, seed=2).to_lmdp()).presolve(**kw)
-    assert mt.info.entries == int(np.isfinite(mt.log_Z_N).sum())
+@pytest.mark.parametrize("strategy", [Exact("stable"), Truncated(margin=15.0), Truncated(radius=6)], ids=repr)
+def test_info_counts_the_entries_that_are_not_zero(strategy):  # counted by the kernel, checked here
+    mt = composed(goals_grid(20, 5, seed=2).to_lmdp(), strategy)
+    assert mt.info.entries == mt.basis.entries == int(np.isfinite(mt.log_Z_N).sum())
 
 
 def test_sparse_log_basis_keeps_log_zero_and_empty_rows():
@@ -246,11 +220,11 @@ def test_sparse_log_basis_keeps_log_zero_and_empty_rows():
 
 def test_a_truncated_basis_is_stored_by_its_entries_and_blends_like_the_dense_one():
     m = goals_grid(60, 12, seed=5).to_lmdp()
-    mt = MultitaskLMDP(m).presolve(margin=30)
+    mt = composed(m, Truncated(margin=30))
     E = mt.log_Z_N_entries
     assert E is not None and E.nnz == mt.info.entries and mt.info.memory_bytes == E.nbytes
     assert E.nbytes < 0.8 * mt.log_Z_N.nbytes  # 32% of the entries kept, at 12 bytes each
-    dense = MultitaskLMDP(m)._set_presolved(mt.log_Z_N, mt.info, truncated=True)
+    dense = MultitaskLMDP(replace(mt.basis, log_Z_N=mt.log_Z_N))  # the same basis, stored dense
     assert dense.log_Z_N_entries is None
     r_T = np.random.default_rng(1).uniform(-5, 10, m.T.size)
     np.testing.assert_allclose(mt.solve_task(r_T, check=False).V, dense.solve_task(r_T, check=False).V, rtol=1e-13)
@@ -261,11 +235,12 @@ def test_a_truncated_basis_is_stored_by_its_entries_and_blends_like_the_dense_on
     np.testing.assert_allclose(Z1, Z2, rtol=1e-13)
 
 
-@pytest.mark.parametrize("kw", [{"method": "stable"}, {"radius": 2}, {"margin": 5.0}, {"method": "direct"}])
-def test_a_state_with_reward_minus_inf_next_to_a_terminal_is_no_source(kw):
+@pytest.mark.parametrize("strategy", [Exact("stable"), Truncated(radius=2), Truncated(margin=5.0), Exact("direct")],
+                         ids=repr)
+def test_a_state_with_reward_minus_inf_next_to_a_terminal_is_no_source(strategy):
     P = np.array([[.2, .5, 0, .3, 0], [.5, 0, 0, .5, 0], [0, .6, .2, 0, .2], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1.]])
     m = LMDP(P, np.array([-1.0, -np.inf, -0.5, 0, 0]), np.array([0, 0, 0, 1, 1], bool))
-    L = MultitaskLMDP(m).presolve(**kw).log_Z_N
+    L = composed(m, strategy).log_Z_N
     for k, r_T in enumerate(np.eye(2)):  # each basis task against a flat solve of it
         ref = solve(m.with_terminal_rewards(np.where(r_T > 0, 0.0, -np.inf)), method="newton", tol=1e-14)
         np.testing.assert_allclose(L[:, k], ref.V[m.N], rtol=1e-9)
@@ -284,9 +259,60 @@ def test_sparse_signed_logsumexp_equals_the_dense_one():
 
 def test_presolve_options_are_checked():
     m = goals_grid(10, 3, seed=1).to_lmdp()
-    with pytest.raises(ValueError, match="method='direct'"):
-        MultitaskLMDP(m).presolve(method="direct", margin=10)
     with pytest.raises(ValueError, match="workers"):
-        MultitaskLMDP(m).presolve(method="stable", workers=0)
+        presolve(m, Exact("stable"), workers=0)
     with pytest.raises(ValueError, match="tol"):
-        MultitaskLMDP(m).presolve(method="stable", tol=float("nan"))
+        presolve(m, Exact("stable"), tol=float("nan"))
+    with pytest.raises(TypeError, match="strategy"):
+        presolve(m, "stable")
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="method='direct'"):
+        MultitaskLMDP(m).presolve(method="direct", margin=10)  # the old keywords, checked as they were
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="keep"):
+        MultitaskLMDP(m).presolve(keep="dask")
+
+
+# ---------------------------------------------------------------------------- the deprecated in-place presolve
+@pytest.mark.parametrize("kw, strategy", [
+    ({}, Exact()), ({"method": "stable", "tol": 1e-12}, Exact("stable")), ({"method": "direct"}, Exact("direct")),
+    ({"margin": 15.0}, Truncated(margin=15.0)), ({"radius": 4}, Truncated(radius=4)),
+], ids=str)
+def test_the_deprecated_presolve_warns_and_solves_the_same_basis(kw, strategy):
+    m = goals_grid(15, 4, seed=3).to_lmdp()
+    old = MultitaskLMDP(m)
+    with pytest.warns(DeprecationWarning, match=r"MultitaskLMDP\(lmdp.presolve\(model, strategy"):
+        assert old.presolve(**kw) is old
+    new = MultitaskLMDP(presolve(m, strategy, tol=kw.get("tol", 1e-10)))
+    assert old.basis.strategy == new.basis.strategy and old.info.method == new.info.method
+    np.testing.assert_array_equal(old.log_Z_N, new.log_Z_N)
+    r_T = np.linspace(-1, 2, m.T.size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BlendWarning)
+        np.testing.assert_array_equal(old.solve_task(r_T).V, new.solve_task(r_T).V)
+
+
+def test_the_deprecated_presolve_keeps_custom_tasks_and_two_argument_callbacks():
+    m = random_model(1, 6, 3)
+    basis = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    seen = []
+    with pytest.warns(DeprecationWarning):  # the method, and the callback of two arguments
+        mt = MultitaskLMDP(m, basis=basis).presolve(method="stable", callback=lambda done, total: seen.append(total))
+    assert seen and mt.basis.Q_T.tolist() == basis.tolist()
+    np.testing.assert_array_equal(mt.log_Z_N, presolve(m, Exact("stable"), Q_T=basis).log_Z_N)
+
+
+def test_a_multitask_lmdp_composes_its_basis_and_never_changes_it():
+    m = goals_grid(12, 3, seed=4).to_lmdp()
+    b = presolve(m)
+    mt = MultitaskLMDP(b)
+    assert mt.basis is b and mt.model is m and mt.n_tasks == b.n_tasks and mt.identity
+    before = b.log_Z_N.copy()
+    mt.solve_task(np.zeros(m.T.size))
+    np.testing.assert_array_equal(b.log_Z_N, before)
+    with pytest.raises(TypeError, match="Basis alone"):
+        MultitaskLMDP(b, basis=np.eye(m.T.size))
+    with pytest.raises(TypeError, match="Basis alone"):
+        MultitaskLMDP(m, basis=b)
+    with pytest.raises(TypeError, match="takes an lmdp.Basis"):
+        MultitaskLMDP("model")
+    blend_only = MultitaskLMDP(m, basis=np.eye(m.T.size)[:, :2])  # no basis: blends, no tasks solved
+    assert blend_only.basis is None and blend_only.info is None and blend_only.blend(np.array([1.0, 2, 0]))[1] == 0

@@ -16,6 +16,7 @@ __version__ = "0.1.0"
 
 #: public name -> the module that defines it
 _EXPORTS = {
+    "Basis": "basis", "Exact": "basis", "OnDask": "basis", "Truncated": "basis", "presolve": "basis",
     "convergence_rate": "convergence",
     "GridWorld": "domains", "MapError": "domains", "Taxi": "domains",
     "EmbeddingReport": "embed", "EmbeddingWarning": "embed", "decode": "embed", "embed": "embed",
@@ -65,6 +66,7 @@ def __dir__():
 sys.modules[__name__].__class__ = _Package
 
 if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, imported eagerly
+    from .basis import Basis, Exact, OnDask, Truncated, presolve
     from .convergence import convergence_rate
     from .domains import GridWorld, MapError, Taxi
     from .embed import EmbeddingReport, EmbeddingWarning, decode, embed

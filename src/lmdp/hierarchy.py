@@ -16,16 +16,19 @@ base policy is evaluated lazily where the agent is.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Optional
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ._positive import solve_basis, solve_positive_system, support_order
-from ._validate import check_count, check_state
+from ._callbacks import notifier
+from ._positive import solve_positive_system, support_order
+from ._validate import check_count, check_state, resolve_rng
+from .basis import Basis, Exact, OnDask, Truncated, presolve_with
 from .model import LMDP
-from .multitask import MultitaskLMDP, task_sources
+from .multitask import MultitaskLMDP
 from .policy import controlled_policy
 
 __all__ = ["HierarchicalLMDP", "HierarchyRun", "Layer", "LocalHierarchicalLMDP", "augment", "higher_layer", "place_subtasks"]
@@ -135,7 +138,7 @@ def place_subtasks(model: LMDP, *, spacing: int | None = None) -> np.ndarray:
     return np.sort(order[s // 2 :: s])
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class Layer:
     """One layer of the hierarchy: an augmented multitask LMDP and where its subtasks sit.
 
@@ -147,14 +150,15 @@ class Layer:
         States before augmentation.
     sites : ndarray
         ``sites[k]``: the state (of this layer) from which subtask ``k`` is entered.
-    multitask : MultitaskLMDP
-        The presolved basis over the layer's terminal states (``Q_T = I``).
+    multitask : MultitaskLMDP or None
+        The composition of the layer's presolved basis over its terminal states (``Q_T = I``);
+        None until :meth:`HierarchicalLMDP.presolve`.
     """
 
     model: LMDP
     n_base: int
     sites: np.ndarray
-    multitask: MultitaskLMDP
+    multitask: Optional[MultitaskLMDP] = None
 
     @property
     def n_subtasks(self) -> int:
@@ -193,7 +197,117 @@ class HierarchyRun:
     seconds: float
 
 
-class HierarchicalLMDP:
+class _Hierarchy:
+    """The interface both hierarchies share: construct (cheap: the layers' models), :meth:`presolve`
+    (every layer's :class:`lmdp.Basis`), :meth:`run` (one episode; only once presolved)."""
+
+    #: default tolerance of the layers' log-domain basis solves
+    TOL = 1e-11
+
+    base: LMDP
+    grid: object
+    presolve_seconds: Optional[float]
+
+    @property
+    def is_presolved(self) -> bool:
+        """Whether :meth:`presolve` has run (then :meth:`run` can)."""
+        return self.presolve_seconds is not None
+
+    @property
+    def bases(self) -> tuple[Basis, ...]:
+        """The presolved basis of every layer, bottom first (empty before :meth:`presolve`)."""
+        raise NotImplementedError
+
+    def _strategy(self, client) -> Exact | Truncated | OnDask:
+        raise NotImplementedError
+
+    def _models(self) -> list[LMDP]:
+        """The model of each layer whose basis :meth:`presolve` solves."""
+        raise NotImplementedError
+
+    def _install(self, bases: list[Basis]) -> None:
+        raise NotImplementedError
+
+    def presolve(self, *, tol: float = TOL, workers: int | None = None, client=None, callback=None):
+        """Presolve the basis of every layer (Algorithm 3, lines 2-4); returns ``self``.
+
+        Parameters
+        ----------
+        tol : float
+            Tolerance of the log-domain basis solves (default 1e-11).
+        workers : int, optional
+            Threads that solve blocks of basis columns side by side (default: the CPUs this
+            process may use).
+        client : distributed.Client, optional
+            Solve them on a Dask cluster instead (:class:`lmdp.OnDask`; not with ``workers``).
+        callback : callable, optional
+            ``callback(progress)`` with an :class:`lmdp.Progress` (stage ``"presolve"``,
+            ``detail`` the layer, ``done`` and ``total`` its blocks of basis columns); the older
+            ``callback(done, total)`` still works, with a ``DeprecationWarning``.
+
+        Returns
+        -------
+        self
+            With :attr:`bases` set; a presolve that fails leaves the object as it was.
+        """
+        if client is not None and workers is not None:
+            raise ValueError("give workers (local threads) or client (a Dask cluster), not both")
+        t0 = time.perf_counter()
+        models = self._models()
+        bases = []
+        for l, model in enumerate(models):
+            notify = None if callback is None else notifier(callback, "presolve", detail=f"layer {l + 1} of {len(models)}")
+            bases.append(presolve_with(model, self._strategy(client), tol=tol, workers=workers, notify=notify))
+        self._install(bases)
+        self.presolve_seconds = time.perf_counter() - t0
+        return self
+
+    def run(self, r_T=None, *, start: int | None = None, rng=None, max_steps: int = 100_000,
+            seed=None) -> HierarchyRun:
+        """Sample one episode from ``start`` until a terminal state or ``max_steps`` steps.
+
+        Parameters
+        ----------
+        r_T : array_like, optional
+            Rewards of the base terminal states (default: the base model's own).
+        start : int, optional
+            Base start state (default: the grid's ``X``).
+        rng : int, numpy.random.Generator or None
+            Randomness (SPEC 7): the same seed gives the same episode.
+        max_steps : int
+            Most base-layer steps (default 100,000).
+        seed : int, numpy.random.Generator or None
+            Deprecated name of ``rng``.
+
+        Returns
+        -------
+        HierarchyRun
+
+        Raises
+        ------
+        ValueError
+            Before :meth:`presolve` (``run`` never presolves by itself), and for bad inputs.
+        """
+        gen = resolve_rng(rng, seed, where=f"{type(self).__name__}.run")
+        r_T, state = _run_inputs(self, r_T, start, max_steps)
+        if not self.is_presolved:
+            raise ValueError(f"this {type(self).__name__} is not presolved: call presolve() first "
+                             f"({type(self).__name__}.from_grid(grid).presolve().run())")
+        t0 = time.perf_counter()
+        traj, events, steps = self._episode(r_T, state, gen, max_steps)
+        base = self.base
+        traj = np.asarray(traj, dtype=np.int64)
+        end = int(traj[-1])
+        total = float(np.sum(base.rewards[traj]))
+        reached = bool(base.terminal[end] and base.rewards[end] > -np.inf)
+        return HierarchyRun(traj, events, total, reached, steps, time.perf_counter() - t0)
+
+    def _episode(self, r_T: np.ndarray, state: int, rng: np.random.Generator, max_steps: int):
+        """``(trajectory, events, steps)`` of one episode (the inputs checked)."""
+        raise NotImplementedError
+
+
+class HierarchicalLMDP(_Hierarchy):
     """A stack of multitask LMDPs, solved once and run online by Algorithm 3 (section 4.2).
 
     Parameters
@@ -223,16 +337,21 @@ class HierarchicalLMDP:
         rewards to encourage exploration"); default -1.
     higher_step_reward : float
         Reward of one step between subtasks in every higher layer (default -1).
+    grid : GridWorld, optional
+        The grid the base model comes from (:meth:`from_grid` passes it): its ``X`` is the
+        default start of :meth:`run`, and figures draw on it.
 
     Notes
     -----
-    Presolving costs one multitask basis per layer (``|T| + K`` tasks on the base layer);
-    afterwards every task and every re-planning is a blend (section 4.1).
+    Construction builds the layers (cheap); :meth:`presolve` solves one exact multitask basis
+    per layer (``|T| + K`` tasks on the base layer, :class:`lmdp.Exact`); afterwards every task
+    and every re-planning is a blend (section 4.1). :meth:`run` before :meth:`presolve` is a
+    ``ValueError``.
     """
 
     def __init__(self, base: LMDP, sites, *, exit_probability: float = 0.1, subtask_rewards: str = "value",
                  subtask_scale: float = 5.0, initial_subtask_reward: float = -1.0, higher_step_reward: float = -1.0,
-                 forget_visited: bool = True):
+                 forget_visited: bool = True, grid=None):
         if len(sites) == 0:
             raise ValueError("a hierarchy needs the subtask sites of at least one layer")
         if subtask_rewards not in ("value", "policy"):
@@ -240,6 +359,7 @@ class HierarchicalLMDP:
         self.subtask_rewards = subtask_rewards
         self.forget_visited = bool(forget_visited)
         self.base = base
+        self.grid = grid
         self.exit_probability = float(exit_probability)
         self.subtask_scale = float(subtask_scale)
         self.initial_subtask_reward = float(initial_subtask_reward)
@@ -247,17 +367,18 @@ class HierarchicalLMDP:
         t0 = time.perf_counter()
         self.layers: list[Layer] = []
         model = base
-        for l, s in enumerate(sites):
+        for s in sites:
             s = np.asarray(s, dtype=np.int64)
             aug = augment(model, s, exit_probability=self.exit_probability)
-            self.layers.append(Layer(aug, model.n_states, s, MultitaskLMDP(aug)))
+            self.layers.append(Layer(aug, model.n_states, s))
             model, _ = higher_layer(aug, model.n_states, s, step_reward=self.higher_step_reward)
         self.top = model
         self.build_seconds = time.perf_counter() - t0
         self.presolve_seconds: float | None = None
 
     @classmethod
-    def from_grid(cls, grid, *, subtasks=None, layers: int | None = None, spacing: int | None = None, **params):
+    def from_grid(cls, grid, *, subtasks=None, layers: int | None = None, spacing: int | None = None,
+                  **params) -> HierarchicalLMDP:
         """A hierarchy over a grid world: subtasks at the map's ``S`` cells (or placed).
 
         Parameters
@@ -283,27 +404,27 @@ class HierarchicalLMDP:
         n_layers = 1 if layers is None else int(layers)
         if n_layers < 1:
             raise ValueError(f"layers must be >= 1, got {layers}")
-        h = cls(base, sites, **params)
+        h = cls(base, sites, grid=grid, **params)
         for _ in range(n_layers - 1):
             nxt = place_subtasks(h.top, spacing=spacing)
             if nxt.size == 0:
                 break
             sites.append(nxt)
-            h = cls(base, sites, **params)
-        h.grid = grid
+            h = cls(base, sites, grid=grid, **params)
         return h
 
-    def presolve(self, *, client=None, workers: int | None = None) -> HierarchicalLMDP:
-        """Presolve the multitask basis of every layer (Algorithm 3, lines 2-4).
+    @property
+    def bases(self) -> tuple[Basis, ...]:
+        return tuple(layer.multitask.basis for layer in self.layers if layer.multitask is not None)
 
-        ``client`` (a ``distributed.Client``) solves each layer's basis columns on a Dask
-        cluster, ``workers`` sets the local threads (see :meth:`MultitaskLMDP.presolve`).
-        """
-        t0 = time.perf_counter()
-        for layer in self.layers:
-            layer.multitask.presolve(client=client, workers=workers)
-        self.presolve_seconds = time.perf_counter() - t0
-        return self
+    def _models(self) -> list[LMDP]:
+        return [layer.model for layer in self.layers]
+
+    def _strategy(self, client):
+        return Exact() if client is None else OnDask(client)
+
+    def _install(self, bases: list[Basis]) -> None:
+        self.layers = [replace(layer, multitask=MultitaskLMDP(b)) for layer, b in zip(self.layers, bases)]
 
     # ------------------------------------------------------------------ Algorithm 3
     def _solve_layer(self, l: int, r_T: np.ndarray, r_S: np.ndarray):
@@ -340,28 +461,10 @@ class HierarchicalLMDP:
         r_S[k] = -np.inf  # just left it: do not re-enter at once
         return r_S
 
-    def run(self, r_T=None, *, start: int | None = None, seed=None, max_steps: int = 10_000) -> HierarchyRun:
-        """Execute Algorithm 3 online from ``start`` until a terminal state or ``max_steps``.
-
-        Parameters
-        ----------
-        r_T : array_like, optional
-            Rewards of the base terminal states (default: the base model's own).
-        start : int, optional
-            Base start state (default: the grid's ``X``).
-        seed : int, numpy.random.Generator or None
-        max_steps : int
-
-        Returns
-        -------
-        HierarchyRun
-        """
-        if self.presolve_seconds is None:
-            self.presolve()
-        t0 = time.perf_counter()
-        rng = np.random.default_rng(seed)
+    def _episode(self, r_T: np.ndarray, state: int, rng: np.random.Generator, max_steps: int):
+        """Algorithm 3 online: sample the base policy; on entering a subtask state go up, re-plan,
+        come back down."""
         base = self.base
-        r_T, state = _run_inputs(self, r_T, start, max_steps)
         r_S = [np.full(layer.n_subtasks, self.initial_subtask_reward) for layer in self.layers]
         sol = self._solve_layer(0, r_T, r_S[0])
         pi = sol.policy()
@@ -386,10 +489,7 @@ class HierarchicalLMDP:
             if self.forget_visited:
                 r_S[0][visited] = -np.inf
             pi = self._solve_layer(0, r_T, r_S[0]).policy()
-        traj = np.asarray(traj, dtype=np.int64)
-        total = float(np.sum(base.rewards[traj]))
-        reached = bool(base.terminal[state] and np.isfinite(base.rewards[state]) and base.rewards[state] > -np.inf)
-        return HierarchyRun(traj, events, total, reached, steps, time.perf_counter() - t0)
+        return traj, events, steps
 
 
 def _run_inputs(h, r_T, start, max_steps) -> tuple[np.ndarray, int]:
@@ -409,19 +509,19 @@ def _run_inputs(h, r_T, start, max_steps) -> tuple[np.ndarray, int]:
         if np.any(np.isnan(r_T)) or np.any(r_T == np.inf):
             raise ValueError("r_T must not contain NaN or +inf")
     if start is None:
-        start = getattr(getattr(h, "grid", None), "start", None)
+        start = getattr(h.grid, "start", None)
         if start is None:
             raise ValueError("no start state: pass start= (the map has no 'X')")
     return r_T, check_state("start", start, base.n_states)
 
 
 # ---------------------------------------------------------------------------- local (scalable) form
-class LocalHierarchicalLMDP:
+class LocalHierarchicalLMDP(_Hierarchy):
     """A two-layer hierarchy whose presolve and execution touch only neighbourhoods (section 4.3).
 
     Every basis task of the augmented base layer (one per subtask state and per terminal
     state) is solved only on the states within ``radius`` hops of its terminal
-    (:func:`lmdp._kernels.basis_block`), so the presolve costs ``O(n r^2)`` for subtasks
+    (:class:`lmdp.Truncated`, ``radius=``), so the presolve costs ``O(n r^2)`` for subtasks
     every ``~r`` states instead of the ``O(n^2 / r)`` of full basis solves. The layer above is
     composed from that basis: by linearity (4.1.1) the desirability of subtask ``i``'s site
     satisfies ``z_S(i) = sum_j Z(site_i, S_j) z_S(j) + sum_t Z(site_i, t) q_t``, a positive
@@ -439,19 +539,31 @@ class LocalHierarchicalLMDP:
         or terminal state (:meth:`from_grid` chooses it).
     exit_probability : float
         ``P_NS`` at each site, as in :func:`augment`.
+    grid : GridWorld, optional
+        The grid the base model comes from (:meth:`from_grid` passes it): its ``X`` is the
+        default start of :meth:`run`.
+
+    Notes
+    -----
+    Construction builds the augmented layer (cheap); :meth:`presolve` solves its local basis;
+    :meth:`run` before :meth:`presolve` is a ``ValueError``, as are :attr:`log_Z` and
+    :attr:`basis_entries`.
     """
 
-    def __init__(self, base: LMDP, sites, *, radius: int, exit_probability: float = 0.1):
+    def __init__(self, base: LMDP, sites, *, radius: int, exit_probability: float = 0.1, grid=None):
         self.base = base
+        self.grid = grid
         self.sites = np.asarray(sites, dtype=np.int64)
-        if int(radius) != radius or radius < 1:
+        if isinstance(radius, (bool, np.bool_)) or int(radius) != radius or radius < 1:
             raise ValueError(f"radius must be a positive integer, got {radius!r}")
         self.radius = int(radius)
         self.aug = augment(base, self.sites, exit_probability=exit_probability)
+        self.basis: Basis | None = None
         self.presolve_seconds: float | None = None
+        self._log_Z: sp.csr_matrix | None = None
 
     @classmethod
-    def from_grid(cls, grid, *, radius: int | None = None, **params):
+    def from_grid(cls, grid, *, radius: int | None = None, **params) -> LocalHierarchicalLMDP:
         """On a grid world's ``S`` cells (or automatically placed sites); ``radius`` defaults
         to twice the largest hop distance from any state to its nearest site or rewarding
         terminal."""
@@ -468,38 +580,44 @@ class LocalHierarchicalLMDP:
             P = base.P
             d = _kernels.hop_distance(P.indptr, P.indices, src, np.ones(base.n_states, np.bool_))
             radius = 2 * int(max(d.max(), 1))
-        h = cls(base, sites, radius=radius, **params)
-        h.grid = grid
-        return h
+        return cls(base, sites, radius=radius, grid=grid, **params)
 
-    def presolve(self, *, tol: float = 1e-11, workers: int | None = None, client=None) -> LocalHierarchicalLMDP:
-        """The local basis of the base layer (section 4.3; the whole presolve: the layer above is composed).
+    @property
+    def bases(self) -> tuple[Basis, ...]:
+        return () if self.basis is None else (self.basis,)
 
-        ``workers`` threads solve blocks of basis columns side by side (default: the CPUs this
-        process may use), or a Dask ``client`` solves them on its cluster
-        (:func:`lmdp.distributed.solve_basis_on`); ``presolve_converged`` says whether every
-        local solve met ``tol``.
-        """
-        t0 = time.perf_counter()
-        s = self.aug.log_system
-        ptr, rows, logb = task_sources(self.aug)
-        if client is not None:
-            from .distributed import solve_basis_on
+    def _models(self) -> list[LMDP]:
+        return [self.aug]
 
-            res = solve_basis_on(client, s, ptr, rows, logb, tol=tol, max_hops=self.radius, dense=False)
-        else:
-            res = solve_basis(s, ptr, rows, logb, tol=tol, max_hops=self.radius, dense=False, workers=workers)
-        cp, r, v = res.log_X
-        self.log_Z = sp.csc_matrix((v, r, cp), shape=(s.logb.size, self.aug.T.size)).tocsr()  # states x tasks
-        self.log_Z.sort_indices()
-        self.presolve_seconds = time.perf_counter() - t0
-        self.presolve_converged = res.unconverged == 0
-        return self
+    def _strategy(self, client):
+        cut = Truncated(radius=self.radius)
+        return cut if client is None else OnDask(client, truncation=cut)
+
+    def _install(self, bases: list[Basis]) -> None:
+        self.basis = bases[0]
+        E = self.basis.log_Z_N
+        self._log_Z = sp.csr_matrix((E.data, E.indices, E.indptr), shape=E.shape)  # states x tasks, log z
+
+    @property
+    def presolve_converged(self) -> bool:
+        """Whether every local solve met ``tol``."""
+        return self._presolved_basis().converged
+
+    def _presolved_basis(self) -> Basis:
+        if self.basis is None:
+            raise ValueError("this LocalHierarchicalLMDP is not presolved: call presolve() first")
+        return self.basis
+
+    @property
+    def log_Z(self) -> sp.csr_matrix:
+        """``log Z`` of the local basis, states by tasks (CSR of the entries: a stored 0 is ``z = 1``)."""
+        self._presolved_basis()
+        return self._log_Z
 
     @property
     def basis_entries(self) -> int:
         """Stored entries of the local basis (its memory is 12 bytes each)."""
-        return int(self.log_Z.nnz)
+        return self._presolved_basis().log_Z_N.nnz
 
     def _top(self, r_T: np.ndarray) -> np.ndarray:
         """``log z_S`` of every subtask for base terminal rewards ``r_T`` (the composed layer above)."""
@@ -535,16 +653,11 @@ class LocalHierarchicalLMDP:
                 out[n] = mx + np.log(np.exp(x - mx).sum())
         return out
 
-    def run(self, r_T=None, *, start: int | None = None, seed=None, max_steps: int = 100_000) -> HierarchyRun:
-        """Sample one episode: the base policy of the blend ``[r_T, r_S]``, evaluated where the
-        agent is; each entry into a subtask state is an event (the layer above has already
-        fixed ``r_S``; the subtask just entered is not re-entered before another)."""
-        if self.presolve_seconds is None:
-            self.presolve()
-        t0 = time.perf_counter()
-        rng = np.random.default_rng(seed)
+    def _episode(self, r_T: np.ndarray, start: int, rng: np.random.Generator, max_steps: int):
+        """The base policy of the blend ``[r_T, r_S]``, evaluated where the agent is; each entry
+        into a subtask state is an event (the layer above has already fixed ``r_S``; the subtask
+        just entered is not re-entered before another)."""
         base, aug = self.base, self.aug
-        r_T, start = _run_inputs(self, r_T, start, max_steps)
         n0 = base.n_states
         tpos = np.full(aug.n_states, -1)
         tpos[aug.T] = np.arange(aug.T.size)
@@ -582,7 +695,4 @@ class LocalHierarchicalLMDP:
                 logw[tpos[n0 + last]] = log_zS[last]
             logw[tpos[n0 + k]] = -np.inf
             last = k
-        traj = np.asarray(traj, dtype=np.int64)
-        total = float(np.sum(base.rewards[traj]))
-        reached = bool(base.terminal[state] and base.rewards[state] > -np.inf)
-        return HierarchyRun(traj, events, total, reached, steps, time.perf_counter() - t0)
+        return traj, events, steps

@@ -1,19 +1,20 @@
 """Save and load models, solutions and multitask bases: one versioned ``.npz`` file each.
 
 ``save(file, obj)`` writes an :class:`~lmdp.LMDP`, an :class:`~lmdp.MDP`, a
-:class:`~lmdp.Solution` or a :class:`~lmdp.MultitaskLMDP` (with its presolved basis) and
+:class:`~lmdp.Solution`, a presolved :class:`~lmdp.Basis` or a :class:`~lmdp.MultitaskLMDP`
+(with its basis, through the basis's public fields) and
 ``load(file)`` gives it back, rebuilt through its constructor so that the model is validated
 again. The argument order, the ``.npz`` suffix that ``save`` appends and the ``compressed``
 keyword are those of :func:`numpy.savez` and :func:`scipy.sparse.save_npz`.
 
-File format (version 1)
+File format (version 2)
 -----------------------
 A zip archive as written by :func:`numpy.savez_compressed` (or :func:`numpy.savez` with
 ``compressed=False``) whose members are plain ``.npy`` arrays - nothing is pickled, and
 :func:`load` always reads with ``allow_pickle=False``.
 
 - ``__meta__`` (the first member): a 0-d unicode array holding a JSON object such as
-  ``{"format": "lmdp", "format_version": 1, "kind": "LMDP", "lmdp_version": "0.1.0",
+  ``{"format": "lmdp", "format_version": 2, "kind": "LMDP", "lmdp_version": "0.1.0",
   "attrs": {...}, "arrays": {"P.data": {"dtype": "<f8", "shape": [12], "order": "C"}, ...},
   "sha256": "..."}``. ``kind`` is one of :data:`KINDS`; ``attrs`` holds the scalars of the
   object (numbers, strings, booleans, null; a non-finite float is written as the string
@@ -40,13 +41,20 @@ By kind:
 - ``Solution``: ``model.*``, ``z``, ``V``, ``trace``; attrs ``model`` (the model's attrs),
   ``converged``, ``n_iter``, ``residual``, ``method``, ``seconds``, ``discount`` (null for
   first exit), ``underflow``.
-- ``MultitaskLMDP``: ``model.*``, ``Q_T`` unless the basis is the identity, and when it was
-  presolved ``log_Z_N`` (dense) or, for a truncated basis, its entries ``log_Z_N.indptr``,
-  ``log_Z_N.indices``, ``log_Z_N.data`` (CSR by state, ``-inf`` elsewhere; attr ``storage``
-  says which); attrs ``model``, ``identity``, ``n_tasks``, ``presolved``,
-  ``truncated`` (presolved with ``radius`` or ``margin``: an approximate basis, never
-  loaded as an exact one) and ``info`` (the :class:`~lmdp.multitask.PresolveInfo` fields,
-  or null).
+- ``Basis``: ``model.*``, ``Q_T`` unless the tasks are the identity, and ``log_Z_N`` (dense)
+  or its entries ``log_Z_N.indptr``, ``log_Z_N.indices``, ``log_Z_N.data`` (CSR by state,
+  ``-inf`` elsewhere); attrs ``model``, ``identity``, ``n_tasks`` and ``basis``: the
+  :class:`~lmdp.Basis` fields ``method``, ``tol``, ``converged``, ``unconverged``, ``sweeps``,
+  ``entries``, ``seconds``, ``dask_workers``, ``strategy`` (``{"kind": "Exact", "method": ...}``
+  or ``{"kind": "Truncated", "margin": ..., "radius": ...}``: a truncated basis is never loaded
+  as an exact one) and ``storage`` (``"dense"`` or ``"entries"``). A basis kept on a Dask
+  cluster is gathered and saved as a dense one.
+- ``MultitaskLMDP``: as ``Basis``, with ``basis`` null (and no ``log_Z_N``) when it has none.
+- Format version 1 (lmdp 0.1.0) stored a ``MultitaskLMDP``'s basis as attrs ``presolved``,
+  ``truncated``, ``storage`` and ``info`` (``method``, ``seconds``, ``n_tasks``,
+  ``memory_bytes``, ``converged``, ``entries``); such files still load (the strategy is read
+  from ``info.method``; ``tol``, ``sweeps`` and, for an unconverged basis, ``unconverged``
+  were not recorded and load as None).
 
 Compressed by default, as :func:`scipy.sparse.save_npz`: measured on a 300 x 300 open grid,
 deflate shrinks the model 10-fold (6.6 MB to 0.7 MB) and its solution 4-fold (8.0 to 1.9
@@ -88,7 +96,6 @@ True
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
@@ -105,7 +112,8 @@ import scipy.sparse as sp
 from ._files import atomic_write_binary
 from .mdp import MDP
 from .model import LMDP
-from .multitask import MultitaskLMDP, PresolveInfo, SparseLogBasis
+from .basis import Basis, Exact, SparseLogBasis, Truncated
+from .multitask import MultitaskLMDP
 from .solve import Solution
 
 __all__ = ["FORMAT_VERSION", "FormatError", "KINDS", "load", "save"]
@@ -113,13 +121,13 @@ __all__ = ["FORMAT_VERSION", "FormatError", "KINDS", "load", "save"]
 #: The ``format`` entry of every lmdp file.
 FORMAT = "lmdp"
 #: The format version this module writes; it reads this one and older.
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 #: The kinds of object a file can hold, by class name.
-KINDS = ("LMDP", "MDP", "Solution", "MultitaskLMDP")
+KINDS = ("LMDP", "MDP", "Solution", "Basis", "MultitaskLMDP")
 #: The archive member that holds the JSON metadata.
 META = "__meta__"
 
-_CLASSES = {"LMDP": LMDP, "MDP": MDP, "Solution": Solution, "MultitaskLMDP": MultitaskLMDP}
+_CLASSES = {"LMDP": LMDP, "MDP": MDP, "Solution": Solution, "Basis": Basis, "MultitaskLMDP": MultitaskLMDP}
 #: What reading a damaged archive raises, from zipfile, zlib and numpy.lib.format.
 _READ_ERRORS = (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, KeyError, IndexError, TypeError,
                 struct.error, UnicodeDecodeError, OverflowError, NotImplementedError, SyntaxError, tokenize.TokenError,
@@ -133,7 +141,7 @@ _DEFLATE_MAX_RATIO = 1032
 #: before any array is allocated.
 _STREAM_FIRST_BYTES = 64 << 20
 _STREAM_FIRST_RATIO = 20
-_ARTICLE = {"LMDP": "an", "MDP": "an", "Solution": "a", "MultitaskLMDP": "a"}
+_ARTICLE = {"LMDP": "an", "MDP": "an", "Solution": "a", "Basis": "a", "MultitaskLMDP": "a"}
 _DTYPES = {"f8": ("<f8",), "int": ("<i4", "<i8"), "bool": ("|b1",)}
 
 
@@ -146,16 +154,17 @@ class FormatError(ValueError):
 
 # ---------------------------------------------------------------------------- save
 def save(file, obj, *, compressed: bool = True) -> Path:
-    """Save an LMDP, MDP, Solution or MultitaskLMDP to a ``.npz`` file, atomically.
+    """Save an LMDP, MDP, Solution, Basis or MultitaskLMDP to a ``.npz`` file, atomically.
 
     Parameters
     ----------
     file : str or os.PathLike
         Where to write; ``.npz`` is appended when the name lacks it (as :func:`numpy.savez`
         does). Missing folders are created; an existing file is replaced.
-    obj : LMDP, MDP, Solution or MultitaskLMDP
-        What to save. A :class:`~lmdp.MultitaskLMDP` is saved with its presolved basis
-        (``log Z_N`` and the presolve info) when it has one.
+    obj : LMDP, MDP, Solution, Basis or MultitaskLMDP
+        What to save. A :class:`~lmdp.MultitaskLMDP` is saved with its :class:`~lmdp.Basis`
+        (``log Z_N`` and how it was obtained) when it has one; a basis kept on a Dask cluster
+        is gathered first.
     compressed : bool, optional
         Deflate the arrays (:func:`numpy.savez_compressed`, the default) or store them
         (:func:`numpy.savez`: larger files, faster saves; see the module notes).
@@ -171,9 +180,8 @@ def save(file, obj, *, compressed: bool = True) -> Path:
         For an object of another type, or a file object instead of a path.
     ValueError
         For a name that names no file (empty, ``.``, ``..``, ``/``, or ending in a path
-        separator), and for a MultitaskLMDP whose presolved basis is incomplete (its
-        ``log Z_N`` does not hold one finite-or-``-inf`` column per basis task, or its
-        presolve info is missing).
+        separator). (A :class:`~lmdp.Basis` is checked when it is made: an incomplete one
+        cannot be saved because it cannot exist.)
 
     Notes
     -----
@@ -194,7 +202,7 @@ def save(file, obj, *, compressed: bool = True) -> Path:
     >>> back.n_states == model.n_states, bool((back.rewards == model.rewards).all())
     (True, True)
     """
-    if isinstance(file, (LMDP, MDP, Solution, MultitaskLMDP)) and isinstance(obj, (str, os.PathLike)):
+    if isinstance(file, (LMDP, MDP, Solution, Basis, MultitaskLMDP)) and isinstance(obj, (str, os.PathLike)):
         raise TypeError("lmdp.save(file, obj): the file comes first, as in numpy.save and scipy.sparse.save_npz")
     path = _as_path(file, "save")
     _check_name(file, path, "save")
@@ -299,7 +307,13 @@ def _encode(obj) -> tuple[str, dict, dict]:
         arrays["trace"] = np.asarray(obj.trace, dtype=np.float64)
         return "Solution", attrs, arrays
     if isinstance(obj, MultitaskLMDP):
-        return "MultitaskLMDP", _encode_multitask(obj, arrays), arrays
+        attrs = _encode_tasks(obj.model, None if obj.identity else obj.Q_T, arrays)
+        attrs["basis"] = None if obj.basis is None else _encode_basis(obj.basis, arrays)
+        return "MultitaskLMDP", attrs, arrays
+    if isinstance(obj, Basis):
+        attrs = _encode_tasks(obj.model, obj.Q_T, arrays)
+        attrs["basis"] = _encode_basis(obj, arrays)
+        return "Basis", attrs, arrays
     if isinstance(obj, LMDP):
         return "LMDP", _encode_lmdp(obj, "", arrays), arrays
     if isinstance(obj, MDP):
@@ -311,43 +325,34 @@ def _encode(obj) -> tuple[str, dict, dict]:
     raise TypeError(f"lmdp.save saves {', '.join(KINDS)}; got {type(obj).__name__}")
 
 
-def _encode_multitask(mt: MultitaskLMDP, arrays: dict) -> dict:
-    model = mt.model
-    K = mt.n_tasks
-    attrs = {"model": _encode_lmdp(model, "model.", arrays), "identity": bool(mt._identity), "n_tasks": int(K)}
-    if not mt._identity:
-        arrays["Q_T"] = np.asarray(mt.Q_T, dtype=np.float64)
-    entries = mt.log_Z_N_entries if mt._log_Z_N is not None else None
-    log_Z = None if mt._log_Z_N is None else (entries if entries is not None else mt.log_Z_N)
-    info = mt.info
-    if log_Z is None:
-        attrs.update(presolved=False, truncated=False, info=None)
-        return attrs
-    want = (model.N.size, K)
-    why = None
-    if np.shape(log_Z) != want:
-        why = f"log Z_N has shape {np.shape(log_Z)}, expected {want} (non-terminal states, basis tasks)"
-    elif not isinstance(info, PresolveInfo):
-        why = "its presolve info is missing"
-    elif info.n_tasks != K:
-        why = f"its presolve info counts {info.n_tasks} tasks, the basis has {K}"
-    else:
-        values = entries.data if entries is not None else np.asarray(log_Z, dtype=np.float64)
-        bad = np.isnan(values) | (values == np.inf)
-        if bad.any():
-            cols = np.unique(entries.indices[bad]) if entries is not None else np.flatnonzero(bad.any(axis=0))
-            why = f"log Z_N has NaN or +inf entries in {cols.size} basis tasks, first: {cols[:5].tolist()}"
-    if why is not None:
-        raise ValueError(f"cannot save the presolved basis: it is incomplete ({why}); call presolve() again")
-    if entries is not None:  # a truncated basis: its entries, row by row (CSR), -inf elsewhere
-        arrays["log_Z_N.indptr"] = entries.indptr
-        arrays["log_Z_N.indices"] = entries.indices
-        arrays["log_Z_N.data"] = entries.data
-    else:
-        arrays["log_Z_N"] = values
-    attrs.update(presolved=True, truncated=mt.is_truncated, storage="entries" if entries is not None else "dense",
-                 info={f.name: _json_value(getattr(info, f.name)) for f in dataclasses.fields(PresolveInfo)})
+def _encode_tasks(model: LMDP, Q_T: np.ndarray | None, arrays: dict) -> dict:
+    """The model and the tasks of a basis (``Q_T`` None: the identity)."""
+    attrs = {"model": _encode_lmdp(model, "model.", arrays), "identity": Q_T is None,
+             "n_tasks": int(model.T.size if Q_T is None else Q_T.shape[1])}
+    if Q_T is not None:
+        arrays["Q_T"] = np.asarray(Q_T, dtype=np.float64)
     return attrs
+
+
+def _encode_basis(b: Basis, arrays: dict) -> dict:
+    """A basis's ``log Z_N`` (dense, or its entries) and, as attrs, its public fields."""
+    L = b.log_Z_N
+    if isinstance(L, SparseLogBasis):  # a truncated basis: its entries, row by row (CSR), -inf elsewhere
+        arrays["log_Z_N.indptr"] = L.indptr
+        arrays["log_Z_N.indices"] = L.indices
+        arrays["log_Z_N.data"] = L.data
+    else:
+        arrays["log_Z_N"] = b.toarray()  # a basis on a cluster comes back here
+    st = b.strategy
+    strategy = ({"kind": "Truncated", "margin": _json_value(st.margin), "radius": st.radius}
+                if isinstance(st, Truncated) else {"kind": "Exact", "method": st.method})
+    return {"storage": "entries" if isinstance(L, SparseLogBasis) else "dense", "strategy": strategy,
+            **{name: _json_value(getattr(b, name)) for name in _BASIS_FIELDS}}
+
+
+#: The scalar fields of a Basis a file keeps, with their types (``?``: may be null).
+_BASIS_FIELDS = {"method": "str", "tol": "float?", "converged": "bool", "unconverged": "int?", "sweeps": "int?",
+                 "entries": "int", "seconds": "float", "dask_workers": "int?"}
 
 
 def _json_value(v):
@@ -396,16 +401,16 @@ def load(file, *, kind=None):
     ----------
     file : str or os.PathLike
         The ``.npz`` file (taken as given: no suffix is appended, as in :func:`numpy.load`).
-    kind : {"LMDP", "MDP", "Solution", "MultitaskLMDP"} or one of those classes, optional
+    kind : {"LMDP", "MDP", "Solution", "Basis", "MultitaskLMDP"} or one of those classes, optional
         The kind expected; a file holding another kind raises :class:`FormatError`.
         Default: whatever the file holds.
 
     Returns
     -------
-    LMDP, MDP, Solution or MultitaskLMDP
-        Rebuilt through its constructor (a model is validated again). A loaded
-        MultitaskLMDP that was saved presolved is presolved: ``solve_task`` works at once
-        and gives what the saved one gave.
+    LMDP, MDP, Solution, Basis or MultitaskLMDP
+        Rebuilt through its constructor (a model and a basis are validated again). A loaded
+        MultitaskLMDP that was saved with a basis has it: ``solve_task`` works at once and
+        gives what the saved one gave. Files of format version 1 load as well.
 
     Raises
     ------
@@ -427,7 +432,7 @@ def load(file, *, kind=None):
     >>> import lmdp
     >>> from lmdp.io import FormatError, load, save
     >>> grid = lmdp.GridWorld.named("paper")
-    >>> mt = lmdp.MultitaskLMDP(grid.to_lmdp()).presolve()
+    >>> mt = lmdp.MultitaskLMDP(lmdp.presolve(grid.to_lmdp()))
     >>> with tempfile.TemporaryDirectory() as folder:
     ...     path = save(pathlib.Path(folder) / "basis", mt)
     ...     back = load(path, kind=lmdp.MultitaskLMDP)
@@ -463,7 +468,7 @@ def load(file, *, kind=None):
             raise FormatError(f"{path}: truncated or corrupted ({type(exc).__name__}: {exc})") from exc
     if not _checksum_ok(meta, arrays):
         raise FormatError(f"{path}: truncated or corrupted (checksum mismatch)")
-    reader = _Reader(path, meta["attrs"], arrays)
+    reader = _Reader(path, meta["attrs"], arrays, version=meta["format_version"])
     try:
         obj = _DECODERS[meta["kind"]](reader)
         reader.finish()
@@ -686,7 +691,7 @@ def _bounds(meta: dict) -> tuple[dict[str, tuple[int, str]], dict[str, tuple[int
         n = lmdp(attrs.get("model"), "model.")
         if n is not None:
             bound(["z", "V"], n, f"{n:,} states", True)
-    elif kind == "MultitaskLMDP":
+    elif kind in ("MultitaskLMDP", "Basis"):
         n, K = lmdp(attrs.get("model"), "model."), count(attrs, "n_tasks")
         if n is not None and K is not None:
             why = f"{n:,} states and {K:,} tasks"
@@ -735,21 +740,26 @@ def _checksum_ok(meta: dict, arrays: dict) -> bool:
 class _Reader:
     """The attrs and arrays of one object in a file, checked as the decoders take them."""
 
-    def __init__(self, path: Path, attrs: dict, arrays: dict, prefix: str = "", used: set | None = None):
-        self.path, self.attrs, self.arrays, self.prefix = path, attrs, arrays, prefix
+    def __init__(self, path: Path, attrs: dict, arrays: dict, prefix: str = "", used: set | None = None,
+                 version: int = FORMAT_VERSION, where: str | None = None):
+        self.path, self.attrs, self.arrays, self.prefix, self.version = path, attrs, arrays, prefix, version
+        self.where = prefix if where is None else where  # the attrs' path in messages
         self.used = set() if used is None else used
 
     def fail(self, problem: str) -> FormatError:
         return FormatError(f"{self.path}: {problem}")
 
-    def sub(self, name: str) -> _Reader:
+    def sub(self, name: str, *, arrays: bool = True) -> _Reader:
+        """The reader of the nested attrs ``name``: of a nested object whose arrays are prefixed
+        ``name.`` (a model), or, with ``arrays=False``, of more attrs of this object."""
         attrs = self.attrs.get(name)
         if not isinstance(attrs, dict):
-            raise self.fail(f"corrupted metadata (attrs.{name} missing)")
-        return _Reader(self.path, attrs, self.arrays, f"{self.prefix}{name}.", self.used)
+            raise self.fail(f"corrupted metadata (attrs.{self.where}{name} missing)")
+        prefix = f"{self.prefix}{name}." if arrays else self.prefix
+        return _Reader(self.path, attrs, self.arrays, prefix, self.used, self.version, f"{self.where}{name}.")
 
     def attr(self, name: str, typ: str, *, lo=None, nullable: bool = False):
-        where = f"attrs.{self.prefix}{name}"
+        where = f"attrs.{self.where}{name}"
         if name not in self.attrs:
             raise self.fail(f"corrupted metadata ({where} missing)")
         v = self.attrs[name]
@@ -854,63 +864,104 @@ def _decode_solution(r: _Reader) -> Solution:
     )
 
 
-def _decode_multitask(r: _Reader) -> MultitaskLMDP:
+def _decode_tasks(r: _Reader) -> tuple[LMDP, np.ndarray | None, int]:
+    """The model and the tasks of a basis file (``Q_T`` None: the identity) and ``K``."""
     model = _decode_lmdp(r.sub("model"))
     identity = r.attr("identity", "bool")
     K = r.attr("n_tasks", "int", lo=1)
     nT = model.T.size
     if identity and K != nT:
         raise r.fail(f"corrupted metadata (an identity basis of {K} tasks for {nT} terminal states)")
-    basis = None if identity else r.array("Q_T", "f8", (nT, K))
-    mt = r.build("MultitaskLMDP", lambda: MultitaskLMDP(model, basis))
-    if not r.attr("presolved", "bool"):
-        return mt
-    storage = r.attr("storage", "str") if "storage" in r.attrs else "dense"
-    nN = model.N.size
+    return model, None if identity else r.array("Q_T", "f8", (nT, K)), K
+
+
+def _decode_log_Z(r: _Reader, storage: str, shape: tuple[int, int]):
+    """``log Z_N`` as stored: a dense array, or the CSR entries of a truncated basis."""
     if storage == "entries":
-        indptr = r.array("log_Z_N.indptr", "int", (nN + 1,))
+        indptr = r.array("log_Z_N.indptr", "int", (shape[0] + 1,))
         data = r.array("log_Z_N.data", "f8", (None,))
         indices = r.array("log_Z_N.indices", "int", (data.size,))
-        if indptr[0] != 0 or indptr[-1] != data.size or np.any(np.diff(indptr) < 0):
-            raise r.fail("corrupted (log_Z_N.indptr is not a CSR row pointer of its entries)")
-        if data.size and (indices.min() < 0 or indices.max() >= K):
-            raise r.fail(f"corrupted (log_Z_N.indices outside 0..{K - 1})")
-        step = np.diff(indices.astype(np.int64))
-        row_start = np.zeros(data.size, bool)
-        row_start[indptr[:-1][np.diff(indptr) > 0]] = True
-        if np.any((step <= 0) & ~row_start[1:]):
-            raise r.fail("corrupted (log_Z_N.indices not strictly increasing within a row)")
-        if not r.attr("truncated", "bool"):
-            raise r.fail("corrupted metadata (a basis stored by its entries is a truncated one)")
+        E = SparseLogBasis(indptr.astype(np.int64), indices, data, shape)
+        problem = E.check()
+        if problem is not None:
+            raise r.fail(f"corrupted (log_Z_N: {problem})")
         values = data
-        log_Z = SparseLogBasis(indptr.astype(np.int64), indices, data, (nN, K))
     elif storage == "dense":
-        log_Z = values = r.array("log_Z_N", "f8", (nN, K))
+        E = values = r.array("log_Z_N", "f8", shape)
     else:
         raise r.fail(f"corrupted metadata (unknown basis storage {storage!r})")
     if np.any(np.isnan(values) | (values == np.inf)):
         raise r.fail("corrupted (log_Z_N has NaN or +inf entries)")
+    return E
+
+
+def _decode_basis_fields(r: _Reader, model: LMDP, Q_T: np.ndarray | None, K: int) -> Basis:
+    """A :class:`Basis` from the ``basis`` attrs of a format-2 file (``r`` reads them)."""
+    log_Z = _decode_log_Z(r, r.attr("storage", "str"), (model.N.size, K))
+    values = {name: r.attr(name, typ.rstrip("?"), nullable=typ.endswith("?"), lo=0 if typ[0] in "if" else None)
+              for name, typ in _BASIS_FIELDS.items()}
+    st = r.sub("strategy", arrays=False)
+    kind = st.attr("kind", "str")
+    if kind == "Exact":
+        make = lambda: Exact(st.attr("method", "str"))  # noqa: E731
+    elif kind == "Truncated":
+        make = lambda: Truncated(margin=st.attr("margin", "float", nullable=True),  # noqa: E731
+                                 radius=st.attr("radius", "int", lo=0, nullable=True))
+    else:
+        raise r.fail(f"corrupted metadata (unknown basis strategy {kind!r})")
+    strategy = r.build("basis strategy", make)
+    return r.build("Basis", lambda: Basis(model=model, log_Z_N=log_Z, Q_T=Q_T, strategy=strategy, **values))
+
+
+def _decode_v1_basis(r: _Reader, model: LMDP, Q_T: np.ndarray | None, K: int) -> Basis | None:
+    """The basis of a format-1 ``MultitaskLMDP`` file (attrs ``presolved``, ``truncated``,
+    ``storage``, ``info``), or None when it was not presolved."""
+    if not r.attr("presolved", "bool"):
+        return None
+    storage = r.attr("storage", "str") if "storage" in r.attrs else "dense"
     truncated = r.attr("truncated", "bool")
-    info = _decode_info(r.sub("info"))
-    if info.n_tasks != K:
-        raise r.fail(f"corrupted metadata (presolve info counts {info.n_tasks} tasks, the basis has {K})")
-    return mt._set_presolved(log_Z, info, truncated=truncated)
+    if storage == "entries" and not truncated:
+        raise r.fail("corrupted metadata (a basis stored by its entries is a truncated one)")
+    log_Z = _decode_log_Z(r, storage, (model.N.size, K))
+    info = r.sub("info", arrays=False)
+    if info.attr("n_tasks", "int") != K:
+        raise r.fail(f"corrupted metadata (presolve info counts {info.attrs['n_tasks']} tasks, the basis has {K})")
+    described = info.attr("method", "str")
+    method, _, where = described.partition(" on ")
+    workers = where.split(" ")[0] if where.endswith(" Dask workers") else None
+    if truncated:
+        cut = method.removeprefix("stable (").removesuffix(")").split(" ")
+        if len(cut) != 2 or cut[0] not in ("radius", "margin"):
+            raise r.fail(f"corrupted metadata (a truncated basis of method {described!r})")
+        make = lambda: Truncated(**{cut[0]: float(cut[1]) if cut[0] == "margin" else int(cut[1])})  # noqa: E731
+        method = "stable"
+    else:
+        make = lambda: Exact("stable" if method == "stable" else "auto")  # noqa: E731
+    try:
+        strategy = make()
+        workers = None if workers is None else int(workers)
+    except ValueError as exc:
+        raise r.fail(f"corrupted metadata (basis method {described!r}: {exc})") from exc
+    converged = info.attr("converged", "bool")
+    return r.build("Basis", lambda: Basis(
+        model=model, log_Z_N=log_Z, Q_T=Q_T, strategy=strategy, method=method, tol=None, converged=converged,
+        unconverged=0 if converged else None, sweeps=None, entries=info.attr("entries", "int", lo=0),
+        seconds=info.attr("seconds", "float"), dask_workers=workers))
 
 
-def _decode_info(r: _Reader) -> PresolveInfo:
-    values = {}
-    for f in dataclasses.fields(PresolveInfo):
-        if f.name not in r.attrs and (f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING):
-            continue  # a field added after the file was written, with a default
-        typ = {"str": "str", "float": "float", "int": "int", "bool": "bool"}.get(str(f.type).split(" ")[0])
-        if typ is None:  # a field of another type: take it as stored
-            if f.name not in r.attrs:
-                raise r.fail(f"corrupted metadata (attrs.info.{f.name} missing)")
-            values[f.name] = r.attrs[f.name]
-        else:
-            values[f.name] = r.attr(f.name, typ, nullable="None" in str(f.type))
-    return PresolveInfo(**values)
+def _decode_multitask(r: _Reader) -> MultitaskLMDP:
+    model, Q_T, K = _decode_tasks(r)
+    if r.version == 1:
+        basis = _decode_v1_basis(r, model, Q_T, K)
+    else:
+        basis = None if r.attrs.get("basis", "?") is None else _decode_basis_fields(r.sub("basis", arrays=False), model, Q_T, K)
+    return r.build("MultitaskLMDP", lambda: MultitaskLMDP(model, Q_T) if basis is None else MultitaskLMDP(basis))
 
 
-_DECODERS = {"LMDP": _decode_lmdp, "MDP": _decode_mdp, "Solution": _decode_solution,
+def _decode_basis(r: _Reader) -> Basis:
+    model, Q_T, K = _decode_tasks(r)
+    return _decode_basis_fields(r.sub("basis", arrays=False), model, Q_T, K)
+
+
+_DECODERS = {"LMDP": _decode_lmdp, "MDP": _decode_mdp, "Solution": _decode_solution, "Basis": _decode_basis,
              "MultitaskLMDP": _decode_multitask}

@@ -123,6 +123,79 @@ class Solution:
     discount: float | None = None
     underflow: int = 0
 
+    @classmethod
+    def from_log_z(cls, model: LMDP, log_z, *, converged: bool, n_iter: int, trace=None, method: str,
+                   seconds: float, discount: float | None = None, check: bool = True) -> Solution:
+        """The Solution of ``model`` whose desirability is ``exp(log_z)``: the one constructor of every solver's result.
+
+        It computes ``z``, ``V`` (``V_T = r_T`` exactly, not ``(r_T / tau) tau``), the element-wise
+        residual and the underflow count, and judges ``converged``.
+
+        Parameters
+        ----------
+        model : LMDP
+            The model solved.
+        log_z : array_like
+            ``log z`` of the non-terminal states ``model.N`` (shape ``(|N|,)``), or of every state
+            (shape ``(n,)``; the terminal entries are then ignored): terminal states always get
+            ``log z_T = r_T / temperature``.
+        converged : bool
+            Whether the method met its own tolerance; the result's ``converged`` also requires
+            the element-wise residual to be at most ``ACCEPT_RESIDUAL`` (with ``check``).
+        n_iter : int
+            Iterations of the method.
+        trace : array_like, optional
+            The method's per-iteration convergence measure (default empty).
+        method : str
+            The name the result carries.
+        seconds : float
+            Wall-clock time of the solve.
+        discount : float, optional
+            The discount factor of (3.1.22), or None for the first-exit problem.
+        check : bool
+            Compute the residual (default). In the first-exit form, states that reach no
+            rewarding terminal get ``V = -inf`` exactly; in the discounted form the states whose
+            ``log z`` is not finite. Without it ``residual`` is NaN, ``underflow`` 0 and
+            ``converged`` is the method's own.
+
+        Raises
+        ------
+        ValueError
+            For ``log_z`` of another shape, or a value that overflows the double range
+            (``temperature * log z``).
+        """
+        u_N = np.asarray(log_z, dtype=np.float64)
+        if u_N.shape == (model.n_states,) and model.N.size != model.n_states:
+            u_N = u_N[model.N]
+        if u_N.shape != (model.N.size,):
+            raise ValueError(f"log_z must have shape ({model.N.size},) (the non-terminal states) or "
+                             f"({model.n_states},), got {u_N.shape}")
+        ok = bool(converged)
+        if check:
+            gamma = 1.0 if discount is None else float(discount)
+            valued = _valued_mask(model) if discount is None else np.isfinite(u_N)
+            residual, relative, underflow = _residual(model, u_N, valued, gamma)
+            ok = ok and relative <= ACCEPT_RESIDUAL
+            u_N = np.where(valued, u_N, -np.inf)
+        else:
+            residual, underflow = float("nan"), 0
+        u = np.empty(model.n_states)
+        u[model.N] = u_N
+        u[model.T] = model.rewards[model.T] / model.temperature
+        with np.errstate(under="ignore", over="ignore"):
+            z = np.exp(u)
+            V = u * model.temperature
+        V[model.T] = model.rewards[model.T]  # exactly, not (r / tau) * tau
+        lost = np.flatnonzero(np.isfinite(u) & ~np.isfinite(V))
+        if lost.size:
+            raise ValueError(f"the value overflows the double range in {lost.size} states (temperature "
+                             f"{model.temperature:g} times log z): use a smaller temperature")
+        for arr in (z, V):
+            arr.setflags(write=False)
+        trace = np.zeros(0) if trace is None else np.asarray(trace, dtype=np.float64)
+        return cls(model=model, z=z, V=V, converged=ok, n_iter=int(n_iter), residual=residual, trace=trace,
+                   method=method, seconds=float(seconds), discount=discount, underflow=underflow)
+
     @property
     def log_z(self) -> np.ndarray:
         """``log z = V / temperature`` (3.1.15), finite wherever the value is."""
@@ -539,28 +612,8 @@ def solve(
         impl = _discounted_power if discount is not None and chosen == "power" else _IMPL[chosen]
         iters = int(max_iter) if max_iter is not None else _DEFAULT_MAX_ITER[chosen]
         raw = impl(model, tol=tol, max_iter=iters, callback=callback, gamma=gamma)
-    valued = _valued_mask(model) if discount is None else np.isfinite(raw.u_N)
-    residual, relative, underflow = _residual(model, raw.u_N, valued, gamma)
-    u = np.empty(model.n_states)
-    u[model.N] = raw.u_N
-    u[model.T] = model.rewards[model.T] / model.temperature
-    u[model.N[~valued]] = -np.inf
-    seconds = time.perf_counter() - t0
-    with np.errstate(under="ignore", over="ignore"):
-        z = np.exp(u)
-        V = u * model.temperature
-    V[model.T] = model.rewards[model.T]  # exactly, not (r / tau) * tau
-    lost = np.flatnonzero(np.isfinite(u) & ~np.isfinite(V))
-    if lost.size:
-        raise ValueError(f"the value overflows the double range in {lost.size} states (temperature "
-                         f"{model.temperature:g} times log z): use a smaller temperature")
-    for arr in (z, V):
-        arr.setflags(write=False)
-    return Solution(
-        model=model, z=z, V=V, converged=bool(raw.converged and relative <= ACCEPT_RESIDUAL), n_iter=raw.n_iter,
-        residual=residual,
-        trace=raw.trace, method=chosen, seconds=seconds, discount=discount, underflow=underflow,
-    )
+    return Solution.from_log_z(model, raw.u_N, converged=raw.converged, n_iter=raw.n_iter, trace=raw.trace,
+                               method=chosen, seconds=time.perf_counter() - t0, discount=discount)
 
 
 def _valued_mask(model: LMDP) -> np.ndarray:

@@ -1,0 +1,408 @@
+"""The presolved basis of a multitask LMDP as a value (essay section 4.1, Algorithm 2).
+
+:func:`presolve` solves the basis tasks of a model, ``Z_N = (I - Q_N P_NN)^-1 Q_N P_NT Q_T``,
+with a *strategy* (a small immutable value) and returns a :class:`Basis`: the log
+desirabilities ``log Z_N`` (dense, by entries, or left on a Dask cluster), the tasks they span
+and how they were obtained. Nothing is mutated: :class:`lmdp.MultitaskLMDP` and the hierarchies
+take a basis and only compose it.
+
+The strategies, one private module each (:mod:`lmdp._presolve`):
+
+- :class:`Exact` (default): every entry; one sparse LU and all right-hand sides, log-domain
+  solves where ``z`` underflows.
+- :class:`Truncated`: each task on its region only, ``Truncated(margin=M)`` (competitive, in
+  nats) or ``Truncated(radius=R)`` (hops).
+- :class:`OnDask`: the log-domain solves in blocks of columns on a Dask cluster (optionally
+  truncated), gathered or kept there.
+
+Examples
+--------
+>>> import lmdp
+>>> model = lmdp.GridWorld.named("paper").to_lmdp()
+>>> basis = lmdp.presolve(model)
+>>> basis.n_tasks == model.T.size, basis.converged, basis.log_Z_N.flags.writeable
+(True, True, False)
+>>> sol = lmdp.MultitaskLMDP(basis).solve_task(model.rewards[model.T])
+>>> bool(abs(sol.V[0] - lmdp.solve(model).V[0]) < 1e-8)
+True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Any, Optional, Tuple, Union
+
+import numpy as np
+import scipy.sparse as sp
+
+from ._callbacks import notifier
+from ._presolve import Exact, OnDask, Truncated
+from .model import LMDP
+
+__all__ = ["Basis", "Exact", "OnDask", "SparseLogBasis", "Truncated", "presolve"]
+
+Strategy = Union[Exact, Truncated, OnDask]
+
+
+def _index_type(n_tasks: int):
+    """Task indices fit 4 bytes for any realistic basis: 12 bytes per stored entry."""
+    return np.int32 if n_tasks < 2**31 else np.int64
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """A read-only view of ``a`` (the array itself is not copied)."""
+    v = a.view()
+    v.setflags(write=False)
+    return v
+
+
+@dataclass(frozen=True, eq=False)
+class SparseLogBasis:
+    """A truncated basis stored by its entries: ``log Z_N`` row by row (CSR), ``-inf`` elsewhere.
+
+    The entries are the logs themselves, so a stored 0 is ``z = 1``, not a missing entry. The
+    arrays are read-only views of those given (not copies).
+
+    Attributes
+    ----------
+    indptr, indices, data : ndarray
+        CSR by state: row ``i``'s tasks are ``indices[indptr[i]:indptr[i+1]]`` (int32) and
+        their ``log z`` values ``data[...]``: 12 bytes per entry.
+    shape : tuple of int
+        ``(|N|, K)``.
+    """
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+    shape: Tuple[int, int]
+
+    def __post_init__(self):
+        for name in ("indptr", "indices", "data"):
+            object.__setattr__(self, name, _frozen(np.asarray(getattr(self, name))))
+        object.__setattr__(self, "shape", tuple(int(x) for x in self.shape))
+
+    @classmethod
+    def from_csc(cls, col_ptr, rows, vals, shape) -> SparseLogBasis:
+        """From the CSC structure of :func:`lmdp._positive.solve_basis` (tasks as columns)."""
+        pos = sp.csc_matrix((np.arange(1, vals.size + 1, dtype=np.int64), rows, col_ptr), shape=shape).tocsr()
+        pos.sort_indices()
+        return cls(pos.indptr.astype(np.int64), pos.indices.astype(_index_type(shape[1])), vals[pos.data - 1], shape)
+
+    @classmethod
+    def from_dense(cls, L: np.ndarray) -> SparseLogBasis:
+        """The finite entries of a dense ``log Z_N``."""
+        rows, cols = np.nonzero(np.isfinite(L))
+        indptr = np.zeros(L.shape[0] + 1, np.int64)
+        np.cumsum(np.bincount(rows, minlength=L.shape[0]), out=indptr[1:])
+        return cls(indptr, cols.astype(_index_type(L.shape[1])), L[rows, cols].astype(np.float64), L.shape)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.indptr.nbytes + self.indices.nbytes + self.data.nbytes)
+
+    @property
+    def nnz(self) -> int:
+        return int(self.data.size)
+
+    def rows(self) -> np.ndarray:
+        """The row of every entry."""
+        return np.repeat(np.arange(self.shape[0]), np.diff(self.indptr))
+
+    def row_reduce(self, ufunc, values: np.ndarray, empty: float) -> np.ndarray:
+        """``ufunc.reduce`` of ``values`` (one per entry) over each row; ``empty`` for empty rows."""
+        out = np.full(self.shape[0], empty)
+        full = np.flatnonzero(np.diff(self.indptr))
+        if full.size:
+            out[full] = ufunc.reduceat(values, self.indptr[full])
+        return out
+
+    def _entries_of(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions of the entries of ``rows`` (in order) and, for each, its index in ``rows``."""
+        counts = self.indptr[rows + 1] - self.indptr[rows]
+        at = np.repeat(self.indptr[rows] - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        return at, np.repeat(np.arange(rows.size), counts)
+
+    def signed_logsumexp(self, rows: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """``log(sum_k w_k exp(log Z_N[i, k]))`` for the given rows, weights of any sign, from the
+        entries alone (``-inf`` where the sum is not positive)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        at, owner = self._entries_of(rows)
+        wk = w[self.indices[at]]
+        keep = wk != 0
+        at, owner, wk = at[keep], owner[keep], wk[keep]
+        x = self.data[at]
+        mx = np.full(rows.size, -np.inf)
+        np.maximum.at(mx, owner, x)
+        safe = np.where(np.isfinite(mx), mx, 0.0)
+        acc = np.zeros(rows.size)
+        with np.errstate(under="ignore"):
+            np.add.at(acc, owner, wk * np.exp(x - safe[owner]))
+        with np.errstate(divide="ignore"):
+            return np.where(acc > 0, safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
+
+    def toarray(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """The dense ``log Z_N`` (``-inf`` off the entries), or only the given rows."""
+        if rows is None:
+            out = np.full(self.shape, -np.inf)
+            out[self.rows(), self.indices] = self.data
+            return out
+        rows = np.asarray(rows, dtype=np.int64)
+        at, owner = self._entries_of(rows)
+        out = np.full((rows.size, self.shape[1]), -np.inf)
+        out[owner, self.indices[at]] = self.data[at]
+        return out
+
+    def check(self) -> Optional[str]:
+        """What is wrong with the structure (a row pointer that does not fit the entries, task
+        indices out of range or not increasing within a row), or None."""
+        indptr, indices, n, K = self.indptr, self.indices, self.shape[0], self.shape[1]
+        if indptr.shape != (n + 1,) or indices.shape != self.data.shape or self.data.ndim != 1:
+            return f"indptr of {indptr.size} entries for {n} rows, {indices.size} indices for {self.data.size} values"
+        if indptr[0] != 0 or indptr[-1] != self.data.size or np.any(np.diff(indptr) < 0):
+            return "indptr is not a CSR row pointer of its entries"
+        if self.data.size and (indices.min() < 0 or indices.max() >= K):
+            return f"task indices outside 0..{K - 1}"
+        step = np.diff(indices.astype(np.int64))
+        row_start = np.zeros(self.data.size, bool)
+        row_start[indptr[:-1][np.diff(indptr) > 0]] = True
+        if np.any((step <= 0) & ~row_start[1:]):
+            return "task indices not strictly increasing within a row"
+        return None
+
+
+def check_tasks(Q_T, n_terminal: int) -> np.ndarray | None:
+    """``Q_T`` as a read-only float64 ``(n_terminal, K)`` array of exponentiated terminal rewards,
+    or None for the identity (given as None)."""
+    if Q_T is None:
+        return None
+    Q = np.array(Q_T.toarray() if sp.issparse(Q_T) else Q_T, dtype=np.float64)
+    if Q.ndim != 2 or Q.shape[0] != n_terminal or Q.shape[1] == 0:
+        raise ValueError(f"basis must have shape ({n_terminal}, K) with K >= 1 (one row per terminal state), "
+                         f"got {Q.shape}")
+    if not np.all(np.isfinite(Q)) or np.any(Q < 0):
+        raise ValueError("basis entries must be finite and non-negative (they are exp(r_T))")
+    Q.setflags(write=False)
+    return Q
+
+
+@dataclass(frozen=True, eq=False)
+class Basis:
+    """A presolved multitask basis (Algorithm 2): an immutable value, made by :func:`presolve`.
+
+    Attributes
+    ----------
+    model : LMDP
+        Passive dynamics and non-terminal rewards shared by every task.
+    log_Z_N : ndarray, SparseLogBasis or dask.array.Array
+        ``log Z_N``, shape ``(|N|, K)``: column ``k`` is ``log z_N`` of basis task ``k``,
+        element-wise accurate where ``Z_N`` itself underflows (``-inf`` where ``z = 0``). Dense
+        (a read-only array), by its entries for a truncated basis (:class:`SparseLogBasis`), or
+        left on a Dask cluster (``OnDask(keep="dask")``; :meth:`gather` brings it back).
+    Q_T : ndarray or None
+        The tasks it spans, ``(|T|, K)``: each column the exponentiated terminal rewards of one
+        task (read-only); None for the identity (task ``k`` rewards terminal ``T[k]`` alone).
+    strategy : Exact or Truncated
+        What was solved (an :class:`OnDask` presolve records the strategy it ran).
+    method : str
+        How: ``"direct"`` (one sparse LU), ``"stable"`` (log-domain solves) or
+        ``"direct+stable"`` (the LU, and log-domain solves for the tasks it got wrong).
+    tol : float or None
+        Tolerance of the log-domain solves (None: not recorded, a file of format 1).
+    converged : bool
+        Every solve met the tolerance.
+    unconverged : int or None
+        Solves that did not: basis tasks, and the solve of all tasks together that a margin
+        truncation makes (None: not recorded).
+    sweeps : int or None
+        Most Gauss-Seidel sweeps of any block of tasks (0 for ``direct``; None: not recorded).
+    entries : int
+        Entries of ``log Z_N`` that are finite (``z > 0``): the basis's real size.
+    seconds : float
+        Wall-clock time of the presolve.
+    dask_workers : int or None
+        The Dask workers that solved it, or None (solved on this machine).
+
+    Notes
+    -----
+    The constructor validates the fields (shapes against the model, no NaN or ``+inf`` in a
+    local ``log Z_N``) and stores read-only views of the arrays, not copies: arrays passed in
+    must not be changed afterwards. Replace fields with :func:`dataclasses.replace`.
+    """
+
+    model: LMDP
+    log_Z_N: Any = field(repr=False)
+    Q_T: Optional[np.ndarray] = field(default=None, repr=False)
+    strategy: Union[Exact, Truncated] = Exact()
+    method: str = "direct"
+    tol: Optional[float] = None
+    converged: bool = True
+    unconverged: Optional[int] = 0
+    sweeps: Optional[int] = 0
+    entries: int = 0
+    seconds: float = 0.0
+    dask_workers: Optional[int] = None
+    _inputs: tuple = field(default=(), repr=False)  # what a basis kept on a cluster needs to recompute a block
+
+    def __post_init__(self):
+        m = self.model
+        if not isinstance(m, LMDP):
+            raise TypeError(f"model must be an lmdp.LMDP, got {type(m).__name__}")
+        if m.T.size == 0:
+            raise ValueError("a multitask basis needs terminal states: the model has none")
+        object.__setattr__(self, "Q_T", check_tasks(self.Q_T, m.T.size))
+        if not isinstance(self.strategy, (Exact, Truncated)):
+            raise TypeError(f"strategy must be an lmdp.Exact or lmdp.Truncated, got {type(self.strategy).__name__}")
+        K = m.T.size if self.Q_T is None else self.Q_T.shape[1]
+        L = self.log_Z_N
+        if isinstance(L, SparseLogBasis):
+            values, problem = L.data, L.check()
+        elif hasattr(L, "compute"):  # a dask array: its values stay on the cluster
+            values, problem = None, None
+        else:
+            L = np.asarray(L)
+            if L.dtype != np.float64:
+                raise TypeError(f"log_Z_N must hold float64, got {L.dtype}")
+            values, problem = L, None
+            object.__setattr__(self, "log_Z_N", _frozen(L))
+        if tuple(np.shape(L)) != (m.N.size, K):
+            problem = f"shape {tuple(np.shape(L))}, expected {(m.N.size, K)} (non-terminal states, basis tasks)"
+        if problem is None and values is not None:
+            bad = np.isnan(values) | (values == np.inf)
+            if bad.any():
+                cols = np.unique(L.indices[bad]) if isinstance(L, SparseLogBasis) else np.flatnonzero(bad.any(axis=0))
+                problem = f"NaN or +inf entries in {cols.size} basis tasks, first: {cols[:5].tolist()}"
+        if problem is not None:
+            raise ValueError(f"log_Z_N is not a basis of this model: {problem}")
+        for name in ("entries", "unconverged", "sweeps", "dask_workers"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 0):
+                raise ValueError(f"{name} must be a count >= 0 (or None), got {v!r}")
+        object.__setattr__(self, "converged", bool(self.converged))
+        object.__setattr__(self, "seconds", float(self.seconds))
+
+    @property
+    def n_tasks(self) -> int:
+        """Number of basis tasks ``K``."""
+        return int(np.shape(self.log_Z_N)[1])
+
+    @property
+    def identity(self) -> bool:
+        """Whether the tasks are the identity (``Q_T`` None: one per terminal state)."""
+        return self.Q_T is None
+
+    @property
+    def truncated(self) -> bool:
+        """Whether the basis was truncated (a :class:`Truncated` strategy): an approximate basis."""
+        return isinstance(self.strategy, Truncated)
+
+    @property
+    def on_cluster(self) -> bool:
+        """Whether ``log_Z_N`` was left on a Dask cluster (``OnDask(keep="dask")``)."""
+        return hasattr(self.log_Z_N, "compute")
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes of the stored ``log Z_N`` (on the cluster, for a basis kept there)."""
+        return int(self.log_Z_N.nbytes)
+
+    @property
+    def description(self) -> str:
+        """The method in words: ``"direct"``, ``"stable (margin 20)"``, ``"stable on 4 Dask workers"``, ..."""
+        out = f"stable ({self.strategy.label})" if self.truncated else self.method
+        return out if self.dask_workers is None else f"{out} on {self.dask_workers} Dask workers"
+
+    def toarray(self) -> np.ndarray:
+        """The dense ``log Z_N`` (built from the entries of a truncated basis; computed from the
+        cluster for a basis kept there)."""
+        L = self.log_Z_N
+        if isinstance(L, SparseLogBasis):
+            return L.toarray()
+        if self.on_cluster:
+            from ._presolve.dask import compute
+
+            return compute(L)
+        return L
+
+    def gather(self) -> Basis:
+        """A basis kept on a Dask cluster, brought into local memory (the same basis otherwise)."""
+        if not self.on_cluster:
+            return self
+        return dataclasses.replace(self, log_Z_N=self.toarray(), _inputs=())
+
+
+def presolve(model: LMDP, strategy: Strategy = Exact(), *, Q_T=None, tol: float = 1e-10, workers: int | None = None,
+             callback=None) -> Basis:
+    """Solve every basis task of ``model``: ``Z_N = (I - Q_N P_NN)^-1 Q_N P_NT Q_T`` (Algorithm 2).
+
+    Parameters
+    ----------
+    model : LMDP
+        Passive dynamics and non-terminal rewards shared by every task (its own terminal
+        rewards are ignored). Transition rewards are supported.
+    strategy : Exact, Truncated or OnDask
+        How (see the module notes): ``Exact()`` (default), ``Truncated(margin=...)`` or
+        ``Truncated(radius=...)``, ``OnDask(client, keep=..., truncation=...)``.
+    Q_T : array_like, shape (n_terminal, K), optional
+        The tasks: each column the exponentiated terminal rewards ``q_T`` of one basis task,
+        non-negative. Default the identity: task ``k`` rewards terminal ``T[k]`` alone (reward
+        0 there, ``-inf`` at the others).
+    tol : float
+        Tolerance of the log-domain solves.
+    workers : int, optional
+        Threads for the log-domain solves, each taking a block of basis columns (default: the
+        CPUs this process may use). Not with :class:`OnDask`.
+    callback : callable, optional
+        ``callback(progress)`` with an :class:`lmdp.Progress` (stage ``"presolve"``, ``done``
+        and ``total`` blocks of basis columns) as blocks finish; the return value is ignored.
+        The older ``callback(done, total)`` still works, with a ``DeprecationWarning``.
+
+    Returns
+    -------
+    Basis
+
+    Raises
+    ------
+    ValueError
+        For a model without terminal states, bad tasks, ``tol`` or ``workers``.
+    TypeError
+        For a strategy that is none of the three.
+    lmdp.distributed.PresolveError
+        When an :class:`OnDask` presolve loses its workers too often; nothing is returned.
+
+    Examples
+    --------
+    >>> import lmdp
+    >>> model = lmdp.GridWorld.named("paper").to_lmdp()
+    >>> lmdp.presolve(model, lmdp.Truncated(margin=20)).description
+    'stable (margin 20)'
+    """
+    return presolve_with(model, strategy, Q_T=Q_T, tol=tol, workers=workers,
+                         notify=None if callback is None else notifier(callback, "presolve"))
+
+
+def presolve_with(model: LMDP, strategy: Strategy, *, Q_T=None, tol: float = 1e-10, workers: int | None = None,
+                  notify=None) -> Basis:
+    """:func:`presolve` with the callback already a ``notify(done, total)`` (or None)."""
+    if not isinstance(model, LMDP):
+        raise TypeError(f"model must be an lmdp.LMDP, got {type(model).__name__}")
+    if model.T.size == 0:
+        raise ValueError("a multitask basis needs terminal states: the model has none")
+    Q = check_tasks(Q_T, model.T.size)
+    if not isinstance(strategy, (Exact, Truncated, OnDask)):
+        raise TypeError(f"strategy must be lmdp.Exact(), lmdp.Truncated(...) or lmdp.OnDask(client), "
+                        f"got {type(strategy).__name__}")
+    if isinstance(tol, (bool, np.bool_, str)) or not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    if workers is not None and (isinstance(workers, (bool, np.bool_)) or int(workers) != workers or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    t0 = time.perf_counter()
+    raw = strategy._solve(model, Q, tol=float(tol), workers=workers, notify=notify)
+    log_Z = raw.log_X
+    if isinstance(log_Z, tuple):  # the CSC structure of a truncated basis
+        log_Z = SparseLogBasis.from_csc(*log_Z, shape=(model.N.size, model.T.size if Q is None else Q.shape[1]))
+    return Basis(model=model, log_Z_N=log_Z, Q_T=Q, strategy=raw.strategy, method=raw.method, tol=float(tol),
+                 converged=raw.unconverged == 0, unconverged=raw.unconverged, sweeps=raw.sweeps, entries=raw.entries,
+                 seconds=time.perf_counter() - t0, dask_workers=raw.dask_workers, _inputs=raw.inputs)

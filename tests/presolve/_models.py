@@ -1,0 +1,40 @@
+"""Small models shared by the strategy tests."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lmdp.domains import GridWorld
+from lmdp.model import LMDP
+from lmdp.solve import solve
+
+
+def random_model(seed: int, n: int = 9, n_T: int = 3) -> LMDP:
+    rng = np.random.default_rng(seed)
+    P = rng.random((n, n)) * (rng.random((n, n)) < 0.6)
+    P[: n - n_T, n - n_T:] += 0.05  # every non-terminal state can end
+    terminal = np.arange(n) >= n - n_T
+    P[terminal] = 0.0
+    P[terminal, terminal] = 1.0
+    P /= P.sum(axis=1, keepdims=True)
+    r = np.where(terminal, 0.0, -rng.uniform(0.1, 2, n))
+    return LMDP(P, r, terminal, temperature=float(rng.uniform(0.5, 2)))
+
+
+def goals_grid(size: int, k: int, seed: int) -> GridWorld:
+    rng = np.random.default_rng(seed)
+    cells = np.full((size, size), ".")
+    cells.flat[rng.choice(size * size, size=k, replace=False)] = "$"
+    return GridWorld.from_text("\n".join("".join(r) for r in cells))
+
+
+def flat_columns(model: LMDP, Q_T: np.ndarray | None = None) -> np.ndarray:
+    """``log Z_N`` by one flat Newton solve per basis task (the reference)."""
+    K = model.T.size if Q_T is None else Q_T.shape[1]
+    out = np.empty((model.N.size, K))
+    for k in range(K):
+        q = np.eye(model.T.size)[:, k] if Q_T is None else Q_T[:, k]
+        with np.errstate(divide="ignore"):
+            r_T = np.log(q) * model.temperature
+        out[:, k] = solve(model.with_terminal_rewards(r_T), method="newton", tol=1e-14).V[model.N] / model.temperature
+    return out
