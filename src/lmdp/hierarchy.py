@@ -415,6 +415,7 @@ class HierarchicalLMDP(_Hierarchy):
 
     @property
     def bases(self) -> tuple[Basis, ...]:
+        """The exact basis of every layer, bottom first (empty before :meth:`presolve`)."""
         return tuple(layer.multitask.basis for layer in self.layers if layer.multitask is not None)
 
     def _models(self) -> list[LMDP]:
@@ -584,6 +585,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
 
     @property
     def bases(self) -> tuple[Basis, ...]:
+        """``(basis,)``: the local basis of the base layer (empty before :meth:`presolve`)."""
         return () if self.basis is None else (self.basis,)
 
     def _models(self) -> list[LMDP]:

@@ -31,10 +31,10 @@ class Truncated:
         that step into its terminal). The values near the boundary of a neighbourhood are
         slightly low (paths that leave it are cut).
 
-    At least one of them; with both, a state must pass both tests.
-
     Notes
     -----
+    At least one of ``margin`` and ``radius``; with both, a state must pass both tests.
+
     With ``margin``, task ``k``'s region grows from its terminal and a state joins it when a
     lower bound of ``z_k`` there is at least ``exp(-margin) z_all`` (first the bound of one
     sweep, then, for the states that failed, one update from the solved region). If beyond the
