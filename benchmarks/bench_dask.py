@@ -60,15 +60,15 @@ def main() -> None:
 
     model = grid_with_goals(a.size, a.tasks).to_lmdp()
     warm = grid_with_goals(30, 4).to_lmdp()
-    lmdp.MultitaskLMDP(warm).presolve(method="stable")
+    lmdp.presolve(warm, lmdp.Exact("stable"))
     presolve_before(warm)
     K, n = model.T.size, model.N.size
     print(f"# {a.size} x {a.size} grid, {model.n_states:,} states, K = {K} basis tasks; "
           f"{os.cpu_count()} CPUs; median of 1 run each (every configuration takes tens of seconds)")
     t_before, ref = median_time(lambda: presolve_before(model), repeat=1, warmup=0)
-    t_one, one = median_time(lambda: lmdp.MultitaskLMDP(model).presolve(method="stable", workers=1), repeat=1,
+    t_one, one = median_time(lambda: lmdp.MultitaskLMDP(lmdp.presolve(model, lmdp.Exact("stable"), workers=1)), repeat=1,
                              warmup=0)
-    t_all, _ = median_time(lambda: lmdp.MultitaskLMDP(model).presolve(method="stable"), repeat=1, warmup=0)
+    t_all, _ = median_time(lambda: lmdp.presolve(model, lmdp.Exact("stable")), repeat=1, warmup=0)
     same = np.array_equal(one.log_Z_N, ref)
     print(f"serial, before Dask support (Python loop of solves): {t_before:.2f} s")
     print(f"serial now, 1 thread: {t_one:.2f} s -> {t_before / t_one:.2f}x of before (target >= 1: no slower); "
@@ -77,13 +77,13 @@ def main() -> None:
     times, kept_times = {}, {}
     for workers in (1, 2):
         with cluster(workers=workers) as client:
-            lmdp.MultitaskLMDP(warm).presolve(client=client)  # workers load the compiled kernels
+            lmdp.presolve(warm, lmdp.OnDask(client))  # workers load the compiled kernels
             t = time.perf_counter()
-            mt = lmdp.MultitaskLMDP(model).presolve(client=client)
+            mt = lmdp.MultitaskLMDP(lmdp.presolve(model, lmdp.OnDask(client)))
             times[workers] = time.perf_counter() - t
             err = float(np.max(np.abs(np.where(np.isfinite(ref), mt.log_Z_N - ref, 0.0))))
             t = time.perf_counter()
-            kept = lmdp.MultitaskLMDP(model).presolve(client=client, keep="dask")
+            kept = lmdp.MultitaskLMDP(lmdp.presolve(model, lmdp.OnDask(client, keep="dask")))
             kept_times[workers] = time.perf_counter() - t
             del kept
             print(f"Dask, {workers} worker process{'es' if workers > 1 else ''} (1 thread each): {times[workers]:.2f} s "

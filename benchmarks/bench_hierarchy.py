@@ -42,7 +42,7 @@ def main() -> None:
         if m <= a.flat_max:
             aug = augment(g.to_lmdp(), h.sites)
             t = time.perf_counter()
-            lmdp.MultitaskLMDP(aug).presolve(method="stable")
+            lmdp.presolve(aug, lmdp.Exact("stable"))
             t_flat = time.perf_counter() - t
         rows.append((g.n_states, h.sites.size, h.radius, h.presolve_seconds, h.basis_entries, t_flat, g, h))
         print(f"n = {g.n_states:>9,}  subtasks {h.sites.size:>6,}  radius {h.radius}  hierarchy presolve "
@@ -58,7 +58,7 @@ def main() -> None:
         print(f"fitted exponent, flat basis presolve: {fit(*zip(*flat)):.2f}")
     n, _, _, _, _, _, g, h = rows[-1]
     t = time.perf_counter()
-    runs = [h.run(seed=s) for s in range(a.runs)]
+    runs = [h.run(rng=s) for s in range(a.runs)]
     wall = time.perf_counter() - t
     print(f"HLMDP on rooms({sizes[-1]}, 9), {n:,} cells: {sum(r.reached_goal for r in runs)} of {a.runs} runs reach "
           f"the goal, mean {np.mean([r.steps for r in runs]):.0f} steps, {wall / a.runs:.3f} s per run")

@@ -39,8 +39,8 @@ def main() -> None:
     g = grid_with_goals(a.size, a.tasks)
     model = g.to_lmdp()
     lmdp.solve(model)  # kernels loaded, log system cached
-    t_pre, mt = median_time(lambda: lmdp.MultitaskLMDP(model).presolve(), repeat=1)
-    t_one, _ = median_time(lambda: lmdp.MultitaskLMDP(model).presolve(workers=1), repeat=1)
+    t_pre, mt = median_time(lambda: lmdp.MultitaskLMDP(lmdp.presolve(model)), repeat=1)
+    t_one, _ = median_time(lambda: lmdp.presolve(model, workers=1), repeat=1)
     # K separate flat solves of the basis tasks (each: one terminal rewarding, the others -inf)
     K = mt.n_tasks
     probe = min(K, 10)
@@ -66,7 +66,7 @@ def main() -> None:
     t_margin = {}
     for label, kw in (("margin 50 nats", {"margin": 50}), ("margin 30 nats", {"margin": 30}),
                       ("radius 160 hops", {"radius": 160})):
-        t_loc, loc = median_time(lambda: lmdp.MultitaskLMDP(model).presolve(**kw), repeat=3)
+        t_loc, loc = median_time(lambda: lmdp.MultitaskLMDP(lmdp.presolve(model, lmdp.Truncated(**kw))), repeat=3)
         t_margin[label] = t_loc
         t_c, s_loc = median_time(lambda: loc.solve_task(r_T, check=False), repeat=9)
         t_margin[label + " composition"] = t_c
@@ -85,7 +85,7 @@ def main() -> None:
           f"{t_flat / t_margin['margin 50 nats composition']:.1f}x")
     for name, grid in (("paper", lmdp.GridWorld.named("paper")), ("rooms(10, 9)", lmdp.GridWorld.rooms(10, 9, seed=3))):
         h = lmdp.HierarchicalLMDP.from_grid(grid).presolve()
-        runs = [h.run(seed=s) for s in range(a.runs)]
+        runs = [h.run(rng=s) for s in range(a.runs)]
         print(f"HLMDP on {name} ({grid.shape[0]} x {grid.shape[1]}, {h.layers[0].n_subtasks} subtasks): "
               f"{sum(r.reached_goal for r in runs)} of {a.runs} runs reach the goal, mean {np.mean([r.steps for r in runs]):.0f} "
               f"steps, presolve {h.presolve_seconds:.2f} s")
