@@ -11,6 +11,12 @@ layer below leave - through which subtask state, or which terminal state?
 written. :class:`LocalHierarchicalLMDP` is the scalable form of section 4.3: each basis task
 is solved on its neighbourhood only, the layer above is composed from that basis, and the
 base policy is evaluated lazily where the agent is.
+
+Both share one interface: construction builds the layers (cheap; ``from_grid`` passes the grid
+to the constructor), ``presolve(tol=1e-11, workers=None, client=None, callback=None)`` solves
+every layer's :class:`lmdp.Basis` (``bases``) and returns the object, and ``run(r_T=None, *,
+start=None, rng=None, max_steps=100_000)`` samples one episode, only once presolved (else a
+``ValueError``: ``run`` never presolves by itself).
 """
 
 from __future__ import annotations
