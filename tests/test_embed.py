@@ -1,4 +1,4 @@
-"""embed / decode / evaluate_policy: (E1) on random MDPs, hand-computed cases, grids, errors."""
+"""embed / decode / planning.evaluate_policy: (E1) on random MDPs, hand-computed cases, grids, errors."""
 
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ from hypothesis import strategies as st
 from scipy.special import logsumexp
 
 from lmdp.domains import GridWorld
-from lmdp.embed import DECODE_RTOL, EmbeddingReport, EmbeddingWarning, decode, embed, evaluate_policy
+from lmdp.embed import DECODE_RTOL, EmbeddingReport, EmbeddingWarning, decode, embed
 from lmdp.mdp import MDP
 from lmdp.model import LMDP
-from lmdp.planning import policy_iteration, value_iteration
+from lmdp.planning import evaluate_policy, policy_iteration, value_iteration
 from lmdp.solve import solve
 
 
@@ -536,6 +536,19 @@ def test_evaluate_policy_errors():
         evaluate_policy(mdp, [2, 0, 0])
     with pytest.raises(ValueError, match="evaluate_policy needs an lmdp.MDP"):
         evaluate_policy(sp.eye(3), [0, 0, 0])
+
+
+def test_embed_evaluate_policy_is_a_deprecated_alias():
+    import importlib
+
+    module = importlib.import_module("lmdp.embed")  # lmdp.embed is the function
+    with pytest.warns(DeprecationWarning, match="lmdp.planning.evaluate_policy"):
+        alias = module.evaluate_policy
+    assert alias is evaluate_policy
+    with pytest.warns(DeprecationWarning):
+        from lmdp.embed import evaluate_policy as again  # noqa: F401
+    with pytest.raises(AttributeError):
+        module.no_such_name  # noqa: B018
 
 
 def test_report_repr_and_decode_on_terminals():

@@ -125,6 +125,18 @@ def check_number(name: str, v, lo: float, hi: float, *, lo_open: bool = False) -
     return x
 
 
+def check_mdp(mdp, what: str):
+    """``mdp`` if it is an :class:`lmdp.MDP`, else a ValueError saying how to build one (``what``: the caller)."""
+    from .mdp import MDP
+
+    if not isinstance(mdp, MDP):
+        raise ValueError(
+            f"{what} needs an lmdp.MDP, got {type(mdp).__name__}; build one with lmdp.MDP(P, R, terminal, "
+            "discount=...) or lmdp.from_gymnasium(env)"
+        )
+    return mdp
+
+
 def check_count(name: str, v, lo: int) -> int:
     """``v`` as an int ``>= lo`` (an integer type, not a float), else a ValueError naming it."""
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < lo:

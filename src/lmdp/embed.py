@@ -10,7 +10,7 @@ control ``u = p_a = P(.|s, a)``, costs exactly what it costs in the MDP:
 
 (with temperature ``tau``, ``q(s) + tau KL(p_a || p) = l(s, a)``). The LMDP is then a relaxation of the MDP (every MDP action is a feasible control at the same
 cost), solved by one linear system, and its policy is mapped back to actions by
-:func:`decode`. :func:`evaluate_policy` gives the exact value of the decoded policy on the MDP.
+:func:`decode`. :func:`lmdp.planning.evaluate_policy` gives the exact value of the decoded policy on the MDP.
 By default :func:`embed` chooses ``tau`` from the MDP's rewards (a short search, see its notes),
 and :func:`decode` warns (:class:`EmbeddingWarning`) when its policy is far from the MDP optimum.
 """
@@ -23,17 +23,17 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from numba import njit
 
-from ._validate import check_number
+from ._validate import check_mdp, check_number
 from ._validate import first as _first
 from .mdp import MDP
 from .model import LMDP
+from .planning import evaluate_policy as _evaluate_policy
 from .planning import policy_iteration, value_iteration
 from .solve import Solution, solve
 
-__all__ = ["EmbeddingReport", "EmbeddingWarning", "embed", "decode", "evaluate_policy"]
+__all__ = ["EmbeddingReport", "EmbeddingWarning", "embed", "decode"]
 
 #: Passive log-probabilities below this (``exp`` would be subnormal or 0) are carried by
 #: transition rewards on a uniform passive row instead (see :func:`embed`, notes).
@@ -393,15 +393,6 @@ class EmbeddingReport:
         )
 
 
-def _check_mdp(mdp, what: str) -> MDP:
-    if not isinstance(mdp, MDP):
-        raise ValueError(
-            f"{what} needs an lmdp.MDP, got {type(mdp).__name__}; build one with lmdp.MDP(P, R, terminal, "
-            "discount=...) or lmdp.from_gymnasium(env)"
-        )
-    return mdp
-
-
 def embed(mdp: MDP, *, temperature: float | str = "auto", tol: float = 1e-9, prune_dominated: bool = True,
           start=None, return_report: bool = False):
     """Embed an MDP in an LMDP (Todorov 2009): passive dynamics and state costs per state.
@@ -508,7 +499,7 @@ def embed(mdp: MDP, *, temperature: float | str = "auto", tol: float = 1e-9, pru
     are), it tries ``tau_k = r 10^(-k/2)`` for ``k = 0, 1, ..., 12`` (half-decade rungs from
     ``r`` down six decades: ``LADDER_PER_DECADE``, ``LADDER_DECADES``), largest first. At each
     it solves the LMDP (:func:`lmdp.solve`, ``discount=`` the MDP's when below 1), decodes
-    (``rule="kl"``) and evaluates the policy exactly (:func:`evaluate_policy`). It stops at the
+    (``rule="kl"``) and evaluates the policy exactly (:func:`lmdp.planning.evaluate_policy`). It stops at the
     first temperature whose policy is optimal on the MDP (greedy on its own value, to ``1e-9``
     relative). Otherwise it keeps the temperature whose policy has the largest value at
     ``start`` and refines around the best so far three times (``LADDER_REFINE``), at
@@ -551,7 +542,7 @@ def embed(mdp: MDP, *, temperature: float | str = "auto", tol: float = 1e-9, pru
     (1.0, ((1.0, -1.0),), True)
     """
     t0 = time.perf_counter()
-    mdp = _check_mdp(mdp, "embed")
+    mdp = check_mdp(mdp, "embed")
     tol = check_number("tol", tol, 0.0, np.inf, lo_open=True)
     if not np.isfinite(tol):
         raise ValueError(f"tol must be a positive finite number, got {tol!r}")
@@ -741,7 +732,7 @@ def _rung(mdp: MDP, tau: float, tol: float, prune: bool, d0: np.ndarray):
             warnings.simplefilter("ignore")
             sol = solve(model, discount=rep.discount)
             pol = decode(sol, mdp, check=False)
-            V = evaluate_policy(mdp, pol)
+            V = _evaluate_policy(mdp, pol)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         return exc
     value = _at(d0, V)
@@ -796,7 +787,7 @@ def _search(mdp: MDP, d0: np.ndarray, tol: float, prune: bool) -> tuple[LMDP, Em
 
 def _warn_if_far(mdp: MDP, action: np.ndarray, d0: np.ndarray, tau: float) -> None:
     """:class:`EmbeddingWarning` when the decoded policy is far from the MDP optimum at ``d0``."""
-    V = evaluate_policy(mdp, action)
+    V = _evaluate_policy(mdp, action)
     if _is_optimal(mdp, V):
         return
     Vstar = _optimal_values(mdp, action, V)
@@ -881,7 +872,7 @@ def decode(solution: Solution, mdp: MDP, *, rule: str = "kl", start=None, check:
     -----
     EmbeddingWarning
         With ``check``, when the decoded policy's value at the start states,
-        ``V_pi = sum_s d0(s) V_pi(s)`` (:func:`evaluate_policy`), falls short of the MDP's optimum
+        ``V_pi = sum_s d0(s) V_pi(s)`` (:func:`lmdp.planning.evaluate_policy`), falls short of the MDP's optimum
         ``V* = sum_s d0(s) V*(s)`` (policy iteration started from the decoded policy) by more than
         ``DECODE_RTOL * |V*|`` (5 %, plus ``1e-9 (1 + |V*|)`` for round-off). The message gives
         both values and the gap. The usual cause is a temperature too high for the rewards
@@ -917,7 +908,7 @@ def decode(solution: Solution, mdp: MDP, *, rule: str = "kl", start=None, check:
     >>> decode(lmdp.solve(embed(mdp)), mdp).tolist()
     [0, 0, 0]
     """
-    mdp = _check_mdp(mdp, "decode")
+    mdp = check_mdp(mdp, "decode")
     if not isinstance(solution, Solution):
         raise ValueError(f"solution must be an lmdp.Solution (from lmdp.solve), got {type(solution).__name__}")
     model = solution.model
@@ -959,117 +950,9 @@ def _decode_by_kl(solution: Solution, mdp: MDP, g: float) -> np.ndarray:
     return action
 
 
-def evaluate_policy(mdp: MDP, policy) -> np.ndarray:
-    """The exact value of a deterministic policy on an MDP.
-
-    Parameters
-    ----------
-    mdp : MDP
-    policy : array_like of int, shape (S,)
-        An action per state (ignored on terminal states).
-
-    Returns
-    -------
-    ndarray, shape (S,)
-        ``V = R_pi + gamma P_pi V`` (0 on terminal states). Undiscounted, a state from which the
-        policy never ends is worth ``-inf`` or ``+inf`` when the recurrent class it ends in has a
-        negative or positive average reward, 0 when its rewards are all 0 (FrozenLake's
-        "walk into the wall forever"), and ``nan`` when the total is undefined.
-
-    Raises
-    ------
-    ValueError
-        For a wrong type or a policy of the wrong shape or range.
-
-    Examples
-    --------
-    >>> import lmdp
-    >>> mdp = lmdp.GridWorld.from_text("X..$").to_mdp()
-    >>> evaluate_policy(mdp, [3, 3, 3, 0]).tolist()    # right, right, right: 3 steps, +10
-    [7.0, 8.0, 9.0, 0.0]
-    >>> float(evaluate_policy(mdp, [4, 3, 3, 0])[0])  # stay forever
-    -inf
-    """
-    mdp = _check_mdp(mdp, "evaluate_policy")
-    S, A, g = mdp.n_states, mdp.n_actions, mdp.discount
-    try:
-        pol = np.asarray(policy)
-    except (TypeError, ValueError):
-        raise ValueError(f"policy must be {S} action indices in [0, {A})") from None
-    if pol.shape != (S,) or (pol.size and pol.dtype.kind not in "iub"):
-        raise ValueError(f"policy must be {S} integer action indices in [0, {A}), got shape {pol.shape}, dtype {pol.dtype}")
-    pol = pol.astype(np.int64)
-    T = mdp.terminal
-    pol = np.where(T, 0, pol)
-    if pol.size and (pol.min() < 0 or pol.max() >= A):
-        bad = np.flatnonzero((pol < 0) | (pol >= A))
-        raise ValueError(f"policy has actions outside [0, {A}) in states {_first(bad)}")
-    Ppi = mdp.P_stack[np.arange(S) * A + pol].tocsr()
-    r = mdp.R[np.arange(S), pol].copy()
-    r[T] = 0.0
-    V = np.zeros(S)
-    N = np.flatnonzero(~T)
-    if N.size == 0:
-        return V
-    if g < 1.0:
-        M = (sp.identity(N.size, format="csc") - g * Ppi[N][:, N]).tocsc()
-        V[N] = _solve(M, r[N])
-        return V
-    from scipy.sparse.csgraph import connected_components
-
-    from ._kernels import reverse_reach
-
-    ncomp, label = connected_components(Ppi, directed=True, connection="strong")
-    rows = np.repeat(np.arange(S), np.diff(Ppi.indptr))
-    leaves = np.zeros(ncomp, bool)
-    leaves[label[rows[label[rows] != label[Ppi.indices]]]] = True
-    closed = ~leaves[label] & ~T  # states in a recurrent class that never ends
-    cls_value = {}
-    for c in np.unique(label[closed]):
-        members = np.flatnonzero(label == c)
-        rc = r[members]
-        if np.all(rc == 0):
-            cls_value[c] = 0.0
-        elif np.all(rc <= 0):
-            cls_value[c] = -np.inf
-        elif np.all(rc >= 0):
-            cls_value[c] = np.inf
-        else:
-            avg = _average_reward(Ppi[members][:, members], rc)
-            cls_value[c] = np.nan if abs(avg) <= 1e-12 * np.abs(rc).max() else np.copysign(np.inf, avg)
-    vals = np.zeros(S)
-    for c, v in cls_value.items():
-        vals[label == c] = v
-    passable = np.ones(S, np.bool_)
-    pinf = reverse_reach(Ppi.indptr, Ppi.indices, closed & (vals == np.inf), passable)
-    ninf = reverse_reach(Ppi.indptr, Ppi.indices, closed & (vals == -np.inf), passable)
-    undef = reverse_reach(Ppi.indptr, Ppi.indices, closed & np.isnan(vals), passable) | (pinf & ninf)
-    V[pinf] = np.inf
-    V[ninf] = -np.inf
-    V[undef] = np.nan
-    F = np.flatnonzero(~T & ~closed & ~pinf & ~ninf & ~undef)
-    if F.size:
-        # absorbed with probability 1 into terminal states or zero-reward classes (value 0)
-        M = (sp.identity(F.size, format="csc") - Ppi[F][:, F]).tocsc()
-        V[F] = _solve(M, r[F])
-    V[closed & np.isfinite(vals)] = 0.0
-    return V
-
-
-def _solve(M: sp.csc_matrix, b: np.ndarray) -> np.ndarray:
-    if b.size <= 600:
-        return np.linalg.solve(M.toarray(), b)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", spla.MatrixRankWarning)
-        return spla.spsolve(M, b)
-
-
-def _average_reward(Pc: sp.csr_matrix, rc: np.ndarray) -> float:
-    """``pi . r`` for the stationary distribution ``pi`` of an irreducible chain."""
-    n = rc.size
-    M = (Pc.T - sp.identity(n)).tolil()
-    M[n - 1, :] = np.ones(n)
-    e = np.zeros(n)
-    e[-1] = 1.0
-    pi = _solve(M.tocsc(), e)
-    return float(pi @ rc)
+def __getattr__(name: str):
+    if name == "evaluate_policy":  # moved to lmdp.planning, with the other policy evaluations
+        warnings.warn("lmdp.embed.evaluate_policy is deprecated: use lmdp.planning.evaluate_policy",
+                      DeprecationWarning, stacklevel=2)
+        return _evaluate_policy
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,4 +1,5 @@
-"""Dynamic programming for MDPs: value iteration and policy iteration (essay 2.3.5, 2.3.6).
+"""Dynamic programming for MDPs: value iteration and policy iteration (essay 2.3.5, 2.3.6), and
+the exact value of a given policy (:func:`evaluate_policy`).
 
 Both handle the undiscounted first-exit (stochastic shortest path) case: value iteration by
 Gauss-Seidel sweeps in order of hop distance to the terminal states, policy iteration by
@@ -16,11 +17,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numba import njit
 
-from ._kernels import hop_distance, reverse_bfs_order
-from ._validate import check_count, check_number
+from ._kernels import hop_distance, reverse_bfs_order, reverse_reach
+from ._validate import check_count, check_mdp, check_number, first
 from .mdp import MDP
 
-__all__ = ["PlanningResult", "value_iteration", "policy_iteration"]
+__all__ = ["PlanningResult", "evaluate_policy", "value_iteration", "policy_iteration"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -240,3 +241,117 @@ def policy_iteration(mdp: MDP, *, max_iter: int = 1_000, policy=None) -> Plannin
             break
         pol = new
     return _finish(mdp, V, converged, k, "policy-iteration", t0)
+
+
+def evaluate_policy(mdp: MDP, policy) -> np.ndarray:
+    """The exact value of a deterministic policy on an MDP.
+
+    Parameters
+    ----------
+    mdp : MDP
+    policy : array_like of int, shape (S,)
+        An action per state (ignored on terminal states).
+
+    Returns
+    -------
+    ndarray, shape (S,)
+        ``V = R_pi + gamma P_pi V`` (0 on terminal states). Undiscounted, a state from which the
+        policy never ends is worth ``-inf`` or ``+inf`` when the recurrent class it ends in has a
+        negative or positive average reward, 0 when its rewards are all 0 (FrozenLake's
+        "walk into the wall forever"), and ``nan`` when the total is undefined.
+
+    Raises
+    ------
+    ValueError
+        For a wrong type or a policy of the wrong shape or range.
+
+    Examples
+    --------
+    >>> import lmdp
+    >>> mdp = lmdp.GridWorld.from_text("X..$").to_mdp()
+    >>> evaluate_policy(mdp, [3, 3, 3, 0]).tolist()    # right, right, right: 3 steps, +10
+    [7.0, 8.0, 9.0, 0.0]
+    >>> float(evaluate_policy(mdp, [4, 3, 3, 0])[0])  # stay forever
+    -inf
+    """
+    mdp = check_mdp(mdp, "evaluate_policy")
+    S, A, g = mdp.n_states, mdp.n_actions, mdp.discount
+    try:
+        pol = np.asarray(policy)
+    except (TypeError, ValueError):
+        raise ValueError(f"policy must be {S} action indices in [0, {A})") from None
+    if pol.shape != (S,) or (pol.size and pol.dtype.kind not in "iub"):
+        raise ValueError(f"policy must be {S} integer action indices in [0, {A}), got shape {pol.shape}, dtype {pol.dtype}")
+    pol = pol.astype(np.int64)
+    T = mdp.terminal
+    pol = np.where(T, 0, pol)
+    if pol.size and (pol.min() < 0 or pol.max() >= A):
+        bad = np.flatnonzero((pol < 0) | (pol >= A))
+        raise ValueError(f"policy has actions outside [0, {A}) in states {first(bad)}")
+    Ppi = mdp.P_stack[np.arange(S) * A + pol].tocsr()
+    r = mdp.R[np.arange(S), pol].copy()
+    r[T] = 0.0
+    V = np.zeros(S)
+    N = np.flatnonzero(~T)
+    if N.size == 0:
+        return V
+    if g < 1.0:
+        M = (sp.identity(N.size, format="csc") - g * Ppi[N][:, N]).tocsc()
+        V[N] = _solve(M, r[N])
+        return V
+    from scipy.sparse.csgraph import connected_components
+
+    ncomp, label = connected_components(Ppi, directed=True, connection="strong")
+    rows = np.repeat(np.arange(S), np.diff(Ppi.indptr))
+    leaves = np.zeros(ncomp, bool)
+    leaves[label[rows[label[rows] != label[Ppi.indices]]]] = True
+    closed = ~leaves[label] & ~T  # states in a recurrent class that never ends
+    cls_value = {}
+    for c in np.unique(label[closed]):
+        members = np.flatnonzero(label == c)
+        rc = r[members]
+        if np.all(rc == 0):
+            cls_value[c] = 0.0
+        elif np.all(rc <= 0):
+            cls_value[c] = -np.inf
+        elif np.all(rc >= 0):
+            cls_value[c] = np.inf
+        else:
+            avg = _average_reward(Ppi[members][:, members], rc)
+            cls_value[c] = np.nan if abs(avg) <= 1e-12 * np.abs(rc).max() else np.copysign(np.inf, avg)
+    vals = np.zeros(S)
+    for c, v in cls_value.items():
+        vals[label == c] = v
+    passable = np.ones(S, np.bool_)
+    pinf = reverse_reach(Ppi.indptr, Ppi.indices, closed & (vals == np.inf), passable)
+    ninf = reverse_reach(Ppi.indptr, Ppi.indices, closed & (vals == -np.inf), passable)
+    undef = reverse_reach(Ppi.indptr, Ppi.indices, closed & np.isnan(vals), passable) | (pinf & ninf)
+    V[pinf] = np.inf
+    V[ninf] = -np.inf
+    V[undef] = np.nan
+    F = np.flatnonzero(~T & ~closed & ~pinf & ~ninf & ~undef)
+    if F.size:
+        # absorbed with probability 1 into terminal states or zero-reward classes (value 0)
+        M = (sp.identity(F.size, format="csc") - Ppi[F][:, F]).tocsc()
+        V[F] = _solve(M, r[F])
+    V[closed & np.isfinite(vals)] = 0.0
+    return V
+
+
+def _solve(M: sp.csc_matrix, b: np.ndarray) -> np.ndarray:
+    if b.size <= 600:
+        return np.linalg.solve(M.toarray(), b)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", spla.MatrixRankWarning)
+        return spla.spsolve(M, b)
+
+
+def _average_reward(Pc: sp.csr_matrix, rc: np.ndarray) -> float:
+    """``pi . r`` for the stationary distribution ``pi`` of an irreducible chain."""
+    n = rc.size
+    M = (Pc.T - sp.identity(n)).tolil()
+    M[n - 1, :] = np.ones(n)
+    e = np.zeros(n)
+    e[-1] = 1.0
+    pi = _solve(M.tocsc(), e)
+    return float(pi @ rc)
