@@ -50,10 +50,12 @@ def test_map_curves_convergence_and_throughput(tmp_path):
     ax = plot.plot_map(g, path=[g.start, g.start + 1], title="map")
     assert ax.get_title() == "map" and ax.get_legend() is not None
     plot.save(ax, tmp_path / "map.png")
-    ax = plot.plot_learning_curve(np.arange(100.0), window=10)
+    with pytest.warns(DeprecationWarning, match="plot_learning_curves"):
+        ax = plot.plot_learning_curve(np.arange(100.0), window=10)
     assert len(ax.lines) == 2
     plot.save(ax, tmp_path / "curve.png")
-    ax = plot.plot_convergence([1.0, 0.1, 0.01], rate=0.1)
+    with pytest.warns(DeprecationWarning, match="plot_convergence_traces"):
+        ax = plot.plot_convergence([1.0, 0.1, 0.01], rate=0.1)
     assert ax.get_yscale() == "log"
     plot.save(ax, tmp_path / "conv.png")
     tc = throughput_curves(Taxi(), episodes=60, seeds=(0,), n_points=20)
@@ -286,3 +288,15 @@ def test_bad_curves_and_runs_are_named_errors():
         plot.plot_learning_curves({"a": 3.0})
     with pytest.raises(ValueError, match="states must be in"):
         plot.plot_hierarchy(GridWorld.named("paper"), run=[0, 9999])
+
+
+def test_learning_curves_raw_draws_every_point_under_the_average():
+    values = np.arange(100.0)
+    ax = plot.plot_learning_curves({"returns": values}, raw=True, window=10, band=None)
+    raw, smooth = ax.lines
+    assert raw.get_xdata().size == 100 and smooth.get_xdata().size == 91
+    assert _legend(ax) == ["returns"]
+    plot.close(ax)
+    ax = plot.plot_learning_curves({"returns": values}, x=np.arange(100) * 3, raw=True, window=1)
+    assert ax.lines[0].get_xdata()[-1] == 297
+    plot.close(ax)

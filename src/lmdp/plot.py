@@ -5,18 +5,31 @@ shown here, :func:`save` writes a file. Colours follow Figure 5.1: free cells gr
 obstacles black. matplotlib is imported only when a function draws, so ``import lmdp.plot``
 works without it.
 
-Chapter 5's figures: :func:`plot_map`, :func:`plot_learning_curve`, :func:`plot_convergence`,
-:func:`plot_throughput`. Paper-style figures (6 x 4.5 in at 150 dpi, or sized to the grid, with
-labelled axes, colour bars and legends): :func:`plot_value` (value or desirability heatmap),
-:func:`plot_policy` (flow arrows), :func:`plot_trajectories`, :func:`plot_learning_curves`
-(mean and confidence band over seeds), :func:`plot_convergence_traces` and
-:func:`plot_hierarchy` (subtask states per layer and the edges of the layer above). The command
+Chapter 5's figures: :func:`plot_map` (Figure 5.1), :func:`plot_learning_curves` (Figures
+5.2-5.4: one curve with ``raw=True``, or the mean and a confidence band over seeds),
+:func:`plot_convergence_traces` (Figure 5.6, with the predicted rate), :func:`plot_throughput`
+(Figure 2.4). Paper-style figures (6 x 4.5 in at 150 dpi, or sized to the grid, with labelled
+axes, colour bars and legends): :func:`plot_value` (value or desirability heatmap),
+:func:`plot_policy` (flow arrows), :func:`plot_trajectories` and :func:`plot_hierarchy`
+(subtask states per layer and the edges of the layer above). The command
 ``lmdp plot KIND MAP_OR_NAME --out FILE`` draws each of them.
+
+The first generation of the curve figures, ``plot_learning_curve`` and ``plot_convergence``,
+are deprecated wrappers of :func:`plot_learning_curves` and :func:`plot_convergence_traces`.
 """
 
 from __future__ import annotations
 
+import warnings
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
+
 import numpy as np
+
+if TYPE_CHECKING:  # matplotlib is optional: imported only when a function draws
+    from matplotlib.axes import Axes
+
+    from .domains.gridworld import GridWorld
+    from .experiments.taxi import ThroughputCurves
 
 
 def _plt():
@@ -34,8 +47,26 @@ def _axes(ax, size=(7.5, 4.2)):
     return ax
 
 
-def plot_map(grid, *, path=None, ax=None, title: str | None = None, subtasks: bool = True, label: str = "path"):
-    """The grid of Figure 5.1, optionally with a trajectory (a sequence of state indices)."""
+def plot_map(grid: GridWorld, *, path: Sequence[int] | np.ndarray | None = None, ax: Axes | None = None, title: str | None = None,
+             subtasks: bool = True, label: str = "path") -> Axes:
+    """The grid of Figure 5.1, optionally with a trajectory (a sequence of state indices).
+
+    Parameters
+    ----------
+    grid : GridWorld
+    path : sequence of int, optional
+        States of a trajectory, drawn as a line (slightly jittered) with its length in the legend.
+    ax : matplotlib.axes.Axes, optional
+    title : str, optional
+    subtasks : bool
+        Letter the subtask cells ``S`` (default True); ``X`` and ``$`` are always lettered.
+    label : str
+        Legend text of the path.
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+    """
     from matplotlib.colors import ListedColormap
 
     ax = _axes(ax)
@@ -67,43 +98,67 @@ def plot_map(grid, *, path=None, ax=None, title: str | None = None, subtasks: bo
     return ax
 
 
-def plot_learning_curve(values, *, ax=None, xlabel="episode", ylabel="return", title=None, window: int = 50,
-                        x=None, label=None):
-    """Per-episode values with a moving average (Figures 5.2-5.4)."""
-    ax = _axes(ax, (6.4, 3.8))
-    v = np.asarray(values, dtype=float)
-    xs = np.arange(1, v.size + 1) if x is None else np.asarray(x)
-    ax.plot(xs, v, color="#9ab0d8", linewidth=0.6, label=label or ylabel)
-    if v.size >= window:
-        ma = np.convolve(v, np.ones(window) / window, mode="valid")
-        ax.plot(xs[window - 1:], ma, color="#1f4fd1", linewidth=1.8, label=f"moving average ({window})")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.legend(frameon=False, fontsize=8)
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title, fontsize=10)
-    return ax
+def plot_learning_curve(values, *, ax: Axes | None = None, xlabel: str = "episode", ylabel: str = "return",
+                        title: str | None = None, window: int = 50, x=None, label: str | None = None) -> Axes:
+    """Deprecated: :func:`plot_learning_curves` with one curve and ``raw=True``.
+
+    Parameters
+    ----------
+    values : array_like
+        Per-episode values.
+    ax : matplotlib.axes.Axes, optional
+    xlabel, ylabel, title : str
+    window : int
+        Moving average (none when there are fewer values).
+    x : array_like, optional
+        The x value of each point.
+    label : str, optional
+        Legend text (default ``ylabel``).
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+    """
+    warnings.warn("plot_learning_curve is deprecated: use plot_learning_curves({label: values}, raw=True, "
+                  "window=..., band=None)", DeprecationWarning, stacklevel=2)
+    n = np.asarray(values).size
+    return plot_learning_curves({label or ylabel: values}, x=x, band=None, raw=True,
+                                window=window if n >= window else 1, ax=ax, xlabel=xlabel, ylabel=ylabel, title=title)
 
 
-def plot_convergence(trace, *, ax=None, title="LMDP convergence (Z-iteration)", rate: float | None = None):
-    """The residual of each Z-iteration (Figure 5.6), log scale, with the predicted rate rho(A1)."""
-    ax = _axes(ax, (6.4, 3.8))
-    t = np.asarray(trace, dtype=float)
-    k = np.arange(1, t.size + 1)
-    ax.semilogy(k, t, marker="o", markersize=3, color="#1f4fd1", label=r"$\|z_k - z_{k-1}\|_\infty$")
-    if rate is not None and t.size:
-        ax.semilogy(k, t[0] * rate ** (k - 1), "--", color="#d04040", label=rf"$\rho(A_1)^k$, $\rho$ = {rate:.3f}")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("residual")
-    ax.legend(frameon=False, fontsize=8)
-    ax.grid(alpha=0.3, which="both")
-    ax.set_title(title, fontsize=10)
-    return ax
+def plot_convergence(trace, *, ax: Axes | None = None, title: str | None = "LMDP convergence (Z-iteration)",
+                     rate: float | None = None) -> Axes:
+    """Deprecated: :func:`plot_convergence_traces` with one trace.
+
+    Parameters
+    ----------
+    trace : array_like
+        The residual of each Z-iteration (``Solution.trace``).
+    ax : matplotlib.axes.Axes, optional
+    title : str
+    rate : float, optional
+        The predicted rate ``rho(A1)``, drawn as a dotted line.
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+    """
+    warnings.warn("plot_convergence is deprecated: use plot_convergence_traces({label: trace}, rates={label: rate})",
+                  DeprecationWarning, stacklevel=2)
+    label = r"$\|z_k - z_{k-1}\|_\infty$"
+    return plot_convergence_traces({label: trace}, rates=None if rate is None else {label: rate}, ax=ax,
+                                   ylabel="residual", title=title)
 
 
-def save(ax, path) -> None:
-    """Save the figure of ``ax`` to ``path`` atomically (format by extension) and close it."""
+def save(ax: Axes, path) -> None:
+    """Save the figure of ``ax`` to ``path`` atomically (format by extension) and close it.
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+    path : str or os.PathLike
+        The file: ``.png``, ``.pdf``, ``.svg``, ... (matplotlib's formats).
+    """
     from ._files import atomic_savefig
 
     plt = _plt()
@@ -113,9 +168,22 @@ def save(ax, path) -> None:
     plt.close(fig)
 
 
-def plot_throughput(curves, *, ax=None, title="Figure 2.4: MAXQ-Q against flat Q-learning on Taxi"):
-    """Mean episode return against primitive time steps for MAXQ-Q and flat Q-learning
-    (a :class:`lmdp.learning.ThroughputCurves`), with the optimum as a dashed line."""
+def plot_throughput(curves: ThroughputCurves, *, ax: Axes | None = None,
+                    title: str = "Figure 2.4: MAXQ-Q against flat Q-learning on Taxi") -> Axes:
+    """Mean episode return against primitive time steps for MAXQ-Q and flat Q-learning, with the
+    optimum as a dashed line.
+
+    Parameters
+    ----------
+    curves : ThroughputCurves
+        From :func:`lmdp.experiments.taxi.throughput_curves`.
+    ax : matplotlib.axes.Axes, optional
+    title : str
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+    """
     ax = _axes(ax, (6.4, 3.8))
     ax.plot(curves.steps, curves.maxq, color="#1f4fd1", linewidth=1.8, label="MAXQ-Q")
     ax.plot(curves.steps, curves.flat, color="#d04040", linewidth=1.8, label="flat Q-learning")
@@ -285,9 +353,9 @@ def _values_of(solution_or_values, kind: str, log: bool | None):
     return data, label, bool(log), neg
 
 
-def plot_value(grid, solution_or_values, *, kind: str = "value", ax=None, title: str | None = None,
+def plot_value(grid: GridWorld, solution_or_values, *, kind: str = "value", ax: Axes | None = None, title: str | None = None,
                cmap: str = "viridis", log: bool | None = None, colorbar: bool = True, legend: bool = True,
-               letters: bool = True):
+               letters: bool = True) -> Axes:
     """Heatmap of the value ``V`` or the desirability ``z`` over the grid.
 
     Obstacles are black; states whose value is ``-inf`` (holes, and regions from which no
@@ -442,7 +510,7 @@ def _corner_letters(ax, grid, *, dark: bool) -> None:
                     path_effects=effects, zorder=6)
 
 
-def expected_displacement(grid, policy) -> np.ndarray:
+def expected_displacement(grid: GridWorld, policy) -> np.ndarray:
     """Expected move ``E[cell(s') - cell(s)]`` of each state under a transition matrix.
 
     Parameters
@@ -470,8 +538,8 @@ def expected_displacement(grid, policy) -> np.ndarray:
     return np.asarray(pi @ rc) - rc
 
 
-def plot_policy(grid, solution, *, background: str | None = "value", ax=None, title: str | None = None,
-                cmap: str = "viridis", color: str | None = None):
+def plot_policy(grid: GridWorld, solution, *, background: str | None = "value", ax: Axes | None = None, title: str | None = None,
+                cmap: str = "viridis", color: str | None = None) -> Axes:
     """Flow arrows of the optimal controlled policy: the expected move from every cell.
 
     Parameters
@@ -553,8 +621,9 @@ def plot_policy(grid, solution, *, background: str | None = "value", ax=None, ti
     return ax
 
 
-def plot_trajectories(grid, paths, *, labels=None, ax=None, title: str | None = None, spread: float = 0.3,
-                      max_legend: int = 10):
+def plot_trajectories(grid: GridWorld, paths: Sequence[Sequence[int]], *, labels: Sequence[str] | None = None,
+                      ax: Axes | None = None, title: str | None = None, spread: float = 0.3,
+                      max_legend: int = 10) -> Axes:
     """Several trajectories drawn over the map, each in its own colour, with a legend.
 
     Parameters
@@ -660,10 +729,12 @@ def _band(runs: np.ndarray, band, percentiles) -> tuple[np.ndarray, np.ndarray, 
     raise ValueError(f"band must be one of {BANDS}, got {band!r}")
 
 
-def plot_learning_curves(curves_by_label, *, x=None, band: str | None = "ci95", percentiles=(2.5, 97.5),
-                         window: int = 1, reference=None, reference_label: str = "optimum", ax=None,
-                         xlabel: str = "episode", ylabel: str = "return per episode", title: str | None = None,
-                         ylim=None, legend_loc: str = "best"):
+def plot_learning_curves(curves_by_label: Mapping[Any, Any], *, x=None, band: str | None = "ci95",
+                         percentiles: tuple[float, float] = (2.5, 97.5), window: int = 1, raw: bool = False,
+                         reference: float | Mapping[str, float] | None = None, reference_label: str = "optimum",
+                         ax: Axes | None = None, xlabel: str = "episode", ylabel: str = "return per episode",
+                         title: str | None = None, ylim: tuple[float, float] | None = None,
+                         legend_loc: str = "best") -> Axes:
     """Learning curves over several seeds: the mean with a confidence band, one per label.
 
     Parameters
@@ -683,6 +754,9 @@ def plot_learning_curves(curves_by_label, *, x=None, band: str | None = "ci95", 
     window : int
         Moving average over ``window`` points of each seed's curve before the statistics
         (default 1: none); the smoothed point is plotted at the window's last x.
+    raw : bool
+        Also draw the unsmoothed mean of each label, thin and pale, under the smoothed one
+        (Figures 5.2-5.4: every episode and its moving average). Default False.
     reference : float or dict, optional
         A horizontal dashed line (e.g. the optimal return), or ``{label: value}`` for several.
     reference_label : str
@@ -719,6 +793,10 @@ def plot_learning_curves(curves_by_label, *, x=None, band: str | None = "ci95", 
     what = None
     for k, (label, curves) in enumerate(curves_by_label.items()):
         runs = _as_runs(curves)
+        colour = _LINE_COLORS[k % len(_LINE_COLORS)]
+        if raw:
+            xr = np.arange(1, runs.shape[1] + 1) if x is None else np.asarray(x, dtype=float)[: runs.shape[1]]
+            ax.plot(xr, runs.mean(axis=0)[: xr.size], color=colour, alpha=0.4, linewidth=0.6, zorder=2.5)
         if window > 1:
             if runs.shape[1] < window:
                 raise ValueError(f"{label}: {runs.shape[1]} points is fewer than the window {window}")
@@ -727,7 +805,6 @@ def plot_learning_curves(curves_by_label, *, x=None, band: str | None = "ci95", 
         xs = (np.arange(1, runs.shape[1] + window) if x is None else np.asarray(x, dtype=float))[window - 1:]
         xs = xs[: runs.shape[1]]
         runs = runs[:, : xs.size]
-        colour = _LINE_COLORS[k % len(_LINE_COLORS)]
         ax.plot(xs, runs.mean(axis=0), color=colour, linewidth=1.6, label=str(label), zorder=3)
         seeds.add(runs.shape[0])
         if band is not None and runs.shape[0] > 1:
@@ -755,9 +832,10 @@ def plot_learning_curves(curves_by_label, *, x=None, band: str | None = "ci95", 
     return ax
 
 
-def plot_convergence_traces(traces_by_label, *, ax=None, tol: float | None = None, rates=None,
-                            xlabel: str = "iteration", ylabel: str = "residual (log scale)",
-                            title: str | None = "Convergence of the solvers"):
+def plot_convergence_traces(traces_by_label: Mapping[Any, Any], *, ax: Axes | None = None, tol: float | None = None,
+                            rates: Mapping[Any, float] | None = None, xlabel: str = "iteration",
+                            ylabel: str = "residual (log scale)",
+                            title: str | None = "Convergence of the solvers") -> Axes:
     """Residual against iteration on a log y axis, one line per method.
 
     Parameters
@@ -845,7 +923,8 @@ def _hierarchy_layers(h):
 
 
 def plot_hierarchy(hlmdp_or_grid, *, grid=None, layers: int = 2, edges: bool = True, min_probability: float = 1e-3,
-                   probabilities: bool | None = None, run=None, ax=None, title: str | None = None):
+                   probabilities: bool | None = None, run=None, ax: Axes | None = None,
+                   title: str | None = None) -> Axes:
     """The layers of a hierarchical LMDP on its grid: subtask states per layer and the edges of
     the layer above between them.
 
@@ -979,6 +1058,11 @@ def _edge(ax, start, end, p: float, colour: str, *, rad: float, shrink: float, z
             bbox=dict(boxstyle="round,pad=0.12", facecolor="white", edgecolor="none", alpha=0.85))
 
 
-def close(ax) -> None:
-    """Close the figure of ``ax`` (free its memory without saving it)."""
+def close(ax: Axes) -> None:
+    """Close the figure of ``ax`` (free its memory without saving it).
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+    """
     _plt().close(ax.figure)

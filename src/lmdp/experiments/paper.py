@@ -193,18 +193,23 @@ def _figures(out: Path, grid: GridWorld, q, lmdp_first, h_run) -> list[Path]:
         files.append(path)
 
     save(plot.plot_map(grid, title="Figure 5.1: the 10 x 19 grid world"), "5.1")
-    save(plot.plot_learning_curve(q.returns, ylabel="return per episode",
-                                  title="Figure 5.2: learning rate of Q-learning"), "5.2")
-    save(plot.plot_learning_curve(q.steps, ylabel="steps per episode",
-                                  title="Figure 5.3: Q-learning trajectory lengths"), "5.3")
-    save(plot.plot_learning_curve(q.returns, x=np.cumsum(q.steps), xlabel="time step", ylabel="return of episode",
-                                  title="Figure 5.4: Q-learning rewards over time steps"), "5.4")
+
+    def curve(values, key, *, ylabel, title, x=None, xlabel="episode"):
+        save(plot.plot_learning_curves({ylabel: values}, x=x, band=None, raw=True, window=50, xlabel=xlabel,
+                                       ylabel=ylabel, title=title), key)
+
+    curve(q.returns, "5.2", ylabel="return per episode", title="Figure 5.2: learning rate of Q-learning")
+    curve(q.steps, "5.3", ylabel="steps per episode", title="Figure 5.3: Q-learning trajectory lengths")
+    curve(q.returns, "5.4", x=np.cumsum(q.steps), xlabel="time step", ylabel="return of episode",
+          title="Figure 5.4: Q-learning rewards over time steps")
     save(plot.plot_map(grid, path=q.greedy_path, label="greedy Q-learning path",
                        title="Figure 5.5: optimal path of Q-learning"), "5.5")
     sol, path = lmdp_first
     power = solve(sol.model, method="power", tol=1e-10)
-    save(plot.plot_convergence(power.trace, rate=convergence_rate(sol.model),
-                               title=f"Figure 5.6: LMDP convergence ({power.n_iter} iterations)"), "5.6")
+    residual = r"$\|z_k - z_{k-1}\|_\infty$"
+    save(plot.plot_convergence_traces({residual: power.trace}, rates={residual: convergence_rate(sol.model)},
+                                      ylabel="residual",
+                                      title=f"Figure 5.6: LMDP convergence ({power.n_iter} iterations)"), "5.6")
     save(plot.plot_map(grid, path=path, label="LMDP sample", title="Figure 5.7: LMDP optimal path"), "5.7")
     save(plot.plot_map(grid, path=h_run.trajectory, label="HLMDP sample",
                        title=f"Figure 5.8: HLMDP path ({len(h_run.events)} subtask events)"), "5.8")
