@@ -32,10 +32,10 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=100)
     a = ap.parse_args()
     sizes = [m for m in (3, 6, 10, 18, 32, 56, 100) if m <= a.max_rooms]
-    LocalHierarchicalLMDP.from_grid(lmdp.GridWorld.rooms(2, 9, seed=0)).presolve()  # load the kernels
+    LocalHierarchicalLMDP.from_grid(lmdp.GridWorld.rooms(2, 9, rng=0)).presolve()  # load the kernels
     rows = []
     for m in sizes:
-        g = lmdp.GridWorld.rooms(m, 9, seed=m)
+        g = lmdp.GridWorld.rooms(m, 9, rng=m)
         h = LocalHierarchicalLMDP.from_grid(g)
         h.presolve()
         t_flat = None

@@ -83,7 +83,7 @@ def main() -> None:
           f"{t_flat / t_fast:.1f}x against lmdp's stable solve; with the margin-50 basis "
           f"{t_sp / t_margin['margin 50 nats composition']:.0f}x and "
           f"{t_flat / t_margin['margin 50 nats composition']:.1f}x")
-    for name, grid in (("paper", lmdp.GridWorld.named("paper")), ("rooms(10, 9)", lmdp.GridWorld.rooms(10, 9, seed=3))):
+    for name, grid in (("paper", lmdp.GridWorld.named("paper")), ("rooms(10, 9)", lmdp.GridWorld.rooms(10, 9, rng=3))):
         h = lmdp.HierarchicalLMDP.from_grid(grid).presolve()
         runs = [h.run(seed=s) for s in range(a.runs)]
         print(f"HLMDP on {name} ({grid.shape[0]} x {grid.shape[1]}, {h.layers[0].n_subtasks} subtasks): "

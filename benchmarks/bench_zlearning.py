@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--budget", type=int, default=2_000_000)
     ap.add_argument("--seeds", type=int, default=3)
     a = ap.parse_args()
-    maps = {"paper": lmdp.GridWorld.named("paper"), "random 30x30 (seed 1)": lmdp.GridWorld.random(30, 30, seed=1)}
+    maps = {"paper": lmdp.GridWorld.named("paper"), "random 30x30 (seed 1)": lmdp.GridWorld.random(30, 30, rng=1)}
     print(f"# samples (transitions) until the error of V is below 1%: median over {a.seeds} seeds, budget {a.budget:,}")
     print(f"{'map':<24}{'restart':<9}{'error':<7}{'Z passive':>22}{'Z greedy':>22}{'Q-learning':>22}")
     for name, grid in maps.items():

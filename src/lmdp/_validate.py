@@ -160,20 +160,28 @@ def check_state(name: str, s, n: int) -> int:
     return int(s)
 
 
+def rng_or_seed(rng, seed, *, where: str, stacklevel: int = 3):
+    """``rng``, or the deprecated ``seed=`` given in its place (a DeprecationWarning; a TypeError
+    for both). For functions that need the value itself (an integer seed for a title, a
+    ``SeedSequence``) rather than :func:`resolve_rng`'s Generator."""
+    if seed is None:
+        return rng
+    if rng is not None:
+        raise TypeError(f"{where}: give rng= only (seed= is its deprecated name)")
+    import warnings
+
+    warnings.warn(f"{where}: seed= is deprecated, use rng= (a seed or a numpy.random.Generator)",
+                  DeprecationWarning, stacklevel=stacklevel)
+    return seed
+
+
 def resolve_rng(rng=None, seed=None, *, where: str) -> np.random.Generator:
     """``numpy.random.default_rng(rng)``: the ``rng`` keyword of SPEC 7 (None, an int seed, a
     SeedSequence or a Generator), with the older ``seed=`` keyword folded in (DeprecationWarning).
 
     ``where`` names the function in the messages.
     """
-    if seed is not None:
-        if rng is not None:
-            raise TypeError(f"{where}: give rng= only (seed= is its deprecated name)")
-        import warnings
-
-        warnings.warn(f"{where}: seed= is deprecated, use rng= (a seed or a numpy.random.Generator)",
-                      DeprecationWarning, stacklevel=3)
-        rng = seed
+    rng = rng_or_seed(rng, seed, where=where, stacklevel=4)
     if isinstance(rng, (bool, np.bool_)) or not (rng is None or isinstance(rng, (int, np.integer, np.random.Generator,
                                                                                   np.random.SeedSequence))):
         raise TypeError(f"{where}: rng must be None, an integer seed, a SeedSequence or a numpy.random.Generator, "

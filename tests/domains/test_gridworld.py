@@ -558,10 +558,10 @@ def test_open_1000_by_1000_is_vectorised():
 
 # ---------------------------------------------------------------------------- random maps
 def test_random_same_seed_same_map():
-    a = GridWorld.random(12, 17, seed=42)
-    b = GridWorld.random(12, 17, seed=42)
+    a = GridWorld.random(12, 17, rng=42)
+    b = GridWorld.random(12, 17, rng=42)
     assert rows_of(a) == rows_of(b) and a.to_text() == b.to_text()
-    others = [rows_of(GridWorld.random(12, 17, seed=s)) for s in range(3)]
+    others = [rows_of(GridWorld.random(12, 17, rng=s)) for s in range(3)]
     assert any(o != rows_of(a) for o in others)
     assert a.title == "random 12 x 17 map, p_obstacle=0.2, p_hole=0.05, seed=42"
 
@@ -572,21 +572,21 @@ def test_random_same_seed_same_map():
 def test_random_goal_reachable(height, width, seed, p_obstacle, p_hole):
     if height * width < 2:
         with pytest.raises(ValueError, match="at least 2 cells"):
-            GridWorld.random(height, width, seed=seed)
+            GridWorld.random(height, width, rng=seed)
         return
-    g = GridWorld.random(height, width, p_obstacle=p_obstacle, p_hole=p_hole, seed=seed)
+    g = GridWorld.random(height, width, p_obstacle=p_obstacle, p_hole=p_hole, rng=seed)
     rows = rows_of(g)
     assert g.shape == (height, width)
     assert sum(r.count("X") for r in rows) == 1 and sum(r.count("$") for r in rows) == 1
     assert bfs_reaches_goal(rows)
-    assert rows == rows_of(GridWorld.random(height, width, p_obstacle=p_obstacle, p_hole=p_hole, seed=seed))
+    assert rows == rows_of(GridWorld.random(height, width, p_obstacle=p_obstacle, p_hole=p_hole, rng=seed))
     sol = lmdp.solve(g.to_lmdp())
     assert np.isfinite(sol.V[g.start])
 
 
 def test_random_gives_up_with_a_clear_error():
     with pytest.raises(ValueError, match="no 3 x 3 map with the goal reachable from the start in 5 attempts"):
-        GridWorld.random(3, 3, p_obstacle=0.9999, p_hole=0.0, seed=0, max_attempts=5)
+        GridWorld.random(3, 3, p_obstacle=0.9999, p_hole=0.0, rng=0, max_attempts=5)
 
 
 @pytest.mark.parametrize(
@@ -599,13 +599,47 @@ def test_random_gives_up_with_a_clear_error():
 )
 def test_random_validation(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        GridWorld.random(4, 4, seed=0, **kwargs)
+        GridWorld.random(4, 4, rng=0, **kwargs)
 
 
 def test_random_accepts_a_generator():
-    a = GridWorld.random(6, 6, seed=np.random.default_rng(7))
-    b = GridWorld.random(6, 6, seed=np.random.default_rng(7))
+    a = GridWorld.random(6, 6, rng=np.random.default_rng(7))
+    b = GridWorld.random(6, 6, rng=np.random.default_rng(7))
     assert rows_of(a) == rows_of(b)
+
+
+def test_random_and_rooms_seed_is_a_deprecated_name_of_rng():
+    with pytest.warns(DeprecationWarning, match="GridWorld.random: seed= is deprecated, use rng="):
+        old = GridWorld.random(12, 17, seed=42)
+    assert old.to_text() == GridWorld.random(12, 17, rng=42).to_text()  # same map, same title
+    with pytest.warns(DeprecationWarning, match="GridWorld.rooms: seed= is deprecated"):
+        assert GridWorld.rooms(3, 4, seed=1).to_text() == GridWorld.rooms(3, 4, rng=1).to_text()
+    with pytest.raises(TypeError, match="give rng= only"):
+        GridWorld.random(4, 4, rng=1, seed=1)
+    with pytest.raises(TypeError, match="rng must be"):
+        GridWorld.random(4, 4, rng="one")
+    with pytest.raises(ValueError, match="a seed must be >= 0"):
+        GridWorld.rooms(2, 3, rng=-1)
+
+
+def test_a_generator_is_advanced_in_place():
+    gen = np.random.default_rng(3)
+    first, second = GridWorld.random(6, 6, rng=gen), GridWorld.random(6, 6, rng=gen)
+    gen = np.random.default_rng(3)
+    assert rows_of(GridWorld.random(6, 6, rng=gen)) == rows_of(first)
+    assert rows_of(GridWorld.random(6, 6, rng=gen)) == rows_of(second)
+    assert "seed=" not in first.title  # only an integer seed is named in the title
+
+
+def test_generators_build_the_maps_of_the_classmethods():
+    from lmdp.domains.generators import open_map, random_map, rooms_map
+
+    assert GridWorld.random(9, 7, rng=5).map.to_text() == random_map(9, 7, rng=5).to_text()
+    assert GridWorld.rooms(3, 4, rng=2).to_text() == rooms_map(3, 4, rng=2).to_text()
+    m = open_map(2, 3, goal=(0, 2), start=(1, 0))
+    assert (m.source, m.title) == ("<open>", "open 2 x 3 grid")
+    g = GridWorld(m, temperature=2.0)
+    assert g.map is m and g.source == "<open>" and g.temperature == 2.0
 
 
 # ---------------------------------------------------------------------------- built-in maps

@@ -1,11 +1,7 @@
 """Grid worlds as LMDPs: the environment of the essay's chapter 5 (Figure 5.1).
 
-A map is text, one character per cell::
-
-    ; tiny: a 3 x 3 world
-    X..
-    .O.
-    ..$
+A grid world is a map (:mod:`lmdp.domains.maps`: the text format, ``. # O $ X S``, read and
+checked with ``file:line:col`` errors) with rewards and passive dynamics:
 
 ======  ===================================================================
 ``.``   free cell (reward ``step_reward``)
@@ -16,254 +12,35 @@ A map is text, one character per cell::
 ``S``   a subtask state of the hierarchical method; a free cell for flat methods
 ======  ===================================================================
 
-Leading lines starting with ``;`` are comments (the first one is the title). Map files are
-UTF-8; lines end with ``\n`` or ``\r\n``, a leading byte-order mark is skipped and blank
-lines around the map are ignored. A row holds map characters only and nothing is stripped
-from it: trailing whitespace, a space or tab inside a row, a control character (``'\x00'``)
-or any other character is an error at its line and column.
-
 The passive dynamics of a free cell are uniform over staying (weight ``stay_weight``) and
 each move up, down, left or right that the border and the obstacles allow (weight 1); a
 blocked move is dropped, not turned into a stay. Chapter 5 gives every step (moving or
-staying) the reward -1, a hole -inf and the goal +10: these are the defaults.
+staying) the reward -1, a hole -inf and the goal +10: these are the defaults. Maps made by a
+program (random, rooms, open) come from :mod:`lmdp.domains.generators`.
 """
 
 from __future__ import annotations
 
-import errno
 import math
 import operator
-import unicodedata
-from importlib import resources
-from os import PathLike, fsdecode
-from pathlib import Path
+import os
+from os import PathLike
+from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
-from scipy import ndimage
 
+from .._validate import rng_or_seed
 from ..mdp import MDP
 from ..model import LMDP
+from . import generators
+from ._checks import number as _number
+from .maps import GOAL, HOLE, LEGEND, OBSTACLE, START, SUBTASK, Map, MapError, names
 
-__all__ = ["ACTIONS", "GridWorld", "MapError", "LEGEND"]
+__all__ = ["ACTIONS", "GridWorld"]  # LEGEND and MapError are importable here too (defined in .maps)
 
-FREE, OBSTACLE, HOLE, GOAL, START, SUBTASK = ".", "#", "O", "$", "X", "S"
-
-#: What each map character means.
-LEGEND = {
-    FREE: "free cell",
-    OBSTACLE: "obstacle",
-    HOLE: "hole (terminal)",
-    GOAL: "goal (terminal)",
-    START: "agent start (free cell)",
-    SUBTASK: "subtask state (free cell)",
-}
-COMMENT = ";"
 #: The MDP actions of :meth:`GridWorld.to_mdp`, in order (essay chapter 5).
 ACTIONS = ("up", "down", "left", "right", "stay")
-
-_CODES = np.array([ord(c) for c in LEGEND], dtype=np.uint32)
-_CHARS = np.dtype("<U1")  # one UCS-4 code unit per cell: views as uint32 codes and back
-_BOM = "\ufeff"
-
-
-class MapError(ValueError):
-    """A map that cannot be read, with the place where reading stopped.
-
-    Parameters
-    ----------
-    reason : str
-        What is wrong, without the location.
-    source : str
-        The file name (or ``"<text>"``, ``"maps/NAME.txt"``) the map came from.
-    line, column : int or None
-        1-based location; ``line`` counts every line of the file, comment lines included.
-        None where the error has no single place (an empty map, a map without a goal).
-    char : str or None
-        The offending character, where there is one.
-
-    Examples
-    --------
-    >>> try:
-    ...     GridWorld.from_text("X.q$", source="maps/foo.txt")
-    ... except MapError as exc:
-    ...     print(exc)
-    ...     print(exc.line, exc.column, exc.char)
-    maps/foo.txt:1:3: unknown character 'q' (allowed: . # O $ X S)
-    1 3 q
-    """
-
-    def __init__(
-        self,
-        reason: str,
-        *,
-        source: str,
-        line: int | None = None,
-        column: int | None = None,
-        char: str | None = None,
-    ):
-        self.reason = reason
-        self.source = source
-        self.line = line
-        self.column = column
-        self.char = char
-        where = ":".join(str(part) for part in (source, line, column) if part is not None)
-        super().__init__(f"{where}: {reason}")
-
-
-def _number(name: str, value, *, allow_neg_inf: bool = False, minimum: float | None = None,
-            positive: bool = False) -> float:
-    """``value`` as a float, finite (or -inf where allowed) and within the stated bound."""
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if math.isnan(x) or x == math.inf or (x == -math.inf and not allow_neg_inf):
-        allowed = "a finite number or -inf" if allow_neg_inf else "a finite number"
-        raise ValueError(f"{name} must be {allowed}, got {value!r}")
-    if minimum is not None and x < minimum:
-        raise ValueError(f"{name} must be >= {minimum:g}, got {value!r}")
-    if positive and x <= 0:
-        raise ValueError(f"{name} must be positive, got {value!r}")
-    return x
-
-
-def _size(height, width) -> tuple[int, int]:
-    try:
-        h, w = operator.index(height), operator.index(width)
-    except TypeError:
-        raise TypeError(f"height and width must be integers, got {height!r} and {width!r}") from None
-    if h < 1 or w < 1:
-        raise ValueError(f"height and width must be positive, got {h} x {w}")
-    return h, w
-
-
-def _cell(name: str, cell, shape: tuple[int, int]) -> tuple[int, int]:
-    try:
-        r, c = (operator.index(x) for x in cell)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a (row, col) pair of integers, got {cell!r}") from None
-    if not (0 <= r < shape[0] and 0 <= c < shape[1]):
-        raise ValueError(f"{name} {(r, c)} is outside the {shape[0]} x {shape[1]} grid")
-    return r, c
-
-
-_SPECIAL = {
-    " ": "a space",
-    "\t": "a tab",
-    "\r": "a carriage return not followed by a line feed",
-    "\x00": "a NUL byte",
-    _BOM: "a byte-order mark not at the start of the text",
-}
-
-
-def _describe(ch: str) -> str | None:
-    """A few words on a character that does not show itself (``' '``, ``'\\x1b'``), else None."""
-    if ch in _SPECIAL:
-        return _SPECIAL[ch]
-    if unicodedata.category(ch) == "Cc":
-        return f"control character U+{ord(ch):04X}"
-    if not ch.isprintable() or ch.isspace():
-        name = unicodedata.name(ch, "")
-        return f"U+{ord(ch):04X} {name}".rstrip()
-    return None
-
-
-def _unknown(ch: str) -> str:
-    """The reason of a MapError for a character that is not a map character."""
-    what = _describe(ch)
-    return f"unknown character {ch!r} ({what + '; ' if what else ''}allowed: {' '.join(LEGEND)})"
-
-
-def _whitespace(ch: str) -> str:
-    """``' ' (a space)``: a whitespace character and what it is."""
-    return f"{ch!r} ({_describe(ch) or 'whitespace'})"
-
-
-def _decode(data: bytes, source: str) -> str:
-    """UTF-8 text of ``data``; a bad byte is reported at its line and (character) column."""
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        k = exc.start
-        line_start = data.rfind(b"\n", 0, k) + 1
-        prefix = data[line_start:k].decode("utf-8").removeprefix(_BOM if line_start == 0 else "")
-        hint = ""
-        if data.startswith((b"\xff\xfe", b"\xfe\xff")):
-            hint = " (the file starts with a UTF-16 byte-order mark; maps are UTF-8)"
-        raise MapError(
-            f"invalid UTF-8 byte 0x{data[k]:02x} at byte offset {k}{hint}",
-            source=source, line=data.count(b"\n", 0, k) + 1, column=len(prefix) + 1,
-        ) from None
-
-
-def _parse(text: str, source: str) -> tuple[np.ndarray, tuple[str, ...], int]:
-    """The cells of a map text, its comment lines and the line number of its first row.
-
-    The first problem in reading order is reported: a character that is not a map character
-    (trailing whitespace, a blank line of whitespace inside the map, anything else) where it
-    is, or a row whose length differs from the first row's.
-    """
-    body = text.removeprefix(_BOM)
-    lines = [line.removesuffix("\r") for line in body.split("\n")]
-    comments = []
-    first = 0
-    while first < len(lines) and (lines[first].startswith(COMMENT) or not lines[first].strip()):
-        if lines[first].startswith(COMMENT):
-            comments.append(lines[first][1:].removeprefix(" "))
-        first += 1
-    end = len(lines)
-    while end > first and not lines[end - 1].strip():
-        end -= 1
-    rows = lines[first:end]
-    if not rows:
-        why = ("the text is empty" if not body else "only comments and blank lines" if comments
-               else "only whitespace")
-        raise MapError(f"empty map: no rows of cells ({why})", source=source)
-    width = len(rows[0])
-    lengths = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
-    codes = np.frombuffer("".join(rows).encode("utf-32-le", "surrogatepass"), dtype="<u4")
-    invalid = ~np.isin(codes, _CODES)
-    ragged = np.flatnonzero(lengths != width)
-    # the first of: a bad character, the first ragged row (at the column where it stops matching)
-    bad_at = None
-    if invalid.any():
-        k = int(invalid.argmax())
-        r = int(np.searchsorted(np.cumsum(lengths), k, side="right"))
-        bad_at = (r, k - int(lengths[:r].sum()))
-    if ragged.size:
-        r = int(ragged[0])
-        rag_at = (r, min(len(rows[r]), width))
-        if bad_at is None or rag_at < bad_at:
-            row = rows[r]
-            shape = ("a blank line inside the map," if not row else f"{len(row)} cells") + \
-                f" where the first row (line {first + 1}) has {width}"
-            raise MapError(f"ragged row: {shape}", source=source, line=first + r + 1, column=rag_at[1] + 1,
-                           char=row[width] if len(row) > width else None)
-    if bad_at is not None:
-        r, c = bad_at
-        row = rows[r]
-        ch = row[c]
-        if row[c:].isspace():
-            reason = (f"blank line inside the map: only whitespace, first {_whitespace(ch)}" if c == 0
-                      else f"trailing whitespace {_whitespace(ch)} after the last cell")
-        else:
-            reason = _unknown(ch)
-        raise MapError(reason, source=source, line=first + r + 1, column=c + 1, char=ch)
-    return codes.reshape(len(rows), width).view(_CHARS), tuple(comments), first + 1
-
-
-def _join(cells: np.ndarray) -> str:
-    """Rows of a character array joined by newlines (no per-cell Python work)."""
-    h = cells.shape[0]
-    with_nl = np.concatenate([cells.astype(_CHARS), np.full((h, 1), "\n", dtype=_CHARS)], axis=1)
-    return np.ascontiguousarray(with_nl).tobytes().decode("utf-32-le")[:-1]
-
-
-def _maps():
-    return resources.files("lmdp.domains").joinpath("maps")
 
 
 class GridWorld:
@@ -271,10 +48,10 @@ class GridWorld:
 
     Parameters
     ----------
-    cells : array_like of str, shape (height, width)
-        One character per cell from the legend ``. # O $ X S`` (see the module notes).
-        Usually built by :meth:`from_text`, :meth:`from_file`, :meth:`named`,
-        :meth:`random` or :meth:`open`.
+    cells : Map, or array_like of str, shape (height, width)
+        A checked :class:`~lmdp.domains.maps.Map`, or one character per cell from the legend
+        ``. # O $ X S`` (see the module notes). Usually built by :meth:`from_text`,
+        :meth:`from_file`, :meth:`named`, :meth:`random`, :meth:`rooms` or :meth:`open`.
     step_reward : float, optional
         Reward of every non-terminal cell, paid for each step, moving or staying.
         Default -1 (chapter 5).
@@ -288,9 +65,10 @@ class GridWorld:
     temperature : float, optional
         Temperature of the LMDP (``q = exp(r / temperature)``), positive. Default 1.
     comments : sequence of str, optional
-        Comment lines (without the leading ``;``); the first one is the title.
+        Comment lines (without the leading ``;``); the first one is the title. Default: a
+        Map's own, else none.
     source : str, optional
-        Where the map came from, for messages. Default ``"<array>"``.
+        Where the map came from, for messages. Default: a Map's own, else ``"<array>"``.
 
     Raises
     ------
@@ -320,27 +98,30 @@ class GridWorld:
 
     def __init__(
         self,
-        cells,
+        cells: Map | np.ndarray | Sequence[Sequence[str]],
         *,
         step_reward: float = -1.0,
         goal_reward: float = 10.0,
         hole_reward: float = -math.inf,
         stay_weight: float = 1.0,
         temperature: float = 1.0,
-        comments: tuple[str, ...] | list[str] = (),
-        source: str = "<array>",
-        _first_line: int = 1,
+        comments: Sequence[str] | None = None,
+        source: str | None = None,
     ):
-        self._source = str(source)
         self._step_reward = _number("step_reward", step_reward)
         self._goal_reward = _number("goal_reward", goal_reward)
         self._hole_reward = _number("hole_reward", hole_reward, allow_neg_inf=True)
         self._stay_weight = _number("stay_weight", stay_weight, minimum=0.0)
         self._temperature = _number("temperature", temperature, positive=True)
-        self._comments = tuple(str(c) for c in comments)
-        self._cells = self._check_cells(cells, self._source, _first_line)
-        codes = self._cells.view("<u4")
-        h, w = self._cells.shape
+        if isinstance(cells, Map):
+            m = cells
+            if comments is not None or source is not None:
+                m = Map(m.cells, m.comments if comments is None else comments, m.source if source is None else source)
+        else:
+            m = Map(cells, () if comments is None else comments, "<array>" if source is None else source)
+        self._map = m
+        codes = m.cells.view("<u4")
+        h, w = m.shape
         passable = codes != ord(OBSTACLE)
         self._state_index = np.where(passable, np.cumsum(passable).reshape(h, w) - 1, -1)
         self._cell_index = np.flatnonzero(passable)
@@ -353,46 +134,15 @@ class GridWorld:
         for arr in (self._state_index, self._cell_index, self._goals, self._holes):
             arr.setflags(write=False)
 
-    @staticmethod
-    def _check_cells(cells, source: str, first_line: int) -> np.ndarray:
-        a = np.asarray(cells)
-        if a.ndim != 2 or a.dtype.kind != "U":
-            raise ValueError(f"cells must be a 2-D array of characters, got {a.dtype} of shape {a.shape}")
-        if a.size == 0:
-            raise MapError("empty map: no cells", source=source)
-        if a.dtype.itemsize != _CHARS.itemsize:
-            wrong = np.flatnonzero(np.char.str_len(a).ravel() != 1)
-            if wrong.size:
-                r, c = divmod(int(wrong[0]), a.shape[1])
-                raise ValueError(f"cells must be single characters, got {a[r, c]!r} at row {r}, column {c}")
-        a = np.array(a, dtype=_CHARS, order="C")  # our own copy, made read-only below
-        codes = a.view("<u4")
-        bad = np.flatnonzero(~np.isin(codes, _CODES))
-        if bad.size:
-            r, c = divmod(int(bad[0]), a.shape[1])
-            ch = chr(int(codes[r, c]))
-            raise MapError(_unknown(ch), source=source, line=first_line + r, column=c + 1, char=ch)
-        xs = np.flatnonzero(codes == ord(START))
-        if xs.size > 1:
-            (r0, c0), (r1, c1) = divmod(int(xs[0]), a.shape[1]), divmod(int(xs[1]), a.shape[1])
-            raise MapError(f"several agents {START!r}: another one is at {first_line + r0}:{c0 + 1}",
-                           source=source, line=first_line + r1, column=c1 + 1, char=START)
-        if not np.any(codes == ord(GOAL)):
-            raise MapError(f"no goal {GOAL!r} in the map", source=source)
-        a.setflags(write=False)
-        return a
-
     # ------------------------------------------------------------------ constructors
     @classmethod
     def from_text(cls, text: str, *, source: str = "<text>", **params) -> GridWorld:
-        """Read a map from text.
+        """Read a map from text (:meth:`Map.from_text <lmdp.domains.maps.Map.from_text>`).
 
         Parameters
         ----------
         text : str
-            The map: optional leading ``;`` comment lines, then rows of equal length.
-            Blank lines around the map, CRLF line endings and a leading byte-order mark
-            are accepted; nothing is stripped from a row (trailing whitespace is an error).
+            The map text (the format of :mod:`lmdp.domains.maps`).
         source : str, optional
             Name used in error messages. Default ``"<text>"``.
         **params
@@ -406,11 +156,8 @@ class GridWorld:
         Raises
         ------
         MapError
-            For an empty map, a ragged row (at the line of the first row whose length
-            differs, the column where it ends), a character that is not a map character
-            (trailing whitespace, a line of whitespace inside the map, a tab, a control
-            character or any other; at its line and column, shown with ``repr``), several
-            ``X`` or no ``$``. The first problem in reading order is the one reported.
+            At the line and column of the first problem in reading order (see
+            :meth:`Map.from_text <lmdp.domains.maps.Map.from_text>`).
         TypeError
             If ``text`` is not a string.
 
@@ -420,44 +167,36 @@ class GridWorld:
         >>> g.title, g.shape, g.goals.tolist()
         ('a corridor', (1, 5), [4])
         """
-        if not isinstance(text, str):
-            raise TypeError(f"text must be a str, got {type(text).__name__} (use from_file for files)")
-        cells, comments, first_line = _parse(text, source)
-        return cls(cells, comments=comments, source=source, _first_line=first_line, **params)
+        return cls(Map.from_text(text, source=source), **params)
 
     @classmethod
     def from_file(cls, path: str | PathLike, **params) -> GridWorld:
-        """Read a map file (UTF-8).
+        """Read a map file, UTF-8 (:meth:`Map.from_file <lmdp.domains.maps.Map.from_file>`).
 
         Parameters
         ----------
         path : str or os.PathLike
-            The file; it is read as bytes and decoded here so that a bad byte can be located.
+            The map file.
         **params
             Keyword parameters of :class:`GridWorld`.
 
         Returns
         -------
         GridWorld
+            Its source is ``path``.
 
         Raises
         ------
         FileNotFoundError
             If there is no such file.
         MapError
-            For a byte that is not UTF-8 (at its line and column; a UTF-16 file is named as
-            such) and every error of :meth:`from_text`; the source is ``path``.
+            For a byte that is not UTF-8 and every error of :meth:`from_text`.
         """
-        name = fsdecode(path)
-        try:
-            data = Path(name).read_bytes()
-        except FileNotFoundError:
-            raise FileNotFoundError(errno.ENOENT, "map file not found", name) from None
-        return cls.from_text(_decode(data, name), source=name, **params)
+        return cls(Map.from_file(path), **params)
 
     @staticmethod
     def names() -> list[str]:
-        """Names of the built-in maps, sorted.
+        """Names of the built-in maps, sorted (:func:`lmdp.domains.maps.names`).
 
         Returns
         -------
@@ -468,7 +207,7 @@ class GridWorld:
         >>> GridWorld.names()
         ['corridor', 'paper', 'rooms4', 'tiny']
         """
-        return sorted(f.name.removesuffix(".txt") for f in _maps().iterdir() if f.name.endswith(".txt"))
+        return names()
 
     @classmethod
     def named(cls, name: str, **params) -> GridWorld:
@@ -497,23 +236,19 @@ class GridWorld:
         >>> g.shape, len(g.subtasks), len(g.goals)
         ((10, 19), 3, 1)
         """
-        names = cls.names()
-        if name not in names:
-            raise ValueError(f"unknown built-in map {name!r}; choose one of {', '.join(names)}")
-        data = _maps().joinpath(f"{name}.txt").read_bytes()
-        source = f"maps/{name}.txt"
-        return cls.from_text(_decode(data, source), source=source, **params)
+        return cls(Map.named(name), **params)
 
     @classmethod
-    def load(cls, map, **params) -> GridWorld:
-        """A grid world from whatever names one: a built-in name, map text, a file or a GridWorld.
+    def load(cls, map: str | PathLike | GridWorld | Map, **params) -> GridWorld:
+        """A grid world from whatever names one: a built-in name, map text, a file, a Map or a GridWorld.
 
         Parameters
         ----------
-        map : str, os.PathLike or GridWorld
+        map : str, os.PathLike, Map or GridWorld
             A built-in map name (:meth:`names`), map text (anything with a newline, or one
-            line of map characters such as ``"X..$"``), a map file path, or a
-            :class:`GridWorld` (returned as it is, or rebuilt with ``params``).
+            line of map characters such as ``"X..$"``), a map file path, a
+            :class:`~lmdp.domains.maps.Map`, or a :class:`GridWorld` (returned as it is, or
+            rebuilt with ``params``).
         **params
             Keyword parameters of :class:`GridWorld`; None values are left out (the map's own,
             or the defaults).
@@ -537,8 +272,6 @@ class GridWorld:
         >>> GridWorld.load("paper").shape, GridWorld.load("X.$").shape
         ((10, 19), (1, 3))
         """
-        import os
-
         params = {k: v for k, v in params.items() if v is not None}
         if isinstance(map, GridWorld):
             if not params:
@@ -546,7 +279,9 @@ class GridWorld:
             merged = {k: getattr(map, k) for k in ("step_reward", "goal_reward", "hole_reward", "stay_weight",
                                                     "temperature")}
             merged.update(params)
-            return cls(map.cells, comments=map.comments, source=map.source, **merged)
+            return cls(map._map, **merged)
+        if isinstance(map, Map):
+            return cls(map, **params)
         if isinstance(map, PathLike):
             return cls.from_file(map, **params)
         if not isinstance(map, str):
@@ -554,13 +289,13 @@ class GridWorld:
         if "\n" in map.strip():
             return cls.from_text(map, **params)
         spec = map.strip()
-        if spec in cls.names():
+        if spec in names():
             return cls.named(spec, **params)
         if os.path.exists(spec) or os.sep in spec or spec.endswith(".txt"):
             return cls.from_file(spec, **params)
         if spec and set(spec) <= set(LEGEND):
             return cls.from_text(spec, **params)  # a one-row map such as "X..$"
-        raise ValueError(f"{map!r} is neither a map file nor a built-in map (built-in: {', '.join(cls.names())}) "
+        raise ValueError(f"{map!r} is neither a map file nor a built-in map (built-in: {', '.join(names())}) "
                          f"nor map text")
 
     @classmethod
@@ -571,28 +306,28 @@ class GridWorld:
         *,
         p_obstacle: float = 0.2,
         p_hole: float = 0.05,
-        seed=None,
+        rng=None,
         max_attempts: int = 1000,
+        seed=None,
         **params,
     ) -> GridWorld:
-        """A random map whose goal is reachable from the start.
+        """A grid world on a random map whose goal is reachable from the start.
 
-        Every cell is independently an obstacle (probability ``p_obstacle``), a hole
-        (``p_hole``) or free; the start ``X`` and the goal ``$`` are two distinct free cells
-        drawn uniformly. Maps where the goal cannot be reached from the start through free
-        cells are redrawn with the same generator (chapter 5 tests the methods "on any
-        randomly created grid-world with specified probabilities").
+        The map is :func:`lmdp.domains.generators.random_map`'s: independent obstacle and hole
+        cells, a start and a goal on free cells, redrawn until the goal can be reached.
 
         Parameters
         ----------
         height, width : int
             Size, at least two cells in all.
         p_obstacle, p_hole : float, optional
-            Cell probabilities, ``>= 0`` with ``p_obstacle + p_hole < 1``.
-        seed : int, numpy.random.Generator or None, optional
-            Randomness (``numpy.random.default_rng(seed)``); the same seed gives the same map.
+            Probabilities of an obstacle and of a hole in each cell.
+        rng : int, numpy.random.Generator or None, optional
+            The same seed gives the same map.
         max_attempts : int, optional
-            Most maps drawn before giving up. Default 1000.
+            Most maps drawn before giving up.
+        seed : int, numpy.random.Generator or None, optional
+            Deprecated name of ``rng``.
         **params
             Keyword parameters of :class:`GridWorld`.
 
@@ -603,55 +338,25 @@ class GridWorld:
         Raises
         ------
         ValueError
-            For bad sizes or probabilities, or when ``max_attempts`` maps all failed.
+            As :func:`~lmdp.domains.generators.random_map`.
 
         Examples
         --------
-        >>> g = GridWorld.random(8, 12, seed=1)
-        >>> g.shape, g.start is not None, g.to_text() == GridWorld.random(8, 12, seed=1).to_text()
+        >>> g = GridWorld.random(8, 12, rng=1)
+        >>> g.shape, g.start is not None, g.to_text() == GridWorld.random(8, 12, rng=1).to_text()
         ((8, 12), True, True)
         """
-        h, w = _size(height, width)
-        if h * w < 2:
-            raise ValueError(f"a random map needs at least 2 cells (start and goal), got {h} x {w}")
-        po = _number("p_obstacle", p_obstacle, minimum=0.0)
-        ph = _number("p_hole", p_hole, minimum=0.0)
-        if po + ph >= 1.0:
-            raise ValueError(f"p_obstacle + p_hole must be < 1, got {po} + {ph}")
-        attempts = operator.index(max_attempts)
-        if attempts < 1:
-            raise ValueError(f"max_attempts must be >= 1, got {max_attempts!r}")
-        rng = np.random.default_rng(seed)
-        for _ in range(attempts):
-            u = rng.random((h, w))
-            codes = np.full((h, w), ord(FREE), dtype="<u4")
-            codes[u < po] = ord(OBSTACLE)
-            codes[(u >= po) & (u < po + ph)] = ord(HOLE)
-            free = np.flatnonzero(codes == ord(FREE))
-            if free.size < 2:
-                continue
-            s, g = rng.choice(free, size=2, replace=False)
-            codes.flat[s], codes.flat[g] = ord(START), ord(GOAL)
-            labels, _ = ndimage.label((codes != ord(OBSTACLE)) & (codes != ord(HOLE)))
-            if labels.flat[s] == labels.flat[g]:
-                title = f"random {h} x {w} map, p_obstacle={po:g}, p_hole={ph:g}"
-                if isinstance(seed, (int, np.integer)):
-                    title += f", seed={seed}"
-                return cls(codes.view(_CHARS), comments=(title,), source="<random>", **params)
-        raise ValueError(
-            f"no {h} x {w} map with the goal reachable from the start in {attempts} attempts "
-            f"(p_obstacle={po:g}, p_hole={ph:g}); lower the probabilities or raise max_attempts"
-        )
+        rng = rng_or_seed(rng, seed, where="GridWorld.random")
+        return cls(generators.random_map(height, width, p_obstacle=p_obstacle, p_hole=p_hole, rng=rng,
+                                         max_attempts=max_attempts), **params)
 
     @classmethod
-    def rooms(cls, n: int, room_size: int = 5, *, seed=None, **params) -> GridWorld:
-        """An ``n x n`` arrangement of square rooms joined by doorways (Saxe et al. 2017).
+    def rooms(cls, n: int, room_size: int = 5, *, rng=None, seed=None, **params) -> GridWorld:
+        """A grid world of ``n x n`` square rooms joined by doorways ``S`` (Saxe et al. 2017).
 
-        Rooms of ``room_size x room_size`` free cells are separated by one-cell walls; every
-        pair of neighbouring rooms shares one doorway, an ``S`` cell (a subtask state for the
-        hierarchy), at a random place along their wall. The start ``X`` is the top-left cell
-        of the first room, the goal ``$`` the bottom-right cell of the last. Built with array
-        operations: ``rooms(100, 9)`` (999 x 999 cells) takes a fraction of a second.
+        The map is :func:`lmdp.domains.generators.rooms_map`'s: one-cell walls, a doorway at a
+        random place between neighbouring rooms, the start in the top-left corner and the goal
+        in the bottom-right one; ``rooms(100, 9)`` (999 x 999 cells) takes a fraction of a second.
 
         Parameters
         ----------
@@ -659,8 +364,10 @@ class GridWorld:
             Rooms per side, at least 1.
         room_size : int, optional
             Free cells per room side, at least 2.
-        seed : int, numpy.random.Generator or None
+        rng : int, numpy.random.Generator or None
             Doorway positions (same seed, same map).
+        seed : int, numpy.random.Generator or None
+            Deprecated name of ``rng``.
         **params
             Keyword parameters of :class:`GridWorld`.
 
@@ -670,57 +377,33 @@ class GridWorld:
 
         Examples
         --------
-        >>> g = GridWorld.rooms(2, 3, seed=0)
+        >>> g = GridWorld.rooms(2, 3, rng=0)
         >>> g.shape, len(g.subtasks)
         ((7, 7), 4)
         """
-        n, k = _size(n, room_size)
-        if k < 2:
-            raise ValueError(f"room_size must be at least 2, got {room_size}")
-        side = n * k + (n - 1)
-        codes = np.full((side, side), ord(FREE), dtype="<u4")
-        walls = np.arange(k, side, k + 1)  # wall rows and columns
-        codes[walls, :] = ord(OBSTACLE)
-        codes[:, walls] = ord(OBSTACLE)
-        rng = np.random.default_rng(seed)
-        start = np.arange(n) * (k + 1)  # first free row/col of each room
-        if n > 1:
-            # vertical walls (between rooms i, j and i, j + 1): a door at a random row of room i
-            rows = start[:, None] + rng.integers(0, k, size=(n, n - 1))
-            codes[rows, np.broadcast_to(walls[None, :], rows.shape)] = ord(SUBTASK)
-            # horizontal walls (between rooms i, j and i + 1, j): a door at a random column of room j
-            cols = start[None, :] + rng.integers(0, k, size=(n - 1, n))
-            codes[np.broadcast_to(walls[:, None], cols.shape), cols] = ord(SUBTASK)
-        codes[0, 0] = ord(START)
-        codes[side - 1, side - 1] = ord(GOAL)
-        title = f"rooms: {n} x {n} rooms of {k} x {k}" + (f", seed={seed}" if isinstance(seed, (int, np.integer)) else "")
-        return cls(codes.view(_CHARS), comments=(title,), source="<rooms>", **params)
+        rng = rng_or_seed(rng, seed, where="GridWorld.rooms")
+        return cls(generators.rooms_map(n, room_size, rng=rng), **params)
 
     @classmethod
-    def open(cls, height: int, width: int, *, goal=(0, 0), start=None, **params) -> GridWorld:
-        """An empty grid: free cells, one goal and optionally a start.
-
-        Built with array operations only (a 1000 x 1000 grid takes milliseconds).
+    def open(cls, height: int, width: int, *, goal: tuple[int, int] = (0, 0), start: tuple[int, int] | None = None,
+             **params) -> GridWorld:
+        """A grid world on an empty grid (:func:`lmdp.domains.generators.open_map`): free cells, one
+        goal and optionally a start; a 1000 x 1000 grid takes milliseconds.
 
         Parameters
         ----------
         height, width : int
             Size.
         goal : (int, int), optional
-            ``(row, col)`` of the goal. Default ``(0, 0)``, a corner.
+            Cell of the goal. Default ``(0, 0)``.
         start : (int, int) or None, optional
-            ``(row, col)`` of the start ``X``, distinct from the goal; None for no start.
+            Cell of the start ``X``, or no start.
         **params
             Keyword parameters of :class:`GridWorld`.
 
         Returns
         -------
         GridWorld
-
-        Raises
-        ------
-        ValueError
-            For a bad size, or a goal or start outside the grid or on the same cell.
 
         Examples
         --------
@@ -728,27 +411,18 @@ class GridWorld:
         ..$
         X..
         """
-        h, w = _size(height, width)
-        g = _cell("goal", goal, (h, w))
-        codes = np.full((h, w), ord(FREE), dtype="<u4")
-        codes[g] = ord(GOAL)
-        if start is not None:
-            s = _cell("start", start, (h, w))
-            if s == g:
-                raise ValueError(f"start and goal must be different cells, both are {s}")
-            codes[s] = ord(START)
-        return cls(codes.view(_CHARS), comments=(f"open {h} x {w} grid",), source="<open>", **params)
+        return cls(generators.open_map(height, width, goal=goal, start=start), **params)
 
     # ------------------------------------------------------------------ properties
     @property
     def cells(self) -> np.ndarray:
         """The map characters, a read-only ``(height, width)`` array of ``str`` (``<U1``)."""
-        return self._cells
+        return self._map.cells
 
     @property
     def shape(self) -> tuple[int, int]:
         """``(height, width)``."""
-        return self._cells.shape
+        return self._map.shape
 
     @property
     def n_states(self) -> int:
@@ -778,17 +452,17 @@ class GridWorld:
     @property
     def comments(self) -> tuple[str, ...]:
         """The map's comment lines, without the leading ``;``."""
-        return self._comments
+        return self._map.comments
 
     @property
     def title(self) -> str | None:
         """The first comment line, stripped, or None."""
-        return self._comments[0].strip() if self._comments else None
+        return self._map.title
 
     @property
     def source(self) -> str:
         """Where the map came from."""
-        return self._source
+        return self._map.source
 
     @property
     def step_reward(self) -> float:
@@ -900,7 +574,7 @@ class GridWorld:
         >>> m.n_states, m.T.tolist()
         (9, [4, 8])
         """
-        codes = self._cells.view("<u4")
+        codes = self._map.cells.view("<u4")
         terminal = (codes == ord(HOLE)) | (codes == ord(GOAL))
         free = (codes != ord(OBSTACLE)) & ~terminal
         nb = self._neighbours()
@@ -968,7 +642,7 @@ class GridWorld:
         if slip > 1.0:
             raise ValueError(f"slip must be in [0, 1], got {slip}")
         hole_penalty = _number("hole_penalty", hole_penalty)
-        codes = self._cells.view("<u4")
+        codes = self._map.cells.view("<u4")
         cells = self._cell_index
         terminal = ((codes == ord(HOLE)) | (codes == ord(GOAL))).ravel()[cells]
         nb = self._neighbours().reshape(-1, 5)[cells]  # up, left, self, right, down
@@ -997,7 +671,12 @@ class GridWorld:
         return MDP(P, R, terminal, discount=discount)
 
     # ------------------------------------------------------------------ text
-    def render(self, path=None, *, mark: str = "*") -> str:
+    @property
+    def map(self) -> Map:
+        """The checked map: cells, comments, source (:class:`~lmdp.domains.maps.Map`)."""
+        return self._map
+
+    def render(self, path: Sequence[int] | np.ndarray | None = None, *, mark: str = "*") -> str:
         """The map as text, with the cells of a path marked.
 
         Parameters
@@ -1026,22 +705,16 @@ class GridWorld:
         >>> print(g.render([0, 1, 2, 3, 4]))
         X***$
         """
-        if not (isinstance(mark, str) and len(mark) == 1):
-            raise ValueError(f"mark must be one character, got {mark!r}")
-        out = self._cells
-        if path is not None:
-            states = np.asarray(path).ravel()
-            if states.size and states.dtype.kind not in "iu":
-                raise TypeError(f"path must be state indices (integers), got dtype {states.dtype}")
-            states = states.astype(np.int64)
-            bad = states[(states < 0) | (states >= self.n_states)]
-            if bad.size:
-                raise ValueError(f"path state {int(bad[0])} is out of range [0, {self.n_states})")
-            out = self._cells.copy()
-            flat = out.reshape(-1)
-            on = self._cell_index[states]
-            flat[on[flat[on] == FREE]] = mark
-        return _join(out)
+        if path is None:
+            return self._map.render(mark=mark)
+        states = np.asarray(path).ravel()
+        if states.size and states.dtype.kind not in "iu":
+            raise TypeError(f"path must be state indices (integers), got dtype {states.dtype}")
+        states = states.astype(np.int64)
+        bad = states[(states < 0) | (states >= self.n_states)]
+        if bad.size:
+            raise ValueError(f"path state {int(bad[0])} is out of range [0, {self.n_states})")
+        return self._map.render(self._cell_index[states], mark=mark)
 
     def to_text(self) -> str:
         """The map file text: comment lines, then the rows; ``from_text`` reads it back.
@@ -1057,8 +730,7 @@ class GridWorld:
         >>> GridWorld.from_text(g.to_text()).cells.tolist() == g.cells.tolist()
         True
         """
-        head = "".join(f"{COMMENT} {c}\n" if c else f"{COMMENT}\n" for c in self._comments)
-        return head + self.render() + "\n"
+        return self._map.to_text()
 
     def __str__(self) -> str:
         return self.render()
@@ -1066,4 +738,4 @@ class GridWorld:
     def __repr__(self) -> str:
         h, w = self.shape
         return (f"GridWorld({h} x {w}, n_states={self.n_states}, goals={self._goals.size}, "
-                f"holes={self._holes.size}, source={self._source!r})")
+                f"holes={self._holes.size}, source={self.source!r})")
