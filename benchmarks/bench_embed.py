@@ -41,7 +41,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import median_time, peak_rss_mib, run_child  # noqa: E402
 
 import lmdp  # noqa: E402
-from lmdp.embed import EmbeddingWarning, decode, embed, evaluate_policy  # noqa: E402
+from lmdp.embed import EmbeddingWarning, decode, embed  # noqa: E402
+from lmdp.planning import evaluate_policy  # noqa: E402
 from lmdp.interop import from_gymnasium, start_distribution  # noqa: E402
 
 BIG = 118  # 118 x 118 = 13,924 states, the size quoted for the thesis code

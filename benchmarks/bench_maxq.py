@@ -15,7 +15,8 @@ import time
 import numpy as np
 
 import lmdp
-from lmdp.learning import smdp_q_learning, throughput_curves
+from lmdp.experiments.taxi import throughput_curves
+from lmdp.learning import smdp_q_learning
 
 
 def main() -> None:
@@ -47,7 +48,7 @@ def main() -> None:
     area = tc.area(20_000)
     print(f"mean height up to 20,000 steps: MAXQ {area['maxq']:.1f}, flat {area['flat']:.1f}")
     g = lmdp.GridWorld.named("paper")
-    res = smdp_q_learning(g, episodes=500, seed=0)
+    res = smdp_q_learning(g, episodes=500, rng=0)
     print(f"options on paper: SMDP Q-learning, 500 episodes, {res.seconds:.3f} s; greedy option path "
           f"{len(res.greedy_path) - 1} steps, reaches goal: {res.reached_goal}; V*(X) = "
           f"{lmdp.value_iteration(g.to_mdp()).V[g.start]:.1f}")

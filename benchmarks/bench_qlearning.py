@@ -26,7 +26,7 @@ def first_call() -> None:
     import lmdp
 
     g = lmdp.GridWorld.named("paper")
-    lmdp.q_learning(g, seed=0)
+    lmdp.q_learning(g, rng=0)
     print(json.dumps({"seconds": time.perf_counter() - t}))
 
 
@@ -48,13 +48,13 @@ def main() -> None:
 
     g = lmdp.GridWorld.named("paper")
     mdp = g.to_mdp()
-    lmdp.q_learning(mdp, start=g.start, seed=0)  # warm-up: loads or compiles the loop
-    runs = [lmdp.q_learning(mdp, start=g.start, seed=s) for s in range(a.runs)]
+    lmdp.q_learning(mdp, start=g.start, rng=0)  # warm-up: loads or compiles the loop
+    runs = [lmdp.q_learning(mdp, start=g.start, rng=s) for s in range(a.runs)]
     secs = np.array([r.seconds for r in runs])
     wall = []
     for s in range(a.runs):
         t = time.perf_counter()
-        lmdp.q_learning(mdp, start=g.start, seed=s)
+        lmdp.q_learning(mdp, start=g.start, rng=s)
         wall.append(time.perf_counter() - t)
     vi = lmdp.value_iteration(mdp)
     same = np.mean([np.array_equal(r.greedy_path, runs[0].greedy_path) or

@@ -16,7 +16,7 @@ import argparse
 import numpy as np
 
 import lmdp
-from lmdp.learning import compare_with_q_learning
+from lmdp.experiments.z_vs_q import compare_with_q_learning
 
 
 def _fmt(values) -> str:
@@ -37,7 +37,7 @@ def main() -> None:
     print(f"{'map':<24}{'restart':<9}{'error':<7}{'Z passive':>22}{'Z greedy':>22}{'Q-learning':>22}")
     for name, grid in maps.items():
         for restart, which in (("start", "start"), ("random", "max")):
-            runs = [compare_with_q_learning(grid, budget=a.budget, seed=s, restart=restart) for s in range(a.seeds)]
+            runs = [compare_with_q_learning(grid, budget=a.budget, rng=s, restart=restart) for s in range(a.seeds)]
             hits = {k: [r.samples_to(0.01, which=which)[k] for r in runs] for k in ("z_passive", "z_greedy", "q_learning")}
             print(f"{name:<24}{restart:<9}{which:<7}{_fmt(hits['z_passive']):>22}{_fmt(hits['z_greedy']):>22}"
                   f"{_fmt(hits['q_learning']):>22}")

@@ -426,3 +426,23 @@ def test_an_unwritable_output_is_named_as_given(capsys):
     code, out, err = run(capsys, "basis", "tiny", "--out", "/sys/x.npz", "--quiet")
     assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
     assert "/sys" in err and ".tmp" not in err and ".x.npz" not in err
+
+
+def test_shared_options_are_defined_once():
+    """--seed, --quiet, --json and --temperature mean the same in every subcommand (one parent parser each)."""
+    from lmdp.cli import build_parser
+
+    parser = build_parser()
+    commands = parser._subparsers._group_actions[0].choices
+    seen: dict[str, set] = {}
+    for name, sub in commands.items():
+        for action in sub._actions:
+            for flag in set(action.option_strings) & {"--seed", "--quiet", "--json", "--temperature"}:
+                seen.setdefault(flag, set()).add((action.help, action.default, action.type))
+                seen.setdefault(flag + " commands", set()).add(name)
+    for flag in ("--seed", "--quiet", "--json", "--temperature"):
+        assert len(seen[flag]) == 1, flag
+    assert seen["--seed commands"] == {"learn", "paper", "run", "plot"}
+    assert seen["--quiet commands"] == {"learn", "paper", "basis", "sweep"}
+    args = parser.parse_args(["plot", "value", "tiny", "--out", "x.png", "--seed", "3", "--temperature", "2"])
+    assert (args.kind, args.map, args.seed, args.temperature) == ("value", "tiny", 3, 2.0)

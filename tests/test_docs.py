@@ -155,8 +155,10 @@ def test_every_api_module_has_a_page():
         named.update(DIRECTIVE.findall(page.read_text(encoding="utf-8")))
     expected = ["lmdp.model", "lmdp.solve", "lmdp.policy", "lmdp.horizon", "lmdp.convergence", "lmdp.multitask",
                 "lmdp.hierarchy", "lmdp.mdp", "lmdp.planning", "lmdp.markov", "lmdp.domains.gridworld",
-                "lmdp.domains.taxi", "lmdp.learning.qlearning", "lmdp.learning.zlearning", "lmdp.learning.maxq",
-                "lmdp.learning.options", "lmdp.experiments.paper", "lmdp.plot"]
+                "lmdp.domains.maps", "lmdp.domains.generators", "lmdp.domains.taxi", "lmdp.learning.qlearning",
+                "lmdp.learning.zlearning", "lmdp.learning.taskgraph", "lmdp.learning.maxq", "lmdp.learning.flatq",
+                "lmdp.learning.options", "lmdp.experiments.paper", "lmdp.experiments.taxi",
+                "lmdp.experiments.z_vs_q", "lmdp.experiments.sweep", "lmdp.plot"]
     assert [m for m in expected if m not in named] == []
 
 

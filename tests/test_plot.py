@@ -20,7 +20,7 @@ from matplotlib.quiver import Quiver  # noqa: E402
 import lmdp  # noqa: E402
 from lmdp import plot  # noqa: E402
 from lmdp.domains import GridWorld, Taxi  # noqa: E402
-from lmdp.learning import throughput_curves  # noqa: E402
+from lmdp.experiments.taxi import throughput_curves  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

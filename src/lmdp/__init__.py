@@ -30,6 +30,7 @@ _EXPORTS = {
     "BlendWarning": "multitask", "MultitaskLMDP": "multitask",
     "PlanningResult": "planning", "policy_iteration": "planning", "value_iteration": "planning",
     "controlled_policy": "policy", "most_likely_path": "policy",
+    "Progress": "_callbacks",
     "METHODS": "solve", "Solution": "solve", "solve": "solve",
 }
 
@@ -79,4 +80,5 @@ if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, 
     from .multitask import BlendWarning, MultitaskLMDP
     from .planning import PlanningResult, policy_iteration, value_iteration
     from .policy import controlled_policy, most_likely_path
+    from ._callbacks import Progress
     from .solve import METHODS, Solution, solve

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Union
+
 import numpy as np
 import scipy.sparse as sp
+
+#: What an ``rng=`` keyword takes (SPEC 7): a seed, a SeedSequence, a Generator, or None.
+RngLike = Union[None, int, np.integer, np.random.SeedSequence, np.random.Generator]
 
 #: Rows of a transition matrix must sum to one within this tolerance.
 ROW_SUM_TOL = 1e-9
@@ -160,13 +165,14 @@ def check_state(name: str, s, n: int) -> int:
     return int(s)
 
 
-def rng_or_seed(rng, seed, *, where: str, stacklevel: int = 3):
+def rng_or_seed(rng, seed, *, where: str, stacklevel: int = 3, default=None):
     """``rng``, or the deprecated ``seed=`` given in its place (a DeprecationWarning; a TypeError
     for both). For functions that need the value itself (an integer seed for a title, a
-    ``SeedSequence``) rather than :func:`resolve_rng`'s Generator."""
+    ``SeedSequence``) rather than :func:`resolve_rng`'s Generator. ``default`` is the
+    function's own default of ``rng`` (e.g. 0), which a ``seed=`` replaces."""
     if seed is None:
         return rng
-    if rng is not None:
+    if rng is not None and not (default is not None and type(rng) is type(default) and rng == default):
         raise TypeError(f"{where}: give rng= only (seed= is its deprecated name)")
     import warnings
 

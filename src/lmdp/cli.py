@@ -5,12 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import __version__
 from ._files import check_destination
 from .distributed import PresolveError  # imports nothing of Dask
+
+if TYPE_CHECKING:
+    from .domains.gridworld import GridWorld
 
 
 class _Parser(argparse.ArgumentParser):
@@ -57,8 +61,20 @@ def _count(lo: int, hi: int):
     return parse
 
 
-def load_grid(spec: str, **params):
-    """A grid world from a map file path, a built-in map name or map text (:meth:`GridWorld.load`)."""
+def load_grid(spec: str, **params: float | None) -> GridWorld:
+    """A grid world from a map file path, a built-in map name or map text (:meth:`GridWorld.load`).
+
+    Parameters
+    ----------
+    spec : str
+        What ``MAP_OR_NAME`` names.
+    **params
+        Keyword parameters of :class:`~lmdp.domains.gridworld.GridWorld` (None: the default).
+
+    Returns
+    -------
+    GridWorld
+    """
     from .domains import GridWorld
 
     return GridWorld.load(spec, **params)
@@ -155,7 +171,7 @@ def _cmd_learn(args) -> int:
 
         mdp = grid.to_mdp()
         with progress_bar("Q-learning", quiet=args.quiet, unit="episode") as bar:
-            res = q_learning(mdp, start=grid.start, episodes=args.episodes, seed=args.seed, callback=bar)
+            res = q_learning(mdp, start=grid.start, episodes=args.episodes, rng=args.seed, callback=bar)
         best = float(value_iteration(mdp).V[grid.start])
         report = {
             "agent": "q", "map": args.map, "episodes": args.episodes, "seed": args.seed,
@@ -176,7 +192,7 @@ def _cmd_learn(args) -> int:
         from ._progress import progress_bar
 
         with progress_bar("Z-learning", quiet=args.quiet, unit="sample") as bar:
-            res = z_learning(model, samples=args.samples, sampling=args.sampling, start=grid.start, seed=args.seed,
+            res = z_learning(model, samples=args.samples, sampling=args.sampling, start=grid.start, rng=args.seed,
                              exact=exact, callback=bar)
         report = {
             "agent": "z", "map": args.map, "sampling": args.sampling, "samples": int(res.samples),
@@ -196,22 +212,20 @@ def _learn_taxi(args) -> int:
     if args.agent == "z":
         raise ValueError("Taxi is an MDP with discrete actions: use --agent q or --agent maxq")
     from .domains.taxi import Taxi
-    from .learning.maxq import maxq_q_learning
-
     from .planning import value_iteration
 
     taxi = Taxi()
     starts = taxi.initial_states()
     if args.agent == "maxq":
-        from .learning.maxq import maxq_greedy_returns
+        from .learning.maxq import maxq_greedy_returns, maxq_q_learning
 
-        res = maxq_q_learning(taxi, episodes=args.episodes, seed=args.seed)
-        greedy, _ = maxq_greedy_returns(res, taxi)
+        res = maxq_q_learning(taxi, episodes=args.episodes, rng=args.seed)
+        greedy, _ = maxq_greedy_returns(res, taxi, starts)
     else:
-        from .learning.maxq import flat_q_learning
+        from .learning.flatq import flat_greedy_returns, flat_q_learning
 
-        res = flat_q_learning(taxi, episodes=args.episodes, seed=args.seed)
-        greedy = _greedy_returns(taxi, res.Q, starts)
+        res = flat_q_learning(taxi, episodes=args.episodes, rng=args.seed)
+        greedy = flat_greedy_returns(res, taxi, starts)
     optimal = value_iteration(taxi.to_mdp()).V[starts]
     report = {
         "agent": args.agent, "map": "taxi", "episodes": args.episodes, "seed": args.seed,
@@ -221,21 +235,6 @@ def _learn_taxi(args) -> int:
         "seconds": res.seconds,
     }
     return _report(args, report, None)
-
-
-def _greedy_returns(taxi, Q: np.ndarray, starts: np.ndarray, max_steps: int = 200) -> np.ndarray:
-    """Undiscounted return of the greedy policy of ``Q`` from each start (Taxi is deterministic)."""
-    out = np.empty(starts.size)
-    for n, s in enumerate(starts):
-        total, s = 0.0, int(s)
-        for _ in range(max_steps):
-            if taxi.terminal[s]:
-                break
-            a = int(np.argmax(Q[s]))
-            total += float(taxi.rewards[s, a])
-            s = int(taxi.next_states[s, a])
-        out[n] = total
-    return out
 
 
 def _json(report: dict) -> str:
@@ -265,18 +264,14 @@ def _use_agg() -> None:
 
 def _cmd_paper(args) -> int:
     from ._progress import progress_bar
-    from .experiments.paper import ESSAY_SECONDS, run_paper
+    from .experiments.paper import run_paper
 
     try:
         _use_agg()
     except ImportError:
         raise ValueError("lmdp paper draws figures and needs matplotlib: pip install lmdp[plot]") from None
-    methods = list(ESSAY_SECONDS)
     with progress_bar("paper experiment", quiet=args.quiet, unit="run") as bar:
-        def progress(method, i, runs):
-            bar(methods.index(method) * runs + i, len(methods) * runs)
-
-        res = run_paper(args.out, runs=args.runs, seed=args.seed, progress=progress)
+        res = run_paper(args.out, runs=args.runs, rng=args.seed, callback=bar)
     print(res.markdown)
     print(f"wrote {len(res.files)} files to {args.out}/ in {res.seconds:.1f} s")
     return 0
@@ -306,7 +301,7 @@ def _cmd_run(args) -> int:
     else:
         from .learning.qlearning import q_learning
 
-        path = q_learning(grid, episodes=args.episodes, seed=args.seed).greedy_path
+        path = q_learning(grid, episodes=args.episodes, rng=args.seed).greedy_path
     print(grid.render(path=path))
     reached = bool(path[-1] in set(grid.goals.tolist()))
     extra = f", {len(events)} subtask events" if events is not None else ""
@@ -445,16 +440,14 @@ def _cmd_plot(args) -> int:
                                  title=f"Optimal {'value' if kind == 'value' else 'desirability'} on {name} "
                                        f"(temperature {grid.temperature:g})")
     elif kind == "learning":
-        from .learning.qlearning import q_learning
+        from .learning.qlearning import q_learning_returns
         from .planning import value_iteration
 
         k = 5 if args.samples is None else args.samples
         mdp = grid.to_mdp()
-        curves = {}
-        for alpha in (0.1, 0.5):
-            curves[rf"Q-learning, $\alpha$ = {alpha:g}"] = [
-                q_learning(mdp, start=grid.start, episodes=args.episodes, alpha=alpha, seed=args.seed + i).returns
-                for i in range(k)]
+        returns = q_learning_returns(mdp, alphas=(0.1, 0.5), seeds=range(args.seed, args.seed + k),
+                                     episodes=args.episodes, start=grid.start)
+        curves = {rf"Q-learning, $\alpha$ = {alpha:g}": runs for alpha, runs in returns.items()}
         best = float(value_iteration(mdp).V[grid.start])
         ax = plot.plot_learning_curves(curves, window=max(1, args.episodes // 50), reference=best,
                                        reference_label="optimal return", legend_loc="center right",
@@ -483,44 +476,64 @@ def _cmd_plot(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _options() -> dict[str, argparse.ArgumentParser]:
+    """The options shared by several subcommands, one parent parser each (``parents=``)."""
     from .solve import METHODS
 
+    def parent() -> argparse.ArgumentParser:
+        return argparse.ArgumentParser(add_help=False)
+
+    o = {name: parent() for name in ("map", "solver", "temperature", "seed", "json", "quiet", "scale_out")}
+    o["map"].add_argument("map", metavar="MAP_OR_NAME", help="a map file (.txt) or a built-in map name, e.g. paper")
+    o["solver"].add_argument("--method", default="auto", choices=METHODS, help="solver (default: auto)")
+    o["solver"].add_argument("--tol", type=float, default=1e-10, help="solver tolerance (default: 1e-10)")
+    o["temperature"].add_argument("--temperature", type=_temperature, default=1.0,
+                                  help="LMDP temperature (default: 1)")
+    o["seed"].add_argument("--seed", type=_seed, default=0,
+                           help="random seed, a non-negative integer; several runs take SEED, SEED + 1, ... "
+                                "(default: 0)")
+    o["json"].add_argument("--json", action="store_true", help="print a JSON object instead of text")
+    o["quiet"].add_argument("--quiet", action="store_true", help="no progress bar on stderr")
+    g = o["scale_out"].add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="start a local Dask cluster of N worker processes for the presolve")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="use the running Dask cluster at ADDRESS, e.g. tcp://10.0.0.5:8786")
+    return o
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``lmdp`` argument parser: one subcommand per task, the shared options from one parent each.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+    """
     p = _Parser(prog="lmdp", description="Linearly-solvable Markov decision processes.")
     p.add_argument("--version", action="version", version=f"lmdp {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    o = _options()
 
-    def common(sp_):
-        sp_.add_argument("map", metavar="MAP_OR_NAME", help="a map file (.txt) or a built-in map name, e.g. paper")
-        sp_.add_argument("--method", default="auto", choices=METHODS, help="solver (default: auto)")
-        sp_.add_argument("--tol", type=float, default=1e-10, help="solver tolerance (default: 1e-10)")
-        sp_.add_argument("--temperature", type=_temperature, default=1.0, help="LMDP temperature (default: 1)")
+    def command(name: str, *parents: str, **kwargs) -> argparse.ArgumentParser:
+        return sub.add_parser(name, parents=[o[k] for k in parents], **kwargs)
 
-    def scale_out(sp_):
-        g = sp_.add_mutually_exclusive_group()
-        g.add_argument("--workers", type=int, default=None, metavar="N",
-                       help="start a local Dask cluster of N worker processes for the presolve")
-        g.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                       help="use the running Dask cluster at ADDRESS, e.g. tcp://10.0.0.5:8786")
-
-    s = sub.add_parser("solve", help="solve a grid world and print the start state's value",
-                       description="Solve a grid world LMDP; print the value of the start state, the expected "
-                                   "number of steps to a terminal state, the probability of reaching the goal, "
-                                   "iterations and seconds.")
-    common(s)
-    s.add_argument("--json", action="store_true", help="print a JSON object instead of text")
+    s = command("solve", "map", "solver", "temperature", "json",
+                help="solve a grid world and print the start state's value",
+                description="Solve a grid world LMDP; print the value of the start state, the expected "
+                            "number of steps to a terminal state, the probability of reaching the goal, "
+                            "iterations and seconds.")
     s.set_defaults(func=_cmd_solve)
 
-    sh = sub.add_parser("show", help="draw a map and its most likely optimal path",
-                        description="Draw the map with the most likely path of the optimal LMDP policy.")
-    common(sh)
+    sh = command("show", "map", "solver", "temperature", help="draw a map and its most likely optimal path",
+                 description="Draw the map with the most likely path of the optimal LMDP policy.")
     sh.set_defaults(func=_cmd_show)
 
-    le = sub.add_parser("learn", help="learn online with Q-learning, Z-learning or MAXQ-Q",
-                        description="Run a learning agent: q (epsilon-greedy Q-learning on the grid's MDP), "
-                                    "z (online Z-learning on the grid's LMDP) or maxq (MAXQ-Q on the built-in "
-                                    "Taxi domain: MAP_OR_NAME taxi). Prints what it learned against the exact "
-                                    "optimum.")
+    le = command("learn", "seed", "temperature", "json", "quiet",
+                 help="learn online with Q-learning, Z-learning or MAXQ-Q",
+                 description="Run a learning agent: q (epsilon-greedy Q-learning on the grid's MDP), "
+                             "z (online Z-learning on the grid's LMDP) or maxq (MAXQ-Q on the built-in "
+                             "Taxi domain: MAP_OR_NAME taxi). Prints what it learned against the exact "
+                             "optimum. --temperature applies to z; the progress bar to q and z.")
     le.add_argument("map", metavar="MAP_OR_NAME", help="a map file, a built-in map name, or taxi")
     le.add_argument("--agent", choices=("q", "z", "maxq"), default="q", help="the learner (default: q)")
     le.add_argument("--episodes", type=_count(1, 10**8), default=2500,
@@ -529,57 +542,44 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument("--sampling", choices=("greedy", "passive"), default="greedy",
                     help="z: sample from the current greedy policy with importance weights, or from P "
                          "(default: greedy)")
-    le.add_argument("--seed", type=_seed, default=0, help="random seed, a non-negative integer (default: 0)")
-    le.add_argument("--temperature", type=_temperature, default=1.0, help="LMDP temperature for --agent z (default: 1)")
-    le.add_argument("--json", action="store_true", help="print a JSON object instead of text")
-    le.add_argument("--quiet", action="store_true", help="no progress bar on stderr (q, z)")
     le.set_defaults(func=_cmd_learn)
 
-    pa = sub.add_parser("paper", help="the essay's chapter-5 experiment: table and figures",
-                        description="Run Q-learning, LMDP and HLMDP on the paper map, RUNS times each; write "
-                                    "paper.md (the table, with the essay's times), paper.json and the figures "
-                                    "5.1-5.8 as PNG files into OUT, as a set: an interrupted run leaves OUT as it "
-                                    "was (other files in it are kept).")
+    pa = command("paper", "seed", "quiet", help="the essay's chapter-5 experiment: table and figures",
+                 description="Run Q-learning, LMDP and HLMDP on the paper map, RUNS times each (run i with "
+                             "seed SEED + i); write paper.md (the table, with the essay's times), paper.json and "
+                             "the figures 5.1-5.8 as PNG files into OUT, as a set: an interrupted run leaves OUT as "
+                             "it was (other files in it are kept).")
     pa.add_argument("--out", default="results", help="output folder (default: results)")
     pa.add_argument("--runs", type=_count(1, 10**6), default=100, help="runs per method (default: 100)")
-    pa.add_argument("--seed", type=_seed, default=0, help="seed of the first run (default: 0)")
-    pa.add_argument("--quiet", action="store_true", help="no progress on stderr")
     pa.set_defaults(func=_cmd_paper)
 
-    ru = sub.add_parser("run", help="sample and draw one episode of an agent",
-                        description="Sample one episode of the LMDP policy, of the hierarchical LMDP "
-                                    "(Algorithm 3) or of Q-learning's greedy path, and draw it on the map.")
-    ru.add_argument("map", metavar="MAP_OR_NAME", help="a map file (.txt) or a built-in map name")
+    ru = command("run", "map", "seed", "temperature", "scale_out", help="sample and draw one episode of an agent",
+                 description="Sample one episode of the LMDP policy, of the hierarchical LMDP "
+                             "(Algorithm 3) or of Q-learning's greedy path, and draw it on the map.")
     ru.add_argument("--agent", choices=("lmdp", "hlmdp", "q"), default="lmdp", help="default: lmdp")
-    ru.add_argument("--seed", type=_seed, default=0, help="random seed, a non-negative integer (default: 0)")
     ru.add_argument("--episodes", type=_count(1, 10**8), default=2500, help="Q-learning episodes (default: 2500)")
     ru.add_argument("--max-steps", type=_count(0, 10**12), default=10_000, help="longest episode (default: 10000)")
-    ru.add_argument("--temperature", type=_temperature, default=1.0, help="LMDP temperature (default: 1)")
-    scale_out(ru)
     ru.set_defaults(func=_cmd_run)
 
-    ba = sub.add_parser("basis", help="presolve the multitask basis of a map and save it (.npz)",
-                        description="Presolve the multitask LMDP whose basis tasks are the map's terminal states "
-                                    "(Algorithm 2), locally, on a local Dask cluster (--workers) or on a running "
-                                    "one (--scheduler); save it with lmdp.save and print how it was obtained.")
-    ba.add_argument("map", metavar="MAP_OR_NAME", help="a map file (.txt) or a built-in map name")
+    ba = command("basis", "map", "temperature", "json", "quiet", "scale_out",
+                 help="presolve the multitask basis of a map and save it (.npz)",
+                 description="Presolve the multitask LMDP whose basis tasks are the map's terminal states "
+                             "(Algorithm 2), locally, on a local Dask cluster (--workers) or on a running "
+                             "one (--scheduler); save it with lmdp.save and print how it was obtained.")
     ba.add_argument("--out", required=True, metavar="FILE.npz", help="where to save the basis")
     ba.add_argument("--tol", type=float, default=1e-10, help="solver tolerance (default: 1e-10)")
-    ba.add_argument("--temperature", type=_temperature, default=1.0, help="LMDP temperature (default: 1)")
     tr = ba.add_mutually_exclusive_group()
     tr.add_argument("--margin", type=float, default=None, help="competitive truncation, in nats (see presolve)")
     tr.add_argument("--radius", type=int, default=None, help="truncate every task to RADIUS hops")
-    ba.add_argument("--json", action="store_true", help="print a JSON object instead of text")
-    ba.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
-    scale_out(ba)
     ba.set_defaults(func=_cmd_basis)
 
-    sw = sub.add_parser("sweep", help="run a grid of experiments and write one tidy table (CSV or Parquet)",
-                        description="Run every combination of --maps x --temperatures x --seeds x --agents once "
-                                    "(serially, on a local Dask cluster with --workers, or on a running one with "
-                                    "--scheduler) and write one row per run to --out: map, states, temperature, "
-                                    "seed, agent, reached_goal, return, steps, seconds, error. A run that fails "
-                                    "gets its error in its row; the table is written only when every run is done.")
+    sw = command("sweep", "quiet", "scale_out",
+                 help="run a grid of experiments and write one tidy table (CSV or Parquet)",
+                 description="Run every combination of --maps x --temperatures x --seeds x --agents once "
+                             "(serially, on a local Dask cluster with --workers, or on a running one with "
+                             "--scheduler) and write one row per run to --out: map, states, temperature, "
+                             "seed, agent, reached_goal, return, steps, seconds, error. A run that fails "
+                             "gets its error in its row; the table is written only when every run is done.")
     sw.add_argument("--maps", default="paper", help="comma-separated maps: names, files or map text (default: paper)")
     sw.add_argument("--temperatures", type=_float_list, default=[1.0], help="comma-separated, e.g. 0.5,1,2 "
                                                                               "(default: 1)")
@@ -588,11 +588,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--episodes", type=_count(1, 10**8), default=2500, help="Q-learning episodes (default: 2500)")
     sw.add_argument("--max-steps", type=_count(0, 10**12), default=10_000, help="longest LMDP/HLMDP episode (default: 10000)")
     sw.add_argument("--out", required=True, metavar="FILE", help="the table: .csv or .parquet")
-    sw.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
-    scale_out(sw)
     sw.set_defaults(func=_cmd_sweep)
 
-    pl = sub.add_parser("plot", help="draw a figure of a grid world into a file (needs matplotlib)",
+    kind = argparse.ArgumentParser(add_help=False)  # before MAP_OR_NAME: lmdp plot KIND MAP_OR_NAME
+    kind.add_argument("kind", metavar="KIND", choices=PLOT_KINDS, help=f"one of {', '.join(PLOT_KINDS)}")
+    pl = sub.add_parser("plot", parents=[kind] + [o[k] for k in ("map", "solver", "temperature", "seed")],
+                        help="draw a figure of a grid world into a file (needs matplotlib)",
                         description="Draw one figure of a grid world and write it to --out (.png, .pdf or .svg, "
                                     "atomically); print its path. KIND: value or desirability (heatmaps of the "
                                     "optimal solution), policy (flow arrows of the optimal policy over the value), "
@@ -602,10 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "(subtask states of --layers layers and the passive edges of the layer "
                                     "above, with one run of Algorithm 3). Needs matplotlib: pip install "
                                     "lmdp[plot].")
-    pl.add_argument("kind", metavar="KIND", choices=PLOT_KINDS, help=f"one of {', '.join(PLOT_KINDS)}")
-    common(pl)
     pl.add_argument("--out", required=True, metavar="FILE", help="the figure file: .png, .pdf or .svg")
-    pl.add_argument("--seed", type=_seed, default=0, help="first random seed, a non-negative integer (default: 0)")
     pl.add_argument("--samples", type=_count(1, 10**4), default=None,
                     help="trajectories to sample (trajectories) or seeds (learning); default 5")
     pl.add_argument("--episodes", type=_count(1, 10**8), default=1000,
@@ -616,7 +614,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``lmdp`` console command."""
+    """Entry point of the ``lmdp`` console command.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        The exit code: 0, 2 for an error (one line on stderr), 130 for Ctrl-C.
+    """
     try:
         parser = build_parser()
         args = parser.parse_args(argv)

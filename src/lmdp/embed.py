@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field, replace
+from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -374,6 +375,15 @@ class EmbeddingReport:
 
         ``solution.V - offset / (1 - gamma)``; an upper bound of the MDP's optimal value where
         every state is exact (the LMDP may also mix the actions' transitions, and more).
+
+        Parameters
+        ----------
+        solution : Solution
+            The solution of the embedded LMDP.
+
+        Returns
+        -------
+        ndarray, shape (S,)
         """
         if self.offset == 0.0:
             return np.array(solution.V)
@@ -394,7 +404,8 @@ class EmbeddingReport:
 
 
 def embed(mdp: MDP, *, temperature: float | str = "auto", tol: float = 1e-9, prune_dominated: bool = True,
-          start=None, return_report: bool = False):
+          start: int | Sequence[int] | np.ndarray | None = None,
+          return_report: bool = False) -> LMDP | tuple[LMDP, EmbeddingReport]:
     """Embed an MDP in an LMDP (Todorov 2009): passive dynamics and state costs per state.
 
     Parameters
@@ -830,7 +841,8 @@ def _solution_gamma(solution: Solution, mdp: MDP) -> float:
     return 1.0
 
 
-def decode(solution: Solution, mdp: MDP, *, rule: str = "kl", start=None, check: bool = True) -> np.ndarray:
+def decode(solution: Solution, mdp: MDP, *, rule: str = "kl", start: int | Sequence[int] | np.ndarray | None = None,
+           check: bool = True) -> np.ndarray:
     """Map the LMDP's optimal policy back to one MDP action per state.
 
     Parameters

@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -101,7 +102,8 @@ def _finish(mdp: MDP, V: np.ndarray, converged: bool, n_iter: int, method: str, 
     return PlanningResult(V, Q, greedy, converged, n_iter, residual, method, time.perf_counter() - t0)
 
 
-def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000, V0=None) -> PlanningResult:
+def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
+                    V0: np.ndarray | Sequence[float] | None = None) -> PlanningResult:
     """Value iteration (2.3.6) by Gauss-Seidel sweeps in order of hop distance to the terminals.
 
     Parameters
@@ -185,7 +187,8 @@ def _proper_policy(mdp: MDP) -> np.ndarray:
     return pol
 
 
-def policy_iteration(mdp: MDP, *, max_iter: int = 1_000, policy=None) -> PlanningResult:
+def policy_iteration(mdp: MDP, *, max_iter: int = 1_000,
+                     policy: np.ndarray | Sequence[int] | None = None) -> PlanningResult:
     """Policy iteration (Howard; essay 2.3, for 2.3.5): exact evaluation by a sparse solve, greedy improvement.
 
     Parameters
@@ -243,12 +246,13 @@ def policy_iteration(mdp: MDP, *, max_iter: int = 1_000, policy=None) -> Plannin
     return _finish(mdp, V, converged, k, "policy-iteration", t0)
 
 
-def evaluate_policy(mdp: MDP, policy) -> np.ndarray:
+def evaluate_policy(mdp: MDP, policy: np.ndarray | Sequence[int]) -> np.ndarray:
     """The exact value of a deterministic policy on an MDP.
 
     Parameters
     ----------
     mdp : MDP
+        The problem.
     policy : array_like of int, shape (S,)
         An action per state (ignored on terminal states).
 

@@ -28,8 +28,14 @@ import numpy as np
 if TYPE_CHECKING:  # matplotlib is optional: imported only when a function draws
     from matplotlib.axes import Axes
 
+    import os
+
+    import scipy.sparse as sp
+
     from .domains.gridworld import GridWorld
     from .experiments.taxi import ThroughputCurves
+    from .hierarchy import HierarchicalLMDP, HierarchyRun, LocalHierarchicalLMDP
+    from .solve import Solution
 
 
 def _plt():
@@ -98,8 +104,9 @@ def plot_map(grid: GridWorld, *, path: Sequence[int] | np.ndarray | None = None,
     return ax
 
 
-def plot_learning_curve(values, *, ax: Axes | None = None, xlabel: str = "episode", ylabel: str = "return",
-                        title: str | None = None, window: int = 50, x=None, label: str | None = None) -> Axes:
+def plot_learning_curve(values: Sequence[float] | np.ndarray, *, ax: Axes | None = None, xlabel: str = "episode", ylabel: str = "return",
+                        title: str | None = None, window: int = 50, x: Sequence[float] | np.ndarray | None = None,
+                        label: str | None = None) -> Axes:
     """Deprecated: :func:`plot_learning_curves` with one curve and ``raw=True``.
 
     Parameters
@@ -126,7 +133,7 @@ def plot_learning_curve(values, *, ax: Axes | None = None, xlabel: str = "episod
                                 window=window if n >= window else 1, ax=ax, xlabel=xlabel, ylabel=ylabel, title=title)
 
 
-def plot_convergence(trace, *, ax: Axes | None = None, title: str | None = "LMDP convergence (Z-iteration)",
+def plot_convergence(trace: Sequence[float] | np.ndarray, *, ax: Axes | None = None, title: str | None = "LMDP convergence (Z-iteration)",
                      rate: float | None = None) -> Axes:
     """Deprecated: :func:`plot_convergence_traces` with one trace.
 
@@ -150,7 +157,7 @@ def plot_convergence(trace, *, ax: Axes | None = None, title: str | None = "LMDP
                                    ylabel="residual", title=title)
 
 
-def save(ax: Axes, path) -> None:
+def save(ax: Axes, path: str | os.PathLike) -> None:
     """Save the figure of ``ax`` to ``path`` atomically (format by extension) and close it.
 
     Parameters
@@ -353,7 +360,7 @@ def _values_of(solution_or_values, kind: str, log: bool | None):
     return data, label, bool(log), neg
 
 
-def plot_value(grid: GridWorld, solution_or_values, *, kind: str = "value", ax: Axes | None = None, title: str | None = None,
+def plot_value(grid: GridWorld, solution_or_values: Solution | np.ndarray, *, kind: str = "value", ax: Axes | None = None, title: str | None = None,
                cmap: str = "viridis", log: bool | None = None, colorbar: bool = True, legend: bool = True,
                letters: bool = True) -> Axes:
     """Heatmap of the value ``V`` or the desirability ``z`` over the grid.
@@ -510,7 +517,7 @@ def _corner_letters(ax, grid, *, dark: bool) -> None:
                     path_effects=effects, zorder=6)
 
 
-def expected_displacement(grid: GridWorld, policy) -> np.ndarray:
+def expected_displacement(grid: GridWorld, policy: Solution | sp.spmatrix) -> np.ndarray:
     """Expected move ``E[cell(s') - cell(s)]`` of each state under a transition matrix.
 
     Parameters
@@ -538,7 +545,7 @@ def expected_displacement(grid: GridWorld, policy) -> np.ndarray:
     return np.asarray(pi @ rc) - rc
 
 
-def plot_policy(grid: GridWorld, solution, *, background: str | None = "value", ax: Axes | None = None, title: str | None = None,
+def plot_policy(grid: GridWorld, solution: Solution | sp.spmatrix, *, background: str | None = "value", ax: Axes | None = None, title: str | None = None,
                 cmap: str = "viridis", color: str | None = None) -> Axes:
     """Flow arrows of the optimal controlled policy: the expected move from every cell.
 
@@ -729,7 +736,8 @@ def _band(runs: np.ndarray, band, percentiles) -> tuple[np.ndarray, np.ndarray, 
     raise ValueError(f"band must be one of {BANDS}, got {band!r}")
 
 
-def plot_learning_curves(curves_by_label: Mapping[Any, Any], *, x=None, band: str | None = "ci95",
+def plot_learning_curves(curves_by_label: Mapping[Any, Any], *, x: Sequence[float] | np.ndarray | None = None,
+                         band: str | None = "ci95",
                          percentiles: tuple[float, float] = (2.5, 97.5), window: int = 1, raw: bool = False,
                          reference: float | Mapping[str, float] | None = None, reference_label: str = "optimum",
                          ax: Axes | None = None, xlabel: str = "episode", ylabel: str = "return per episode",
@@ -922,8 +930,9 @@ def _hierarchy_layers(h):
     return [(sites, H.toarray())]
 
 
-def plot_hierarchy(hlmdp_or_grid, *, grid=None, layers: int = 2, edges: bool = True, min_probability: float = 1e-3,
-                   probabilities: bool | None = None, run=None, ax: Axes | None = None,
+def plot_hierarchy(hlmdp_or_grid: HierarchicalLMDP | LocalHierarchicalLMDP | GridWorld, *,
+                   grid: GridWorld | None = None, layers: int = 2, edges: bool = True, min_probability: float = 1e-3,
+                   probabilities: bool | None = None, run: HierarchyRun | None = None, ax: Axes | None = None,
                    title: str | None = None) -> Axes:
     """The layers of a hierarchical LMDP on its grid: subtask states per layer and the edges of
     the layer above between them.

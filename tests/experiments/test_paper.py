@@ -71,3 +71,22 @@ def test_a_paper_run_into_a_file_fails_before_the_runs(tmp_path, monkeypatch):
     monkeypatch.setattr(paper, "q_learning", lambda *a, **k: pytest.fail("ran the experiment"))
     with pytest.raises(NotADirectoryError, match="results"):
         paper.run_paper(tmp_path / "results", runs=1)
+
+
+def test_the_callback_reports_every_run_and_progress_is_deprecated(tmp_path, monkeypatch):
+    monkeypatch.setattr(paper, "_figures", lambda *a: [])
+    calls = []
+    res = paper.run_paper(tmp_path / "a", runs=2, episodes=10, rng=3, callback=calls.append)
+    assert [(p.stage, p.done, p.total, p.detail) for p in calls] == [
+        ("paper", 1, 6, "Q-learning"), ("paper", 2, 6, "Q-learning"), ("paper", 3, 6, "LMDP"),
+        ("paper", 4, 6, "LMDP"), ("paper", 5, 6, "HLMDP"), ("paper", 6, 6, "HLMDP")]
+    assert json.loads((tmp_path / "a" / "paper.json").read_text())["seed"] == 3 and res.runs == 2
+    old = []
+    with pytest.warns(DeprecationWarning, match="progress=.* is deprecated, use callback="):
+        paper.run_paper(tmp_path / "b", runs=1, episodes=10, progress=lambda *a: old.append(a))
+    assert old == [("Q-learning", 1, 1), ("LMDP", 1, 1), ("HLMDP", 1, 1)]
+    with pytest.warns(DeprecationWarning, match="run_paper: seed= is deprecated"):
+        paper.run_paper(tmp_path / "c", runs=1, episodes=10, seed=4)
+    assert json.loads((tmp_path / "c" / "paper.json").read_text())["seed"] == 4
+    with pytest.raises(TypeError, match="callback= only"):
+        paper.run_paper(tmp_path / "d", runs=1, callback=print, progress=print)

@@ -78,7 +78,7 @@ def test_rows_measure_the_runs_as_the_library_does():
         row = run_one(Run("paper", t, seed, "hlmdp"))
         assert (row["steps"], row["return"], row["reached_goal"]) == (h.steps, h.total_reward, h.reached_goal)
     g = GridWorld.named("paper")
-    q = q_learning(g, episodes=300, seed=5)
+    q = q_learning(g, episodes=300, rng=5)
     row = run_one(Run("paper", 1.0, 5, "q", episodes=300))
     assert row["steps"] == len(q.greedy_path) - 1
     assert row["return"] == float(g.to_lmdp().rewards[q.greedy_path].sum())
@@ -197,8 +197,12 @@ def test_a_bad_output_is_refused_before_any_run(monkeypatch, tmp_path):
 
 def test_the_callback_counts_the_runs():
     calls = []
-    sweep("tiny", seeds=[0, 1], agents=["lmdp", "hlmdp"], callback=lambda d, t: calls.append((d, t)))
-    assert calls == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    sweep("tiny", seeds=[0, 1], agents=["lmdp", "hlmdp"], callback=calls.append)
+    assert [(p.stage, p.done, p.total) for p in calls] == [("sweep", d, 4) for d in (1, 2, 3, 4)]
+    old = []
+    with pytest.warns(DeprecationWarning, match="two arguments is deprecated"):
+        sweep("tiny", seeds=[0, 1], agents=["lmdp"], callback=lambda d, t: old.append((d, t)))
+    assert old == [(1, 2), (2, 2)]
 
 
 def test_a_serial_sweep_imports_nothing_of_dask(tmp_path):
@@ -326,9 +330,9 @@ def test_a_sweep_on_the_cluster_gives_the_serial_rows(client, serial_rows):
     assert len(client.nthreads()) == 2
     calls = []
     rows = sweep(["tiny", "paper"], [1.0, 2.0], [0, 1, 2], AGENTS, episodes=EPISODES, client=client,
-                 callback=lambda d, t: calls.append((d, t)))
+                 callback=calls.append)
     assert without_seconds(rows) == without_seconds(serial_rows)  # in plan order, whatever finished first
-    assert calls == [(d, len(rows)) for d in range(1, len(rows) + 1)]
+    assert [(p.done, p.total) for p in calls] == [(d, len(rows)) for d in range(1, len(rows) + 1)]
     pids = {os.getpid()}
     pids |= set(client.run(os.getpid).values())
     assert len(pids) == 3  # the runs ran in two worker processes, not here
@@ -342,7 +346,7 @@ def test_error_rows_come_back_from_the_cluster(client, tmp_path):
 
 
 def test_an_error_of_the_callback_is_its_own(client):
-    def stop(done, total):
+    def stop(progress):
         raise OSError("callback failed")
 
     with pytest.raises(OSError, match="callback failed"):

@@ -1,4 +1,6 @@
-"""Tests of MAXQ-Q on Taxi (Dietterich 2000; essay 2.4.2, Figure 2.4): exact decomposition, learning, throughput."""
+"""Tests of MAXQ-Q on Taxi (Dietterich 2000; essay 2.4.2): the task graph, the exact decomposition, learning.
+
+The flat baseline is tested in test_flatq.py, the Figure 2.4 experiment in tests/experiments/test_taxi.py."""
 
 from __future__ import annotations
 
@@ -9,15 +11,13 @@ import pytest
 
 from lmdp.domains.taxi import IN_TAXI, LANDMARKS
 from lmdp.learning.maxq import (
-    TAXI_NODES,
-    flat_q_learning,
     maxq_dynamic_programming,
     maxq_greedy_returns,
     maxq_q_learning,
     maxq_value,
-    taxi_hierarchy,
-    throughput_curves,
 )
+from lmdp.learning.flatq import flat_q_learning
+from lmdp.learning.taskgraph import TAXI_NODES, taxi_hierarchy
 from lmdp.planning import value_iteration
 
 MOVES = ((1, 0), (-1, 0), (0, 1), (0, -1))
@@ -25,7 +25,7 @@ MOVES = ((1, 0), (-1, 0), (0, 1), (0, -1))
 
 @pytest.fixture(scope="module")
 def learned(taxi):
-    return maxq_q_learning(taxi, episodes=1000, seed=0)
+    return maxq_q_learning(taxi, episodes=1000, rng=0)
 
 
 def nav_distance(taxi):
@@ -120,11 +120,11 @@ def test_maxq_q_learning_reaches_the_optimum(taxi, V_star, learned):
 
 
 def test_maxq_q_learning_is_reproducible(taxi, learned):
-    again = maxq_q_learning(taxi, episodes=1000, seed=0)
+    again = maxq_q_learning(taxi, episodes=1000, rng=0)
     np.testing.assert_array_equal(again.returns, learned.returns)
     np.testing.assert_array_equal(again.steps, learned.steps)
     np.testing.assert_array_equal(again.tables.C, learned.tables.C)
-    other = maxq_q_learning(taxi, episodes=1000, seed=1)
+    other = maxq_q_learning(taxi, episodes=1000, rng=1)
     assert not np.array_equal(other.steps, learned.steps)
 
 
@@ -137,7 +137,7 @@ def test_learned_tables_respect_the_abstraction(taxi, learned):
     a, b = taxi.encode(0, 3, 2, 1), taxi.encode(4, 4, 2, 1)  # C(Root, ., Get) ignores the taxi cell
     assert C[root, a, 0] == C[root, b, 0]
     assert (C[root, :, 1] == 0).all()  # Put ends Root
-    full = maxq_q_learning(taxi, episodes=50, seed=0, abstraction=False)
+    full = maxq_q_learning(taxi, episodes=50, rng=0, abstraction=False)
     assert full.params["abstraction"] is False
     assert np.unique(full.tables.C[nav, :, 0]).size > 25  # no sharing without the abstraction
 
@@ -145,7 +145,7 @@ def test_learned_tables_respect_the_abstraction(taxi, learned):
 def test_completion_updates_cover_every_state_of_the_child(taxi):
     """Table 4 updates C(i, x, a) at every state x the child a visited, not only where it started: after 20
     episodes without abstraction, C(Root, ., Get) has been moved at more states than there were Get runs."""
-    res = maxq_q_learning(taxi, episodes=20, seed=0, abstraction=False)
+    res = maxq_q_learning(taxi, episodes=20, rng=0, abstraction=False)
     assert np.count_nonzero(res.tables.C[TAXI_NODES.index("root"), :, 0]) > 20
 
 
@@ -182,44 +182,23 @@ def test_wrong_domain_is_rejected():
         maxq_dynamic_programming(None)
 
 
-# ---------------------------------------------------------------------------- flat Q and Figure 2.4
-def test_flat_q_learning(taxi, learned):
-    f = flat_q_learning(taxi, episodes=1000, seed=0)
-    np.testing.assert_array_equal(f.starts, learned.starts)  # same seed, same start states
-    assert f.Q.shape == (500, 6) and f.returns.shape == (1000,)
-    g = flat_q_learning(taxi, episodes=1000, seed=0)
-    np.testing.assert_array_equal(g.returns, f.returns)
-    assert f.returns[-100:].mean() > 0  # it learns too, more slowly
-    assert set(f.starts.tolist()) <= set(taxi.initial_states().tolist())
+def test_hierarchy_index_by_name_or_number(taxi):
+    h = taxi_hierarchy(taxi)
+    assert h.index("root") == h.root == 12 and h.index(4) == 4 and h.names[h.index("get")] == "get"
+    with pytest.raises(ValueError, match="unknown node 'fly'"):
+        h.index("fly")
+    with pytest.raises(ValueError, match=r"node must be in \[0, 13\)"):
+        h.index(13)
 
 
-def test_throughput_curves(taxi):
-    cur = throughput_curves(taxi, episodes=1000, seeds=(0, 1, 2))
-    G = cur.steps.size
-    assert G == 200 and np.all(np.diff(cur.steps) > 0)
-    assert cur.maxq.shape == cur.flat.shape == (G,)
-    assert cur.maxq_runs.shape == cur.flat_runs.shape == (3, G)
-    np.testing.assert_allclose(cur.maxq, cur.maxq_runs.mean(axis=0))
-    assert cur.optimal == pytest.approx(7.93)
-    assert cur.params["seeds"] == [0, 1, 2] and set(cur.seconds) == {"maxq", "flat"}
-    # both start far below the optimum and MAXQ ends near it
-    assert cur.maxq[0] < -500 and cur.flat[0] < -500
-    assert cur.maxq[-1] > cur.optimal - 1.5
-    # MAXQ's area early on beats flat Q's by a wide margin (measured: about -960 against -1980 up to 20,000 steps)
-    early = cur.area(upto=20_000)
-    assert early["maxq"] > early["flat"] + 500
-    # and its curve is above 0 long before flat Q's
-    reach = cur.steps_to_reach(0.0)
-    assert reach["maxq"] is not None and (reach["flat"] is None or reach["maxq"] + 5000 < reach["flat"])
-    again = throughput_curves(taxi, episodes=1000, seeds=(0, 1, 2))
-    np.testing.assert_array_equal(again.maxq, cur.maxq)
-    np.testing.assert_array_equal(again.flat, cur.flat)
-
-
-def test_throughput_arguments(taxi):
-    cur = throughput_curves(taxi, episodes=50, seeds=2, n_points=10, window=5)
-    assert cur.maxq_runs.shape[0] == 2 and cur.steps.size <= 10
-    with pytest.raises(ValueError):
-        throughput_curves(taxi, episodes=10, seeds=[])
-    with pytest.raises(ValueError):
-        throughput_curves(taxi, episodes=10, seeds=1, window=0)
+def test_rng_is_the_one_keyword_and_seed_its_deprecated_name(taxi):
+    a = maxq_q_learning(taxi, episodes=30, rng=4)
+    with pytest.warns(DeprecationWarning, match="maxq_q_learning: seed= is deprecated"):
+        b = maxq_q_learning(taxi, episodes=30, seed=4)
+    np.testing.assert_array_equal(a.tables.C, b.tables.C)
+    c = maxq_q_learning(taxi, episodes=30, rng=np.random.default_rng(4))
+    d = maxq_q_learning(taxi, episodes=30, rng=np.random.default_rng(4))
+    np.testing.assert_array_equal(c.tables.C, d.tables.C)
+    assert c.params["seed"].startswith("Generator(")
+    with pytest.raises(TypeError, match="give rng= only"):
+        maxq_q_learning(taxi, episodes=3, rng=1, seed=1)

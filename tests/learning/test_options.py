@@ -41,7 +41,7 @@ def paper():
 
 @pytest.fixture(scope="module")
 def learned(paper):
-    return smdp_q_learning(paper, seed=0)
+    return smdp_q_learning(paper, rng=0)
 
 
 @pytest.mark.parametrize("name", ["paper", "rooms4"])
@@ -107,16 +107,16 @@ def test_smdp_q_learning_reaches_the_goal_on_paper(paper, learned):
 
 
 def test_smdp_q_learning_is_reproducible(paper, learned):
-    again = smdp_q_learning(paper, seed=0)
+    again = smdp_q_learning(paper, rng=0)
     np.testing.assert_array_equal(again.returns, learned.returns)
     np.testing.assert_array_equal(again.Q, learned.Q)
     assert again.greedy_options == learned.greedy_options
-    other = smdp_q_learning(paper, seed=1)
+    other = smdp_q_learning(paper, rng=1)
     assert not np.array_equal(other.steps, learned.steps)
 
 
 def test_smdp_without_primitives(paper):
-    res = smdp_q_learning(paper, seed=0, include_primitives=False, episodes=100)
+    res = smdp_q_learning(paper, rng=0, include_primitives=False, episodes=100)
     assert res.Q.shape[1] == 4 and res.reached_goal
     assert res.decisions.max() < res.steps.max()  # options span many steps
 

@@ -21,7 +21,7 @@ def test_reaches_q_star_on_tiny_chain():
     # 0 -> 1 -> 2 (terminal); action 0 moves right, action 1 stays; reward -1
     right = np.array([[0, 1, 0], [0, 0, 1], [0, 0, 1.0]])
     m = MDP([right, np.eye(3)], [[-1, -1], [-1, -1], [0, 0]], [False, False, True], discount=0.9)
-    res = q_learning(m, start=0, episodes=3000, alpha=0.2, epsilon=1.0, epsilon_decay=0.999, seed=1)
+    res = q_learning(m, start=0, episodes=3000, alpha=0.2, epsilon=1.0, epsilon_decay=0.999, rng=1)
     Q_star = value_iteration(m, tol=1e-13).Q
     np.testing.assert_allclose(res.Q[:2], Q_star[:2], atol=1e-3)
 
@@ -34,9 +34,9 @@ def paper():
 
 def test_same_seed_same_curves(paper):
     g, m = paper
-    a = q_learning(m, start=g.start, seed=7, episodes=300)
-    b = q_learning(m, start=g.start, seed=7, episodes=300)
-    c = q_learning(m, start=g.start, seed=8, episodes=300)
+    a = q_learning(m, start=g.start, rng=7, episodes=300)
+    b = q_learning(m, start=g.start, rng=7, episodes=300)
+    c = q_learning(m, start=g.start, rng=8, episodes=300)
     np.testing.assert_array_equal(a.returns, b.returns)
     np.testing.assert_array_equal(a.Q, b.Q)
     assert not np.array_equal(a.returns, c.returns)
@@ -48,7 +48,7 @@ def test_greedy_path_matches_value_iteration_for_most_seeds(paper):
     seeds = range(10)
     hits = 0
     for s in seeds:
-        res = q_learning(g, seed=s)
+        res = q_learning(g, rng=s)
         assert res.returns.shape == (2500,) and res.steps.shape == (2500,)
         # the greedy path is optimal when its return equals the optimum from the start
         if res.reached_terminal and len(res.greedy_path) - 1 == 10 - vi.V[g.start]:
@@ -58,7 +58,7 @@ def test_greedy_path_matches_value_iteration_for_most_seeds(paper):
 
 def test_result_fields(paper):
     g, m = paper
-    res = q_learning(m, start=g.start, seed=0, episodes=500)
+    res = q_learning(m, start=g.start, rng=0, episodes=500)
     assert 1 <= res.stable_episode <= 500 and 1 <= res.value_stable_episode <= 500
     assert res.greedy_path[0] == g.start
     assert res.params["episodes"] == 500 and res.params["discount"] == 1.0
@@ -96,20 +96,60 @@ def test_start_errors(paper):
 
 def test_bad_seed_and_q0(paper):
     g, m = paper
-    with pytest.raises(ValueError, match="seed"):
-        q_learning(m, start=g.start, seed="x", episodes=1)
+    with pytest.raises(TypeError, match="rng must be None, an integer seed"):
+        q_learning(m, start=g.start, rng="x", episodes=1)
+    with pytest.raises(ValueError, match="a seed must be >= 0"):
+        q_learning(m, start=g.start, rng=-1, episodes=1)
     with pytest.raises(ValueError, match="finite"):
         q_learning(m, start=g.start, Q0=np.full((m.n_states, m.n_actions), np.nan), episodes=1)
 
 
 def test_a_progress_callback_changes_nothing():
+    import lmdp
     from lmdp.domains import GridWorld
     from lmdp.learning import q_learning
 
     calls = []
-    a = q_learning(GridWorld.named("paper"), seed=3, episodes=250)
-    b = q_learning(GridWorld.named("paper"), seed=3, episodes=250, callback=lambda d, t: calls.append((d, t)))
+    a = q_learning(GridWorld.named("paper"), rng=3, episodes=250)
+    b = q_learning(GridWorld.named("paper"), rng=3, episodes=250, callback=calls.append)
     np.testing.assert_array_equal(a.Q, b.Q)
     np.testing.assert_array_equal(a.returns, b.returns)
     assert (a.stable_episode, a.value_stable_episode) == (b.stable_episode, b.value_stable_episode)
-    assert calls[-1] == (250, 250) and len(calls) == 125  # every 2 episodes (1% of 250, at least 1)
+    assert calls[-1] == lmdp.Progress("q_learning", 250, 250) and len(calls) == 125  # every 2 episodes
+    old = []
+    with pytest.warns(DeprecationWarning, match="two arguments is deprecated"):
+        q_learning(GridWorld.named("paper"), rng=3, episodes=250, callback=lambda d, t: old.append((d, t)))
+    assert old[-1] == (250, 250) and len(old) == 125
+
+
+def test_a_callback_that_returns_true_stops_after_its_chunk(paper):
+    g, m = paper
+    full = q_learning(m, start=g.start, rng=5, episodes=300)
+    res = q_learning(m, start=g.start, rng=5, episodes=300, callback=lambda p: p.done >= 30)
+    assert res.returns.shape == res.steps.shape == (30,)  # chunks of 3 episodes (1 % of 300)
+    np.testing.assert_array_equal(res.returns, full.returns[:30])
+
+
+def test_rng_and_its_deprecated_name(paper):
+    g, m = paper
+    a = q_learning(m, start=g.start, rng=11, episodes=100)
+    with pytest.warns(DeprecationWarning, match="q_learning: seed= is deprecated, use rng="):
+        b = q_learning(m, start=g.start, seed=11, episodes=100)
+    np.testing.assert_array_equal(a.Q, b.Q)
+    c = q_learning(m, start=g.start, rng=np.random.default_rng(11), episodes=100)
+    d = q_learning(m, start=g.start, rng=np.random.default_rng(11), episodes=100)
+    np.testing.assert_array_equal(c.Q, d.Q)
+    with pytest.raises(TypeError, match="give rng= only"):
+        q_learning(m, start=g.start, rng=1, seed=1, episodes=1)
+
+
+def test_q_learning_returns_is_q_learning_per_alpha_and_seed(paper):
+    from lmdp.learning.qlearning import q_learning_returns
+
+    g, m = paper
+    curves = q_learning_returns(m, alphas=(0.1, 0.5), seeds=range(2, 4), episodes=40, start=g.start)
+    assert list(curves) == [0.1, 0.5] and curves[0.5].shape == (2, 40)
+    np.testing.assert_array_equal(curves[0.5][1], q_learning(m, start=g.start, alpha=0.5, rng=3, episodes=40).returns)
+    assert q_learning_returns(g, alphas=[0.2], seeds=3, episodes=5)[0.2].shape == (3, 5)
+    with pytest.raises(ValueError, match="seeds"):
+        q_learning_returns(g, seeds=[])

@@ -14,7 +14,7 @@ import operator
 import numpy as np
 from scipy import ndimage
 
-from .._validate import resolve_rng
+from .._validate import RngLike, resolve_rng
 from .maps import FREE, GOAL, HOLE, OBSTACLE, START, SUBTASK, Map
 from ._checks import cell, number, size
 
@@ -26,7 +26,7 @@ def _seed_note(rng) -> str:
     return f", seed={rng}" if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool) else ""
 
 
-def random_map(height: int, width: int, *, p_obstacle: float = 0.2, p_hole: float = 0.05, rng=None,
+def random_map(height: int, width: int, *, p_obstacle: float = 0.2, p_hole: float = 0.05, rng: RngLike = None,
                max_attempts: int = 1000) -> Map:
     """A random map whose goal is reachable from the start.
 
@@ -97,7 +97,7 @@ def random_map(height: int, width: int, *, p_obstacle: float = 0.2, p_hole: floa
     )
 
 
-def rooms_map(n: int, room_size: int = 5, *, rng=None) -> Map:
+def rooms_map(n: int, room_size: int = 5, *, rng: RngLike = None) -> Map:
     """An ``n x n`` arrangement of square rooms joined by doorways (Saxe et al. 2017).
 
     Rooms of ``room_size x room_size`` free cells are separated by one-cell walls; every

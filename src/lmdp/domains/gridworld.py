@@ -30,7 +30,7 @@ from typing import Sequence
 import numpy as np
 import scipy.sparse as sp
 
-from .._validate import rng_or_seed
+from .._validate import RngLike, rng_or_seed
 from ..mdp import MDP
 from ..model import LMDP
 from . import generators
@@ -136,7 +136,7 @@ class GridWorld:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def from_text(cls, text: str, *, source: str = "<text>", **params) -> GridWorld:
+    def from_text(cls, text: str, *, source: str = "<text>", **params: float) -> GridWorld:
         """Read a map from text (:meth:`Map.from_text <lmdp.domains.maps.Map.from_text>`).
 
         Parameters
@@ -170,7 +170,7 @@ class GridWorld:
         return cls(Map.from_text(text, source=source), **params)
 
     @classmethod
-    def from_file(cls, path: str | PathLike, **params) -> GridWorld:
+    def from_file(cls, path: str | PathLike, **params: float) -> GridWorld:
         """Read a map file, UTF-8 (:meth:`Map.from_file <lmdp.domains.maps.Map.from_file>`).
 
         Parameters
@@ -210,7 +210,7 @@ class GridWorld:
         return names()
 
     @classmethod
-    def named(cls, name: str, **params) -> GridWorld:
+    def named(cls, name: str, **params: float) -> GridWorld:
         """A built-in map.
 
         Parameters
@@ -239,7 +239,7 @@ class GridWorld:
         return cls(Map.named(name), **params)
 
     @classmethod
-    def load(cls, map: str | PathLike | GridWorld | Map, **params) -> GridWorld:
+    def load(cls, map: str | PathLike | GridWorld | Map, **params: float | None) -> GridWorld:
         """A grid world from whatever names one: a built-in name, map text, a file, a Map or a GridWorld.
 
         Parameters
@@ -306,10 +306,10 @@ class GridWorld:
         *,
         p_obstacle: float = 0.2,
         p_hole: float = 0.05,
-        rng=None,
+        rng: RngLike = None,
         max_attempts: int = 1000,
-        seed=None,
-        **params,
+        seed: RngLike = None,
+        **params: float,
     ) -> GridWorld:
         """A grid world on a random map whose goal is reachable from the start.
 
@@ -351,7 +351,8 @@ class GridWorld:
                                          max_attempts=max_attempts), **params)
 
     @classmethod
-    def rooms(cls, n: int, room_size: int = 5, *, rng=None, seed=None, **params) -> GridWorld:
+    def rooms(cls, n: int, room_size: int = 5, *, rng: RngLike = None, seed: RngLike = None,
+              **params: float) -> GridWorld:
         """A grid world of ``n x n`` square rooms joined by doorways ``S`` (Saxe et al. 2017).
 
         The map is :func:`lmdp.domains.generators.rooms_map`'s: one-cell walls, a doorway at a
@@ -386,7 +387,7 @@ class GridWorld:
 
     @classmethod
     def open(cls, height: int, width: int, *, goal: tuple[int, int] = (0, 0), start: tuple[int, int] | None = None,
-             **params) -> GridWorld:
+             **params: float) -> GridWorld:
         """A grid world on an empty grid (:func:`lmdp.domains.generators.open_map`): free cells, one
         goal and optionally a start; a 1000 x 1000 grid takes milliseconds.
 

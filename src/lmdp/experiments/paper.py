@@ -17,13 +17,18 @@ MATLAB times beside ours; the figures are those of chapter 5.
 from __future__ import annotations
 
 import json
+import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
+from .._callbacks import Callback, notifier
 from .._files import atomic_folder, atomic_write_text, check_folder_destination
+from .._validate import RngLike, resolve_rng, rng_or_seed, seed_of
 from ..convergence import convergence_rate
 from ..domains import GridWorld
 from ..hierarchy import HierarchicalLMDP
@@ -76,8 +81,17 @@ def _path_return(grid: GridWorld, rewards: np.ndarray, path: np.ndarray) -> floa
     return float(np.sum(rewards[np.asarray(path, dtype=np.int64)]))
 
 
-def run_paper(out_dir="results", *, runs: int = 100, seed: int = 0, episodes: int = 2500,
-              progress=None) -> PaperResult:
+def _first_seed(rng) -> int:
+    """The seed of the first run: ``rng`` itself when it is an integer, else one drawn from it."""
+    gen = resolve_rng(rng, where="run_paper")  # the checks of every rng
+    if isinstance(rng, (int, np.integer)):
+        return int(rng)
+    return seed_of(gen)
+
+
+def run_paper(out_dir: str | os.PathLike = "results", *, runs: int = 100, rng: RngLike = 0, episodes: int = 2500,
+              callback: Callback | None = None, seed: int | None = None,
+              progress: Callable[[str, int, int], object] | None = None) -> PaperResult:
     """Run the chapter-5 experiment and write ``paper.md``, ``paper.json`` and the figures.
 
     Parameters
@@ -88,22 +102,45 @@ def run_paper(out_dir="results", *, runs: int = 100, seed: int = 0, episodes: in
         of other names in it are kept (see :func:`lmdp._files.atomic_folder`).
     runs : int
         Runs per method (the essay: 100).
-    seed : int
-        Seed of the first run; run ``i`` uses ``seed + i``.
+    rng : int, numpy.random.Generator or None
+        The seed of the first run: run ``i`` of each method uses ``rng + i`` (default 0). A
+        Generator (or None: fresh entropy) gives the first seed as one integer drawn from it;
+        ``paper.json`` records it.
     episodes : int
         Q-learning episodes per run (the essay: 2,500).
+    callback : callable, optional
+        ``callback(progress)`` with an :class:`lmdp.Progress` after each run: stage
+        ``"paper"``, ``done`` runs of ``total = 3 * runs``, ``detail`` the method
+        (``"Q-learning"``, ``"LMDP"``, ``"HLMDP"``); the return value is ignored.
+    seed : int, optional
+        Deprecated name of ``rng``.
     progress : callable, optional
-        ``progress(method, i, runs)`` after each run.
+        Deprecated: ``progress(method, i, runs)`` after each run; use ``callback``.
 
     Returns
     -------
     PaperResult
     """
+    rng = rng_or_seed(rng, seed, where="run_paper", default=0)
+    if progress is not None:
+        if callback is not None:
+            raise TypeError("run_paper: give callback= only (progress= is its deprecated form)")
+        warnings.warn("run_paper: progress=(method, i, runs) is deprecated, use callback= (an lmdp.Progress: stage "
+                      "'paper', detail the method)", DeprecationWarning, stacklevel=2)
+    notify = {m: notifier(callback, "paper", detail=m) for m in ESSAY_SECONDS}
     if int(runs) != runs or runs < 1:
         raise ValueError(f"runs must be a positive integer, got {runs!r}")
+    seed = _first_seed(rng)
     t_all = time.perf_counter()
     out = Path(out_dir)
     check_folder_destination(out)  # a file in the way fails now, not after the runs
+
+    def report(method: str, i: int) -> None:
+        k = list(ESSAY_SECONDS).index(method)
+        notify[method](k * runs + i, 3 * runs)
+        if progress is not None:
+            progress(method, i, runs)
+
     grid = GridWorld.named("paper")
     text = grid.to_text()
     rewards = grid.to_lmdp().rewards
@@ -118,16 +155,15 @@ def run_paper(out_dir="results", *, runs: int = 100, seed: int = 0, episodes: in
         s["len"].append(len(path) - 1)
 
     # warm the compiled kernels once, outside the timings (they are cached on disk anyway)
-    q_learning(grid, seed=seed, episodes=10)
+    q_learning(grid, rng=seed, episodes=10)
     HierarchicalLMDP.from_grid(grid).presolve().run(seed=seed)
     q_first = lmdp_first = h_first = None
     for i in range(int(runs)):
         t = time.perf_counter()
-        res = q_learning(GridWorld.from_text(text), seed=seed + i, episodes=episodes)
+        res = q_learning(GridWorld.from_text(text), rng=seed + i, episodes=episodes)
         record("Q-learning", time.perf_counter() - t, res.greedy_path)
         q_first = q_first or res
-        if progress:
-            progress("Q-learning", i + 1, runs)
+        report("Q-learning", i + 1)
     for i in range(int(runs)):
         t = time.perf_counter()
         g = GridWorld.from_text(text)
@@ -135,16 +171,14 @@ def run_paper(out_dir="results", *, runs: int = 100, seed: int = 0, episodes: in
         path = sol.sample(g.start, rng=seed + i)
         record("LMDP", time.perf_counter() - t, path)
         lmdp_first = lmdp_first or (sol, path)
-        if progress:
-            progress("LMDP", i + 1, runs)
+        report("LMDP", i + 1)
     for i in range(int(runs)):
         t = time.perf_counter()
         h = HierarchicalLMDP.from_grid(GridWorld.from_text(text)).presolve()
         run = h.run(seed=seed + i)
         record("HLMDP", time.perf_counter() - t, run.trajectory)
         h_first = h_first or run
-        if progress:
-            progress("HLMDP", i + 1, runs)
+        report("HLMDP", i + 1)
 
     table = {
         m: {

@@ -44,10 +44,14 @@ import time
 from dataclasses import dataclass, field
 from itertools import product
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import TYPE_CHECKING, Iterable
+
+if TYPE_CHECKING:
+    import distributed
 
 import numpy as np
 
+from .._callbacks import Callback, notifier
 from .._files import atomic_write_binary, atomic_write_text, check_destination
 from ..domains import GridWorld
 from .paper import _path_return
@@ -104,6 +108,15 @@ def _is_text(spec: str) -> bool:
 
 def map_label(spec: str) -> str:
     """The ``map`` column of a map: the name or path as given; ``text:<hash>`` for map text.
+
+    Parameters
+    ----------
+    spec : str
+        A map name, a file path or map text.
+
+    Returns
+    -------
+    str
 
     Examples
     --------
@@ -195,7 +208,7 @@ def _path_of(grid: GridWorld, spec: Run) -> np.ndarray:
         return HierarchicalLMDP.from_grid(grid).presolve().run(seed=spec.seed, max_steps=spec.max_steps).trajectory
     from ..learning.qlearning import q_learning
 
-    return q_learning(grid, episodes=spec.episodes, seed=spec.seed).greedy_path
+    return q_learning(grid, episodes=spec.episodes, rng=spec.seed).greedy_path
 
 
 _WARM: set = set()
@@ -281,7 +294,8 @@ def _check_map(spec) -> str:
     return spec
 
 
-def plan(maps, temperatures=(1.0,), seeds=(0,), agents=AGENTS, *, episodes: int = 2500,
+def plan(maps: str | Iterable[str], temperatures: float | Iterable[float] = (1.0,), seeds: int | Iterable[int] = (0,),
+         agents: str | Iterable[str] = AGENTS, *, episodes: int = 2500,
          max_steps: int = 10_000, load: bool = True) -> list[Run]:
     """The runs of a sweep, checked, in the sweep's order.
 
@@ -340,8 +354,10 @@ def plan(maps, temperatures=(1.0,), seeds=(0,), agents=AGENTS, *, episodes: int 
             for m, t, s, a in product(maps, temperatures, seeds, agents)]
 
 
-def sweep(maps, temperatures=(1.0,), seeds=(0,), agents=AGENTS, *, client=None, episodes: int = 2500,
-          max_steps: int = 10_000, out=None, callback: Callable[[int, int], None] | None = None) -> list[dict]:
+def sweep(maps: str | Iterable[str], temperatures: float | Iterable[float] = (1.0,), seeds: int | Iterable[int] = (0,),
+          agents: str | Iterable[str] = AGENTS, *, client: distributed.Client | None = None, episodes: int = 2500,
+          max_steps: int = 10_000, out: str | os.PathLike | None = None,
+          callback: Callback | None = None) -> list[dict]:
     """Run every combination of maps, temperatures, seeds and agents once: one row per run.
 
     Parameters
@@ -355,7 +371,9 @@ def sweep(maps, temperatures=(1.0,), seeds=(0,), agents=AGENTS, *, client=None, 
         Also write the table there (:func:`write_table`) once every run has finished; its
         suffix (and pyarrow, for Parquet) is checked before any run starts.
     callback : callable, optional
-        ``callback(done, total)`` each time a run finishes.
+        ``callback(progress)`` with an :class:`lmdp.Progress` (stage ``"sweep"``, ``done`` runs
+        of ``total``) each time a run finishes; the return value is ignored. The older
+        ``callback(done, total)`` still works (DeprecationWarning).
 
     Returns
     -------
@@ -377,8 +395,7 @@ def sweep(maps, temperatures=(1.0,), seeds=(0,), agents=AGENTS, *, client=None, 
     >>> [(r["temperature"], r["agent"], r["reached_goal"], r["steps"]) for r in rows]
     [(1.0, 'lmdp', True, 6), (1.0, 'hlmdp', True, 6), (2.0, 'lmdp', True, 7), (2.0, 'hlmdp', True, 7)]
     """
-    if callback is not None and not callable(callback):
-        raise TypeError(f"callback must be callable, got {type(callback).__name__}")
+    notify = notifier(callback, "sweep")
     if out is not None:
         table_format(out)
         check_destination(out)  # a folder or a path under a file fails now, not after every run
@@ -388,16 +405,15 @@ def sweep(maps, temperatures=(1.0,), seeds=(0,), agents=AGENTS, *, client=None, 
         rows = []
         for spec in specs:
             rows.append(run_one(spec))
-            if callback is not None:
-                callback(len(rows), total)
+            notify(len(rows), total)
     else:
-        rows = _on_cluster(client, specs, callback)
+        rows = _on_cluster(client, specs, notify)
     if out is not None:
         write_table(rows, out)
     return rows
 
 
-def _on_cluster(client, specs: list[Run], callback) -> list[dict]:
+def _on_cluster(client, specs: list[Run], notify) -> list[dict]:
     from ..distributed import _import_distributed
 
     distributed = _import_distributed()
@@ -432,8 +448,7 @@ def _on_cluster(client, specs: list[Run], callback) -> list[dict]:
                 rows[i] = fut.result()  # run_one records a run's own errors: this raises only for the cluster
             except Exception as e:
                 raise failure(e, i) from e
-            if callback is not None:
-                callback(done, total)
+            notify(done, total)
     finally:
         left = [f for f in futures if not f.done()]
         if left:
@@ -443,7 +458,7 @@ def _on_cluster(client, specs: list[Run], callback) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------- the table
-def table_format(path) -> str:
+def table_format(path: str | os.PathLike) -> str:
     """The table format of a file by its suffix: ``"csv"`` or ``"parquet"``.
 
     Parameters
@@ -512,7 +527,7 @@ def _arrow_table(rows: list[dict]):
     return pa.Table.from_pylist([{c: row[c] for c in COLUMNS} for row in rows], schema=schema)
 
 
-def write_table(rows: Iterable[dict], path) -> Path:
+def write_table(rows: Iterable[dict], path: str | os.PathLike) -> Path:
     """Write sweep rows as one tidy table (a row per run, a column per variable), atomically.
 
     Parameters

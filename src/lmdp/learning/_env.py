@@ -6,7 +6,7 @@ import numpy as np
 from numba import njit
 
 from .._kernels import draw_entry as sample_row  # noqa: F401 - the loops' name for it
-from .._validate import check_count, check_number, check_state
+from .._validate import RngLike, check_count, check_number, check_state, resolve_rng, rng_or_seed
 from ..mdp import MDP
 
 
@@ -80,6 +80,17 @@ def path_return(indptr, indices, cum, rdata, path, n, A, Q):
     return total
 
 
+def learner_rng(rng: RngLike, seed: RngLike, *, where: str) -> tuple[np.random.Generator, object]:
+    """The Generator a learner draws from (``rng``, or the deprecated ``seed=`` in its place) and
+    what its ``params`` record: the seed itself (an int or None), else the repr of the object.
+
+    An integer seed gives the numbers it gave as ``seed=``: the compiled loop's xoshiro state
+    is drawn from ``numpy.random.default_rng(seed)`` either way."""
+    rng = rng_or_seed(rng, seed, where=where, stacklevel=4)
+    gen = resolve_rng(rng, where=where)
+    return gen, (rng if rng is None or isinstance(rng, (int, np.integer)) else repr(rng))
+
+
 def epsilon_greedy_params(episodes, alpha, discount, epsilon, epsilon_decay, epsilon_min, max_steps, seed) -> dict:
     """Validated parameters of an epsilon-greedy learner, as the result's ``params`` record them."""
     return {
@@ -90,5 +101,5 @@ def epsilon_greedy_params(episodes, alpha, discount, epsilon, epsilon_decay, eps
         "epsilon_decay": check_number("epsilon_decay", epsilon_decay, 0.0, 1.0),
         "epsilon_min": check_number("epsilon_min", epsilon_min, 0.0, 1.0),
         "max_steps": check_count("max_steps", max_steps, 1),
-        "seed": seed if isinstance(seed, (int, np.integer)) or seed is None else repr(seed),
+        "seed": seed,
     }

@@ -1,20 +1,15 @@
-"""MAXQ-Q learning on the Taxi hierarchy (essay 2.4.2, Figures 2.2 and 2.4), compiled.
+"""MAXQ-Q learning on the Taxi hierarchy (essay 2.4.2, Figure 2.2), compiled.
 
-The hierarchy of Figure 2.2 (Dietterich 2000, Figure 2)::
-
-    Root -> Get, Put
-    Get  -> Navigate(t) for t in R, G, Y, B; Pickup
-    Put  -> Navigate(t) for t in R, G, Y, B; Putdown
-    Navigate(t) -> south, north, east, west
-
-The value of a subtask decomposes as ``V(i, s) = max_a Q(i, s, a)`` with
+The hierarchy of Figure 2.2 (Dietterich 2000, Figure 2) is :mod:`lmdp.learning.taskgraph`'s
+:func:`~lmdp.learning.taskgraph.taxi_hierarchy`. The value of a subtask decomposes as ``V(i, s) = max_a Q(i, s, a)`` with
 ``Q(i, s, a) = V(a, s) + C(i, s, a)``: the value of the child plus the *completion function*,
 the reward earned after the child ends until ``i`` ends; for a primitive ``V(a, s)`` is its
 expected reward. :func:`maxq_q_learning` learns ``V`` of the primitives and ``C`` of the
 composite subtasks (MAXQ-Q, Dietterich 2000, Table 4) with an epsilon-greedy exploration in
 every subtask; :func:`maxq_dynamic_programming` computes the same tables exactly;
-:func:`maxq_value` evaluates the decomposition; :func:`throughput_curves` compares MAXQ-Q with
-flat Q-learning in primitive time steps (the essay's Figure 2.4).
+:func:`maxq_value` evaluates the decomposition and :func:`maxq_greedy_returns` runs its greedy
+policy. The flat baseline is :mod:`lmdp.learning.flatq`; the essay's Figure 2.4, MAXQ-Q
+against it in primitive time steps, is :func:`lmdp.experiments.taxi.throughput_curves`.
 
 References
 ----------
@@ -26,161 +21,40 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 from numba import njit
 
-from .._kernels import row_cumsum
-from ..domains.taxi import IN_TAXI, LANDMARK_NAMES, LANDMARKS, Taxi
-from .._validate import check_count, check_number
-from ._env import epsilon_greedy_params
-from ._rng import new_state, uniform
-from .qlearning import episode
+from ..domains.taxi import Taxi
+from .._validate import RngLike
+from ._env import epsilon_greedy_params, learner_rng
+from ._episodes import EpisodeLog, taxi_episodes
+from ._rng import uniform
+from .taskgraph import TAXI_NODES, Hierarchy, taxi_hierarchy  # noqa: F401 - importable here as before
 
 __all__ = [
-    "FlatQResult",
-    "Hierarchy",
     "MaxQResult",
     "MaxQTables",
-    "ThroughputCurves",
-    "TAXI_NODES",
-    "flat_q_learning",
     "maxq_dynamic_programming",
     "maxq_greedy_returns",
     "maxq_q_learning",
     "maxq_value",
-    "taxi_hierarchy",
-    "throughput_curves",
 ]
 
-#: Node names of the Taxi hierarchy, children before parents (primitives 0-5 are the actions).
-TAXI_NODES = (
-    "south", "north", "east", "west", "pickup", "putdown",
-    *(f"navigate({t})" for t in LANDMARK_NAMES),
-    "get", "put", "root",
-)
-_N_PRIM = 6
-_NAV = 6
-_GET, _PUT, _ROOT = 10, 11, 12
-_MAX_CHILDREN = 5
+#: Names that moved, and where to (importable here with a DeprecationWarning).
+_MOVED = {
+    "FlatQResult": "lmdp.learning.flatq",
+    "flat_q_learning": "lmdp.learning.flatq",
+    "ThroughputCurves": "lmdp.experiments.taxi",
+    "throughput_curves": "lmdp.experiments.taxi",
+}
 
 
-# ============================================================================ the hierarchy
-@dataclass(frozen=True, eq=False)
-class Hierarchy:
-    """A MAXQ task graph over a finite deterministic domain, as integer tables.
+def __getattr__(name: str):
+    from ._moved import moved
 
-    Attributes
-    ----------
-    names : tuple of str
-        Node names; nodes are numbered so that children come before parents, the
-        primitives first (node ``a < n_primitive`` is action ``a``), the root last.
-    children : ndarray of int, shape (n_nodes, max_children)
-        Child nodes of each composite node, padded with -1.
-    n_children : ndarray of int, shape (n_nodes,)
-    terminated : ndarray of bool, shape (n_nodes, S)
-        Termination predicates ``T_i(s)`` of the composite nodes (False for primitives). A
-        composite child is executable in ``s`` only where it is not terminated.
-    abstraction : ndarray of int, shape (n_nodes, max_children, S)
-        ``abstraction[i, k, s]``: the table row that stands for ``s`` in ``C(i, ., k)``
-        (``abstraction[a, 0, s]`` for ``V(a, .)`` of a primitive); states with the same row
-        share the entry (Dietterich's state abstractions). The identity when off.
-    abstract : bool
-        Whether the state abstractions are on.
-    """
-
-    names: tuple
-    children: np.ndarray = field(repr=False)
-    n_children: np.ndarray = field(repr=False)
-    terminated: np.ndarray = field(repr=False)
-    abstraction: np.ndarray = field(repr=False)
-    abstract: bool
-    n_primitive: int = _N_PRIM
-
-    @property
-    def n_nodes(self) -> int:
-        return len(self.names)
-
-    @property
-    def root(self) -> int:
-        return len(self.names) - 1
-
-    @property
-    def is_primitive(self) -> np.ndarray:
-        return np.arange(self.n_nodes) < self.n_primitive
-
-
-def taxi_hierarchy(taxi: Taxi, *, abstraction: bool = True) -> Hierarchy:
-    """The Taxi task graph of Dietterich (2000), Figure 2 (essay Figure 2.2).
-
-    Parameters
-    ----------
-    taxi : Taxi
-    abstraction : bool, optional
-        Use Dietterich's state abstractions (default True); False gives every subtask the
-        full 500 states.
-
-    Returns
-    -------
-    Hierarchy
-        Nodes :data:`TAXI_NODES`. Termination predicates: ``navigate(t)`` when the taxi is
-        at landmark ``t``; ``get`` when the passenger is in the taxi; ``put`` when it is not;
-        every composite node also at the end of the episode (``root`` only then). All
-        pseudo-rewards are zero: each ``navigate(t)`` ends only at its target, so the
-        recursively optimal policy is optimal (Dietterich 2000).
-
-    Notes
-    -----
-    The abstractions (Dietterich 2000, state abstraction), by which part of the state each entry
-    depends on: ``V(move)`` on nothing (always ``step_reward``); ``V(pickup)`` on the taxi
-    cell and the passenger's place; ``V(putdown)`` on the taxi cell and the destination
-    (``put`` runs only with the passenger in the taxi); ``C(navigate(t), s, move)`` on the
-    taxi cell; ``C(get, s, navigate(t))`` on the passenger's place (after ``navigate(t)``
-    the taxi is at ``t``, and ``get`` ignores the destination); ``C(get, s, pickup)`` on the
-    taxi cell and the passenger; ``C(put, s, navigate(t))`` on the destination;
-    ``C(put, s, putdown)`` on the taxi cell and the destination; ``C(root, s, get)`` on the
-    passenger and the destination; ``C(root, s, put) = 0`` (``put`` ends ``root``).
-    """
-    if not isinstance(taxi, Taxi):
-        raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
-    S = taxi.n_states
-    n = len(TAXI_NODES)
-    children = np.full((n, _MAX_CHILDREN), -1, dtype=np.int64)
-    n_children = np.zeros(n, dtype=np.int64)
-    navs = [_NAV + t for t in range(4)]
-    kids = {**{_NAV + t: [0, 1, 2, 3] for t in range(4)}, _GET: navs + [4], _PUT: navs + [5], _ROOT: [_GET, _PUT]}
-    for i, ks in kids.items():
-        children[i, :len(ks)] = ks
-        n_children[i] = len(ks)
-    s = np.arange(S)
-    r, c, p, d = taxi.decode(s)
-    done = taxi.terminal
-    term = np.zeros((n, S), dtype=bool)
-    for t, (lr, lc) in enumerate(LANDMARKS):
-        term[_NAV + t] = ((r == lr) & (c == lc)) | done
-    term[_GET] = (p == IN_TAXI) | done
-    term[_PUT] = p != IN_TAXI  # includes the delivered states
-    term[_ROOT] = done
-    amap = np.broadcast_to(s, (n, _MAX_CHILDREN, S)).copy()
-    if abstraction:
-        zero = np.zeros(S, dtype=np.int64)
-        enc = taxi.encode
-        amap[0:4, 0] = 0
-        amap[4, 0] = enc(r, c, p, zero)
-        amap[5, 0] = enc(r, c, np.full(S, IN_TAXI), d)
-        for t in range(4):
-            amap[_NAV + t, 0:4] = enc(r, c, zero, zero)
-        for k in range(4):
-            amap[_GET, k] = enc(zero, zero, p, zero)
-            amap[_PUT, k] = enc(zero, zero, np.full(S, IN_TAXI), d)
-        amap[_GET, 4] = enc(r, c, p, zero)
-        amap[_PUT, 4] = enc(r, c, np.full(S, IN_TAXI), d)
-        amap[_ROOT, 0] = enc(zero, zero, p, d)
-        amap[_ROOT, 1] = 0
-    for arr in (children, n_children, term, amap):
-        arr.setflags(write=False)
-    return Hierarchy(TAXI_NODES, children, n_children, term, amap, bool(abstraction))
-
+    return moved(__name__, name, _MOVED)
 
 # ============================================================================ the tables
 @dataclass(frozen=True, eq=False)
@@ -205,7 +79,17 @@ class MaxQTables:
     discount: float = 1.0
 
     def node_values(self, state: int) -> np.ndarray:
-        """``V(i, s)`` for every node ``i`` at ``s`` (0 for composite nodes terminated at ``s``)."""
+        """``V(i, s)`` for every node ``i`` at ``s`` (0 for composite nodes terminated at ``s``).
+
+        Parameters
+        ----------
+        state : int
+            A state of the domain.
+
+        Returns
+        -------
+        ndarray, shape (n_nodes,)
+        """
         h = self.hierarchy
         out = np.zeros(h.n_nodes)
         _node_values(int(state), h.children, h.n_children, h.terminated, self.V, self.C, out, h.n_primitive)
@@ -213,9 +97,26 @@ class MaxQTables:
 
     def q(self, node: int | str, state: int) -> np.ndarray:
         """``Q(i, s, k) = V(child_k, s) + C(i, s, k)`` over the children of ``node``; ``-inf``
-        for children not executable in ``s`` (terminated composite children)."""
+        for children not executable in ``s`` (terminated composite children).
+
+        Parameters
+        ----------
+        node : int or str
+            A composite node (:meth:`Hierarchy.index <lmdp.learning.taskgraph.Hierarchy.index>`).
+        state : int
+            A state of the domain.
+
+        Returns
+        -------
+        ndarray, shape (n_children,)
+
+        Raises
+        ------
+        ValueError
+            For a primitive or unknown node.
+        """
         h = self.hierarchy
-        i = _node_index(h, node)
+        i = h.index(node)
         if i < h.n_primitive:
             raise ValueError(f"node {h.names[i]!r} is primitive: it has no children")
         vals = self.node_values(state)
@@ -225,18 +126,6 @@ class MaxQTables:
             if j < h.n_primitive or not h.terminated[j, state]:
                 out[k] = vals[j] + self.C[i, state, k]
         return out
-
-
-def _node_index(h: Hierarchy, node) -> int:
-    if isinstance(node, str):
-        try:
-            return h.names.index(node)
-        except ValueError:
-            raise ValueError(f"unknown node {node!r}; nodes: {', '.join(h.names)}") from None
-    i = int(node)
-    if not 0 <= i < h.n_nodes:
-        raise ValueError(f"node must be in [0, {h.n_nodes}), got {node!r}")
-    return i
 
 
 @njit(cache=True)
@@ -280,7 +169,8 @@ def _node_values_abs(s, children, n_children, term, amap, V, C, out, n_prim):
             out[i] = best
 
 
-def maxq_value(tables, state, node: int | str | None = None):
+def maxq_value(tables: MaxQTables | MaxQResult, state: int | Sequence[int] | np.ndarray,
+               node: int | str | None = None) -> float | np.ndarray:
     """The decomposed value ``V(i, s) = max_a [V(a, s) + C(i, s, a)]`` (essay 2.4.2; Dietterich 2000).
 
     Parameters
@@ -312,7 +202,7 @@ def maxq_value(tables, state, node: int | str | None = None):
     if not isinstance(t, MaxQTables):
         raise ValueError(f"expected MaxQTables or MaxQResult, got {type(tables).__name__}")
     h = t.hierarchy
-    i = h.root if node is None else _node_index(h, node)
+    i = h.root if node is None else h.index(node)
     S = t.V.shape[1]
     s = np.asarray(state)
     if s.dtype.kind not in "iu":
@@ -370,7 +260,7 @@ def maxq_dynamic_programming(taxi: Taxi, *, discount: float = 1.0, abstraction: 
     V = np.zeros((n, S))  # value of every node (composite rows filled as solved)
     res = np.zeros((n, S), dtype=np.int64)  # outcome state of running node from s
     dur = np.zeros((n, S), dtype=np.int64)  # primitive steps it takes
-    C = np.zeros((n, S, _MAX_CHILDREN))
+    C = np.zeros((n, S, h.children.shape[1]))
     for a in range(P):
         V[a], res[a], dur[a] = rew[:, a], nxt[:, a], 1
     states = np.arange(S)
@@ -557,7 +447,8 @@ def _greedy_run(nxt, rew, children, n_children, term, V, C, start, max_steps, n_
     return total, pos, s
 
 
-def maxq_greedy_returns(tables, taxi: Taxi, states=None, *, max_steps: int = 200) -> tuple[np.ndarray, np.ndarray]:
+def maxq_greedy_returns(tables: MaxQTables | MaxQResult, taxi: Taxi, states: Sequence[int] | np.ndarray | None = None, *,
+                        max_steps: int = 200) -> tuple[np.ndarray, np.ndarray]:
     """Returns of the recursively greedy hierarchical policy of ``tables`` from start states.
 
     Each subtask runs its greedy child (``argmax_a V(a, s) + C(i, s, a)``, first on ties)
@@ -592,23 +483,7 @@ def maxq_greedy_returns(tables, taxi: Taxi, states=None, *, max_steps: int = 200
 
 
 @dataclass(frozen=True, eq=False)
-class _EpisodeLog:
-    """Per-episode records shared by the Taxi learners' results (see their docstrings)."""
-
-    returns: np.ndarray = field(repr=False)
-    steps: np.ndarray = field(repr=False)
-    starts: np.ndarray = field(repr=False)
-    seconds: float
-    params: dict = field(repr=False)
-
-    @property
-    def cumulative_steps(self) -> np.ndarray:
-        """Primitive steps taken by the end of each episode."""
-        return np.cumsum(self.steps)
-
-
-@dataclass(frozen=True, eq=False)
-class MaxQResult(_EpisodeLog):
+class MaxQResult(EpisodeLog):
     """What :func:`maxq_q_learning` learned and how.
 
     Attributes
@@ -624,20 +499,11 @@ class MaxQResult(_EpisodeLog):
     seconds : float
         Time of the compiled learning loop (compilation excluded).
     params : dict
-        episodes, alpha, discount, epsilon schedule, max_steps, abstraction, seed.
+        episodes, alpha, discount, epsilon schedule, max_steps, abstraction, seed (the ``rng``
+        given: an int seed or None, else its repr).
     """
 
     tables: MaxQTables = field(repr=False, kw_only=True)
-
-
-def _episodes(taxi: Taxi, seed, episodes: int):
-    """What both Taxi learners start from for the same seed: the start state of every episode
-    (uniform over :meth:`Taxi.initial_states`), the compiled loop's generator state, and the
-    per-episode return and step buffers."""
-    rng = np.random.default_rng(seed)
-    init = taxi.initial_states()
-    starts = init[rng.integers(init.size, size=episodes)].astype(np.int64)
-    return starts, new_state(rng), np.zeros(episodes), np.zeros(episodes, dtype=np.int64)
 
 
 def maxq_q_learning(
@@ -651,7 +517,8 @@ def maxq_q_learning(
     epsilon_min: float = 0.01,
     max_steps: int = 1000,
     abstraction: bool = True,
-    seed=None,
+    rng: RngLike = None,
+    seed: RngLike = None,
 ) -> MaxQResult:
     """MAXQ-Q learning on the Taxi hierarchy (essay 2.4.2; Dietterich 2000, Table 4).
 
@@ -675,8 +542,10 @@ def maxq_q_learning(
         for the unfinished subtasks).
     abstraction : bool
         Dietterich's state abstractions (see :func:`taxi_hierarchy`), default True.
+    rng : int, numpy.random.Generator or None
+        Randomness of the start states and the exploration (SPEC 7): same seed, same run.
     seed : int, numpy.random.Generator or None
-        Same seed, same run (start states and exploration).
+        Deprecated name of ``rng``.
 
     Returns
     -------
@@ -707,19 +576,20 @@ def maxq_q_learning(
     Examples
     --------
     >>> from lmdp.domains.taxi import Taxi
-    >>> res = maxq_q_learning(Taxi(), episodes=500, seed=0)
+    >>> res = maxq_q_learning(Taxi(), episodes=500, rng=0)
     >>> res.returns.shape, bool(res.returns[-50:].mean() > 0)
     ((500,), True)
     """
     if not isinstance(taxi, Taxi):
         raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
-    params = epsilon_greedy_params(episodes, alpha, discount, epsilon, epsilon_decay, epsilon_min, max_steps, seed)
+    gen, recorded = learner_rng(rng, seed, where="maxq_q_learning")
+    params = epsilon_greedy_params(episodes, alpha, discount, epsilon, epsilon_decay, epsilon_min, max_steps, recorded)
     params["abstraction"] = bool(abstraction)
     h = taxi_hierarchy(taxi, abstraction=abstraction)
     S = taxi.n_states
-    starts, state, returns, steps = _episodes(taxi, seed, params["episodes"])
+    starts, state, returns, steps = taxi_episodes(taxi, gen, params["episodes"])
     V = np.zeros((h.n_nodes, S))
-    C = np.zeros((h.n_nodes, S, _MAX_CHILDREN))
+    C = np.zeros((h.n_nodes, S, h.children.shape[1]))
     args = (taxi.next_states, taxi.rewards, h.children, h.n_children, h.terminated, h.abstraction, V, C)
     _maxq_run(*args, starts[:0], 1, 0.5, 1.0, 0.0, 1.0, 0.0, state.copy(), returns[:0], steps[:0], 0, 0)  # compile
     t0 = time.perf_counter()
@@ -740,218 +610,3 @@ def maxq_q_learning(
     return MaxQResult(returns, steps, starts, seconds, params, tables=MaxQTables(h, Vfull, Cfull, params["discount"]))
 
 
-# ============================================================================ flat Q-learning
-@njit(cache=True)
-def _flat_run(indptr, indices, cum, rdata, terminal, Q, starts, max_steps, alpha, gamma, eps0, eps_decay, eps_min,
-              rng, returns, steps):
-    eps = eps0
-    for ep in range(starts.size):
-        returns[ep], steps[ep] = episode(indptr, indices, cum, rdata, terminal, Q, starts[ep], max_steps, alpha,
-                                         gamma, eps, rng)
-        eps = max(eps_min, eps * eps_decay)
-
-
-@dataclass(frozen=True, eq=False)
-class FlatQResult(_EpisodeLog):
-    """What :func:`flat_q_learning` learned and how.
-
-    Attributes
-    ----------
-    Q : ndarray, shape (500, 6)
-    returns, steps, starts : ndarray, shape (episodes,)
-        As in :class:`MaxQResult`.
-    seconds : float
-    params : dict
-    """
-
-    Q: np.ndarray = field(repr=False, kw_only=True)
-
-
-def flat_q_learning(
-    taxi: Taxi,
-    *,
-    episodes: int = 1000,
-    alpha: float = 0.25,
-    discount: float = 1.0,
-    epsilon: float = 1.0,
-    epsilon_decay: float = 0.99,
-    epsilon_min: float = 0.01,
-    max_steps: int = 1000,
-    seed=None,
-) -> FlatQResult:
-    """Flat epsilon-greedy Q-learning (2.3.7) on ``taxi.to_mdp()`` from a random start per episode.
-
-    The baseline of Figure 2.4: the same update as :func:`lmdp.learning.qlearning.q_learning`
-    (:func:`~lmdp.learning.qlearning.q_update`), the same start states and exploration
-    schedule as :func:`maxq_q_learning` for the same arguments, but one table over the
-    500 x 6 state-action pairs and no hierarchy.
-
-    Parameters
-    ----------
-    taxi : Taxi
-    episodes, alpha, discount, epsilon, epsilon_decay, epsilon_min, max_steps, seed
-        As in :func:`maxq_q_learning` (epsilon-greedy over the six actions).
-
-    Returns
-    -------
-    FlatQResult
-    """
-    if not isinstance(taxi, Taxi):
-        raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
-    params = epsilon_greedy_params(episodes, alpha, discount, epsilon, epsilon_decay, epsilon_min, max_steps, seed)
-    mdp = taxi.to_mdp(discount=params["discount"])
-    starts, state, returns, steps = _episodes(taxi, seed, params["episodes"])
-    st = mdp.P_stack
-    cum = row_cumsum(st.indptr, st.data)
-    Q = np.zeros((mdp.n_states, mdp.n_actions))
-    _flat_run(st.indptr, st.indices, cum, mdp.R_stack, mdp.terminal, Q, starts[:0], 1, 0.5, 1.0, 0.0, 1.0, 0.0,
-              state.copy(), returns[:0], steps[:0])  # compile outside the timing
-    t0 = time.perf_counter()
-    _flat_run(st.indptr, st.indices, cum, mdp.R_stack, mdp.terminal, Q, starts, params["max_steps"], params["alpha"],
-              params["discount"], params["epsilon"], params["epsilon_decay"], params["epsilon_min"], state, returns,
-              steps)
-    seconds = time.perf_counter() - t0
-    for arr in (Q, returns, steps, starts):
-        arr.setflags(write=False)
-    return FlatQResult(returns, steps, starts, seconds, params, Q=Q)
-
-
-# ============================================================================ Figure 2.4
-@dataclass(frozen=True, eq=False)
-class ThroughputCurves:
-    """Throughput against primitive time steps, averaged over seeds (essay Figure 2.4).
-
-    Attributes
-    ----------
-    steps : ndarray of int, shape (G,)
-        The common grid of primitive time steps (x-axis).
-    maxq, flat : ndarray, shape (G,)
-        Mean over seeds of the moving average (over ``window`` episodes) of the episode
-        return, read at the episode in progress at each grid step (y-axis).
-    maxq_runs, flat_runs : ndarray, shape (n_seeds, G)
-        The same per seed.
-    optimal : float
-        Mean optimal return over the start states (value iteration), the level both curves
-        approach.
-    seconds : dict
-        Learning time of each method summed over the seeds.
-    params : dict
-        episodes, seeds, window, n_points and the learning parameters.
-    """
-
-    steps: np.ndarray = field(repr=False)
-    maxq: np.ndarray = field(repr=False)
-    flat: np.ndarray = field(repr=False)
-    maxq_runs: np.ndarray = field(repr=False)
-    flat_runs: np.ndarray = field(repr=False)
-    optimal: float
-    seconds: dict
-    params: dict = field(repr=False)
-
-    def area(self, upto: int | None = None) -> dict:
-        """Mean height of each curve over the grid steps ``<= upto`` (all by default)."""
-        m = np.ones(self.steps.size, bool) if upto is None else self.steps <= upto
-        return {"maxq": float(self.maxq[m].mean()), "flat": float(self.flat[m].mean())}
-
-    def steps_to_reach(self, level: float) -> dict:
-        """First grid step from which each curve stays ``>= level`` (None if never)."""
-        out = {}
-        for name, y in (("maxq", self.maxq), ("flat", self.flat)):
-            below = np.flatnonzero(y < level)
-            if below.size == 0:
-                out[name] = int(self.steps[0])
-            elif below[-1] == y.size - 1:
-                out[name] = None
-            else:
-                out[name] = int(self.steps[below[-1] + 1])
-        return out
-
-
-def _moving_average(x: np.ndarray, window: int) -> np.ndarray:
-    c = np.concatenate([[0.0], np.cumsum(x)])
-    idx = np.arange(1, x.size + 1)
-    lo = np.maximum(idx - window, 0)
-    return (c[idx] - c[lo]) / (idx - lo)
-
-
-def _on_grid(returns: np.ndarray, steps: np.ndarray, grid: np.ndarray, window: int) -> np.ndarray:
-    ends = np.cumsum(steps)
-    ep = np.minimum(np.searchsorted(ends, grid, side="left"), ends.size - 1)
-    return _moving_average(np.asarray(returns, dtype=np.float64), window)[ep]
-
-
-def throughput_curves(
-    taxi: Taxi,
-    *,
-    episodes: int = 1000,
-    seeds=(0, 1, 2, 3, 4),
-    window: int = 20,
-    n_points: int = 200,
-    alpha: float = 0.25,
-    discount: float = 1.0,
-    epsilon: float = 1.0,
-    epsilon_decay: float = 0.99,
-    epsilon_min: float = 0.01,
-    max_steps: int = 1000,
-    abstraction: bool = True,
-) -> ThroughputCurves:
-    """The data of the essay's Figure 2.4: MAXQ-Q against flat Q-learning in primitive steps.
-
-    For each seed both methods run ``episodes`` episodes with the same parameters and the
-    same start states (:func:`maxq_q_learning`, :func:`flat_q_learning`).
-
-    Parameters
-    ----------
-    taxi : Taxi
-    episodes : int
-    seeds : sequence of int, or int
-        The seeds (an int ``n`` means ``range(n)``).
-    window : int
-        Episodes of the trailing moving average of the returns.
-    n_points : int
-        Size of the step grid: ``n_points`` equal steps up to the smallest total number of
-        primitive steps of all runs (so every curve is defined on the whole grid).
-    alpha, discount, epsilon, epsilon_decay, epsilon_min, max_steps, abstraction
-        As in :func:`maxq_q_learning`.
-
-    Returns
-    -------
-    ThroughputCurves
-
-    Examples
-    --------
-    >>> from lmdp.domains.taxi import Taxi
-    >>> cur = throughput_curves(Taxi(), episodes=300, seeds=2)
-    >>> a = cur.area(upto=int(cur.steps[len(cur.steps) // 4]))
-    >>> bool(a["maxq"] > a["flat"])
-    True
-    """
-    seeds = list(range(seeds)) if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool) else list(seeds)
-    if not seeds:
-        raise ValueError("seeds must not be empty")
-    window = check_count("window", window, 1)
-    n_points = check_count("n_points", n_points, 2)
-    kw = dict(episodes=episodes, alpha=alpha, discount=discount, epsilon=epsilon, epsilon_decay=epsilon_decay,
-              epsilon_min=epsilon_min, max_steps=max_steps)
-    runs = {"maxq": [], "flat": []}
-    seconds = {"maxq": 0.0, "flat": 0.0}
-    for seed in seeds:
-        m = maxq_q_learning(taxi, abstraction=abstraction, seed=seed, **kw)
-        f = flat_q_learning(taxi, seed=seed, **kw)
-        runs["maxq"].append(m)
-        runs["flat"].append(f)
-        seconds["maxq"] += m.seconds
-        seconds["flat"] += f.seconds
-    total = min(int(r.steps.sum()) for rs in runs.values() for r in rs)
-    grid = np.unique(np.linspace(0, total, n_points + 1)[1:].round().astype(np.int64))
-    curves = {name: np.stack([_on_grid(r.returns, r.steps, grid, window) for r in rs]) for name, rs in runs.items()}
-    from ..planning import value_iteration
-
-    V = value_iteration(taxi.to_mdp(discount=check_number("discount", discount, 0.0, 1.0, lo_open=True))).V
-    optimal = float(V[taxi.initial_states()].mean())
-    params = {**runs["maxq"][0].params, "seeds": seeds, "window": window, "n_points": n_points}
-    params.pop("seed")
-    out = [grid, curves["maxq"].mean(axis=0), curves["flat"].mean(axis=0), curves["maxq"], curves["flat"]]
-    for arr in out:
-        arr.setflags(write=False)
-    return ThroughputCurves(*out, optimal, seconds, params)

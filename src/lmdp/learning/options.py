@@ -30,7 +30,8 @@ from numba import njit
 from .._kernels import row_cumsum
 from ..domains.gridworld import ACTIONS, GridWorld
 from .._validate import check_number
-from ._env import epsilon_greedy_params, sample_row
+from .._validate import RngLike
+from ._env import epsilon_greedy_params, learner_rng, sample_row
 from ._rng import new_state, uniform
 from .qlearning import q_update
 
@@ -262,7 +263,8 @@ class SMDPResult:
     seconds : float
         Time of the compiled learning loop (compilation excluded).
     params : dict
-        episodes, alpha, discount, epsilon schedule, max_steps, include_primitives, seed.
+        episodes, alpha, discount, epsilon schedule, max_steps, include_primitives, seed (the
+        ``rng`` given: an int seed or None, else its repr).
     """
 
     Q: np.ndarray = field(repr=False)
@@ -325,10 +327,11 @@ def smdp_q_learning(
     epsilon_decay: float = 0.99,
     epsilon_min: float = 0.01,
     max_steps: int = 1000,
-    seed=None,
+    rng: RngLike = None,
     include_primitives: bool = True,
     start: int | None = None,
     initial_value: float | None = None,
+    seed: RngLike = None,
 ) -> SMDPResult:
     """SMDP Q-learning over the options of :func:`build_options` (essay 2.4.1, 2.4.2).
 
@@ -350,8 +353,8 @@ def smdp_q_learning(
         ``epsilon_min`` (the schedule of :func:`~lmdp.learning.qlearning.q_learning`).
     max_steps : int
         Most primitive steps per episode (an option running at the limit is cut there).
-    seed : int, numpy.random.Generator or None
-        Same seed, same run.
+    rng : int, numpy.random.Generator or None
+        Randomness (SPEC 7): same seed, same run.
     include_primitives : bool
         Whether the primitive actions are options too (default True). Without them the
         agent can only jump between the ``S`` cells and the goals.
@@ -363,6 +366,8 @@ def smdp_q_learning(
         is cut off (-1000 for the defaults), so that an option that was tried and reached
         its target soon beats the untried ones. Pass 0 for the optimistic start of
         chapter 5's Q-learning; see the notes.
+    seed : int, numpy.random.Generator or None
+        Deprecated name of ``rng``.
 
     Returns
     -------
@@ -403,15 +408,16 @@ def smdp_q_learning(
     Examples
     --------
     >>> from lmdp.domains import GridWorld
-    >>> res = smdp_q_learning(GridWorld.named("paper"), seed=0)
+    >>> res = smdp_q_learning(GridWorld.named("paper"), rng=0)
     >>> res.reached_goal
     True
     """
     if not isinstance(grid, GridWorld):
         raise ValueError(f"expected a GridWorld, got {type(grid).__name__}")
+    gen, recorded = learner_rng(rng, seed, where="smdp_q_learning")
     mdp = grid.to_mdp(discount=1.0 if discount is None else check_number("discount", discount, 0.0, 1.0, lo_open=True))
     params = {
-        **epsilon_greedy_params(episodes, alpha, mdp.discount, epsilon, epsilon_decay, epsilon_min, max_steps, seed),
+        **epsilon_greedy_params(episodes, alpha, mdp.discount, epsilon, epsilon_decay, epsilon_min, max_steps, recorded),
         "include_primitives": bool(include_primitives),
     }
     start = grid.start if start is None else start
@@ -435,13 +441,13 @@ def smdp_q_learning(
     returns = np.zeros(E)
     steps = np.zeros(E, dtype=np.int64)
     decisions = np.zeros(E, dtype=np.int64)
-    rng = new_state(seed)
+    state = new_state(gen)
     _smdp_run(st.indptr, st.indices, cum, mdp.R_stack, mdp.terminal, mdp.n_actions, policy, term, Q, start, 0,
-              1, 0.5, 1.0, 0.0, 1.0, 0.0, rng.copy(), returns, steps, decisions)  # compile outside the timing
+              1, 0.5, 1.0, 0.0, 1.0, 0.0, state.copy(), returns, steps, decisions)  # compile outside the timing
     t0 = time.perf_counter()
     _smdp_run(st.indptr, st.indices, cum, mdp.R_stack, mdp.terminal, mdp.n_actions, policy, term, Q, start, E,
               params["max_steps"], params["alpha"], params["discount"], params["epsilon"], params["epsilon_decay"],
-              params["epsilon_min"], rng, returns, steps, decisions)
+              params["epsilon_min"], state, returns, steps, decisions)
     seconds = time.perf_counter() - t0
     nxt, _ = _successors(grid)
     chosen, path, reached = _greedy(nxt, mdp.terminal, grid.goals, Q, options, start, params["max_steps"])

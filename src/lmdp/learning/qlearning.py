@@ -8,15 +8,22 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from numba import njit
 
+from .._callbacks import Callback, notifier
 from .._kernels import row_cumsum
-from ._env import as_mdp, epsilon_greedy_params, greedy_path, path_return, sample_row
+from .._validate import RngLike
+from ..mdp import MDP
+from ._env import as_mdp, epsilon_greedy_params, greedy_path, learner_rng, path_return, sample_row
 from ._rng import new_state, uniform
 
-__all__ = ["QLearningResult", "q_learning", "q_update"]
+if TYPE_CHECKING:
+    from ..domains.gridworld import GridWorld
+
+__all__ = ["QLearningResult", "q_learning", "q_learning_returns", "q_update"]
 
 
 @njit(cache=True)
@@ -57,11 +64,35 @@ def _argmax_row(Q, s):
 
 
 @njit(cache=True)
-def episode(indptr, indices, cum, rdata, terminal, Q, s, max_steps, alpha, gamma, eps, rng):
-    """One epsilon-greedy Q-learning episode from ``s`` on a stacked MDP, updating ``Q`` in place.
+def episode(indptr: np.ndarray, indices: np.ndarray, cum: np.ndarray, rdata: np.ndarray, terminal: np.ndarray,
+            Q: np.ndarray, s: int, max_steps: int, alpha: float, gamma: float, eps: float,
+            rng: np.ndarray) -> tuple[float, int]:
+    """One epsilon-greedy Q-learning episode from ``s`` on a stacked MDP, updating ``Q`` in place (compiled).
 
-    Returns ``(total reward, transitions)``. Shared by :func:`q_learning` and the flat baseline
-    of :mod:`lmdp.learning.maxq`.
+    Shared by :func:`q_learning` and the flat baseline (:mod:`lmdp.learning.flatq`).
+
+    Parameters
+    ----------
+    indptr, indices, cum, rdata : ndarray
+        The MDP's stacked transitions (``P_stack``: row ``s * A + a``), their cumulative
+        probabilities per row and their rewards (``R_stack``).
+    terminal : ndarray of bool
+        Terminal states: the episode ends on entering one.
+    Q : ndarray, shape (S, A)
+        The table, updated in place.
+    s : int
+        The start state.
+    max_steps : int
+        Most transitions.
+    alpha, gamma, eps : float
+        Learning rate, discount, exploration rate.
+    rng : ndarray of uint64, shape (4,)
+        The xoshiro256** state (:mod:`lmdp.learning._rng`), advanced in place.
+
+    Returns
+    -------
+    (float, int)
+        The total reward and the number of transitions.
     """
     A = Q.shape[1]
     total = 0.0
@@ -147,7 +178,8 @@ class QLearningResult:
         Whether that path ends in a terminal state.
     seconds : float
     params : dict
-        The parameters used (episodes, alpha, discount, epsilon schedule, max_steps, seed).
+        The parameters used (episodes, alpha, discount, epsilon schedule, max_steps, seed: the
+        ``rng`` given, an int seed or None, else its repr).
     """
 
     Q: np.ndarray = field(repr=False)
@@ -172,7 +204,7 @@ class QLearningResult:
 
 
 def q_learning(
-    env,
+    env: MDP | GridWorld,
     *,
     episodes: int = 2500,
     alpha: float = 0.1,
@@ -182,9 +214,10 @@ def q_learning(
     epsilon_min: float = 0.01,
     max_steps: int = 1000,
     start: int | None = None,
-    seed=None,
-    Q0=None,
-    callback=None,
+    rng: RngLike = None,
+    Q0: np.ndarray | None = None,
+    callback: Callback | None = None,
+    seed: RngLike = None,
 ) -> QLearningResult:
     """Epsilon-greedy tabular Q-learning (2.3.7) with a per-episode decaying epsilon.
 
@@ -205,13 +238,18 @@ def q_learning(
         Most transitions per episode.
     start : int, optional
         Start state (required for an MDP; a grid world's ``X`` by default).
-    seed : int, numpy.random.Generator or None
-        Same seed, same run.
+    rng : int, numpy.random.Generator or None
+        Randomness (SPEC 7): same seed, same run.
     Q0 : array_like, optional
         Initial table (default zeros, as in chapter 5).
     callback : callable, optional
-        ``callback(done, episodes)`` every 1% of the episodes (for progress bars); the run is
-        the same with or without it.
+        ``callback(progress)`` with an :class:`lmdp.Progress` (stage ``"q_learning"``, ``done``
+        episodes of ``total``) every 1% of the episodes, for progress bars; the run is the same
+        with or without it. Returning True stops the run there: ``returns`` and ``steps`` then
+        hold the episodes done. The older ``callback(done, total)`` still works
+        (DeprecationWarning).
+    seed : int, numpy.random.Generator or None
+        Deprecated name of ``rng``.
 
     Returns
     -------
@@ -220,13 +258,15 @@ def q_learning(
     Examples
     --------
     >>> import lmdp
-    >>> res = lmdp.q_learning(lmdp.GridWorld.named("paper"), seed=0)
+    >>> res = lmdp.q_learning(lmdp.GridWorld.named("paper"), rng=0)
     >>> res.reached_terminal, res.returns.shape
     (True, (2500,))
     """
+    gen, recorded = learner_rng(rng, seed, where="q_learning")
+    notify = notifier(callback, "q_learning")
     mdp, start = as_mdp(env, start)
     params = epsilon_greedy_params(episodes, alpha, mdp.discount if discount is None else discount, epsilon,
-                                   epsilon_decay, epsilon_min, max_steps, seed)
+                                   epsilon_decay, epsilon_min, max_steps, recorded)
     S, A = mdp.n_states, mdp.n_actions
     Q = np.zeros((S, A)) if Q0 is None else np.array(Q0, dtype=np.float64)
     if Q.shape != (S, A):
@@ -241,15 +281,18 @@ def q_learning(
     t0 = time.perf_counter()
     total = params["episodes"]
     track = np.array([params["epsilon"], 0.0, 0.0, -1.0, np.nan])
-    rng = new_state(seed)
+    state = new_state(gen)
     chunk = total if callback is None else max(1, total // 100)
+    done = 0
     for first in range(0, total, chunk):
         count = min(chunk, total - first)
         _run(st.indptr, st.indices, cum, mdp.R_stack, mdp.terminal, Q, start, first, count, params["max_steps"],
-             params["alpha"], params["discount"], track, params["epsilon_decay"], params["epsilon_min"], rng,
+             params["alpha"], params["discount"], track, params["epsilon_decay"], params["epsilon_min"], state,
              returns, steps, path_buf)
-        if callback is not None:
-            callback(first + count, total)
+        done = first + count
+        if notify(done, total):
+            break
+    returns, steps = returns[:done], steps[:done]
     last, last_value = int(track[1]), int(track[2])
     seconds = time.perf_counter() - t0
     buf = np.zeros(S + 1, dtype=np.int64)
@@ -257,3 +300,43 @@ def q_learning(
     path = buf[:n].copy()
     return QLearningResult(Q, returns, steps, int(last) + 1, int(last_value) + 1, path, bool(mdp.terminal[path[-1]]),
                            seconds, params)
+
+
+def q_learning_returns(env: MDP | GridWorld, *, alphas: Sequence[float] = (0.1, 0.5), seeds: Sequence[int] | int = 5,
+                       episodes: int = 1000, start: int | None = None, **kwargs: float) -> dict[float, np.ndarray]:
+    """Per-episode returns of :func:`q_learning` for several learning rates, one run per seed.
+
+    The data of a learning-rate figure (``lmdp plot learning``; essay Figure 5.2 for one rate).
+
+    Parameters
+    ----------
+    env : MDP or GridWorld
+        As in :func:`q_learning`.
+    alphas : sequence of float
+        Learning rates. Default 0.1 and 0.5.
+    seeds : sequence of int, or int
+        The ``rng`` of each run (an int ``k`` means ``range(k)``). Default 5 seeds.
+    episodes : int
+        Episodes per run.
+    start : int, optional
+        As in :func:`q_learning`.
+    **kwargs
+        Other keywords of :func:`q_learning` (``epsilon``, ``max_steps``, ...).
+
+    Returns
+    -------
+    dict of float to ndarray
+        ``{alpha: returns}``, ``returns`` of shape ``(len(seeds), episodes)``.
+
+    Examples
+    --------
+    >>> import lmdp
+    >>> curves = q_learning_returns(lmdp.GridWorld.named("tiny"), alphas=[0.1], seeds=[0, 1], episodes=20)
+    >>> curves[0.1].shape
+    (2, 20)
+    """
+    seeds = list(range(seeds)) if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool) else list(seeds)
+    if not seeds:
+        raise ValueError("seeds must not be empty")
+    return {float(a): np.stack([q_learning(env, episodes=episodes, alpha=a, start=start, rng=s, **kwargs).returns
+                                for s in seeds]) for a in alphas}

@@ -3,8 +3,9 @@
 :func:`z_update` is the pure rule (3.2.7) and :func:`log_z_update` its log-domain twin;
 :func:`z_learning` runs the latter in a numba loop over samples, with the explicit generator of
 :mod:`._rng` so that the same seed gives the same run, and measures the error of ``V`` against
-the exact solution as it learns. :func:`compare_with_q_learning` puts the two Z-learning
-variants and tabular Q-learning side by side on one grid world with one sample budget.
+the exact solution as it learns (:class:`LearningCurve`). The two Z-learning variants and
+tabular Q-learning side by side on one grid world with one sample budget are an experiment:
+:func:`lmdp.experiments.z_vs_q.compare_with_q_learning`.
 
 The two variants (``sampling=``):
 
@@ -43,27 +44,44 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit
 
 from .._kernels import row_cumsum
 from ..model import LMDP
-from .._validate import check_count, check_state
-from ._env import sample_row
+from .._callbacks import Callback, notifier
+from .._validate import RngLike, check_count, check_state
+from ._env import learner_rng, sample_row
 from ._rng import new_state, uniform
+
+if TYPE_CHECKING:
+    from ..domains.gridworld import GridWorld
+    from ..solve import Solution
 
 __all__ = [
     "LearningCurve",
-    "QLearningComparison",
     "ZLearningResult",
-    "compare_with_q_learning",
+    "error_scales",
     "log_z_update",
     "z_learning",
     "z_update",
     "SAMPLINGS",
     "SCHEDULES",
 ]
+
+#: Names that moved, and where to (importable here with a DeprecationWarning).
+_MOVED = {
+    "QLearningComparison": "lmdp.experiments.z_vs_q",
+    "compare_with_q_learning": "lmdp.experiments.z_vs_q",
+}
+
+
+def __getattr__(name: str):
+    from ._moved import moved
+
+    return moved(__name__, name, _MOVED)
 
 #: Where the next state comes from.
 SAMPLINGS = ("passive", "greedy")
@@ -321,8 +339,8 @@ class ZLearningResult:
     seconds : float
         Wall-clock time of the compiled loop, error measurements included.
     params : dict
-        Parameters used (samples, alpha, c, sampling, seed, start, restart, eval_every, z0,
-        max_steps).
+        Parameters used (samples, alpha, c, sampling, seed (the ``rng`` given: an int seed or
+        None, else its repr), start, restart, eval_every, z0, max_steps).
     temperature : float
     """
 
@@ -355,11 +373,22 @@ class ZLearningResult:
 
     @property
     def curve(self) -> LearningCurve:
+        """The error curve as a :class:`LearningCurve` named after the sampling."""
         name = f"Z-learning ({self.params['sampling']})"
         return LearningCurve(name, self.eval_samples, self.error, self.start_error, self.seconds)
 
     def samples_to(self, threshold: float = 0.01, *, which: str = "max", sustained: bool = False) -> int | None:
-        """First sample count where the error is below ``threshold`` (see :meth:`LearningCurve.samples_to`)."""
+        """First sample count where the error is below ``threshold``.
+
+        Parameters
+        ----------
+        threshold, which, sustained
+            As in :meth:`LearningCurve.samples_to`.
+
+        Returns
+        -------
+        int or None
+        """
         return self.curve.samples_to(threshold, which=which, sustained=sustained)
 
 
@@ -412,7 +441,31 @@ def _exact_V(model: LMDP, exact) -> np.ndarray:
     return V
 
 
-def _error_setup(V: np.ndarray, start: int):
+def error_scales(V: np.ndarray, start: int = -1) -> tuple[np.ndarray, float, float]:
+    """The states and scales of the error measures of a :class:`LearningCurve`.
+
+    Parameters
+    ----------
+    V : ndarray, shape (n,)
+        The exact values, ``-inf`` where there is no finite value.
+    start : int, optional
+        The start state, or -1 for none.
+
+    Returns
+    -------
+    finite : ndarray of int
+        The states with a finite ``V``, over which the max error is taken.
+    norm : float
+        ``max |V|`` over them (1 where that is 0): the max error is divided by it.
+    start_norm : float
+        ``|V(start)|`` (1 where it is 0, not finite, or there is no start): the start error is
+        divided by it.
+
+    Examples
+    --------
+    >>> error_scales(np.array([-4.0, -np.inf, 0.0]), start=0)
+    (array([0, 2]), 4.0, 4.0)
+    """
     finite_idx = np.flatnonzero(np.isfinite(V)).astype(np.int64)
     norm = float(np.max(np.abs(V[finite_idx]), initial=0.0))
     norm = norm if norm > 0 else 1.0
@@ -424,20 +477,21 @@ def _error_setup(V: np.ndarray, start: int):
 
 # ---------------------------------------------------------------------------- the learner
 def z_learning(
-    env,
+    env: LMDP | GridWorld,
     *,
     samples: int = 100_000,
-    alpha="c/(c+k)",
+    alpha: float | str = "c/(c+k)",
     c: float = 100.0,
     sampling: str = "passive",
-    seed=None,
+    rng: RngLike = None,
     start: int | None = None,
     restart: str | None = None,
     eval_every: int = 1000,
-    exact=None,
+    exact: Solution | np.ndarray | None = None,
     z0: float = 1.0,
     max_steps: int | None = None,
-    callback=None,
+    callback: Callback | None = None,
+    seed: RngLike = None,
 ) -> ZLearningResult:
     """Online Z-learning (3.2.7) on an LMDP, with its error curve against the exact solution.
 
@@ -459,8 +513,8 @@ def z_learning(
     sampling : {"passive", "greedy"}
         Next state from ``P`` (3.2.7), or from the greedy policy ``u(j|i) ~ Lambda_ij z_j`` with
         the importance weight ``P_ij / u(j|i)`` (Todorov 2009); see the module notes.
-    seed : int, numpy.random.Generator or None
-        Same seed, same run.
+    rng : int, numpy.random.Generator or None
+        Randomness (SPEC 7): same seed, same run.
     start : int, optional
         Start state; a grid world's ``X`` by default.
     restart : {"start", "random"}, optional
@@ -481,8 +535,13 @@ def z_learning(
     max_steps : int, optional
         Most transitions of an episode before a restart (default: no limit).
     callback : callable, optional
-        ``callback(done, samples)`` every 1% of the samples (for progress bars); the run is the
-        same with or without it.
+        ``callback(progress)`` with an :class:`lmdp.Progress` (stage ``"z_learning"``, ``done``
+        samples of ``total``) every 1% of the samples, for progress bars; the run is the same
+        with or without it. Returning True stops the run there: the result then holds the
+        samples done, with a last measurement at the stop. The older ``callback(done, total)``
+        still works (DeprecationWarning).
+    seed : int, numpy.random.Generator or None
+        Deprecated name of ``rng``.
 
     Returns
     -------
@@ -506,10 +565,12 @@ def z_learning(
     >>> import lmdp
     >>> from lmdp.learning.zlearning import z_learning
     >>> res = z_learning(lmdp.GridWorld.named("paper"), samples=50_000, sampling="greedy", c=1000,
-    ...                  restart="random", seed=0)
+    ...                  restart="random", rng=0)
     >>> res.final_error < 0.01, res.samples_to(0.05) < 50_000
     (True, True)
     """
+    gen, recorded = learner_rng(rng, seed, where="z_learning")
+    notify = notifier(callback, "z_learning")
     model, start = _as_lmdp(env, start)
     n = model.n_states
     samples = check_count("samples", samples, 1)
@@ -550,7 +611,7 @@ def z_learning(
     with np.errstate(invalid="ignore"):
         u[model.T] = model.rewards[model.T] / T
     eval_start = -1 if start is None else start
-    finite_idx, norm, start_norm = _error_setup(V, eval_start)
+    finite_idx, norm, start_norm = error_scales(V, eval_start)
     n_evals = samples // eval_every + 2
     err_max = np.empty(n_evals)
     err_start = np.empty(n_evals)
@@ -563,193 +624,31 @@ def z_learning(
     if restart == "random" and restart_states.size == 0:
         raise ValueError("restart='random': no non-terminal state can reach a rewarding terminal state")
     t0 = time.perf_counter()
-    rng = new_state(seed)
+    state = new_state(gen)
     carry = np.zeros(4, dtype=np.int64)
     chunk = samples if callback is None else max(1, samples // 100)
     indptr, indices = P.indptr.astype(np.int64), P.indices.astype(np.int64)
     rewards, terminal = np.asarray(model.rewards, dtype=np.float64), np.asarray(model.terminal)
-    for first in range(0, max(samples, 1), chunk):
+    done = 0
+    for first in range(0, samples, chunk):
         count = min(chunk, samples - first)
         m, episodes = _run(indptr, indices, cum, logP, logx, rewards, terminal, u, restart_states, loop_start,
-                           samples, kind, alpha0, cf, sampling == "greedy", ms, T, rng, eval_every, V, finite_idx,
+                           samples, kind, alpha0, cf, sampling == "greedy", ms, T, state, eval_every, V, finite_idx,
                            norm, eval_start, start_norm, visits, err_max, err_start, at, first, count, carry)
-        if callback is not None:
-            callback(first + count, samples)
+        done = first + count
+        if notify(done, samples) and done < samples:  # stopped: measure where the run ends
+            if at[m - 1] != done:
+                err_max[m], err_start[m] = _errors(u, T, V, finite_idx, norm, eval_start, start_norm)
+                at[m] = done
+                m += 1
+            break
     seconds = time.perf_counter() - t0
     params = {
         "samples": samples, "alpha": alpha if isinstance(alpha, str) else alpha0, "c": cf if kind else None,
-        "sampling": sampling, "seed": seed if isinstance(seed, (int, np.integer)) or seed is None else repr(seed),
-        "start": start, "restart": restart, "eval_every": eval_every, "z0": z0f, "max_steps": max_steps,
+        "sampling": sampling, "seed": recorded, "start": start, "restart": restart, "eval_every": eval_every,
+        "z0": z0f, "max_steps": max_steps,
     }
     for arr in (u, visits):
         arr.setflags(write=False)
-    return ZLearningResult(u, samples, int(episodes), visits, at[:m].copy(), err_max[:m].copy(),
+    return ZLearningResult(u, done, int(episodes), visits, at[:m].copy(), err_max[:m].copy(),
                            err_start[:m].copy(), seconds, params, T)
-
-
-# ---------------------------------------------------------------------------- versus Q-learning
-@dataclass(frozen=True, eq=False)
-class QLearningComparison:
-    """Error-vs-samples curves of Z-learning (both variants) and Q-learning on one map.
-
-    Attributes
-    ----------
-    curves : dict of str to LearningCurve
-        ``"z_passive"``, ``"z_greedy"`` (error of ``V = T log z`` against the LMDP's exact
-        ``V``) and ``"q_learning"`` (error of ``max_a Q`` against value iteration's ``V*`` of
-        ``grid.to_mdp()``). Each is measured against its own problem's optimum.
-    budget : int
-        Transitions given to each learner (Q-learning may overshoot by its last chunk).
-    params : dict
-    """
-
-    curves: dict
-    budget: int
-    params: dict = field(repr=False)
-
-    def samples_to(self, threshold: float = 0.01, *, which: str = "max", sustained: bool = False) -> dict:
-        """``{name: first sample count with error < threshold, or None}``."""
-        return {k: c.samples_to(threshold, which=which, sustained=sustained) for k, c in self.curves.items()}
-
-    def summary(self, threshold: float = 0.01) -> str:
-        """A small table: samples to ``threshold`` (max and start error), final error, seconds."""
-        lines = [f"{'method':<12} {'to max<thr':>12} {'to start<thr':>13} {'final max':>10} {'seconds':>8}"]
-        for k, c in self.curves.items():
-            a = c.samples_to(threshold)
-            b = c.samples_to(threshold, which="start")
-            lines.append(f"{k:<12} {('never' if a is None else str(a)):>12} {('never' if b is None else str(b)):>13} "
-                         f"{c.error[-1]:>10.4g} {c.seconds:>8.3f}")
-        return "\n".join(lines)
-
-
-def _q_learning_curve(grid, *, budget: int, seed, eval_every: int, start: int, restart: str, mask: np.ndarray,
-                      restart_states: np.ndarray, q_kwargs: dict) -> LearningCurve:
-    from ..planning import value_iteration
-    from .qlearning import q_learning
-
-    mdp = grid.to_mdp(**q_kwargs.pop("mdp_kwargs", {}))
-    Vstar = value_iteration(mdp).V
-    V_masked = np.where(mask, Vstar, -np.inf)
-    finite_idx, norm, start_norm = _error_setup(V_masked, start)
-    eps = float(q_kwargs.pop("epsilon", 1.0))
-    decay = float(q_kwargs.get("epsilon_decay", 0.99))
-    eps_min = float(q_kwargs.get("epsilon_min", 0.01))
-    rng = np.random.default_rng(seed)
-
-    def errors(Q):
-        Vh = Q.max(axis=1)
-        e = float(np.max(np.abs(Vh[finite_idx] - Vstar[finite_idx]), initial=0.0)) / norm
-        return e, abs(float(Vh[start]) - float(Vstar[start])) / start_norm
-
-    Q = np.zeros((mdp.n_states, mdp.n_actions))
-    e1, e2 = errors(Q)
-    at, e_max, e_start = [0], [e1], [e2]
-    spent = 0
-    episodes = 0
-    last_eval = 0
-    seconds = 0.0
-    while spent < budget:
-        if restart == "random":  # one episode per call, each from its own state
-            n_ep = 1
-            s0 = int(restart_states[rng.integers(restart_states.size)])
-        else:  # about eval_every transitions per call (one episode until a mean length is known)
-            mean = spent / episodes if episodes else 0.0
-            n_ep = max(1, int(min(eval_every, budget - spent) / mean)) if mean > 0 else 1
-            s0 = start
-        res = q_learning(mdp, episodes=n_ep, start=s0, seed=int(rng.integers(2**63)), Q0=Q, epsilon=eps,
-                         **q_kwargs)
-        seconds += res.seconds
-        Q = res.Q
-        spent += int(res.steps.sum())
-        episodes += n_ep
-        eps = max(eps_min, eps * decay**n_ep)  # where a single long run would have left it
-        if spent - last_eval >= eval_every or spent >= budget:
-            last_eval = spent
-            e1, e2 = errors(Q)
-            at.append(spent)
-            e_max.append(e1)
-            e_start.append(e2)
-    return LearningCurve("q_learning", np.asarray(at, dtype=np.int64), np.asarray(e_max), np.asarray(e_start),
-                         seconds)
-
-
-def compare_with_q_learning(
-    grid,
-    *,
-    budget: int,
-    seed=0,
-    eval_every: int | None = None,
-    restart: str = "start",
-    alpha="c/(c+k)",
-    c: float = 100.0,
-    c_greedy: float = 1000.0,
-    q_kwargs: dict | None = None,
-) -> QLearningComparison:
-    """Run Z-learning (passive and greedy) and Q-learning on ``grid`` with the same sample budget.
-
-    Parameters
-    ----------
-    grid : GridWorld
-        Needs a start ``X``, and ``grid.to_mdp()`` must succeed (every free cell able to reach
-        a terminal cell: random maps with walled-in cells fail there).
-    budget : int
-        Transitions per learner.
-    seed : int or None
-        Seeds all three learners (one derived seed each).
-    eval_every : int, optional
-        Measurement spacing in transitions; default ``budget // 500`` (at least 1).
-    restart : {"start", "random"}
-        Where every learner begins its episodes: the ``X``, or a state drawn uniformly among
-        the non-terminal states with a finite LMDP value (see :func:`z_learning`).
-    alpha : float or str
-        Learning rate of both Z-learning runs (see :func:`z_learning`).
-    c, c_greedy : float
-        Schedule constants of passive and greedy Z-learning (defaults: the best of 100, 1000,
-        10000 on ``paper`` with random restarts).
-    q_kwargs : dict, optional
-        Extra keywords of :func:`lmdp.learning.qlearning.q_learning` (``alpha``, ``epsilon``,
-        ``epsilon_decay``, ``epsilon_min``, ``max_steps``, ``discount``), and ``mdp_kwargs``
-        for ``grid.to_mdp``.
-
-    Returns
-    -------
-    QLearningComparison
-
-    Notes
-    -----
-    Q-learning has no hook inside its loop, so it runs in chunks of episodes (about
-    ``eval_every`` transitions each; one episode per chunk with random restarts), each
-    continuing from the previous ``Q`` (``Q0``) with the exploration rate where the previous
-    chunk left it; its error is measured between chunks, its sample count is the number of
-    transitions (the sum of the episodes' steps) and may pass the budget by its last chunk.
-    All three errors are taken over the same states: those with a finite LMDP value (the
-    MDP gives walled-in-by-holes cells a finite value through its hole penalty; the LMDP
-    does not). Each learner is measured against its own problem's optimum: the LMDP's ``V``
-    and the MDP's ``V*`` are different numbers.
-    """
-    budget = check_count("budget", budget, 1)
-    start = getattr(grid, "start", None)
-    if start is None:
-        raise ValueError("the grid has no start state 'X'")
-    if restart not in ("start", "random"):
-        raise ValueError(f"restart must be 'start' or 'random', got {restart!r}")
-    ev = max(1, budget // 500) if eval_every is None else check_count("eval_every", eval_every, 1)
-    model = grid.to_lmdp()
-    from ..solve import solve
-
-    sol = solve(model)
-    mask = np.isfinite(sol.V)
-    restart_states = np.sort(model.N[model.valued_order]).astype(np.int64)
-    ss = np.random.SeedSequence(seed if seed is None or isinstance(seed, (int, np.integer)) else None)
-    s_pass, s_greedy, s_q = (int(x.generate_state(1, np.uint64)[0] >> np.uint64(1)) for x in ss.spawn(3))
-    curves = {}
-    for name, sampling, sd, cc in (("z_passive", "passive", s_pass, c), ("z_greedy", "greedy", s_greedy, c_greedy)):
-        r = z_learning(model, samples=budget, alpha=alpha, c=cc, sampling=sampling, seed=sd, eval_every=ev,
-                       start=int(start), restart=restart, exact=sol)
-        curves[name] = LearningCurve(name, r.eval_samples, r.error, r.start_error, r.seconds)
-    curves["q_learning"] = _q_learning_curve(grid, budget=budget, seed=s_q, eval_every=ev, start=int(start),
-                                             restart=restart, mask=mask, restart_states=restart_states,
-                                             q_kwargs=dict(q_kwargs or {}))
-    params = {"budget": budget, "seed": seed, "eval_every": ev, "restart": restart, "alpha": alpha, "c": c,
-              "c_greedy": c_greedy, "q_kwargs": dict(q_kwargs or {})}
-    return QLearningComparison(curves, budget, params)
