@@ -268,6 +268,11 @@ def test_progress_bar_draws_only_on_a_terminal(monkeypatch, capsys):
         bar(1, 2)
         bar(2, 2)
     assert "presolve" in capsys.readouterr().err
+    with progress_bar("paper experiment", unit="run") as bar:  # the library's callback protocol
+        for done in (1, 2, 3):
+            bar(lmdp.Progress("paper", done, 3, detail="LMDP"))
+    err = capsys.readouterr().err
+    assert "paper experiment" in err and "LMDP" in err
 
 
 @pytest.mark.skipif(importlib.util.find_spec("distributed") is None, reason="needs lmdp[dask]")

@@ -47,9 +47,9 @@ def progress_bar(desc: str, *, quiet: bool = False, unit: str = "it") -> Iterato
             if bar is not None:
                 bar.close()
             bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True)
-        if detail:
-            bar.set_postfix_str(detail, refresh=False)
         bar.update(done - bar.n)
+        if detail and detail != bar.postfix:
+            bar.set_postfix_str(detail)  # drawn when it changes (a new method of the experiment)
 
     try:
         yield update

@@ -193,3 +193,9 @@ def test_custom_rewards_and_validation():
             Taxi(**bad)
     with pytest.raises(ValueError):
         Taxi().step(0, 6)
+
+
+def test_sample_start_takes_a_seed_or_a_generator(taxi):
+    assert taxi.sample_start(5) == taxi.sample_start(np.random.default_rng(5))
+    with pytest.raises(TypeError, match="Taxi.sample_start: rng must be"):
+        taxi.sample_start("5")

@@ -279,7 +279,7 @@ class GridWorld:
             merged = {k: getattr(map, k) for k in ("step_reward", "goal_reward", "hole_reward", "stay_weight",
                                                     "temperature")}
             merged.update(params)
-            return cls(map._map, **merged)
+            return cls(map.map, **merged)
         if isinstance(map, Map):
             return cls(map, **params)
         if isinstance(map, PathLike):

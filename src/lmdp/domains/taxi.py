@@ -29,6 +29,7 @@ import operator
 import numpy as np
 import scipy.sparse as sp
 
+from .._validate import RngLike, resolve_rng
 from ..mdp import MDP
 
 __all__ = ["ACTIONS", "LANDMARKS", "LANDMARK_NAMES", "IN_TAXI", "MAP", "Taxi"]
@@ -151,7 +152,8 @@ class Taxi:
 
     # ------------------------------------------------------------------ encoding
     @staticmethod
-    def encode(row, col, passenger, destination):
+    def encode(row: int | np.ndarray, col: int | np.ndarray, passenger: int | np.ndarray,
+               destination: int | np.ndarray) -> int | np.ndarray:
         """State index of ``(row, col, passenger, destination)``.
 
         Parameters
@@ -189,7 +191,7 @@ class Taxi:
         return int(s) if s.ndim == 0 else s
 
     @classmethod
-    def decode(cls, state):
+    def decode(cls, state: int | np.ndarray) -> tuple:
         """``(row, col, passenger, destination)`` of a state (or of an array of states).
 
         Parameters
@@ -349,7 +351,7 @@ class Taxi:
         _, _, p, d = self.decode(s)
         return s[(p < IN_TAXI) & (p != d)]
 
-    def sample_start(self, rng=None) -> int:
+    def sample_start(self, rng: RngLike = None) -> int:
         """A start state drawn uniformly from :meth:`initial_states`.
 
         Parameters
@@ -360,8 +362,13 @@ class Taxi:
         Returns
         -------
         int
+
+        Raises
+        ------
+        TypeError
+            For an ``rng`` that is neither a seed nor a Generator.
         """
-        rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        rng = resolve_rng(rng, where="Taxi.sample_start")
         starts = self.initial_states()
         return int(starts[rng.integers(starts.size)])
 
