@@ -7,8 +7,8 @@ from typing import Union
 import numpy as np
 import scipy.sparse as sp
 
-#: What the ``rng`` keyword takes (SPEC 7): None, an integer seed, a SeedSequence or a Generator.
-RNGLike = Union[np.random.Generator, np.random.SeedSequence, int, None]
+#: What an ``rng=`` keyword takes (SPEC 7): a seed, a SeedSequence, a Generator, or None.
+RngLike = Union[None, int, np.integer, np.random.SeedSequence, np.random.Generator]
 
 #: Rows of a transition matrix must sum to one within this tolerance.
 ROW_SUM_TOL = 1e-9
@@ -130,6 +130,18 @@ def check_number(name: str, v, lo: float, hi: float, *, lo_open: bool = False) -
     return x
 
 
+def check_mdp(mdp, what: str):
+    """``mdp`` if it is an :class:`lmdp.MDP`, else a ValueError saying how to build one (``what``: the caller)."""
+    from .mdp import MDP
+
+    if not isinstance(mdp, MDP):
+        raise ValueError(
+            f"{what} needs an lmdp.MDP, got {type(mdp).__name__}; build one with lmdp.MDP(P, R, terminal, "
+            "discount=...) or lmdp.from_gymnasium(env)"
+        )
+    return mdp
+
+
 def check_count(name: str, v, lo: int) -> int:
     """``v`` as an int ``>= lo`` (an integer type, not a float), else a ValueError naming it."""
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -153,20 +165,29 @@ def check_state(name: str, s, n: int) -> int:
     return int(s)
 
 
+def rng_or_seed(rng, seed, *, where: str, stacklevel: int = 3, default=None):
+    """``rng``, or the deprecated ``seed=`` given in its place (a DeprecationWarning; a TypeError
+    for both). For functions that need the value itself (an integer seed for a title, a
+    ``SeedSequence``) rather than :func:`resolve_rng`'s Generator. ``default`` is the
+    function's own default of ``rng`` (e.g. 0), which a ``seed=`` replaces."""
+    if seed is None:
+        return rng
+    if rng is not None and not (default is not None and type(rng) is type(default) and rng == default):
+        raise TypeError(f"{where}: give rng= only (seed= is its deprecated name)")
+    import warnings
+
+    warnings.warn(f"{where}: seed= is deprecated, use rng= (a seed or a numpy.random.Generator)",
+                  DeprecationWarning, stacklevel=stacklevel)
+    return seed
+
+
 def resolve_rng(rng=None, seed=None, *, where: str) -> np.random.Generator:
     """``numpy.random.default_rng(rng)``: the ``rng`` keyword of SPEC 7 (None, an int seed, a
     SeedSequence or a Generator), with the older ``seed=`` keyword folded in (DeprecationWarning).
 
     ``where`` names the function in the messages.
     """
-    if seed is not None:
-        if rng is not None:
-            raise TypeError(f"{where}: give rng= only (seed= is its deprecated name)")
-        import warnings
-
-        warnings.warn(f"{where}: seed= is deprecated, use rng= (a seed or a numpy.random.Generator)",
-                      DeprecationWarning, stacklevel=3)
-        rng = seed
+    rng = rng_or_seed(rng, seed, where=where, stacklevel=4)
     if isinstance(rng, (bool, np.bool_)) or not (rng is None or isinstance(rng, (int, np.integer, np.random.Generator,
                                                                                   np.random.SeedSequence))):
         raise TypeError(f"{where}: rng must be None, an integer seed, a SeedSequence or a numpy.random.Generator, "

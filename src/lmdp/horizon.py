@@ -13,7 +13,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike
 
 from . import _kernels
-from ._validate import RNGLike
+from ._validate import RngLike
 from .model import LMDP
 from .policy import controlled_policy
 
@@ -57,7 +57,7 @@ class FiniteHorizonSolution:
             raise ValueError(f"t must be in [0, {self.horizon}), got {t}")
         return controlled_policy(self.model, self.V[t + 1] / self.model.temperature)
 
-    def sample(self, start: int, *, rng: RNGLike = None) -> np.ndarray:
+    def sample(self, start: int, *, rng: RngLike = None) -> np.ndarray:
         """Sample ``start, s_1, ..., s_k`` following ``pi_t``; stops at a terminal state or at ``horizon``."""
         from .policy import sample_trajectory
 

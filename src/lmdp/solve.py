@@ -57,7 +57,7 @@ from . import _kernels
 from ._logspace import inverse_index
 from .model import LMDP
 from ._positive import SlowWatch, solve_positive_system, sweep_budget
-from ._validate import RNGLike
+from ._validate import RngLike
 from .policy import controlled_policy, sample_trajectory
 
 __all__ = ["Solution", "solve", "METHODS"]
@@ -216,7 +216,7 @@ class Solution:
         """Optimal controlled transitions (3.1.13) as CSR with ``P``'s sparsity pattern."""
         return self._policy
 
-    def sample(self, start: int, *, rng: RNGLike = None, max_steps: int = 10_000) -> np.ndarray:
+    def sample(self, start: int, *, rng: RngLike = None, max_steps: int = 10_000) -> np.ndarray:
         """Sample a trajectory of the optimal policy (3.1.13) from ``start`` until a terminal state.
 
         Parameters
