@@ -239,7 +239,7 @@ def test_basis_presolves_saves_and_reloads(capsys, tmp_path):
     rep = json.loads(text)
     assert rep["tasks"] == lmdp.GridWorld.named("paper").to_lmdp().T.size and rep["converged"]
     mt = lmdp.load(out)
-    ref = lmdp.MultitaskLMDP(lmdp.GridWorld.named("paper").to_lmdp()).presolve()
+    ref = lmdp.MultitaskLMDP(lmdp.presolve(lmdp.GridWorld.named("paper").to_lmdp()))
     np.testing.assert_allclose(mt.log_Z_N, ref.log_Z_N, rtol=1e-9)
     assert err == ""  # stderr is not a terminal here: no progress bar
 
@@ -375,8 +375,10 @@ def test_ctrl_c_at_any_time_is_one_line_and_exit_130(phase):
     import signal
     import time
 
+    # as from a terminal: SIGINT not ignored, even when pytest itself was started with it ignored
     proc = subprocess.Popen([sys.executable, "-m", "lmdp", "learn", "paper", "--episodes", "50000000", "--quiet"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     if phase == "importing numpy":
         _wait_for_library(proc.pid, "_multiarray_umath")
     else:

@@ -74,7 +74,7 @@ def test_a_basis_kept_on_the_cluster_blends_there(client):
 
 
 def test_hierarchies_presolve_on_the_cluster(client):
-    g = GridWorld.rooms(3, 5, seed=1)
+    g = GridWorld.rooms(3, 5, rng=1)
     a = LocalHierarchicalLMDP.from_grid(g).presolve()
     b = LocalHierarchicalLMDP.from_grid(g).presolve(client=client)
     assert (a.log_Z != b.log_Z).nnz == 0 and b.presolve_converged

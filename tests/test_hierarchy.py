@@ -97,19 +97,19 @@ def test_errors():
 
 
 def test_rooms_generator():
-    g = GridWorld.rooms(3, 4, seed=1)
+    g = GridWorld.rooms(3, 4, rng=1)
     assert g.shape == (14, 14)
     assert len(g.subtasks) == 2 * 3 * 2  # one doorway per pair of neighbouring rooms
     assert g.cells[0, 0] == "X" and g.cells[-1, -1] == "$"
-    assert GridWorld.rooms(3, 4, seed=1).to_text() == g.to_text()
-    assert GridWorld.rooms(3, 4, seed=2).to_text() != g.to_text()
+    assert GridWorld.rooms(3, 4, rng=1).to_text() == g.to_text()
+    assert GridWorld.rooms(3, 4, rng=2).to_text() != g.to_text()
     with pytest.raises(ValueError, match="room_size"):
         GridWorld.rooms(2, 1)
 
 
 @pytest.mark.parametrize("mode", ["value", "policy"])
 def test_hlmdp_crosses_a_rooms_map(mode):
-    g = GridWorld.rooms(8, 6, seed=2)
+    g = GridWorld.rooms(8, 6, rng=2)
     h = HierarchicalLMDP.from_grid(g, subtask_rewards=mode).presolve()  # subtasks at the doorways
     assert h.layers[0].n_subtasks == len(g.subtasks)
     runs = [h.run(rng=s) for s in range(10)]
@@ -117,7 +117,7 @@ def test_hlmdp_crosses_a_rooms_map(mode):
 
 
 def test_shuttling_without_forgetting_is_possible():
-    g = GridWorld.rooms(4, 5, seed=0)
+    g = GridWorld.rooms(4, 5, rng=0)
     h = HierarchicalLMDP.from_grid(g, subtask_rewards="policy", forget_visited=False).presolve()
     runs = [h.run(rng=s, max_steps=3000) for s in range(10)]
     ks = [e[2] for e in max(runs, key=lambda r: len(r.events)).events]
@@ -157,7 +157,7 @@ def test_local_hierarchy_follows_the_optimal_policy(name):
     from lmdp.hierarchy import LocalHierarchicalLMDP
     from lmdp.solve import solve
 
-    g = GridWorld.named("paper") if name == "paper" else GridWorld.rooms(10, 9, seed=3)
+    g = GridWorld.named("paper") if name == "paper" else GridWorld.rooms(10, 9, rng=3)
     h = LocalHierarchicalLMDP.from_grid(g).presolve()
     runs = [h.run(rng=s) for s in range(20)]
     assert all(r.reached_goal for r in runs)  # measured: 20 of 20 on both
@@ -172,7 +172,7 @@ def test_local_hierarchy_follows_the_optimal_policy(name):
 def test_local_hierarchy_same_seed_same_run():
     from lmdp.hierarchy import LocalHierarchicalLMDP
 
-    h = LocalHierarchicalLMDP.from_grid(GridWorld.rooms(4, 5, seed=0)).presolve()
+    h = LocalHierarchicalLMDP.from_grid(GridWorld.rooms(4, 5, rng=0)).presolve()
     a, b = h.run(rng=5), h.run(rng=5)
     np.testing.assert_array_equal(a.trajectory, b.trajectory)
     with pytest.raises(ValueError, match="radius"):
@@ -247,7 +247,7 @@ def test_the_local_basis_exists_with_the_object_and_says_when_it_is_not_solved()
 
 @pytest.mark.parametrize("cls", [HierarchicalLMDP, LocalHierarchicalLMDP])
 def test_rng_is_reproducible_and_seed_is_its_deprecated_name(cls):
-    h = cls.from_grid(GridWorld.rooms(4, 5, seed=0)).presolve()
+    h = cls.from_grid(GridWorld.rooms(4, 5, rng=0)).presolve()
     a, b = h.run(rng=7), h.run(rng=np.random.default_rng(7))
     np.testing.assert_array_equal(a.trajectory, b.trajectory)
     with pytest.warns(DeprecationWarning, match="seed= is deprecated, use rng="):

@@ -244,7 +244,7 @@ def test_convergence_traces_drop_non_positive_values():
 def test_hierarchy_layers_subtask_states_and_edges(tmp_path):
     g = GridWorld.named("paper")
     h = lmdp.HierarchicalLMDP.from_grid(g, layers=2)
-    ax = plot.plot_hierarchy(h, run=h.presolve().run(seed=0))
+    ax = plot.plot_hierarchy(h, run=h.presolve().run(rng=0))
     labels = _legend(ax)
     assert labels[:2] == ["layer 1 subtask states (3)", "layer 2 subtask states (1)"]
     assert any(t.startswith("run:") for t in labels) and any("passive edges" in t for t in labels)

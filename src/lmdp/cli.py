@@ -296,7 +296,7 @@ def _cmd_run(args) -> int:
 
         with cluster(args.workers, args.scheduler) as client:
             h = HierarchicalLMDP.from_grid(grid).presolve(client=client)
-        run = h.run(seed=args.seed, max_steps=args.max_steps)
+        run = h.run(rng=args.seed, max_steps=args.max_steps)
         path, events = run.trajectory, run.events
     else:
         from .learning.qlearning import q_learning
@@ -313,6 +313,7 @@ def _cmd_run(args) -> int:
 def _cmd_basis(args) -> int:
     from . import io
     from ._progress import progress_bar
+    from .basis import Exact, OnDask, Truncated, presolve
     from .distributed import cluster
     from .multitask import MultitaskLMDP
 
@@ -321,10 +322,15 @@ def _cmd_basis(args) -> int:
     check_destination(args.out)
     grid = load_grid(args.map, **_grid_params(args))
     model = grid.to_lmdp()
-    mt = MultitaskLMDP(model)
+    truncation = None if args.margin is None and args.radius is None else Truncated(margin=args.margin,
+                                                                                    radius=args.radius)
     with cluster(args.workers, args.scheduler) as client, progress_bar("presolve", quiet=args.quiet,
                                                                         unit="block") as bar:
-        mt.presolve(tol=args.tol, margin=args.margin, radius=args.radius, client=client, callback=bar)
+        if client is not None:
+            strategy = OnDask(client, truncation=truncation)
+        else:
+            strategy = Exact() if truncation is None else truncation
+        mt = MultitaskLMDP(presolve(model, strategy, tol=args.tol, callback=bar))
     path = io.save(args.out, mt)
     info = mt.info
     report = {
@@ -469,7 +475,7 @@ def _cmd_plot(args) -> int:
         from .hierarchy import HierarchicalLMDP
 
         h = HierarchicalLMDP.from_grid(grid, layers=args.layers)
-        run = h.presolve().run(seed=args.seed) if grid.start is not None else None
+        run = h.presolve().run(rng=args.seed) if grid.start is not None else None
         ax = plot.plot_hierarchy(h, run=run, title=f"Hierarchical LMDP on {name}")
     plot.save(ax, out)
     print(out)

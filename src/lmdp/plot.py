@@ -957,7 +957,7 @@ def plot_hierarchy(hlmdp_or_grid: HierarchicalLMDP | LocalHierarchicalLMDP | Gri
     probabilities : bool, optional
         Print each edge's probability on it; default when there are at most 12 edges.
     run : HierarchyRun or sequence of int, optional
-        A trajectory to draw as well (e.g. ``hlmdp.run(seed=0)``).
+        A trajectory to draw as well (e.g. ``hlmdp.run(rng=0)``).
     ax : matplotlib.axes.Axes, optional
     title : str, optional
 

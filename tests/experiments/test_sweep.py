@@ -74,7 +74,7 @@ def test_rows_measure_the_runs_as_the_library_does():
         row = run_one(Run("paper", t, seed, "lmdp"))
         assert (row["steps"], row["return"], row["reached_goal"]) == \
             (len(path) - 1, float(rewards[path].sum()), bool(path[-1] in g.goals))
-        h = HierarchicalLMDP.from_grid(g).presolve().run(seed=seed)
+        h = HierarchicalLMDP.from_grid(g).presolve().run(rng=seed)
         row = run_one(Run("paper", t, seed, "hlmdp"))
         assert (row["steps"], row["return"], row["reached_goal"]) == (h.steps, h.total_reward, h.reached_goal)
     g = GridWorld.named("paper")

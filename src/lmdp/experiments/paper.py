@@ -156,7 +156,7 @@ def run_paper(out_dir: str | os.PathLike = "results", *, runs: int = 100, rng: R
 
     # warm the compiled kernels once, outside the timings (they are cached on disk anyway)
     q_learning(grid, rng=seed, episodes=10)
-    HierarchicalLMDP.from_grid(grid).presolve().run(seed=seed)
+    HierarchicalLMDP.from_grid(grid).presolve().run(rng=seed)
     q_first = lmdp_first = h_first = None
     for i in range(int(runs)):
         t = time.perf_counter()
@@ -175,7 +175,7 @@ def run_paper(out_dir: str | os.PathLike = "results", *, runs: int = 100, rng: R
     for i in range(int(runs)):
         t = time.perf_counter()
         h = HierarchicalLMDP.from_grid(GridWorld.from_text(text)).presolve()
-        run = h.run(seed=seed + i)
+        run = h.run(rng=seed + i)
         record("HLMDP", time.perf_counter() - t, run.trajectory)
         h_first = h_first or run
         report("HLMDP", i + 1)

@@ -205,7 +205,7 @@ def _path_of(grid: GridWorld, spec: Run) -> np.ndarray:
     if spec.agent == "hlmdp":
         from ..hierarchy import HierarchicalLMDP
 
-        return HierarchicalLMDP.from_grid(grid).presolve().run(seed=spec.seed, max_steps=spec.max_steps).trajectory
+        return HierarchicalLMDP.from_grid(grid).presolve().run(rng=spec.seed, max_steps=spec.max_steps).trajectory
     from ..learning.qlearning import q_learning
 
     return q_learning(grid, episodes=spec.episodes, rng=spec.seed).greedy_path
