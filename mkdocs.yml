@@ -68,3 +68,4 @@ nav:
       - MDP embedding: api/embed.md
       - Saving and loading: api/io.md
       - Distributed presolves: api/distributed.md
+      - Errors and warnings: api/errors.md

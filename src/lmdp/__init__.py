@@ -12,22 +12,24 @@ import sys
 import types
 from typing import TYPE_CHECKING
 
-__version__ = "0.1.0"
+from ._version import __version__
 
 #: public name -> the module that defines it
 _EXPORTS = {
     "convergence_rate": "convergence",
-    "GridWorld": "domains", "MapError": "domains", "Taxi": "domains",
-    "EmbeddingReport": "embed", "EmbeddingWarning": "embed", "decode": "embed", "embed": "embed",
+    "GridWorld": "domains", "Taxi": "domains",
+    "EmbeddingReport": "embed", "decode": "embed", "embed": "embed",
+    "BlendWarning": "errors", "EmbeddingWarning": "errors", "FormatError": "errors", "MapError": "errors",
+    "PresolveError": "errors", "SweepError": "errors",
     "HierarchicalLMDP": "hierarchy", "LocalHierarchicalLMDP": "hierarchy",
     "FiniteHorizonSolution": "horizon", "solve_finite_horizon": "horizon",
     "from_gymnasium": "interop",
-    "FormatError": "io", "load": "io", "save": "io",
+    "load": "io", "save": "io",
     "QLearningResult": "learning", "ZLearningResult": "learning", "q_learning": "learning", "z_learning": "learning",
     "MarkovChain": "markov",
     "MDP": "mdp",
     "LMDP": "model",
-    "BlendWarning": "multitask", "MultitaskLMDP": "multitask",
+    "MultitaskLMDP": "multitask",
     "PlanningResult": "planning", "policy_iteration": "planning", "value_iteration": "planning",
     "controlled_policy": "policy", "most_likely_path": "policy",
     "METHODS": "solve", "Solution": "solve", "solve": "solve",
@@ -66,17 +68,18 @@ sys.modules[__name__].__class__ = _Package
 
 if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, imported eagerly
     from .convergence import convergence_rate
-    from .domains import GridWorld, MapError, Taxi
-    from .embed import EmbeddingReport, EmbeddingWarning, decode, embed
+    from .domains import GridWorld, Taxi
+    from .embed import EmbeddingReport, decode, embed
+    from .errors import BlendWarning, EmbeddingWarning, FormatError, MapError, PresolveError, SweepError
     from .hierarchy import HierarchicalLMDP, LocalHierarchicalLMDP
     from .horizon import FiniteHorizonSolution, solve_finite_horizon
     from .interop import from_gymnasium
-    from .io import FormatError, load, save
+    from .io import load, save
     from .learning import QLearningResult, ZLearningResult, q_learning, z_learning
     from .markov import MarkovChain
     from .mdp import MDP
     from .model import LMDP
-    from .multitask import BlendWarning, MultitaskLMDP
+    from .multitask import MultitaskLMDP
     from .planning import PlanningResult, policy_iteration, value_iteration
     from .policy import controlled_policy, most_likely_path
     from .solve import METHODS, Solution, solve

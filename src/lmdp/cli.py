@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from ._files import check_destination
 from .distributed import PresolveError  # imports nothing of Dask
 

@@ -31,8 +31,7 @@ from ._positive import BasisSolution, solve_basis
 __all__ = ["PresolveError", "cluster", "solve_basis_on"]
 
 
-class PresolveError(RuntimeError):
-    """A distributed presolve could not finish (workers lost too often, cluster gone)."""
+from .errors import PresolveError  # noqa: E402,F401  (defined in lmdp.errors)
 
 
 def _import_distributed():

@@ -51,9 +51,7 @@ LADDER_PER_DECADE = 2
 LADDER_REFINE = 3
 
 
-class EmbeddingWarning(UserWarning):
-    """The policy decoded from an LMDP is far from the MDP's optimum (see :func:`decode`): the
-    embedding's temperature prices control too high (or too low) for the MDP's rewards."""
+from .errors import EmbeddingWarning  # noqa: E402,F401  (defined in lmdp.errors)
 
 
 @njit(cache=True, nogil=True)

@@ -137,11 +137,7 @@ _ARTICLE = {"LMDP": "an", "MDP": "an", "Solution": "a", "MultitaskLMDP": "a"}
 _DTYPES = {"f8": ("<f8",), "int": ("<i4", "<i8"), "bool": ("|b1",)}
 
 
-class FormatError(ValueError):
-    """A file that cannot be loaded: not an lmdp file, truncated, corrupted, too new, or the wrong kind.
-
-    The message starts with the file's path. A subclass of ValueError.
-    """
+from .errors import FormatError  # noqa: E402,F401  (defined in lmdp.errors; lmdp.io.FormatError still works)
 
 
 # ---------------------------------------------------------------------------- save
@@ -201,7 +197,7 @@ def save(file, obj, *, compressed: bool = True) -> Path:
     if not path.name.endswith(".npz"):
         path = path.with_name(path.name + ".npz")
     kind, attrs, arrays = _encode(obj)
-    from . import __version__
+    from ._version import __version__
 
     arrays = {name: _canonical(a) for name, a in arrays.items()}
     meta = {
@@ -572,7 +568,7 @@ def _read_meta(path: Path, npz, size: int) -> dict:
     if isinstance(version, bool) or not isinstance(version, int) or version < 1:
         raise FormatError(f"{path}: corrupted metadata (format_version {version!r})")
     if version > FORMAT_VERSION:
-        from . import __version__
+        from ._version import __version__
 
         raise FormatError(
             f"{path}: written in format version {version} (by lmdp {meta.get('lmdp_version', '?')}); this lmdp "

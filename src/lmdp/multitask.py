@@ -27,8 +27,7 @@ __all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis"]
 SPAN_TOL = 1e-9
 
 
-class BlendWarning(UserWarning):
-    """The task's terminal rewards lie outside the span of the basis (4.1.2): the blend is approximate."""
+from .errors import BlendWarning  # noqa: E402,F401  (defined in lmdp.errors)
 
 
 @dataclass(frozen=True)

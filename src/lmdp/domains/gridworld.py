@@ -67,48 +67,7 @@ _CHARS = np.dtype("<U1")  # one UCS-4 code unit per cell: views as uint32 codes 
 _BOM = "\ufeff"
 
 
-class MapError(ValueError):
-    """A map that cannot be read, with the place where reading stopped.
-
-    Parameters
-    ----------
-    reason : str
-        What is wrong, without the location.
-    source : str
-        The file name (or ``"<text>"``, ``"maps/NAME.txt"``) the map came from.
-    line, column : int or None
-        1-based location; ``line`` counts every line of the file, comment lines included.
-        None where the error has no single place (an empty map, a map without a goal).
-    char : str or None
-        The offending character, where there is one.
-
-    Examples
-    --------
-    >>> try:
-    ...     GridWorld.from_text("X.q$", source="maps/foo.txt")
-    ... except MapError as exc:
-    ...     print(exc)
-    ...     print(exc.line, exc.column, exc.char)
-    maps/foo.txt:1:3: unknown character 'q' (allowed: . # O $ X S)
-    1 3 q
-    """
-
-    def __init__(
-        self,
-        reason: str,
-        *,
-        source: str,
-        line: int | None = None,
-        column: int | None = None,
-        char: str | None = None,
-    ):
-        self.reason = reason
-        self.source = source
-        self.line = line
-        self.column = column
-        self.char = char
-        where = ":".join(str(part) for part in (source, line, column) if part is not None)
-        super().__init__(f"{where}: {reason}")
+from ..errors import MapError  # noqa: E402,F401  (defined in lmdp.errors)
 
 
 def _number(name: str, value, *, allow_neg_inf: bool = False, minimum: float | None = None,

@@ -65,8 +65,7 @@ COLUMNS = ("map", "states", "temperature", "seed", "agent", "reached_goal", "ret
 FORMATS = {".csv": "csv", ".parquet": "parquet"}
 
 
-class SweepError(RuntimeError):
-    """A sweep could not finish (a run's workers died too often, or the cluster went away)."""
+from ..errors import SweepError  # noqa: E402,F401  (defined in lmdp.errors)
 
 
 # ---------------------------------------------------------------------------- checks
