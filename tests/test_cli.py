@@ -91,12 +91,14 @@ def test_bad_map_names_location(tmp_path, capsys):
     assert f"{f}:2:2" in err and "'q'" in err
 
 
+@pytest.mark.slow
 def test_help_on_every_command():
     for argv in (["--help"], ["solve", "--help"], ["show", "--help"]):
         proc = subprocess.run([sys.executable, "-m", "lmdp.cli", *argv], capture_output=True, text=True)
         assert proc.returncode == 0 and "usage:" in proc.stdout
 
 
+@pytest.mark.slow
 def test_console_script_exit_code():
     proc = subprocess.run([sys.executable, "-m", "lmdp.cli", "solve", "nope"], capture_output=True, text=True)
     assert proc.returncode == 2
@@ -270,6 +272,7 @@ def test_progress_bar_draws_only_on_a_terminal(monkeypatch, capsys):
     assert "presolve" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("distributed") is None, reason="needs lmdp[dask]")
 def test_run_hlmdp_on_a_local_cluster(capsys):
     code, out, err = run(capsys, "run", "paper", "--agent", "hlmdp", "--workers", "2")
@@ -362,6 +365,7 @@ def _wait_for_library(pid: int, name: str, timeout: float = 60.0) -> None:
         time.sleep(0.002)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/maps")
 @pytest.mark.parametrize("phase", ["importing numpy", "importing numba", "working"])
 def test_ctrl_c_at_any_time_is_one_line_and_exit_130(phase):
@@ -383,6 +387,7 @@ def test_ctrl_c_at_any_time_is_one_line_and_exit_130(phase):
     assert err == "lmdp: interrupted\n" and out == ""
 
 
+@pytest.mark.slow
 def test_python_m_lmdp_is_the_command():
     proc = subprocess.run([sys.executable, "-m", "lmdp", "--version"], capture_output=True, text=True)
     assert proc.returncode == 0 and proc.stdout.startswith("lmdp ")

@@ -19,6 +19,8 @@ from lmdp.multitask import MultitaskLMDP
 distributed = pytest.importorskip("distributed")
 from lmdp.distributed import PresolveError, cluster  # noqa: E402
 
+pytestmark = pytest.mark.slow  # every test here starts a cluster or a fresh interpreter
+
 
 def goals_grid(size: int, k: int, seed: int) -> GridWorld:
     rng = np.random.default_rng(seed)

@@ -88,6 +88,7 @@ def test_readme_tutorial_is_short_and_is_the_first_tutorial_step():
     assert CODE.findall((DOCS / "tutorial.md").read_text(encoding="utf-8"))[0] == code
 
 
+@pytest.mark.slow
 def test_readme_tutorial_runs(tmp_path):
     pytest.importorskip("matplotlib")
     done = _run(_readme_tutorial(), tmp_path)
@@ -98,6 +99,7 @@ def test_readme_tutorial_runs(tmp_path):
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("page", [p for p in _pages() if CODE.search(p.read_text(encoding="utf-8"))],
                          ids=lambda p: p.relative_to(DOCS).as_posix())
 def test_page_snippets_run(page, tmp_path):

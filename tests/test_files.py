@@ -172,6 +172,7 @@ WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 @posix_only
 @pytest.mark.parametrize("what", ["file", "folder"])
 def test_sigterm_during_a_slow_write_leaves_no_temporary(tmp_path, what):

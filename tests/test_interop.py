@@ -133,6 +133,7 @@ def test_bad_discount():
         from_gymnasium(FakeEnv({0: {0: [(1.0, 0, 0.0, True)]}}), discount=1.5)
 
 
+@pytest.mark.slow
 def test_importing_interop_does_not_import_gymnasium():
     code = ("import sys, lmdp, lmdp.interop; print('gymnasium' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

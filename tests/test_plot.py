@@ -63,6 +63,7 @@ def test_map_curves_convergence_and_throughput(tmp_path):
     assert all(_png(tmp_path / f) for f in ("map.png", "curve.png", "conv.png", "tp.png"))
 
 
+@pytest.mark.slow
 def test_importing_lmdp_and_plot_does_not_import_matplotlib():
     code = "import sys, lmdp, lmdp.plot, lmdp.cli; assert 'matplotlib' not in sys.modules, 'imported'"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -267,6 +268,7 @@ def test_hierarchy_local_form_and_missing_grid():
     assert plot.plot_hierarchy(h, grid=g).get_legend() is not None
 
 
+@pytest.mark.slow
 def test_the_library_keeps_the_users_backend():
     import subprocess
     import sys

@@ -541,6 +541,7 @@ def test_open_grid():
         GridWorld.open(0, 5)
 
 
+@pytest.mark.slow
 def test_open_1000_by_1000_is_vectorised():
     t0 = time.perf_counter()
     g = GridWorld.open(1000, 1000, goal=(0, 0))

@@ -80,6 +80,7 @@ def test_time_limit_truncates():
     assert not any(o[2] for o in out)
 
 
+@pytest.mark.slow
 def test_gymnasium_is_optional():
     """``import lmdp`` must not import gymnasium; without it ``lmdp.envs`` names the extra to install."""
     code = (

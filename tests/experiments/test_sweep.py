@@ -201,6 +201,7 @@ def test_the_callback_counts_the_runs():
     assert calls == [(1, 4), (2, 4), (3, 4), (4, 4)]
 
 
+@pytest.mark.slow
 def test_a_serial_sweep_imports_nothing_of_dask(tmp_path):
     code = ("import sys\n"
             "from lmdp.experiments.sweep import sweep\n"
@@ -322,6 +323,7 @@ def client():
         yield c
 
 
+@pytest.mark.slow
 def test_a_sweep_on_the_cluster_gives_the_serial_rows(client, serial_rows):
     assert len(client.nthreads()) == 2
     calls = []
@@ -334,6 +336,7 @@ def test_a_sweep_on_the_cluster_gives_the_serial_rows(client, serial_rows):
     assert len(pids) == 3  # the runs ran in two worker processes, not here
 
 
+@pytest.mark.slow
 def test_error_rows_come_back_from_the_cluster(client, tmp_path):
     rows = sweep([NO_SUBTASKS, "tiny"], seeds=[0], agents=["hlmdp", "lmdp"], client=client,
                  out=tmp_path / "runs.csv")
@@ -341,6 +344,7 @@ def test_error_rows_come_back_from_the_cluster(client, tmp_path):
     assert read_csv(tmp_path / "runs.csv") == rows
 
 
+@pytest.mark.slow
 def test_an_error_of_the_callback_is_its_own(client):
     def stop(done, total):
         raise OSError("callback failed")
@@ -349,6 +353,7 @@ def test_an_error_of_the_callback_is_its_own(client):
         sweep("tiny", seeds=range(4), agents="lmdp", client=client, callback=stop)
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_run_is_replaced_and_the_sweep_finishes(client, monkeypatch, tmp_path, serial_rows):
     marker = str(tmp_path / "killed")
 
@@ -373,6 +378,7 @@ def test_a_worker_killed_mid_run_is_replaced_and_the_sweep_finishes(client, monk
     client.wait_for_workers(2, timeout=60)
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:Port .* is already in use")
 def test_a_sweep_whose_workers_die_too_often_stops_and_writes_nothing(monkeypatch, tmp_path):
     pytest.importorskip("distributed")
