@@ -393,6 +393,22 @@ def test_python_m_lmdp_is_the_command():
     assert proc.returncode == 0 and proc.stdout.startswith("lmdp ")
 
 
+def test_a_type_error_of_the_library_is_a_one_line_error(capsys, monkeypatch):
+    """The library raises TypeError for an argument of the wrong type: the command reports it
+    as it reports a ValueError, in one line with exit code 2."""
+    import importlib
+
+    solve_module = importlib.import_module("lmdp.solve")
+
+    def wrong(model, **kw):
+        raise TypeError("model must be an lmdp.LMDP, got str")
+
+    monkeypatch.setattr(solve_module, "solve", wrong)
+    code, out, err = run(capsys, "solve", "paper")
+    assert code == 2 and out == ""
+    assert err == "lmdp: error: model must be an lmdp.LMDP, got str\n"
+
+
 def test_solve_warns_when_the_solver_did_not_converge(capsys, monkeypatch):
     import importlib
 

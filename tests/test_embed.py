@@ -476,13 +476,14 @@ def small_mdp(discount=0.9):
 
 @pytest.mark.parametrize("bad", [None, "mdp", np.eye(2), small_mdp(1.0).P])
 def test_embed_rejects_non_mdps(bad):
-    with pytest.raises(ValueError, match="embed needs an lmdp.MDP"):
+    with pytest.raises(TypeError, match="embed needs an lmdp.MDP"):
         embed(bad)
 
 
 @pytest.mark.parametrize("tau", [0, -1, np.nan, np.inf, "warm", "AUTO", True, None])
 def test_embed_rejects_bad_temperatures(tau):
-    with pytest.raises(ValueError, match="temperature"):
+    wrong_type = tau is None or isinstance(tau, bool)  # a bool or None is not a number: TypeError
+    with pytest.raises(TypeError if wrong_type else ValueError, match="temperature"):
         embed(small_mdp(), temperature=tau)
 
 
@@ -509,9 +510,9 @@ def test_decode_errors():
     mdp = small_mdp()
     model = embed(mdp)
     sol = solve(model, discount=0.9)
-    with pytest.raises(ValueError, match="decode needs an lmdp.MDP"):
+    with pytest.raises(TypeError, match="decode needs an lmdp.MDP"):
         decode(sol, "mdp")
-    with pytest.raises(ValueError, match="must be an lmdp.Solution"):
+    with pytest.raises(TypeError, match="must be an lmdp.Solution"):
         decode(model, mdp)
     with pytest.raises(ValueError, match="unknown rule"):
         decode(sol, mdp, rule="nearest")
@@ -534,7 +535,7 @@ def test_evaluate_policy_errors():
         evaluate_policy(mdp, [0.5, 0, 0])
     with pytest.raises(ValueError, match="outside \\[0, 2\\) in states 0"):
         evaluate_policy(mdp, [2, 0, 0])
-    with pytest.raises(ValueError, match="evaluate_policy needs an lmdp.MDP"):
+    with pytest.raises(TypeError, match="evaluate_policy needs an lmdp.MDP"):
         evaluate_policy(sp.eye(3), [0, 0, 0])
 
 

@@ -132,9 +132,11 @@ def small():
     return LMDP(np.array([[0.5, 0.5], [0.0, 1.0]]), [-1.0, 0.0], [False, True])
 
 
-@pytest.mark.parametrize("H", [-1, -10, 1.5, 2.000001, float("inf"), float("nan"), None, "3"])
-def test_bad_horizon(small, H):
-    with pytest.raises(ValueError, match="horizon must be a non-negative integer"):
+@pytest.mark.parametrize("H, error", [(-1, ValueError), (-10, ValueError), (1.5, ValueError), (2.000001, ValueError),
+                                      (float("inf"), ValueError), (float("nan"), ValueError), (None, TypeError),
+                                      ("3", TypeError), (True, TypeError)])
+def test_bad_horizon(small, H, error):
+    with pytest.raises(error, match="horizon must be a non-negative integer"):
         solve_finite_horizon(small, H)
 
 

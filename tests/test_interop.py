@@ -124,7 +124,7 @@ def test_reachable_conflicting_terminated_flags_warn():
     ],
 )
 def test_clear_errors(env, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(TypeError if match == "not a dictionary" else ValueError, match=match):
         from_gymnasium(env)
 
 

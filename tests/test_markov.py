@@ -505,13 +505,15 @@ def test_row_sums_within_tolerance_are_accepted():
     ],
 )
 def test_bad_initial(initial, match):
-    with pytest.raises(ValueError, match=match):
+    scalar = isinstance(initial, (bool, float))  # neither an integer state nor a vector: a wrong type
+    with pytest.raises(TypeError if scalar else ValueError, match=match):
         MarkovChain(CYCLE3).distribution(initial, 1)
 
 
-@pytest.mark.parametrize("n", [-1, 1.5, 2.0, None, True, "3"])
-def test_bad_number_of_steps(n):
-    with pytest.raises(ValueError, match=r"n must be a non-negative integer number of steps"):
+@pytest.mark.parametrize("n, error", [(-1, ValueError), (1.5, TypeError), (2.0, TypeError), (None, TypeError),
+                                      (True, TypeError), ("3", TypeError)])
+def test_bad_number_of_steps(n, error):
+    with pytest.raises(error, match=r"n must be a non-negative integer number of steps"):
         MarkovChain(CYCLE3).distribution(0, n)
 
 
@@ -520,7 +522,7 @@ def test_bad_period_arguments():
         MarkovChain(REDUCIBLE).period()
     with pytest.raises(ValueError, match=r"state 5 is out of range for a chain with 5 states"):
         MarkovChain(REDUCIBLE).period(5)
-    with pytest.raises(ValueError, match=r"state must be an integer state index, got 1\.0"):
+    with pytest.raises(TypeError, match=r"state must be an integer state index, got 1\.0"):
         MarkovChain(REDUCIBLE).period(1.0)
 
 
@@ -542,9 +544,9 @@ def test_bad_target(target, match):
         MarkovChain(PASSAGE).mean_first_passage_times(target)
 
 
-@pytest.mark.parametrize("tol", [-1e-3, np.nan, "x", None])
-def test_bad_tolerance(tol):
-    with pytest.raises(ValueError, match=r"tol must be a non-negative number"):
+@pytest.mark.parametrize("tol, error", [(-1e-3, ValueError), (np.nan, ValueError), ("x", ValueError), (None, TypeError)])
+def test_bad_tolerance(tol, error):
+    with pytest.raises(error, match=r"tol must be a non-negative number"):
         MarkovChain(CYCLE3).is_reversible(tol)
 
 

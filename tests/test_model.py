@@ -130,9 +130,9 @@ def test_terminal_shape(terminal):
         make(terminal=terminal)
 
 
-@pytest.mark.parametrize("terminal", [[0, 2], [0.5, 1.0], ["no", "yes"]])
-def test_terminal_not_boolean(terminal):
-    with pytest.raises(ValueError, match=r"terminal must be a boolean mask \(True for terminal states\)"):
+@pytest.mark.parametrize("terminal, error", [([0, 2], ValueError), ([0.5, 1.0], ValueError), (["no", "yes"], TypeError)])
+def test_terminal_not_boolean(terminal, error):
+    with pytest.raises(error, match=r"terminal must be a boolean mask \(True for terminal states\)"):
         make(terminal=terminal)
 
 
@@ -265,9 +265,9 @@ def test_bad_temperature_value(tau):
         make(temperature=tau)
 
 
-@pytest.mark.parametrize("tau", ["abc", None, [1.0, 2.0]])
-def test_bad_temperature_type(tau):
-    with pytest.raises(ValueError, match=r"temperature must be a positive"):
+@pytest.mark.parametrize("tau, error", [("abc", ValueError), (None, TypeError), ([1.0, 2.0], TypeError)])
+def test_bad_temperature_type(tau, error):
+    with pytest.raises(error, match=r"temperature must be a positive"):
         make(temperature=tau)
 
 
@@ -373,7 +373,7 @@ def test_explicit_zeros_in_transient_rows_change_nothing():
 def test_complex_matrix_and_boolean_temperature_are_refused():
     with pytest.raises(ValueError, match="complex"):
         LMDP(np.array([[1 + 1j, 0], [0, 1]]), [-1.0, 0.0], [False, True])
-    with pytest.raises(ValueError, match="temperature"):
+    with pytest.raises(TypeError, match="temperature"):
         LMDP(np.eye(2), [-1.0, 0.0], [False, True], temperature=True)
 
 

@@ -157,8 +157,10 @@ def test_unbounded_undiscounted_policy_is_refused():
     assert not res.converged
 
 
-@pytest.mark.parametrize("kw, match", [({"tol": "a"}, "tol"), ({"max_iter": float("inf")}, "max_iter"),
-                                       ({"V0": [np.inf, 0, 0, 0]}, "finite")])
-def test_more_bad_arguments(kw, match):
-    with pytest.raises(ValueError, match=match):
+@pytest.mark.parametrize("kw, error, match", [({"tol": "a"}, ValueError, "tol"), ({"tol": None}, TypeError, "tol"),
+                                              ({"max_iter": float("inf")}, TypeError, "max_iter"),
+                                              ({"max_iter": 0}, ValueError, "max_iter"),
+                                              ({"V0": [np.inf, 0, 0, 0]}, ValueError, "finite")])
+def test_more_bad_arguments(kw, error, match):
+    with pytest.raises(error, match=match):
         value_iteration(chain(), **kw)

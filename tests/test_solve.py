@@ -455,7 +455,7 @@ def test_temperature_too_small_for_the_rewards():
 
 
 def test_solve_needs_an_lmdp():
-    with pytest.raises(ValueError, match="lmdp.LMDP"):
+    with pytest.raises(TypeError, match="lmdp.LMDP"):
         solve(np.eye(2))
 
 

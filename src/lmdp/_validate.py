@@ -88,12 +88,18 @@ def check_stochastic(P: sp.csr_matrix, name: str = "P", eps: float | None = None
 
 
 def check_mask(mask, n: int, name: str = "terminal") -> np.ndarray:
-    """A read-only boolean mask of shape ``(n,)`` from bools or 0/1 numbers."""
+    """A read-only boolean mask of shape ``(n,)`` from bools or 0/1 numbers.
+
+    Entries that are not bools or numbers (strings, objects) are a TypeError; a wrong shape or
+    numbers other than 0 and 1 a ValueError.
+    """
     t = np.asarray(mask)
     if t.shape != (n,):
         raise ValueError(f"{name} must be a boolean mask of shape ({n},), got shape {t.shape}")
     if t.dtype != np.bool_:
-        if not np.issubdtype(t.dtype, np.number) or not np.isin(t, (0, 1)).all():
+        if not np.issubdtype(t.dtype, np.number):
+            raise TypeError(f"{name} must be a boolean mask (True for {name} states), got an array of {t.dtype}")
+        if not np.isin(t, (0, 1)).all():
             raise ValueError(f"{name} must be a boolean mask (True for {name} states)")
         t = t.astype(bool)
     t = t.copy()
@@ -113,12 +119,18 @@ def positions(P: sp.csr_matrix, S: sp.csr_matrix) -> tuple[np.ndarray, np.ndarra
 
 
 def check_number(name: str, v, lo: float, hi: float, *, lo_open: bool = False) -> float:
-    """``v`` as a float in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``), else a ValueError naming it."""
+    """``v`` as a float in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``).
+
+    What ``float`` does not take (None, a list) and a bool are a TypeError naming it; a string
+    that is not a number, a number out of the interval or NaN a ValueError (as ``float("x")``).
+    """
     if isinstance(v, (bool, np.bool_)):
-        raise ValueError(f"{name} must be a number, got {v!r}")
+        raise TypeError(f"{name} must be a number, got {v!r}")
     try:
         x = float(v)
-    except (TypeError, ValueError):
+    except TypeError:
+        raise TypeError(f"{name} must be a number, got {v!r} ({type(v).__name__})") from None
+    except ValueError:
         raise ValueError(f"{name} must be a number, got {v!r}") from None
     if not (lo < x <= hi if lo_open else lo <= x <= hi):
         raise ValueError(f"{name} must be in {'(' if lo_open else '['}{lo}, {hi}], got {v!r}")
@@ -126,8 +138,11 @@ def check_number(name: str, v, lo: float, hi: float, *, lo_open: bool = False) -
 
 
 def check_count(name: str, v, lo: int) -> int:
-    """``v`` as an int ``>= lo`` (an integer type, not a float), else a ValueError naming it."""
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < lo:
+    """``v`` as an int ``>= lo``: not an integer type (a float, even ``2.0``, a bool) is a
+    TypeError naming it, an integer below ``lo`` a ValueError."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer >= {lo}, got {v!r} ({type(v).__name__})")
+    if v < lo:
         raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     return int(v)
 

@@ -624,7 +624,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("lmdp: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError, ImportError, PresolveError) as exc:
+    except (ValueError, TypeError, OSError, ImportError, PresolveError) as exc:
         print(f"lmdp: error: {exc}", file=sys.stderr)
         return 2
     except (MemoryError, OverflowError) as exc:  # a count too large for this machine

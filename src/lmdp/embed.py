@@ -393,7 +393,7 @@ class EmbeddingReport:
 
 def _check_mdp(mdp, what: str) -> MDP:
     if not isinstance(mdp, MDP):
-        raise ValueError(
+        raise TypeError(
             f"{what} needs an lmdp.MDP, got {type(mdp).__name__}; build one with lmdp.MDP(P, R, terminal, "
             "discount=...) or lmdp.from_gymnasium(env)"
         )
@@ -436,10 +436,13 @@ def embed(mdp: MDP, *, temperature: float | str = "auto", tol: float = 1e-9, pru
 
     Raises
     ------
+    TypeError
+        For an ``mdp`` that is not an :class:`MDP`, or a temperature or tolerance that is not a
+        number.
     ValueError
-        For an ``mdp`` that is not an :class:`MDP`, a bad temperature, tolerance or ``start``, or
-        an undiscounted MDP whose embedding is an unbounded first-exit LMDP (see the notes; with
-        ``temperature="auto"``, at every temperature tried).
+        For a bad temperature, tolerance or ``start``, or an undiscounted MDP whose embedding is
+        an unbounded first-exit LMDP (see the notes; with ``temperature="auto"``, at every
+        temperature tried).
 
     Notes
     -----
@@ -871,9 +874,12 @@ def decode(solution: Solution, mdp: MDP, *, rule: str = "kl", start=None, check:
 
     Raises
     ------
+    TypeError
+        For a ``solution`` that is not a :class:`~lmdp.Solution` or an ``mdp`` that is not an
+        :class:`MDP`.
     ValueError
-        For a wrong type, mismatched state counts, an unknown rule, a bad ``start``, or a
-        solution whose discount differs from the MDP's.
+        For mismatched state counts, an unknown rule, a bad ``start``, or a solution whose
+        discount differs from the MDP's.
 
     Warns
     -----
@@ -917,7 +923,7 @@ def decode(solution: Solution, mdp: MDP, *, rule: str = "kl", start=None, check:
     """
     mdp = _check_mdp(mdp, "decode")
     if not isinstance(solution, Solution):
-        raise ValueError(f"solution must be an lmdp.Solution (from lmdp.solve), got {type(solution).__name__}")
+        raise TypeError(f"solution must be an lmdp.Solution (from lmdp.solve), got {type(solution).__name__}")
     model = solution.model
     if model.n_states != mdp.n_states:
         raise ValueError(f"the solution has {model.n_states} states but the MDP has {mdp.n_states}")
@@ -976,8 +982,10 @@ def evaluate_policy(mdp: MDP, policy) -> np.ndarray:
 
     Raises
     ------
+    TypeError
+        For an ``mdp`` that is not an :class:`MDP`.
     ValueError
-        For a wrong type or a policy of the wrong shape or range.
+        For a policy of the wrong shape or range.
 
     Examples
     --------

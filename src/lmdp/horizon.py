@@ -5,6 +5,7 @@ The discounted form (3.1.22) is :func:`lmdp.solve` with ``discount=``.
 
 from __future__ import annotations
 
+import numbers
 import time
 from dataclasses import dataclass, field
 
@@ -102,9 +103,11 @@ def solve_finite_horizon(model: LMDP, horizon: int, *, final=None) -> FiniteHori
     >>> sol.V.shape[0], sol.horizon
     (6, 5)
     """
+    if isinstance(horizon, (bool, np.bool_)) or not isinstance(horizon, numbers.Real):
+        raise TypeError(f"horizon must be a non-negative integer, got {horizon!r} ({type(horizon).__name__})")
     try:
-        ok = int(horizon) == horizon and horizon >= 0
-    except (TypeError, ValueError, OverflowError):
+        ok = int(horizon) == horizon and horizon >= 0  # 3.0 is accepted, 1.5 is not
+    except (ValueError, OverflowError):  # nan, inf
         ok = False
     if not ok:
         raise ValueError(f"horizon must be a non-negative integer, got {horizon!r}")

@@ -32,7 +32,7 @@ def _model_of(env):
             "environments without one (Blackjack, Atari, continuous control) cannot be imported"
         )
     if not isinstance(P, Mapping):
-        raise ValueError(
+        raise TypeError(
             f"{name}.P is a {type(P).__name__}, not a dictionary P[s][a] = [(prob, next_state, reward, terminated), ...]"
         )
     return base, P, name
@@ -45,14 +45,14 @@ def _space_size(space, what: str, fallback: int) -> int:
     try:
         return operator.index(n)
     except TypeError:
-        raise ValueError(f"the {what} space must be Discrete (an integer n), got n={n!r}") from None
+        raise TypeError(f"the {what} space must be Discrete (an integer n), got n={n!r}") from None
 
 
 def _index(x, what: str) -> int:
     try:
         return operator.index(x)
     except TypeError:
-        raise ValueError(f"{what} must be an integer, got {x!r}") from None
+        raise TypeError(f"{what} must be an integer, got {x!r}") from None
 
 
 def start_distribution(env) -> np.ndarray | None:
@@ -156,7 +156,7 @@ def from_gymnasium(env, *, discount: float = 1.0) -> MDP:
         raise ValueError(f"{name}.P has states outside [0, {S}): {_first(extra)}")
     first_row = P[next(iter(P))]
     if not isinstance(first_row, Mapping):
-        raise ValueError(f"{name}.P[s] must be a dictionary of actions, got {type(first_row).__name__}")
+        raise TypeError(f"{name}.P[s] must be a dictionary of actions, got {type(first_row).__name__}")
     A = _space_size(getattr(base, "action_space", None), "action", len(first_row))
     if A < 1:
         raise ValueError(f"{name} has no actions")
@@ -167,7 +167,7 @@ def from_gymnasium(env, *, discount: float = 1.0) -> MDP:
     for s, acts in P.items():
         s = int(s)
         if not isinstance(acts, Mapping):
-            raise ValueError(f"{name}.P[{s}] must be a dictionary of actions, got {type(acts).__name__}")
+            raise TypeError(f"{name}.P[{s}] must be a dictionary of actions, got {type(acts).__name__}")
         for a in range(A):
             outcomes = acts.get(a)
             if outcomes is None:

@@ -799,7 +799,7 @@ class _Reader:
     def build(self, what: str, make):
         try:
             return make()
-        except ValueError as exc:
+        except (TypeError, ValueError) as exc:
             raise self.fail(f"the stored {what} does not validate: {exc}") from exc
 
     def finish(self) -> None:

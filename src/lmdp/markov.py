@@ -102,7 +102,10 @@ class MarkovChain:
         ------
         ValueError
             For a state index out of range, a vector of the wrong shape, with NaN, infinite or
-            negative entries or not summing to one, or a negative or non-integer ``n``.
+            negative entries or not summing to one, or a negative ``n``.
+        TypeError
+            For an ``initial`` that is neither an integer state nor a vector (a float, a bool)
+            or an ``n`` that is not an integer.
 
         Notes
         -----
@@ -133,7 +136,7 @@ class MarkovChain:
             x[i] = 1.0
             return x
         if isinstance(initial, (bool, np.bool_)) or np.ndim(initial) == 0:
-            raise ValueError(f"initial must be a state index or a probability vector of shape ({n},), got {initial!r}")
+            raise TypeError(f"initial must be a state index or a probability vector of shape ({n},), got {initial!r}")
         try:
             x = np.array(initial, dtype=np.float64)
         except (TypeError, ValueError):
@@ -286,6 +289,8 @@ class MarkovChain:
         ------
         ValueError
             For a state out of range, or no ``state`` on a reducible chain.
+        TypeError
+            For a state that is not an integer (a float, a bool).
 
         Notes
         -----
@@ -428,7 +433,9 @@ class MarkovChain:
         ------
         ValueError
             When the stationary distribution is not unique (see :meth:`stationary_distribution`)
-            or ``tol`` is negative or not a number.
+            or ``tol`` is negative (or a string that is not a number).
+        TypeError
+            When ``tol`` is not a number (None, a list).
 
         Notes
         -----
@@ -537,7 +544,7 @@ class MarkovChain:
     # ------------------------------------------------------------------ argument checks
     def _check_state(self, state, name: str) -> int:
         if not _is_index(state):
-            raise ValueError(f"{name} must be an integer state index, got {state!r}")
+            raise TypeError(f"{name} must be an integer state index, got {state!r} ({type(state).__name__})")
         i = int(state)
         if not 0 <= i < self.n_states:
             raise ValueError(f"{name} {i} is out of range for a chain with {self.n_states} states")
@@ -572,7 +579,9 @@ def _is_index(x) -> bool:
 
 
 def _check_steps(n) -> int:
-    if not _is_index(n) or int(n) < 0:
+    if not _is_index(n):
+        raise TypeError(f"n must be a non-negative integer number of steps, got {n!r} ({type(n).__name__})")
+    if int(n) < 0:
         raise ValueError(f"n must be a non-negative integer number of steps, got {n!r}")
     return int(n)
 
@@ -580,7 +589,9 @@ def _check_steps(n) -> int:
 def _check_tol(tol) -> float:
     try:
         t = float(tol)
-    except (TypeError, ValueError):
+    except TypeError:
+        raise TypeError(f"tol must be a non-negative number, got {tol!r}") from None
+    except ValueError:
         raise ValueError(f"tol must be a non-negative number, got {tol!r}") from None
     if not t >= 0:  # also NaN
         raise ValueError(f"tol must be a non-negative number, got {tol!r}")

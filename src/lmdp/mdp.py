@@ -44,6 +44,9 @@ class MDP:
         For wrong shapes, invalid probabilities, rows not summing to 1, non-finite rewards,
         terminal states that are not absorbing, a bad discount, or (undiscounted) states that
         can never end and have a reward >= 0.
+    TypeError
+        For a discount that is not a number (a bool, None) or a terminal mask that is not bools
+        or numbers.
 
     Notes
     -----
@@ -105,9 +108,13 @@ class MDP:
 
     @staticmethod
     def _check_discount(discount) -> float:
+        if isinstance(discount, (bool, np.bool_)):
+            raise TypeError(f"discount must be a number in (0, 1], got {discount!r}")
         try:
             g = float(discount)
-        except (TypeError, ValueError):
+        except TypeError:
+            raise TypeError(f"discount must be a number in (0, 1], got {discount!r}") from None
+        except ValueError:
             raise ValueError(f"discount must be a number in (0, 1], got {discount!r}") from None
         if not 0.0 < g <= 1.0:
             raise ValueError(f"discount must be in (0, 1], got {discount!r}")

@@ -72,6 +72,9 @@ class LMDP:
         For a wrong shape, a negative, NaN or infinite probability, a row that does not sum to
         one, a NaN or ``+inf`` reward, a terminal row that is not absorbing, or a singular
         system (a closed class of non-terminal states with reward 0 that never ends).
+    TypeError
+        For a temperature that is not a number (a bool, None) or a terminal mask that is not
+        bools or numbers.
 
     Notes
     -----
@@ -131,10 +134,12 @@ class LMDP:
     @staticmethod
     def _check_temperature(temperature) -> float:
         if isinstance(temperature, (bool, np.bool_)):
-            raise ValueError(f"temperature must be a positive number, got {temperature!r}")
+            raise TypeError(f"temperature must be a positive number, got {temperature!r}")
         try:
             t = float(temperature)
-        except (TypeError, ValueError):
+        except TypeError:
+            raise TypeError(f"temperature must be a positive number, got {temperature!r}") from None
+        except ValueError:
             raise ValueError(f"temperature must be a positive number, got {temperature!r}") from None
         if not np.isfinite(t) or t <= 0:
             raise ValueError(f"temperature must be a positive finite number, got {temperature!r}")

@@ -489,6 +489,8 @@ def solve(
 
     Raises
     ------
+    TypeError
+        For a ``model`` that is not an :class:`~lmdp.LMDP`.
     ValueError
         For an unknown method, a bad tolerance or discount, or an unbounded value.
 
@@ -512,7 +514,7 @@ def solve(
     (True, 'stable')
     """
     if not isinstance(model, LMDP):
-        raise ValueError(f"model must be an lmdp.LMDP, got {type(model).__name__} (build one with lmdp.LMDP(P, ...))")
+        raise TypeError(f"model must be an lmdp.LMDP, got {type(model).__name__} (build one with lmdp.LMDP(P, ...))")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if isinstance(tol, (bool, np.bool_, str)) or not isinstance(tol, (int, float, np.integer, np.floating)) \

@@ -510,7 +510,8 @@ def test_constructor_from_array_and_its_errors():
     ],
 )
 def test_parameter_validation(params, message):
-    with pytest.raises(ValueError, match=message):
+    wrong_type = any(isinstance(v, bool) for v in params.values())  # a bool is not a number: TypeError
+    with pytest.raises(TypeError if wrong_type else ValueError, match=message):
         GridWorld.from_text(SMALL, **params)
 
 

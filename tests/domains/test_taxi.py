@@ -69,13 +69,13 @@ def test_encode_decode_round_trip(taxi):
 
 @pytest.mark.parametrize("args", [(5, 0, 0, 0), (0, -1, 0, 0), (0, 0, 5, 0), (0, 0, 0, 4), (0.5, 0, 0, 0)])
 def test_encode_rejects_out_of_range(args):
-    with pytest.raises(ValueError):
+    with pytest.raises(TypeError if 0.5 in args else ValueError):  # a float is not an index: TypeError
         Taxi.encode(*args)
 
 
-@pytest.mark.parametrize("state", [-1, 500, 2.0])
-def test_decode_rejects_bad_state(state):
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize("state, error", [(-1, ValueError), (500, ValueError), (2.0, TypeError)])
+def test_decode_rejects_bad_state(state, error):
+    with pytest.raises(error):
         Taxi.decode(state)
 
 
@@ -187,9 +187,11 @@ def test_render(taxi):
 def test_custom_rewards_and_validation():
     t = Taxi(delivery_reward=19, illegal_reward=-11)
     assert t.rewards[t.encode(0, 0, IN_TAXI, 0), 5] == 19 and t.rewards[t.encode(1, 1, 0, 1), 4] == -11
-    for bad in (dict(step_reward=float("nan")), dict(delivery_reward=float("inf")), dict(illegal_reward="x"),
-                dict(step_reward=True)):
+    for bad in (dict(step_reward=float("nan")), dict(delivery_reward=float("inf")), dict(illegal_reward="x")):
         with pytest.raises(ValueError):
+            Taxi(**bad)
+    for bad in (dict(step_reward=True), dict(illegal_reward=None)):
+        with pytest.raises(TypeError):
             Taxi(**bad)
     with pytest.raises(ValueError):
         Taxi().step(0, 6)

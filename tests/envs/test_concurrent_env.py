@@ -312,13 +312,13 @@ def test_random_start_is_uniform_over_non_terminal_states():
     assert env.reset(options={"start": 6})[0] == 6
 
 
-@pytest.mark.parametrize("start, match", [(4, "terminal"), (9, "out of range"), ((0, 1), "state index"),
-                                          (1.0, "state index")])
-def test_bad_start(start, match):
+@pytest.mark.parametrize("start, error, match", [(4, ValueError, "terminal"), (9, ValueError, "out of range"),
+                                                 ((0, 1), TypeError, "state index"), (1.0, TypeError, "state index")])
+def test_bad_start(start, error, match):
     model = GridWorld.named("tiny").to_lmdp()
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(error, match=match):
         LMDPEnv(model, start=start)
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(error, match=match):
         LMDPEnv(model).reset(options={"start": start})
 
 

@@ -288,10 +288,11 @@ def test_start_argument_and_reset_option():
     (True, "state index"),
 ])
 def test_bad_start(start, match):
-    with pytest.raises(ValueError, match=match):
+    error = TypeError if isinstance(start, (bool, float)) else ValueError  # not an integer: a wrong type
+    with pytest.raises(error, match=match):
         GridWorldEnv(TINY, start=start)
     env = GridWorldEnv(TINY)
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(error, match=match):
         env.reset(options={"start": start})
 
 
@@ -368,7 +369,7 @@ def test_render_without_mode_warns_and_returns_none():
     ({"slip": -0.1}, ValueError, "slip"),
     ({"hole_penalty": float("-inf")}, ValueError, "hole_penalty"),
     ({"cell_size": 0}, ValueError, "cell_size"),
-    ({"cell_size": 2.5}, ValueError, "cell_size"),
+    ({"cell_size": 2.5}, TypeError, "cell_size"),
     ({"map": "nonesuch"}, ValueError, "built-in"),
     ({"map": 3}, TypeError, "map must be"),
     ({"map": "X..q$\n....."}, lmdp.MapError, "unknown character"),

@@ -169,16 +169,17 @@ def test_maxq_value_forms(taxi, learned):
 @pytest.mark.parametrize("kw", [dict(alpha=0.0), dict(alpha=1.5), dict(episodes=0), dict(epsilon=2.0),
                                 dict(discount=0.0), dict(max_steps=0), dict(episodes=10.0)])
 def test_parameters_are_checked(taxi, kw):
-    with pytest.raises(ValueError):
+    error = TypeError if kw == dict(episodes=10.0) else ValueError  # a float count is a wrong type
+    with pytest.raises(error):
         maxq_q_learning(taxi, **kw)
-    with pytest.raises(ValueError):
+    with pytest.raises(error):
         flat_q_learning(taxi, **kw)
 
 
 def test_wrong_domain_is_rejected():
-    with pytest.raises(ValueError, match="Taxi"):
+    with pytest.raises(TypeError, match="Taxi"):
         maxq_q_learning("taxi")
-    with pytest.raises(ValueError, match="Taxi"):
+    with pytest.raises(TypeError, match="Taxi"):
         maxq_dynamic_programming(None)
 
 

@@ -83,7 +83,7 @@ def test_options_of_paper(paper):
     assert not walled.initiation.any() and (walled.policy == -1).all() and walled.distance.tolist() == [-1, 0]
     with pytest.raises(ValueError, match="no option can start"):
         smdp_q_learning(GridWorld.from_text("X#$"), include_primitives=False, discount=0.9)
-    with pytest.raises(ValueError):
+    with pytest.raises(TypeError):
         build_options("paper")
 
 

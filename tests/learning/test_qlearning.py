@@ -90,13 +90,13 @@ def test_start_errors(paper):
         q_learning(m)
     with pytest.raises(ValueError, match="terminal"):
         q_learning(m, start=int(g.goals[0]))
-    with pytest.raises(ValueError, match="MDP"):
+    with pytest.raises(TypeError, match="MDP"):
         q_learning(object())
 
 
 def test_bad_seed_and_q0(paper):
     g, m = paper
-    with pytest.raises(ValueError, match="seed"):
+    with pytest.raises(TypeError, match="seed"):
         q_learning(m, start=g.start, seed="x", episodes=1)
     with pytest.raises(ValueError, match="finite"):
         q_learning(m, start=g.start, Q0=np.full((m.n_states, m.n_actions), np.nan), episodes=1)

@@ -232,8 +232,8 @@ def test_bad_sampling_restart_and_counts(chain, paper):
         z_learning(m, samples=10, restart="anywhere")
     with pytest.raises(ValueError, match="start state"):
         z_learning(m, samples=10, restart="start")
-    for bad in (0, -5, 2.5, True):
-        with pytest.raises(ValueError, match="samples"):
+    for bad, error in ((0, ValueError), (-5, ValueError), (2.5, TypeError), (True, TypeError)):
+        with pytest.raises(error, match="samples"):
             z_learning(m, samples=bad)
     with pytest.raises(ValueError, match="eval_every"):
         z_learning(m, samples=10, eval_every=0)
@@ -245,7 +245,7 @@ def test_bad_sampling_restart_and_counts(chain, paper):
         z_learning(m, samples=10, z0=0.0)
     with pytest.raises(ValueError, match="exact"):
         z_learning(m, samples=10, exact=np.zeros(5))
-    with pytest.raises(ValueError, match="LMDP"):
+    with pytest.raises(TypeError, match="LMDP"):
         z_learning("paper", samples=10)
     with pytest.raises(ValueError, match="budget"):
         compare_with_q_learning(paper[0], budget=0)

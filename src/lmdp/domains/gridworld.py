@@ -74,10 +74,12 @@ def _number(name: str, value, *, allow_neg_inf: bool = False, minimum: float | N
             positive: bool = False) -> float:
     """``value`` as a float, finite (or -inf where allowed) and within the stated bound."""
     if isinstance(value, bool):
-        raise ValueError(f"{name} must be a number, got {value!r}")
+        raise TypeError(f"{name} must be a number, got {value!r}")
     try:
         x = float(value)
-    except (TypeError, ValueError):
+    except TypeError:
+        raise TypeError(f"{name} must be a number, got {value!r}") from None
+    except ValueError:
         raise ValueError(f"{name} must be a number, got {value!r}") from None
     if math.isnan(x) or x == math.inf or (x == -math.inf and not allow_neg_inf):
         allowed = "a finite number or -inf" if allow_neg_inf else "a finite number"
@@ -102,7 +104,9 @@ def _size(height, width) -> tuple[int, int]:
 def _cell(name: str, cell, shape: tuple[int, int]) -> tuple[int, int]:
     try:
         r, c = (operator.index(x) for x in cell)
-    except (TypeError, ValueError):
+    except TypeError:  # not iterable, or not integers
+        raise TypeError(f"{name} must be a (row, col) pair of integers, got {cell!r}") from None
+    except ValueError:  # not two of them
         raise ValueError(f"{name} must be a (row, col) pair of integers, got {cell!r}") from None
     if not (0 <= r < shape[0] and 0 <= c < shape[1]):
         raise ValueError(f"{name} {(r, c)} is outside the {shape[0]} x {shape[1]} grid")

@@ -57,10 +57,12 @@ _MOVES = {SOUTH: (1, 0), NORTH: (-1, 0), EAST: (0, 1), WEST: (0, -1)}
 
 def _reward(name: str, value) -> float:
     if isinstance(value, bool):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
+        raise TypeError(f"{name} must be a finite number, got {value!r}")
     try:
         x = float(value)
-    except (TypeError, ValueError):
+    except TypeError:
+        raise TypeError(f"{name} must be a finite number, got {value!r}") from None
+    except ValueError:
         raise ValueError(f"{name} must be a finite number, got {value!r}") from None
     if not math.isfinite(x):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
@@ -92,8 +94,10 @@ class Taxi:
 
     Raises
     ------
+    TypeError
+        For a reward that is not a number (a bool, None).
     ValueError
-        For a reward that is not a finite number.
+        For a reward that is not finite.
 
     Notes
     -----
@@ -181,7 +185,7 @@ class Taxi:
         parts = [np.asarray(x) for x in (row, col, passenger, destination)]
         for name, x, hi in zip(("row", "col", "passenger", "destination"), parts, (SIZE, SIZE, 5, 4)):
             if x.dtype.kind not in "iu":
-                raise ValueError(f"{name} must be an integer, got {x.tolist()!r}")
+                raise TypeError(f"{name} must be an integer, got {x.tolist()!r}")
             if x.size and (x.min() < 0 or x.max() >= hi):
                 raise ValueError(f"{name} must be in [0, {hi}), got {x.tolist()!r}")
         r, c, p, d = (x.astype(np.int64) for x in parts)
@@ -205,6 +209,8 @@ class Taxi:
         ------
         ValueError
             For a state out of range.
+        TypeError
+            For a state that is not an integer.
 
         Examples
         --------
@@ -213,7 +219,7 @@ class Taxi:
         """
         s = np.asarray(state)
         if s.dtype.kind not in "iu":
-            raise ValueError(f"state must be an integer, got {s.tolist()!r}")
+            raise TypeError(f"state must be an integer, got {s.tolist()!r}")
         s = s.astype(np.int64)
         if s.size and (s.min() < 0 or s.max() >= cls.n_states):
             raise ValueError(f"state must be in [0, {cls.n_states}), got {s.tolist()!r}")

@@ -68,16 +68,16 @@ def resolve_state(spec, n_states: int, terminal: np.ndarray, *, grid: GridWorld 
         try:
             r, c = (operator.index(x) for x in spec)
         except TypeError:
-            raise ValueError(f"{name} must be a state index or a (row, col) pair of integers, got {spec!r}") from None
+            raise TypeError(f"{name} must be a state index or a (row, col) pair of integers, got {spec!r}") from None
         s = grid.state_of(r, c)
     else:
         if isinstance(spec, (bool, np.bool_)):
-            raise ValueError(f"{name} must be a state index, got {spec!r}")
+            raise TypeError(f"{name} must be a state index, got {spec!r}")
         try:
             s = operator.index(spec)
         except TypeError:
             what = "a state index or a (row, col) pair" if grid is not None else "a state index (an integer)"
-            raise ValueError(f"{name} must be {what}, got {spec!r}") from None
+            raise TypeError(f"{name} must be {what}, got {spec!r}") from None
         if not 0 <= s < n_states:
             raise ValueError(f"{name} state {s} is out of range [0, {n_states})")
     if terminal[s]:
@@ -99,7 +99,9 @@ def check_cell_size(cell_size, shape: tuple[int, int]) -> int:
     """Pixels per cell: ``cell_size`` (a positive int) or, for None, a size that keeps the image small."""
     if cell_size is None:
         return int(max(1, min(MAX_CELL, TARGET_SIDE // max(shape))))
-    if isinstance(cell_size, (bool, np.bool_)) or not isinstance(cell_size, (int, np.integer)) or cell_size < 1:
+    if isinstance(cell_size, (bool, np.bool_)) or not isinstance(cell_size, (int, np.integer)):
+        raise TypeError(f"cell_size must be a positive integer (pixels per cell) or None, got {cell_size!r}")
+    if cell_size < 1:
         raise ValueError(f"cell_size must be a positive integer (pixels per cell) or None, got {cell_size!r}")
     return int(cell_size)
 

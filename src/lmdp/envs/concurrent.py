@@ -116,9 +116,11 @@ class LMDPEnv(gym.Env):
     Raises
     ------
     TypeError
-        If ``model`` is not an :class:`~lmdp.LMDP`.
+        If ``model`` is not an :class:`~lmdp.LMDP`, or ``start`` is not an integer state (or
+        a pair of integers).
     ValueError
-        For a bad ``start`` or ``render_mode``, or a model without non-terminal states.
+        For a ``start`` out of range or terminal, a bad ``render_mode``, or a model without
+        non-terminal states.
 
     Notes
     -----
@@ -271,7 +273,7 @@ class LMDPEnv(gym.Env):
                 raise ResetNeeded("no current state: call reset() first or pass state=")
             return self._state
         if isinstance(state, (bool, np.bool_)) or not isinstance(state, (int, np.integer)):
-            raise ValueError(f"state must be a state index, got {state!r}")
+            raise TypeError(f"state must be a state index, got {state!r}")
         if not 0 <= state < self.model.n_states:
             raise ValueError(f"state {int(state)} is out of range [0, {self.model.n_states})")
         return int(state)

@@ -127,6 +127,9 @@ class GridWorldEnv(GridFrames, gym.Env):
     ValueError
         For an unknown map, a bad ``slip``, ``hole_penalty``, ``start``, ``cell_size`` or
         ``render_mode``.
+    TypeError
+        For a ``start`` that is not an integer state or a pair of integers, or a ``cell_size``
+        that is not an integer.
 
     Examples
     --------

@@ -19,7 +19,7 @@ def as_mdp(env, start: int | None) -> tuple[MDP, int]:
         if start is None:
             start = getattr(env, "start", None)
     else:
-        raise ValueError(f"expected an MDP or a domain with to_mdp(), got {type(env).__name__}")
+        raise TypeError(f"expected an MDP or a domain with to_mdp(), got {type(env).__name__}")
     if start is None:
         raise ValueError("no start state: pass start= (the map has no 'X')")
     start = check_state("start", start, mdp.n_states)

@@ -17,7 +17,7 @@ def new_state(seed) -> np.ndarray:
     try:
         rng = np.random.default_rng(seed)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"seed must be a non-negative integer, a numpy Generator or None, got {seed!r} ({exc})") from None
+        raise type(exc)(f"seed must be a non-negative integer, a numpy Generator or None, got {seed!r} ({exc})") from None
     x = int(rng.integers(0, 2**63, dtype=np.int64))
     out = np.empty(4, dtype=np.uint64)
     for i in range(4):  # splitmix64

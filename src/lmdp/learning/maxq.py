@@ -142,7 +142,7 @@ def taxi_hierarchy(taxi: Taxi, *, abstraction: bool = True) -> Hierarchy:
     passenger and the destination; ``C(root, s, put) = 0`` (``put`` ends ``root``).
     """
     if not isinstance(taxi, Taxi):
-        raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
+        raise TypeError(f"expected a Taxi, got {type(taxi).__name__}")
     S = taxi.n_states
     n = len(TAXI_NODES)
     children = np.full((n, _MAX_CHILDREN), -1, dtype=np.int64)
@@ -310,7 +310,7 @@ def maxq_value(tables, state, node: int | str | None = None):
     """
     t = tables.tables if isinstance(tables, MaxQResult) else tables
     if not isinstance(t, MaxQTables):
-        raise ValueError(f"expected MaxQTables or MaxQResult, got {type(tables).__name__}")
+        raise TypeError(f"expected MaxQTables or MaxQResult, got {type(tables).__name__}")
     h = t.hierarchy
     i = h.root if node is None else _node_index(h, node)
     S = t.V.shape[1]
@@ -360,7 +360,7 @@ def maxq_dynamic_programming(taxi: Taxi, *, discount: float = 1.0, abstraction: 
     leads to the same outcome state, so the tables do not depend on the tie-breaking.
     """
     if not isinstance(taxi, Taxi):
-        raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
+        raise TypeError(f"expected a Taxi, got {type(taxi).__name__}")
     g = float(discount)
     if not 0.0 < g <= 1.0:
         raise ValueError(f"discount must be in (0, 1], got {discount!r}")
@@ -712,7 +712,7 @@ def maxq_q_learning(
     ((500,), True)
     """
     if not isinstance(taxi, Taxi):
-        raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
+        raise TypeError(f"expected a Taxi, got {type(taxi).__name__}")
     params = epsilon_greedy_params(episodes, alpha, discount, epsilon, epsilon_decay, epsilon_min, max_steps, seed)
     params["abstraction"] = bool(abstraction)
     h = taxi_hierarchy(taxi, abstraction=abstraction)
@@ -797,7 +797,7 @@ def flat_q_learning(
     FlatQResult
     """
     if not isinstance(taxi, Taxi):
-        raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
+        raise TypeError(f"expected a Taxi, got {type(taxi).__name__}")
     params = epsilon_greedy_params(episodes, alpha, discount, epsilon, epsilon_decay, epsilon_min, max_steps, seed)
     mdp = taxi.to_mdp(discount=params["discount"])
     starts, state, returns, steps = _episodes(taxi, seed, params["episodes"])

@@ -146,7 +146,7 @@ def build_options(grid: GridWorld, *, include_primitives: bool = True) -> tuple[
     (['to S(1, 12)', 'to S(6, 17)', 'to S(8, 6)', 'to $(9, 18)'], 9)
     """
     if not isinstance(grid, GridWorld):
-        raise ValueError(f"expected a GridWorld, got {type(grid).__name__}")
+        raise TypeError(f"expected a GridWorld, got {type(grid).__name__}")
     nxt, terminal = _successors(grid)
     S = nxt.shape[0]
     targets = [("subtask", grid.state_of(r, c), f"to S({r}, {c})") for r, c in grid.subtasks]
@@ -408,7 +408,7 @@ def smdp_q_learning(
     True
     """
     if not isinstance(grid, GridWorld):
-        raise ValueError(f"expected a GridWorld, got {type(grid).__name__}")
+        raise TypeError(f"expected a GridWorld, got {type(grid).__name__}")
     mdp = grid.to_mdp(discount=1.0 if discount is None else check_number("discount", discount, 0.0, 1.0, lo_open=True))
     params = {
         **epsilon_greedy_params(episodes, alpha, mdp.discount, epsilon, epsilon_decay, epsilon_min, max_steps, seed),

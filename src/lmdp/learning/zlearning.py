@@ -395,7 +395,7 @@ def _as_lmdp(env, start):
             start = getattr(env, "start", None)
         model = env.to_lmdp()
         return model, (None if start is None else check_state("start", start, model.n_states))
-    raise ValueError(f"expected an LMDP or a domain with to_lmdp(), got {type(env).__name__}")
+    raise TypeError(f"expected an LMDP or a domain with to_lmdp(), got {type(env).__name__}")
 
 
 def _exact_V(model: LMDP, exact) -> np.ndarray:
