@@ -116,6 +116,7 @@ def test_hlmdp_crosses_a_rooms_map(mode):
     assert all(r.reached_goal for r in runs)  # measured: 20 of 20 for both modes
 
 
+@pytest.mark.slow
 def test_shuttling_without_forgetting_is_possible():
     g = GridWorld.rooms(4, 5, seed=0)
     h = HierarchicalLMDP.from_grid(g, subtask_rewards="policy", forget_visited=False).presolve()

@@ -388,6 +388,7 @@ def test_changed_metadata_fails_the_checksum(tmp_path, good):
         load(rewrite(good, tmp_path / "bad.npz", meta=edit, fix_checksum=False))
 
 
+@pytest.mark.slow
 def test_flipping_any_byte_never_gives_a_raw_error_or_wrong_data(tmp_path):
     m = small_model(transition_rewards=True)
     for compressed in (False, True):

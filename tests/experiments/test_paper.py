@@ -11,6 +11,7 @@ from lmdp.experiments import paper
 from lmdp.experiments.paper import ESSAY_SECONDS, FIGURES
 
 
+@pytest.mark.slow
 def test_paper_writes_every_file(tmp_path, capsys):
     out = tmp_path / "results"
     assert main(["paper", "--out", str(out), "--runs", "3", "--quiet"]) == 0
