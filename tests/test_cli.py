@@ -91,12 +91,14 @@ def test_bad_map_names_location(tmp_path, capsys):
     assert f"{f}:2:2" in err and "'q'" in err
 
 
+@pytest.mark.slow
 def test_help_on_every_command():
     for argv in (["--help"], ["solve", "--help"], ["show", "--help"]):
         proc = subprocess.run([sys.executable, "-m", "lmdp.cli", *argv], capture_output=True, text=True)
         assert proc.returncode == 0 and "usage:" in proc.stdout
 
 
+@pytest.mark.slow
 def test_console_script_exit_code():
     proc = subprocess.run([sys.executable, "-m", "lmdp.cli", "solve", "nope"], capture_output=True, text=True)
     assert proc.returncode == 2
@@ -275,6 +277,7 @@ def test_progress_bar_draws_only_on_a_terminal(monkeypatch, capsys):
     assert "paper experiment" in err and "LMDP" in err
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("distributed") is None, reason="needs lmdp[dask]")
 def test_run_hlmdp_on_a_local_cluster(capsys):
     code, out, err = run(capsys, "run", "paper", "--agent", "hlmdp", "--workers", "2")
@@ -367,6 +370,7 @@ def _wait_for_library(pid: int, name: str, timeout: float = 60.0) -> None:
         time.sleep(0.002)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/maps")
 @pytest.mark.parametrize("phase", ["importing numpy", "importing numba", "working"])
 def test_ctrl_c_at_any_time_is_one_line_and_exit_130(phase):
@@ -390,9 +394,26 @@ def test_ctrl_c_at_any_time_is_one_line_and_exit_130(phase):
     assert err == "lmdp: interrupted\n" and out == ""
 
 
+@pytest.mark.slow
 def test_python_m_lmdp_is_the_command():
     proc = subprocess.run([sys.executable, "-m", "lmdp", "--version"], capture_output=True, text=True)
     assert proc.returncode == 0 and proc.stdout.startswith("lmdp ")
+
+
+def test_a_type_error_of_the_library_is_a_one_line_error(capsys, monkeypatch):
+    """The library raises TypeError for an argument of the wrong type: the command reports it
+    as it reports a ValueError, in one line with exit code 2."""
+    import importlib
+
+    solve_module = importlib.import_module("lmdp.solve")
+
+    def wrong(model, **kw):
+        raise TypeError("model must be an lmdp.LMDP, got str")
+
+    monkeypatch.setattr(solve_module, "solve", wrong)
+    code, out, err = run(capsys, "solve", "paper")
+    assert code == 2 and out == ""
+    assert err == "lmdp: error: model must be an lmdp.LMDP, got str\n"
 
 
 def test_solve_warns_when_the_solver_did_not_converge(capsys, monkeypatch):

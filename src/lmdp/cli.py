@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from ._files import check_destination
 from .distributed import PresolveError  # imports nothing of Dask
 
@@ -639,7 +639,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("lmdp: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError, ImportError, PresolveError) as exc:
+    except (ValueError, TypeError, OSError, ImportError, PresolveError) as exc:
         print(f"lmdp: error: {exc}", file=sys.stderr)
         return 2
     except (MemoryError, OverflowError) as exc:  # a count too large for this machine

@@ -52,9 +52,7 @@ LADDER_PER_DECADE = 2
 LADDER_REFINE = 3
 
 
-class EmbeddingWarning(UserWarning):
-    """The policy decoded from an LMDP is far from the MDP's optimum (see :func:`decode`): the
-    embedding's temperature prices control too high (or too low) for the MDP's rewards."""
+from .errors import EmbeddingWarning  # noqa: E402,F401  (defined in lmdp.errors)
 
 
 @njit(cache=True, nogil=True)
@@ -440,10 +438,13 @@ def embed(mdp: MDP, *, temperature: float | str = "auto", tol: float = 1e-9, pru
 
     Raises
     ------
+    TypeError
+        For an ``mdp`` that is not an :class:`MDP`, or a temperature or tolerance that is not a
+        number.
     ValueError
-        For an ``mdp`` that is not an :class:`MDP`, a bad temperature, tolerance or ``start``, or
-        an undiscounted MDP whose embedding is an unbounded first-exit LMDP (see the notes; with
-        ``temperature="auto"``, at every temperature tried).
+        For a bad temperature, tolerance or ``start``, or an undiscounted MDP whose embedding is
+        an unbounded first-exit LMDP (see the notes; with ``temperature="auto"``, at every
+        temperature tried).
 
     Notes
     -----
@@ -876,9 +877,12 @@ def decode(solution: Solution, mdp: MDP, *, rule: str = "kl", start: int | Seque
 
     Raises
     ------
+    TypeError
+        For a ``solution`` that is not a :class:`~lmdp.Solution` or an ``mdp`` that is not an
+        :class:`MDP`.
     ValueError
-        For a wrong type, mismatched state counts, an unknown rule, a bad ``start``, or a
-        solution whose discount differs from the MDP's.
+        For mismatched state counts, an unknown rule, a bad ``start``, or a solution whose
+        discount differs from the MDP's.
 
     Warns
     -----
@@ -922,7 +926,7 @@ def decode(solution: Solution, mdp: MDP, *, rule: str = "kl", start: int | Seque
     """
     mdp = check_mdp(mdp, "decode")
     if not isinstance(solution, Solution):
-        raise ValueError(f"solution must be an lmdp.Solution (from lmdp.solve), got {type(solution).__name__}")
+        raise TypeError(f"solution must be an lmdp.Solution (from lmdp.solve), got {type(solution).__name__}")
     model = solution.model
     if model.n_states != mdp.n_states:
         raise ValueError(f"the solution has {model.n_states} states but the MDP has {mdp.n_states}")

@@ -510,7 +510,8 @@ def test_constructor_from_array_and_its_errors():
     ],
 )
 def test_parameter_validation(params, message):
-    with pytest.raises(ValueError, match=message):
+    wrong_type = any(isinstance(v, bool) for v in params.values())  # a bool is not a number: TypeError
+    with pytest.raises(TypeError if wrong_type else ValueError, match=message):
         GridWorld.from_text(SMALL, **params)
 
 
@@ -541,6 +542,7 @@ def test_open_grid():
         GridWorld.open(0, 5)
 
 
+@pytest.mark.slow
 def test_open_1000_by_1000_is_vectorised():
     t0 = time.perf_counter()
     g = GridWorld.open(1000, 1000, goal=(0, 0))

@@ -90,7 +90,7 @@ def test_start_errors(paper):
         q_learning(m)
     with pytest.raises(ValueError, match="terminal"):
         q_learning(m, start=int(g.goals[0]))
-    with pytest.raises(ValueError, match="MDP"):
+    with pytest.raises(TypeError, match="MDP"):
         q_learning(object())
 
 

@@ -82,7 +82,7 @@ def flat_q_learning(taxi: Taxi, *, episodes: int = 1000, alpha: float = 0.25, di
     ((500, 6), (200,))
     """
     if not isinstance(taxi, Taxi):
-        raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
+        raise TypeError(f"expected a Taxi, got {type(taxi).__name__}")
     gen, recorded = learner_rng(rng, seed, where="flat_q_learning")
     params = epsilon_greedy_params(episodes, alpha, discount, epsilon, epsilon_decay, epsilon_min, max_steps, recorded)
     mdp = taxi.to_mdp(discount=params["discount"])

@@ -200,7 +200,7 @@ def maxq_value(tables: MaxQTables | MaxQResult, state: int | Sequence[int] | np.
     """
     t = tables.tables if isinstance(tables, MaxQResult) else tables
     if not isinstance(t, MaxQTables):
-        raise ValueError(f"expected MaxQTables or MaxQResult, got {type(tables).__name__}")
+        raise TypeError(f"expected MaxQTables or MaxQResult, got {type(tables).__name__}")
     h = t.hierarchy
     i = h.root if node is None else h.index(node)
     S = t.V.shape[1]
@@ -250,7 +250,7 @@ def maxq_dynamic_programming(taxi: Taxi, *, discount: float = 1.0, abstraction: 
     leads to the same outcome state, so the tables do not depend on the tie-breaking.
     """
     if not isinstance(taxi, Taxi):
-        raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
+        raise TypeError(f"expected a Taxi, got {type(taxi).__name__}")
     g = float(discount)
     if not 0.0 < g <= 1.0:
         raise ValueError(f"discount must be in (0, 1], got {discount!r}")
@@ -581,7 +581,7 @@ def maxq_q_learning(
     ((500,), True)
     """
     if not isinstance(taxi, Taxi):
-        raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
+        raise TypeError(f"expected a Taxi, got {type(taxi).__name__}")
     gen, recorded = learner_rng(rng, seed, where="maxq_q_learning")
     params = epsilon_greedy_params(episodes, alpha, discount, epsilon, epsilon_decay, epsilon_min, max_steps, recorded)
     params["abstraction"] = bool(abstraction)

@@ -147,7 +147,7 @@ def taxi_hierarchy(taxi: Taxi, *, abstraction: bool = True) -> Hierarchy:
     passenger and the destination; ``C(root, s, put) = 0`` (``put`` ends ``root``).
     """
     if not isinstance(taxi, Taxi):
-        raise ValueError(f"expected a Taxi, got {type(taxi).__name__}")
+        raise TypeError(f"expected a Taxi, got {type(taxi).__name__}")
     S = taxi.n_states
     n = len(TAXI_NODES)
     children = np.full((n, _MAX_CHILDREN), -1, dtype=np.int64)
