@@ -28,7 +28,7 @@ def main() -> None:
     def end_to_end():
         model = lmdp.GridWorld.from_text(text).to_lmdp()
         sol = lmdp.solve(model)
-        return sol, sol.policy()
+        return sol, sol.policy
 
     t_all, (sol, pi) = median_time(end_to_end, repeat=a.repeat, warmup=20)
     grid = lmdp.GridWorld.from_text(text)

@@ -14,7 +14,7 @@ from lmdp.solve import solve
 
 def dense_reference(sol):
     """``t = (I - pi_SS)^-1 1`` and ``h = (I - pi_SS)^-1 pi_S,T`` by a dense solve."""
-    pi = sol.policy().toarray()
+    pi = sol.policy.toarray()
     T = sol.model.terminal
     S = np.flatnonzero(~T & np.isfinite(sol.V))
     A = np.eye(S.size) - pi[np.ix_(S, S)]

@@ -279,3 +279,11 @@ def test_a_hierarchy_built_by_hand_takes_its_grid_in_the_constructor():
     h = HierarchicalLMDP(m, [sites], grid=g).presolve()
     assert h.run(rng=1).trajectory[0] == g.start
     assert HierarchicalLMDP(m, [sites]).grid is None
+
+
+def test_run_says_whether_it_reached_a_terminal_and_a_goal(tiny_hierarchies):
+    for h in tiny_hierarchies:
+        r = h.run(rng=0)
+        assert r.reached_terminal and r.reached_goal
+        r = h.run(rng=0, max_steps=1)
+        assert not r.reached_terminal and not r.reached_goal

@@ -169,7 +169,7 @@ def test_solution_round_trip(tmp_path, model, kwargs):
     sol = solve(model, **kwargs)
     back = load(save(tmp_path / "sol", sol), kind="Solution")
     assert_same_solution(sol, back)
-    assert_same_csr(sol.policy(), back.policy())
+    assert_same_csr(sol.policy, back.policy)
 
 
 def test_solution_with_nan_residual_and_transition_rewards(tmp_path):

@@ -367,7 +367,7 @@ def test_explicit_zeros_in_transient_rows_change_nothing():
     assert b.P.nnz == C.nnz
     np.testing.assert_array_equal(b.P_NN.toarray(), a.P_NN.toarray())
     np.testing.assert_array_equal(solve(b).V, solve(a).V)
-    np.testing.assert_array_equal(solve(b).policy().toarray(), solve(a).policy().toarray())
+    np.testing.assert_array_equal(solve(b).policy.toarray(), solve(a).policy.toarray())
 
 
 def test_complex_matrix_and_boolean_temperature_are_refused():

@@ -48,7 +48,7 @@ def test_blended_task_equals_blend_of_solutions(seed, n, n_T, data):
     # linearity: the basis columns themselves blend to the same z
     q = np.exp(r_T / m.temperature)
     np.testing.assert_allclose(mt.Z_N @ q, ref.z[m.N], rtol=1e-9, atol=1e-300)
-    rows = sol.policy().toarray()
+    rows = sol.policy.toarray()
     np.testing.assert_allclose(rows.sum(axis=1), 1.0)
 
 

@@ -157,10 +157,10 @@ def test_policy_on_a_corridor_points_to_the_goal_and_works_without_background():
     sol = lmdp.solve(g.to_lmdp())
     d = plot.expected_displacement(g, sol)
     assert np.all(d[:4, 1] > 0) and np.all(d[:, 0] == 0) and np.all(d[4] == 0)
-    ax = plot.plot_policy(g, sol.policy(), background=None)
+    ax = plot.plot_policy(g, sol.policy, background=None)
     assert not ax.images[-1].colorbar and any(isinstance(c, Quiver) for c in ax.collections)
     with pytest.raises(ValueError, match="Solution"):
-        plot.plot_policy(g, sol.policy())
+        plot.plot_policy(g, sol.policy)
 
 
 # ---------------------------------------------------------------------------- trajectories

@@ -38,7 +38,7 @@ def expected_policy(case, V, gamma=1.0):
 @given(case=any_case)
 def test_policy_is_a_stochastic_matrix_on_P_pattern(case):
     sol = solve(case.model, tol=1e-13)
-    pi = sol.policy()
+    pi = sol.policy
     assert sp.issparse(pi) and pi.format == "csr"
     assert pi.shape == (case.n, case.n)
     D = pi.toarray()
@@ -50,13 +50,13 @@ def test_policy_is_a_stochastic_matrix_on_P_pattern(case):
     Pm = case.model.P
     np.testing.assert_array_equal(pi.indptr, Pm.indptr)
     np.testing.assert_array_equal(pi.indices, Pm.indices)
-    assert sol.policy() is pi  # cached
+    assert sol.policy is pi  # cached
 
 
 @given(case=any_case)
 def test_policy_matches_3_1_13_on_finite_rows(case):
     V = case.V_ref
-    D = solve(case.model, tol=1e-13).policy().toarray()
+    D = solve(case.model, tol=1e-13).policy.toarray()
     expect = expected_policy(case, V)
     live = np.isfinite(V) & ~case.terminal
     np.testing.assert_allclose(D[live], expect[live], rtol=1e-8, atol=1e-12)
@@ -68,7 +68,7 @@ def test_policy_matches_3_1_13_on_finite_rows(case):
 def test_dead_rows_keep_passive_dynamics(case):
     """A row from which no finite value can be reached keeps P (controlled_policy docstring)."""
     V = case.V_ref
-    D = solve(case.model, tol=1e-13).policy().toarray()
+    D = solve(case.model, tol=1e-13).policy.toarray()
     dead = ~case.terminal & np.array([not np.isfinite(V[case.P[i] > 0]).any() for i in range(case.n)])
     np.testing.assert_allclose(D[dead], case.P[dead], rtol=1e-14, atol=0)
 
@@ -78,7 +78,7 @@ def test_dead_row_with_transition_rewards_keeps_passive_dynamics():
     P = np.array([[0.5, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     R = sp.csr_matrix(np.array([[0.0, -3.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]))
     m = LMDP(P, [-1.0, -np.inf, 0.0], [False, False, True], transition_rewards=R)
-    D = solve(m).policy().toarray()
+    D = solve(m).policy.toarray()
     np.testing.assert_allclose(D[0], [0.5, 0.5, 0.0], rtol=1e-14)
 
 
@@ -88,7 +88,7 @@ def test_policy_value_equals_V(case):
     sol = solve(case.model, tol=1e-13)
     V_ref = case.V_ref
     live = np.isfinite(V_ref) & ~case.terminal
-    v = ref.policy_evaluation(sol.policy().toarray(), case.P, case.rewards, case.terminal, case.tau, case.R,
+    v = ref.policy_evaluation(sol.policy.toarray(), case.P, case.rewards, case.terminal, case.tau, case.R,
                               states=live)
     np.testing.assert_allclose(v[live], V_ref[live], rtol=1e-8, atol=1e-9)
     np.testing.assert_allclose(v[live], sol.V[live], rtol=1e-8, atol=1e-9)
@@ -97,7 +97,7 @@ def test_policy_value_equals_V(case):
 @given(case=lmdp_cases(neg_inf=False, closed_class=False), eps=st.floats(0.05, 1.0))
 def test_other_policies_are_worse(case, eps):
     """Mixing the optimal policy with P (or taking P itself) never gains and loses somewhere."""
-    pi = solve(case.model, tol=1e-13).policy().toarray()
+    pi = solve(case.model, tol=1e-13).policy.toarray()
     mix = (1 - eps) * pi + eps * case.P
     v = ref.policy_evaluation(mix, case.P, case.rewards, case.terminal, case.tau)
     V = case.V_ref
@@ -111,7 +111,7 @@ def test_other_policies_are_worse(case, eps):
 def test_discounted_policy_value_equals_V(case, gamma):
     sol = solve(case.model, method="newton", discount=gamma, tol=1e-12)
     V = ref.discounted_value_iteration(case.P, case.rewards, case.terminal, gamma, case.tau)
-    D = sol.policy().toarray()
+    D = sol.policy.toarray()
     live = np.isfinite(V) & ~case.terminal
     np.testing.assert_allclose(D[live], expected_policy(case, V, gamma)[live], rtol=1e-8, atol=1e-12)
     v = ref.policy_evaluation(D, case.P, case.rewards, case.terminal, case.tau, states=live, gamma=gamma)
@@ -128,7 +128,7 @@ def test_hand_computed_three_state_policy():
     for method in ("direct", "stable", "newton"):
         sol = solve(m, method=method)
         np.testing.assert_allclose(sol.z, [z0, z1, z2], rtol=1e-12)
-        np.testing.assert_allclose(sol.policy().toarray(), [w / w.sum(), [0, 1, 0], [0, 0, 1]], rtol=1e-12, atol=0)
+        np.testing.assert_allclose(sol.policy.toarray(), [w / w.sum(), [0, 1, 0], [0, 0, 1]], rtol=1e-12, atol=0)
     # the same through controlled_policy with a hand-made log z
     pi = controlled_policy(m, np.log([z0, z1, z2])).toarray()
     np.testing.assert_allclose(pi[0], w / w.sum(), rtol=1e-12)
@@ -143,7 +143,7 @@ def test_hand_computed_policy_with_temperature_and_transition_rewards():
     q0, z1 = np.exp(-0.5), np.exp(0.15)
     z0 = q0 * 0.5 * np.exp(0.25) * z1 / (1 - q0 * 0.5 * np.exp(-0.5))
     w = np.array([0.5 * np.exp(-0.5) * z0, 0.5 * np.exp(0.25) * z1])
-    np.testing.assert_allclose(solve(m).policy().toarray()[0], w / w.sum(), rtol=1e-12)
+    np.testing.assert_allclose(solve(m).policy.toarray()[0], w / w.sum(), rtol=1e-12)
 
 
 # ------------------------------------------------------------------ sampling
@@ -178,7 +178,7 @@ def test_sample_same_seed_same_path(chain_sol):
 
 
 def test_sample_ends_at_a_terminal_following_the_policy(chain_sol):
-    D = chain_sol.policy().toarray()
+    D = chain_sol.policy.toarray()
     term = chain_sol.model.terminal
     for seed in range(20):
         path = chain_sol.sample(15, rng=seed)
@@ -209,7 +209,7 @@ def test_sample_errors(chain_sol):
 def test_first_step_frequencies_match_the_policy():
     P = np.array([[0.1, 0.3, 0.4, 0.2], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
     m = LMDP(P, [-0.5, 0.0, -0.7, -1.5], [False, True, True, True])
-    pi = solve(m).policy()
+    pi = solve(m).policy
     rng = np.random.default_rng(2024)
     k = 4000
     firsts = np.array([sample_trajectory(pi, 0, m.terminal, rng=rng, max_steps=1)[1] for _ in range(k)])
@@ -258,7 +258,7 @@ def test_most_likely_path_through_probability_one_moves_and_edge_cases():
 
 
 def test_most_likely_path_of_a_solved_chain(chain_sol):
-    path = most_likely_path(chain_sol.policy(), 5, chain_sol.model.terminal)
+    path = most_likely_path(chain_sol.policy, 5, chain_sol.model.terminal)
     np.testing.assert_array_equal(path, [5, 4, 3, 2, 1, 0])
 
 
@@ -278,7 +278,7 @@ def test_sample_draws_as_it_goes_and_equals_one_draw(chain_sol):
     max_steps uniforms gives (the chunks continue one stream)."""
     from lmdp import _kernels
 
-    pol = chain_sol.policy()
+    pol = chain_sol.policy
     cum = _kernels.row_cumsum(pol.indptr, pol.data)
     term = chain_sol.model.terminal
     for seed in range(8):
@@ -297,3 +297,10 @@ def test_sample_refuses_a_walk_that_cannot_end_instead_of_filling_memory():
     with pytest.raises(ValueError, match="can never reach a terminal state"):
         sol.sample(0, max_steps=10**12)
     assert len(sol.sample(0, max_steps=1000, rng=0)) == 1001  # a small budget is walked to its end
+
+
+def test_solution_policy_is_an_attribute_and_the_old_call_warns(chain_sol):
+    pol = chain_sol.policy
+    assert sp.issparse(pol) and pol.shape == (30, 30)
+    with pytest.warns(DeprecationWarning, match="policy is an attribute now"):
+        assert chain_sol.policy() is pol

@@ -235,17 +235,23 @@ def test_iteration_limit_and_callback_stop_report_not_converged():
         assert solve(m, method=method, tol=1e-12).converged, method
     calls = []
 
-    def stop(k, value):
-        calls.append((k, value))
+    def stop(progress):
+        calls.append(progress)
         return True
 
     sol = solve(m, method="power", tol=1e-14, callback=stop)
     assert not sol.converged and sol.n_iter == 1
-    assert len(calls) == 1 and calls[0][0] == 1 and calls[0][1] == pytest.approx(sol.trace[0])
+    assert len(calls) == 1 and calls[0].done == 1 and calls[0].value == pytest.approx(sol.trace[0])
+    assert calls[0].stage == "solve" and calls[0].detail == "power"
     # a callback that never stops changes nothing
     seen = []
-    sol = solve(m, method="power", tol=1e-12, callback=lambda k, v: seen.append(k))
+    sol = solve(m, method="power", tol=1e-12, callback=lambda p: seen.append(p.done))
     assert sol.converged and seen == list(range(1, sol.n_iter))
+    # the older two-argument form: (k, value), deprecated
+    old = []
+    with pytest.warns(DeprecationWarning, match="two arguments is deprecated"):
+        solve(m, method="power", tol=1e-12, callback=lambda k, v: old.append((k, v)))
+    assert [k for k, _ in old] == seen
 
 
 def test_krylov_respects_max_iter():
@@ -427,7 +433,7 @@ def test_minus_inf_transition_reward_forbids_the_transition():
     for method in EXACT + ("power", "krylov"):
         sol = solve(m, method=method, tol=1e-13)
         np.testing.assert_allclose(sol.V, [np.log(z0), 1.0, 0.0], rtol=1e-10, err_msg=method)
-        assert solve(m, method=method).policy()[0, 1] == 0.0
+        assert solve(m, method=method).policy[0, 1] == 0.0
 
 
 def test_converged_means_accurate_element_wise():

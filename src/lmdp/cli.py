@@ -147,7 +147,7 @@ def _cmd_show(args) -> int:
     grid, model, sol = _solve_grid(args)
     targets = np.zeros(model.n_states, dtype=bool)
     targets[grid.goals] = True
-    path = most_likely_path(sol.policy(), grid.start, targets)
+    path = most_likely_path(sol.policy, grid.start, targets)
     print(grid.render(path=path))
     reached = bool(targets[path[-1]])
     print(f"most likely path: {len(path) - 1} steps, {'reaches the goal' if reached else 'does not reach the goal'}")

@@ -190,9 +190,13 @@ class HierarchyRun:
     total_reward : float
         Sum of the base rewards along the trajectory (the final state's reward included).
     reached_goal : bool
-        Whether the episode ended in a terminal state with a finite reward.
+        Whether the episode ended in a terminal state with a finite reward (a goal, not a
+        hole of reward ``-inf``).
     steps : int
     seconds : float
+    reached_terminal : bool
+        Whether the episode ended in a terminal state at all (not at ``max_steps``); the same
+        name as :attr:`lmdp.QLearningResult.reached_terminal`.
     """
 
     trajectory: np.ndarray = field(repr=False)
@@ -201,6 +205,7 @@ class HierarchyRun:
     reached_goal: bool
     steps: int
     seconds: float
+    reached_terminal: bool = False
 
 
 class _Hierarchy:
@@ -306,7 +311,8 @@ class _Hierarchy:
         end = int(traj[-1])
         total = float(np.sum(base.rewards[traj]))
         reached = bool(base.terminal[end] and base.rewards[end] > -np.inf)
-        return HierarchyRun(traj, events, total, reached, steps, time.perf_counter() - t0)
+        return HierarchyRun(traj, events, total, reached, steps, time.perf_counter() - t0,
+                            reached_terminal=bool(base.terminal[end]))
 
     def _episode(self, r_T: np.ndarray, state: int, rng: np.random.Generator, max_steps: int):
         """``(trajectory, events, steps)`` of one episode (the inputs checked)."""
@@ -474,7 +480,7 @@ class HierarchicalLMDP(_Hierarchy):
         base = self.base
         r_S = [np.full(layer.n_subtasks, self.initial_subtask_reward) for layer in self.layers]
         sol = self._solve_layer(0, r_T, r_S[0])
-        pi = sol.policy()
+        pi = sol.policy
         traj = [state]
         events = []
         visited = np.zeros(self.layers[0].n_subtasks, dtype=bool)
@@ -495,7 +501,7 @@ class HierarchicalLMDP(_Hierarchy):
             r_S[0] = self._subtask_rewards(0, k, r_T, r_S)
             if self.forget_visited:
                 r_S[0][visited] = -np.inf
-            pi = self._solve_layer(0, r_T, r_S[0]).policy()
+            pi = self._solve_layer(0, r_T, r_S[0]).policy
         return traj, events, steps
 
 

@@ -524,7 +524,7 @@ def expected_displacement(grid: GridWorld, policy: Solution | sp.spmatrix) -> np
     ----------
     grid : GridWorld
     policy : scipy.sparse matrix or Solution
-        Row-stochastic transitions over the grid's states (e.g. ``Solution.policy()``).
+        Row-stochastic transitions over the grid's states (e.g. ``Solution.policy``).
 
     Returns
     -------
@@ -538,7 +538,7 @@ def expected_displacement(grid: GridWorld, policy: Solution | sp.spmatrix) -> np
     >>> expected_displacement(grid, lmdp.solve(grid.to_lmdp())).round(2).tolist()
     [[0.0, 0.82], [0.0, 0.82], [0.0, 0.0]]
     """
-    pi = policy.policy() if hasattr(policy, "policy") else policy
+    pi = policy.policy if hasattr(policy, "policy") else policy
     rc = _state_cells(grid).astype(float)
     if pi.shape != (grid.n_states, grid.n_states):
         raise ValueError(f"policy must be {grid.n_states} x {grid.n_states}, got {pi.shape}")

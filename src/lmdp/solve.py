@@ -54,6 +54,7 @@ import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike
 
 from . import _kernels
+from ._callbacks import notifier
 from ._logspace import inverse_index
 from .model import LMDP
 from ._positive import SlowWatch, solve_positive_system, sweep_budget
@@ -81,6 +82,19 @@ ROUNDING = 64 * np.finfo(np.float64).eps
 _LOG_Z_FLOOR = -700.0
 
 Callback = Callable[[int, float], "bool | None"]
+
+
+class PolicyMatrix(sp.csr_matrix):
+    """A controlled policy as a CSR matrix (rows: from-states), :attr:`Solution.policy`.
+
+    Calling it, as the older method ``Solution.policy`` was called, returns it with a
+    DeprecationWarning.
+    """
+
+    def __call__(self) -> PolicyMatrix:
+        warnings.warn("Solution.policy is an attribute now: use solution.policy, not solution.policy",
+                      DeprecationWarning, stacklevel=2)
+        return self
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,13 +222,18 @@ class Solution:
         return self.V / self.model.temperature
 
     @cached_property
-    def _policy(self) -> sp.csr_matrix:
-        gamma = 1.0 if self.discount is None else self.discount
-        return controlled_policy(self.model, self.log_z, gamma=gamma)
+    def policy(self) -> PolicyMatrix:
+        """Optimal controlled transitions (3.1.13) as CSR with ``P``'s sparsity pattern.
 
-    def policy(self) -> sp.csr_matrix:
-        """Optimal controlled transitions (3.1.13) as CSR with ``P``'s sparsity pattern."""
-        return self._policy
+        An attribute, like the ``policy`` of every other result (computed on first use). The
+        older call ``solution.policy`` still works, with a DeprecationWarning.
+        """
+        gamma = 1.0 if self.discount is None else self.discount
+        return PolicyMatrix(controlled_policy(self.model, self.log_z, gamma=gamma))
+
+    @property
+    def _policy(self) -> sp.csr_matrix:
+        return self.policy
 
     def sample(self, start: int, *, rng: RngLike = None, max_steps: int = 10_000) -> np.ndarray:
         """Sample a trajectory of the optimal policy (3.1.13) from ``start`` until a terminal state.
@@ -573,10 +592,12 @@ def solve(
     max_iter : int, optional
         Most iterations (method-specific default).
     callback : callable, optional
-        ``callback(k, value)`` after iteration ``k`` with the method's convergence measure;
-        returning True stops the iteration (the result then says ``converged=False``), except
-        for ``krylov``, whose SciPy loop cannot be stopped from inside. ``stable`` reports every
-        10 sweeps.
+        ``callback(progress)`` with an :class:`lmdp.Progress` (stage ``"solve"``, ``done`` the
+        iterations so far, ``total`` the iteration limit, ``value`` the method's convergence
+        measure, ``detail`` the method) after each iteration; returning True stops the
+        iteration (the result then says ``converged=False``), except for ``krylov``, whose SciPy
+        loop cannot be stopped from inside. ``stable`` reports every 10 sweeps. The older
+        ``callback(k, value)`` still works, with a DeprecationWarning.
     discount : float, optional
         Solve the discounted form ``z = Q P z^gamma`` (3.1.22) with ``0 < gamma < 1``.
 
@@ -631,6 +652,10 @@ def solve(
     if max_iter is not None and (int(max_iter) != max_iter or max_iter < 1):
         raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
     t0 = time.perf_counter()
+    if callback is not None:  # the methods call cb(k, value): one Progress protocol for the user
+        limit = None if max_iter is None else int(max_iter)
+        notify = notifier(callback, "solve", legacy="value", detail=method)
+        callback = lambda k, value: notify(k, limit, value)  # noqa: E731
     if method == "auto" and discount is None:
         chosen, raw = _auto(model, tol=tol, max_iter=None if max_iter is None else int(max_iter), callback=callback)
     else:

@@ -187,7 +187,7 @@ def test_optimal_policy_earns_the_solved_value(make, episodes):
     env = make()
     model = env.model
     sol = lmdp.solve(model)
-    policy = sol.policy()
+    policy = sol.policy
     actions: dict[int, np.ndarray] = {}
     start = env.reset(seed=12345)[0]
     v0 = sol.V[start]
@@ -247,7 +247,7 @@ def test_to_action_from_policy_rows_and_vectors():
     model = GridWorld.named("tiny", hole_reward=-1000.0).to_lmdp()
     env = LMDPEnv(model, start=0)
     env.reset()
-    policy = lmdp.solve(model).policy()
+    policy = lmdp.solve(model).policy
     a = env.to_action(policy[0])
     assert a.shape == (env.width,) and a in env.action_space
     np.testing.assert_allclose(a[:3], policy[0].data)

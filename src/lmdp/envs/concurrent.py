@@ -143,7 +143,7 @@ class LMDPEnv(gym.Env):
     >>> obs, reward, terminated, truncated, info = env.step([0.0, 1.0, 0.0, 0.0])  # surely right
     >>> obs, round(reward, 4), round(float(-1 - np.log(3)), 4)
     (1, -2.0986, -2.0986)
-    >>> policy = lmdp.solve(model).policy()
+    >>> policy = lmdp.solve(model).policy
     >>> action = env.to_action(policy[obs])  # the optimal u(.|s) as an action
     >>> bool(np.isclose(action[info["action_mask"]].sum(), 1.0))
     True
@@ -213,7 +213,7 @@ class LMDPEnv(gym.Env):
         ----------
         distribution : array_like of shape (n_states,) or scipy.sparse matrix of shape (1, n_states)
             Non-negative weights of the next states (normalised here), e.g. ``policy[s]`` for
-            ``policy = solution.policy()``. Weights outside the passive support of ``state``
+            ``policy = solution.policy``. Weights outside the passive support of ``state``
             must be 0.
         state : int, optional
             Default: the current state.
