@@ -50,3 +50,11 @@ def test_segment_max_and_inverse_index():
     assert segment_max(np.array([1.0, 5.0, -2.0]), np.array([0, 0, 2]), 3).tolist() == [5.0, -np.inf, -2.0]
     pos = inverse_index(np.array([4, 1]), 6)
     assert pos.tolist() == [-1, 1, -1, -1, 0, -1] and pos.dtype == np.int64
+
+
+def test_segment_logsumexp_keeps_further_axes():
+    v = np.array([[0.0, -np.inf], [1.0, 2.0], [-np.inf, -np.inf]])
+    got = segment_logsumexp(v, np.array([0, 0, 2]), 3)
+    assert got.shape == (3, 2)
+    np.testing.assert_allclose(got[0], [logsumexp([0.0, 1.0]), 2.0])
+    assert np.all(got[1] == -np.inf) and np.all(got[2] == -np.inf)

@@ -13,8 +13,9 @@ __all__ = ["segment_logsumexp", "segment_max", "inverse_index"]
 
 
 def segment_max(values: np.ndarray, segments: np.ndarray, n: int) -> np.ndarray:
-    """``out[k] = max(values[segments == k])``, ``-inf`` for an empty group."""
-    out = np.full(n, -np.inf)
+    """``out[k] = max(values[segments == k])`` along the first axis (``values`` may have more
+    axes: one group per row of ``segments``), ``-inf`` for an empty group."""
+    out = np.full((n,) + np.shape(values)[1:], -np.inf)
     if values.size:
         np.maximum.at(out, segments, values)
     return out
@@ -22,7 +23,8 @@ def segment_max(values: np.ndarray, segments: np.ndarray, n: int) -> np.ndarray:
 
 def segment_logsumexp(values: np.ndarray, segments: np.ndarray, n: int, *,
                       weights: np.ndarray | None = None) -> np.ndarray:
-    """``out[k] = log(sum_{i: segments[i] = k} weights_i exp(values_i))`` for ``k < n``.
+    """``out[k] = log(sum_{i: segments[i] = k} weights_i exp(values_i))`` for ``k < n``, along
+    the first axis of ``values`` (further axes are kept: columns summed separately).
 
     Groups with no term, or only ``-inf`` terms (or zero weights), give ``-inf`` exactly; no
     warning is raised and nothing over- or underflows (each group is shifted by its maximum).
@@ -32,7 +34,7 @@ def segment_logsumexp(values: np.ndarray, segments: np.ndarray, n: int, *,
     segments = np.asarray(segments)
     mx = segment_max(values, segments, n)
     fin = np.isfinite(mx)
-    acc = np.zeros(n)
+    acc = np.zeros(mx.shape)
     if values.size:
         shift = np.where(fin, mx, 0.0)[segments]
         with np.errstate(invalid="ignore", under="ignore"):
@@ -41,7 +43,7 @@ def segment_logsumexp(values: np.ndarray, segments: np.ndarray, n: int, *,
         if weights is not None:
             terms = terms * np.asarray(weights, dtype=np.float64)
         np.add.at(acc, segments, terms)
-    out = np.full(n, -np.inf)
+    out = np.full(mx.shape, -np.inf)
     ok = fin & (acc > 0)
     out[ok] = mx[ok] + np.log(acc[ok])
     return out

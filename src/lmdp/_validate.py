@@ -123,22 +123,26 @@ def positions(P: sp.csr_matrix, S: sp.csr_matrix) -> tuple[np.ndarray, np.ndarra
     return posc, np.asarray(found, dtype=bool)
 
 
-def check_number(name: str, v, lo: float, hi: float, *, lo_open: bool = False) -> float:
+def check_number(name: str, v, lo: float, hi: float, *, lo_open: bool = False, kind: str = "a number",
+                 rule: str | None = None) -> float:
     """``v`` as a float in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``).
 
     What ``float`` does not take (None, a list) and a bool are a TypeError naming it; a string
     that is not a number, a number out of the interval or NaN a ValueError (as ``float("x")``).
+    The messages say "``name`` must be ``kind``" (a wrong type) and "``name`` must be ``rule``"
+    (out of range; default "in [lo, hi]").
     """
     if isinstance(v, (bool, np.bool_)):
-        raise TypeError(f"{name} must be a number, got {v!r}")
+        raise TypeError(f"{name} must be {kind}, got {v!r}")
     try:
         x = float(v)
     except TypeError:
-        raise TypeError(f"{name} must be a number, got {v!r} ({type(v).__name__})") from None
+        raise TypeError(f"{name} must be {kind}, got {v!r} ({type(v).__name__})") from None
     except ValueError:
-        raise ValueError(f"{name} must be a number, got {v!r}") from None
+        raise ValueError(f"{name} must be {kind}, got {v!r}") from None
     if not (lo < x <= hi if lo_open else lo <= x <= hi):
-        raise ValueError(f"{name} must be in {'(' if lo_open else '['}{lo}, {hi}], got {v!r}")
+        shown = rule if rule is not None else f"in {'(' if lo_open else '['}{lo}, {hi}]"
+        raise ValueError(f"{name} must be {shown}, got {v!r}")
     return x
 
 

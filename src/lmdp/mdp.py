@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from numpy.typing import ArrayLike
 
 from ._validate import as_csr as _as_csr
-from ._validate import check_mask, check_stochastic, input_eps, positions as _positions
+from ._validate import check_mask, check_number, check_stochastic, input_eps, positions as _positions
 from ._validate import first as _first
 
 __all__ = ["MDP"]
@@ -110,17 +110,8 @@ class MDP:
 
     @staticmethod
     def _check_discount(discount) -> float:
-        if isinstance(discount, (bool, np.bool_)):
-            raise TypeError(f"discount must be a number in (0, 1], got {discount!r}")
-        try:
-            g = float(discount)
-        except TypeError:
-            raise TypeError(f"discount must be a number in (0, 1], got {discount!r}") from None
-        except ValueError:
-            raise ValueError(f"discount must be a number in (0, 1], got {discount!r}") from None
-        if not 0.0 < g <= 1.0:
-            raise ValueError(f"discount must be in (0, 1], got {discount!r}")
-        return g
+        return check_number("discount", discount, 0.0, 1.0, lo_open=True, kind="a number in (0, 1]",
+                            rule="in (0, 1]")
 
     def _check_R(self, R, mats: list[sp.csr_matrix]) -> np.ndarray:
         S, A = self.n_states, self.n_actions

@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike
 
 from ._logspace import inverse_index, segment_logsumexp
 from ._validate import as_csr as _as_csr
-from ._validate import check_mask, check_stochastic, input_eps, positions as _positions
+from ._validate import check_mask, check_number, check_stochastic, input_eps, positions as _positions
 from ._validate import first as _first
 
 __all__ = ["LMDP"]
@@ -136,15 +136,9 @@ class LMDP:
     # ------------------------------------------------------------------ validation
     @staticmethod
     def _check_temperature(temperature) -> float:
-        if isinstance(temperature, (bool, np.bool_)):
-            raise TypeError(f"temperature must be a positive number, got {temperature!r}")
-        try:
-            t = float(temperature)
-        except TypeError:
-            raise TypeError(f"temperature must be a positive number, got {temperature!r}") from None
-        except ValueError:
-            raise ValueError(f"temperature must be a positive number, got {temperature!r}") from None
-        if not np.isfinite(t) or t <= 0:
+        t = check_number("temperature", temperature, 0.0, np.inf, lo_open=True, kind="a positive number",
+                         rule="a positive finite number")
+        if not np.isfinite(t):
             raise ValueError(f"temperature must be a positive finite number, got {temperature!r}")
         return t
 

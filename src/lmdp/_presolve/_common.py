@@ -7,6 +7,8 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
+from .._logspace import segment_logsumexp
+
 from ..model import LMDP
 
 #: ``notify(done, total)`` as blocks of basis columns finish, or None (then the solves need no blocks).
@@ -60,16 +62,7 @@ def log_rhs(model: LMDP, Q_T: np.ndarray | None) -> np.ndarray:
     with np.errstate(divide="ignore"):
         logQ = np.log(Q_T)  # (nT, K)
     vals = e.logc[:, None] + logQ[e.cols]  # (edges, K)
-    if vals.size:
-        mx = np.full_like(out, -np.inf)
-        np.maximum.at(mx, r, vals)
-        acc = np.zeros_like(out)
-        with np.errstate(invalid="ignore"):
-            np.add.at(acc, r, np.where(np.isfinite(vals), np.exp(vals - mx[r]), 0.0))
-        fin = np.isfinite(mx)
-        with np.errstate(divide="ignore"):
-            out[fin] = mx[fin] + np.log(acc[fin])
-    return out
+    return segment_logsumexp(vals, r, s.logb.size)
 
 
 def sources(model: LMDP, Q_T: np.ndarray | None, logB: np.ndarray | None = None):

@@ -18,6 +18,7 @@ from .options import Option, SMDPResult, build_options, smdp_q_learning
 from .qlearning import QLearningResult, q_learning, q_learning_returns, q_update
 from .taskgraph import TAXI_NODES, Hierarchy, taxi_hierarchy
 from .zlearning import LearningCurve, ZLearningResult, log_z_update, z_learning, z_update
+from ._moved import module_getattr
 
 __all__ = [
     "FlatQResult",
@@ -48,15 +49,9 @@ __all__ = [
 ]
 
 #: Names that moved to lmdp.experiments (importable here with a DeprecationWarning).
-_MOVED = {
+__getattr__ = module_getattr(__name__, {
     "QLearningComparison": "lmdp.experiments.z_vs_q",
     "compare_with_q_learning": "lmdp.experiments.z_vs_q",
     "ThroughputCurves": "lmdp.experiments.taxi",
     "throughput_curves": "lmdp.experiments.taxi",
-}
-
-
-def __getattr__(name: str):
-    from ._moved import moved
-
-    return moved(__name__, name, _MOVED)
+})

@@ -32,6 +32,7 @@ from ._env import epsilon_greedy_params, learner_rng
 from ._episodes import EpisodeLog, taxi_episodes
 from ._rng import uniform
 from .taskgraph import TAXI_NODES, Hierarchy, taxi_hierarchy  # noqa: F401 - importable here as before
+from ._moved import module_getattr
 
 __all__ = [
     "MaxQResult",
@@ -43,18 +44,12 @@ __all__ = [
 ]
 
 #: Names that moved, and where to (importable here with a DeprecationWarning).
-_MOVED = {
+__getattr__ = module_getattr(__name__, {
     "FlatQResult": "lmdp.learning.flatq",
     "flat_q_learning": "lmdp.learning.flatq",
     "ThroughputCurves": "lmdp.experiments.taxi",
     "throughput_curves": "lmdp.experiments.taxi",
-}
-
-
-def __getattr__(name: str):
-    from ._moved import moved
-
-    return moved(__name__, name, _MOVED)
+})
 
 # ============================================================================ the tables
 @dataclass(frozen=True, eq=False)

@@ -55,6 +55,7 @@ from .._callbacks import Callback, notifier
 from .._validate import RngLike, check_count, check_state
 from ._env import learner_rng, sample_row
 from ._rng import new_state, uniform
+from ._moved import module_getattr
 
 if TYPE_CHECKING:
     from ..domains.gridworld import GridWorld
@@ -72,16 +73,10 @@ __all__ = [
 ]
 
 #: Names that moved, and where to (importable here with a DeprecationWarning).
-_MOVED = {
+__getattr__ = module_getattr(__name__, {
     "QLearningComparison": "lmdp.experiments.z_vs_q",
     "compare_with_q_learning": "lmdp.experiments.z_vs_q",
-}
-
-
-def __getattr__(name: str):
-    from ._moved import moved
-
-    return moved(__name__, name, _MOVED)
+})
 
 #: Where the next state comes from.
 SAMPLINGS = ("passive", "greedy")
