@@ -242,3 +242,13 @@ def test_rst_roles_become_links_or_code():
     assert "[`lmdp.solve`][lmdp.solve.solve]" in out
     assert "[`LMDP`][lmdp.model.LMDP]" in out
     assert "`_private`" in out and out.endswith("literal:")
+
+
+@pytest.mark.slow
+def test_every_readme_example_runs(tmp_path):
+    """Every python block of the README, in order, in one fresh interpreter."""
+    pytest.importorskip("matplotlib")
+    blocks = CODE.findall((ROOT / "README.md").read_text(encoding="utf-8"))
+    assert len(blocks) >= 3
+    done = _run("\n".join(blocks), tmp_path)
+    assert done.returncode == 0, done.stderr
