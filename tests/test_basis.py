@@ -81,8 +81,10 @@ def test_presolve_checks_its_inputs(model):
         presolve(GridWorld.named("paper"))
     with pytest.raises(ValueError, match="tol"):
         presolve(model, tol=0)
-    with pytest.raises(ValueError, match="workers"):
+    with pytest.raises(TypeError, match="workers"):
         presolve(model, workers=1.5)
+    with pytest.raises(ValueError, match="workers"):
+        presolve(model, workers=0)
     with pytest.raises(ValueError, match="non-negative"):
         presolve(model, Q_T=-np.ones((model.T.size, 1)))
     no_exit = lmdp.LMDP(np.full((2, 2), 0.5), -np.ones(2), [False, False])

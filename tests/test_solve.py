@@ -378,9 +378,15 @@ def test_unknown_method(small, method):
         solve(small, method=method)
 
 
-@pytest.mark.parametrize("tol", [0, 0.0, -1e-6, np.nan, np.inf, "1e-6", None])
+@pytest.mark.parametrize("tol", [0, 0.0, -1e-6, np.nan, np.inf])
 def test_bad_tol(small, tol):
-    with pytest.raises(ValueError, match="tol must be a positive number"):
+    with pytest.raises(ValueError, match="tol must be a positive"):
+        solve(small, tol=tol)
+
+
+@pytest.mark.parametrize("tol", ["1e-6", None, True, [1e-6]])
+def test_tol_of_a_wrong_type(small, tol):
+    with pytest.raises(TypeError, match="tol must be a positive number"):
         solve(small, tol=tol)
 
 
@@ -396,9 +402,9 @@ def test_method_incompatible_with_discount(small, method):
         solve(small, method=method, discount=0.9)
 
 
-@pytest.mark.parametrize("max_iter", [0, -1, 1.5])
-def test_bad_max_iter(small, max_iter):
-    with pytest.raises(ValueError, match="max_iter must be a positive integer"):
+@pytest.mark.parametrize("max_iter, error", [(0, ValueError), (-1, ValueError), (1.5, TypeError), (3.0, TypeError)])
+def test_bad_max_iter(small, max_iter, error):
+    with pytest.raises(error, match="max_iter must be an integer >= 1"):
         solve(small, method="power", max_iter=max_iter)
 
 

@@ -158,6 +158,15 @@ def check_mdp(mdp, what: str):
     return mdp
 
 
+def check_tol(name: str, v) -> float:
+    """``v`` as a positive finite float: a bool or a non-number is a TypeError, a number that
+    is not positive and finite (0, -1, NaN, inf) or a string that is no number a ValueError."""
+    x = check_number(name, v, 0.0, np.inf, lo_open=True, kind="a positive number", rule="a positive number")
+    if not np.isfinite(x):
+        raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+    return x
+
+
 def check_count(name: str, v, lo: int) -> int:
     """``v`` as an int ``>= lo``: not an integer type (a float, even ``2.0``, a bool) is a
     TypeError naming it, an integer below ``lo`` a ValueError."""

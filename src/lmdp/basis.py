@@ -39,6 +39,7 @@ import scipy.sparse as sp
 
 from ._callbacks import notifier
 from ._presolve import Exact, OnDask, Truncated
+from ._validate import check_count, check_tol
 from .model import LMDP
 
 __all__ = ["Basis", "Exact", "OnDask", "SparseLogBasis", "Truncated", "presolve"]
@@ -394,10 +395,11 @@ def presolve_with(model: LMDP, strategy: Strategy, *, Q_T=None, tol: float = 1e-
     if not isinstance(strategy, (Exact, Truncated, OnDask)):
         raise TypeError(f"strategy must be lmdp.Exact(), lmdp.Truncated(...) or lmdp.OnDask(client), "
                         f"got {type(strategy).__name__}")
-    if isinstance(tol, (bool, np.bool_, str)) or not (np.isfinite(tol) and tol > 0):
-        raise ValueError(f"tol must be a positive number, got {tol!r}")
-    if workers is not None and (isinstance(workers, (bool, np.bool_)) or int(workers) != workers or workers < 1):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if isinstance(tol, str):
+        raise TypeError(f"tol must be a positive number, got {tol!r} (str)")
+    check_tol("tol", tol)
+    if workers is not None:
+        check_count("workers", workers, 1)
     t0 = time.perf_counter()
     raw = strategy._solve(model, Q, tol=float(tol), workers=workers, notify=notify)
     log_Z = raw.log_X

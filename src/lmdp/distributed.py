@@ -32,6 +32,7 @@ __all__ = ["PresolveError", "cluster", "solve_basis_on"]
 
 
 from .errors import PresolveError  # noqa: E402,F401  (defined in lmdp.errors)
+from ._validate import check_count
 
 
 def _import_distributed():
@@ -66,8 +67,7 @@ def cluster(workers: int | None = None, scheduler: str | None = None, *, threads
         with client:
             yield client
         return
-    if int(workers) != workers or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    workers = check_count("workers", workers, 1)
     with distributed.LocalCluster(n_workers=int(workers), threads_per_worker=threads_per_worker, processes=True,
                                   host="127.0.0.1", dashboard_address=":0") as lc, distributed.Client(lc) as client:
         yield client

@@ -567,9 +567,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
         self.base = base
         self.grid = grid
         self.sites = np.asarray(sites, dtype=np.int64)
-        if isinstance(radius, (bool, np.bool_)) or int(radius) != radius or radius < 1:
-            raise ValueError(f"radius must be a positive integer, got {radius!r}")
-        self.radius = int(radius)
+        self.radius = check_count("radius", radius, 1)
         self.aug = augment(base, self.sites, exit_probability=exit_probability)
         self.basis: Basis | None = None
         self.presolve_seconds: float | None = None

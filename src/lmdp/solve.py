@@ -58,7 +58,7 @@ from ._callbacks import notifier
 from ._logspace import inverse_index
 from .model import LMDP
 from ._positive import SlowWatch, solve_positive_system, sweep_budget
-from ._validate import RngLike
+from ._validate import RngLike, check_count, check_tol
 from .policy import controlled_policy, sample_trajectory
 
 __all__ = ["Solution", "solve", "METHODS"]
@@ -635,10 +635,9 @@ def solve(
         raise TypeError(f"model must be an lmdp.LMDP, got {type(model).__name__} (build one with lmdp.LMDP(P, ...))")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    if isinstance(tol, (bool, np.bool_, str)) or not isinstance(tol, (int, float, np.integer, np.floating)) \
-            or not (np.isfinite(tol) and tol > 0):
-        raise ValueError(f"tol must be a positive number, got {tol!r}")
-    tol = float(tol)
+    if isinstance(tol, str):
+        raise TypeError(f"tol must be a positive number, got {tol!r} (str)")
+    tol = check_tol("tol", tol)
     gamma = 1.0
     if discount is not None:
         try:
@@ -649,8 +648,8 @@ def solve(
             raise ValueError(f"discount must be in (0, 1), got {discount!r}")
         if method not in ("auto", "newton", "power"):
             raise ValueError(f"method {method!r} solves the first-exit problem only; use 'newton' or 'power' with discount")
-    if max_iter is not None and (int(max_iter) != max_iter or max_iter < 1):
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    if max_iter is not None:
+        max_iter = check_count("max_iter", max_iter, 1)
     t0 = time.perf_counter()
     if callback is not None:  # the methods call cb(k, value): one Progress protocol for the user
         limit = None if max_iter is None else int(max_iter)

@@ -28,7 +28,7 @@ import numpy as np
 
 from .._callbacks import Callback, notifier
 from .._files import atomic_folder, atomic_write_text, check_folder_destination
-from .._validate import RngLike, resolve_rng, rng_or_seed, seed_of
+from .._validate import RngLike, check_count, resolve_rng, rng_or_seed, seed_of
 from ..convergence import convergence_rate
 from ..domains import GridWorld
 from ..hierarchy import HierarchicalLMDP
@@ -128,8 +128,7 @@ def run_paper(out_dir: str | os.PathLike = "results", *, runs: int = 100, rng: R
         warnings.warn("run_paper: progress=(method, i, runs) is deprecated, use callback= (an lmdp.Progress: stage "
                       "'paper', detail the method)", DeprecationWarning, stacklevel=2)
     notify = {m: notifier(callback, "paper", detail=m) for m in ESSAY_SECONDS}
-    if int(runs) != runs or runs < 1:
-        raise ValueError(f"runs must be a positive integer, got {runs!r}")
+    runs = check_count("runs", runs, 1)
     seed = _first_seed(rng)
     t_all = time.perf_counter()
     out = Path(out_dir)
