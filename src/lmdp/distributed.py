@@ -21,12 +21,18 @@ from __future__ import annotations
 
 import contextlib
 import uuid
+from collections.abc import Iterator
 from concurrent.futures import CancelledError
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from ._positive import BasisSolution, solve_basis
+
+if TYPE_CHECKING:  # annotations only: importing lmdp.distributed does not import Dask
+    from distributed import Client
+
+    from .model import LogSystem
 
 __all__ = ["PresolveError", "cluster", "solve_basis_on"]
 
@@ -45,12 +51,27 @@ def _import_distributed():
 
 @contextlib.contextmanager
 def cluster(workers: int | None = None, scheduler: str | None = None, *, threads_per_worker: int = 1,
-            timeout: float = 10.0):
+            timeout: float = 10.0) -> Iterator[Client | None]:
     """A Dask client: a new ``LocalCluster`` of ``workers`` processes on loopback, or the
     scheduler at ``scheduler`` (an address such as ``tcp://10.0.0.5:8786``, reached within
     ``timeout`` seconds); closed on exit.
 
-    Yields None when neither is given (run serially).
+    Parameters
+    ----------
+    workers : int, optional
+        Worker processes of a new ``LocalCluster`` on loopback (one thread each by default).
+    scheduler : str, optional
+        Address of a running scheduler to connect to instead. Give ``workers`` or
+        ``scheduler``, not both.
+    threads_per_worker : int, optional
+        Threads of each worker of a new ``LocalCluster``. Default 1.
+    timeout : float, optional
+        Seconds to reach ``scheduler`` within. Default 10.
+
+    Yields
+    ------
+    distributed.Client or None
+        The client, or None when neither ``workers`` nor ``scheduler`` is given (run serially).
     """
     if workers is not None and scheduler is not None:
         raise ValueError("give either workers (a local cluster) or scheduler (an existing one), not both")
@@ -98,7 +119,8 @@ def _block_array(res: BasisSolution) -> np.ndarray:
     return res.log_X
 
 
-def solve_basis_on(client, s, src_ptr, src_rows, src_logb, *, tol: float, max_hops: int | None = None,
+def solve_basis_on(client: Client, s: LogSystem, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndarray,
+                   *, tol: float, max_hops: int | None = None,
                    floor: np.ndarray | None = None, dense: bool = True, blocks: int | None = None,
                    keep: str = "gather", callback: Callable[[int, int], None] | None = None) -> BasisSolution:
     """:func:`lmdp._positive.solve_basis` with the basis columns split over a Dask cluster.

@@ -59,7 +59,20 @@ class FiniteHorizonSolution:
         return controlled_policy(self.model, self.V[t + 1] / self.model.temperature)
 
     def sample(self, start: int, *, rng: RngLike = None) -> np.ndarray:
-        """Sample ``start, s_1, ..., s_k`` following ``pi_t``; stops at a terminal state or at ``horizon``."""
+        """Sample ``start, s_1, ..., s_k`` following ``pi_t``; stops at a terminal state or at ``horizon``.
+
+        Parameters
+        ----------
+        start : int
+            First state (at time 0).
+        rng : numpy.random.Generator, int or None
+            Source of randomness (``numpy.random.default_rng(rng)``).
+
+        Returns
+        -------
+        ndarray of int
+            The visited states, ``start`` first: at most ``horizon + 1`` of them.
+        """
         from .policy import sample_trajectory
 
         from ._validate import check_state

@@ -149,7 +149,7 @@ from .errors import FormatError  # noqa: E402,F401  (defined in lmdp.errors; lmd
 
 
 # ---------------------------------------------------------------------------- save
-def save(file, obj, *, compressed: bool = True) -> Path:
+def save(file: str | os.PathLike, obj: LMDP | MDP | Solution | Basis | MultitaskLMDP, *, compressed: bool = True) -> Path:
     """Save an LMDP, MDP, Solution, Basis or MultitaskLMDP to a ``.npz`` file, atomically.
 
     Parameters
@@ -390,7 +390,7 @@ def _checksum(meta: dict, arrays: dict[str, np.ndarray]) -> str:
 
 
 # ---------------------------------------------------------------------------- load
-def load(file, *, kind=None):
+def load(file: str | os.PathLike, *, kind: str | type | None = None) -> LMDP | MDP | Solution | Basis | MultitaskLMDP:
     """Load what :func:`save` wrote, validating the file and the object.
 
     Parameters

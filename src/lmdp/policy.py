@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 
 from . import _kernels
 from ._validate import RngLike, check_count, check_state
@@ -106,11 +107,20 @@ def _check_walk_can_end(policy: sp.csr_matrix, start: int, stop: np.ndarray, max
         )
 
 
-def most_likely_path(policy: sp.csr_matrix, start: int, targets: np.ndarray) -> np.ndarray:
+def most_likely_path(policy: sp.csr_matrix, start: int, targets: ArrayLike) -> np.ndarray:
     """The single most probable trajectory from ``start`` into any state of ``targets``.
 
     Maximises the product of ``policy`` entries along the path (Dijkstra on ``-log pi``);
     self-loops never help and are ignored.
+
+    Parameters
+    ----------
+    policy : scipy.sparse.csr_matrix
+        Transition matrix to follow, rows = from-state (e.g. :meth:`lmdp.Solution.policy`).
+    start : int
+        First state.
+    targets : array_like of bool, shape (n_states,)
+        The states to reach (e.g. the model's ``terminal`` mask).
 
     Returns
     -------

@@ -10,12 +10,15 @@ with it.
 
 from __future__ import annotations
 
+from os import PathLike
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import scipy.sparse as sp
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
+from numpy.typing import ArrayLike
 
 from .._validate import positions
 from ..domains.gridworld import GridWorld
@@ -206,7 +209,7 @@ class LMDPEnv(gym.Env):
         lo, hi = self._indptr[s], self._indptr[s + 1]
         return self._indices[lo:hi].astype(np.int64), self._p[lo:hi].copy()
 
-    def to_action(self, distribution, state: int | None = None) -> np.ndarray:
+    def to_action(self, distribution: ArrayLike | sp.spmatrix | sp.sparray, state: int | None = None) -> np.ndarray:
         """The action that chooses ``distribution`` as the next-state distribution of ``state``.
 
         Parameters
@@ -303,7 +306,7 @@ class LMDPEnv(gym.Env):
         return w / top  # no overflow in the sum below
 
     # ------------------------------------------------------------------ the gymnasium API
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[int, dict[str, Any]]:
         """Start an episode.
 
         Parameters
@@ -323,7 +326,7 @@ class LMDPEnv(gym.Env):
         self._state = s
         return s, self._info(s)
 
-    def step(self, action):
+    def step(self, action: ArrayLike) -> tuple[int, float, bool, bool, dict[str, Any]]:
         """Move to a next state drawn from the chosen distribution.
 
         Parameters
@@ -383,7 +386,7 @@ class LMDPEnv(gym.Env):
         info.update(kl=kl, log_ratio=float(log_u[k] - log_p[k]))
         return s2, float(reward), terminated, False, info
 
-    def render(self):
+    def render(self) -> str | np.ndarray | None:
         """The current frame for the render mode (None, with a gymnasium warning, without one)."""
         if self.render_mode is None:
             spec = getattr(self.spec, "id", None) or "lmdp/LMDP-v0"
@@ -497,7 +500,7 @@ class GridWorldLMDPEnv(GridFrames, LMDPEnv):
 
     def __init__(
         self,
-        map="paper",
+        map: str | PathLike | GridWorld = "paper",
         *,
         render_mode: str | None = None,
         hole_reward: float = -1000.0,
@@ -505,9 +508,9 @@ class GridWorldLMDPEnv(GridFrames, LMDPEnv):
         goal_reward: float | None = None,
         stay_weight: float | None = None,
         temperature: float | None = None,
-        start=None,
+        start: int | tuple[int, int] | None = None,
         cell_size: int | None = None,
-    ):
+    ) -> None:
         check_render_mode(render_mode, self.metadata)
         self.grid = GridWorld.load(map, step_reward=step_reward, goal_reward=goal_reward, hole_reward=hole_reward,
                              stay_weight=stay_weight, temperature=temperature)

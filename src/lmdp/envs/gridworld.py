@@ -7,6 +7,8 @@ the gymnasium interface (seeding, spaces, rendering, the toy-text ``P`` table).
 from __future__ import annotations
 
 from functools import cached_property
+from os import PathLike
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -152,16 +154,16 @@ class GridWorldEnv(GridFrames, gym.Env):
 
     def __init__(
         self,
-        map="paper",
+        map: str | PathLike | GridWorld = "paper",
         *,
         render_mode: str | None = None,
         slip: float = 0.0,
         hole_penalty: float = -1000.0,
         step_reward: float | None = None,
         goal_reward: float | None = None,
-        start=None,
+        start: int | tuple[int, int] | None = None,
         cell_size: int | None = None,
-    ):
+    ) -> None:
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.grid: GridWorld = GridWorld.load(map, step_reward=step_reward, goal_reward=goal_reward)
         self.mdp: MDP = self.grid.to_mdp(slip=slip, hole_penalty=hole_penalty)
@@ -217,7 +219,7 @@ class GridWorldEnv(GridFrames, gym.Env):
         return self._state
 
     # ------------------------------------------------------------------ the gymnasium API
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[int, dict[str, Any]]:
         """Start an episode.
 
         Parameters
@@ -238,7 +240,7 @@ class GridWorldEnv(GridFrames, gym.Env):
         self.last_action = None
         return s, self._info(s, 1.0)
 
-    def step(self, action):
+    def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
         """Take one of the five actions.
 
         Parameters
@@ -273,7 +275,7 @@ class GridWorldEnv(GridFrames, gym.Env):
         self.last_action = a
         return s, float(self._reward[t]), bool(self._terminal[s]), False, self._info(s, float(self._prob[t]))
 
-    def render(self):
+    def render(self) -> str | np.ndarray | None:
         """The current frame: map text (``ansi``) or an ``(H, W, 3)`` uint8 image (``rgb_array``).
 
         Returns None, with a gymnasium warning, when the environment has no render mode.

@@ -61,6 +61,8 @@ class Hierarchy:
         share the entry (Dietterich's state abstractions). The identity when off.
     abstract : bool
         Whether the state abstractions are on.
+    n_primitive : int
+        Number of primitive actions (nodes ``0 .. n_primitive - 1``); Taxi's six by default.
     """
 
     names: tuple
