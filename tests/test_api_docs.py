@@ -36,28 +36,7 @@ import lmdp
 # ``test_allow_list_has_no_stale_entries`` fails on an entry that passes, so this only shrinks);
 # the list is to end empty.
 TO_BE_ANNOTATED = frozenset({
-    # lmdp.basis
-    "lmdp.basis.SparseLogBasis.from_csc",  # col_ptr, rows, vals, shape unannotated; no Parameters
-    "lmdp.basis.SparseLogBasis.row_reduce",  # ufunc unannotated; no Parameters
-    "lmdp.basis.SparseLogBasis.signed_logsumexp",  # no Parameters
-    "lmdp.basis.presolve",  # Q_T, callback unannotated
-    # lmdp.hierarchy
-    "lmdp.hierarchy.HierarchicalLMDP.__init__",  # sites, grid unannotated
-    "lmdp.hierarchy.HierarchicalLMDP.from_grid",  # grid, subtasks unannotated
-    "lmdp.hierarchy.LocalHierarchicalLMDP.__init__",  # sites, grid unannotated
-    "lmdp.hierarchy.LocalHierarchicalLMDP.from_grid",  # grid unannotated; no Parameters
-    "lmdp.hierarchy.augment",  # sites unannotated
-    "lmdp.hierarchy.higher_layer",  # sites unannotated
-    "lmdp.hierarchy.place_subtasks",  # no Parameters
-    # lmdp.multitask
-    "lmdp.multitask.MultitaskLMDP.__init__",  # basis unannotated
-    "lmdp.multitask.MultitaskLMDP.blend",  # q_T unannotated
-    "lmdp.multitask.MultitaskLMDP.presolve",  # client, callback unannotated; no Parameters
-    "lmdp.multitask.MultitaskLMDP.solve_task",  # r_T unannotated
-    # lmdp.solve
-    "lmdp.solve.Solution.from_log_z",  # log_z, trace unannotated
-    # lmdp._validate, _logspace, _callbacks, _positive, _absorbing: nothing public breaks the
-    # rule (lmdp.Progress, from _callbacks, follows it; the rest is private).
+    # every public function follows the rule now
 })
 
 #: The numpydoc sections whose entries can document a function's parameters.

@@ -36,8 +36,9 @@ from typing import Any, Optional, Tuple, Union
 
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 
-from ._callbacks import notifier
+from ._callbacks import Callback, notifier
 from ._presolve import Exact, OnDask, Truncated
 from ._validate import check_count, check_tol
 from .model import LMDP
@@ -86,8 +87,21 @@ class SparseLogBasis:
         object.__setattr__(self, "shape", tuple(int(x) for x in self.shape))
 
     @classmethod
-    def from_csc(cls, col_ptr, rows, vals, shape) -> SparseLogBasis:
-        """From the CSC structure of :func:`lmdp._positive.solve_basis` (tasks as columns)."""
+    def from_csc(cls, col_ptr: np.ndarray, rows: np.ndarray, vals: np.ndarray,
+                 shape: tuple[int, int]) -> SparseLogBasis:
+        """From the CSC structure of :func:`lmdp._positive.solve_basis` (tasks as columns).
+
+        Parameters
+        ----------
+        col_ptr : ndarray of int, shape (K + 1,)
+            Where each task's entries start in ``rows`` and ``vals``.
+        rows : ndarray of int
+            The non-terminal state (row) of each entry.
+        vals : ndarray of float
+            ``log Z_N`` of each entry.
+        shape : (int, int)
+            ``(|N|, K)``.
+        """
         pos = sp.csc_matrix((np.arange(1, vals.size + 1, dtype=np.int64), rows, col_ptr), shape=shape).tocsr()
         pos.sort_indices()
         return cls(pos.indptr.astype(np.int64), pos.indices.astype(_index_type(shape[1])), vals[pos.data - 1], shape)
@@ -112,8 +126,18 @@ class SparseLogBasis:
         """The row of every entry."""
         return np.repeat(np.arange(self.shape[0]), np.diff(self.indptr))
 
-    def row_reduce(self, ufunc, values: np.ndarray, empty: float) -> np.ndarray:
-        """``ufunc.reduce`` of ``values`` (one per entry) over each row; ``empty`` for empty rows."""
+    def row_reduce(self, ufunc: np.ufunc, values: np.ndarray, empty: float) -> np.ndarray:
+        """``ufunc.reduce`` of ``values`` (one per entry) over each row; ``empty`` for empty rows.
+
+        Parameters
+        ----------
+        ufunc : numpy.ufunc
+            A binary ufunc with ``reduceat`` (``np.maximum``, ``np.add``).
+        values : ndarray, shape (nnz,)
+            One value per stored entry, in the entries' order.
+        empty : float
+            The result of a row without entries.
+        """
         out = np.full(self.shape[0], empty)
         full = np.flatnonzero(np.diff(self.indptr))
         if full.size:
@@ -128,7 +152,15 @@ class SparseLogBasis:
 
     def signed_logsumexp(self, rows: np.ndarray, w: np.ndarray) -> np.ndarray:
         """``log(sum_k w_k exp(log Z_N[i, k]))`` for the given rows, weights of any sign, from the
-        entries alone (``-inf`` where the sum is not positive)."""
+        entries alone (``-inf`` where the sum is not positive).
+
+        Parameters
+        ----------
+        rows : ndarray of int
+            The non-terminal states (rows of ``log Z_N``) wanted.
+        w : ndarray of float, shape (K,)
+            One weight per task.
+        """
         rows = np.asarray(rows, dtype=np.int64)
         at, owner = self._entries_of(rows)
         wk = w[self.indices[at]]
@@ -334,8 +366,8 @@ class Basis:
         return dataclasses.replace(self, log_Z_N=self.toarray(), _inputs=())
 
 
-def presolve(model: LMDP, strategy: Strategy = Exact(), *, Q_T=None, tol: float = 1e-10, workers: int | None = None,
-             callback=None) -> Basis:
+def presolve(model: LMDP, strategy: Strategy = Exact(), *, Q_T: ArrayLike | None = None, tol: float = 1e-10,
+             workers: int | None = None, callback: Callback | None = None) -> Basis:
     """Solve every basis task of ``model``: ``Z_N = (I - Q_N P_NN)^-1 Q_N P_NT Q_T`` (Algorithm 2).
 
     Parameters

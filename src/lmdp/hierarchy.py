@@ -22,12 +22,14 @@ start=None, rng=None, max_steps=100_000)`` samples one episode, only once presol
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from numpy.typing import ArrayLike
 
 from ._callbacks import notifier
 from ._positive import solve_positive_system, support_order
@@ -37,10 +39,13 @@ from .model import LMDP
 from .multitask import MultitaskLMDP
 from .policy import controlled_policy
 
+if TYPE_CHECKING:
+    from .domains import GridWorld
+
 __all__ = ["HierarchicalLMDP", "HierarchyRun", "Layer", "LocalHierarchicalLMDP", "augment", "higher_layer", "place_subtasks"]
 
 
-def augment(model: LMDP, sites, *, exit_probability: float = 0.1) -> LMDP:
+def augment(model: LMDP, sites: ArrayLike, *, exit_probability: float = 0.1) -> LMDP:
     """The augmented LMDP of (4.2): ``model`` plus one terminal subtask state per site.
 
     Parameters
@@ -82,7 +87,7 @@ def augment(model: LMDP, sites, *, exit_probability: float = 0.1) -> LMDP:
     return LMDP(Paug, rewards, terminal, temperature=model.temperature, transition_rewards=R)
 
 
-def higher_layer(aug: LMDP, n_base: int, sites, *, step_reward: float = -1.0) -> tuple[LMDP, sp.csr_matrix]:
+def higher_layer(aug: LMDP, n_base: int, sites: ArrayLike, *, step_reward: float = -1.0) -> tuple[LMDP, sp.csr_matrix]:
     """The layer above an augmented LMDP: passive dynamics (4.2.1) and (4.2.2).
 
     Parameters
@@ -133,7 +138,20 @@ def higher_layer(aug: LMDP, n_base: int, sites, *, step_reward: float = -1.0) ->
 
 def place_subtasks(model: LMDP, *, spacing: int | None = None) -> np.ndarray:
     """One subtask site every ``spacing`` non-terminal states, in order of hop distance to the
-    terminal states (section 4.3: ``spacing ~ log n`` by default)."""
+    terminal states (section 4.3: ``spacing ~ log n`` by default).
+
+    Parameters
+    ----------
+    model : LMDP
+        The base model.
+    spacing : int, optional
+        Non-terminal states per site (default ``max(2, round(log n))``).
+
+    Returns
+    -------
+    ndarray of int
+        The sites, sorted.
+    """
     n = model.n_states
     s = max(2, int(round(np.log(n)))) if spacing is None else int(spacing)
     if s < 1:
@@ -361,9 +379,9 @@ class HierarchicalLMDP(_Hierarchy):
     ``ValueError``.
     """
 
-    def __init__(self, base: LMDP, sites, *, exit_probability: float = 0.1, subtask_rewards: str = "value",
-                 subtask_scale: float = 5.0, initial_subtask_reward: float = -1.0, higher_step_reward: float = -1.0,
-                 forget_visited: bool = True, grid=None):
+    def __init__(self, base: LMDP, sites: Sequence[ArrayLike], *, exit_probability: float = 0.1,
+                 subtask_rewards: str = "value", subtask_scale: float = 5.0, initial_subtask_reward: float = -1.0,
+                 higher_step_reward: float = -1.0, forget_visited: bool = True, grid: GridWorld | None = None) -> None:
         if len(sites) == 0:
             raise ValueError("a hierarchy needs the subtask sites of at least one layer")
         if subtask_rewards not in ("value", "policy"):
@@ -389,7 +407,8 @@ class HierarchicalLMDP(_Hierarchy):
         self.presolve_seconds: float | None = None
 
     @classmethod
-    def from_grid(cls, grid, *, subtasks=None, layers: int | None = None, spacing: int | None = None,
+    def from_grid(cls, grid: GridWorld, *, subtasks: Sequence[tuple[int, int]] | None = None,
+                  layers: int | None = None, spacing: int | None = None,
                   **params) -> HierarchicalLMDP:
         """A hierarchy over a grid world: subtasks at the map's ``S`` cells (or placed).
 
@@ -563,7 +582,8 @@ class LocalHierarchicalLMDP(_Hierarchy):
     :attr:`basis_entries`.
     """
 
-    def __init__(self, base: LMDP, sites, *, radius: int, exit_probability: float = 0.1, grid=None):
+    def __init__(self, base: LMDP, sites: ArrayLike, *, radius: int, exit_probability: float = 0.1,
+                 grid: GridWorld | None = None) -> None:
         self.base = base
         self.grid = grid
         self.sites = np.asarray(sites, dtype=np.int64)
@@ -574,10 +594,19 @@ class LocalHierarchicalLMDP(_Hierarchy):
         self._log_Z: sp.csr_matrix | None = None
 
     @classmethod
-    def from_grid(cls, grid, *, radius: int | None = None, **params) -> LocalHierarchicalLMDP:
-        """On a grid world's ``S`` cells (or automatically placed sites); ``radius`` defaults
-        to twice the largest hop distance from any state to its nearest site or rewarding
-        terminal."""
+    def from_grid(cls, grid: GridWorld, *, radius: int | None = None, **params) -> LocalHierarchicalLMDP:
+        """On a grid world's ``S`` cells (or automatically placed sites).
+
+        Parameters
+        ----------
+        grid : GridWorld
+            The map; its LMDP is the base model.
+        radius : int, optional
+            Hops of every local task; default twice the largest hop distance from any state to
+            its nearest site or rewarding terminal.
+        **params
+            Passed to the constructor (``exit_probability``).
+        """
         from . import _kernels
 
         base = grid.to_lmdp()

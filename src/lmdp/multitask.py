@@ -13,13 +13,15 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import scipy.optimize as sopt
 import scipy.sparse as sp
+from numpy.typing import ArrayLike
 
 from ._presolve._common import task_sources  # noqa: F401  (imported from here by the hierarchy and tests)
-from ._callbacks import notifier
+from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
 from .model import LMDP
 from .solve import Solution, solve
@@ -101,7 +103,7 @@ class MultitaskLMDP:
     True
     """
 
-    def __init__(self, model: Basis | LMDP, basis=None):
+    def __init__(self, model: Basis | LMDP, basis: ArrayLike | None = None) -> None:
         if isinstance(model, Basis):
             if basis is not None:
                 raise TypeError("MultitaskLMDP(basis) takes a presolved Basis alone: its tasks are basis.Q_T")
@@ -161,8 +163,8 @@ class MultitaskLMDP:
         return self._basis
 
     def presolve(self, *, method: str = "auto", tol: float = 1e-10, radius: int | None = None,
-                 margin: float | None = None, workers: int | None = None, client=None, keep: str = "gather",
-                 blocks: int | None = None, callback=None) -> MultitaskLMDP:
+                 margin: float | None = None, workers: int | None = None, client: Any = None, keep: str = "gather",
+                 blocks: int | None = None, callback: Callback | None = None) -> MultitaskLMDP:
         """Solve the basis in place (deprecated: use ``MultitaskLMDP(lmdp.presolve(model, strategy))``).
 
         The keywords map to the strategies of :func:`lmdp.presolve`: ``method`` to
@@ -170,6 +172,11 @@ class MultitaskLMDP:
         ``keep`` and ``blocks`` to ``OnDask(client, keep=, blocks=, truncation=)``; ``tol``,
         ``workers`` and ``callback`` are :func:`lmdp.presolve`'s. If the presolve fails, the
         object is left as it was.
+
+        Parameters
+        ----------
+        method, tol, radius, margin, workers, client, keep, blocks, callback
+            As the strategies and keywords of :func:`lmdp.presolve` (above).
 
         Returns
         -------
@@ -300,7 +307,7 @@ class MultitaskLMDP:
         return sp.csc_matrix((data, (rows, cols)), shape=L.shape)
 
     # ------------------------------------------------------------------ new tasks
-    def blend(self, q_T, method: str = "pinv") -> tuple[np.ndarray, float]:
+    def blend(self, q_T: ArrayLike, method: str = "pinv") -> tuple[np.ndarray, float]:
         """Weights ``w`` with ``Q_T w ~ q_T`` (4.1.1, 4.1.2) and the residual ``||Q_T w - q_T||``.
 
         Parameters
@@ -342,7 +349,7 @@ class MultitaskLMDP:
             )
         return w, residual
 
-    def solve_task(self, r_T, *, method: str = "pinv", check: bool = True) -> Solution:
+    def solve_task(self, r_T: ArrayLike, *, method: str = "pinv", check: bool = True) -> Solution:
         """Solve the task with terminal rewards ``r_T`` by blending the basis: ``z_N = Z_N w``.
 
         Parameters

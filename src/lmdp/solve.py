@@ -144,7 +144,8 @@ class Solution:
     underflow: int = 0
 
     @classmethod
-    def from_log_z(cls, model: LMDP, log_z, *, converged: bool, n_iter: int, trace=None, method: str,
+    def from_log_z(cls, model: LMDP, log_z: ArrayLike, *, converged: bool, n_iter: int, trace: ArrayLike | None = None,
+                   method: str,
                    seconds: float, discount: float | None = None, check: bool = True) -> Solution:
         """The Solution of ``model`` whose desirability is ``exp(log_z)``: the one constructor of every solver's result.
 
