@@ -160,8 +160,11 @@ def test_cluster_arguments_are_checked():
     with pytest.raises(ValueError, match="not both"):
         with cluster(workers=2, scheduler="tcp://127.0.0.1:1"):
             pass
-    with pytest.raises(ValueError, match="positive integer"):
+    with pytest.raises(ValueError, match="workers must be an integer >= 1"):
         with cluster(workers=0):
+            pass
+    with pytest.raises(TypeError, match="workers must be an integer >= 1"):
+        with cluster(workers=1.5):
             pass
     with pytest.raises(PresolveError, match="cannot reach"):
         with cluster(scheduler="tcp://127.0.0.1:1", timeout=1):
