@@ -58,3 +58,19 @@ def test_segment_logsumexp_keeps_further_axes():
     assert got.shape == (3, 2)
     np.testing.assert_allclose(got[0], [logsumexp([0.0, 1.0]), 2.0])
     assert np.all(got[1] == -np.inf) and np.all(got[2] == -np.inf)
+
+
+@given(st.lists(finite_or_neg_inf, max_size=12), finite_or_neg_inf, st.booleans())
+def test_compiled_row_logsumexp_matches_scipy(terms, base, with_extra):
+    """The compiled row log-sum-exp of the kernels (embed, Z-learning, the Bellman residual)."""
+    from lmdp._kernels import row_logsumexp
+
+    logw = np.array(terms, dtype=np.float64)
+    extra = np.full(logw.size, -1.5) if with_extra else np.zeros(0)
+    idx = np.arange(logw.size, dtype=np.int64)
+    u = np.linspace(-2.0, 2.0, logw.size)
+    mx, s = row_logsumexp(0, logw.size, logw, extra, idx, u, 0.5, base)
+    v = np.r_[logw + 0.5 * u + (extra if with_extra else 0.0), base]
+    want = -np.inf if np.all(np.isneginf(v)) else logsumexp(v)
+    got = -np.inf if mx == -np.inf else mx + np.log(s)
+    assert got == want or abs(got - want) <= 1e-12 * max(1.0, abs(want))

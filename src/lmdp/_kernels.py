@@ -216,27 +216,43 @@ def rescaled_gauss_seidel(pptr, pind, plog, logdiag, logb, u, tol, max_iter, tra
 
 
 @njit(cache=True, nogil=True)
+def row_logsumexp(lo, hi, logw, extra, indices, u, gamma, base):
+    """``(mx, s)`` with ``log(exp(base) + sum_{lo <= t < hi} exp(logw_t + extra_t + gamma u_{indices_t}))
+    = mx + log(s)``: the one compiled log-sum-exp of a CSR row (``extra`` may be empty: no term).
+
+    ``mx`` is the largest term (``-inf`` when every term is, and then ``s = 0``); terms of
+    ``-inf`` add nothing. Callers that draw from the row use ``exp(term - mx) / s``.
+    """
+    has_extra = extra.size > 0
+    mx = base
+    for t in range(lo, hi):
+        v = logw[t] + gamma * u[indices[t]]
+        if has_extra:
+            v += extra[t]
+        if v > mx:
+            mx = v
+    if mx == _NEG_INF:
+        return mx, 0.0
+    s = np.exp(base - mx) if base > _NEG_INF else 0.0
+    for t in range(lo, hi):
+        v = logw[t] + gamma * u[indices[t]]
+        if has_extra:
+            v += extra[t]
+        if v > _NEG_INF:
+            s += np.exp(v - mx)
+    return mx, s
+
+
+
+@njit(cache=True, nogil=True)
 def log_bellman(indptr, indices, logdata, logb, u, gamma, out):
     """``out_i = log(exp(logb_i) + sum_j exp(logdata_ij + gamma * u_j))``: the right side of (3.1.21)
     (or of (3.1.22) with ``gamma < 1``) in log form, for a CSR system over N."""
     m = indptr.size - 1
+    none = np.zeros(0)
     for i in range(m):
-        mx = logb[i]
-        for t in range(indptr[i], indptr[i + 1]):
-            v = logdata[t] + gamma * u[indices[t]]
-            if v > mx:
-                mx = v
-        if mx == _NEG_INF:
-            out[i] = _NEG_INF
-            continue
-        s = 0.0
-        if logb[i] > _NEG_INF:
-            s = np.exp(logb[i] - mx)
-        for t in range(indptr[i], indptr[i + 1]):
-            v = logdata[t] + gamma * u[indices[t]]
-            if v > _NEG_INF:
-                s += np.exp(v - mx)
-        out[i] = mx + np.log(s)
+        mx, s = row_logsumexp(indptr[i], indptr[i + 1], logdata, none, indices, u, gamma, logb[i])
+        out[i] = _NEG_INF if mx == _NEG_INF else mx + np.log(s)
     return out
 
 

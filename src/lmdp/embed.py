@@ -26,6 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 
+from ._kernels import row_logsumexp
 from ._validate import check_mdp, check_number
 from ._validate import first as _first
 from .mdp import MDP
@@ -236,15 +237,8 @@ def _decode_kl(indptr, indices, data, A, reward, lptr, lind, loglam, u, terminal
         kl_out[s] = 0.0
         if terminal[s]:
             continue
-        mx = -np.inf
-        for k in range(lptr[s], lptr[s + 1]):
-            v = loglam[k] + u[lind[k]]
-            if v > mx:
-                mx = v
+        mx, acc = row_logsumexp(lptr[s], lptr[s + 1], loglam, np.zeros(0), lind, u, 1.0, -np.inf)
         if mx > -np.inf:
-            acc = 0.0
-            for k in range(lptr[s], lptr[s + 1]):
-                acc += np.exp(loglam[k] + u[lind[k]] - mx)
             lse = mx + np.log(acc)
             for k in range(lptr[s], lptr[s + 1]):
                 logu[lind[k]] = loglam[k] + u[lind[k]] - lse

@@ -49,7 +49,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit
 
-from .._kernels import row_cumsum
+from .._kernels import row_cumsum, row_logsumexp
 from ..model import LMDP
 from .._callbacks import Callback, notifier
 from .._validate import RngLike, check_count, check_state
@@ -177,18 +177,9 @@ def _greedy_draw(indptr, indices, logP, logx, u, s, x):
     """
     a = indptr[s]
     b = indptr[s + 1]
-    mx = _NEG_INF
-    for t in range(a, b):
-        v = logP[t] + logx[t] + u[indices[t]]
-        if v > mx:
-            mx = v
+    mx, tot = row_logsumexp(a, b, logP, logx, indices, u, 1.0, _NEG_INF)
     if mx == _NEG_INF:
         return -1, 0.0
-    tot = 0.0
-    for t in range(a, b):
-        v = logP[t] + logx[t] + u[indices[t]]
-        if v > _NEG_INF:
-            tot += math.exp(v - mx)
     target = x * tot
     acc = 0.0
     pick = -1
