@@ -13,10 +13,12 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -q -e '.[plot]'
+	$(BIN)/python -m lmdp._warmup
 	touch $@
 
 $(DEVSTAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/python -m lmdp._warmup
 	touch $(STAMP) $@
 
 ## run: the essay's experiment on the built-in `paper` map: results/paper.md, paper.json, figures

@@ -11,7 +11,7 @@ import numpy as np
 
 from ._version import __version__
 from ._files import check_destination
-from .distributed import PresolveError  # imports nothing of Dask
+from .errors import PresolveError
 
 if TYPE_CHECKING:
     from .domains.gridworld import GridWorld
