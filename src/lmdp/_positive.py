@@ -53,6 +53,7 @@ def solve_positive_system(
     every: int = 10,
     first: int | None = None,
     x0: np.ndarray | None = None,
+    permuted: tuple | None = None,
 ) -> PositiveSolution:
     """Solve ``x = A x + b`` with ``log A`` in CSR (``logdata``) and ``log b``, in log form.
 
@@ -63,6 +64,8 @@ def solve_positive_system(
     bound first. Rows without
     a path to ``b > 0`` get ``log x = -inf`` exactly.
 
+    ``permuted`` is :func:`lmdp._kernels.permute_system` of the system in ``order``, when the
+    caller keeps it (:attr:`lmdp.LMDP.ordered_system`).
     ``x0`` (``log x``, indexed like ``logb``) is a lower bound to start from, e.g. an earlier
     run's result (every iterate is one). ``callback(k, change)`` is called after ``first`` sweeps (default ``every``), then every
     ``every`` sweeps (each call restarts the compiled loop, which rescales the system: about two
@@ -75,7 +78,9 @@ def solve_positive_system(
     """
     if order is None:
         order = support_order(indptr, indices, logb)
-    pptr, pind, plog, logdiag = _kernels.permute_system(indptr, indices, logdata, order)
+    if permuted is None:
+        permuted = _kernels.permute_system(indptr, indices, logdata, order)
+    pptr, pind, plog, logdiag = permuted
     lb = logb[order]
     u = np.full(order.size, -np.inf) if x0 is None else np.array(x0, dtype=np.float64)[order]
     if not _kernels.log_sweep(pptr, pind, plog, logdiag, lb, u):

@@ -359,6 +359,16 @@ class LMDP:
         s = self.log_system
         return support_order(s.indptr, s.indices, s.logb)
 
+    @cached_property
+    def ordered_system(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The log system of :attr:`valued_order`'s states, rows and columns laid out in that order
+        once: ``(indptr, indices, log data without the diagonal, log diagonal)``, what every sweep
+        of ``stable`` and ``newton``'s lower bound reads (:func:`lmdp._kernels.permute_system`)."""
+        from ._kernels import permute_system
+
+        s = self.log_system
+        return permute_system(s.indptr, s.indices, s.logdata, self.valued_order)
+
     def log_rhs(self, gamma: float = 1.0) -> np.ndarray:
         """``log(Q_N Lambda_NT z_T^gamma)`` over N: the terminal part of (3.1.21), or of (3.1.22)."""
         if gamma == 1.0 and "log_system" in self.__dict__:

@@ -292,7 +292,7 @@ def _lower_bound(model: LMDP) -> np.ndarray | None:
     """One log-domain Gauss-Seidel sweep in hop order: a lower bound of log z_N (None if unbounded)."""
     s = model.log_system
     order = model.valued_order
-    pptr, pind, plog, logdiag = _kernels.permute_system(s.indptr, s.indices, s.logdata, order)
+    pptr, pind, plog, logdiag = model.ordered_system
     u = np.full(order.size, -np.inf)
     if not _kernels.log_sweep(pptr, pind, plog, logdiag, s.logb[order], u):
         return None
@@ -390,7 +390,8 @@ def _stable(model: LMDP, *, tol, max_iter, callback, every: int = 10, first: int
             u0: np.ndarray | None = None, **_) -> _Raw:
     s = model.log_system
     res = solve_positive_system(s.indptr, s.indices, s.logdata, s.logb, tol=tol, max_iter=max_iter,
-                                callback=callback, order=model.valued_order, every=every, first=first, x0=u0)
+                                callback=callback, order=model.valued_order, every=every, first=first, x0=u0,
+                                permuted=model.ordered_system)
     return _Raw(res.log_x, res.converged, res.n_iter, res.trace)
 
 
