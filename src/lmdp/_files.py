@@ -260,15 +260,42 @@ def _terminate_raises() -> Iterator[None]:
 
 @contextlib.contextmanager
 def _signals_held() -> Iterator[None]:
-    """Hold back SIGINT and SIGTERM (delivered when the block ends) where the OS allows it."""
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
+    """Hold back SIGINT and SIGTERM for the block, then deliver them (once each, in order).
+
+    In the main thread the Python-level handlers are replaced by one that only records the
+    signal: the OS may hand a signal to any thread of the process (numpy starts some), but
+    Python runs its handlers in the main thread, so masking the calling thread alone is not
+    enough. After the block the previous handlers come back and the recorded signals are
+    raised again. Elsewhere (a worker thread) the calling thread's signal mask is used.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        if not hasattr(signal, "pthread_sigmask"):
+            yield
+            return
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    pending: list[int] = []
+
+    def defer(signum, frame):  # pragma: no cover - runs when a signal arrives in the block
+        pending.append(signum)
+
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            previous[sig] = signal.signal(sig, defer)
+        except (ValueError, OSError):  # pragma: no cover - a handler that cannot be set
+            pass
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for sig in dict.fromkeys(pending):
+            signal.raise_signal(sig)
 
 
 # ---------------------------------------------------------------------------- a folder of files
