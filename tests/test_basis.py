@@ -69,9 +69,29 @@ def test_the_constructor_validates_its_fields(model):
         dataclasses.replace(b, strategy="exact")
     with pytest.raises(TypeError, match="lmdp.LMDP"):
         Basis(model=None, log_Z_N=b.log_Z_N)
-    E = SparseLogBasis(np.zeros(model.N.size + 1, np.int64), np.zeros(1, np.int32), np.zeros(1), b.log_Z_N.shape)
-    with pytest.raises(ValueError, match="row pointer"):
-        Basis(model=model, log_Z_N=E, strategy=Truncated(radius=1))
+    with pytest.raises(ValueError, match="indptr must rise"):
+        SparseLogBasis(np.zeros(model.N.size + 1, np.int64), np.zeros(1, np.int32), np.zeros(1), b.log_Z_N.shape)
+    n, K = b.log_Z_N.shape
+    with pytest.raises(TypeError, match="data must be a 1-D float array"):  # it would save, and not load
+        SparseLogBasis(np.arange(n + 1), np.zeros(n, np.int64), np.zeros(n, np.int64), (n, K))
+    with pytest.raises(TypeError, match="indptr must be a 1-D integer array"):
+        SparseLogBasis(np.arange(n + 1.0), np.zeros(n, np.int64), np.zeros(n), (n, K))
+    with pytest.raises(ValueError, match=r"task numbers in \[0, "):
+        SparseLogBasis(np.arange(n + 1), np.full(n, K), np.zeros(n), (n, K))
+    E = SparseLogBasis(np.arange(n + 1), np.zeros(n, np.int64), np.zeros(n, np.float32), (n, K))
+    assert E.data.dtype == np.float64 and not E.data.flags.writeable
+
+
+def test_no_writable_array_is_left_that_changes_a_basis(model):
+    b = presolve(model)
+    L = np.array(b.log_Z_N)
+    view = L[:, :]  # a view: copied, so changing L cannot change the basis
+    B = Basis(model=model, log_Z_N=view)
+    L[:] = 0.0
+    assert np.array_equal(B.log_Z_N, b.log_Z_N) and not B.log_Z_N.flags.writeable
+    assert B.log_Z_N.base is None  # no writable array behind it either
+    with pytest.raises(ValueError, match="read-only"):
+        B.log_Z_N[:] = 0.0
 
 
 def test_presolve_checks_its_inputs(model):

@@ -586,3 +586,15 @@ def test_watch_takes_a_run_that_ended_at_the_rounding_floor_as_exact():
     assert w.accurate(np.r_[np.geomspace(1.0, 1e-7, 60), 0.0])  # the last change is below rounding
     assert not w.accurate(np.geomspace(1.0, 1e-10, 5000))  # rho = 0.9954: the error is 216 tol
     assert w.accurate(np.geomspace(1.0, 1e-11, 60))  # rho = 0.65: the change is the error
+
+
+def test_every_array_of_a_solution_is_read_only():
+    from lmdp import GridWorld
+
+    tr = np.array([1.0, 0.5])
+    sol = Solution.from_log_z(GridWorld.named("tiny").to_lmdp(), np.zeros(7), converged=True, n_iter=2, trace=tr,
+                              method="x", seconds=0.0)
+    tr[0] = 99.0
+    assert sol.trace[0] == 1.0
+    for a in (sol.z, sol.V, sol.trace, solve(GridWorld.named("paper").to_lmdp(), method="power").trace):
+        assert not a.flags.writeable

@@ -54,10 +54,13 @@ def _index_type(n_tasks: int):
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
-    """A read-only view of ``a`` (the array itself is not copied)."""
-    v = a.view()
-    v.setflags(write=False)
-    return v
+    """``a`` made read-only without a copy where it owns its memory (the caller's array becomes
+    read-only too: a basis can be gigabytes); a view of other memory is copied first, so that no
+    writable array is left that could change the basis."""
+    if not a.flags.owndata or a.base is not None:
+        a = np.array(a, copy=True)
+    a.setflags(write=False)
+    return a
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,7 +68,8 @@ class SparseLogBasis:
     """A truncated basis stored by its entries: ``log Z_N`` row by row (CSR), ``-inf`` elsewhere.
 
     The entries are the logs themselves, so a stored 0 is ``z = 1``, not a missing entry. The
-    arrays are read-only views of those given (not copies).
+    arrays are those given, made read-only (views of other memory are copied first); integer
+    and float types are checked and converted to int64 / int32 / float64.
 
     Attributes
     ----------
@@ -82,9 +86,35 @@ class SparseLogBasis:
     shape: Tuple[int, int]
 
     def __post_init__(self):
-        for name in ("indptr", "indices", "data"):
-            object.__setattr__(self, name, _frozen(np.asarray(getattr(self, name))))
-        object.__setattr__(self, "shape", tuple(int(x) for x in self.shape))
+        try:
+            shape = tuple(int(x) for x in self.shape)
+        except (TypeError, ValueError):
+            raise TypeError(f"shape must be two integers (|N|, K), got {self.shape!r}") from None
+        if len(shape) != 2 or min(shape) < 0:
+            raise ValueError(f"shape must be two integers (|N|, K) >= 0, got {self.shape!r}")
+        arrays = {name: np.asarray(getattr(self, name)) for name in ("indptr", "indices", "data")}
+        for name in ("indptr", "indices"):
+            if arrays[name].ndim != 1 or not np.issubdtype(arrays[name].dtype, np.integer):
+                raise TypeError(f"SparseLogBasis.{name} must be a 1-D integer array, got {arrays[name].dtype} "
+                                f"of shape {arrays[name].shape}")
+        data = arrays["data"]
+        if data.ndim != 1 or not np.issubdtype(data.dtype, np.floating):
+            raise TypeError(f"SparseLogBasis.data must be a 1-D float array, got {data.dtype} of shape {data.shape}")
+        ptr, ind = arrays["indptr"], arrays["indices"]
+        if ptr.size != shape[0] + 1 or ptr[0] != 0 or np.any(np.diff(ptr) < 0) or ptr[-1] != data.size \
+                or ind.size != data.size:
+            raise ValueError(f"SparseLogBasis: indptr must rise from 0 to the {data.size} entries over {shape[0]} "
+                             f"rows, and indices match the entries")
+        if ind.size and (ind.min() < 0 or ind.max() >= shape[1]):
+            raise ValueError(f"SparseLogBasis.indices must be task numbers in [0, {shape[1]})")
+        if np.any(np.isnan(data)) or np.any(data == np.inf):
+            raise ValueError("SparseLogBasis.data (log z) must not be NaN or +inf")
+        arrays["indptr"] = ptr.astype(np.int64, copy=False)
+        arrays["indices"] = ind if ind.dtype in (np.int32, np.int64) else ind.astype(_index_type(shape[1]))
+        arrays["data"] = data.astype(np.float64, copy=False)
+        for name, a in arrays.items():
+            object.__setattr__(self, name, _frozen(a))
+        object.__setattr__(self, "shape", shape)
 
     @classmethod
     def from_csc(cls, col_ptr: np.ndarray, rows: np.ndarray, vals: np.ndarray,

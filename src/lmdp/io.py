@@ -14,7 +14,7 @@ A zip archive as written by :func:`numpy.savez_compressed` (or :func:`numpy.save
 :func:`load` always reads with ``allow_pickle=False``.
 
 - ``__meta__`` (the first member): a 0-d unicode array holding a JSON object such as
-  ``{"format": "lmdp", "format_version": 2, "kind": "LMDP", "lmdp_version": "0.1.0",
+  ``{"format": "lmdp", "format_version": 2, "kind": "LMDP", "lmdp_version": "0.2.0",
   "attrs": {...}, "arrays": {"P.data": {"dtype": "<f8", "shape": [12], "order": "C"}, ...},
   "sha256": "..."}``. ``kind`` is one of :data:`KINDS`; ``attrs`` holds the scalars of the
   object (numbers, strings, booleans, null; a non-finite float is written as the string
@@ -687,6 +687,9 @@ def _bounds(meta: dict) -> tuple[dict[str, tuple[int, str]], dict[str, tuple[int
         n = lmdp(attrs.get("model"), "model.")
         if n is not None:
             bound(["z", "V"], n, f"{n:,} states", True)
+        k = attrs.get("n_iter")
+        if isinstance(k, int) and not isinstance(k, bool) and k >= 0:
+            bound(["trace"], k, f"{k:,} iterations")  # one convergence measure per iteration at most
     elif kind in ("MultitaskLMDP", "Basis"):
         n, K = lmdp(attrs.get("model"), "model."), count(attrs, "n_tasks")
         if n is not None and K is not None:
@@ -847,14 +850,18 @@ def _decode_solution(r: _Reader) -> Solution:
     n = model.n_states
     z = r.array("z", "f8", (n,))
     V = r.array("V", "f8", (n,))
-    trace = r.array("trace", "f8", None)
+    trace = r.array("trace", "f8", (None,))
+    n_iter = r.attr("n_iter", "int", lo=0)
+    if trace.size > n_iter:
+        raise r.fail(f"corrupted (array 'trace' has {trace.size} entries, more than the {n_iter} iterations)")
+    trace.setflags(write=False)
     discount = r.attr("discount", "float", nullable=True)
     if discount is not None and not 0.0 < discount <= 1.0:
         raise r.fail(f"corrupted metadata (attrs.discount is {discount!r})")
     for a in (z, V):
         a.setflags(write=False)
     return Solution(
-        model=model, z=z, V=V, converged=r.attr("converged", "bool"), n_iter=r.attr("n_iter", "int", lo=0),
+        model=model, z=z, V=V, converged=r.attr("converged", "bool"), n_iter=n_iter,
         residual=r.attr("residual", "float"), trace=trace, method=r.attr("method", "str"),
         seconds=r.attr("seconds", "float"), discount=discount, underflow=r.attr("underflow", "int", lo=0),
     )

@@ -213,7 +213,8 @@ class Solution:
                              f"{model.temperature:g} times log z): use a smaller temperature")
         for arr in (z, V):
             arr.setflags(write=False)
-        trace = np.zeros(0) if trace is None else np.asarray(trace, dtype=np.float64)
+        trace = np.zeros(0) if trace is None else np.array(trace, dtype=np.float64)  # its own copy
+        trace.setflags(write=False)
         return cls(model=model, z=z, V=V, converged=ok, n_iter=int(n_iter), residual=residual, trace=trace,
                    method=method, seconds=float(seconds), discount=discount, underflow=underflow)
 

@@ -228,7 +228,8 @@ def _figures(out: Path, grid: GridWorld, q, lmdp_first, h_run) -> list[Path]:
     save(plot.plot_map(grid, title="Figure 5.1: the 10 x 19 grid world"), "5.1")
 
     def curve(values, key, *, ylabel, title, x=None, xlabel="episode"):
-        save(plot.plot_learning_curves({ylabel: values}, x=x, band=None, raw=True, window=50, xlabel=xlabel,
+        window = 50 if len(values) >= 50 else 1  # a moving average of 50 episodes, where there are as many
+        save(plot.plot_learning_curves({ylabel: values}, x=x, band=None, raw=True, window=window, xlabel=xlabel,
                                        ylabel=ylabel, title=title), key)
 
     curve(q.returns, "5.2", ylabel="return per episode", title="Figure 5.2: learning rate of Q-learning")
