@@ -45,16 +45,23 @@ def test_radius_and_margin_together_keep_what_passes_both():
 
 
 @pytest.mark.parametrize("kw, match", [
-    ({}, "margin= .nats. or radius="), ({"radius": -1}, "radius must be"), ({"radius": 1.5}, "radius must be"),
-    ({"radius": True}, "radius must be"), ({"margin": 0}, "margin must be"), ({"margin": float("inf")}, "margin"),
+    ({}, "margin= .nats. or radius="), ({"radius": -1}, "radius must be"), ({"margin": 0}, "margin must be"),
+    ({"margin": float("inf")}, "margin"),
 ])
 def test_the_parameters_are_checked(kw, match):
     with pytest.raises(ValueError, match=match):
         Truncated(**kw)
 
 
+@pytest.mark.parametrize("kw", [{"radius": 1.5}, {"radius": 3.0}, {"radius": True}, {"radius": float("inf")},
+                                {"margin": "5"}, {"margin": [1]}, {"margin": 1j}])
+def test_parameters_of_a_wrong_type_are_type_errors(kw):
+    with pytest.raises(TypeError, match="radius must be an integer|margin must be a positive number"):
+        Truncated(**kw)
+
+
 def test_a_value_with_normalised_fields():
-    t = Truncated(radius=3.0)
+    t = Truncated(radius=np.int64(3))
     assert t.radius == 3 and isinstance(t.radius, int) and t == Truncated(radius=3) and hash(t) == hash(Truncated(radius=3))
     with pytest.raises(AttributeError):
         t.radius = 4

@@ -54,6 +54,8 @@ class OnDask:
     def __post_init__(self):
         if self.client is None:
             raise ValueError("OnDask needs a distributed.Client")
+        if not callable(getattr(self.client, "scatter", None)) or not callable(getattr(self.client, "submit", None)):
+            raise TypeError(f"OnDask needs a distributed.Client, got {type(self.client).__name__}")
         if self.keep not in ("gather", "dask"):
             raise ValueError(f"keep must be 'gather' or 'dask', got {self.keep!r}")
         if self.truncation is not None and not isinstance(self.truncation, Truncated):

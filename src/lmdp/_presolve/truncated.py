@@ -10,6 +10,7 @@ import numpy as np
 from .._positive import solve_basis, solve_positive_system
 from ..model import LMDP
 from ._common import Notify, Raw, sources
+from .._validate import check_count, check_tol
 
 __all__ = ["Truncated"]
 
@@ -61,17 +62,12 @@ class Truncated:
     def __post_init__(self):
         if self.margin is None and self.radius is None:
             raise ValueError("Truncated needs margin= (nats) or radius= (hops)")
-        r = self.radius
-        if r is not None and (isinstance(r, (bool, np.bool_)) or not isinstance(r, (int, np.integer, float))
-                              or int(r) != r or r < 0):
-            raise ValueError(f"radius must be a non-negative integer, got {r!r}")
-        m = self.margin
-        if m is not None and (isinstance(m, (bool, np.bool_, str)) or not (np.isfinite(m) and m > 0)):
-            raise ValueError(f"margin must be a positive number of nats, got {m!r}")
-        if r is not None:
-            object.__setattr__(self, "radius", int(r))
-        if m is not None:
-            object.__setattr__(self, "margin", float(m))
+        if self.radius is not None:
+            object.__setattr__(self, "radius", check_count("radius", self.radius, 0))
+        if self.margin is not None:
+            if isinstance(self.margin, (str, complex)) or not np.isrealobj(self.margin):
+                raise TypeError(f"margin must be a positive number of nats, got {self.margin!r}")
+            object.__setattr__(self, "margin", check_tol("margin", self.margin))
 
     @property
     def label(self) -> str:
