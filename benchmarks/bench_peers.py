@@ -7,7 +7,7 @@ in a fresh process: identical models (written once to an ``.npz``), a cold start
 state (mdpsolver keeps a model's last values as the start of its next solve, so every
 configuration gets a fresh model), and a time cap (reported as "> cap"). The solve alone is
 timed; building a peer's own input format is reported beside it. Every V is checked against
-lmdp's policy iteration to 1e-6.
+lmdp's policy iteration (its value iteration where that hit the cap) to 1e-6.
 
 Run: ``.venv/bin/python -m pip install -e '.[bench]' && .venv/bin/python benchmarks/bench_peers.py
 [--cap 60] [--cases det1000,slip300]``
@@ -159,14 +159,14 @@ def main() -> None:
                     rows.append((peer, config, None, "gamma = 1: not supported"))
                     continue
                 res, why = run_one(peer, config, path, model, a.cap, tmp)
-                if res is not None and peer == "lmdp" and config == "pi":
-                    ref = res["V"]
+                if res is not None and peer == "lmdp" and (config == "pi" or ref is None):
+                    ref = res["V"]  # policy iteration's V, else value iteration's
                 rows.append((peer, config, res, why))
         best_peer = min((r[2]["seconds"] for r in rows if r[2] is not None and r[0] != "lmdp"), default=np.inf)
         best_lmdp = min((r[2]["seconds"] for r in rows if r[2] is not None and r[0] == "lmdp"), default=np.inf)
         print(f"\n# {case}: {side} x {side} grid MDP, {side * side:,} states x 5 actions, slip {slip}, "
               f"gamma {g}, tol {TOL:g}, cap {a.cap:g} s")
-        print(f"{'peer':14s}{'configuration':26s}{'solve s':>10s}{'build s':>10s}{'max |V - V_PI|':>16s}")
+        print(f"{'peer':14s}{'configuration':26s}{'solve s':>10s}{'build s':>10s}{'max |V - V_ref|':>16s}")
         for peer, config, res, why in rows:
             if res is None:
                 print(f"{peer:14s}{config:26s}{why:>36s}")
