@@ -31,6 +31,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike
 
+from . import _kernels
 from ._callbacks import notifier
 from ._positive import solve_positive_system, support_order
 from ._validate import check_count, check_state, resolve_rng
@@ -114,7 +115,11 @@ def higher_layer(aug: LMDP, n_base: int, sites: ArrayLike, *, step_reward: float
     sites = np.asarray(sites, dtype=np.int64)
     K = sites.size
     base_T = np.flatnonzero(aug.terminal[:n_base])
-    N = aug.N
+    # only the states with a path to a terminal: a closed group of states without one (walled-in
+    # cells, a region with no goal and no site) would make I - P_NN singular; a walk that enters
+    # such a group never exits, and the rows below are conditioned on exiting
+    P0 = aug.P
+    N = aug.N[_kernels.reverse_reach(P0.indptr, P0.indices, aug.terminal, np.ones(aug.n_states, np.bool_))[aug.N]]
     pos = np.full(aug.n_states, -1)
     pos[N] = np.arange(N.size)
     PN = aug.P[N]
