@@ -43,7 +43,8 @@ from .policy import controlled_policy
 if TYPE_CHECKING:
     from .domains import GridWorld
 
-__all__ = ["HierarchicalLMDP", "HierarchyRun", "Layer", "LocalHierarchicalLMDP", "augment", "higher_layer", "place_subtasks"]
+__all__ = ["HierarchicalLMDP", "HierarchyRun", "Layer", "LocalHierarchicalLMDP", "augment", "composed_layer", "higher_layer",
+           "place_subtasks"]
 
 
 def augment(model: LMDP, sites: ArrayLike, *, exit_probability: float = 0.1) -> LMDP:
@@ -164,7 +165,81 @@ def place_subtasks(model: LMDP, *, spacing: int | None = None) -> np.ndarray:
     P = model.P
     order = support_order(P.indptr, P.indices, np.where(model.terminal, 0.0, -np.inf))
     order = order[~model.terminal[order]]
+    if order.size and order.size <= s // 2:  # fewer states than one spacing: one site in their middle
+        return order[order.size // 2 : order.size // 2 + 1].copy()
     return np.sort(order[s // 2 :: s])
+
+
+def composed_layer(aug: LMDP, n_base: int, sites: ArrayLike, basis: Basis) -> tuple[LMDP, sp.csr_matrix]:
+    """The layer above an augmented LMDP, composed from its presolved basis (the default of
+    :class:`HierarchicalLMDP`).
+
+    Row ``i`` of the layer above is the basis at subtask ``i``'s site,
+    ``Z(site_i, .) = e_site_i^T (I - Q_N P_NN)^-1 Q_N [P_NS, P_NT]`` over the subtask states and
+    the base terminals: (4.2.1) and (4.2.2) with the rewards of the walk below weighed in
+    (``Q_N = diag(exp(r_N / temperature))``; with ``r_N = 0`` the two coincide). As an LMDP,
+    its passive dynamics are the rows normalised, ``P(i, .) = Z(site_i, .) / sum_j Z(site_i, j)``,
+    and its reward ``r_i = temperature * log sum_j Z(site_i, j)``, so that its desirability
+    solves ``z_S = Z(sites, S) z_S + Z(sites, T) q_T``: one step above is one whole walk below,
+    priced in the rewards of the layer below (an option, as in section 2.4's SMDP). Its values
+    are then exactly the base layer's at the sites, and the subtask rewards ``r_S = V`` they give
+    (Algorithm 3) make the blended base policy follow the flat optimal one.
+
+    Parameters
+    ----------
+    aug : LMDP
+        An augmented LMDP from :func:`augment` (its last ``K`` states are the subtask states).
+    n_base : int
+        Number of states of the un-augmented model.
+    sites : array_like of int
+        The subtask sites (as given to :func:`augment`).
+    basis : Basis
+        ``lmdp.presolve(aug)``: one task per terminal state of ``aug`` (``Q_T = I``).
+
+    Returns
+    -------
+    model : LMDP
+        States ``0 .. K-1`` the subtasks (non-terminal), then the terminal states of the base
+        model in their order (absorbing, with the base rewards).
+    exit_matrix : scipy.sparse.csr_matrix
+        ``P`` of the subtask rows, one (K, K + |T_base|) matrix.
+    """
+    sites = np.asarray(sites, dtype=np.int64)
+    K = sites.size
+    if not basis.identity:
+        raise ValueError("composed_layer needs a basis of one task per terminal state (Q_T = I)")
+    base_T = np.flatnonzero(aug.terminal[:n_base])
+    tpos = np.full(aug.n_states, -1)
+    tpos[aug.T] = np.arange(aug.T.size)
+    posN = np.full(aug.n_states, -1)
+    posN[aug.N] = np.arange(aug.N.size)
+    cols = tpos[np.concatenate([np.arange(n_base, n_base + K), base_T])]
+    L = _basis_rows(basis.log_Z_N, posN[sites])[:, cols]  # log Z(site_i, j)
+    mx = np.max(L, axis=1)
+    with np.errstate(under="ignore"):
+        W = np.exp(L - mx[:, None])
+    tot = W.sum(axis=1)
+    W /= tot[:, None]
+    lam = aug.temperature
+    r = lam * (mx + np.log(tot))
+    nT = base_T.size
+    H = sp.csr_matrix(W)
+    P = sp.bmat([[H], [sp.hstack([sp.csr_matrix((nT, K)), sp.identity(nT)])]]).tocsr()
+    rewards = np.concatenate([r, aug.rewards[base_T]])
+    terminal = np.concatenate([np.zeros(K, dtype=bool), np.ones(nT, dtype=bool)])
+    return LMDP(P, rewards, terminal, temperature=lam), H
+
+
+def _basis_rows(L, rows: np.ndarray) -> np.ndarray:
+    """Rows of a stored ``log Z_N`` (dense, :class:`SparseLogBasis` or CSR of the logs) as a dense array."""
+    rows = np.asarray(rows, dtype=np.int64)
+    if isinstance(L, np.ndarray):
+        return np.asarray(L[rows], dtype=np.float64)
+    out = np.full((rows.size, L.shape[1]), -np.inf)
+    for n, i in enumerate(rows):
+        a, b = L.indptr[i], L.indptr[i + 1]
+        out[n, L.indices[a:b]] = L.data[a:b]
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -220,6 +295,11 @@ class HierarchyRun:
     reached_terminal : bool
         Whether the episode ended in a terminal state at all (not at ``max_steps``); the same
         name as :attr:`lmdp.QLearningResult.reached_terminal`.
+    outcome : str
+        How the episode ended: ``"goal"``; ``"terminal"`` (a terminal state of reward
+        ``-inf``, a hole); ``"max_steps"``; or ``"unreachable"``: no terminal state of finite
+        reward can be reached from where the agent stands (a start walled in, in a region
+        without a goal), so the run stopped there instead of walking on.
     """
 
     trajectory: np.ndarray = field(repr=False)
@@ -229,6 +309,84 @@ class HierarchyRun:
     steps: int
     seconds: float
     reached_terminal: bool = False
+    outcome: str = "max_steps"
+
+
+class _Walker:
+    """Samples a layer's controlled policy (3.1.13) lazily: ``log z`` of a blend of its basis,
+    ``log z = logsumexp_k(log Z_N[., k] + log w_k)``, only at the successors of the current state.
+
+    ``L`` is the stored ``log Z_N`` (dense, :class:`lmdp.basis.SparseLogBasis` or a CSR of the
+    logs, rows the non-terminal states, columns the terminal states in ``model.T`` order);
+    ``reach`` marks the states from which a terminal of finite reward can be reached: where
+    every successor has ``z = 0`` (only outside a truncated basis), the walker moves passively
+    among those, and it stops where there is none.
+    """
+
+    def __init__(self, model: LMDP, L, reach: np.ndarray) -> None:
+        self.model, self.L, self.reach = model, L, reach
+        self.P, self.logL = model.P, model.log_Lambda_data
+        self.tpos = np.full(model.n_states, -1)
+        self.tpos[model.T] = np.arange(model.T.size)
+        self.posN = np.full(model.n_states, -1)
+        self.posN[model.N] = np.arange(model.N.size)
+        self.dense = isinstance(L, np.ndarray)
+        self._u = np.full(model.n_states, np.nan)  # log z of the states evaluated since the weights changed
+        self._seen: list[np.ndarray] = []
+
+    def set_weights(self, logw: np.ndarray) -> None:
+        """``log w``: the log desirability of every terminal state (``model.T`` order)."""
+        self.logw = np.asarray(logw, dtype=np.float64)
+        self.cols = np.flatnonzero(np.isfinite(self.logw))
+        for s in self._seen:
+            self._u[s] = np.nan
+        self._seen = []
+
+    def _log_z(self, states: np.ndarray) -> np.ndarray:
+        u = self._u[states]
+        new = np.isnan(u)
+        if new.any():
+            todo = states[new]
+            term = self.model.terminal[todo]
+            v = np.empty(todo.size)
+            v[term] = self.logw[self.tpos[todo[term]]]
+            rows = self.posN[todo[~term]]
+            if rows.size:
+                if self.dense:
+                    X = self.L[rows][:, self.cols] + self.logw[self.cols]
+                else:
+                    X = _basis_rows(self.L, rows) + self.logw
+                with np.errstate(invalid="ignore", under="ignore"):
+                    mx = np.max(X, axis=1, initial=-np.inf)
+                    safe = np.where(np.isfinite(mx), mx, 0.0)
+                    acc = np.exp(X - safe[:, None]).sum(axis=1)
+                v[~term] = np.where(np.isfinite(mx), safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
+            self._u[todo] = v
+            self._seen.append(todo)
+            u = self._u[states]
+        return u
+
+    def step(self, state: int, rng: np.random.Generator) -> int:
+        """The next state drawn from the controlled policy at ``state``; -1 if no move leads towards a goal."""
+        a, b = self.P.indptr[state], self.P.indptr[state + 1]
+        nb = self.P.indices[a:b]
+        x = self.logL[a:b] + self._log_z(nb)
+        mx = x.max()
+        if mx == -np.inf:  # z = 0 at every successor: outside a truncated basis; move passively
+            x = np.where(self.reach[nb], self.logL[a:b], -np.inf)
+            mx = x.max()
+            if mx == -np.inf:
+                return -1
+        p = np.exp(x - mx)
+        return int(nb[rng.choice(nb.size, p=p / p.sum())])
+
+
+def _goal_reach(model: LMDP, rewarding: np.ndarray) -> np.ndarray:
+    """Mask of the states of ``model`` with a path (under ``P``) to a terminal in ``rewarding``."""
+    P = model.P
+    src = np.zeros(model.n_states, np.bool_)
+    src[rewarding] = True
+    return _kernels.reverse_reach(P.indptr, P.indices, src, np.ones(model.n_states, np.bool_))
 
 
 class _Hierarchy:
@@ -255,11 +413,20 @@ class _Hierarchy:
     def _strategy(self, client) -> Exact | Truncated | OnDask:
         raise NotImplementedError
 
-    def _models(self) -> list[LMDP]:
-        """The model of each layer whose basis :meth:`presolve` solves."""
+    def _n_bases(self) -> int:
+        """Number of layers whose basis :meth:`presolve` solves."""
+        raise NotImplementedError
+
+    def _layer_model(self, l: int, bases: list[Basis]) -> LMDP:
+        """The model of layer ``l``, given the bases of the layers below (solved first)."""
         raise NotImplementedError
 
     def _install(self, bases: list[Basis]) -> None:
+        raise NotImplementedError
+
+    @property
+    def _augmented(self) -> LMDP:
+        """The augmented base layer (the states the agent moves on, then the subtask states)."""
         raise NotImplementedError
 
     def presolve(self, *, tol: float = TOL, workers: int | None = None, client=None, callback=None):
@@ -287,10 +454,11 @@ class _Hierarchy:
         if client is not None and workers is not None:
             raise ValueError("give workers (local threads) or client (a Dask cluster), not both")
         t0 = time.perf_counter()
-        models = self._models()
-        bases = []
-        for l, model in enumerate(models):
-            notify = None if callback is None else notifier(callback, "presolve", detail=f"layer {l + 1} of {len(models)}")
+        n = self._n_bases()
+        bases: list[Basis] = []
+        for l in range(n):
+            model = self._layer_model(l, bases)  # a composed layer needs the basis below it
+            notify = None if callback is None else notifier(callback, "presolve", detail=f"layer {l + 1} of {n}")
             bases.append(presolve_with(model, self._strategy(client), tol=tol, workers=workers, notify=notify))
         self._install(bases)
         self.presolve_seconds = time.perf_counter() - t0
@@ -299,6 +467,10 @@ class _Hierarchy:
     def run(self, r_T=None, *, start: int | None = None, rng=None, max_steps: int = 100_000,
             seed=None) -> HierarchyRun:
         """Sample one episode from ``start`` until a terminal state or ``max_steps`` steps.
+
+        An episode whose agent can reach no terminal state of finite reward (a start walled
+        in, or in a region without a goal) ends at once, with ``outcome="unreachable"`` and
+        ``reached_goal=False``: the agent does not walk on to ``max_steps``.
 
         Parameters
         ----------
@@ -328,17 +500,34 @@ class _Hierarchy:
             raise ValueError(f"this {type(self).__name__} is not presolved: call presolve() first "
                              f"({type(self).__name__}.from_grid(grid).presolve().run())")
         t0 = time.perf_counter()
-        traj, events, steps = self._episode(r_T, state, gen, max_steps)
         base = self.base
+        reach = self._reach(r_T)
+        if base.terminal[state] or reach[state]:
+            traj, events, steps = self._episode(r_T, state, gen, max_steps, reach)
+        else:
+            traj, events, steps = [state], [], 0
         traj = np.asarray(traj, dtype=np.int64)
         end = int(traj[-1])
         total = float(np.sum(base.rewards[traj]))
         reached = bool(base.terminal[end] and base.rewards[end] > -np.inf)
+        if base.terminal[end]:
+            outcome = "goal" if reached else "terminal"
+        else:
+            outcome = "unreachable" if not reach[end] or steps < max_steps else "max_steps"
         return HierarchyRun(traj, events, total, reached, steps, time.perf_counter() - t0,
-                            reached_terminal=bool(base.terminal[end]))
+                            reached_terminal=bool(base.terminal[end]), outcome=outcome)
 
-    def _episode(self, r_T: np.ndarray, state: int, rng: np.random.Generator, max_steps: int):
-        """``(trajectory, events, steps)`` of one episode (the inputs checked)."""
+    def _reach(self, r_T: np.ndarray) -> np.ndarray:
+        """States of the augmented base layer with a path to a base terminal of finite reward ``r_T``."""
+        key = np.isfinite(r_T).tobytes()
+        cached = getattr(self, "_reach_cache", None)
+        if cached is None or cached[0] != key:
+            cached = (key, _goal_reach(self._augmented, self.base.T[np.isfinite(r_T)]))
+            self._reach_cache = cached
+        return cached[1]
+
+    def _episode(self, r_T: np.ndarray, state: int, rng: np.random.Generator, max_steps: int, reach: np.ndarray):
+        """``(trajectory, events, steps)`` of one episode (the inputs checked); ``reach`` as :meth:`_reach`."""
         raise NotImplementedError
 
 
@@ -350,64 +539,111 @@ class HierarchicalLMDP(_Hierarchy):
     base : LMDP
         The problem's LMDP (layer 1 before augmentation).
     sites : sequence of array_like
-        ``sites[l]``: the subtask sites of layer ``l + 1`` (states of that layer); each layer
-        above is built from the one below by (4.2.1) and (4.2.2).
+        ``sites[l]``: the subtask sites of layer ``l + 1`` (states of that layer).
     exit_probability : float
         ``P_NS`` mass at each site (default 0.1).
+    layer_above : {"composed", "passive"}
+        How each layer above is built from the one below. ``"composed"`` (default): from the
+        presolved basis below, :func:`composed_layer`: (4.2.1) and (4.2.2) with the rewards of
+        the walk below weighed in, so that one step above costs what the walk below costs and
+        the values above are the base layer's at the sites. ``"passive"``: the essay's formulas
+        as printed, :func:`higher_layer`: the passive exit distributions, with
+        ``higher_step_reward`` per step above whatever the walk below costs. The values of a
+        passive layer above are not in the units of the base rewards: one step above (some 10
+        base steps between doorways) costs 1, so the subtask rewards it sets differ by a few
+        units from one subtask to the next, against ~10 units of walk between them, and the
+        agent heads for the nearest subtask whichever way it lies (measured on
+        ``rooms(10, 9)``: a mean episode of about 1,650 steps against the flat LMDP's 225).
     subtask_rewards : {"value", "policy"}
         How the layer above sets the subtask rewards ``r_S`` of the layer below after subtask
         ``k`` was entered. ``"value"`` (default): ``r_S = V^{l+1}``, the higher layer's value of
         each subtask (Algorithm 3: "reward of next level <- log z"). ``"policy"``: the text's
         ``r_S = subtask_scale * (pi^{l+1}(.|k) - p^{l+1}(.|k))``; with the self-transition
         suppressed every neighbouring subtask gains, so the agent can shuttle between two of
-        them (measured on ``rooms(4, 5)``: 13 of 20 runs reach the goal within 10,000 steps,
-        against 20 of 20 with ``"value"``). Either way the subtask just entered gets ``-inf``.
+        them. Either way the subtask just entered gets ``-inf``.
     subtask_scale : float
         The factor of ``"policy"`` subtask rewards.
     forget_visited : bool
         Give every subtask already entered in this episode the reward ``-inf`` on the base
         layer (default True), so that the agent never shuttles between two subtasks.
-    initial_subtask_reward : float
-        Reward of every subtask state before the layer above has been consulted ("small
-        rewards to encourage exploration"); default -1.
+    initial_subtask_reward : float or None
+        Reward of every subtask state before a subtask state is entered. None (default): the
+        layer above is consulted at the start, as at every entry (its values ``V^{l+1}``;
+        Algorithm 3 has presolved it, line 2-4, before it samples, line 7). A number: the
+        essay's "small rewards to encourage exploration" (the earlier default, -1), with which
+        the agent first heads for the nearest subtask state.
     higher_step_reward : float
-        Reward of one step between subtasks in every higher layer (default -1).
+        Reward of each step of a ``"passive"`` layer above (default -1).
+    replan : {"blend", "obliged"}
+        What the agent does on entering a subtask state. ``"blend"`` (default): re-plan the
+        base layer by blending its basis with the subtask rewards the layer above sets
+        (``subtask_rewards``), then go on sampling; ``lmdp paper`` uses it. ``"obliged"``: the
+        behaviour of chapter 5, "at each subtask the agent is obliged to reach the nearest
+        subtask state ... then it starts to look for the next": the layer above names one
+        target, the most probable next state of its optimal policy from the subtask just
+        entered (among those of higher value, so that the targets climb to the goal; from the
+        start, the state of the layer above whose term of the start's blend is largest), and
+        the agent follows the basis task of that target alone until it enters it.
+        ``subtask_rewards``, ``forget_visited`` and ``initial_subtask_reward`` do not apply.
     grid : GridWorld, optional
         The grid the base model comes from (:meth:`from_grid` passes it): its ``X`` is the
         default start of :meth:`run`, and figures draw on it.
 
+    Attributes
+    ----------
+    layers : list of Layer
+        Bottom first. Before :meth:`presolve` every layer above the first is augmented from
+        the passive layer of (4.2.1) and (4.2.2); after it, with ``layer_above="composed"``,
+        from the composed one (the same states and sites).
+    top : LMDP
+        The layer above the last one (passive before :meth:`presolve`, then as
+        ``layer_above`` says).
+
     Notes
     -----
     Construction builds the layers (cheap); :meth:`presolve` solves one exact multitask basis
-    per layer (``|T| + K`` tasks on the base layer, :class:`lmdp.Exact`); afterwards every task
-    and every re-planning is a blend (section 4.1). :meth:`run` before :meth:`presolve` is a
-    ``ValueError``.
+    per layer (``|T| + K`` tasks on the base layer, :class:`lmdp.Exact`), bottom first, and
+    composes each layer above from the basis below it; afterwards every task and every
+    re-planning is a blend (section 4.1). :meth:`run` evaluates the blended base policy only
+    where the agent is (no solve of the whole base layer per re-planning); before
+    :meth:`presolve` it is a ``ValueError``.
     """
 
     def __init__(self, base: LMDP, sites: Sequence[ArrayLike], *, exit_probability: float = 0.1,
-                 subtask_rewards: str = "value", subtask_scale: float = 5.0, initial_subtask_reward: float = -1.0,
-                 higher_step_reward: float = -1.0, forget_visited: bool = True, grid: GridWorld | None = None) -> None:
+                 layer_above: str = "composed", subtask_rewards: str = "value", subtask_scale: float = 5.0,
+                 initial_subtask_reward: float | None = None, higher_step_reward: float = -1.0,
+                 forget_visited: bool = True, replan: str = "blend", grid: GridWorld | None = None) -> None:
         if len(sites) == 0:
             raise ValueError("a hierarchy needs the subtask sites of at least one layer")
         if subtask_rewards not in ("value", "policy"):
             raise ValueError(f"subtask_rewards must be 'value' or 'policy', got {subtask_rewards!r}")
+        if layer_above not in ("composed", "passive"):
+            raise ValueError(f"layer_above must be 'composed' or 'passive', got {layer_above!r}")
+        if replan not in ("blend", "obliged"):
+            raise ValueError(f"replan must be 'blend' or 'obliged', got {replan!r}")
         self.subtask_rewards = subtask_rewards
+        self.layer_above = layer_above
+        self.replan = replan
         self.forget_visited = bool(forget_visited)
         self.base = base
         self.grid = grid
         self.exit_probability = float(exit_probability)
         self.subtask_scale = float(subtask_scale)
-        self.initial_subtask_reward = float(initial_subtask_reward)
+        self.initial_subtask_reward = None if initial_subtask_reward is None else float(initial_subtask_reward)
         self.higher_step_reward = float(higher_step_reward)
         t0 = time.perf_counter()
         self.layers: list[Layer] = []
+        self._passive_tops: list[LMDP] = []
         model = base
         for s in sites:
             s = np.asarray(s, dtype=np.int64)
             aug = augment(model, s, exit_probability=self.exit_probability)
             self.layers.append(Layer(aug, model.n_states, s))
             model, _ = higher_layer(aug, model.n_states, s, step_reward=self.higher_step_reward)
+            self._passive_tops.append(model)
+        self._tops = list(self._passive_tops)  # the layer above each layer, un-augmented
         self.top = model
+        self._cache: dict = {}
         self.build_seconds = time.perf_counter() - t0
         self.presolve_seconds: float | None = None
 
@@ -432,10 +668,7 @@ class HierarchicalLMDP(_Hierarchy):
             Keyword parameters of :class:`HierarchicalLMDP`.
         """
         base = grid.to_lmdp()
-        if subtasks is None:
-            subtasks = grid.subtasks
-        first = (np.array([grid.state_of(r, c) for r, c in subtasks], dtype=np.int64) if len(subtasks)
-                 else place_subtasks(base, spacing=spacing))
+        first = _grid_sites(grid, base, subtasks, spacing)
         sites = [first]
         n_layers = 1 if layers is None else int(layers)
         if n_layers < 1:
@@ -454,18 +687,35 @@ class HierarchicalLMDP(_Hierarchy):
         """The exact basis of every layer, bottom first (empty before :meth:`presolve`)."""
         return tuple(layer.multitask.basis for layer in self.layers if layer.multitask is not None)
 
-    def _models(self) -> list[LMDP]:
-        return [layer.model for layer in self.layers]
+    @property
+    def _augmented(self) -> LMDP:
+        return self.layers[0].model
+
+    def _n_bases(self) -> int:
+        return len(self.layers)
+
+    def _composed(self, l: int, basis: Basis) -> LMDP:
+        layer = self.layers[l]
+        return composed_layer(basis.model, layer.n_base, layer.sites, basis)[0]
+
+    def _layer_model(self, l: int, bases: list[Basis]) -> LMDP:
+        if l == 0 or self.layer_above == "passive":
+            return self.layers[l].model
+        return augment(self._composed(l - 1, bases[l - 1]), self.layers[l].sites, exit_probability=self.exit_probability)
 
     def _strategy(self, client):
         return Exact() if client is None else OnDask(client)
 
     def _install(self, bases: list[Basis]) -> None:
-        self.layers = [replace(layer, multitask=MultitaskLMDP(b)) for layer, b in zip(self.layers, bases)]
+        self.layers = [Layer(b.model, layer.n_base, layer.sites, MultitaskLMDP(b)) for layer, b in zip(self.layers, bases)]
+        if self.layer_above == "composed":
+            self._tops = [self._composed(l, b) for l, b in enumerate(bases)]
+        self.top = self._tops[-1]
+        self._cache = {}
 
     # ------------------------------------------------------------------ Algorithm 3
-    def _solve_layer(self, l: int, r_T: np.ndarray, r_S: np.ndarray):
-        """Blend layer ``l``'s basis for base terminal rewards ``r_T`` and subtask rewards ``r_S``."""
+    def _log_weights(self, l: int, r_T: np.ndarray, r_S: np.ndarray) -> np.ndarray:
+        """``log q`` of layer ``l``'s terminal states (``model.T`` order): base terminals ``r_T``, subtasks ``r_S``."""
         layer = self.layers[l]
         m = layer.model
         r = np.empty(m.T.size)
@@ -473,22 +723,47 @@ class HierarchicalLMDP(_Hierarchy):
         tpos[m.T] = np.arange(m.T.size)
         r[tpos[layer.base_terminals]] = r_T
         r[tpos[np.arange(layer.n_base, m.n_states)]] = r_S
-        return layer.multitask.solve_task(r)
+        return r / m.temperature
 
-    def _subtask_rewards(self, l: int, k: int, r_T: np.ndarray, r_S_above: list) -> np.ndarray:
-        """``r_S`` of layer ``l`` after entering its subtask ``k``: ``scale (pi^{l+1} - p^{l+1})``."""
-        if l + 1 < len(self.layers):
-            above = self.layers[l + 1]
-            hit = np.flatnonzero(above.sites == k)
-            if hit.size:  # subtask k is itself a site of the layer above: that layer re-plans first
-                r_S_above[l + 1] = self._subtask_rewards(l + 1, int(hit[0]), r_T, r_S_above)
-            sol = self._solve_layer(l + 1, r_T, r_S_above[l + 1])
-            model = above.model
-        else:
-            model = self.top.with_terminal_rewards(r_T)
+    def _solve_layer(self, l: int, r_T: np.ndarray, r_S: np.ndarray):
+        """Blend layer ``l``'s basis for base terminal rewards ``r_T`` and subtask rewards ``r_S``."""
+        m = self.layers[l].model
+        return self.layers[l].multitask.solve_task(self._log_weights(l, r_T, r_S) * m.temperature, check=False)
+
+    def _top_solution(self, r_T: np.ndarray):
+        """The solution of :attr:`top` for base terminal rewards ``r_T`` (cached) and its task."""
+        key = ("top", r_T.tobytes())
+        if key not in self._cache:
             from .solve import solve
 
-            sol = solve(model)
+            model = self.top.with_terminal_rewards(r_T)
+            self._cache[key] = (solve(model), model)
+        return self._cache[key]
+
+    def _above(self, l: int, r_T: np.ndarray, r_S: list):
+        """The solution of the layer above layer ``l`` (with its subtask rewards ``r_S[l + 1]``) and its task."""
+        if l + 1 < len(self.layers):
+            return self._solve_layer(l + 1, r_T, r_S[l + 1]), self.layers[l + 1].model
+        return self._top_solution(r_T)
+
+    def _plan(self, r_T: np.ndarray) -> list[np.ndarray]:
+        """``r_S`` of every layer before any subtask was entered: the values of the layers above, top down."""
+        key = ("plan", r_T.tobytes())
+        if key not in self._cache:
+            r_S: list = [None] * len(self.layers)
+            for l in reversed(range(len(self.layers))):
+                sol, _ = self._above(l, r_T, r_S)
+                r_S[l] = sol.V[: self.layers[l].n_subtasks].copy()
+            self._cache[key] = r_S
+        return [r.copy() for r in self._cache[key]]
+
+    def _subtask_rewards(self, l: int, k: int, r_T: np.ndarray, r_S_above: list) -> np.ndarray:
+        """``r_S`` of layer ``l`` after entering its subtask ``k``: ``V^{l+1}`` or ``scale (pi^{l+1} - p^{l+1})``."""
+        if l + 1 < len(self.layers):
+            hit = np.flatnonzero(self.layers[l + 1].sites == k)
+            if hit.size:  # subtask k is itself a site of the layer above: that layer re-plans first
+                r_S_above[l + 1] = self._subtask_rewards(l + 1, int(hit[0]), r_T, r_S_above)
+        sol, model = self._above(l, r_T, r_S_above)
         K = self.layers[l].n_subtasks
         if self.subtask_rewards == "value":
             r_S = sol.V[:K].copy()  # Algorithm 3: the reward of the next level is log z of its states
@@ -498,22 +773,27 @@ class HierarchicalLMDP(_Hierarchy):
         r_S[k] = -np.inf  # just left it: do not re-enter at once
         return r_S
 
-    def _episode(self, r_T: np.ndarray, state: int, rng: np.random.Generator, max_steps: int):
+    def _episode(self, r_T: np.ndarray, state: int, rng: np.random.Generator, max_steps: int, reach: np.ndarray):
         """Algorithm 3 online: sample the base policy; on entering a subtask state go up, re-plan,
         come back down."""
+        layer = self.layers[0]
+        walker = _Walker(layer.model, layer.multitask.basis.log_Z_N, reach)
+        if self.replan == "obliged":
+            return self._obliged_episode(walker, r_T, state, rng, max_steps)
         base = self.base
-        r_S = [np.full(layer.n_subtasks, self.initial_subtask_reward) for layer in self.layers]
-        sol = self._solve_layer(0, r_T, r_S[0])
-        pi = sol.policy
-        traj = [state]
-        events = []
-        visited = np.zeros(self.layers[0].n_subtasks, dtype=bool)
-        n0 = self.layers[0].n_base
+        if self.initial_subtask_reward is None:
+            r_S = self._plan(r_T)
+        else:
+            r_S = [np.full(lay.n_subtasks, self.initial_subtask_reward) for lay in self.layers]
+        walker.set_weights(self._log_weights(0, r_T, r_S[0]))
+        traj, events = [state], []
+        visited = np.zeros(layer.n_subtasks, dtype=bool)
+        n0 = layer.n_base
         steps = 0
         while steps < max_steps and not base.terminal[state]:
-            a, b = pi.indptr[state], pi.indptr[state + 1]
-            w = pi.data[a:b]
-            nxt = int(pi.indices[a + rng.choice(b - a, p=w / w.sum())])
+            nxt = walker.step(state, rng)
+            if nxt < 0:  # no goal can be reached from here
+                break
             if nxt < n0:
                 state = nxt
                 traj.append(state)
@@ -525,8 +805,78 @@ class HierarchicalLMDP(_Hierarchy):
             r_S[0] = self._subtask_rewards(0, k, r_T, r_S)
             if self.forget_visited:
                 r_S[0][visited] = -np.inf
-            pi = self._solve_layer(0, r_T, r_S[0]).policy
+            walker.set_weights(self._log_weights(0, r_T, r_S[0]))
         return traj, events, steps
+
+    def _obliged_episode(self, walker: _Walker, r_T: np.ndarray, state: int, rng: np.random.Generator,
+                         max_steps: int):
+        """``replan="obliged"`` (chapter 5): one target at a time, named by the layer above."""
+        base, layer = self.base, self.layers[0]
+        aug, n0, K = layer.model, layer.n_base, layer.n_subtasks
+        above = self._tops[0]
+        # log z of the states of the layer above: the subtasks' values and the terminal rewards
+        u_top = np.concatenate([self._plan(r_T)[0], r_T]) / aug.temperature
+        aug_state = np.concatenate([np.arange(n0, n0 + K), layer.base_terminals])  # state above -> state of aug
+        cols = walker.tpos[aug_state]
+
+        def aim(j: int) -> None:
+            w = np.full(aug.T.size, -np.inf)
+            w[cols[j]] = 0.0
+            walker.set_weights(w)
+
+        def pick(x: np.ndarray, j: np.ndarray, floor: float) -> int:
+            """The most probable ``j`` of log-weights ``x``: a subtask of value above ``floor`` if
+            there is one (the next waypoint), else a terminal state (the goal)."""
+            sub = (j < K) & (u_top[j] > floor)
+            for keep in (sub, j >= K):
+                y = np.where(keep, x, -np.inf)
+                if np.isfinite(y.max(initial=-np.inf)):
+                    return int(j[np.argmax(y)])
+            return -1
+
+        def first(s: int) -> int:  # from the start: its blend's largest term, among the waypoints ahead
+            x = _basis_rows(walker.L, walker.posN[[s]])[0, cols] + u_top
+            mx = x.max()
+            floor = mx + np.log(np.exp(x - mx).sum()) if np.isfinite(mx) else np.inf  # log z(start)
+            return pick(x, np.arange(x.size), floor)
+
+        def after(k: int) -> int:  # from subtask k: the policy of the layer above
+            a, b = above.P.indptr[k], above.P.indptr[k + 1]
+            j = above.P.indices[a:b]
+            with np.errstate(divide="ignore"):
+                x = np.log(above.P.data[a:b]) + u_top[j]
+            return pick(np.where(j == k, -np.inf, x), j, u_top[k])
+
+        traj, events, steps = [state], [], 0
+        target = first(state)
+        while target >= 0 and steps < max_steps and not base.terminal[state]:
+            aim(target)
+            nxt = state
+            while steps < max_steps:
+                nxt = walker.step(state, rng)
+                if nxt < 0 or nxt >= n0:
+                    break
+                state = nxt
+                traj.append(state)
+                steps += 1
+                if base.terminal[state]:
+                    break
+            if nxt < 0:
+                break
+            if nxt >= n0:
+                k = nxt - n0
+                events.append((steps, 1, k))
+                target = after(k)
+        return traj, events, steps
+
+
+def _grid_sites(grid: GridWorld, base: LMDP, subtasks, spacing) -> np.ndarray:
+    """The first layer's sites on a grid: ``subtasks`` cells, else the map's ``S`` cells, else placed."""
+    if subtasks is None:
+        subtasks = grid.subtasks
+    if len(subtasks):
+        return np.array([grid.state_of(r, c) for r, c in subtasks], dtype=np.int64)
+    return place_subtasks(base, spacing=spacing)
 
 
 def _run_inputs(h, r_T, start, max_steps) -> tuple[np.ndarray, int]:
@@ -550,6 +900,8 @@ def _run_inputs(h, r_T, start, max_steps) -> tuple[np.ndarray, int]:
         if start is None:
             raise ValueError("no start state: pass start= (the map has no 'X')")
     return r_T, check_state("start", start, base.n_states)
+
+
 
 
 # ---------------------------------------------------------------------------- local (scalable) form
@@ -599,25 +951,27 @@ class LocalHierarchicalLMDP(_Hierarchy):
         self._log_Z: sp.csr_matrix | None = None
 
     @classmethod
-    def from_grid(cls, grid: GridWorld, *, radius: int | None = None, **params) -> LocalHierarchicalLMDP:
-        """On a grid world's ``S`` cells (or automatically placed sites).
+    def from_grid(cls, grid: GridWorld, *, subtasks: Sequence[tuple[int, int]] | None = None,
+                  radius: int | None = None, spacing: int | None = None, **params) -> LocalHierarchicalLMDP:
+        """On a grid world's ``S`` cells (or given cells, or automatically placed sites).
 
         Parameters
         ----------
         grid : GridWorld
             The map; its LMDP is the base model.
+        subtasks : sequence of (row, col), optional
+            Subtask cells; default the map's ``S`` cells, or, if it has none, one every
+            ``spacing ~ log n`` states (:func:`place_subtasks`).
         radius : int, optional
             Hops of every local task; default twice the largest hop distance from any state to
             its nearest site or rewarding terminal.
+        spacing : int, optional
+            Spacing of automatically placed subtasks.
         **params
             Passed to the constructor (``exit_probability``).
         """
-        from . import _kernels
-
         base = grid.to_lmdp()
-        sites = np.array([grid.state_of(r, c) for r, c in grid.subtasks], dtype=np.int64)
-        if sites.size == 0:
-            sites = place_subtasks(base)
+        sites = _grid_sites(grid, base, subtasks, spacing)
         if radius is None:
             src = np.zeros(base.n_states, bool)
             src[sites] = True
@@ -632,8 +986,15 @@ class LocalHierarchicalLMDP(_Hierarchy):
         """``(basis,)``: the local basis of the base layer (empty before :meth:`presolve`)."""
         return () if self.basis is None else (self.basis,)
 
-    def _models(self) -> list[LMDP]:
-        return [self.aug]
+    @property
+    def _augmented(self) -> LMDP:
+        return self.aug
+
+    def _n_bases(self) -> int:
+        return 1
+
+    def _layer_model(self, l: int, bases: list[Basis]) -> LMDP:
+        return self.aug
 
     def _strategy(self, client):
         cut = Truncated(radius=self.radius)
@@ -687,49 +1048,25 @@ class LocalHierarchicalLMDP(_Hierarchy):
         return solve_positive_system(A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data, logb,
                                      tol=1e-12).log_x
 
-    def _log_z_rows(self, states: np.ndarray, logw: np.ndarray) -> np.ndarray:
-        """``log z`` of the blended task at the given non-terminal (N-index) states only."""
-        L = self.log_Z
-        out = np.full(states.size, -np.inf)
-        for n, i in enumerate(states):
-            a, b = L.indptr[i], L.indptr[i + 1]
-            x = L.data[a:b] + logw[L.indices[a:b]]
-            mx = x.max(initial=-np.inf)
-            if mx > -np.inf:
-                out[n] = mx + np.log(np.exp(x - mx).sum())
-        return out
-
-    def _episode(self, r_T: np.ndarray, start: int, rng: np.random.Generator, max_steps: int):
+    def _episode(self, r_T: np.ndarray, start: int, rng: np.random.Generator, max_steps: int, reach: np.ndarray):
         """The base policy of the blend ``[r_T, r_S]``, evaluated where the agent is; each entry
         into a subtask state is an event (the layer above has already fixed ``r_S``; the subtask
         just entered is not re-entered before another)."""
         base, aug = self.base, self.aug
         n0 = base.n_states
-        tpos = np.full(aug.n_states, -1)
-        tpos[aug.T] = np.arange(aug.T.size)
+        walker = _Walker(aug, self.log_Z, reach)
+        tpos = walker.tpos
         logw = np.full(aug.T.size, -np.inf)  # log q of every augmented terminal: the blend weights
         logw[tpos[base.T]] = r_T / base.temperature
         log_zS = self._top(r_T)
         logw[tpos[n0:]] = log_zS
-        posN = np.full(aug.n_states, -1)
-        posN[aug.N] = np.arange(aug.N.size)
-        P, logL = aug.P, aug.log_Lambda_data
+        walker.set_weights(logw)
         state = int(start)
         traj, events, steps, last = [state], [], 0, -1
         while steps < max_steps and not base.terminal[state]:
-            a, b = P.indptr[state], P.indptr[state + 1]
-            nb = P.indices[a:b]
-            term = aug.terminal[nb]
-            u = np.empty(nb.size)
-            u[term] = logw[tpos[nb[term]]]
-            u[~term] = self._log_z_rows(posN[nb[~term]], logw)
-            x = logL[a:b] + u
-            mx = x.max()
-            if mx == -np.inf:  # outside every neighbourhood: move passively, never into q = 0
-                x = np.where(np.isneginf(u) & term, -np.inf, np.log(P.data[a:b]))
-                mx = x.max()
-            p = np.exp(x - mx)
-            nxt = int(nb[rng.choice(nb.size, p=p / p.sum())])
+            nxt = walker.step(state, rng)
+            if nxt < 0:  # no goal can be reached from here
+                break
             if nxt < n0:
                 state = nxt
                 traj.append(state)
@@ -741,4 +1078,5 @@ class LocalHierarchicalLMDP(_Hierarchy):
                 logw[tpos[n0 + last]] = log_zS[last]
             logw[tpos[n0 + k]] = -np.inf
             last = k
+            walker.set_weights(logw)
         return traj, events, steps
