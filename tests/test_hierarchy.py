@@ -287,3 +287,197 @@ def test_run_says_whether_it_reached_a_terminal_and_a_goal(tiny_hierarchies):
         assert r.reached_terminal and r.reached_goal
         r = h.run(rng=0, max_steps=1)
         assert not r.reached_terminal and not r.reached_goal
+
+
+# ---------------------------------------------------------------------------- a hierarchy on every map
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from lmdp.experiments.random_maps import MapSpec, draw_maps, hierarchy_outcome, outcome_table  # noqa: E402
+
+#: dead regions: a walled-in free cell (5, 5), a closed region with S cells (rows 6-7), the
+#: walled S at (0, 8), cells that reach only holes ((6, 4)) or are enclosed by them ((7, 6), (7, 8))
+EDGE_MAPS = {
+    "dead regions": "X.....#.S\n.##.#.###\n.#.#.....\n.S.....O.\n...#O#.O$\n#####.###\n.S.#.#OOO\n..S#OO.O.\n",
+    "no S": "X...#...\n.##...#.\n...O..#$\n",
+    "start walled in": "X#....\n##.S..\n...O.$\n",
+    "start among holes": ".O...S\nOXO...\n.O..O$\n",
+    "start in a region without a goal": "X.S#..\n...#.S\n####.$\n",
+}
+REACHABLE = {"dead regions", "no S"}
+
+
+def _hierarchies(grid, **kw):
+    return [HierarchicalLMDP.from_grid(grid, **kw).presolve(), HierarchicalLMDP.from_grid(grid, replan="obliged", **kw).presolve(),
+            LocalHierarchicalLMDP.from_grid(grid, **kw).presolve()]
+
+
+@pytest.mark.parametrize("name", list(EDGE_MAPS))
+def test_every_map_builds_both_hierarchies_and_runs(name):
+    g = GridWorld.from_text(EDGE_MAPS[name])
+    for h in _hierarchies(g):
+        runs = [h.run(rng=s) for s in range(5)]
+        if name in REACHABLE:
+            assert all(r.reached_goal and r.outcome == "goal" for r in runs), (type(h).__name__, [r.outcome for r in runs])
+        else:  # the run says so and ends: no walk to max_steps
+            assert all(r.outcome == "unreachable" and not r.reached_goal and not r.reached_terminal and r.steps == 0
+                       for r in runs)
+
+
+def test_the_issue_maps_build_and_reach_the_goal():
+    """``GridWorld.random(15, 20, p_hole=0.03)``: 20 of 30 raised 'Factor is exactly singular'."""
+    for s in range(30):
+        g = GridWorld.random(15, 20, p_hole=0.03, rng=s)
+        for h in (HierarchicalLMDP.from_grid(g).presolve(), LocalHierarchicalLMDP.from_grid(g).presolve()):
+            assert h.run(rng=s).reached_goal, (s, type(h).__name__)
+
+
+def test_subtask_cells_in_dead_regions_are_sites_without_value():
+    g = GridWorld.from_text(EDGE_MAPS["dead regions"])
+    h = HierarchicalLMDP.from_grid(g).presolve()
+    from lmdp.solve import solve
+
+    V = solve(h.top.with_terminal_rewards(h.base.rewards[h.base.T])).V[: h.layers[0].n_subtasks]
+    dead = [i for i, (r, c) in enumerate(g.subtasks) if r >= 6 or (r, c) == (0, 8)]
+    assert dead and np.all(np.isneginf(V[dead])) and np.all(np.isfinite(np.delete(V, dead)))
+
+
+def _map_specs(max_h, max_w):
+    return st.builds(MapSpec, height=st.integers(10, max_h), width=st.integers(10, max_w),
+                     p_obstacle=st.floats(0.0, 0.35), p_hole=st.floats(0.0, 0.08), seed=st.integers(0, 2**31 - 1))
+
+
+def _check_outcome(o, runs):
+    if o.flat_probability < 0.99:
+        return
+    for key, c in o.counts.items():
+        assert sum(c.values()) == runs
+        assert c["goal"] >= 0.95 * runs, (o.spec, key, dict(c), o.errors.get(key))
+
+
+@settings(max_examples=30)
+@given(spec=_map_specs(30, 40))
+def test_both_hierarchies_reach_the_goal_on_random_maps(spec):
+    """Wherever the flat LMDP reaches the goal (probability >= 0.99), both hierarchies do in
+    >= 95% of runs, with automatic and with explicit subtasks (random free cells)."""
+    _check_outcome(hierarchy_outcome(spec, runs=4), 4)
+
+
+@pytest.mark.slow
+@settings(max_examples=60)
+@given(spec=_map_specs(60, 80))
+def test_both_hierarchies_reach_the_goal_on_random_maps_up_to_60_by_80(spec):
+    _check_outcome(hierarchy_outcome(spec, runs=10), 10)
+
+
+def test_outcome_table_counts_maps_runs_and_causes():
+    outs = [hierarchy_outcome(s, runs=2) for s in draw_maps(2, rng=5, sizes=((10, 10), (14, 14)))]
+    text = outcome_table(outs)
+    assert "2 maps" in text and "hlmdp    explicit" in text and "unreachable" in text
+    assert all(sum(c.values()) == 2 for o in outs for c in o.counts.values())
+
+
+# ---------------------------------------------------------------------------- path quality
+@pytest.mark.parametrize("name", [pytest.param("rooms(10, 9)", marks=pytest.mark.slow), "rooms(6, 7)", "paper"])
+def test_hlmdp_episodes_are_as_short_as_the_flat_lmdps(name):
+    from lmdp.solve import solve
+
+    g = GridWorld.named("paper") if name == "paper" else GridWorld.rooms(*eval(name[5:]), rng=3)
+    h = HierarchicalLMDP.from_grid(g).presolve()
+    runs = [h.run(rng=s) for s in range(25)]
+    assert all(r.reached_goal for r in runs)
+    flat = solve(g.to_lmdp()).expected_steps()[g.start]
+    # measured (100 runs): 1.00 on rooms(10, 9), rooms(6, 7) and paper; the passive layer above 7.6 on rooms(10, 9)
+    assert np.mean([r.steps for r in runs]) <= 1.25 * flat
+
+
+def test_the_composed_layer_above_has_the_base_values_at_the_sites():
+    """Its values, as subtask rewards, are the blend's own values at the sites (a fixed point)."""
+    from lmdp.solve import solve
+
+    g = GridWorld.rooms(4, 5, rng=0)
+    h = HierarchicalLMDP.from_grid(g).presolve()
+    r_T = h.base.rewards[h.base.T]
+    K = h.layers[0].n_subtasks
+    V_top = solve(h.top.with_terminal_rewards(r_T)).V[:K]
+    V = h._solve_layer(0, r_T, V_top).V
+    np.testing.assert_allclose(V[h.layers[0].sites], V_top, rtol=1e-9)
+    passive = HierarchicalLMDP.from_grid(g, layer_above="passive").presolve()
+    assert passive.top.n_states == h.top.n_states and passive.top.P.nnz < h.top.P.nnz + 1  # same states
+
+
+def test_obliged_replanning_climbs_waypoints_to_the_goal():
+    from lmdp.solve import solve
+
+    g = GridWorld.rooms(4, 5, rng=0)
+    h = HierarchicalLMDP.from_grid(g, replan="obliged").presolve()
+    V_top = solve(h.top.with_terminal_rewards(h.base.rewards[h.base.T])).V
+    runs = [h.run(rng=s) for s in range(20)]
+    assert all(r.reached_goal for r in runs)
+    for r in runs:
+        ks = [e[2] for e in r.events]
+        assert ks and np.all(np.diff(V_top[ks]) > 0)  # one waypoint after another, each nearer the goal
+    assert np.mean([r.steps for r in runs]) <= 1.25 * solve(g.to_lmdp()).expected_steps()[g.start]
+
+
+def test_hierarchy_options_are_checked():
+    m = GridWorld.named("tiny").to_lmdp()
+    with pytest.raises(ValueError, match="layer_above"):
+        HierarchicalLMDP(m, [[0]], layer_above="flat")
+    with pytest.raises(ValueError, match="replan"):
+        HierarchicalLMDP(m, [[0]], replan="never")
+
+
+def test_place_subtasks_places_one_site_on_a_tiny_model():
+    m = GridWorld.from_text("X$").to_lmdp()
+    assert place_subtasks(m).tolist() == [0]
+
+
+# ---------------------------------------------------------------------------- (4.2.2): the two readings
+def _exit_readings(aug, n0):
+    """(4.2.1)-(4.2.2) as the library reads them and as printed, rows scaled by the exit probability."""
+    P = aug.P.toarray()
+    N, T = aug.N, aug.T
+    G = np.linalg.inv(np.eye(N.size) - P[np.ix_(N, N)])
+    P_NS, P_NT = P[np.ix_(N, np.arange(n0, aug.n_states))], P[np.ix_(N, T[T < n0])]
+    p = P_NS.sum(axis=0)[:, None]
+    P_SS = P_NS.T @ G @ P_NS
+    library = np.hstack([P_SS, P_NS.T @ G @ P_NT]) / p
+    printed = np.hstack([P_SS, (P_NT.T @ G @ P_NS).T]) / p  # printed: P_NT^T (I - P_NN)^-1 P_NS, |T| x |S|
+    return library, printed
+
+
+def _monte_carlo_exits(aug, starts, walks, rng):
+    """Where passive walks of ``aug`` from each start are absorbed: frequencies over the terminal states."""
+    C = np.cumsum(aug.P.toarray(), axis=1)
+    out = np.zeros((len(starts), aug.n_states))
+    for i, s in enumerate(starts):
+        pos = np.full(walks, s)
+        live = ~aug.terminal[pos]
+        while live.any():
+            u = rng.random(live.sum()) * C[pos[live], -1]
+            pos[live] = np.minimum((u[:, None] >= C[pos[live]]).sum(axis=1), aug.n_states - 1)
+            live = ~aug.terminal[pos]
+        out[i] = np.bincount(pos, minlength=aug.n_states) / walks
+    return out
+
+
+def test_exit_distribution_4_2_2_library_reading_against_monte_carlo():
+    """The library's P_ST = P_NS^T (I - P_NN)^-1 P_NT is where a walk from a site exits; the
+    printed P_NT^T (I - P_NN)^-1 P_NS, read from subtasks to terminals, transposes the inverse:
+    its rows do not sum to a constant and miss the Monte-Carlo estimate."""
+    m = GridWorld.from_text("X.O.\n....\n...$\n").to_lmdp()
+    sites = np.array([1, 5, 7])
+    aug = augment(m, sites, exit_probability=0.15)
+    library, printed = _exit_readings(aug, m.n_states)
+    np.testing.assert_allclose(library.sum(axis=1), 1.0, atol=1e-12)
+    assert np.ptp(printed.sum(axis=1)) > 0.1  # measured: 1.007, 1.173, 1.085
+    walks = 20_000
+    freq = _monte_carlo_exits(aug, sites, walks, np.random.default_rng(0))
+    cols = np.concatenate([np.arange(m.n_states, aug.n_states), m.T])
+    mc = freq[:, cols]
+    se = np.sqrt(np.maximum(mc * (1 - mc), 1e-4) / walks)
+    assert np.all(np.abs(library - mc) < 5 * se)
+    assert np.max(np.abs(printed - mc) / se) > 20  # measured: the printed reading is off by up to 0.096
+    _, H = higher_layer(aug, m.n_states, sites)
+    np.testing.assert_allclose(H.toarray(), library, atol=1e-12)
