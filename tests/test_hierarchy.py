@@ -471,13 +471,13 @@ def test_exit_distribution_4_2_2_library_reading_against_monte_carlo():
     aug = augment(m, sites, exit_probability=0.15)
     library, printed = _exit_readings(aug, m.n_states)
     np.testing.assert_allclose(library.sum(axis=1), 1.0, atol=1e-12)
-    assert np.ptp(printed.sum(axis=1)) > 0.1  # measured: 1.007, 1.173, 1.085
+    assert np.ptp(printed.sum(axis=1)) > 0.1  # measured: 1.014, 1.163, 1.101
     walks = 20_000
     freq = _monte_carlo_exits(aug, sites, walks, np.random.default_rng(0))
     cols = np.concatenate([np.arange(m.n_states, aug.n_states), m.T])
     mc = freq[:, cols]
     se = np.sqrt(np.maximum(mc * (1 - mc), 1e-4) / walks)
     assert np.all(np.abs(library - mc) < 5 * se)
-    assert np.max(np.abs(printed - mc) / se) > 20  # measured: the printed reading is off by up to 0.096
+    assert np.max(np.abs(printed - mc) / se) > 20  # measured: the printed reading is off by up to 0.095, the library 0.007
     _, H = higher_layer(aug, m.n_states, sites)
     np.testing.assert_allclose(H.toarray(), library, atol=1e-12)

@@ -305,6 +305,8 @@ def _cmd_run(args) -> int:
     print(grid.render(path=path))
     reached = bool(path[-1] in set(grid.goals.tolist()))
     extra = f", {len(events)} subtask events" if events is not None else ""
+    if args.agent == "hlmdp" and run.outcome == "unreachable":
+        extra += " (no goal can be reached from where it stopped)"
     print(f"{args.agent}: {len(path) - 1} steps, return {float(np.sum(rewards[path])):.6g}, "
           f"{'reaches the goal' if reached else 'does not reach the goal'}{extra}")
     return 0

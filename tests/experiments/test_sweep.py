@@ -20,7 +20,21 @@ from lmdp.learning.qlearning import q_learning
 from lmdp.solve import solve
 
 EPISODES = 60  # Q-learning episodes: enough to run, not to learn well; tests are about the plumbing
-NO_SUBTASKS = "X$\n"  # a map where the hierarchy cannot be built (no state to place a subtask on)
+NO_SUBTASKS = "X$\n"  # the map whose hlmdp runs fail (with the fixture hlmdp_fails)
+
+
+@pytest.fixture
+def hlmdp_fails(monkeypatch):
+    """Runs of the hlmdp agent on NO_SUBTASKS raise. That map once did by itself (no state to place
+    a subtask on); every map the flat LMDP accepts builds a hierarchy now, so the failure is made here."""
+    real = sw._path_of
+
+    def path_of(grid, spec):
+        if spec.agent == "hlmdp" and spec.map == NO_SUBTASKS:
+            raise ValueError("a layer needs at least one subtask site")
+        return real(grid, spec)
+
+    monkeypatch.setattr(sw, "_path_of", path_of)
 
 
 def without_seconds(rows):
@@ -106,7 +120,7 @@ def test_maps_by_file_and_by_text(tmp_path):
 
 
 # ---------------------------------------------------------------------------- runs that fail
-def test_a_failing_run_is_an_error_row_and_the_sweep_goes_on():
+def test_a_failing_run_is_an_error_row_and_the_sweep_goes_on(hlmdp_fails):
     rows = sweep([NO_SUBTASKS, "tiny"], seeds=[0], agents=["hlmdp", "lmdp"])
     bad, ok = rows[0], rows[1:]
     assert bad["agent"] == "hlmdp" and bad["error"] == "ValueError: a layer needs at least one subtask site"
@@ -236,7 +250,7 @@ def read_csv(path):
     return [{c: value(c, r[c]) for c in COLUMNS} for r in rows]
 
 
-def test_csv_round_trip(tmp_path, serial_rows):
+def test_csv_round_trip(tmp_path, serial_rows, hlmdp_fails):
     rows = serial_rows + sweep([NO_SUBTASKS], agents=["hlmdp"])  # an error row: missing values
     rows[0] = dict(rows[0], **{"return": -math.inf})  # a path into a hole
     path = write_table(rows, tmp_path / "runs.csv")
@@ -250,7 +264,7 @@ def test_sweep_writes_the_table_when_done(tmp_path):
     assert read_csv(tmp_path / "sub" / "runs.csv") == rows
 
 
-def test_parquet_round_trip(tmp_path, serial_rows):
+def test_parquet_round_trip(tmp_path, serial_rows, hlmdp_fails):
     pq = pytest.importorskip("pyarrow.parquet")
     rows = serial_rows + sweep([NO_SUBTASKS], agents=["hlmdp"])
     write_table(rows, tmp_path / "runs.parquet")
