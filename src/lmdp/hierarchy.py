@@ -3,14 +3,19 @@
 Each layer is an *augmented* multitask LMDP: the states of the layer below plus one new
 terminal *subtask state* per subtask, entered from the subtask's site with probability
 ``exit_probability`` (``P_NS``). The layer above has the subtask states as its non-terminal
-states and the original terminal states as its terminals, with the passive dynamics of
-(4.2.1) and (4.2.2): from subtask ``i``, started at its site, where does the walk of the
-layer below leave - through which subtask state, or which terminal state?
+states and the original terminal states as its terminals: from subtask ``i``, started at its
+site, where does the walk of the layer below leave - through which subtask state, or which
+terminal state? :func:`higher_layer` answers with the passive dynamics of (4.2.1) and (4.2.2)
+(the library reads (4.2.2) as ``P_NS^T (I - P_NN)^-1 P_NT``, not with the transposed inverse
+the essay prints; see the essay map); :func:`composed_layer` weighs in the rewards of the walk,
+from the presolved basis below, so that the values above are in the units of the base rewards.
 
-:class:`HierarchicalLMDP` builds that stack with full basis solves and runs Algorithm 3 as
-written. :class:`LocalHierarchicalLMDP` is the scalable form of section 4.3: each basis task
-is solved on its neighbourhood only, the layer above is composed from that basis, and the
-base policy is evaluated lazily where the agent is.
+:class:`HierarchicalLMDP` builds that stack with full basis solves and runs Algorithm 3 (the
+layer above composed by default). :class:`LocalHierarchicalLMDP` is the scalable form of
+section 4.3: each basis task is solved on its neighbourhood only, the layer above is composed
+from that basis, and the base policy is evaluated lazily where the agent is. Both build on
+every map the flat LMDP accepts (walled-in cells, regions that reach no goal, subtasks in
+them), and a run from a state that can reach no goal ends at once (``outcome="unreachable"``).
 
 Both share one interface: construction builds the layers (cheap; ``from_grid`` passes the grid
 to the constructor), ``presolve(tol=1e-11, workers=None, client=None, callback=None)`` solves
@@ -109,7 +114,10 @@ def higher_layer(aug: LMDP, n_base: int, sites: ArrayLike, *, step_reward: float
         States ``0 .. K-1`` the subtasks (non-terminal), then the terminal states of the base
         model in their order. Row ``i`` is ``e_{site_i}^T (I - P_NN)^{-1} [P_NS, P_NT]``: the
         distribution of where the passive walk of the layer below, started at the site of
-        subtask ``i``, ends.
+        subtask ``i``, ends (``P_ST = P_NS^T (I - P_NN)^-1 P_NT`` up to the exit probability;
+        the essay prints (4.2.2) with the inverse transposed). ``I - P_NN`` is solved on the
+        states with a path to a terminal only, so that walled-in states and regions without a
+        terminal or a site keep it regular; a row is conditioned on the walk's exiting.
     exit_matrix : scipy.sparse.csr_matrix
         The same rows as one (K, K + |T_base|) matrix.
     """
@@ -848,7 +856,7 @@ class HierarchicalLMDP(_Hierarchy):
             return pick(np.where(j == k, -np.inf, x), j, u_top[k])
 
         traj, events, steps = [state], [], 0
-        target = first(state)
+        target = -1 if base.terminal[state] else first(state)
         while target >= 0 and steps < max_steps and not base.terminal[state]:
             aim(target)
             nxt = state

@@ -233,7 +233,35 @@ def outcome_table(outcomes: list[MapOutcome], *, threshold: float = 0.99) -> str
                      + "  ".join(f"{total[c]:>11}" for c in CAUSES[1:]))
     lines.append("steps / flat: median over the maps of the mean episode reaching the goal against the flat "
                  "LMDP's expected one")
+    if ok:
+        lines += ["", _breakdown(ok, keys)]
     errors = [(o.spec, k, e) for o in outcomes for k, e in o.errors.items()]
     for spec, k, e in errors[:10]:
         lines.append(f"error {k[0]}/{k[1]} on {spec}: {e}")
+    return "\n".join(lines)
+
+
+def _breakdown(ok: list[MapOutcome], keys: list) -> str:
+    """Success rates by size and by density (the maps counted in :func:`outcome_table`)."""
+    groups = {
+        "states": lambda o: o.n_states, "obstacles": lambda o: o.spec.p_obstacle, "holes": lambda o: o.spec.p_hole}
+    edges = {"states": (0, 500, 1500, 3000, np.inf), "obstacles": (0, 0.12, 0.24, 1.0), "holes": (0, 0.04, 1.0)}
+    names = [f"{k[0]}/{k[1]}" for k in keys]
+    head = f"{'maps by':<10} {'range':<13} {'maps':>5}  " + "  ".join(f"{n:>14}" for n in names)
+    lines = [head, "-" * len(head)]
+    for g, value in groups.items():
+        e = edges[g]
+        for lo, hi in zip(e[:-1], e[1:]):
+            sel = [o for o in ok if lo <= value(o) < hi]
+            if not sel:
+                continue
+            label = (f"{lo:,.0f}-{hi:,.0f}" if np.isfinite(hi) else f">= {lo:,.0f}") if g == "states" \
+                else f"{lo:.0%}-{min(hi, 0.35 if g == 'obstacles' else 0.08):.0%}"
+            rates = []
+            for key in keys:
+                c: Counter = Counter()
+                for o in sel:
+                    c.update(o.counts[key])
+                rates.append(f"{c['goal'] / max(sum(c.values()), 1):>14.1%}")
+            lines.append(f"{g:<10} {label:<13} {len(sel):>5}  " + "  ".join(rates))
     return "\n".join(lines)
