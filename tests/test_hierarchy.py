@@ -403,7 +403,8 @@ def test_the_composed_layer_above_has_the_base_values_at_the_sites():
     V = h._solve_layer(0, r_T, V_top).V
     np.testing.assert_allclose(V[h.layers[0].sites], V_top, rtol=1e-9)
     passive = HierarchicalLMDP.from_grid(g, layer_above="passive").presolve()
-    assert passive.top.n_states == h.top.n_states and passive.top.P.nnz < h.top.P.nnz + 1  # same states
+    assert passive.top.n_states == h.top.n_states  # the same states above, priced differently:
+    assert np.all(passive.top.rewards[:K] == -1.0) and np.all(h.top.rewards[:K] < -1.0)  # a walk costs its steps
 
 
 def test_obliged_replanning_climbs_waypoints_to_the_goal():
