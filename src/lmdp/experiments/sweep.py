@@ -245,8 +245,8 @@ def run_one(spec: Run) -> dict:
     >>> row = run_one(Run("tiny", 1.0, 0, "lmdp"))
     >>> row["map"], row["states"], row["reached_goal"], row["return"], row["steps"], row["error"]
     ('tiny', 9, True, 4.0, 6, None)
-    >>> run_one(Run("X$\\n", 1.0, 0, "hlmdp"))["error"]
-    'ValueError: a layer needs at least one subtask site'
+    >>> run_one(Run("X.q$\\n", 1.0, 0, "hlmdp"))["error"]
+    "MapError: <text>:1:3: unknown character 'q' (allowed: . # O $ X S)"
     """
     row = {"map": map_label(spec.map), "states": None, "temperature": spec.temperature, "seed": spec.seed,
            "agent": spec.agent, "reached_goal": None, "return": None, "steps": None, "seconds": None, "error": None}
