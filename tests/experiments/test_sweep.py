@@ -356,9 +356,9 @@ def test_a_sweep_on_the_cluster_gives_the_serial_rows(client, serial_rows):
 
 @pytest.mark.slow
 def test_error_rows_come_back_from_the_cluster(client, tmp_path):
-    bad = "X.q$\n"  # fails in the workers too (a fixture of this process cannot reach them)
+    bad = "$..\n"  # no start: its runs fail in the workers too (a fixture of this process cannot reach them)
     rows = sweep([bad, "tiny"], seeds=[0], agents=["hlmdp", "lmdp"], client=client, out=tmp_path / "runs.csv")
-    assert rows[0]["error"] == "MapError: <text>:1:3: unknown character 'q' (allowed: . # O $ X S)"
+    assert rows[0]["error"].startswith("ValueError: text:") and rows[0]["error"].endswith("has no start cell 'X'")
     assert read_csv(tmp_path / "runs.csv") == rows
 
 
