@@ -356,9 +356,11 @@ def test_a_sweep_on_the_cluster_gives_the_serial_rows(client, serial_rows):
 
 @pytest.mark.slow
 def test_error_rows_come_back_from_the_cluster(client, tmp_path):
-    bad = "$..\n"  # no start: its runs fail in the workers too (a fixture of this process cannot reach them)
-    rows = sweep([bad, "tiny"], seeds=[0], agents=["hlmdp", "lmdp"], client=client, out=tmp_path / "runs.csv")
-    assert rows[0]["error"].startswith("ValueError: text:") and rows[0]["error"].endswith("has no start cell 'X'")
+    # a temperature whose values overflow: the runs fail in the workers (a fixture here cannot reach them)
+    rows = sweep(["tiny"], temperatures=[1e308, 1.0], seeds=[0], agents=["hlmdp", "lmdp"], client=client,
+                 out=tmp_path / "runs.csv")
+    assert rows[0]["error"].startswith("ValueError: the value overflows the double range")
+    assert rows[-1]["error"] is None
     assert read_csv(tmp_path / "runs.csv") == rows
 
 
