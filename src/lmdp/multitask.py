@@ -23,10 +23,15 @@ from numpy.typing import ArrayLike
 from ._presolve._common import task_sources  # noqa: F401  (imported from here by the hierarchy and tests)
 from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
+from . import _compose
 from .model import LMDP
-from .solve import Solution, solve
+from .solve import ACCEPT_RESIDUAL, ROUNDING, Solution, solve
 
 __all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis"]
+
+_NO_MASK = np.zeros(0, dtype=bool)
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
 
 #: A blend whose relative residual ``||Q_T w - q_T|| / ||q_T||`` exceeds this is out of the span.
 SPAN_TOL = 1e-9
@@ -121,7 +126,9 @@ class MultitaskLMDP:
         else:
             raise TypeError(f"MultitaskLMDP takes an lmdp.Basis (or an LMDP), got {type(model).__name__}")
         self._eye: np.ndarray | None = None
-        self._scaled: tuple | None = None  # row maxima of log Z_N, Z_N scaled by them
+        self._scaled: tuple | None = None  # a basis on a cluster: row maxima of log Z_N, Z_N scaled by them
+        self._composer: _compose.Composer | None = None  # a local basis: see lmdp._compose
+        self._valued_masks: dict[bytes, np.ndarray] = {}
 
     @property
     def basis(self) -> Basis | None:
@@ -191,7 +198,7 @@ class MultitaskLMDP:
         notify = None if callback is None else notifier(callback, "presolve")
         self._basis = presolve_with(self.model, strategy, Q_T=self._tasks, tol=tol,
                                     workers=None if client is not None else workers, notify=notify)
-        self._scaled = None
+        self._scaled = self._composer = None
         return self
 
     @property
@@ -211,8 +218,61 @@ class MultitaskLMDP:
         """
         if self.on_cluster:
             self._basis = self._basis.gather()
-            self._scaled = None
+            self._scaled = self._composer = None
         return self
+
+    def _comp(self) -> _compose.Composer:
+        """The row-scaled basis and the check's coefficients (built on first use, for a local basis)."""
+        if self._composer is None:
+            self._composer = _compose.composer(self.model, self._require().log_Z_N)
+        return self._composer
+
+    def _exact_rows(self, rows: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """``log(Z_N w)`` of the given rows by an exact signed log-sum-exp."""
+        L = self._require().log_Z_N
+        if isinstance(L, SparseLogBasis):
+            return L.signed_logsumexp(rows, w)
+        return _signed_logsumexp(L[rows], w)
+
+    def _compose(self, w: np.ndarray, shift: float, valued: np.ndarray | None):
+        """``(u, a, z, V)`` of the blend ``w`` (one compiled pass over the basis, see :mod:`lmdp._compose`):
+        ``u = shift + log(Z_N w)`` over N, the scaled blend ``a = Zr w``, and arrays ``z``, ``V``
+        over every state filled at N (``V = temperature u``). With ``valued``, ``u = -inf`` and
+        ``a = 0`` off it."""
+        c = self._comp()
+        m = self.model
+        n = c.s.size
+        a, u = np.empty(n), np.empty(n)
+        z, V = np.empty(m.n_states), np.empty(m.n_states)
+        w = np.ascontiguousarray(w, dtype=np.float64)
+        if isinstance(c.Zr, np.ndarray):
+            _compose.blend_dense(c.Zr, w, a)
+        else:
+            _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a)
+        with np.errstate(over="ignore", under="ignore"):
+            eshift = float(np.exp(shift))
+        masked = valued is not None
+        redo, odd = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, valued if masked else _NO_MASK,
+                                    masked, c.runs, u, z, V)
+        if redo:  # zero weight on every column that matters, signed weights that cancel, subnormals
+            idx = np.flatnonzero(np.isnan(u))
+            u[idx] = self._exact_rows(idx, w) + shift
+            self._fill(idx, u, a, z, V, shift)
+        if odd:  # z out of the product's safe range, or V overflowing: from u itself
+            k = m.N
+            idx = np.flatnonzero(np.isfinite(u) & ~((z[k] > 1e-300) & (z[k] < 1e300) & np.isfinite(V[k])))
+            self._fill(idx, u, a, z, V, shift)
+        if (redo or odd) and np.any(np.isfinite(u) & ~np.isfinite(V[m.N])):
+            _overflow(m)
+        return u, a, z, V
+
+    def _fill(self, idx: np.ndarray, u: np.ndarray, a: np.ndarray, z: np.ndarray, V: np.ndarray, shift: float) -> None:
+        """``a``, ``z`` and ``V`` of the rows ``idx`` from their ``u``."""
+        k = self.model.N[idx]
+        with np.errstate(under="ignore", over="ignore", invalid="ignore"):
+            a[idx] = np.exp(u[idx] - self._comp().s[idx] - shift)
+            z[k] = np.exp(u[idx])
+            V[k] = u[idx] * self.model.temperature
 
     def _blend_log(self, w: np.ndarray) -> np.ndarray:
         """``log(Z_N w)`` row by row: one product with the row-scaled basis (sparse for a truncated one), exact fallback.
@@ -223,41 +283,48 @@ class MultitaskLMDP:
         that cancel, or a subnormal result) are recomputed by an exact signed log-sum-exp.
         """
         B = self._require()
-        L = B.log_Z_N
-        if B.on_cluster:
-            from ._presolve.dask import compute
-        if self._scaled is None:
-            if B.on_cluster:  # row maxima come back; the scaled basis stays on the cluster
-                import dask.array as da
+        if not B.on_cluster:
+            return self._compose(w, 0.0, None)[0]
+        from ._presolve.dask import compute
 
-                r = compute(L.max(axis=1))
-                safe = np.where(np.isfinite(r), r, 0.0)
-                Zr = da.exp(L - safe[:, None]).persist()
-            elif isinstance(L, SparseLogBasis):
-                safe = L.row_reduce(np.maximum, L.data, -np.inf)
-                safe[~np.isfinite(safe)] = 0.0
-                with np.errstate(under="ignore"):
-                    Zr = sp.csr_matrix((np.exp(L.data - safe[L.rows()]), L.indices, L.indptr), shape=L.shape)
-            else:
-                r = np.max(L, axis=1, initial=-np.inf)
-                safe = np.where(np.isfinite(r), r, 0.0)
-                with np.errstate(under="ignore"):
-                    Zr = np.exp(L - safe[:, None])
-            self._scaled = (safe, Zr)
+        import dask.array as da
+
+        L = B.log_Z_N
+        if self._scaled is None:  # row maxima come back; the scaled basis stays on the cluster
+            r = compute(L.max(axis=1))
+            safe = np.where(np.isfinite(r), r, 0.0)
+            self._scaled = (safe, da.exp(L - safe[:, None]).persist())
         safe, Zr = self._scaled
-        acc = Zr @ w
-        if B.on_cluster:
-            acc = compute(acc)
+        acc = compute(Zr @ w)
         with np.errstate(divide="ignore", invalid="ignore"):
             out = safe + np.log(acc)
-        redo = ~(acc > 1e-290)  # also where the product lost precision in subnormal numbers
+        redo = ~(acc > _compose.TINY)  # also where the product lost precision in subnormal numbers
         if redo.any():
             idx = np.flatnonzero(redo)
-            if isinstance(L, SparseLogBasis):
-                out[redo] = L.signed_logsumexp(idx, w)
-            else:
-                out[redo] = _signed_logsumexp(compute(L[idx]) if B.on_cluster else L[idx], w)
+            out[redo] = _signed_logsumexp(compute(L[idx]), w)
         return out
+
+    def _valued(self, task: LMDP, r: np.ndarray) -> np.ndarray:
+        """The states with a finite value in ``task`` (``solve``'s: a path to a rewarding terminal).
+
+        It depends only on which terminal rewards are finite: kept for the last few patterns.
+        """
+        key = np.isfinite(r).tobytes()
+        mask = self._valued_masks.get(key)
+        if mask is None:
+            mask = np.zeros(task.N.size, dtype=bool)
+            mask[task.valued_order] = True
+            mask.setflags(write=False)
+            if len(self._valued_masks) >= 8:
+                self._valued_masks.pop(next(iter(self._valued_masks)))
+            self._valued_masks[key] = mask
+        return mask
+
+    def _check(self, task: LMDP, u: np.ndarray, a: np.ndarray, shift: float, valued: np.ndarray):
+        """``(residual, beyond, lost)`` of the blend ``u`` (:func:`lmdp._compose.residual`)."""
+        c = self._comp()
+        return _compose.residual(c.indptr, c.indices, c.C, c.logdata, c.rowfast, task.log_system.logb, c.s, shift,
+                                 u, a, valued, ROUNDING)
 
     @property
     def log_Z_N(self) -> np.ndarray:
@@ -375,37 +442,32 @@ class MultitaskLMDP:
         t0 = time.perf_counter()
         B = self._require()
         m = self.model
-        r = np.asarray(r_T, dtype=np.float64)
-        if r.shape != (m.T.size,):
-            raise ValueError(f"r_T must have shape ({m.T.size},), got {r.shape}")
-        if np.any(np.isnan(r)) or np.any(r == np.inf):
-            raise ValueError("r_T must not be NaN or +inf")
-        if not np.any(r > -np.inf):
-            raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
+        r = self._check_rewards(r_T)
+        task = m.with_terminal_rewards(r)
         # scale q_T by its largest entry so that huge or tiny rewards stay representable
         u_T = r / m.temperature
-        shift = float(np.max(u_T)) if np.isfinite(np.max(u_T)) else 0.0
+        shift = float(np.max(u_T))
         with np.errstate(under="ignore"):
             q = np.exp(u_T - shift)
-        if self.identity and np.any(np.isfinite(u_T) & (q == 0.0)):
-            # some weights underflow next to the largest: blend in log form, exactly (w = q_T)
-            E = self.log_Z_N_entries
-            if E is not None:
-                x = E.data + np.where(np.isfinite(u_T), u_T, -np.inf)[E.indices]
-                mx = E.row_reduce(np.maximum, x, -np.inf)
-                safe = np.where(np.isfinite(mx), mx, 0.0)
-                with np.errstate(under="ignore", invalid="ignore"):
-                    acc = E.row_reduce(np.add, np.nan_to_num(np.exp(x - safe[E.rows()]), nan=0.0), 0.0)
-                with np.errstate(divide="ignore"):
-                    u_N = np.where(acc > 0, safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
-            else:
-                u_N = _log_weighted_logsumexp(np.asarray(self.log_Z_N), u_T)
+        logged = self.identity and bool(np.any(np.isfinite(u_T) & (q == 0.0)))
+        if B.on_cluster:  # the generic path: the blend comes back, the check is solve()'s own
+            u_N = self._log_blend_identity(u_T) if logged else self._blend_log(self.blend(q, method=method)[0]) + shift
+            sol = Solution.from_log_z(task, u_N, converged=True, n_iter=0, method="multitask", seconds=0.0,
+                                      check=check)
         else:
-            w, _ = self.blend(q, method=method)
-            u_N = self._blend_log(w) + shift
-        task = m.with_terminal_rewards(r)
-        sol = Solution.from_log_z(task, u_N, converged=True, n_iter=0, method="multitask",
-                                  seconds=time.perf_counter() - t0, check=check)
+            valued = self._valued(task, r) if check else None
+            if logged:  # some weights underflow next to the largest: blend in log form, exactly (w = q_T)
+                u, z, V = self._log_blend_identity(u_T), np.empty(m.n_states), np.empty(m.n_states)
+                if check:
+                    u[~valued] = -np.inf
+                a = np.empty_like(u)
+                self._fill(np.arange(u.size), u, a, z, V, shift)
+                if np.any(np.isfinite(u) & ~np.isfinite(V[m.N])):
+                    _overflow(m)
+            else:
+                u, a, z, V = self._compose(self.blend(q, method=method)[0], shift, valued)
+            checked = self._check(task, u, a, shift, valued) if check else None
+            sol = _solution(task, z, V, checked)
         if check and B.truncated and not sol.converged:  # a relative residual above ACCEPT_RESIDUAL
             warnings.warn(
                 f"the truncated basis ({B.description}) misses this task (blend residual {sol.residual:.3g}): "
@@ -414,7 +476,55 @@ class MultitaskLMDP:
                 stacklevel=2,
             )
             return solve(task)
-        return sol if B.converged else replace(sol, converged=False)
+        return replace(sol, converged=sol.converged and B.converged, seconds=time.perf_counter() - t0)
+
+    def _check_rewards(self, r_T: ArrayLike) -> np.ndarray:
+        m = self.model
+        r = np.asarray(r_T, dtype=np.float64)
+        if r.shape != (m.T.size,):
+            raise ValueError(f"r_T must have shape ({m.T.size},), got {r.shape}")
+        if np.any(np.isnan(r)) or np.any(r == np.inf):
+            raise ValueError("r_T must not be NaN or +inf")
+        if not np.any(r > -np.inf):
+            raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
+        return r
+
+    def _log_blend_identity(self, u_T: np.ndarray) -> np.ndarray:
+        """``log(Z_N exp(u_T))`` with the weights given by their logs (an identity basis), exactly."""
+        E = self.log_Z_N_entries
+        if E is None:
+            return _log_weighted_logsumexp(np.asarray(self.log_Z_N), u_T)
+        x = E.data + np.where(np.isfinite(u_T), u_T, -np.inf)[E.indices]
+        mx = E.row_reduce(np.maximum, x, -np.inf)
+        safe = np.where(np.isfinite(mx), mx, 0.0)
+        with np.errstate(under="ignore", invalid="ignore"):
+            acc = E.row_reduce(np.add, np.nan_to_num(np.exp(x - safe[E.rows()]), nan=0.0), 0.0)
+        with np.errstate(divide="ignore"):
+            return np.where(acc > 0, safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
+
+
+def _overflow(model: LMDP):
+    raise ValueError(f"the value overflows the double range (temperature {model.temperature:g} times log z): "
+                     "use a smaller temperature")
+
+
+def _solution(task: LMDP, z: np.ndarray, V: np.ndarray, checked) -> Solution:
+    """The Solution ``Solution.from_log_z`` makes of a blend, from its ``z`` and ``V`` at N (filled
+    in here at T: ``V_T = r_T`` exactly) and the check's ``(residual, beyond, lost)`` (or None)."""
+    T = task.T
+    r_T = task.rewards[T]
+    with np.errstate(under="ignore", over="ignore"):
+        z[T] = np.exp(r_T / task.temperature)
+    V[T] = r_T
+    z.setflags(write=False)
+    V.setflags(write=False)
+    if checked is None:
+        residual, converged, lost = float("nan"), True, 0
+    else:
+        residual, beyond, lost = checked
+        converged = bool(beyond <= ACCEPT_RESIDUAL)
+    return Solution(model=task, z=z, V=V, converged=converged, n_iter=0, residual=float(residual), trace=_EMPTY,
+                    method="multitask", seconds=0.0, underflow=int(lost))
 
 
 def _signed_logsumexp(L: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -1,0 +1,370 @@
+"""Compiled composition of a presolved basis (Algorithm 2) and its residual check, one pass each.
+
+A new task's desirability is the blend ``z_N = Z_N w``. The basis is kept row-scaled,
+``Z_N = diag(exp(s)) Zr`` with ``s`` the row maxima of ``log Z_N`` (so ``Zr`` lies in
+``[0, 1]``), and a blend is ``log z_i = s_i + shift + log (Zr w)_i``: one read of ``Zr`` and
+one ``log`` per state (:func:`compose_dense`, :func:`compose_sparse`).
+
+The residual of the blend against the task's Bellman equation (3.1.21), the one
+:func:`lmdp.solve` reports (``max_i |log z_i - log (Q Lambda z)_i|`` over the valued states),
+is computed in the same scaling: with ``a_i = (Zr w)_i`` and the per-basis coefficients
+``C_ij = exp(log(q_i Lambda_ij) + s_j - s_i)`` (at most 1 for an exact basis: ``z_i >= q_i
+Lambda_ij z_j`` column by column),
+
+    ``log z_i - log (Q Lambda z)_i = log(a_i / (beta_i + sum_j C_ij a_j))``,
+    ``beta_i = exp(log b_i - s_i - shift)``
+
+so the check is one sparse product over ``P``'s entries, one division per state and a
+logarithm only for the rows that are off by more than 1e-7 (:func:`residual`). Every term is
+non-negative, so the sum is accurate to rounding wherever ``a_i`` is a normal number; rows where
+it is not (``a_i <= 1e-280``, a coefficient the scaling cannot represent, a huge terminal term)
+are computed by the exact log-domain sum of :func:`lmdp._kernels.log_bellman` instead.
+
+The ``batch_*`` kernels do the same for a block of tasks at once (a column per task).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
+
+_NEG_INF = -np.inf
+#: ``(Zr w)_i`` at or below this is recomputed by an exact log-sum-exp (cancellation, subnormals).
+TINY = 1e-290
+#: The scaled residual sum is used where ``a_i`` exceeds this (else the exact log-domain row).
+FAST_FLOOR = 1e-280
+#: A row whose ratio ``a_i / (Q Lambda z)_i`` is within this of 1 has a residual below 1.0000001e-7:
+#: below ``ACCEPT_RESIDUAL`` (1e-6) without computing its logarithm.
+NEAR_ONE = 1e-7
+#: Coefficients ``C_ij`` above ``exp(CLIP)`` make their row use the exact path.
+CLIP = 20.0
+_FM = {"reassoc", "contract"}  # reassociation (vectorised dots), fused multiply-add: no change of meaning
+
+
+@dataclass(frozen=True)
+class Composer:
+    """What a basis precomputes for composition: the row scaling, the scaled basis and the check's coefficients."""
+
+    s: np.ndarray  # row maxima of log Z_N (0 where a row is all -inf)
+    es: np.ndarray  # exp(s) (0 or inf where it is not representable: z is then exp(u))
+    Zr: object  # C-ordered ndarray (n, K), or a scipy CSR matrix (a truncated basis)
+    C: np.ndarray | None  # exp(logdata + s_j - s_i) on the log system's entries (None: not built)
+    indptr: np.ndarray
+    indices: np.ndarray  # int32
+    logdata: np.ndarray
+    rowfast: np.ndarray  # rows whose coefficients are all representable
+    runs: np.ndarray  # (r0, r1, k0): rows r0..r1-1 are the consecutive states k0, k0+1, ...
+
+
+def row_scaling(L) -> tuple[np.ndarray, object]:
+    """``(s, Zr)`` for a dense ``log Z_N`` (ndarray) or a :class:`lmdp.basis.SparseLogBasis`."""
+    if isinstance(L, np.ndarray):
+        r = np.max(L, axis=1, initial=-np.inf)
+        s = np.where(np.isfinite(r), r, 0.0)
+        Zr = np.empty(L.shape)  # C order: each state's K weights contiguous, one streaming read per blend
+        with np.errstate(under="ignore"):
+            np.exp(np.subtract(L, s[:, None], out=Zr), out=Zr)
+        return s, Zr
+    s = L.row_reduce(np.maximum, L.data, -np.inf)
+    s[~np.isfinite(s)] = 0.0
+    with np.errstate(under="ignore"):
+        Zr = sp.csr_matrix((np.exp(L.data - s[L.rows()]), L.indices, L.indptr), shape=L.shape)
+    return s, Zr
+
+
+def composer(model, L) -> Composer:
+    """The :class:`Composer` of a local basis ``L`` of ``model``."""
+    s, Zr = row_scaling(L)
+    sysm = model.log_system
+    C, rowfast = _coefficients(sysm.indptr, sysm.indices, sysm.logdata, s, CLIP)
+    with np.errstate(over="ignore", under="ignore"):
+        es = np.exp(s)
+    N = model.N
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(N) != 1) + 1]).astype(np.int64)
+    runs = np.stack([starts, np.append(starts[1:], N.size), N[starts]], axis=1) if N.size else np.zeros((0, 3), np.int64)
+    return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast,
+                    np.ascontiguousarray(runs, dtype=np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _coefficients(indptr, indices, logdata, s, clip):
+    m = indptr.size - 1
+    C = np.empty(logdata.size)
+    fast = np.ones(m, np.bool_)
+    for i in range(m):
+        for t in range(indptr[i], indptr[i + 1]):
+            x = logdata[t] + s[indices[t]] - s[i]
+            if x > clip:
+                fast[i] = False
+                x = clip
+            C[t] = np.exp(x)
+    return C, fast
+
+
+@njit(cache=True, nogil=True, fastmath=_FM)
+def blend_dense(Zr, w, acc):
+    """``acc = Zr w`` row by row: one streaming read of the C-ordered scaled basis."""
+    K = w.size
+    for i in range(Zr.shape[0]):
+        x = 0.0
+        for k in range(K):
+            x += Zr[i, k] * w[k]
+        acc[i] = x
+
+
+@njit(cache=True, nogil=True, fastmath=_FM)
+def blend_sparse(indptr, indices, data, w, acc):
+    """``acc = Zr w`` for a CSR ``Zr`` (a truncated basis)."""
+    for i in range(indptr.size - 1):
+        x = 0.0
+        for t in range(indptr[i], indptr[i + 1]):
+            x += data[t] * w[indices[t]]
+        acc[i] = x
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def finish(a, s, es, shift, eshift, tau, valued, masked, runs, u, z, V):
+    """From the scaled blend ``a = Zr w``: ``u = s + shift + log a`` over N and the Solution's ``z``
+    and ``V`` at the states ``N`` (``z = a exp(s) exp(shift)``, ``V = tau u``), one vectorised pass
+    over each run of consecutive non-terminal states (``runs``: rows ``[r0, r1)`` are the states
+    ``k0, k0 + 1, ...``). With ``masked``, rows off ``valued`` get ``u = -inf``, ``a = 0``.
+
+    Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
+    recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
+    number by that product (the caller takes ``exp(u)`` there and checks ``V``).
+    """
+    redo = 0
+    odd = 0
+    for r in range(runs.shape[0]):
+        r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
+        for i in range(r0, r1):
+            x = a[i]
+            off = masked and not valued[i]
+            ok = x > TINY and x < np.inf
+            ui = s[i] + shift + _log(x)
+            zi = x * (es[i] * eshift)
+            vi = ui * tau
+            bad = not off and not ok
+            weird = not off and ok and not (zi > 1e-300 and zi < 1e300 and abs(vi) < np.inf)
+            redo += bad
+            odd += weird
+            a[i] = 0.0 if off else x
+            u[i] = _NEG_INF if off else (ui if ok else np.nan)
+            z[k0 + i - r0] = 0.0 if off else zi
+            V[k0 + i - r0] = _NEG_INF if off else vi
+    return redo, odd
+
+
+# fdlibm's __ieee754_log (error below 1 ulp) without its special cases, so that it vectorises:
+# for normal positive x only (the callers select other values away).
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_LG1, _LG2, _LG3 = 6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01
+_LG4, _LG5 = 2.222219843214978396e-01, 1.818357216161805012e-01
+_LG6, _LG7 = 1.531383769920937332e-01, 1.479819860511658591e-01
+
+
+@intrinsic
+def _bits(typingctx, x):
+    def codegen(context, builder, sig, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+    return types.int64(types.float64), codegen
+
+
+@intrinsic
+def _double(typingctx, b):
+    def codegen(context, builder, sig, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+    return types.float64(types.int64), codegen
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _log(x):
+    """``log(x)`` for a normal positive double, within 1 ulp (fdlibm); any bits in, no exception out."""
+    b = _bits(x)
+    kb = (b - 0x3FE6A09E667F3BCD + (1023 << 52)) >> 52  # exponent of x / sqrt(1/2), biased: never negative
+    m = _double(b - ((kb - 1023) << 52))  # in [sqrt(1/2), sqrt(2))
+    k = _double(kb + 0x4330000000000000) - (4503599627370496.0 + 1023.0)  # kb - 1023 as a double, exactly
+    f = m - 1.0
+    t = f / (2.0 + f)
+    z = t * t
+    w = z * z
+    r = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7))) + w * (_LG2 + w * (_LG4 + w * _LG6))
+    hfsq = 0.5 * f * f
+    return k * _LN2_HI - ((hfsq - (t * (hfsq + r) + k * _LN2_LO)) - f)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def log_array(x, out):
+    """:func:`_log` of every entry (normal positive values only)."""
+    for i in range(x.size):
+        out[i] = _log(x[i])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _exact_row(i, indptr, indices, logdata, logb_i, u):
+    """``log(exp(logb_i) + sum_j exp(logdata_ij + u_j))`` (as :func:`lmdp._kernels.log_bellman`)."""
+    mx = logb_i
+    for t in range(indptr[i], indptr[i + 1]):
+        v = logdata[t] + u[indices[t]]
+        if v > mx:
+            mx = v
+    if mx == _NEG_INF:
+        return _NEG_INF
+    acc = np.exp(logb_i - mx) if logb_i > _NEG_INF else 0.0
+    for t in range(indptr[i], indptr[i + 1]):
+        v = logdata[t] + u[indices[t]]
+        if v > _NEG_INF:
+            acc += np.exp(v - mx)
+    return mx + np.log(acc)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def residual(indptr, indices, C, logdata, rowfast, logb, s, shift, u, a, valued, rounding):
+    """``(residual, beyond, lost)`` of a blend, as :func:`lmdp.solve._residual` defines them.
+
+    ``u`` (masked: ``-inf`` off ``valued``) and ``a`` come from :func:`finish` (with the exact
+    rows filled in, ``a_i = exp(u_i - s_i - shift)`` there). ``beyond`` is the largest
+    ``|u_i - G_i| - rounding |u_i|`` over the rows off by more than ``NEAR_ONE`` (0 if none):
+    every other row is below ``ACCEPT_RESIDUAL`` anyway. The common row costs no division and
+    no logarithm: only the extreme ratios ``a_i / G_i`` are kept.
+    """
+    m = indptr.size - 1
+    lo, hi = 1.0, 1.0  # extreme ratios a_i / (Q Lambda z)_i (scaled) of the scaled rows
+    worst = 0.0  # largest residual of the exact rows
+    beyond = 0.0
+    lost = 0
+    for i in range(m):
+        if not valued[i]:
+            continue
+        ui = u[i]
+        if not ui > _NEG_INF:
+            lost += 1
+            continue
+        ai = a[i]
+        lb = logb[i]
+        xb = lb - s[i] - shift
+        if rowfast[i] and ai > FAST_FLOOR and not xb >= 600.0:
+            tot = 0.0
+            for t in range(indptr[i], indptr[i + 1]):
+                tot += C[t] * a[indices[t]]
+            if xb > -745.2:
+                tot += np.exp(xb)
+            if ai > hi * tot:  # also tot = 0 (G_i = -inf): hi = inf
+                hi = ai / tot
+            elif ai < lo * tot:
+                lo = ai / tot
+            if abs(ai - tot) > NEAR_ONE * tot:
+                d = abs(np.log(ai / tot))
+                if d - rounding * abs(ui) > beyond:
+                    beyond = d - rounding * abs(ui)
+        else:
+            d = abs(ui - _exact_row(i, indptr, indices, logdata, lb, u))
+            if d > worst:
+                worst = d
+            if d - rounding * abs(ui) > beyond:
+                beyond = d - rounding * abs(ui)
+    if lost:
+        return np.inf, np.inf, lost
+    return max(worst, np.log(hi), -np.log(lo)), beyond, 0
+
+
+# ---------------------------------------------------------------------------- blocks of tasks
+@njit(cache=True, nogil=True)
+def batch_finish(A, s, shifts, valued, masked, U):
+    """For a block ``A = Zr W`` (one column per task): ``U = s + shift + log A`` in place of
+    :func:`compose_dense`'s rows (masked off ``valued``: ``U = -inf``, ``A = 0``); returns the
+    number of entries needing the exact recomputation (``U`` NaN there)."""
+    n, B = A.shape
+    redo = 0
+    for i in range(n):
+        if masked and not valued[i]:
+            for b in range(B):
+                U[i, b] = _NEG_INF
+                A[i, b] = 0.0
+            continue
+        si = s[i]
+        for b in range(B):
+            acc = A[i, b]
+            if acc > TINY and acc < np.inf:
+                U[i, b] = si + shifts[b] + np.log(acc)
+            else:
+                U[i, b] = np.nan
+                redo += 1
+    return redo
+
+
+@njit(cache=True, nogil=True)
+def batch_residual(indptr, indices, C, logdata, rowfast, logB, s, shifts, U, A, valued, rounding):
+    """:func:`residual` of each column of a block: arrays ``(residual, beyond, lost)`` of length B."""
+    m = indptr.size - 1
+    B = U.shape[1]
+    lo = np.ones(B)
+    hi = np.ones(B)
+    worst = np.zeros(B)
+    beyond = np.zeros(B)
+    lost = np.zeros(B, np.int64)
+    tot = np.empty(B)
+    col = np.empty(m)
+    for i in range(m):
+        if not valued[i]:
+            continue
+        if not rowfast[i]:
+            for b in range(B):
+                _exact_entry(i, b, indptr, indices, logdata, logB, U, col, worst, beyond, lost, rounding)
+            continue
+        for b in range(B):
+            tot[b] = 0.0
+        for t in range(indptr[i], indptr[i + 1]):
+            c = C[t]
+            j = indices[t]
+            for b in range(B):
+                tot[b] += c * A[j, b]
+        for b in range(B):
+            ui = U[i, b]
+            if not np.isfinite(ui):
+                lost[b] += 1
+                continue
+            xb = logB[i, b] - s[i] - shifts[b]
+            if A[i, b] > FAST_FLOOR and xb < 600.0:
+                t_b = tot[b] + (np.exp(xb) if xb > -745.2 else 0.0)
+                ratio = A[i, b] / t_b
+                if ratio < lo[b]:
+                    lo[b] = ratio
+                if ratio > hi[b]:
+                    hi[b] = ratio
+                if abs(ratio - 1.0) > NEAR_ONE:
+                    d = abs(np.log(ratio))
+                    if d - rounding * abs(ui) > beyond[b]:
+                        beyond[b] = d - rounding * abs(ui)
+            else:
+                _exact_entry(i, b, indptr, indices, logdata, logB, U, col, worst, beyond, lost, rounding)
+    res = np.empty(B)
+    for b in range(B):
+        if lost[b]:
+            res[b] = np.inf
+            beyond[b] = np.inf
+        else:
+            res[b] = max(worst[b], np.log(hi[b]), -np.log(lo[b]))
+    return res, beyond, lost
+
+
+@njit(cache=True, nogil=True)
+def _exact_entry(i, b, indptr, indices, logdata, logB, U, col, worst, beyond, lost, rounding):
+    ui = U[i, b]
+    if not np.isfinite(ui):
+        lost[b] += 1
+        return
+    for t in range(indptr[i], indptr[i + 1]):
+        col[indices[t]] = U[indices[t], b]
+    d = abs(ui - _exact_row(i, indptr, indices, logdata, logB[i, b], col))
+    if d > worst[b]:
+        worst[b] = d
+    if d - rounding * abs(ui) > beyond[b]:
+        beyond[b] = d - rounding * abs(ui)
