@@ -58,3 +58,17 @@ def test_segment_logsumexp_keeps_further_axes():
     assert got.shape == (3, 2)
     np.testing.assert_allclose(got[0], [logsumexp([0.0, 1.0]), 2.0])
     assert np.all(got[1] == -np.inf) and np.all(got[2] == -np.inf)
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_segment_logsumexp_with_few_terms_for_many_groups_is_the_same(weighted):
+    """The path for few terms among many groups (a task's terminal edges over |N| rows)."""
+    rng = np.random.default_rng(0)
+    v = np.concatenate([rng.normal(0, 50, 12), [-np.inf, -np.inf]])
+    s = rng.integers(0, 1000, v.size)
+    s[-2:] = 5  # a group of -inf terms alone
+    w = rng.uniform(0, 2, v.size) if weighted else None
+    got = segment_logsumexp(v, s, 1000, weights=w)
+    np.testing.assert_allclose(got, reference(v, s, 1000, w), rtol=1e-12, atol=0)
+    block = segment_logsumexp(np.stack([v, v + 1.0], axis=1), s, 1000)  # further axes
+    np.testing.assert_allclose(block[:, 1], reference(v + 1.0, s, 1000), rtol=1e-12, atol=0)

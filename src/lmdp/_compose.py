@@ -59,6 +59,7 @@ class Composer:
     logdata: np.ndarray
     rowfast: np.ndarray  # rows whose coefficients are all representable
     runs: np.ndarray  # (r0, r1, k0): rows r0..r1-1 are the consecutive states k0, k0+1, ...
+    every: np.ndarray  # all True: no mask
 
 
 def row_scaling(L) -> tuple[np.ndarray, object]:
@@ -88,7 +89,7 @@ def composer(model, L) -> Composer:
     starts = np.concatenate([[0], np.flatnonzero(np.diff(N) != 1) + 1]).astype(np.int64)
     runs = np.stack([starts, np.append(starts[1:], N.size), N[starts]], axis=1) if N.size else np.zeros((0, 3), np.int64)
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast,
-                    np.ascontiguousarray(runs, dtype=np.int64))
+                    np.ascontiguousarray(runs, dtype=np.int64), np.ones(N.size, dtype=bool))
 
 
 @njit(cache=True, nogil=True)
@@ -128,31 +129,31 @@ def blend_sparse(indptr, indices, data, w, acc):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def finish(a, s, es, shift, eshift, tau, valued, masked, runs, u, z, V):
+def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V):
     """From the scaled blend ``a = Zr w``: ``u = s + shift + log a`` over N and the Solution's ``z``
     and ``V`` at the states ``N`` (``z = a exp(s) exp(shift)``, ``V = tau u``), one vectorised pass
     over each run of consecutive non-terminal states (``runs``: rows ``[r0, r1)`` are the states
-    ``k0, k0 + 1, ...``). With ``masked``, rows off ``valued`` get ``u = -inf``, ``a = 0``.
+    ``k0, k0 + 1, ...``). Rows off ``valued`` get ``u = -inf``, ``a = 0`` (all True: no mask).
 
     Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
     number by that product (the caller takes ``exp(u)`` there and checks ``V``).
     """
+    for i in range(a.size):  # vectorised: no branch, three arrays
+        u[i] = s[i] + shift + _log(a[i])
     redo = 0
     odd = 0
     for r in range(runs.shape[0]):
         r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
         for i in range(r0, r1):
             x = a[i]
-            off = masked and not valued[i]
+            off = not valued[i]
             ok = x > TINY and x < np.inf
-            ui = s[i] + shift + _log(x)
+            ui = u[i]
             zi = x * (es[i] * eshift)
             vi = ui * tau
-            bad = not off and not ok
-            weird = not off and ok and not (zi > 1e-300 and zi < 1e300 and abs(vi) < np.inf)
-            redo += bad
-            odd += weird
+            redo += not off and not ok
+            odd += not off and ok and not (zi > 1e-300 and zi < 1e300 and abs(vi) < np.inf)
             a[i] = 0.0 if off else x
             u[i] = _NEG_INF if off else (ui if ok else np.nan)
             z[k0 + i - r0] = 0.0 if off else zi
@@ -276,95 +277,103 @@ def residual(indptr, indices, C, logdata, rowfast, logb, s, shift, u, a, valued,
 
 
 # ---------------------------------------------------------------------------- blocks of tasks
-@njit(cache=True, nogil=True)
-def batch_finish(A, s, shifts, valued, masked, U):
-    """For a block ``A = Zr W`` (one column per task): ``U = s + shift + log A`` in place of
-    :func:`compose_dense`'s rows (masked off ``valued``: ``U = -inf``, ``A = 0``); returns the
-    number of entries needing the exact recomputation (``U`` NaN there)."""
+@njit(cache=True, nogil=True, error_model="numpy")
+def batch_finish(A, s, shifts, tau, valued, runs, U, out):
+    """:func:`finish` for a block ``A = Zr W`` (one column per task): ``U = s + shift + log A`` and
+    the values ``out[b, k] = tau U[i, b]`` at each row's state ``k`` (``out`` has a row per task
+    and a column per state: the terminal columns are left to the caller). Rows off ``valued``
+    get ``U = -inf``, ``A = 0``; entries where ``A`` is not safely positive get ``U`` NaN.
+    Returns ``(redo, over)``: the NaN entries (the caller recomputes them exactly, ``out`` too)
+    and the values that overflow."""
     n, B = A.shape
-    redo = 0
-    for i in range(n):
-        if masked and not valued[i]:
-            for b in range(B):
-                U[i, b] = _NEG_INF
-                A[i, b] = 0.0
-            continue
+    for i in range(n):  # vectorised over the tasks
         si = s[i]
         for b in range(B):
-            acc = A[i, b]
-            if acc > TINY and acc < np.inf:
-                U[i, b] = si + shifts[b] + np.log(acc)
-            else:
-                U[i, b] = np.nan
-                redo += 1
-    return redo
+            U[i, b] = si + shifts[b] + _log(A[i, b])
+    redo = 0
+    over = 0
+    for i in range(n):  # vectorised over the tasks
+        off = not valued[i]
+        for b in range(B):
+            x = A[i, b]
+            ok = x > TINY and x < np.inf
+            redo += not off and not ok
+            ui = _NEG_INF if off else (U[i, b] if ok else np.nan)
+            over += ok and not off and not abs(ui * tau) < np.inf
+            A[i, b] = 0.0 if off else x
+            U[i, b] = ui
+    for r in range(runs.shape[0]):  # the transpose, by tiles of rows that stay in the cache
+        r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
+        for t0 in range(r0, r1, 64):
+            t1 = min(t0 + 64, r1)
+            for b in range(B):
+                for i in range(t0, t1):
+                    out[b, k0 + i - r0] = U[i, b] * tau
+    return redo, over
 
 
-@njit(cache=True, nogil=True)
-def batch_residual(indptr, indices, C, logdata, rowfast, logB, s, shifts, U, A, valued, rounding):
-    """:func:`residual` of each column of a block: arrays ``(residual, beyond, lost)`` of length B."""
+@njit(cache=True, nogil=True, error_model="numpy")
+def batch_residual(indptr, indices, C, logdata, rowfast, brow, logB, s, shifts, U, A, valued, rounding):
+    """:func:`residual` of every column of a block: arrays ``(residual, beyond, lost)``, one entry per task.
+
+    ``logB[brow[i], b]`` is ``log b_i`` of task ``b`` for the rows with terminal edges
+    (``brow[i] >= 0``); it is ``-inf`` on every other row. The sparse product runs once per row
+    for the whole block, and the common row (no terminal edge, every task's ``a_i`` a normal
+    number within ``NEAR_ONE`` of its Bellman update) is vectorised over the tasks.
+    """
     m = indptr.size - 1
     B = U.shape[1]
-    lo = np.ones(B)
-    hi = np.ones(B)
-    worst = np.zeros(B)
-    beyond = np.zeros(B)
+    lo, hi = np.ones(B), np.ones(B)
+    worst, beyond = np.zeros(B), np.zeros(B)
     lost = np.zeros(B, np.int64)
     tot = np.empty(B)
-    col = np.empty(m)
+    col = np.full(m, _NEG_INF)  # one column of U, for the exact rows
     for i in range(m):
         if not valued[i]:
             continue
-        if not rowfast[i]:
-            for b in range(B):
-                _exact_entry(i, b, indptr, indices, logdata, logB, U, col, worst, beyond, lost, rounding)
-            continue
-        for b in range(B):
-            tot[b] = 0.0
+        tot[:] = 0.0
         for t in range(indptr[i], indptr[i + 1]):
-            c = C[t]
-            j = indices[t]
+            c, j = C[t], indices[t]
             for b in range(B):
                 tot[b] += c * A[j, b]
-        for b in range(B):
+        plain = rowfast[i] and brow[i] < 0
+        if plain:
+            odd = 0
+            for b in range(B):  # vectorised
+                ai, tb = A[i, b], tot[b]
+                fine = ai > FAST_FLOOR
+                ratio = ai / tb
+                rb = ratio if fine else 1.0
+                hi[b] = max(hi[b], rb)
+                lo[b] = min(lo[b], rb)
+                odd += not fine or abs(ai - tb) > NEAR_ONE * tb
+            if odd == 0:
+                continue
+        for b in range(B):  # the rows and tasks that need more
             ui = U[i, b]
-            if not np.isfinite(ui):
+            if not ui > _NEG_INF:
                 lost[b] += 1
                 continue
-            xb = logB[i, b] - s[i] - shifts[b]
-            if A[i, b] > FAST_FLOOR and xb < 600.0:
-                t_b = tot[b] + (np.exp(xb) if xb > -745.2 else 0.0)
-                ratio = A[i, b] / t_b
-                if ratio < lo[b]:
-                    lo[b] = ratio
-                if ratio > hi[b]:
-                    hi[b] = ratio
-                if abs(ratio - 1.0) > NEAR_ONE:
-                    d = abs(np.log(ratio))
-                    if d - rounding * abs(ui) > beyond[b]:
-                        beyond[b] = d - rounding * abs(ui)
+            ai = A[i, b]
+            lb = logB[brow[i], b] if brow[i] >= 0 else _NEG_INF
+            xb = lb - s[i] - shifts[b]
+            if rowfast[i] and ai > FAST_FLOOR and not xb >= 600.0:
+                tb = tot[b] + (np.exp(xb) if xb > -745.2 else 0.0)
+                if not plain:
+                    hi[b] = max(hi[b], ai / tb)
+                    lo[b] = min(lo[b], ai / tb)
+                if abs(ai - tb) <= NEAR_ONE * tb:
+                    continue
+                d = abs(np.log(ai / tb))
             else:
-                _exact_entry(i, b, indptr, indices, logdata, logB, U, col, worst, beyond, lost, rounding)
+                for t in range(indptr[i], indptr[i + 1]):
+                    col[indices[t]] = U[indices[t], b]
+                d = abs(ui - _exact_row(i, indptr, indices, logdata, lb, col))
+                worst[b] = max(worst[b], d)
+            beyond[b] = max(beyond[b], d - rounding * abs(ui))
     res = np.empty(B)
     for b in range(B):
+        res[b] = np.inf if lost[b] else max(worst[b], np.log(hi[b]), -np.log(lo[b]))
         if lost[b]:
-            res[b] = np.inf
             beyond[b] = np.inf
-        else:
-            res[b] = max(worst[b], np.log(hi[b]), -np.log(lo[b]))
     return res, beyond, lost
-
-
-@njit(cache=True, nogil=True)
-def _exact_entry(i, b, indptr, indices, logdata, logB, U, col, worst, beyond, lost, rounding):
-    ui = U[i, b]
-    if not np.isfinite(ui):
-        lost[b] += 1
-        return
-    for t in range(indptr[i], indptr[i + 1]):
-        col[indices[t]] = U[indices[t], b]
-    d = abs(ui - _exact_row(i, indptr, indices, logdata, logB[i, b], col))
-    if d > worst[b]:
-        worst[b] = d
-    if d - rounding * abs(ui) > beyond[b]:
-        beyond[b] = d - rounding * abs(ui)

@@ -32,6 +32,11 @@ def segment_logsumexp(values: np.ndarray, segments: np.ndarray, n: int, *,
     """
     values = np.asarray(values, dtype=np.float64)
     segments = np.asarray(segments)
+    if 0 < 8 * np.shape(values)[0] < n:  # few terms for many groups (a task's terminal edges): on the groups used
+        used, at = np.unique(segments, return_inverse=True)
+        out = np.full((n,) + values.shape[1:], -np.inf)
+        out[used] = segment_logsumexp(values, at.reshape(segments.shape), used.size, weights=weights)
+        return out
     mx = segment_max(values, segments, n)
     fin = np.isfinite(mx)
     acc = np.zeros(mx.shape)

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, replace
-from typing import Any
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+from typing import Any, Optional, Tuple
 
 import numpy as np
 import scipy.optimize as sopt
@@ -25,9 +26,11 @@ from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
 from . import _compose
 from .model import LMDP
+from ._logspace import inverse_index, segment_logsumexp
+from ._validate import check_count
 from .solve import ACCEPT_RESIDUAL, ROUNDING, Solution, solve
 
-__all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis"]
+__all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis", "TaskBatch"]
 
 _NO_MASK = np.zeros(0, dtype=bool)
 _EMPTY = np.zeros(0)
@@ -82,6 +85,78 @@ def _legacy_strategy(method: str, radius, margin, client, keep: str, blocks):
     return cut if cut is not None else Exact(method)
 
 
+@dataclass(frozen=True, eq=False)
+class TaskBatch:
+    """The solutions of a batch of new tasks, from :meth:`MultitaskLMDP.solve_tasks`: one row per task.
+
+    The values are kept as one array (``z`` is not stored: it is ``exp(V / temperature)``);
+    :meth:`solution` (or indexing, or iteration) gives task ``i`` as a :class:`lmdp.Solution`.
+
+    Attributes
+    ----------
+    model : LMDP
+        The basis's model: the tasks differ from it in their terminal rewards alone.
+    r_T : ndarray, shape (B, n_terminal)
+        The terminal rewards of the tasks (read-only).
+    V : ndarray, shape (B, n_states) or (B, len(states))
+        Row ``i``: the value of task ``i`` (at ``states`` only, when given); ``V_T = r_T`` exactly.
+    states : ndarray of int or None
+        The states of ``V``'s columns, or None for every state.
+    residual : ndarray, shape (B,)
+        Each task's largest element-wise log-domain Bellman residual, as :func:`lmdp.solve`
+        reports it (NaN without the check).
+    converged : ndarray of bool, shape (B,)
+        As :attr:`lmdp.Solution.converged`, task by task.
+    underflow : ndarray of int, shape (B,)
+        As :attr:`lmdp.Solution.underflow`.
+    methods : tuple of str
+        ``"multitask"``, or the method of the flat :func:`lmdp.solve` that took a task the
+        truncated basis missed.
+    seconds : float
+        Wall-clock time of the whole batch.
+    """
+
+    model: LMDP
+    r_T: np.ndarray = field(repr=False)
+    V: np.ndarray = field(repr=False)
+    states: Optional[np.ndarray] = field(repr=False)
+    residual: np.ndarray = field(repr=False)
+    converged: np.ndarray = field(repr=False)
+    underflow: np.ndarray = field(repr=False)
+    methods: Tuple[str, ...] = field(repr=False)
+    seconds: float
+
+    def __len__(self) -> int:
+        return int(self.V.shape[0])
+
+    def solution(self, i: int) -> Solution:
+        """Task ``i`` as a :class:`lmdp.Solution` (its policy, sampling, ...); needs every state's value.
+
+        Parameters
+        ----------
+        i : int
+            The task (row of :attr:`r_T`).
+        """
+        if self.states is not None:
+            raise ValueError("this batch holds the values at some states only (states=...): no Solution")
+        i = range(len(self))[i]
+        task = self.model.with_terminal_rewards(self.r_T[i])
+        sol = Solution.from_log_z(task, self.V[i] / task.temperature, converged=True, n_iter=0,
+                                  method=self.methods[i], seconds=0.0, check=False)
+        return replace(sol, V=self.V[i], residual=float(self.residual[i]), converged=bool(self.converged[i]),
+                       underflow=int(self.underflow[i]))
+
+    def __getitem__(self, i: int) -> Solution:
+        return self.solution(i)
+
+    def __iter__(self) -> Iterator[Solution]:
+        return (self.solution(i) for i in range(len(self)))
+
+    def __repr__(self) -> str:
+        return (f"TaskBatch({len(self)} tasks, {int(np.count_nonzero(self.converged))} converged, "
+                f"max residual {float(np.max(self.residual, initial=0.0)):.3g}, seconds={self.seconds:.4g})")
+
+
 class MultitaskLMDP:
     """A library of LMDP tasks that differ in their terminal rewards (4.1, Algorithm 2).
 
@@ -129,6 +204,7 @@ class MultitaskLMDP:
         self._scaled: tuple | None = None  # a basis on a cluster: row maxima of log Z_N, Z_N scaled by them
         self._composer: _compose.Composer | None = None  # a local basis: see lmdp._compose
         self._valued_masks: dict[bytes, np.ndarray] = {}
+        self._brow: tuple | None = None
 
     @property
     def basis(self) -> Basis | None:
@@ -251,9 +327,8 @@ class MultitaskLMDP:
             _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a)
         with np.errstate(over="ignore", under="ignore"):
             eshift = float(np.exp(shift))
-        masked = valued is not None
-        redo, odd = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, valued if masked else _NO_MASK,
-                                    masked, c.runs, u, z, V)
+        redo, odd = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, c.every if valued is None else valued,
+                                    c.runs, u, z, V)
         if redo:  # zero weight on every column that matters, signed weights that cancel, subnormals
             idx = np.flatnonzero(np.isnan(u))
             u[idx] = self._exact_rows(idx, w) + shift
@@ -477,6 +552,207 @@ class MultitaskLMDP:
             )
             return solve(task)
         return replace(sol, converged=sol.converged and B.converged, seconds=time.perf_counter() - t0)
+
+    def solve_tasks(self, R_T: ArrayLike, *, method: str = "pinv", check: bool = True,
+                    states: ArrayLike | None = None, chunk: int | None = None,
+                    out: np.ndarray | None = None) -> TaskBatch:
+        """Solve many tasks at once: :meth:`solve_task` for every row of ``R_T``, by blocks of tasks.
+
+        A block of ``chunk`` tasks is one matrix-matrix product with the basis, ``Z_N W``
+        (weights ``W`` of every task of the block), the logarithm of the result and the residual
+        check of all of them in one pass over ``P``'s entries: the basis is read once per block,
+        not once per task. The working memory is two ``(|N|, chunk)`` arrays beside the result.
+
+        Parameters
+        ----------
+        R_T : array_like, shape (B, n_terminal)
+            Terminal rewards, one task per row (``-inf`` allowed), as :meth:`solve_task` takes
+            them.
+        method : {"pinv", "nnls"}
+            How to compute the blends (see :meth:`blend`).
+        check : bool
+            Compute every task's residual (default), as :meth:`solve_task` does; a truncated
+            basis's tasks that miss it are solved flat (one :class:`BlendWarning` for them all).
+        states : array_like of int, optional
+            Keep the values at these states only: the result is ``(B, len(states))`` instead of
+            ``(B, n_states)`` (the check still covers every state).
+        chunk : int, optional
+            Tasks per block (default: as many as fit 64 MiB of working memory, at least 1).
+        out : ndarray, optional
+            A C-contiguous float64 array of the result's shape to write the values into (it
+            becomes the batch's ``V``, left writeable): batches of a stream can reuse one buffer
+            instead of allocating (and first touching) a new one each time.
+
+        Returns
+        -------
+        TaskBatch
+            The values, residuals and verdicts, one row per task; ``batch[i]`` is task ``i``'s
+            :class:`lmdp.Solution`, equal to ``solve_task(R_T[i])``'s.
+
+        Warns
+        -----
+        BlendWarning
+            Once, for the tasks outside the span of the basis, and once for the tasks a truncated
+            basis missed.
+        """
+        t0 = time.perf_counter()
+        B = self._require()
+        m = self.model
+        R = np.array(R_T, dtype=np.float64)
+        if R.ndim != 2 or R.shape[1] != m.T.size:
+            raise ValueError(f"R_T must have shape (B, {m.T.size}) (one task per row), got {R.shape}")
+        if np.any(np.isnan(R)) or np.any(R == np.inf):
+            raise ValueError("R_T must not hold NaN or +inf")
+        if R.shape[0] and not np.all(np.any(R > -np.inf, axis=1)):
+            raise ValueError(f"tasks {np.flatnonzero(~np.any(R > -np.inf, axis=1))[:5].tolist()} reward no "
+                             "terminal state (all -inf): every value would be -inf")
+        if method not in ("pinv", "nnls"):
+            raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+        if chunk is not None:
+            chunk = check_count("chunk", chunk, 1)
+        cols = None if states is None else self._state_columns(states)
+        R.setflags(write=False)
+        n_tasks = R.shape[0]
+        shape = (n_tasks, m.n_states if cols is None else cols[0].size)
+        if out is None:
+            V = np.empty(shape)
+        elif not (isinstance(out, np.ndarray) and out.shape == shape and out.dtype == np.float64
+                  and out.flags.c_contiguous and out.flags.writeable):
+            raise ValueError(f"out must be a writeable C-contiguous float64 array of shape {shape}")
+        else:
+            V = out
+        residual = np.full(n_tasks, np.nan)
+        converged = np.ones(n_tasks, dtype=bool)
+        underflow = np.zeros(n_tasks, dtype=np.int64)
+        methods = ["multitask"] * n_tasks
+        U_T = R / m.temperature
+        shifts = np.max(U_T, axis=1, initial=-np.inf)
+        with np.errstate(under="ignore", invalid="ignore"):
+            Q = np.exp(U_T - shifts[:, None])
+        one_by_one = np.isfinite(U_T) & (Q == 0.0)  # weights that underflow: the exact log-form blend
+        one_by_one = np.any(one_by_one, axis=1) if self.identity else np.zeros(n_tasks, dtype=bool)
+        if B.on_cluster:
+            one_by_one[:] = True
+        for i in np.flatnonzero(one_by_one):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", BlendWarning)  # said once below
+                sol = self.solve_task(R[i], method=method, check=check)
+            V[i] = sol.V if cols is None else sol.V[cols[0]]
+            residual[i], converged[i], underflow[i], methods[i] = sol.residual, sol.converged, sol.underflow, sol.method
+        rest = np.flatnonzero(~one_by_one)
+        W = self._weights(Q[rest].T, method) if rest.size else np.zeros((self.n_tasks, 0))
+        missed: list[int] = []
+        patterns, group = np.unique(np.isfinite(R[rest]), axis=0, return_inverse=True)
+        size = chunk or max(1, (64 << 20) // (16 * max(m.N.size, 1)))
+        size = min(size, max(rest.size, 1))
+        if size > 8:
+            size -= size % 8  # whole vectors of tasks in the compiled loops
+        work = (np.empty((m.N.size, size)), np.empty((m.N.size, size)))  # reused by every block
+        for g in range(patterns.shape[0]):
+            members = np.flatnonzero(group.ravel() == g)
+            valued = self._valued(m.with_terminal_rewards(R[rest[members[0]]]), R[rest[members[0]]]) if check else None
+            for lo in range(0, members.size, size):
+                sel = members[lo:lo + size]
+                idx = rest[sel]
+                contiguous = idx[-1] - idx[0] + 1 == idx.size
+                out = V[idx[0]:idx[-1] + 1] if contiguous else np.empty((idx.size, V.shape[1]))
+                res = self._solve_block(W[:, sel], shifts[idx], R[idx], valued, out, cols, work)
+                if not contiguous:
+                    V[idx] = out
+                if res is not None:
+                    residual[idx], beyond, underflow[idx] = res
+                    converged[idx] = beyond <= ACCEPT_RESIDUAL
+        if check and B.truncated and not np.all(converged):
+            missed = np.flatnonzero(~converged).tolist()
+            warnings.warn(f"the truncated basis ({B.description}) misses {len(missed)} of the {n_tasks} tasks "
+                          f"(first: {missed[:5]}): solving them flat instead", BlendWarning, stacklevel=2)
+            for i in missed:
+                sol = solve(m.with_terminal_rewards(R[i]))
+                V[i] = sol.V if cols is None else sol.V[cols[0]]
+                residual[i], converged[i], underflow[i], methods[i] = sol.residual, sol.converged, sol.underflow, \
+                    sol.method
+        if not B.converged:
+            converged[[mt == "multitask" for mt in methods]] = False
+        for a in (residual, converged, underflow) if out is not None else (V, residual, converged, underflow):
+            a.setflags(write=False)
+        return TaskBatch(m, R, V, None if cols is None else cols[0], residual, converged, underflow, tuple(methods),
+                         time.perf_counter() - t0)
+
+    def _weights(self, Q: np.ndarray, method: str) -> np.ndarray:
+        """Blend weights of many tasks (a column each, ``Q`` the exponentiated terminal rewards):
+        :meth:`blend` column by column, with one :class:`BlendWarning` for those outside the span."""
+        if self._tasks is None:
+            return np.ascontiguousarray(Q)
+        if method == "pinv":
+            W = np.linalg.lstsq(self.Q_T, Q, rcond=None)[0]
+        else:
+            W = np.stack([sopt.nnls(self.Q_T, q)[0] for q in Q.T], axis=1) if Q.shape[1] else np.zeros((self.n_tasks, 0))
+        gap = np.linalg.norm(self.Q_T @ W - Q, axis=0)
+        out = gap > SPAN_TOL * np.maximum(np.linalg.norm(Q, axis=0), 1e-300)
+        if out.any():
+            warnings.warn(f"{int(out.sum())} of the {Q.shape[1]} tasks lie outside the span of the {self.n_tasks} "
+                          f"basis tasks (largest residual {float(gap.max()):.3g}): their solutions are approximate",
+                          BlendWarning, stacklevel=3)
+        return np.ascontiguousarray(W)
+
+    def _state_columns(self, states: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(states, rows, terminals)`` for ``solve_tasks(states=...)``: state ``states[k]`` is row
+        ``rows[k]`` of N, or terminal ``terminals[k]`` (-1 for the other)."""
+        m = self.model
+        st = np.asarray(states)
+        if st.ndim != 1 or not np.issubdtype(st.dtype, np.integer) or np.any((st < 0) | (st >= m.n_states)):
+            raise ValueError(f"states must be a 1-d array of state indices in 0..{m.n_states - 1}")
+        st = st.astype(np.int64)
+        st.setflags(write=False)
+        return st, inverse_index(m.N, m.n_states)[st], inverse_index(m.T, m.n_states)[st]
+
+    def _solve_block(self, W: np.ndarray, shifts: np.ndarray, R: np.ndarray, valued: np.ndarray | None,
+                     out: np.ndarray, cols, work: tuple) -> tuple | None:
+        """One block of :meth:`solve_tasks`: the values of the tasks ``R`` (one per row) into ``out``
+        (their rows of the result); their ``(residual, beyond, lost)``, or None without the check."""
+        c = self._comp()
+        m = self.model
+        width = W.shape[1]
+        A, U = work[0][:, :width], work[1][:, :width]
+        if width < work[0].shape[1]:  # the last block: contiguous buffers of its own width
+            A, U = np.empty((A.shape[0], width)), np.empty((A.shape[0], width))
+        if isinstance(c.Zr, np.ndarray):
+            np.matmul(c.Zr, W, out=A)  # (|N|, tasks): one read of the basis for the block
+        else:
+            A[:] = c.Zr @ W
+        masked = valued is not None
+        full = out if cols is None else np.empty((R.shape[0], m.n_states))
+        redo, over = _compose.batch_finish(A, c.s, shifts, m.temperature, valued if masked else c.every, c.runs, U, full)
+        if redo:
+            for b in np.flatnonzero(np.isnan(U).any(axis=0)):
+                rows = np.flatnonzero(np.isnan(U[:, b]))
+                U[rows, b] = self._exact_rows(rows, W[:, b]) + shifts[b]
+                with np.errstate(under="ignore", invalid="ignore", over="ignore"):
+                    A[rows, b] = np.exp(U[rows, b] - c.s[rows] - shifts[b])
+                    full[b, m.N[rows]] = U[rows, b] * m.temperature
+                over += int(np.count_nonzero(np.isfinite(U[rows, b]) & ~np.isfinite(full[b, m.N[rows]])))
+        if over:
+            _overflow(m)
+        full[:, m.T] = R
+        if cols is not None:
+            out[:] = full[:, cols[0]]
+        if not masked:
+            return None
+        brow, edges, at = self._terminal_rows()
+        logB = segment_logsumexp(edges.logc[:, None] + (R / m.temperature)[:, edges.cols].T, at, brow.max() + 1)
+        return _compose.batch_residual(c.indptr, c.indices, c.C, c.logdata, c.rowfast, brow, logB, c.s, shifts, U, A,
+                                       valued, ROUNDING)
+
+    def _terminal_rows(self):
+        """``(brow, edges, at)``: the rows of N with terminal edges numbered ``brow`` (-1 for the
+        others), the model's terminal edges and each edge's row number."""
+        if self._brow is None:
+            e = self.model.terminal_edges
+            rows = np.unique(e.rows)
+            brow = np.full(self.model.N.size, -1, dtype=np.int64)
+            brow[rows] = np.arange(rows.size)
+            self._brow = (brow, e, brow[e.rows])
+        return self._brow
 
     def _check_rewards(self, r_T: ArrayLike) -> np.ndarray:
         m = self.model
