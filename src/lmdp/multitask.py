@@ -644,9 +644,9 @@ class MultitaskLMDP:
         missed: list[int] = []
         patterns, group = np.unique(np.isfinite(R[rest]), axis=0, return_inverse=True)
         size = chunk or max(1, (64 << 20) // (16 * max(m.N.size, 1)))
-        size = min(size, max(rest.size, 1))
-        if size > 8:
+        if chunk is None and size > 8:
             size -= size % 8  # whole vectors of tasks in the compiled loops
+        size = min(size, max(rest.size, 1))
         work = (np.empty((m.N.size, size)), np.empty((m.N.size, size)))  # reused by every block
         for g in range(patterns.shape[0]):
             members = np.flatnonzero(group.ravel() == g)
@@ -655,10 +655,10 @@ class MultitaskLMDP:
                 sel = members[lo:lo + size]
                 idx = rest[sel]
                 contiguous = idx[-1] - idx[0] + 1 == idx.size
-                out = V[idx[0]:idx[-1] + 1] if contiguous else np.empty((idx.size, V.shape[1]))
-                res = self._solve_block(W[:, sel], shifts[idx], R[idx], valued, out, cols, work)
+                dest = V[idx[0]:idx[-1] + 1] if contiguous else np.empty((idx.size, V.shape[1]))
+                res = self._solve_block(W[:, sel], shifts[idx], R[idx], valued, dest, cols, work)
                 if not contiguous:
-                    V[idx] = out
+                    V[idx] = dest
                 if res is not None:
                     residual[idx], beyond, underflow[idx] = res
                     converged[idx] = beyond <= ACCEPT_RESIDUAL

@@ -1,0 +1,283 @@
+"""The compiled composition (lmdp._compose): its residual is solve()'s, its log is libm's, and
+MultitaskLMDP.solve_tasks equals solve_task (and a flat solve) task by task."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lmdp import _compose
+from lmdp.basis import Exact, Truncated, presolve
+from lmdp.domains import GridWorld
+from lmdp.model import LMDP
+from lmdp.multitask import BlendWarning, MultitaskLMDP, TaskBatch
+from lmdp.solve import ROUNDING, Solution, _residual, _valued_mask, solve
+
+
+def random_model(seed: int, n: int, n_T: int, unreachable: bool = False) -> LMDP:
+    rng = np.random.default_rng(seed)
+    P = rng.random((n, n)) * (rng.random((n, n)) < 0.6)
+    P[: n - n_T, n - n_T:] += 0.05  # every non-terminal state can end
+    terminal = np.arange(n) >= n - n_T
+    if unreachable:  # state 0 loops on itself: no value
+        P[0] = 0.0
+        P[0, 0] = 1.0
+        P[1:, 0] = 0.0
+    P[terminal] = 0.0
+    P[terminal, terminal] = 1.0
+    P /= P.sum(axis=1, keepdims=True)
+    r = np.where(terminal, rng.uniform(-2, 2, n), -rng.uniform(0.1, 2, n))
+    if unreachable:
+        r[0] = -1.0
+    return LMDP(P, r, terminal, temperature=float(rng.uniform(0.5, 2)))
+
+
+def solve_residual(task: LMDP, V: np.ndarray) -> tuple[float, bool, int]:
+    """What Solution.from_log_z (solve's own check) says of the values ``V``."""
+    ref = Solution.from_log_z(task, V[task.N] / task.temperature, converged=True, n_iter=0, method="ref",
+                              seconds=0.0)
+    return ref.residual, ref.converged, ref.underflow
+
+
+def assert_same_check(sol: Solution, V: np.ndarray | None = None) -> None:
+    V = sol.V if V is None else V
+    res, conv, lost = solve_residual(sol.model, V)
+    u = V[sol.model.N] / sol.model.temperature
+    slack = 1e-13 + ROUNDING * float(np.max(np.abs(u[np.isfinite(u)]), initial=0.0))
+    assert sol.converged == conv and sol.underflow == lost
+    assert sol.residual == res or abs(sol.residual - res) <= slack, (sol.residual, res)
+
+
+# ---------------------------------------------------------------------------- the log
+def test_the_vectorised_log_is_within_one_ulp_of_libm():
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.random(200_000), np.exp(rng.uniform(-700, 709, 200_000)),
+                        1.0 + rng.uniform(-1e-3, 1e-3, 50_000), 1.0 + rng.uniform(-1e-12, 1e-12, 10_000),
+                        [1.0, 2.0, 0.5, np.sqrt(2.0), np.sqrt(0.5), np.nextafter(np.sqrt(0.5), 0.0),
+                         np.nextafter(1.0, 0.0), np.nextafter(1.0, 2.0), 2.3e-308, 1e-290, 1.7e308]])
+    got = _compose.log_array(x, np.empty_like(x))
+    ref = np.log(x)
+    ulps = np.abs(got - ref) / np.spacing(np.maximum(np.abs(ref), np.finfo(float).tiny))
+    assert ulps.max() <= 1.0
+    assert got[-11] == 0.0 and np.mean(got == ref) > 0.9
+
+
+# ---------------------------------------------------------------------------- the residual check
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(3, 10), n_T=st.integers(1, 3), unreachable=st.booleans(),
+       data=st.data())
+def test_the_check_is_solves_residual(seed, n, n_T, unreachable, data):
+    n_T = min(n_T, n - 2)
+    m = random_model(seed, n, n_T, unreachable)
+    mt = MultitaskLMDP(presolve(m))
+    r_T = np.array(data.draw(st.lists(st.one_of(st.floats(-30, 30), st.just(-np.inf)), min_size=n_T,
+                                      max_size=n_T)))
+    if not np.any(np.isfinite(r_T)):
+        r_T[0] = 0.0
+    sol = mt.solve_task(r_T)
+    assert_same_check(sol)
+    ref = solve(m.with_terminal_rewards(r_T), method="newton", tol=1e-14)
+    np.testing.assert_allclose(sol.V, ref.V, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("size", [1e-9, 1e-6, 1e-3, 1.0])
+def test_the_check_measures_a_wrong_blend_as_solve_does(size):
+    """Perturbed blends: large residuals, the rows beyond NEAR_ONE and the verdict are solve()'s."""
+    g = GridWorld.named("paper")
+    m = g.to_lmdp()
+    mt = MultitaskLMDP(presolve(m))
+    r_T = m.rewards[m.T]
+    task = m.with_terminal_rewards(r_T)
+    shift = float(np.max(r_T / m.temperature))
+    u, a, z, V = mt._compose(np.exp(r_T / m.temperature - shift), shift, mt._valued(task, r_T))
+    rng = np.random.default_rng(1)
+    bump = np.where(rng.random(u.size) < 0.3, rng.normal(0, size, u.size), 0.0)
+    u = np.where(np.isfinite(u), u + bump, u)
+    a = np.exp(u - mt._comp().s - shift)
+    res, beyond, lost = mt._check(task, u, a, shift, mt._valued(task, r_T))
+    ref_res, ref_beyond, ref_lost = _residual(task, u, _valued_mask(task), 1.0)
+    assert lost == ref_lost == 0
+    np.testing.assert_allclose(res, ref_res, rtol=1e-9, atol=1e-13)
+    assert (beyond <= 1e-6) == (ref_beyond <= 1e-6)
+
+
+def test_the_check_takes_the_exact_path_where_z_underflows():
+    """A 2,000-cell corridor: the basis columns span exp(-4000), far below the scaled rows' range."""
+    g = GridWorld.from_text("$" + "." * 2000 + "$")
+    m = g.to_lmdp()
+    mt = MultitaskLMDP(presolve(m))
+    for r_T in ([10.0, -np.inf], [1.0, 2.0], [1000.0, 0.0]):
+        sol = mt.solve_task(np.array(r_T))
+        assert_same_check(sol)
+        assert sol.converged and sol.underflow == 0
+
+
+def test_a_state_whose_blend_is_lost_is_counted_as_solve_counts_it():
+    g = GridWorld.from_text("$" + "." * 2000 + "$")
+    m = g.to_lmdp()
+    mt = MultitaskLMDP(presolve(m, Exact("direct")))  # z underflows to 0 far from the goals
+    sol = mt.solve_task(np.array([0.0, 0.0]))
+    assert_same_check(sol)
+    assert sol.underflow > 0 and sol.residual == np.inf and not sol.converged
+
+
+def test_custom_tasks_with_signed_weights_check_as_solve():
+    m = random_model(4, 9, 3)
+    Q = np.array([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [1.0, 1.0, 0.0]])
+    mt = MultitaskLMDP(presolve(m, Q_T=Q))
+    r_T = np.log(np.array([0.2, 3.0, 0.1]))  # q_T = Q w with weights of both signs
+    w, _ = mt.blend(np.exp(r_T))
+    assert np.any(w < 0)
+    sol = mt.solve_task(r_T)
+    assert_same_check(sol)
+    np.testing.assert_allclose(sol.V, solve(m.with_terminal_rewards(r_T), method="newton", tol=1e-14).V,
+                               rtol=1e-9)
+
+
+@pytest.mark.parametrize("strategy", [Exact(), Truncated(margin=50)])
+def test_large_grid_check_equals_solves(strategy):
+    rng = np.random.default_rng(3)
+    cells = np.full((40, 40), ".")
+    cells.flat[rng.choice(1600, size=9, replace=False)] = "$"
+    cells.flat[rng.choice(1600, size=150, replace=False)] = "#"
+    m = GridWorld.from_text("\n".join("".join(r) for r in cells)).to_lmdp()
+    mt = MultitaskLMDP(presolve(m, strategy))
+    r_T = rng.uniform(-5, 10, m.T.size)
+    sol = mt.solve_task(r_T)
+    assert sol.method == "multitask"
+    assert_same_check(sol)
+    np.testing.assert_allclose(sol.V, solve(m.with_terminal_rewards(r_T), method="stable", tol=1e-13).V,
+                               rtol=1e-10)
+
+
+# ---------------------------------------------------------------------------- many tasks at once
+def paper_tasks(m: LMDP, n: int, seed: int = 0) -> np.ndarray:
+    R = np.random.default_rng(seed).uniform(-3, 3, (n, m.T.size))
+    R[2, 0] = -np.inf  # another pattern of rewarding terminals: another group
+    R[4] = -np.inf
+    R[4, 1] = 0.0
+    return R
+
+
+def assert_batch_is_solve_task(mt: MultitaskLMDP, batch: TaskBatch, R: np.ndarray, **kw) -> None:
+    assert len(batch) == R.shape[0]
+    for i, sol in enumerate(batch):
+        one = mt.solve_task(R[i], **kw)
+        np.testing.assert_allclose(sol.V, one.V, rtol=1e-12, atol=1e-13)
+        assert sol.converged == one.converged and sol.underflow == one.underflow
+        assert sol.method == one.method
+        if np.isnan(one.residual):
+            assert np.isnan(sol.residual)
+        else:  # the same up to the rounding of log z (the blocks' products sum in another order)
+            u = one.V[one.model.N] / one.model.temperature
+            slack = 1e-13 + ROUNDING * float(np.max(np.abs(u[np.isfinite(u)]), initial=0.0))
+            assert abs(sol.residual - one.residual) <= slack
+        assert_same_check(sol) if "check" not in kw else None
+
+
+@pytest.mark.parametrize("chunk", [None, 1, 3])
+def test_solve_tasks_equals_solve_task_and_a_flat_solve(chunk):
+    g = GridWorld.named("paper")
+    m = g.to_lmdp()
+    mt = MultitaskLMDP(presolve(m))
+    R = paper_tasks(m, 9)
+    batch = mt.solve_tasks(R, chunk=chunk)
+    assert batch.converged.all() and batch.methods == ("multitask",) * 9
+    assert_batch_is_solve_task(mt, batch, R)
+    for i in (0, 2, 4):
+        np.testing.assert_allclose(batch.V[i], solve(m.with_terminal_rewards(R[i]), method="newton", tol=1e-14).V,
+                                   rtol=1e-9, atol=1e-12)
+    assert not batch.V.flags.writeable and "9 tasks" in repr(batch)
+
+
+def test_solve_tasks_unchecked_with_states_out_and_nnls():
+    g = GridWorld.named("paper")
+    m = g.to_lmdp()
+    mt = MultitaskLMDP(presolve(m))
+    R = paper_tasks(m, 6)
+    full = mt.solve_tasks(R)
+    unchecked = mt.solve_tasks(R, check=False)
+    assert np.isnan(unchecked.residual).all() and unchecked.converged.all()
+    assert_batch_is_solve_task(mt, unchecked, R, check=False)
+    states = np.array([g.start, int(m.T[0]), 3])
+    some = mt.solve_tasks(R, states=states)
+    np.testing.assert_array_equal(some.V, full.V[:, states])
+    np.testing.assert_array_equal(some.residual, full.residual)
+    with pytest.raises(ValueError, match="states"):
+        some.solution(0)
+    buf = np.empty((6, m.n_states))
+    into = mt.solve_tasks(R, out=buf)
+    assert into.V is buf and buf.flags.writeable
+    np.testing.assert_array_equal(buf, full.V)
+    nn = mt.solve_tasks(R, method="nnls")
+    np.testing.assert_allclose(nn.V, full.V, rtol=1e-12)
+
+
+def test_solve_tasks_with_custom_tasks_warns_once_outside_the_span():
+    m = random_model(1, 8, 3)
+    Q = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])  # a 2-dimensional span in R^3
+    mt = MultitaskLMDP(presolve(m, Q_T=Q))
+    R = m.temperature * np.log(np.array([[2.0, 3.0, 5.0], [1.0, 1.0, 2.0], [1.0, 0.5, 0.1]]))
+    with pytest.warns(BlendWarning, match="1 of the 3 tasks lie outside the span") as rec:
+        batch = mt.solve_tasks(R)
+    assert len(rec) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BlendWarning)
+        assert_batch_is_solve_task(mt, batch, R)
+
+
+def test_solve_tasks_blends_weights_that_underflow_exactly():
+    g = GridWorld.from_text("$" + "." * 2000 + "$")
+    m = g.to_lmdp()
+    mt = MultitaskLMDP(presolve(m))
+    R = np.array([[1000.0, 0.0], [1.0, 2.0], [-np.inf, 3.0]])
+    batch = mt.solve_tasks(R)
+    assert_batch_is_solve_task(mt, batch, R)
+
+
+def test_solve_tasks_solves_what_a_truncated_basis_misses_flat():
+    rng = np.random.default_rng(5)
+    cells = np.full((60, 60), ".")
+    cells.flat[rng.choice(3600, size=12, replace=False)] = "$"
+    m = GridWorld.from_text("\n".join("".join(r) for r in cells)).to_lmdp()
+    mt = MultitaskLMDP(presolve(m, Truncated(margin=50)))
+    R = np.random.default_rng(0).uniform(-5, 10, (4, m.T.size))
+    R[1] = -np.inf
+    R[1, 0] = 0.0  # one goal alone: the truncated basis misses it
+    with pytest.warns(BlendWarning, match="misses 1 of the 4 tasks"):
+        batch = mt.solve_tasks(R)
+    assert batch.methods[1] != "multitask" and batch.methods[0] == "multitask"
+    for i in range(4):
+        ref = solve(m.with_terminal_rewards(R[i]), method="stable", tol=1e-13)
+        np.testing.assert_allclose(batch.V[i], ref.V, rtol=1e-9)
+    assert batch.converged.all()
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(R_T=np.ones(3)), "one task per row"),
+        (dict(R_T=np.ones((2, 2))), "one task per row"),
+        (dict(R_T=np.full((2, 3), np.nan)), "NaN"),
+        (dict(R_T=np.array([[0.0, 1.0, 2.0], [-np.inf] * 3])), "reward no terminal"),
+        (dict(R_T=np.zeros((2, 3)), method="svd"), "unknown blend method"),
+        (dict(R_T=np.zeros((2, 3)), states=[0, 99]), "states"),
+        (dict(R_T=np.zeros((2, 3)), out=np.empty((3, 3))), "out must be"),
+    ],
+)
+def test_solve_tasks_checks_its_inputs(kw, match):
+    mt = MultitaskLMDP(presolve(random_model(2, 6, 3)))
+    with pytest.raises(ValueError, match=match):
+        mt.solve_tasks(**kw)
+    with pytest.raises(TypeError, match="chunk"):
+        mt.solve_tasks(np.zeros((1, 3)), chunk=2.0)
+
+
+def test_an_empty_batch():
+    mt = MultitaskLMDP(presolve(random_model(2, 6, 3)))
+    batch = mt.solve_tasks(np.zeros((0, 3)))
+    assert len(batch) == 0 and batch.V.shape == (0, 6)
