@@ -1,16 +1,24 @@
 """Multitask LMDP on a 316 x 316 grid with K = 100 terminal states (4.1), and HLMDP success.
 
 - presolve of the K basis tasks against K separate flat solves (same run);
-- a new task by composition (a blend of the basis) against a fresh flat solve;
+- a new task by composition (a blend of the basis) with and without its residual check,
+  against the time to read the basis once (``np.sum`` over the basis array, the memory floor)
+  and a fresh flat solve; the same from a margin-truncated basis;
+- many new tasks at once (``MultitaskLMDP.solve_tasks``, a batch of 1,000) against one
+  ``solve_task`` call per task;
 - HLMDP (Algorithm 3) success over 100 runs on `paper` and on a rooms map.
 
-Run: ``.venv/bin/python benchmarks/bench_multitask.py [--size 316] [--tasks 100]``
+Timings are medians of interleaved repeats (the floor, the compositions and the flat solve take
+turns, so that a busy machine slows them alike); every ratio compares figures of this run.
+
+Run: ``.venv/bin/python benchmarks/bench_multitask.py [--size 316] [--tasks 100] [--batch 1000]``
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import time
 
@@ -30,11 +38,36 @@ def grid_with_goals(size: int, k: int, seed: int = 0) -> lmdp.GridWorld:
     return lmdp.GridWorld.from_text("\n".join("".join(r) for r in cells))
 
 
+def interleaved(fns: dict, rounds: int) -> dict:
+    """Median seconds of each ``fns[name]()`` over ``rounds`` rounds, the functions taking turns."""
+    for f in fns.values():  # warm-up
+        f()
+    times: dict = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, f in fns.items():
+            t = time.perf_counter()
+            f()
+            times[name].append(time.perf_counter() - t)
+    return {name: statistics.median(v) for name, v in times.items()}
+
+
+def max_rel(a: np.ndarray, b: np.ndarray) -> float:
+    fin = np.isfinite(b)
+    assert np.array_equal(fin, np.isfinite(a))
+    return float(np.max(np.abs(a[fin] - b[fin]) / np.maximum(np.abs(b[fin]), 1e-300), initial=0.0))
+
+
+def ok(flag: bool) -> str:
+    return "OK" if flag else "MISSED"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=316)
     ap.add_argument("--tasks", type=int, default=100)
     ap.add_argument("--runs", type=int, default=100)
+    ap.add_argument("--batch", type=int, default=1000, help="tasks of the solve_tasks batch")
+    ap.add_argument("--rounds", type=int, default=21, help="interleaved rounds of the per-task timings")
     a = ap.parse_args()
     g = grid_with_goals(a.size, a.tasks)
     model = g.to_lmdp()
@@ -50,39 +83,68 @@ def main() -> None:
         r_T[k] = 0.0
         lmdp.solve(model.with_terminal_rewards(r_T))
     t_sep = (time.perf_counter() - t) * K / probe
-    rng = np.random.default_rng(1)
-    r_T = rng.uniform(-5, 10, K)
-    t_blend, sol = median_time(lambda: mt.solve_task(r_T), repeat=9)
-    t_fast, _ = median_time(lambda: mt.solve_task(r_T, check=False), repeat=9)
-    t_flat, ref = median_time(lambda: lmdp.solve(model.with_terminal_rewards(r_T)), repeat=3)
-    err = float(np.max(np.abs(sol.V - ref.V) / np.maximum(np.abs(ref.V), 1e-300)))
-    t_sp, _ = median_time(lambda: lmdp.solve(model.with_terminal_rewards(r_T), method="direct"), repeat=1, warmup=0)
     print(f"# {a.size} x {a.size} grid, {model.n_states:,} states, K = {K} basis tasks (one per terminal)")
     print(f"presolve ({mt.info.method}, exact): {t_pre:.3f} s with {os.cpu_count()} threads, {t_one:.3f} s with one; "
-          f"{K} separate flat solves (from {probe}): {t_sep:.2f} s -> {t_sep / t_pre:.1f}x; basis memory {mt.info.memory_bytes / 2**20:.0f} MiB, peak RSS {peak_rss_mib():.0f} MiB")
-    print(f"new task by composition: {1e3 * t_blend:.2f} ms median with its residual check, {1e3 * t_fast:.2f} ms "
-          f"without; fresh flat solve {1e3 * t_flat:.1f} ms -> {t_flat / t_blend:.1f}x / {t_flat / t_fast:.1f}x; "
-          f"max relative difference of V {err:.1e}")
-    t_margin = {}
-    for label, kw in (("margin 50 nats", {"margin": 50}), ("margin 30 nats", {"margin": 30}),
-                      ("radius 160 hops", {"radius": 160})):
-        t_loc, loc = median_time(lambda: lmdp.MultitaskLMDP(lmdp.presolve(model, lmdp.Truncated(**kw))), repeat=3)
-        t_margin[label] = t_loc
-        t_c, s_loc = median_time(lambda: loc.solve_task(r_T, check=False), repeat=9)
-        t_margin[label + " composition"] = t_c
-        e = float(np.max(np.abs(s_loc.V - ref.V) / np.maximum(np.abs(ref.V), 1e-300)))
-        print(f"presolve truncated ({label}): {t_loc:.3f} s median, {loc.info.entries / (K * model.N.size):.1%} of "
-              f"the entries kept, {'converged' if loc.info.converged else 'NOT converged'}; the task above "
-              f"composed in {1e3 * t_c:.2f} ms, max relative error of V {e:.1e}")
-    print(f"a fresh flat solve by sparse LU (spsolve, what the issue's 33 s for 100 solves measures): {t_sp:.3f} s "
-          f"-> composition {t_sp / t_fast:.0f}x faster")
-    best = t_margin["margin 50 nats"]
-    print(f"targets: presolve <= 0.5 s -> exact {t_pre:.2f} s {'OK' if t_pre <= 0.5 else 'MISSED'}, "
-          f"margin 50 {best:.3f} s {'OK' if best <= 0.5 else 'MISSED'}; composition >= 100x a fresh flat solve -> "
-          f"{t_sp / t_fast:.0f}x against spsolve {'OK' if t_sp / t_fast >= 100 else 'MISSED'}, "
-          f"{t_flat / t_fast:.1f}x against lmdp's stable solve; with the margin-50 basis "
-          f"{t_sp / t_margin['margin 50 nats composition']:.0f}x and "
-          f"{t_flat / t_margin['margin 50 nats composition']:.1f}x")
+          f"{K} separate flat solves (from {probe}): {t_sep:.2f} s -> {t_sep / t_pre:.1f}x; basis memory "
+          f"{mt.info.memory_bytes / 2**20:.0f} MiB")
+
+    rng = np.random.default_rng(1)
+    r_T = rng.uniform(-5, 10, K)
+    L = mt.basis.log_Z_N
+    loc = lmdp.MultitaskLMDP(lmdp.presolve(model, lmdp.Truncated(margin=50)))
+    fresh = lambda: lmdp.solve(model.with_terminal_rewards(r_T))  # noqa: E731
+    t = interleaved({"floor": lambda: np.sum(L), "check": lambda: mt.solve_task(r_T),
+                     "no check": lambda: mt.solve_task(r_T, check=False), "margin": lambda: loc.solve_task(r_T),
+                     "margin no check": lambda: loc.solve_task(r_T, check=False), "flat": fresh}, a.rounds)
+    ref = fresh()
+    sol, s_loc = mt.solve_task(r_T), loc.solve_task(r_T)
+    err, err_loc = max_rel(sol.V, ref.V), max_rel(s_loc.V, ref.V)
+    ms = {k: 1e3 * v for k, v in t.items()}
+    check_cost = t["check"] / t["no check"] - 1.0
+    print(f"reading the basis once (np.sum over the {L.nbytes / 2**20:.0f} MiB log Z_N): {ms['floor']:.2f} ms median "
+          f"({L.nbytes / t['floor'] / 1e9:.1f} GB/s)")
+    print(f"new task by composition, exact basis: {ms['check']:.2f} ms median with its residual check "
+          f"(residual {sol.residual:.1e}, converged {sol.converged}), {ms['no check']:.2f} ms without -> "
+          f"{t['check'] / t['floor']:.2f}x the floor, the check costs {check_cost:.0%} of the composition; "
+          f"fresh flat solve {ms['flat']:.1f} ms -> {t['flat'] / t['check']:.1f}x; max relative difference of V {err:.1e}")
+    print(f"new task by composition, margin-50 basis ({loc.info.entries / (K * model.N.size):.1%} of the entries "
+          f"kept): {ms['margin']:.3f} ms median with its check ({s_loc.method}, residual {s_loc.residual:.1e}), "
+          f"{ms['margin no check']:.3f} ms without (the check costs {t['margin'] / t['margin no check'] - 1:.0%}) -> "
+          f"{t['flat'] / t['margin']:.1f}x faster than the fresh flat solve; max relative error of V {err_loc:.1e}")
+
+    # many tasks at once
+    R = np.random.default_rng(2).uniform(-5, 10, (a.batch, K))
+    buf = np.empty((a.batch, model.n_states))
+    mt.solve_tasks(R[:8])
+    one, many, into = [], [], []
+    for _ in range(3):  # interleaved: a batch, one task at a time, a batch into a reused buffer
+        t0 = time.perf_counter()
+        batch = mt.solve_tasks(R)
+        many.append(time.perf_counter() - t0)
+        for i in range(20):
+            t0 = time.perf_counter()
+            mt.solve_task(R[i])
+            one.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        mt.solve_tasks(R, out=buf)
+        into.append(time.perf_counter() - t0)
+    t_one_task = statistics.median(one)
+    per, per_into = statistics.median(many) / a.batch, statistics.median(into) / a.batch
+    worst = max(max_rel(batch.V[i], mt.solve_task(R[i]).V) for i in range(0, a.batch, max(1, a.batch // 10)))
+    chk = batch.solution(0)
+    flat0 = lmdp.solve(model.with_terminal_rewards(R[0]))
+    print(f"solve_tasks, a batch of {a.batch:,} new tasks: {1e3 * per:.2f} ms per task ({statistics.median(many):.2f} s "
+          f"median, the {batch.V.nbytes / 2**20:.0f} MiB result included), {1e3 * per_into:.2f} ms per task into a "
+          f"reused buffer (out=); one solve_task call {1e3 * t_one_task:.2f} ms median -> {t_one_task / per:.1f}x "
+          f"({t_one_task / per_into:.1f}x); {int(batch.converged.sum())} of {a.batch} converged, max residual "
+          f"{np.max(batch.residual):.1e}; V against solve_task max relative {worst:.1e}, against a flat solve "
+          f"{max_rel(chk.V, flat0.V):.1e}")
+    print(f"targets: check <= 30% of the composition -> {check_cost:.0%} {ok(check_cost <= 0.3)}; composition "
+          f"(with check) <= 1.5x the floor -> {t['check'] / t['floor']:.2f}x {ok(t['check'] <= 1.5 * t['floor'])}; "
+          f"margin-50 composition (with check) >= 50x the flat solve -> {t['flat'] / t['margin']:.1f}x "
+          f"{ok(t['flat'] >= 50 * t['margin'])}, V within 1e-10 -> {err_loc:.1e} {ok(err_loc <= 1e-10)}; solve_tasks "
+          f">= 4x below solve_task per task -> {t_one_task / per:.1f}x {ok(t_one_task >= 4 * per)}")
+    print(f"peak RSS {peak_rss_mib():.0f} MiB")
     for name, grid in (("paper", lmdp.GridWorld.named("paper")), ("rooms(10, 9)", lmdp.GridWorld.rooms(10, 9, rng=3))):
         h = lmdp.HierarchicalLMDP.from_grid(grid).presolve()
         runs = [h.run(rng=s) for s in range(a.runs)]

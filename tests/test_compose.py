@@ -281,3 +281,47 @@ def test_an_empty_batch():
     mt = MultitaskLMDP(presolve(random_model(2, 6, 3)))
     batch = mt.solve_tasks(np.zeros((0, 3)))
     assert len(batch) == 0 and batch.V.shape == (0, 6)
+
+
+# ---------------------------------------------------------------------------- the layouts of the passes
+def goals_model(size: int, goals: int, seed: int) -> LMDP:
+    rng = np.random.default_rng(seed)
+    cells = np.full((size, size), ".")
+    cells.flat[rng.choice(size * size, size=goals, replace=False)] = "$"
+    return GridWorld.from_text("\n".join("".join(r) for r in cells)).to_lmdp()
+
+
+def test_the_layouts_of_a_grid_give_the_sums_of_the_rows():
+    """A grid's check runs by diagonals (and the other entries) and a truncated basis blends by runs
+    of rows: both equal the plain row-by-row sums."""
+    m = goals_model(50, 6, seed=2)
+    mt = MultitaskLMDP(presolve(m, Truncated(margin=50)))
+    c = mt._comp()
+    assert c.dia is not None and c.dia[0].tolist() == [-50, -1, 0, 1, 50] and c.dia[3].size > 0
+    assert c.runs_by_task is not None
+    w = np.random.default_rng(0).uniform(0, 1, m.T.size)
+    by_rows, by_runs = np.empty(m.N.size), np.empty(m.N.size)
+    _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, by_rows)
+    _compose.blend_runs(*c.runs_by_task, w, by_runs)
+    np.testing.assert_allclose(by_runs, by_rows, rtol=1e-14, atol=0)
+    pad = c.dia[2]
+    a_pad = np.zeros(m.N.size + 2 * pad)
+    a_pad[pad:-pad] = by_rows
+    dia, csr = np.empty(m.N.size), np.empty(m.N.size)
+    _compose.sum_dia(*c.dia, a_pad, dia)
+    _compose.sum_csr(c.indptr, c.indices, c.C, by_rows, csr)
+    np.testing.assert_allclose(dia, csr, rtol=1e-14, atol=0)
+    assert MultitaskLMDP(presolve(random_model(0, 12, 3)))._comp().dia is None  # no main diagonals: by rows
+
+
+def test_solve_task_is_the_same_whatever_the_layout():
+    m = goals_model(40, 5, seed=4)
+    r_T = np.random.default_rng(1).uniform(-5, 10, m.T.size)
+    mt = MultitaskLMDP(presolve(m, Truncated(margin=50)))
+    sol = mt.solve_task(r_T)
+    plain = MultitaskLMDP(mt.basis)
+    c = plain._comp()
+    plain._composer = type(c)(**{**c.__dict__, "dia": None, "runs_by_task": None})  # rows only
+    other = plain.solve_task(r_T)
+    np.testing.assert_allclose(sol.V, other.V, rtol=1e-13)
+    assert sol.converged == other.converged and abs(sol.residual - other.residual) < 1e-12

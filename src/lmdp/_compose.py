@@ -60,6 +60,9 @@ class Composer:
     rowfast: np.ndarray  # rows whose coefficients are all representable
     runs: np.ndarray  # (r0, r1, k0): rows r0..r1-1 are the consecutive states k0, k0+1, ...
     every: np.ndarray  # all True: no mask
+    plain: np.ndarray  # rowfast rows without terminal edges: the vectorised path of the check
+    runs_by_task: tuple | None  # a truncated basis by task and runs of consecutive rows (blend_runs), or None
+    dia: tuple | None  # (offsets, Cd, pad): the system by diagonals, where it has few (grids), else None
 
 
 def row_scaling(L) -> tuple[np.ndarray, object]:
@@ -88,8 +91,63 @@ def composer(model, L) -> Composer:
     N = model.N
     starts = np.concatenate([[0], np.flatnonzero(np.diff(N) != 1) + 1]).astype(np.int64)
     runs = np.stack([starts, np.append(starts[1:], N.size), N[starts]], axis=1) if N.size else np.zeros((0, 3), np.int64)
+    plain = rowfast.copy()
+    plain[model.terminal_edges.rows] = False
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast,
-                    np.ascontiguousarray(runs, dtype=np.int64), np.ones(N.size, dtype=bool))
+                    np.ascontiguousarray(runs, dtype=np.int64), np.ones(N.size, dtype=bool), plain,
+                    None if isinstance(Zr, np.ndarray) else _runs_by_task(Zr), _diagonals(sysm.indptr, sysm.indices, C))
+
+
+#: A truncated basis is blended by runs (:func:`blend_runs`) when its runs are at least this long on average.
+MIN_RUN = 4.0
+
+
+def _runs_by_task(Zr: sp.csr_matrix):
+    """``(task_ptr, row0, start, length, data)``: each task's entries of the scaled basis as runs of
+    consecutive rows (row ``row0[r] + j`` has ``data[start[r] + j]``), the runs of task ``k`` being
+    ``task_ptr[k]:task_ptr[k + 1]``; None when the runs are short (no gain over the rows' CSR)."""
+    Zc = Zr.tocsc()
+    Zc.sort_indices()
+    rows, K = Zc.indices.astype(np.int64), Zc.shape[1]
+    if rows.size == 0:
+        return None
+    col = np.repeat(np.arange(K), np.diff(Zc.indptr))
+    new = np.ones(rows.size, dtype=bool)  # an entry that starts a run: a new task, or not the next row
+    new[1:] = (col[1:] != col[:-1]) | (rows[1:] != rows[:-1] + 1)
+    start = np.flatnonzero(new)
+    if rows.size / start.size < MIN_RUN:
+        return None
+    length = np.diff(np.append(start, rows.size))
+    task_ptr = np.zeros(K + 1, dtype=np.int64)
+    np.cumsum(np.bincount(col[start], minlength=K), out=task_ptr[1:])
+    return task_ptr, rows[start], start.astype(np.int64), length.astype(np.int64), np.ascontiguousarray(Zc.data)
+
+
+#: The check stores the system's main diagonals (those holding an entry in at least half of the rows,
+#: at most this many: a grid's five) as arrays, when they hold at least 3/4 of the entries.
+MAX_DIAGONALS = 9
+
+
+def _diagonals(indptr: np.ndarray, indices: np.ndarray, C: np.ndarray):
+    """``(offsets, Cd, pad, ex_rows, ex_cols, ex_C)``: ``Cd[d, i] = C_ij`` for ``j = i + offsets[d]``
+    on the main diagonals (0 where there is no entry), and the other entries (by row); or None
+    when the system has no such diagonals (then the check's sparse product is by rows)."""
+    m = indptr.size - 1
+    rows = np.repeat(np.arange(m), np.diff(indptr))
+    off = indices - rows
+    offsets, which, count = np.unique(off, return_inverse=True, return_counts=True)
+    main = np.flatnonzero(count >= m / 2)
+    if main.size == 0 or main.size > MAX_DIAGONALS or count[main].sum() < 0.75 * C.size:
+        return None
+    slot = np.full(offsets.size, -1)
+    slot[main] = np.arange(main.size)
+    d = slot[which.ravel()]
+    Cd = np.zeros((main.size, m))
+    on = d >= 0
+    Cd[d[on], rows[on]] = C[on]
+    ex = ~on
+    return (offsets[main].astype(np.int64), Cd, int(np.max(np.abs(offsets[main]))), rows[ex].astype(np.int64),
+            indices[ex].astype(np.int64), np.ascontiguousarray(C[ex]))
 
 
 @njit(cache=True, nogil=True)
@@ -128,6 +186,21 @@ def blend_sparse(indptr, indices, data, w, acc):
         acc[i] = x
 
 
+@njit(cache=True, nogil=True, fastmath=_FM)
+def blend_runs(task_ptr, row0, start, length, data, w, acc):
+    """``acc = Zr w`` task by task, one vectorised ``acc[rows] += w_k Zr[rows, k]`` per run of
+    consecutive rows (a truncated basis of a grid: each task's region is rows of cells)."""
+    acc[:] = 0.0
+    for k in range(task_ptr.size - 1):
+        wk = w[k]
+        if wk == 0.0:
+            continue
+        for r in range(task_ptr[k], task_ptr[k + 1]):
+            a0, d0 = row0[r], start[r]
+            for j in range(length[r]):
+                acc[a0 + j] += wk * data[d0 + j]
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V):
     """From the scaled blend ``a = Zr w``: ``u = s + shift + log a`` over N and the Solution's ``z``
@@ -139,25 +212,24 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V):
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
     number by that product (the caller takes ``exp(u)`` there and checks ``V``).
     """
-    for i in range(a.size):  # vectorised: no branch, three arrays
-        u[i] = s[i] + shift + _log(a[i])
     redo = 0
+    for i in range(a.size):  # vectorised (as are the loops below: no branch, few arrays)
+        x = a[i]
+        ui = s[i] + shift + _log(x)
+        off = not valued[i]
+        ok = x > TINY and x < np.inf
+        redo += not off and not ok
+        a[i] = 0.0 if off else x
+        u[i] = _NEG_INF if off else (ui if ok else np.nan)
     odd = 0
     for r in range(runs.shape[0]):
         r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
         for i in range(r0, r1):
-            x = a[i]
-            off = not valued[i]
-            ok = x > TINY and x < np.inf
-            ui = u[i]
-            zi = x * (es[i] * eshift)
-            vi = ui * tau
-            redo += not off and not ok
-            odd += not off and ok and not (zi > 1e-300 and zi < 1e300 and abs(vi) < np.inf)
-            a[i] = 0.0 if off else x
-            u[i] = _NEG_INF if off else (ui if ok else np.nan)
-            z[k0 + i - r0] = 0.0 if off else zi
-            V[k0 + i - r0] = _NEG_INF if off else vi
+            zi = a[i] * (es[i] * eshift)  # 0 off valued
+            vi = u[i] * tau  # -inf off valued; NaN where the caller recomputes
+            odd += u[i] > _NEG_INF and not (zi > 1e-300 and zi < 1e300 and abs(vi) < np.inf)
+            z[k0 + i - r0] = zi
+            V[k0 + i - r0] = vi
     return redo, odd
 
 
@@ -226,54 +298,113 @@ def _exact_row(i, indptr, indices, logdata, logb_i, u):
     return mx + np.log(acc)
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def residual(indptr, indices, C, logdata, rowfast, logb, s, shift, u, a, valued, rounding):
-    """``(residual, beyond, lost)`` of a blend, as :func:`lmdp.solve._residual` defines them.
+@njit(cache=True, nogil=True, fastmath=_FM)
+def sum_csr(indptr, indices, C, a, tot):
+    """``tot_i = sum_j C_ij a_j`` over the log system's entries (CSR)."""
+    for i in range(indptr.size - 1):
+        x = 0.0
+        for t in range(indptr[i], indptr[i + 1]):
+            x += C[t] * a[indices[t]]
+        tot[i] = x
 
-    ``u`` (masked: ``-inf`` off ``valued``) and ``a`` come from :func:`finish` (with the exact
-    rows filled in, ``a_i = exp(u_i - s_i - shift)`` there). ``beyond`` is the largest
-    ``|u_i - G_i| - rounding |u_i|`` over the rows off by more than ``NEAR_ONE`` (0 if none):
-    every other row is below ``ACCEPT_RESIDUAL`` anyway. The common row costs no division and
-    no logarithm: only the extreme ratios ``a_i / G_i`` are kept.
-    """
-    m = indptr.size - 1
-    lo, hi = 1.0, 1.0  # extreme ratios a_i / (Q Lambda z)_i (scaled) of the scaled rows
-    worst = 0.0  # largest residual of the exact rows
-    beyond = 0.0
+
+@njit(cache=True, nogil=True, fastmath=_FM)
+def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, tot):
+    """:func:`sum_csr` for a system stored by its main diagonals, ``tot_i = sum_d Cd[d, i]
+    a[i + offsets[d]]`` (``a_pad``: ``a`` with ``pad`` zeros on each side; vectorised, no
+    gathers), and the other entries one by one."""
+    m = tot.size
+    tot[:] = 0.0
+    for d in range(offsets.size):
+        o = offsets[d] + pad
+        for i in range(m):
+            tot[i] += Cd[d, i] * a_pad[i + o]
+    for t in range(ex_rows.size):
+        tot[ex_rows[t]] += ex_C[t] * a_pad[ex_cols[t] + pad]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def ratios(a, tot, valued, plain, ratio, odd):
+    """``ratio_i = a_i / (Q Lambda z)_i`` (scaled) on the plain rows (no terminal edge, coefficients
+    representable) where ``a_i`` is a normal number, 1 elsewhere (vectorised); the valued rows
+    that need more (:func:`odd_rows`: the others, and those off by more than ``NEAR_ONE``) are
+    listed in ``odd``, their number returned."""
+    flag = odd  # first a 0/1 flag per row, in place
+    for i in range(a.size):
+        ai, t = a[i], tot[i]
+        fine = valued[i] and plain[i] and ai > FAST_FLOOR
+        ratio[i] = ai / t if fine else 1.0
+        flag[i] = valued[i] and (not fine or abs(ai - t) > NEAR_ONE * t)
+    n = 0
+    for i in range(a.size):
+        if flag[i]:
+            odd[n] = i  # n <= i: never overwrites a flag still to be read
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def odd_rows(rows, indptr, indices, logdata, rowfast, logb, s, shift, u, a, tot, rounding):
+    """``(lo, hi, worst, beyond, lost)`` over the rows :func:`ratios` left: a terminal edge (its
+    term ``exp(log b_i - s_i - shift)`` added here), a value lost (``u = -inf``), a scaled value
+    that is not a normal number or a coefficient the scaling cannot hold (the exact log-domain
+    row), or a residual above ``NEAR_ONE``."""
+    lo, hi = 1.0, 1.0
+    worst = beyond = 0.0
     lost = 0
-    for i in range(m):
-        if not valued[i]:
-            continue
+    for i in rows:
         ui = u[i]
         if not ui > _NEG_INF:
             lost += 1
             continue
         ai = a[i]
-        lb = logb[i]
-        xb = lb - s[i] - shift
+        xb = logb[i] - s[i] - shift
         if rowfast[i] and ai > FAST_FLOOR and not xb >= 600.0:
-            tot = 0.0
-            for t in range(indptr[i], indptr[i + 1]):
-                tot += C[t] * a[indices[t]]
-            if xb > -745.2:
-                tot += np.exp(xb)
-            if ai > hi * tot:  # also tot = 0 (G_i = -inf): hi = inf
-                hi = ai / tot
-            elif ai < lo * tot:
-                lo = ai / tot
-            if abs(ai - tot) > NEAR_ONE * tot:
-                d = abs(np.log(ai / tot))
-                if d - rounding * abs(ui) > beyond:
-                    beyond = d - rounding * abs(ui)
+            tb = tot[i] + (np.exp(xb) if xb > -745.2 else 0.0)
+            ratio = ai / tb  # inf where tb is 0: G_i = -inf
+            lo, hi = min(lo, ratio), max(hi, ratio)
+            if abs(ai - tb) <= NEAR_ONE * tb:
+                continue
+            d = abs(np.log(ratio))
         else:
-            d = abs(ui - _exact_row(i, indptr, indices, logdata, lb, u))
-            if d > worst:
-                worst = d
-            if d - rounding * abs(ui) > beyond:
-                beyond = d - rounding * abs(ui)
-    if lost:
-        return np.inf, np.inf, lost
-    return max(worst, np.log(hi), -np.log(lo)), beyond, 0
+            d = abs(ui - _exact_row(i, indptr, indices, logdata, logb[i], u))
+            worst = max(worst, d)
+        beyond = max(beyond, d - rounding * abs(ui))
+    return lo, hi, worst, beyond, lost
+
+
+def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, valued: np.ndarray,
+             rounding: float) -> tuple[float, float, int]:
+    """``(residual, beyond, lost)`` of a blend, as :func:`lmdp.solve._residual` defines them.
+
+    ``u`` (``-inf`` off ``valued``) and ``a`` come from :func:`finish` (with the exact rows filled
+    in: ``a_i = exp(u_i - s_i - shift)`` there). ``beyond`` is the largest ``|u_i - G_i| -
+    rounding |u_i|`` over the rows off by more than ``NEAR_ONE`` (0 if none): every other row is
+    below ``ACCEPT_RESIDUAL`` anyway. Three passes: the sparse product (by diagonals where the
+    system has few, :class:`Composer`), the ratios of the plain rows (vectorised), and the few
+    rows left (:func:`odd_rows`).
+    """
+    m = a.size
+    tot = np.empty(m)
+    if c.dia is not None:
+        pad = c.dia[2]
+        a_pad = np.zeros(m + 2 * pad)
+        a_pad[pad:pad + m] = a
+        sum_dia(*c.dia, a_pad, tot)
+    else:
+        sum_csr(c.indptr, c.indices, c.C, a, tot)
+    ratio, rows = np.empty(m), np.empty(m, dtype=np.int64)
+    n_odd = ratios(a, tot, valued, c.plain, ratio, rows)
+    hi, lo = float(np.max(ratio, initial=1.0)), float(np.min(ratio, initial=1.0))
+    worst = beyond = 0.0
+    if n_odd:
+        lo2, hi2, worst, beyond, lost = odd_rows(rows[:n_odd], c.indptr, c.indices, c.logdata, c.rowfast, logb, c.s, shift, u,
+                                                  a, tot, rounding)
+        if lost:
+            return np.inf, np.inf, int(lost)
+        lo, hi = min(lo, lo2), max(hi, hi2)
+    with np.errstate(divide="ignore"):
+        return max(worst, float(np.log(hi)), -float(np.log(lo))), float(beyond), 0
 
 
 # ---------------------------------------------------------------------------- blocks of tasks

@@ -33,10 +33,7 @@ def segment_logsumexp(values: np.ndarray, segments: np.ndarray, n: int, *,
     values = np.asarray(values, dtype=np.float64)
     segments = np.asarray(segments)
     if 0 < 8 * np.shape(values)[0] < n:  # few terms for many groups (a task's terminal edges): on the groups used
-        used, at = np.unique(segments, return_inverse=True)
-        out = np.full((n,) + values.shape[1:], -np.inf)
-        out[used] = segment_logsumexp(values, at.reshape(segments.shape), used.size, weights=weights)
-        return out
+        return _few_terms(values, segments, n, weights)
     mx = segment_max(values, segments, n)
     fin = np.isfinite(mx)
     acc = np.zeros(mx.shape)
@@ -51,6 +48,14 @@ def segment_logsumexp(values: np.ndarray, segments: np.ndarray, n: int, *,
     out = np.full(mx.shape, -np.inf)
     ok = fin & (acc > 0)
     out[ok] = mx[ok] + np.log(acc[ok])
+    return out
+
+
+def _few_terms(values: np.ndarray, segments: np.ndarray, n: int, weights) -> np.ndarray:
+    """:func:`segment_logsumexp` over the groups that have terms only (then one array of ``n``)."""
+    used, at = np.unique(segments, return_inverse=True)
+    out = np.full((n,) + values.shape[1:], -np.inf)
+    out[used] = segment_logsumexp(values, at.reshape(segments.shape), used.size, weights=weights)
     return out
 
 

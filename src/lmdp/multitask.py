@@ -323,6 +323,8 @@ class MultitaskLMDP:
         w = np.ascontiguousarray(w, dtype=np.float64)
         if isinstance(c.Zr, np.ndarray):
             _compose.blend_dense(c.Zr, w, a)
+        elif c.runs_by_task is not None:
+            _compose.blend_runs(*c.runs_by_task, w, a)
         else:
             _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a)
         with np.errstate(over="ignore", under="ignore"):
@@ -397,9 +399,7 @@ class MultitaskLMDP:
 
     def _check(self, task: LMDP, u: np.ndarray, a: np.ndarray, shift: float, valued: np.ndarray):
         """``(residual, beyond, lost)`` of the blend ``u`` (:func:`lmdp._compose.residual`)."""
-        c = self._comp()
-        return _compose.residual(c.indptr, c.indices, c.C, c.logdata, c.rowfast, task.log_system.logb, c.s, shift,
-                                 u, a, valued, ROUNDING)
+        return _compose.residual(self._comp(), task.log_system.logb, shift, u, a, valued, ROUNDING)
 
     @property
     def log_Z_N(self) -> np.ndarray:
@@ -524,11 +524,16 @@ class MultitaskLMDP:
         shift = float(np.max(u_T))
         with np.errstate(under="ignore"):
             q = np.exp(u_T - shift)
-        logged = self.identity and bool(np.any(np.isfinite(u_T) & (q == 0.0)))
+        if method not in ("pinv", "nnls"):
+            raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+        logged = self.identity and float(np.min(u_T - shift)) < -700.0 and bool(np.any(np.isfinite(u_T) & (q == 0.0)))
+        w = None if logged else (q if self.identity else self.blend(q, method=method)[0])  # Q_T = I: w = q_T
         if B.on_cluster:  # the generic path: the blend comes back, the check is solve()'s own
-            u_N = self._log_blend_identity(u_T) if logged else self._blend_log(self.blend(q, method=method)[0]) + shift
+            u_N = self._log_blend_identity(u_T) if logged else self._blend_log(w) + shift
             sol = Solution.from_log_z(task, u_N, converged=True, n_iter=0, method="multitask", seconds=0.0,
                                       check=check)
+            missed = check and not sol.converged
+            sol = replace(sol, converged=sol.converged and B.converged, seconds=time.perf_counter() - t0)
         else:
             valued = self._valued(task, r) if check else None
             if logged:  # some weights underflow next to the largest: blend in log form, exactly (w = q_T)
@@ -540,10 +545,11 @@ class MultitaskLMDP:
                 if np.any(np.isfinite(u) & ~np.isfinite(V[m.N])):
                     _overflow(m)
             else:
-                u, a, z, V = self._compose(self.blend(q, method=method)[0], shift, valued)
+                u, a, z, V = self._compose(w, shift, valued)
             checked = self._check(task, u, a, shift, valued) if check else None
-            sol = _solution(task, z, V, checked)
-        if check and B.truncated and not sol.converged:  # a relative residual above ACCEPT_RESIDUAL
+            missed = check and not checked[1] <= ACCEPT_RESIDUAL
+            sol = _solution(task, z, V, checked, B.converged, t0)
+        if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
             warnings.warn(
                 f"the truncated basis ({B.description}) misses this task (blend residual {sol.residual:.3g}): "
                 "it puts little weight near some states; solving it flat instead",
@@ -551,7 +557,7 @@ class MultitaskLMDP:
                 stacklevel=2,
             )
             return solve(task)
-        return replace(sol, converged=sol.converged and B.converged, seconds=time.perf_counter() - t0)
+        return sol
 
     def solve_tasks(self, R_T: ArrayLike, *, method: str = "pinv", check: bool = True,
                     states: ArrayLike | None = None, chunk: int | None = None,
@@ -759,9 +765,10 @@ class MultitaskLMDP:
         r = np.asarray(r_T, dtype=np.float64)
         if r.shape != (m.T.size,):
             raise ValueError(f"r_T must have shape ({m.T.size},), got {r.shape}")
-        if np.any(np.isnan(r)) or np.any(r == np.inf):
+        top = r.max()  # NaN if any is (one pass, not three)
+        if np.isnan(top) or top == np.inf:
             raise ValueError("r_T must not be NaN or +inf")
-        if not np.any(r > -np.inf):
+        if top == -np.inf:
             raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
         return r
 
@@ -784,9 +791,10 @@ def _overflow(model: LMDP):
                      "use a smaller temperature")
 
 
-def _solution(task: LMDP, z: np.ndarray, V: np.ndarray, checked) -> Solution:
+def _solution(task: LMDP, z: np.ndarray, V: np.ndarray, checked, basis_converged: bool, t0: float) -> Solution:
     """The Solution ``Solution.from_log_z`` makes of a blend, from its ``z`` and ``V`` at N (filled
-    in here at T: ``V_T = r_T`` exactly) and the check's ``(residual, beyond, lost)`` (or None)."""
+    in here at T: ``V_T = r_T`` exactly) and the check's ``(residual, beyond, lost)`` (or None);
+    ``converged`` also says that the basis did, ``seconds`` count from ``t0``."""
     T = task.T
     r_T = task.rewards[T]
     with np.errstate(under="ignore", over="ignore"):
@@ -799,8 +807,8 @@ def _solution(task: LMDP, z: np.ndarray, V: np.ndarray, checked) -> Solution:
     else:
         residual, beyond, lost = checked
         converged = bool(beyond <= ACCEPT_RESIDUAL)
-    return Solution(model=task, z=z, V=V, converged=converged, n_iter=0, residual=float(residual), trace=_EMPTY,
-                    method="multitask", seconds=0.0, underflow=int(lost))
+    return Solution(model=task, z=z, V=V, converged=converged and basis_converged, n_iter=0, residual=float(residual),
+                    trace=_EMPTY, method="multitask", seconds=time.perf_counter() - t0, underflow=int(lost))
 
 
 def _signed_logsumexp(L: np.ndarray, w: np.ndarray) -> np.ndarray:

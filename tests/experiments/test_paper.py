@@ -6,9 +6,18 @@ import json
 
 import pytest
 
+from lmdp import GridWorld
+
 from lmdp.cli import main
 from lmdp.experiments import paper
-from lmdp.experiments.paper import ESSAY_SECONDS, FIGURES
+from lmdp.experiments.paper import ESSAY_SECONDS, FIGURES, NEW_TASK_MAPS
+
+
+@pytest.fixture(autouse=True)
+def _new_tasks_on_paper_only(request, monkeypatch):
+    """The new-task table on `paper` alone (the rooms map's presolve takes seconds), but in the slow test."""
+    if "slow" not in request.keywords:
+        monkeypatch.setattr(paper, "NEW_TASK_MAPS", {"paper": NEW_TASK_MAPS["paper"]})
 
 
 @pytest.mark.slow
@@ -29,6 +38,13 @@ def test_paper_writes_every_file(tmp_path, capsys):
         assert row["mean_return"] == 10 - row["mean_length"]
     md = (out / "paper.md").read_text()
     assert "| HLMDP |" in md and "1.3540" in md and md in printed
+    new = json.loads((out / "paper.json").read_text())["new_tasks"]
+    assert set(new) == set(NEW_TASK_MAPS) and "The cost of a new task after one presolve" in md
+    for costs in new.values():
+        assert set(costs["tasks"]) == {"new goal reward", "new subtask-layer task"}
+        for row in costs["tasks"].values():
+            assert row["max_relative_error"] < 1e-9 and row["composition_seconds"] > 0
+            assert row["composition_seconds"] < row["q_learning_seconds"]
     assert not list(out.glob(".*"))  # no temporary files left behind
 
 
@@ -91,3 +107,20 @@ def test_the_callback_reports_every_run_and_progress_is_deprecated(tmp_path, mon
     assert json.loads((tmp_path / "c" / "paper.json").read_text())["seed"] == 4
     with pytest.raises(TypeError, match="callback= only"):
         paper.run_paper(tmp_path / "d", runs=1, callback=print, progress=print)
+
+
+def test_the_new_task_table_composes_accurately(tmp_path, monkeypatch):
+    costs = paper.new_task_costs(GridWorld.named("paper"), tasks=3, q_runs=1, episodes=20, rng=1)
+    assert costs["subtasks"] == 3 and costs["presolve_seconds"] > 0
+    for row in costs["tasks"].values():
+        assert row["max_relative_error"] < 1e-9
+        assert 0 < row["composition_seconds"] and 0 < row["flat_seconds"] and 0 < row["q_learning_seconds"]
+        assert row["break_even"] is None or row["break_even"] >= 1
+    md = paper._new_task_markdown({"paper": costs})
+    assert md.count("| paper (10 x 19, 3 subtasks) |") == 2
+    monkeypatch.setattr(paper, "_figures", lambda *a: [])
+    res = paper.run_paper(tmp_path / "r", runs=1, episodes=10)
+    assert set(res.new_tasks) == {"paper"} and "new subtask-layer task" in res.markdown
+    assert json.loads((tmp_path / "r" / "paper.json").read_text())["new_tasks"]["paper"]["subtasks"] == 3
+    with pytest.raises(ValueError, match="tasks"):
+        paper.new_task_costs(GridWorld.named("paper"), tasks=0)

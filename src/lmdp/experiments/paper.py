@@ -12,6 +12,24 @@ Each method is run ``runs`` times from the start ``X``:
 A run's time covers all of that. Its return is the sum of the state rewards along its path
 (-1 per step, +10 at the goal), its length the number of moves. The table puts the essay's
 MATLAB times beside ours; the figures are those of chapter 5.
+
+A second table measures what the essay could only state (chapter 6: a new task's policy "is
+composed of previous policies with negligible computational cost"): after one presolve of the
+hierarchy, the cost of each *new* task, on ``paper`` and on ``GridWorld.rooms(10, 9)``, for
+HLMDP by composition (:meth:`lmdp.MultitaskLMDP.solve_task` on the first layer's basis)
+against a fresh flat LMDP solve and a fresh Q-learning run:
+
+- **a new goal reward**: the goal's reward drawn anew (uniform in [1, 20]); composition blends
+  the first layer's basis with it, the flat LMDP solves the map's LMDP with it, Q-learning
+  learns the map with it (2,500 episodes);
+- **a new subtask-layer task**: new rewards of the subtask states (uniform in [-10, 0], what
+  Algorithm 3 sets when it re-plans); composition blends the same basis, the flat LMDP solves
+  the augmented layer with them. Q-learning has no layers: any new task is a fresh run.
+
+Each figure is a median over the new tasks (``min(runs, 20)`` of each kind, ``min(runs, 3)``
+Q-learning runs per map); ``max rel. error`` compares the composed values of the first three
+tasks with a flat solve of the same task (tolerance 1e-13), and ``break-even`` is the number of new tasks after which the one presolve
+has cost less than the flat solves it saves.
 """
 
 from __future__ import annotations
@@ -35,7 +53,7 @@ from ..hierarchy import HierarchicalLMDP
 from ..learning.qlearning import q_learning
 from ..solve import solve
 
-__all__ = ["ESSAY_SECONDS", "FIGURES", "PaperResult", "run_paper"]
+__all__ = ["ESSAY_SECONDS", "FIGURES", "NEW_TASK_MAPS", "PaperResult", "run_paper"]
 
 #: Mean run times reported in the essay (MATLAB, chapter 5).
 ESSAY_SECONDS = {"Q-learning": 1.3540, "LMDP": 0.0313, "HLMDP": 0.0310}
@@ -53,6 +71,10 @@ FIGURES = {
 }
 
 
+#: The maps of the new-task table: name -> how to make the grid.
+NEW_TASK_MAPS = {"paper": lambda: GridWorld.named("paper"), "rooms(10, 9)": lambda: GridWorld.rooms(10, 9, rng=3)}
+
+
 @dataclass(frozen=True, eq=False)
 class PaperResult:
     """The table of the experiment and where its files are.
@@ -61,8 +83,13 @@ class PaperResult:
     ----------
     table : dict
         ``{method: {"seconds", "success_rate", "mean_return", "mean_length", "essay_seconds"}}``.
+    new_tasks : dict
+        The cost of a new task after one presolve: ``{map: {"presolve_seconds", "tasks":
+        {kind: {"composition_seconds", "flat_seconds", "q_learning_seconds",
+        "max_relative_error", "break_even"}}}}`` (``kind``: ``"new goal reward"``, ``"new
+        subtask-layer task"``; medians over the new tasks).
     markdown : str
-        The table as Markdown.
+        Both tables as Markdown.
     files : list of Path
         Every file written.
     runs : int
@@ -71,7 +98,8 @@ class PaperResult:
     """
 
     table: dict
-    markdown: str
+    new_tasks: dict = field(repr=False)
+    markdown: str = field(repr=False)
     files: list = field(repr=False)
     runs: int
     seconds: float
@@ -189,14 +217,117 @@ def run_paper(out_dir: str | os.PathLike = "results", *, runs: int = 100, rng: R
         }
         for m, s in stats.items()
     }
-    md = _markdown(table, runs, episodes)
+    new_tasks = {name: new_task_costs(make(), tasks=min(runs, 20), q_runs=min(runs, 3), episodes=episodes, rng=seed)
+                 for name, make in NEW_TASK_MAPS.items()}
+    md = _markdown(table, runs, episodes) + "\n" + _new_task_markdown(new_tasks)
     with atomic_folder(out) as tmp:  # every file or none: written into a new folder that replaces out whole
         written = [atomic_write_text(tmp / "paper.md", md),
                    atomic_write_text(tmp / "paper.json", json.dumps({"runs": runs, "seed": seed, "episodes": episodes,
-                                                                     "table": table}, indent=2) + "\n")]
+                                                                     "table": table, "new_tasks": new_tasks},
+                                                                    indent=2) + "\n")]
         written += _figures(tmp, grid, q_first, lmdp_first, h_first)
     files = [out / p.name for p in written]
-    return PaperResult(table, md, files, int(runs), time.perf_counter() - t_all)
+    return PaperResult(table, new_tasks, md, files, int(runs), time.perf_counter() - t_all)
+
+
+def new_task_costs(grid: GridWorld, *, tasks: int = 20, q_runs: int = 3, episodes: int = 2500,
+                   rng: int = 0) -> dict:
+    """The cost of a new task on ``grid`` after one presolve of its hierarchy (the second table).
+
+    Parameters
+    ----------
+    grid : GridWorld
+        A map with one goal or more and a start.
+    tasks : int
+        New tasks of each kind (their median is reported).
+    q_runs : int
+        Fresh Q-learning runs, each on a new goal reward.
+    episodes : int
+        Episodes of each Q-learning run.
+    rng : int
+        Seed of the new rewards and of the Q-learning runs.
+
+    Returns
+    -------
+    dict
+        ``{"presolve_seconds", "tasks": {kind: {...}}}`` as :attr:`PaperResult.new_tasks`.
+    """
+    tasks, q_runs = check_count("tasks", tasks, 1), check_count("q_runs", q_runs, 1)
+    gen = np.random.default_rng(rng)
+    base = grid.to_lmdp()
+    t = time.perf_counter()
+    h = HierarchicalLMDP.from_grid(grid).presolve()
+    presolve_seconds = time.perf_counter() - t
+    layer = h.layers[0]
+    mt, model = layer.multitask, layer.model
+    goal = np.isin(base.T, np.asarray(grid.goals, dtype=np.int64))  # the base terminals that are goals
+    tpos = np.full(model.n_states, -1)
+    tpos[model.T] = np.arange(model.T.size)
+    at_base, at_sub = tpos[layer.base_terminals], tpos[np.arange(layer.n_base, model.n_states)]
+    r_base = base.rewards[base.T]
+    text = grid.to_text()
+    params = {k: getattr(grid, k) for k in ("step_reward", "hole_reward", "stay_weight", "temperature")}
+
+    def layer_task(r_T, r_S):
+        r = np.empty(model.T.size)
+        r[at_base], r[at_sub] = r_T, r_S
+        return r
+
+    goal_rewards = gen.uniform(1.0, 20.0, tasks)
+    kinds = {"new goal reward": [], "new subtask-layer task": []}
+    for g in goal_rewards:
+        r_T = np.where(goal, g, r_base)
+        kinds["new goal reward"].append((layer_task(r_T, h.initial_subtask_reward), base.with_terminal_rewards(r_T)))
+    for _ in range(tasks):
+        r = layer_task(r_base, gen.uniform(-10.0, 0.0, layer.n_subtasks))
+        kinds["new subtask-layer task"].append((r, model.with_terminal_rewards(r)))
+    q_seconds = []
+    for i, g in enumerate(goal_rewards[:q_runs]):
+        t = time.perf_counter()
+        q_learning(GridWorld.from_text(text, goal_reward=float(g), **params), rng=rng + i, episodes=episodes)
+        q_seconds.append(time.perf_counter() - t)
+    out = {"presolve_seconds": presolve_seconds, "map": f"{grid.shape[0]} x {grid.shape[1]}",
+           "states": int(base.n_states), "subtasks": int(layer.n_subtasks), "tasks": {}}
+    for kind, todo in kinds.items():
+        comp, flat, err = [], [], 0.0
+        for i, (r, flat_task) in enumerate(todo):
+            t = time.perf_counter()
+            sol = mt.solve_task(r)
+            comp.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            solve(flat_task)
+            flat.append(time.perf_counter() - t)
+            if i < 3:  # the same task flat, for the accuracy
+                ref = solve(model.with_terminal_rewards(r), tol=1e-13)
+                fin = np.isfinite(ref.V)
+                rel = np.abs(sol.V[fin] - ref.V[fin]) / np.maximum(np.abs(ref.V[fin]), 1e-300)
+                err = max(err, float(np.max(rel, initial=0.0)))
+        c, f = float(np.median(comp)), float(np.median(flat))
+        out["tasks"][kind] = {"composition_seconds": c, "flat_seconds": f, "q_learning_seconds": float(np.median(q_seconds)),
+                              "max_relative_error": err,
+                              "break_even": int(np.ceil(presolve_seconds / (f - c))) if f > c else None}
+    return out
+
+
+def _new_task_markdown(new_tasks: dict) -> str:
+    lines = [
+        "## The cost of a new task after one presolve (chapter 6, measured)",
+        "",
+        "HLMDP composes a new task from the first layer's presolved basis (Algorithm 2); the flat LMDP solves "
+        "it afresh; Q-learning learns it afresh. Medians over the new tasks; Q-learning has no layer tasks "
+        "(any new task is a fresh run).",
+        "",
+        "| map | presolve (s) | new task | HLMDP composition (ms) | flat LMDP solve (ms) | Q-learning run (ms) "
+        "| vs flat | vs Q-learning | max rel. error | break-even (tasks) |",
+        "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for name, m in new_tasks.items():
+        for kind, r in m["tasks"].items():
+            c, f, q = r["composition_seconds"], r["flat_seconds"], r["q_learning_seconds"]
+            lines.append(f"| {name} ({m['map']}, {m['subtasks']} subtasks) | {m['presolve_seconds']:.3f} | {kind} "
+                         f"| {1e3 * c:.3f} | {1e3 * f:.3f} | {1e3 * q:.1f} | {f / c:.1f}x | {q / c:.0f}x "
+                         f"| {r['max_relative_error']:.1e} | {r['break_even'] if r['break_even'] else '-'} |")
+    return "\n".join(lines) + "\n"
 
 
 def _markdown(table: dict, runs: int, episodes: int) -> str:
