@@ -373,8 +373,30 @@ def odd_rows(rows, indptr, indices, logdata, rowfast, logb, s, shift, u, a, tot,
     return lo, hi, worst, beyond, lost
 
 
+class Scratch:
+    """The temporaries of one composition, kept between calls (a thread's own: see
+    :meth:`lmdp.MultitaskLMDP._scratch`): fresh arrays of ``|N|`` entries cost more in page
+    faults than the passes that fill them. ``a`` lies inside ``a_pad`` (``pad`` zeros each side,
+    for :func:`sum_dia`)."""
+
+    def __init__(self, m: int, pad: int):
+        self.m, self.pad = m, pad
+        self.a_pad = np.zeros(m + 2 * pad)
+        self.a = self.a_pad[pad:pad + m]
+        self.u, self.tot, self.ratio = np.empty(m), np.empty(m), np.empty(m)
+        self.rows = np.empty(m, dtype=np.int64)
+
+
+def scratch_for(c: Composer, held: Scratch | None) -> Scratch:
+    """``held`` if it fits the composer ``c``, else a new :class:`Scratch`."""
+    pad = 0 if c.dia is None else c.dia[2]
+    if held is None or held.m != c.s.size or held.pad != pad:
+        held = Scratch(c.s.size, pad)
+    return held
+
+
 def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, valued: np.ndarray,
-             rounding: float) -> tuple[float, float, int]:
+             rounding: float, scratch: Scratch | None = None) -> tuple[float, float, int]:
     """``(residual, beyond, lost)`` of a blend, as :func:`lmdp.solve._residual` defines them.
 
     ``u`` (``-inf`` off ``valued``) and ``a`` come from :func:`finish` (with the exact rows filled
@@ -382,18 +404,17 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
     rounding |u_i|`` over the rows off by more than ``NEAR_ONE`` (0 if none): every other row is
     below ``ACCEPT_RESIDUAL`` anyway. Three passes: the sparse product (by diagonals where the
     system has few, :class:`Composer`), the ratios of the plain rows (vectorised), and the few
-    rows left (:func:`odd_rows`).
+    rows left (:func:`odd_rows`). The temporaries are ``scratch``'s (new ones without it).
     """
-    m = a.size
-    tot = np.empty(m)
+    sc = scratch_for(c, scratch)
+    if a is not sc.a:
+        sc.a[:] = a
+        a = sc.a
+    tot, ratio, rows = sc.tot, sc.ratio, sc.rows
     if c.dia is not None:
-        pad = c.dia[2]
-        a_pad = np.zeros(m + 2 * pad)
-        a_pad[pad:pad + m] = a
-        sum_dia(*c.dia, a_pad, tot)
+        sum_dia(*c.dia, sc.a_pad, tot)
     else:
         sum_csr(c.indptr, c.indices, c.C, a, tot)
-    ratio, rows = np.empty(m), np.empty(m, dtype=np.int64)
     n_odd = ratios(a, tot, valued, c.plain, ratio, rows)
     hi, lo = float(np.max(ratio, initial=1.0)), float(np.min(ratio, initial=1.0))
     worst = beyond = 0.0

@@ -10,6 +10,7 @@ and :meth:`~MultitaskLMDP.solve_task`.
 
 from __future__ import annotations
 
+import threading
 import time
 import warnings
 from collections.abc import Iterator
@@ -205,6 +206,7 @@ class MultitaskLMDP:
         self._composer: _compose.Composer | None = None  # a local basis: see lmdp._compose
         self._valued_masks: dict[bytes, np.ndarray] = {}
         self._brow: tuple | None = None
+        self._local = threading.local()  # this thread's scratch arrays (see _scratch)
 
     @property
     def basis(self) -> Basis | None:
@@ -314,11 +316,12 @@ class MultitaskLMDP:
         """``(u, a, z, V)`` of the blend ``w`` (one compiled pass over the basis, see :mod:`lmdp._compose`):
         ``u = shift + log(Z_N w)`` over N, the scaled blend ``a = Zr w``, and arrays ``z``, ``V``
         over every state filled at N (``V = temperature u``). With ``valued``, ``u = -inf`` and
-        ``a = 0`` off it."""
+        ``a = 0`` off it. ``u`` and ``a`` are this thread's scratch arrays (the next call
+        overwrites them); ``z`` and ``V`` are new."""
         c = self._comp()
         m = self.model
-        n = c.s.size
-        a, u = np.empty(n), np.empty(n)
+        sc = self._scratch()
+        a, u = sc.a, sc.u  # temporaries, kept: the next call overwrites them
         z, V = np.empty(m.n_states), np.empty(m.n_states)
         w = np.ascontiguousarray(w, dtype=np.float64)
         if isinstance(c.Zr, np.ndarray):
@@ -361,7 +364,7 @@ class MultitaskLMDP:
         """
         B = self._require()
         if not B.on_cluster:
-            return self._compose(w, 0.0, None)[0]
+            return self._compose(w, 0.0, None)[0].copy()
         from ._presolve.dask import compute
 
         import dask.array as da
@@ -381,6 +384,21 @@ class MultitaskLMDP:
             out[redo] = _signed_logsumexp(compute(L[idx]), w)
         return out
 
+    def _scratch(self) -> _compose.Scratch:
+        """This thread's temporaries of a composition (:class:`lmdp._compose.Scratch`)."""
+        local = self._local
+        local.scratch = _compose.scratch_for(self._comp(), getattr(local, "scratch", None))
+        return local.scratch
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        del state["_local"]  # per-thread temporaries: not state
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._local = threading.local()
+
     def _valued(self, task: LMDP, r: np.ndarray) -> np.ndarray:
         """The states with a finite value in ``task`` (``solve``'s: a path to a rewarding terminal).
 
@@ -399,7 +417,7 @@ class MultitaskLMDP:
 
     def _check(self, task: LMDP, u: np.ndarray, a: np.ndarray, shift: float, valued: np.ndarray):
         """``(residual, beyond, lost)`` of the blend ``u`` (:func:`lmdp._compose.residual`)."""
-        return _compose.residual(self._comp(), task.log_system.logb, shift, u, a, valued, ROUNDING)
+        return _compose.residual(self._comp(), task.log_system.logb, shift, u, a, valued, ROUNDING, self._scratch())
 
     @property
     def log_Z_N(self) -> np.ndarray:
