@@ -309,7 +309,7 @@ def test_the_layouts_of_a_grid_give_the_sums_of_the_rows():
     a_pad[pad:-pad] = by_rows
     dia, csr = np.empty(m.N.size), np.empty(m.N.size)
     _compose.sum_dia(*c.dia, a_pad, dia)
-    _compose.sum_csr(c.indptr, c.indices, c.C, by_rows, csr)
+    _compose.blend_sparse(c.indptr, c.indices, c.C, by_rows, csr)
     np.testing.assert_allclose(dia, csr, rtol=1e-14, atol=0)
     assert MultitaskLMDP(presolve(random_model(0, 12, 3)))._comp().dia is None  # no main diagonals: by rows
 

@@ -178,7 +178,7 @@ def blend_dense(Zr, w, acc):
 
 @njit(cache=True, nogil=True, fastmath=_FM)
 def blend_sparse(indptr, indices, data, w, acc):
-    """``acc = Zr w`` for a CSR ``Zr`` (a truncated basis)."""
+    """``acc = Zr w`` for a CSR ``Zr`` (a truncated basis); also the check's ``tot = C a`` by rows."""
     for i in range(indptr.size - 1):
         x = 0.0
         for t in range(indptr[i], indptr[i + 1]):
@@ -299,18 +299,8 @@ def _exact_row(i, indptr, indices, logdata, logb_i, u):
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def sum_csr(indptr, indices, C, a, tot):
-    """``tot_i = sum_j C_ij a_j`` over the log system's entries (CSR)."""
-    for i in range(indptr.size - 1):
-        x = 0.0
-        for t in range(indptr[i], indptr[i + 1]):
-            x += C[t] * a[indices[t]]
-        tot[i] = x
-
-
-@njit(cache=True, nogil=True, fastmath=_FM)
 def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, tot):
-    """:func:`sum_csr` for a system stored by its main diagonals, ``tot_i = sum_d Cd[d, i]
+    """:func:`blend_sparse` of the check (``tot = C a``) for a system stored by its main diagonals, ``tot_i = sum_d Cd[d, i]
     a[i + offsets[d]]`` (``a_pad``: ``a`` with ``pad`` zeros on each side; vectorised, no
     gathers), and the other entries one by one."""
     m = tot.size
@@ -414,7 +404,7 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
     if c.dia is not None:
         sum_dia(*c.dia, sc.a_pad, tot)
     else:
-        sum_csr(c.indptr, c.indices, c.C, a, tot)
+        blend_sparse(c.indptr, c.indices, c.C, a, tot)
     n_odd = ratios(a, tot, valued, c.plain, ratio, rows)
     hi, lo = float(np.max(ratio, initial=1.0)), float(np.min(ratio, initial=1.0))
     worst = beyond = 0.0

@@ -53,7 +53,7 @@ from ..hierarchy import HierarchicalLMDP
 from ..learning.qlearning import q_learning
 from ..solve import solve
 
-__all__ = ["ESSAY_SECONDS", "FIGURES", "NEW_TASK_MAPS", "PaperResult", "run_paper"]
+__all__ = ["ESSAY_SECONDS", "FIGURES", "NEW_TASK_MAPS", "PaperResult", "new_task_costs", "run_paper"]
 
 #: Mean run times reported in the essay (MATLAB, chapter 5).
 ESSAY_SECONDS = {"Q-learning": 1.3540, "LMDP": 0.0313, "HLMDP": 0.0310}
