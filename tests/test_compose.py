@@ -325,3 +325,17 @@ def test_solve_task_is_the_same_whatever_the_layout():
     other = plain.solve_task(r_T)
     np.testing.assert_allclose(sol.V, other.V, rtol=1e-13)
     assert sol.converged == other.converged and abs(sol.residual - other.residual) < 1e-12
+
+
+def test_threads_compose_side_by_side():
+    """Each thread has its own temporaries: tasks composed at once in several threads are each right."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    m = goals_model(30, 5, seed=7)
+    mt = MultitaskLMDP(presolve(m))
+    R = np.random.default_rng(3).uniform(-5, 10, (24, m.T.size))
+    alone = [mt.solve_task(r).V for r in R]
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(lambda r: mt.solve_task(r).V, R))
+    for a, b in zip(alone, together):
+        np.testing.assert_array_equal(a, b)

@@ -55,5 +55,11 @@ def test_solve_task_builds_its_solution_the_same_way():
     sol = MultitaskLMDP(presolve(m)).solve_task(m.rewards[m.T])
     again = Solution.from_log_z(m, sol.log_z, converged=True, n_iter=0, method="multitask", seconds=0.0)
     for f in FIELDS:
-        assert getattr(sol, f) == getattr(again, f), f
+        if f != "residual":
+            assert getattr(sol, f) == getattr(again, f), f
+    # the compiled check (lmdp._compose) computes the same residual in the basis's row scaling:
+    # equal up to the rounding of log z (64 ulps of its largest value), not bit for bit
+    u = sol.log_z[np.isfinite(sol.log_z)]
+    assert abs(sol.residual - again.residual) <= 64 * np.finfo(float).eps * np.max(np.abs(u)) + 1e-15
     np.testing.assert_array_equal(sol.V, again.V)
+    np.testing.assert_allclose(sol.z, again.z, rtol=64 * np.finfo(float).eps * np.max(np.abs(u)), atol=0)

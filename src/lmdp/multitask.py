@@ -4,8 +4,11 @@ once, from which any task in its span is solved by a blend.
 Tasks share ``P`` and the non-terminal rewards and differ only in the terminal rewards. By
 linearity (3.1.19), the desirability of ``q_T = Q_T w`` is ``z_N = Z_N w`` (4.1.1).
 :func:`lmdp.presolve` solves the basis into a :class:`lmdp.Basis` (a value, see
-:mod:`lmdp.basis`); :class:`MultitaskLMDP` takes it and composes: :meth:`~MultitaskLMDP.blend`
-and :meth:`~MultitaskLMDP.solve_task`.
+:mod:`lmdp.basis`); :class:`MultitaskLMDP` takes it and composes: :meth:`~MultitaskLMDP.blend`,
+:meth:`~MultitaskLMDP.solve_task` and, for many tasks at once, :meth:`~MultitaskLMDP.solve_tasks`
+(a :class:`TaskBatch`). The composition and its residual check are compiled
+(:mod:`lmdp._compose`): one read of the row-scaled basis and one sparse product over ``P``'s
+entries per task.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from .solve import ACCEPT_RESIDUAL, ROUNDING, Solution, solve
 
 __all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis", "TaskBatch"]
 
-_NO_MASK = np.zeros(0, dtype=bool)
+_CACHE_LOCK = threading.Lock()
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
 
@@ -410,9 +413,10 @@ class MultitaskLMDP:
             mask = np.zeros(task.N.size, dtype=bool)
             mask[task.valued_order] = True
             mask.setflags(write=False)
-            if len(self._valued_masks) >= 8:
-                self._valued_masks.pop(next(iter(self._valued_masks)))
-            self._valued_masks[key] = mask
+            with _CACHE_LOCK:  # solve_task may run in several threads
+                if len(self._valued_masks) >= 8:
+                    self._valued_masks.pop(next(iter(self._valued_masks)))
+                self._valued_masks[key] = mask
         return mask
 
     def _check(self, task: LMDP, u: np.ndarray, a: np.ndarray, shift: float, valued: np.ndarray):
@@ -520,8 +524,11 @@ class MultitaskLMDP:
             How to compute the blend (see :meth:`blend`).
         check : bool
             Compute the element-wise residual of the blended solution against the task's
-            Bellman equation (default). Without it, ``residual`` is NaN and ``converged`` only
-            says that the presolve converged: the blend itself is then a single dense product.
+            Bellman equation (default): the residual and ``converged`` that :func:`lmdp.solve`
+            reports (equal to them up to the rounding of ``log z``), computed in the basis's row
+            scaling by one compiled sparse product over ``P``'s entries (:mod:`lmdp._compose`).
+            Without it, ``residual`` is NaN and ``converged`` only says that the presolve
+            converged: the blend itself is then one read of the basis.
             With a truncated basis (an :class:`lmdp.Truncated` strategy) a residual above 1e-6
             means the truncation matters for this task: it is then solved flat (with a
             :class:`BlendWarning`), and the result is that flat :func:`lmdp.solve`'s, its
@@ -530,7 +537,11 @@ class MultitaskLMDP:
         Returns
         -------
         Solution
-            With ``method="multitask"``; its ``policy()`` is (3.1.13) for the blended ``z``.
+            With ``method="multitask"``; its ``policy`` is (3.1.13) for the blended ``z``.
+
+        See Also
+        --------
+        solve_tasks : many tasks at once, by blocks (a matrix-matrix product per block).
         """
         t0 = time.perf_counter()
         B = self._require()
