@@ -4,16 +4,21 @@ once, from which any task in its span is solved by a blend.
 Tasks share ``P`` and the non-terminal rewards and differ only in the terminal rewards. By
 linearity (3.1.19), the desirability of ``q_T = Q_T w`` is ``z_N = Z_N w`` (4.1.1).
 :func:`lmdp.presolve` solves the basis into a :class:`lmdp.Basis` (a value, see
-:mod:`lmdp.basis`); :class:`MultitaskLMDP` takes it and composes: :meth:`~MultitaskLMDP.blend`
-and :meth:`~MultitaskLMDP.solve_task`.
+:mod:`lmdp.basis`); :class:`MultitaskLMDP` takes it and composes: :meth:`~MultitaskLMDP.blend`,
+:meth:`~MultitaskLMDP.solve_task` and, for many tasks at once, :meth:`~MultitaskLMDP.solve_tasks`
+(a :class:`TaskBatch`). The composition and its residual check are compiled
+(:mod:`lmdp._compose`): one read of the row-scaled basis and one sparse product over ``P``'s
+entries per task.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 import warnings
-from dataclasses import dataclass, replace
-from typing import Any
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+from typing import Any, Optional, Tuple
 
 import numpy as np
 import scipy.optimize as sopt
@@ -23,10 +28,17 @@ from numpy.typing import ArrayLike
 from ._presolve._common import task_sources  # noqa: F401  (imported from here by the hierarchy and tests)
 from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
+from . import _compose
 from .model import LMDP
-from .solve import Solution, solve
+from ._logspace import inverse_index, segment_logsumexp
+from ._validate import check_count
+from .solve import ACCEPT_RESIDUAL, ROUNDING, Solution, solve
 
-__all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis"]
+__all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis", "TaskBatch"]
+
+_CACHE_LOCK = threading.Lock()
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
 
 #: A blend whose relative residual ``||Q_T w - q_T|| / ||q_T||`` exceeds this is out of the span.
 SPAN_TOL = 1e-9
@@ -77,6 +89,78 @@ def _legacy_strategy(method: str, radius, margin, client, keep: str, blocks):
     return cut if cut is not None else Exact(method)
 
 
+@dataclass(frozen=True, eq=False)
+class TaskBatch:
+    """The solutions of a batch of new tasks, from :meth:`MultitaskLMDP.solve_tasks`: one row per task.
+
+    The values are kept as one array (``z`` is not stored: it is ``exp(V / temperature)``);
+    :meth:`solution` (or indexing, or iteration) gives task ``i`` as a :class:`lmdp.Solution`.
+
+    Attributes
+    ----------
+    model : LMDP
+        The basis's model: the tasks differ from it in their terminal rewards alone.
+    r_T : ndarray, shape (B, n_terminal)
+        The terminal rewards of the tasks (read-only).
+    V : ndarray, shape (B, n_states) or (B, len(states))
+        Row ``i``: the value of task ``i`` (at ``states`` only, when given); ``V_T = r_T`` exactly.
+    states : ndarray of int or None
+        The states of ``V``'s columns, or None for every state.
+    residual : ndarray, shape (B,)
+        Each task's largest element-wise log-domain Bellman residual, as :func:`lmdp.solve`
+        reports it (NaN without the check).
+    converged : ndarray of bool, shape (B,)
+        As :attr:`lmdp.Solution.converged`, task by task.
+    underflow : ndarray of int, shape (B,)
+        As :attr:`lmdp.Solution.underflow`.
+    methods : tuple of str
+        ``"multitask"``, or the method of the flat :func:`lmdp.solve` that took a task the
+        truncated basis missed.
+    seconds : float
+        Wall-clock time of the whole batch.
+    """
+
+    model: LMDP
+    r_T: np.ndarray = field(repr=False)
+    V: np.ndarray = field(repr=False)
+    states: Optional[np.ndarray] = field(repr=False)
+    residual: np.ndarray = field(repr=False)
+    converged: np.ndarray = field(repr=False)
+    underflow: np.ndarray = field(repr=False)
+    methods: Tuple[str, ...] = field(repr=False)
+    seconds: float
+
+    def __len__(self) -> int:
+        return int(self.V.shape[0])
+
+    def solution(self, i: int) -> Solution:
+        """Task ``i`` as a :class:`lmdp.Solution` (its policy, sampling, ...); needs every state's value.
+
+        Parameters
+        ----------
+        i : int
+            The task (row of :attr:`r_T`).
+        """
+        if self.states is not None:
+            raise ValueError("this batch holds the values at some states only (states=...): no Solution")
+        i = range(len(self))[i]
+        task = self.model.with_terminal_rewards(self.r_T[i])
+        sol = Solution.from_log_z(task, self.V[i] / task.temperature, converged=True, n_iter=0,
+                                  method=self.methods[i], seconds=0.0, check=False)
+        return replace(sol, V=self.V[i], residual=float(self.residual[i]), converged=bool(self.converged[i]),
+                       underflow=int(self.underflow[i]))
+
+    def __getitem__(self, i: int) -> Solution:
+        return self.solution(i)
+
+    def __iter__(self) -> Iterator[Solution]:
+        return (self.solution(i) for i in range(len(self)))
+
+    def __repr__(self) -> str:
+        return (f"TaskBatch({len(self)} tasks, {int(np.count_nonzero(self.converged))} converged, "
+                f"max residual {float(np.max(self.residual, initial=0.0)):.3g}, seconds={self.seconds:.4g})")
+
+
 class MultitaskLMDP:
     """A library of LMDP tasks that differ in their terminal rewards (4.1, Algorithm 2).
 
@@ -121,7 +205,11 @@ class MultitaskLMDP:
         else:
             raise TypeError(f"MultitaskLMDP takes an lmdp.Basis (or an LMDP), got {type(model).__name__}")
         self._eye: np.ndarray | None = None
-        self._scaled: tuple | None = None  # row maxima of log Z_N, Z_N scaled by them
+        self._scaled: tuple | None = None  # a basis on a cluster: row maxima of log Z_N, Z_N scaled by them
+        self._composer: _compose.Composer | None = None  # a local basis: see lmdp._compose
+        self._valued_masks: dict[bytes, np.ndarray] = {}
+        self._brow: tuple | None = None
+        self._local = threading.local()  # this thread's scratch arrays (see _scratch)
 
     @property
     def basis(self) -> Basis | None:
@@ -191,7 +279,7 @@ class MultitaskLMDP:
         notify = None if callback is None else notifier(callback, "presolve")
         self._basis = presolve_with(self.model, strategy, Q_T=self._tasks, tol=tol,
                                     workers=None if client is not None else workers, notify=notify)
-        self._scaled = None
+        self._scaled = self._composer = None
         return self
 
     @property
@@ -211,8 +299,63 @@ class MultitaskLMDP:
         """
         if self.on_cluster:
             self._basis = self._basis.gather()
-            self._scaled = None
+            self._scaled = self._composer = None
         return self
+
+    def _comp(self) -> _compose.Composer:
+        """The row-scaled basis and the check's coefficients (built on first use, for a local basis)."""
+        if self._composer is None:
+            self._composer = _compose.composer(self.model, self._require().log_Z_N)
+        return self._composer
+
+    def _exact_rows(self, rows: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """``log(Z_N w)`` of the given rows by an exact signed log-sum-exp."""
+        L = self._require().log_Z_N
+        if isinstance(L, SparseLogBasis):
+            return L.signed_logsumexp(rows, w)
+        return _signed_logsumexp(L[rows], w)
+
+    def _compose(self, w: np.ndarray, shift: float, valued: np.ndarray | None):
+        """``(u, a, z, V)`` of the blend ``w`` (one compiled pass over the basis, see :mod:`lmdp._compose`):
+        ``u = shift + log(Z_N w)`` over N, the scaled blend ``a = Zr w``, and arrays ``z``, ``V``
+        over every state filled at N (``V = temperature u``). With ``valued``, ``u = -inf`` and
+        ``a = 0`` off it. ``u`` and ``a`` are this thread's scratch arrays (the next call
+        overwrites them); ``z`` and ``V`` are new."""
+        c = self._comp()
+        m = self.model
+        sc = self._scratch()
+        a, u = sc.a, sc.u  # temporaries, kept: the next call overwrites them
+        z, V = np.empty(m.n_states), np.empty(m.n_states)
+        w = np.ascontiguousarray(w, dtype=np.float64)
+        if isinstance(c.Zr, np.ndarray):
+            _compose.blend_dense(c.Zr, w, a)
+        elif c.runs_by_task is not None:
+            _compose.blend_runs(*c.runs_by_task, w, a)
+        else:
+            _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a)
+        with np.errstate(over="ignore", under="ignore"):
+            eshift = float(np.exp(shift))
+        redo, odd = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, c.every if valued is None else valued,
+                                    c.runs, u, z, V)
+        if redo:  # zero weight on every column that matters, signed weights that cancel, subnormals
+            idx = np.flatnonzero(np.isnan(u))
+            u[idx] = self._exact_rows(idx, w) + shift
+            self._fill(idx, u, a, z, V, shift)
+        if odd:  # z out of the product's safe range, or V overflowing: from u itself
+            k = m.N
+            idx = np.flatnonzero(np.isfinite(u) & ~((z[k] > 1e-300) & (z[k] < 1e300) & np.isfinite(V[k])))
+            self._fill(idx, u, a, z, V, shift)
+        if (redo or odd) and np.any(np.isfinite(u) & ~np.isfinite(V[m.N])):
+            _overflow(m)
+        return u, a, z, V
+
+    def _fill(self, idx: np.ndarray, u: np.ndarray, a: np.ndarray, z: np.ndarray, V: np.ndarray, shift: float) -> None:
+        """``a``, ``z`` and ``V`` of the rows ``idx`` from their ``u``."""
+        k = self.model.N[idx]
+        with np.errstate(under="ignore", over="ignore", invalid="ignore"):
+            a[idx] = np.exp(u[idx] - self._comp().s[idx] - shift)
+            z[k] = np.exp(u[idx])
+            V[k] = u[idx] * self.model.temperature
 
     def _blend_log(self, w: np.ndarray) -> np.ndarray:
         """``log(Z_N w)`` row by row: one product with the row-scaled basis (sparse for a truncated one), exact fallback.
@@ -223,41 +366,62 @@ class MultitaskLMDP:
         that cancel, or a subnormal result) are recomputed by an exact signed log-sum-exp.
         """
         B = self._require()
-        L = B.log_Z_N
-        if B.on_cluster:
-            from ._presolve.dask import compute
-        if self._scaled is None:
-            if B.on_cluster:  # row maxima come back; the scaled basis stays on the cluster
-                import dask.array as da
+        if not B.on_cluster:
+            return self._compose(w, 0.0, None)[0].copy()
+        from ._presolve.dask import compute
 
-                r = compute(L.max(axis=1))
-                safe = np.where(np.isfinite(r), r, 0.0)
-                Zr = da.exp(L - safe[:, None]).persist()
-            elif isinstance(L, SparseLogBasis):
-                safe = L.row_reduce(np.maximum, L.data, -np.inf)
-                safe[~np.isfinite(safe)] = 0.0
-                with np.errstate(under="ignore"):
-                    Zr = sp.csr_matrix((np.exp(L.data - safe[L.rows()]), L.indices, L.indptr), shape=L.shape)
-            else:
-                r = np.max(L, axis=1, initial=-np.inf)
-                safe = np.where(np.isfinite(r), r, 0.0)
-                with np.errstate(under="ignore"):
-                    Zr = np.exp(L - safe[:, None])
-            self._scaled = (safe, Zr)
+        import dask.array as da
+
+        L = B.log_Z_N
+        if self._scaled is None:  # row maxima come back; the scaled basis stays on the cluster
+            r = compute(L.max(axis=1))
+            safe = np.where(np.isfinite(r), r, 0.0)
+            self._scaled = (safe, da.exp(L - safe[:, None]).persist())
         safe, Zr = self._scaled
-        acc = Zr @ w
-        if B.on_cluster:
-            acc = compute(acc)
+        acc = compute(Zr @ w)
         with np.errstate(divide="ignore", invalid="ignore"):
             out = safe + np.log(acc)
-        redo = ~(acc > 1e-290)  # also where the product lost precision in subnormal numbers
+        redo = ~(acc > _compose.TINY)  # also where the product lost precision in subnormal numbers
         if redo.any():
             idx = np.flatnonzero(redo)
-            if isinstance(L, SparseLogBasis):
-                out[redo] = L.signed_logsumexp(idx, w)
-            else:
-                out[redo] = _signed_logsumexp(compute(L[idx]) if B.on_cluster else L[idx], w)
+            out[redo] = _signed_logsumexp(compute(L[idx]), w)
         return out
+
+    def _scratch(self) -> _compose.Scratch:
+        """This thread's temporaries of a composition (:class:`lmdp._compose.Scratch`)."""
+        local = self._local
+        local.scratch = _compose.scratch_for(self._comp(), getattr(local, "scratch", None))
+        return local.scratch
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        del state["_local"]  # per-thread temporaries: not state
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._local = threading.local()
+
+    def _valued(self, task: LMDP, r: np.ndarray) -> np.ndarray:
+        """The states with a finite value in ``task`` (``solve``'s: a path to a rewarding terminal).
+
+        It depends only on which terminal rewards are finite: kept for the last few patterns.
+        """
+        key = np.isfinite(r).tobytes()
+        mask = self._valued_masks.get(key)
+        if mask is None:
+            mask = np.zeros(task.N.size, dtype=bool)
+            mask[task.valued_order] = True
+            mask.setflags(write=False)
+            with _CACHE_LOCK:  # solve_task may run in several threads
+                if len(self._valued_masks) >= 8:
+                    self._valued_masks.pop(next(iter(self._valued_masks)))
+                self._valued_masks[key] = mask
+        return mask
+
+    def _check(self, task: LMDP, u: np.ndarray, a: np.ndarray, shift: float, valued: np.ndarray):
+        """``(residual, beyond, lost)`` of the blend ``u`` (:func:`lmdp._compose.residual`)."""
+        return _compose.residual(self._comp(), task.log_system.logb, shift, u, a, valued, ROUNDING, self._scratch())
 
     @property
     def log_Z_N(self) -> np.ndarray:
@@ -360,8 +524,11 @@ class MultitaskLMDP:
             How to compute the blend (see :meth:`blend`).
         check : bool
             Compute the element-wise residual of the blended solution against the task's
-            Bellman equation (default). Without it, ``residual`` is NaN and ``converged`` only
-            says that the presolve converged: the blend itself is then a single dense product.
+            Bellman equation (default): the residual and ``converged`` that :func:`lmdp.solve`
+            reports (equal to them up to the rounding of ``log z``), computed in the basis's row
+            scaling by one compiled sparse product over ``P``'s entries (:mod:`lmdp._compose`).
+            Without it, ``residual`` is NaN and ``converged`` only says that the presolve
+            converged: the blend itself is then one read of the basis.
             With a truncated basis (an :class:`lmdp.Truncated` strategy) a residual above 1e-6
             means the truncation matters for this task: it is then solved flat (with a
             :class:`BlendWarning`), and the result is that flat :func:`lmdp.solve`'s, its
@@ -370,43 +537,48 @@ class MultitaskLMDP:
         Returns
         -------
         Solution
-            With ``method="multitask"``; its ``policy()`` is (3.1.13) for the blended ``z``.
+            With ``method="multitask"``; its ``policy`` is (3.1.13) for the blended ``z``.
+
+        See Also
+        --------
+        solve_tasks : many tasks at once, by blocks (a matrix-matrix product per block).
         """
         t0 = time.perf_counter()
         B = self._require()
         m = self.model
-        r = np.asarray(r_T, dtype=np.float64)
-        if r.shape != (m.T.size,):
-            raise ValueError(f"r_T must have shape ({m.T.size},), got {r.shape}")
-        if np.any(np.isnan(r)) or np.any(r == np.inf):
-            raise ValueError("r_T must not be NaN or +inf")
-        if not np.any(r > -np.inf):
-            raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
+        r = self._check_rewards(r_T)
+        task = m.with_terminal_rewards(r)
         # scale q_T by its largest entry so that huge or tiny rewards stay representable
         u_T = r / m.temperature
-        shift = float(np.max(u_T)) if np.isfinite(np.max(u_T)) else 0.0
+        shift = float(np.max(u_T))
         with np.errstate(under="ignore"):
             q = np.exp(u_T - shift)
-        if self.identity and np.any(np.isfinite(u_T) & (q == 0.0)):
-            # some weights underflow next to the largest: blend in log form, exactly (w = q_T)
-            E = self.log_Z_N_entries
-            if E is not None:
-                x = E.data + np.where(np.isfinite(u_T), u_T, -np.inf)[E.indices]
-                mx = E.row_reduce(np.maximum, x, -np.inf)
-                safe = np.where(np.isfinite(mx), mx, 0.0)
-                with np.errstate(under="ignore", invalid="ignore"):
-                    acc = E.row_reduce(np.add, np.nan_to_num(np.exp(x - safe[E.rows()]), nan=0.0), 0.0)
-                with np.errstate(divide="ignore"):
-                    u_N = np.where(acc > 0, safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
-            else:
-                u_N = _log_weighted_logsumexp(np.asarray(self.log_Z_N), u_T)
+        if method not in ("pinv", "nnls"):
+            raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+        logged = self.identity and float(np.min(u_T - shift)) < -700.0 and bool(np.any(np.isfinite(u_T) & (q == 0.0)))
+        w = None if logged else (q if self.identity else self.blend(q, method=method)[0])  # Q_T = I: w = q_T
+        if B.on_cluster:  # the generic path: the blend comes back, the check is solve()'s own
+            u_N = self._log_blend_identity(u_T) if logged else self._blend_log(w) + shift
+            sol = Solution.from_log_z(task, u_N, converged=True, n_iter=0, method="multitask", seconds=0.0,
+                                      check=check)
+            missed = check and not sol.converged
+            sol = replace(sol, converged=sol.converged and B.converged, seconds=time.perf_counter() - t0)
         else:
-            w, _ = self.blend(q, method=method)
-            u_N = self._blend_log(w) + shift
-        task = m.with_terminal_rewards(r)
-        sol = Solution.from_log_z(task, u_N, converged=True, n_iter=0, method="multitask",
-                                  seconds=time.perf_counter() - t0, check=check)
-        if check and B.truncated and not sol.converged:  # a relative residual above ACCEPT_RESIDUAL
+            valued = self._valued(task, r) if check else None
+            if logged:  # some weights underflow next to the largest: blend in log form, exactly (w = q_T)
+                u, z, V = self._log_blend_identity(u_T), np.empty(m.n_states), np.empty(m.n_states)
+                if check:
+                    u[~valued] = -np.inf
+                a = np.empty_like(u)
+                self._fill(np.arange(u.size), u, a, z, V, shift)
+                if np.any(np.isfinite(u) & ~np.isfinite(V[m.N])):
+                    _overflow(m)
+            else:
+                u, a, z, V = self._compose(w, shift, valued)
+            checked = self._check(task, u, a, shift, valued) if check else None
+            missed = check and not checked[1] <= ACCEPT_RESIDUAL
+            sol = _solution(task, z, V, checked, B.converged, t0)
+        if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
             warnings.warn(
                 f"the truncated basis ({B.description}) misses this task (blend residual {sol.residual:.3g}): "
                 "it puts little weight near some states; solving it flat instead",
@@ -414,7 +586,258 @@ class MultitaskLMDP:
                 stacklevel=2,
             )
             return solve(task)
-        return sol if B.converged else replace(sol, converged=False)
+        return sol
+
+    def solve_tasks(self, R_T: ArrayLike, *, method: str = "pinv", check: bool = True,
+                    states: ArrayLike | None = None, chunk: int | None = None,
+                    out: np.ndarray | None = None) -> TaskBatch:
+        """Solve many tasks at once: :meth:`solve_task` for every row of ``R_T``, by blocks of tasks.
+
+        A block of ``chunk`` tasks is one matrix-matrix product with the basis, ``Z_N W``
+        (weights ``W`` of every task of the block), the logarithm of the result and the residual
+        check of all of them in one pass over ``P``'s entries: the basis is read once per block,
+        not once per task. The working memory is two ``(|N|, chunk)`` arrays beside the result.
+
+        Parameters
+        ----------
+        R_T : array_like, shape (B, n_terminal)
+            Terminal rewards, one task per row (``-inf`` allowed), as :meth:`solve_task` takes
+            them.
+        method : {"pinv", "nnls"}
+            How to compute the blends (see :meth:`blend`).
+        check : bool
+            Compute every task's residual (default), as :meth:`solve_task` does; a truncated
+            basis's tasks that miss it are solved flat (one :class:`BlendWarning` for them all).
+        states : array_like of int, optional
+            Keep the values at these states only: the result is ``(B, len(states))`` instead of
+            ``(B, n_states)`` (the check still covers every state).
+        chunk : int, optional
+            Tasks per block (default: as many as fit 64 MiB of working memory, at least 1).
+        out : ndarray, optional
+            A C-contiguous float64 array of the result's shape to write the values into (it
+            becomes the batch's ``V``, left writeable): batches of a stream can reuse one buffer
+            instead of allocating (and first touching) a new one each time.
+
+        Returns
+        -------
+        TaskBatch
+            The values, residuals and verdicts, one row per task; ``batch[i]`` is task ``i``'s
+            :class:`lmdp.Solution`, equal to ``solve_task(R_T[i])``'s.
+
+        Warns
+        -----
+        BlendWarning
+            Once, for the tasks outside the span of the basis, and once for the tasks a truncated
+            basis missed.
+        """
+        t0 = time.perf_counter()
+        B = self._require()
+        m = self.model
+        R = np.array(R_T, dtype=np.float64)
+        if R.ndim != 2 or R.shape[1] != m.T.size:
+            raise ValueError(f"R_T must have shape (B, {m.T.size}) (one task per row), got {R.shape}")
+        if np.any(np.isnan(R)) or np.any(R == np.inf):
+            raise ValueError("R_T must not hold NaN or +inf")
+        if R.shape[0] and not np.all(np.any(R > -np.inf, axis=1)):
+            raise ValueError(f"tasks {np.flatnonzero(~np.any(R > -np.inf, axis=1))[:5].tolist()} reward no "
+                             "terminal state (all -inf): every value would be -inf")
+        if method not in ("pinv", "nnls"):
+            raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+        if chunk is not None:
+            chunk = check_count("chunk", chunk, 1)
+        cols = None if states is None else self._state_columns(states)
+        R.setflags(write=False)
+        n_tasks = R.shape[0]
+        shape = (n_tasks, m.n_states if cols is None else cols[0].size)
+        if out is None:
+            V = np.empty(shape)
+        elif not (isinstance(out, np.ndarray) and out.shape == shape and out.dtype == np.float64
+                  and out.flags.c_contiguous and out.flags.writeable):
+            raise ValueError(f"out must be a writeable C-contiguous float64 array of shape {shape}")
+        else:
+            V = out
+        residual = np.full(n_tasks, np.nan)
+        converged = np.ones(n_tasks, dtype=bool)
+        underflow = np.zeros(n_tasks, dtype=np.int64)
+        methods = ["multitask"] * n_tasks
+        U_T = R / m.temperature
+        shifts = np.max(U_T, axis=1, initial=-np.inf)
+        with np.errstate(under="ignore", invalid="ignore"):
+            Q = np.exp(U_T - shifts[:, None])
+        one_by_one = np.isfinite(U_T) & (Q == 0.0)  # weights that underflow: the exact log-form blend
+        one_by_one = np.any(one_by_one, axis=1) if self.identity else np.zeros(n_tasks, dtype=bool)
+        if B.on_cluster:
+            one_by_one[:] = True
+        for i in np.flatnonzero(one_by_one):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", BlendWarning)  # said once below
+                sol = self.solve_task(R[i], method=method, check=check)
+            V[i] = sol.V if cols is None else sol.V[cols[0]]
+            residual[i], converged[i], underflow[i], methods[i] = sol.residual, sol.converged, sol.underflow, sol.method
+        rest = np.flatnonzero(~one_by_one)
+        W = self._weights(Q[rest].T, method) if rest.size else np.zeros((self.n_tasks, 0))
+        missed: list[int] = []
+        patterns, group = np.unique(np.isfinite(R[rest]), axis=0, return_inverse=True)
+        size = chunk or max(1, (64 << 20) // (16 * max(m.N.size, 1)))
+        if chunk is None and size > 8:
+            size -= size % 8  # whole vectors of tasks in the compiled loops
+        size = min(size, max(rest.size, 1))
+        work = (np.empty((m.N.size, size)), np.empty((m.N.size, size)))  # reused by every block
+        for g in range(patterns.shape[0]):
+            members = np.flatnonzero(group.ravel() == g)
+            valued = self._valued(m.with_terminal_rewards(R[rest[members[0]]]), R[rest[members[0]]]) if check else None
+            for lo in range(0, members.size, size):
+                sel = members[lo:lo + size]
+                idx = rest[sel]
+                contiguous = idx[-1] - idx[0] + 1 == idx.size
+                dest = V[idx[0]:idx[-1] + 1] if contiguous else np.empty((idx.size, V.shape[1]))
+                res = self._solve_block(W[:, sel], shifts[idx], R[idx], valued, dest, cols, work)
+                if not contiguous:
+                    V[idx] = dest
+                if res is not None:
+                    residual[idx], beyond, underflow[idx] = res
+                    converged[idx] = beyond <= ACCEPT_RESIDUAL
+        if check and B.truncated and not np.all(converged):
+            missed = np.flatnonzero(~converged).tolist()
+            warnings.warn(f"the truncated basis ({B.description}) misses {len(missed)} of the {n_tasks} tasks "
+                          f"(first: {missed[:5]}): solving them flat instead", BlendWarning, stacklevel=2)
+            for i in missed:
+                sol = solve(m.with_terminal_rewards(R[i]))
+                V[i] = sol.V if cols is None else sol.V[cols[0]]
+                residual[i], converged[i], underflow[i], methods[i] = sol.residual, sol.converged, sol.underflow, \
+                    sol.method
+        if not B.converged:
+            converged[[mt == "multitask" for mt in methods]] = False
+        for a in (residual, converged, underflow) if out is not None else (V, residual, converged, underflow):
+            a.setflags(write=False)
+        return TaskBatch(m, R, V, None if cols is None else cols[0], residual, converged, underflow, tuple(methods),
+                         time.perf_counter() - t0)
+
+    def _weights(self, Q: np.ndarray, method: str) -> np.ndarray:
+        """Blend weights of many tasks (a column each, ``Q`` the exponentiated terminal rewards):
+        :meth:`blend` column by column, with one :class:`BlendWarning` for those outside the span."""
+        if self._tasks is None:
+            return np.ascontiguousarray(Q)
+        if method == "pinv":
+            W = np.linalg.lstsq(self.Q_T, Q, rcond=None)[0]
+        else:
+            W = np.stack([sopt.nnls(self.Q_T, q)[0] for q in Q.T], axis=1) if Q.shape[1] else np.zeros((self.n_tasks, 0))
+        gap = np.linalg.norm(self.Q_T @ W - Q, axis=0)
+        out = gap > SPAN_TOL * np.maximum(np.linalg.norm(Q, axis=0), 1e-300)
+        if out.any():
+            warnings.warn(f"{int(out.sum())} of the {Q.shape[1]} tasks lie outside the span of the {self.n_tasks} "
+                          f"basis tasks (largest residual {float(gap.max()):.3g}): their solutions are approximate",
+                          BlendWarning, stacklevel=3)
+        return np.ascontiguousarray(W)
+
+    def _state_columns(self, states: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(states, rows, terminals)`` for ``solve_tasks(states=...)``: state ``states[k]`` is row
+        ``rows[k]`` of N, or terminal ``terminals[k]`` (-1 for the other)."""
+        m = self.model
+        st = np.asarray(states)
+        if st.ndim != 1 or not np.issubdtype(st.dtype, np.integer) or np.any((st < 0) | (st >= m.n_states)):
+            raise ValueError(f"states must be a 1-d array of state indices in 0..{m.n_states - 1}")
+        st = st.astype(np.int64)
+        st.setflags(write=False)
+        return st, inverse_index(m.N, m.n_states)[st], inverse_index(m.T, m.n_states)[st]
+
+    def _solve_block(self, W: np.ndarray, shifts: np.ndarray, R: np.ndarray, valued: np.ndarray | None,
+                     out: np.ndarray, cols, work: tuple) -> tuple | None:
+        """One block of :meth:`solve_tasks`: the values of the tasks ``R`` (one per row) into ``out``
+        (their rows of the result); their ``(residual, beyond, lost)``, or None without the check."""
+        c = self._comp()
+        m = self.model
+        width = W.shape[1]
+        A, U = work[0][:, :width], work[1][:, :width]
+        if width < work[0].shape[1]:  # the last block: contiguous buffers of its own width
+            A, U = np.empty((A.shape[0], width)), np.empty((A.shape[0], width))
+        if isinstance(c.Zr, np.ndarray):
+            np.matmul(c.Zr, W, out=A)  # (|N|, tasks): one read of the basis for the block
+        else:
+            A[:] = c.Zr @ W
+        masked = valued is not None
+        full = out if cols is None else np.empty((R.shape[0], m.n_states))
+        redo, over = _compose.batch_finish(A, c.s, shifts, m.temperature, valued if masked else c.every, c.runs, U, full)
+        if redo:
+            for b in np.flatnonzero(np.isnan(U).any(axis=0)):
+                rows = np.flatnonzero(np.isnan(U[:, b]))
+                U[rows, b] = self._exact_rows(rows, W[:, b]) + shifts[b]
+                with np.errstate(under="ignore", invalid="ignore", over="ignore"):
+                    A[rows, b] = np.exp(U[rows, b] - c.s[rows] - shifts[b])
+                    full[b, m.N[rows]] = U[rows, b] * m.temperature
+                over += int(np.count_nonzero(np.isfinite(U[rows, b]) & ~np.isfinite(full[b, m.N[rows]])))
+        if over:
+            _overflow(m)
+        full[:, m.T] = R
+        if cols is not None:
+            out[:] = full[:, cols[0]]
+        if not masked:
+            return None
+        brow, edges, at = self._terminal_rows()
+        logB = segment_logsumexp(edges.logc[:, None] + (R / m.temperature)[:, edges.cols].T, at, brow.max() + 1)
+        return _compose.batch_residual(c.indptr, c.indices, c.C, c.logdata, c.rowfast, brow, logB, c.s, shifts, U, A,
+                                       valued, ROUNDING)
+
+    def _terminal_rows(self):
+        """``(brow, edges, at)``: the rows of N with terminal edges numbered ``brow`` (-1 for the
+        others), the model's terminal edges and each edge's row number."""
+        if self._brow is None:
+            e = self.model.terminal_edges
+            rows = np.unique(e.rows)
+            brow = np.full(self.model.N.size, -1, dtype=np.int64)
+            brow[rows] = np.arange(rows.size)
+            self._brow = (brow, e, brow[e.rows])
+        return self._brow
+
+    def _check_rewards(self, r_T: ArrayLike) -> np.ndarray:
+        m = self.model
+        r = np.asarray(r_T, dtype=np.float64)
+        if r.shape != (m.T.size,):
+            raise ValueError(f"r_T must have shape ({m.T.size},), got {r.shape}")
+        top = r.max()  # NaN if any is (one pass, not three)
+        if np.isnan(top) or top == np.inf:
+            raise ValueError("r_T must not be NaN or +inf")
+        if top == -np.inf:
+            raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
+        return r
+
+    def _log_blend_identity(self, u_T: np.ndarray) -> np.ndarray:
+        """``log(Z_N exp(u_T))`` with the weights given by their logs (an identity basis), exactly."""
+        E = self.log_Z_N_entries
+        if E is None:
+            return _log_weighted_logsumexp(np.asarray(self.log_Z_N), u_T)
+        x = E.data + np.where(np.isfinite(u_T), u_T, -np.inf)[E.indices]
+        mx = E.row_reduce(np.maximum, x, -np.inf)
+        safe = np.where(np.isfinite(mx), mx, 0.0)
+        with np.errstate(under="ignore", invalid="ignore"):
+            acc = E.row_reduce(np.add, np.nan_to_num(np.exp(x - safe[E.rows()]), nan=0.0), 0.0)
+        with np.errstate(divide="ignore"):
+            return np.where(acc > 0, safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
+
+
+def _overflow(model: LMDP):
+    raise ValueError(f"the value overflows the double range (temperature {model.temperature:g} times log z): "
+                     "use a smaller temperature")
+
+
+def _solution(task: LMDP, z: np.ndarray, V: np.ndarray, checked, basis_converged: bool, t0: float) -> Solution:
+    """The Solution ``Solution.from_log_z`` makes of a blend, from its ``z`` and ``V`` at N (filled
+    in here at T: ``V_T = r_T`` exactly) and the check's ``(residual, beyond, lost)`` (or None);
+    ``converged`` also says that the basis did, ``seconds`` count from ``t0``."""
+    T = task.T
+    r_T = task.rewards[T]
+    with np.errstate(under="ignore", over="ignore"):
+        z[T] = np.exp(r_T / task.temperature)
+    V[T] = r_T
+    z.setflags(write=False)
+    V.setflags(write=False)
+    if checked is None:
+        residual, converged, lost = float("nan"), True, 0
+    else:
+        residual, beyond, lost = checked
+        converged = bool(beyond <= ACCEPT_RESIDUAL)
+    return Solution(model=task, z=z, V=V, converged=converged and basis_converged, n_iter=0, residual=float(residual),
+                    trace=_EMPTY, method="multitask", seconds=time.perf_counter() - t0, underflow=int(lost))
 
 
 def _signed_logsumexp(L: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -1,0 +1,521 @@
+"""Compiled composition of a presolved basis (Algorithm 2) and its residual check, one pass each.
+
+A new task's desirability is the blend ``z_N = Z_N w``. The basis is kept row-scaled,
+``Z_N = diag(exp(s)) Zr`` with ``s`` the row maxima of ``log Z_N`` (so ``Zr`` lies in
+``[0, 1]``), and a blend is ``log z_i = s_i + shift + log (Zr w)_i``: one read of ``Zr`` and
+one ``log`` per state (:func:`compose_dense`, :func:`compose_sparse`).
+
+The residual of the blend against the task's Bellman equation (3.1.21), the one
+:func:`lmdp.solve` reports (``max_i |log z_i - log (Q Lambda z)_i|`` over the valued states),
+is computed in the same scaling: with ``a_i = (Zr w)_i`` and the per-basis coefficients
+``C_ij = exp(log(q_i Lambda_ij) + s_j - s_i)`` (at most 1 for an exact basis: ``z_i >= q_i
+Lambda_ij z_j`` column by column),
+
+    ``log z_i - log (Q Lambda z)_i = log(a_i / (beta_i + sum_j C_ij a_j))``,
+    ``beta_i = exp(log b_i - s_i - shift)``
+
+so the check is one sparse product over ``P``'s entries, one division per state and a
+logarithm only for the rows that are off by more than 1e-7 (:func:`residual`). Every term is
+non-negative, so the sum is accurate to rounding wherever ``a_i`` is a normal number; rows where
+it is not (``a_i <= 1e-280``, a coefficient the scaling cannot represent, a huge terminal term)
+are computed by the exact log-domain sum of :func:`lmdp._kernels.log_bellman` instead.
+
+The ``batch_*`` kernels do the same for a block of tasks at once (a column per task).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
+
+_NEG_INF = -np.inf
+#: ``(Zr w)_i`` at or below this is recomputed by an exact log-sum-exp (cancellation, subnormals).
+TINY = 1e-290
+#: The scaled residual sum is used where ``a_i`` exceeds this (else the exact log-domain row).
+FAST_FLOOR = 1e-280
+#: A row whose ratio ``a_i / (Q Lambda z)_i`` is within this of 1 has a residual below 1.0000001e-7:
+#: below ``ACCEPT_RESIDUAL`` (1e-6) without computing its logarithm.
+NEAR_ONE = 1e-7
+#: Coefficients ``C_ij`` above ``exp(CLIP)`` make their row use the exact path.
+CLIP = 20.0
+_FM = {"reassoc", "contract"}  # reassociation (vectorised dots), fused multiply-add: no change of meaning
+
+
+@dataclass(frozen=True)
+class Composer:
+    """What a basis precomputes for composition: the row scaling, the scaled basis and the check's coefficients."""
+
+    s: np.ndarray  # row maxima of log Z_N (0 where a row is all -inf)
+    es: np.ndarray  # exp(s) (0 or inf where it is not representable: z is then exp(u))
+    Zr: object  # C-ordered ndarray (n, K), or a scipy CSR matrix (a truncated basis)
+    C: np.ndarray | None  # exp(logdata + s_j - s_i) on the log system's entries (None: not built)
+    indptr: np.ndarray
+    indices: np.ndarray  # int32
+    logdata: np.ndarray
+    rowfast: np.ndarray  # rows whose coefficients are all representable
+    runs: np.ndarray  # (r0, r1, k0): rows r0..r1-1 are the consecutive states k0, k0+1, ...
+    every: np.ndarray  # all True: no mask
+    plain: np.ndarray  # rowfast rows without terminal edges: the vectorised path of the check
+    runs_by_task: tuple | None  # a truncated basis by task and runs of consecutive rows (blend_runs), or None
+    dia: tuple | None  # (offsets, Cd, pad): the system by diagonals, where it has few (grids), else None
+
+
+def row_scaling(L) -> tuple[np.ndarray, object]:
+    """``(s, Zr)`` for a dense ``log Z_N`` (ndarray) or a :class:`lmdp.basis.SparseLogBasis`."""
+    if isinstance(L, np.ndarray):
+        r = np.max(L, axis=1, initial=-np.inf)
+        s = np.where(np.isfinite(r), r, 0.0)
+        Zr = np.empty(L.shape)  # C order: each state's K weights contiguous, one streaming read per blend
+        with np.errstate(under="ignore"):
+            np.exp(np.subtract(L, s[:, None], out=Zr), out=Zr)
+        return s, Zr
+    s = L.row_reduce(np.maximum, L.data, -np.inf)
+    s[~np.isfinite(s)] = 0.0
+    with np.errstate(under="ignore"):
+        Zr = sp.csr_matrix((np.exp(L.data - s[L.rows()]), L.indices, L.indptr), shape=L.shape)
+    return s, Zr
+
+
+def composer(model, L) -> Composer:
+    """The :class:`Composer` of a local basis ``L`` of ``model``."""
+    s, Zr = row_scaling(L)
+    sysm = model.log_system
+    C, rowfast = _coefficients(sysm.indptr, sysm.indices, sysm.logdata, s, CLIP)
+    with np.errstate(over="ignore", under="ignore"):
+        es = np.exp(s)
+    N = model.N
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(N) != 1) + 1]).astype(np.int64)
+    runs = np.stack([starts, np.append(starts[1:], N.size), N[starts]], axis=1) if N.size else np.zeros((0, 3), np.int64)
+    plain = rowfast.copy()
+    plain[model.terminal_edges.rows] = False
+    return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast,
+                    np.ascontiguousarray(runs, dtype=np.int64), np.ones(N.size, dtype=bool), plain,
+                    None if isinstance(Zr, np.ndarray) else _runs_by_task(Zr), _diagonals(sysm.indptr, sysm.indices, C))
+
+
+#: A truncated basis is blended by runs (:func:`blend_runs`) when its runs are at least this long on average.
+MIN_RUN = 4.0
+
+
+def _runs_by_task(Zr: sp.csr_matrix):
+    """``(task_ptr, row0, start, length, data)``: each task's entries of the scaled basis as runs of
+    consecutive rows (row ``row0[r] + j`` has ``data[start[r] + j]``), the runs of task ``k`` being
+    ``task_ptr[k]:task_ptr[k + 1]``; None when the runs are short (no gain over the rows' CSR)."""
+    Zc = Zr.tocsc()
+    Zc.sort_indices()
+    rows, K = Zc.indices.astype(np.int64), Zc.shape[1]
+    if rows.size == 0:
+        return None
+    col = np.repeat(np.arange(K), np.diff(Zc.indptr))
+    new = np.ones(rows.size, dtype=bool)  # an entry that starts a run: a new task, or not the next row
+    new[1:] = (col[1:] != col[:-1]) | (rows[1:] != rows[:-1] + 1)
+    start = np.flatnonzero(new)
+    if rows.size / start.size < MIN_RUN:
+        return None
+    length = np.diff(np.append(start, rows.size))
+    task_ptr = np.zeros(K + 1, dtype=np.int64)
+    np.cumsum(np.bincount(col[start], minlength=K), out=task_ptr[1:])
+    return task_ptr, rows[start], start.astype(np.int64), length.astype(np.int64), np.ascontiguousarray(Zc.data)
+
+
+#: The check stores the system's main diagonals (those holding an entry in at least half of the rows,
+#: at most this many: a grid's five) as arrays, when they hold at least 3/4 of the entries.
+MAX_DIAGONALS = 9
+
+
+def _diagonals(indptr: np.ndarray, indices: np.ndarray, C: np.ndarray):
+    """``(offsets, Cd, pad, ex_rows, ex_cols, ex_C)``: ``Cd[d, i] = C_ij`` for ``j = i + offsets[d]``
+    on the main diagonals (0 where there is no entry), and the other entries (by row); or None
+    when the system has no such diagonals (then the check's sparse product is by rows)."""
+    m = indptr.size - 1
+    rows = np.repeat(np.arange(m), np.diff(indptr))
+    off = indices - rows
+    offsets, which, count = np.unique(off, return_inverse=True, return_counts=True)
+    main = np.flatnonzero(count >= m / 2)
+    if main.size == 0 or main.size > MAX_DIAGONALS or count[main].sum() < 0.75 * C.size:
+        return None
+    slot = np.full(offsets.size, -1)
+    slot[main] = np.arange(main.size)
+    d = slot[which.ravel()]
+    Cd = np.zeros((main.size, m))
+    on = d >= 0
+    Cd[d[on], rows[on]] = C[on]
+    ex = ~on
+    return (offsets[main].astype(np.int64), Cd, int(np.max(np.abs(offsets[main]))), rows[ex].astype(np.int64),
+            indices[ex].astype(np.int64), np.ascontiguousarray(C[ex]))
+
+
+@njit(cache=True, nogil=True)
+def _coefficients(indptr, indices, logdata, s, clip):
+    m = indptr.size - 1
+    C = np.empty(logdata.size)
+    fast = np.ones(m, np.bool_)
+    for i in range(m):
+        for t in range(indptr[i], indptr[i + 1]):
+            x = logdata[t] + s[indices[t]] - s[i]
+            if x > clip:
+                fast[i] = False
+                x = clip
+            C[t] = np.exp(x)
+    return C, fast
+
+
+@njit(cache=True, nogil=True, fastmath=_FM)
+def blend_dense(Zr, w, acc):
+    """``acc = Zr w`` row by row: one streaming read of the C-ordered scaled basis."""
+    K = w.size
+    for i in range(Zr.shape[0]):
+        x = 0.0
+        for k in range(K):
+            x += Zr[i, k] * w[k]
+        acc[i] = x
+
+
+@njit(cache=True, nogil=True, fastmath=_FM)
+def blend_sparse(indptr, indices, data, w, acc):
+    """``acc = Zr w`` for a CSR ``Zr`` (a truncated basis); also the check's ``tot = C a`` by rows."""
+    for i in range(indptr.size - 1):
+        x = 0.0
+        for t in range(indptr[i], indptr[i + 1]):
+            x += data[t] * w[indices[t]]
+        acc[i] = x
+
+
+@njit(cache=True, nogil=True, fastmath=_FM)
+def blend_runs(task_ptr, row0, start, length, data, w, acc):
+    """``acc = Zr w`` task by task, one vectorised ``acc[rows] += w_k Zr[rows, k]`` per run of
+    consecutive rows (a truncated basis of a grid: each task's region is rows of cells)."""
+    acc[:] = 0.0
+    for k in range(task_ptr.size - 1):
+        wk = w[k]
+        if wk == 0.0:
+            continue
+        for r in range(task_ptr[k], task_ptr[k + 1]):
+            a0, d0 = row0[r], start[r]
+            for j in range(length[r]):
+                acc[a0 + j] += wk * data[d0 + j]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V):
+    """From the scaled blend ``a = Zr w``: ``u = s + shift + log a`` over N and the Solution's ``z``
+    and ``V`` at the states ``N`` (``z = a exp(s) exp(shift)``, ``V = tau u``), one vectorised pass
+    over each run of consecutive non-terminal states (``runs``: rows ``[r0, r1)`` are the states
+    ``k0, k0 + 1, ...``). Rows off ``valued`` get ``u = -inf``, ``a = 0`` (all True: no mask).
+
+    Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
+    recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
+    number by that product (the caller takes ``exp(u)`` there and checks ``V``).
+    """
+    redo = 0
+    for i in range(a.size):  # vectorised (as are the loops below: no branch, few arrays)
+        x = a[i]
+        ui = s[i] + shift + _log(x)
+        off = not valued[i]
+        ok = x > TINY and x < np.inf
+        redo += not off and not ok
+        a[i] = 0.0 if off else x
+        u[i] = _NEG_INF if off else (ui if ok else np.nan)
+    odd = 0
+    for r in range(runs.shape[0]):
+        r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
+        for i in range(r0, r1):
+            zi = a[i] * (es[i] * eshift)  # 0 off valued
+            vi = u[i] * tau  # -inf off valued; NaN where the caller recomputes
+            odd += u[i] > _NEG_INF and not (zi > 1e-300 and zi < 1e300 and abs(vi) < np.inf)
+            z[k0 + i - r0] = zi
+            V[k0 + i - r0] = vi
+    return redo, odd
+
+
+# fdlibm's __ieee754_log (error below 1 ulp) without its special cases, so that it vectorises:
+# for normal positive x only (the callers select other values away).
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_LG1, _LG2, _LG3 = 6.666666666666735130e-01, 3.999999999940941908e-01, 2.857142874366239149e-01
+_LG4, _LG5 = 2.222219843214978396e-01, 1.818357216161805012e-01
+_LG6, _LG7 = 1.531383769920937332e-01, 1.479819860511658591e-01
+
+
+@intrinsic
+def _bits(typingctx, x):
+    def codegen(context, builder, sig, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+    return types.int64(types.float64), codegen
+
+
+@intrinsic
+def _double(typingctx, b):
+    def codegen(context, builder, sig, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+    return types.float64(types.int64), codegen
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _log(x):
+    """``log(x)`` for a normal positive double, within 1 ulp (fdlibm); any bits in, no exception out."""
+    b = _bits(x)
+    kb = (b - 0x3FE6A09E667F3BCD + (1023 << 52)) >> 52  # exponent of x / sqrt(1/2), biased: never negative
+    m = _double(b - ((kb - 1023) << 52))  # in [sqrt(1/2), sqrt(2))
+    k = _double(kb + 0x4330000000000000) - (4503599627370496.0 + 1023.0)  # kb - 1023 as a double, exactly
+    f = m - 1.0
+    t = f / (2.0 + f)
+    z = t * t
+    w = z * z
+    r = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7))) + w * (_LG2 + w * (_LG4 + w * _LG6))
+    hfsq = 0.5 * f * f
+    return k * _LN2_HI - ((hfsq - (t * (hfsq + r) + k * _LN2_LO)) - f)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def log_array(x, out):
+    """:func:`_log` of every entry (normal positive values only)."""
+    for i in range(x.size):
+        out[i] = _log(x[i])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _exact_row(i, indptr, indices, logdata, logb_i, u):
+    """``log(exp(logb_i) + sum_j exp(logdata_ij + u_j))`` (as :func:`lmdp._kernels.log_bellman`)."""
+    mx = logb_i
+    for t in range(indptr[i], indptr[i + 1]):
+        v = logdata[t] + u[indices[t]]
+        if v > mx:
+            mx = v
+    if mx == _NEG_INF:
+        return _NEG_INF
+    acc = np.exp(logb_i - mx) if logb_i > _NEG_INF else 0.0
+    for t in range(indptr[i], indptr[i + 1]):
+        v = logdata[t] + u[indices[t]]
+        if v > _NEG_INF:
+            acc += np.exp(v - mx)
+    return mx + np.log(acc)
+
+
+@njit(cache=True, nogil=True, fastmath=_FM)
+def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, tot):
+    """:func:`blend_sparse` of the check (``tot = C a``) for a system stored by its main diagonals, ``tot_i = sum_d Cd[d, i]
+    a[i + offsets[d]]`` (``a_pad``: ``a`` with ``pad`` zeros on each side; vectorised, no
+    gathers), and the other entries one by one."""
+    m = tot.size
+    tot[:] = 0.0
+    for d in range(offsets.size):
+        o = offsets[d] + pad
+        for i in range(m):
+            tot[i] += Cd[d, i] * a_pad[i + o]
+    for t in range(ex_rows.size):
+        tot[ex_rows[t]] += ex_C[t] * a_pad[ex_cols[t] + pad]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def ratios(a, tot, valued, plain, ratio, odd):
+    """``ratio_i = a_i / (Q Lambda z)_i`` (scaled) on the plain rows (no terminal edge, coefficients
+    representable) where ``a_i`` is a normal number, 1 elsewhere (vectorised); the valued rows
+    that need more (:func:`odd_rows`: the others, and those off by more than ``NEAR_ONE``) are
+    listed in ``odd``, their number returned."""
+    flag = odd  # first a 0/1 flag per row, in place
+    for i in range(a.size):
+        ai, t = a[i], tot[i]
+        fine = valued[i] and plain[i] and ai > FAST_FLOOR
+        ratio[i] = ai / t if fine else 1.0
+        flag[i] = valued[i] and (not fine or abs(ai - t) > NEAR_ONE * t)
+    n = 0
+    for i in range(a.size):
+        if flag[i]:
+            odd[n] = i  # n <= i: never overwrites a flag still to be read
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def odd_rows(rows, indptr, indices, logdata, rowfast, logb, s, shift, u, a, tot, rounding):
+    """``(lo, hi, worst, beyond, lost)`` over the rows :func:`ratios` left: a terminal edge (its
+    term ``exp(log b_i - s_i - shift)`` added here), a value lost (``u = -inf``), a scaled value
+    that is not a normal number or a coefficient the scaling cannot hold (the exact log-domain
+    row), or a residual above ``NEAR_ONE``."""
+    lo, hi = 1.0, 1.0
+    worst = beyond = 0.0
+    lost = 0
+    for i in rows:
+        ui = u[i]
+        if not ui > _NEG_INF:
+            lost += 1
+            continue
+        ai = a[i]
+        xb = logb[i] - s[i] - shift
+        if rowfast[i] and ai > FAST_FLOOR and not xb >= 600.0:
+            tb = tot[i] + (np.exp(xb) if xb > -745.2 else 0.0)
+            ratio = ai / tb  # inf where tb is 0: G_i = -inf
+            lo, hi = min(lo, ratio), max(hi, ratio)
+            if abs(ai - tb) <= NEAR_ONE * tb:
+                continue
+            d = abs(np.log(ratio))
+        else:
+            d = abs(ui - _exact_row(i, indptr, indices, logdata, logb[i], u))
+            worst = max(worst, d)
+        beyond = max(beyond, d - rounding * abs(ui))
+    return lo, hi, worst, beyond, lost
+
+
+class Scratch:
+    """The temporaries of one composition, kept between calls (a thread's own: see
+    :meth:`lmdp.MultitaskLMDP._scratch`): fresh arrays of ``|N|`` entries cost more in page
+    faults than the passes that fill them. ``a`` lies inside ``a_pad`` (``pad`` zeros each side,
+    for :func:`sum_dia`)."""
+
+    def __init__(self, m: int, pad: int):
+        self.m, self.pad = m, pad
+        self.a_pad = np.zeros(m + 2 * pad)
+        self.a = self.a_pad[pad:pad + m]
+        self.u, self.tot, self.ratio = np.empty(m), np.empty(m), np.empty(m)
+        self.rows = np.empty(m, dtype=np.int64)
+
+
+def scratch_for(c: Composer, held: Scratch | None) -> Scratch:
+    """``held`` if it fits the composer ``c``, else a new :class:`Scratch`."""
+    pad = 0 if c.dia is None else c.dia[2]
+    if held is None or held.m != c.s.size or held.pad != pad:
+        held = Scratch(c.s.size, pad)
+    return held
+
+
+def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, valued: np.ndarray,
+             rounding: float, scratch: Scratch | None = None) -> tuple[float, float, int]:
+    """``(residual, beyond, lost)`` of a blend, as :func:`lmdp.solve._residual` defines them.
+
+    ``u`` (``-inf`` off ``valued``) and ``a`` come from :func:`finish` (with the exact rows filled
+    in: ``a_i = exp(u_i - s_i - shift)`` there). ``beyond`` is the largest ``|u_i - G_i| -
+    rounding |u_i|`` over the rows off by more than ``NEAR_ONE`` (0 if none): every other row is
+    below ``ACCEPT_RESIDUAL`` anyway. Three passes: the sparse product (by diagonals where the
+    system has few, :class:`Composer`), the ratios of the plain rows (vectorised), and the few
+    rows left (:func:`odd_rows`). The temporaries are ``scratch``'s (new ones without it).
+    """
+    sc = scratch_for(c, scratch)
+    if a is not sc.a:
+        sc.a[:] = a
+        a = sc.a
+    tot, ratio, rows = sc.tot, sc.ratio, sc.rows
+    if c.dia is not None:
+        sum_dia(*c.dia, sc.a_pad, tot)
+    else:
+        blend_sparse(c.indptr, c.indices, c.C, a, tot)
+    n_odd = ratios(a, tot, valued, c.plain, ratio, rows)
+    hi, lo = float(np.max(ratio, initial=1.0)), float(np.min(ratio, initial=1.0))
+    worst = beyond = 0.0
+    if n_odd:
+        lo2, hi2, worst, beyond, lost = odd_rows(rows[:n_odd], c.indptr, c.indices, c.logdata, c.rowfast, logb, c.s, shift, u,
+                                                  a, tot, rounding)
+        if lost:
+            return np.inf, np.inf, int(lost)
+        lo, hi = min(lo, lo2), max(hi, hi2)
+    with np.errstate(divide="ignore"):
+        return max(worst, float(np.log(hi)), -float(np.log(lo))), float(beyond), 0
+
+
+# ---------------------------------------------------------------------------- blocks of tasks
+@njit(cache=True, nogil=True, error_model="numpy")
+def batch_finish(A, s, shifts, tau, valued, runs, U, out):
+    """:func:`finish` for a block ``A = Zr W`` (one column per task): ``U = s + shift + log A`` and
+    the values ``out[b, k] = tau U[i, b]`` at each row's state ``k`` (``out`` has a row per task
+    and a column per state: the terminal columns are left to the caller). Rows off ``valued``
+    get ``U = -inf``, ``A = 0``; entries where ``A`` is not safely positive get ``U`` NaN.
+    Returns ``(redo, over)``: the NaN entries (the caller recomputes them exactly, ``out`` too)
+    and the values that overflow."""
+    n, B = A.shape
+    for i in range(n):  # vectorised over the tasks
+        si = s[i]
+        for b in range(B):
+            U[i, b] = si + shifts[b] + _log(A[i, b])
+    redo = 0
+    over = 0
+    for i in range(n):  # vectorised over the tasks
+        off = not valued[i]
+        for b in range(B):
+            x = A[i, b]
+            ok = x > TINY and x < np.inf
+            redo += not off and not ok
+            ui = _NEG_INF if off else (U[i, b] if ok else np.nan)
+            over += ok and not off and not abs(ui * tau) < np.inf
+            A[i, b] = 0.0 if off else x
+            U[i, b] = ui
+    for r in range(runs.shape[0]):  # the transpose, by tiles of rows that stay in the cache
+        r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
+        for t0 in range(r0, r1, 64):
+            t1 = min(t0 + 64, r1)
+            for b in range(B):
+                for i in range(t0, t1):
+                    out[b, k0 + i - r0] = U[i, b] * tau
+    return redo, over
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def batch_residual(indptr, indices, C, logdata, rowfast, brow, logB, s, shifts, U, A, valued, rounding):
+    """:func:`residual` of every column of a block: arrays ``(residual, beyond, lost)``, one entry per task.
+
+    ``logB[brow[i], b]`` is ``log b_i`` of task ``b`` for the rows with terminal edges
+    (``brow[i] >= 0``); it is ``-inf`` on every other row. The sparse product runs once per row
+    for the whole block, and the common row (no terminal edge, every task's ``a_i`` a normal
+    number within ``NEAR_ONE`` of its Bellman update) is vectorised over the tasks.
+    """
+    m = indptr.size - 1
+    B = U.shape[1]
+    lo, hi = np.ones(B), np.ones(B)
+    worst, beyond = np.zeros(B), np.zeros(B)
+    lost = np.zeros(B, np.int64)
+    tot = np.empty(B)
+    col = np.full(m, _NEG_INF)  # one column of U, for the exact rows
+    for i in range(m):
+        if not valued[i]:
+            continue
+        tot[:] = 0.0
+        for t in range(indptr[i], indptr[i + 1]):
+            c, j = C[t], indices[t]
+            for b in range(B):
+                tot[b] += c * A[j, b]
+        plain = rowfast[i] and brow[i] < 0
+        if plain:
+            odd = 0
+            for b in range(B):  # vectorised
+                ai, tb = A[i, b], tot[b]
+                fine = ai > FAST_FLOOR
+                ratio = ai / tb
+                rb = ratio if fine else 1.0
+                hi[b] = max(hi[b], rb)
+                lo[b] = min(lo[b], rb)
+                odd += not fine or abs(ai - tb) > NEAR_ONE * tb
+            if odd == 0:
+                continue
+        for b in range(B):  # the rows and tasks that need more
+            ui = U[i, b]
+            if not ui > _NEG_INF:
+                lost[b] += 1
+                continue
+            ai = A[i, b]
+            lb = logB[brow[i], b] if brow[i] >= 0 else _NEG_INF
+            xb = lb - s[i] - shifts[b]
+            if rowfast[i] and ai > FAST_FLOOR and not xb >= 600.0:
+                tb = tot[b] + (np.exp(xb) if xb > -745.2 else 0.0)
+                if not plain:
+                    hi[b] = max(hi[b], ai / tb)
+                    lo[b] = min(lo[b], ai / tb)
+                if abs(ai - tb) <= NEAR_ONE * tb:
+                    continue
+                d = abs(np.log(ai / tb))
+            else:
+                for t in range(indptr[i], indptr[i + 1]):
+                    col[indices[t]] = U[indices[t], b]
+                d = abs(ui - _exact_row(i, indptr, indices, logdata, lb, col))
+                worst[b] = max(worst[b], d)
+            beyond[b] = max(beyond[b], d - rounding * abs(ui))
+    res = np.empty(B)
+    for b in range(B):
+        res[b] = np.inf if lost[b] else max(worst[b], np.log(hi[b]), -np.log(lo[b]))
+        if lost[b]:
+            beyond[b] = np.inf
+    return res, beyond, lost
