@@ -37,7 +37,7 @@ test: $(DEVSTAMP)
 docs: $(DEVSTAMP)
 	$(BIN)/mkdocs build --strict -d build/site
 
-## bench: every benchmark script (minutes; installs pymdptoolbox for the value-iteration baseline)
+## bench: every benchmark script (an hour or more: bench_peers caps each peer configuration at 60 s; installs the peers)
 bench: $(DEVSTAMP)
 	$(BIN)/python -m pip install -q -e '.[dev,bench]'
 	for f in benchmarks/bench_*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done
