@@ -17,23 +17,8 @@ from lmdp.model import LMDP
 from lmdp.multitask import BlendWarning, MultitaskLMDP, TaskBatch
 from lmdp.solve import ROUNDING, Solution, _residual, _valued_mask, solve
 
+from toy_models import random_model
 
-def random_model(seed: int, n: int, n_T: int, unreachable: bool = False) -> LMDP:
-    rng = np.random.default_rng(seed)
-    P = rng.random((n, n)) * (rng.random((n, n)) < 0.6)
-    P[: n - n_T, n - n_T:] += 0.05  # every non-terminal state can end
-    terminal = np.arange(n) >= n - n_T
-    if unreachable:  # state 0 loops on itself: no value
-        P[0] = 0.0
-        P[0, 0] = 1.0
-        P[1:, 0] = 0.0
-    P[terminal] = 0.0
-    P[terminal, terminal] = 1.0
-    P /= P.sum(axis=1, keepdims=True)
-    r = np.where(terminal, rng.uniform(-2, 2, n), -rng.uniform(0.1, 2, n))
-    if unreachable:
-        r[0] = -1.0
-    return LMDP(P, r, terminal, temperature=float(rng.uniform(0.5, 2)))
 
 
 def solve_residual(task: LMDP, V: np.ndarray) -> tuple[float, bool, int]:
@@ -72,7 +57,7 @@ def test_the_vectorised_log_is_within_one_ulp_of_libm():
        data=st.data())
 def test_the_check_is_solves_residual(seed, n, n_T, unreachable, data):
     n_T = min(n_T, n - 2)
-    m = random_model(seed, n, n_T, unreachable)
+    m = random_model(seed, n, n_T, unreachable=unreachable, terminal_rewards=True)
     mt = MultitaskLMDP(presolve(m))
     r_T = np.array(data.draw(st.lists(st.one_of(st.floats(-30, 30), st.just(-np.inf)), min_size=n_T,
                                       max_size=n_T)))
@@ -126,7 +111,7 @@ def test_a_state_whose_blend_is_lost_is_counted_as_solve_counts_it():
 
 
 def test_custom_tasks_with_signed_weights_check_as_solve():
-    m = random_model(4, 9, 3)
+    m = random_model(4, 9, 3, terminal_rewards=True)
     Q = np.array([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [1.0, 1.0, 0.0]])
     mt = MultitaskLMDP(presolve(m, Q_T=Q))
     r_T = np.log(np.array([0.2, 3.0, 0.1]))  # q_T = Q w with weights of both signs
@@ -218,7 +203,7 @@ def test_solve_tasks_unchecked_with_states_out_and_nnls():
 
 
 def test_solve_tasks_with_custom_tasks_warns_once_outside_the_span():
-    m = random_model(1, 8, 3)
+    m = random_model(1, 8, 3, terminal_rewards=True)
     Q = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])  # a 2-dimensional span in R^3
     mt = MultitaskLMDP(presolve(m, Q_T=Q))
     R = m.temperature * np.log(np.array([[2.0, 3.0, 5.0], [1.0, 1.0, 2.0], [1.0, 0.5, 0.1]]))
@@ -270,7 +255,7 @@ def test_solve_tasks_solves_what_a_truncated_basis_misses_flat():
     ],
 )
 def test_solve_tasks_checks_its_inputs(kw, match):
-    mt = MultitaskLMDP(presolve(random_model(2, 6, 3)))
+    mt = MultitaskLMDP(presolve(random_model(2, 6, 3, terminal_rewards=True)))
     with pytest.raises(ValueError, match=match):
         mt.solve_tasks(**kw)
     with pytest.raises(TypeError, match="chunk"):
@@ -278,7 +263,7 @@ def test_solve_tasks_checks_its_inputs(kw, match):
 
 
 def test_an_empty_batch():
-    mt = MultitaskLMDP(presolve(random_model(2, 6, 3)))
+    mt = MultitaskLMDP(presolve(random_model(2, 6, 3, terminal_rewards=True)))
     batch = mt.solve_tasks(np.zeros((0, 3)))
     assert len(batch) == 0 and batch.V.shape == (0, 6)
 
@@ -311,7 +296,7 @@ def test_the_layouts_of_a_grid_give_the_sums_of_the_rows():
     _compose.sum_dia(*c.dia, a_pad, dia)
     _compose.blend_sparse(c.indptr, c.indices, c.C, by_rows, csr)
     np.testing.assert_allclose(dia, csr, rtol=1e-14, atol=0)
-    assert MultitaskLMDP(presolve(random_model(0, 12, 3)))._comp().dia is None  # no main diagonals: by rows
+    assert MultitaskLMDP(presolve(random_model(0, 12, 3, terminal_rewards=True)))._comp().dia is None  # no main diagonals: by rows
 
 
 def test_solve_task_is_the_same_whatever_the_layout():

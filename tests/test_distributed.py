@@ -20,14 +20,10 @@ from lmdp.multitask import MultitaskLMDP
 distributed = pytest.importorskip("distributed")
 from lmdp.distributed import PresolveError, cluster  # noqa: E402
 
+from toy_models import goals_grid
+
 pytestmark = pytest.mark.slow  # every test here starts a cluster or a fresh interpreter
 
-
-def goals_grid(size: int, k: int, seed: int) -> GridWorld:
-    rng = np.random.default_rng(seed)
-    cells = np.full((size, size), ".")
-    cells.flat[rng.choice(size * size, size=k, replace=False)] = "$"
-    return GridWorld.from_text("\n".join("".join(r) for r in cells))
 
 
 @pytest.fixture(scope="module")

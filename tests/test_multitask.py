@@ -17,29 +17,20 @@ from lmdp.model import LMDP
 from lmdp.multitask import BlendWarning, MultitaskLMDP
 from lmdp.solve import solve
 
+from toy_models import goals_grid, random_model
+
 
 def composed(model, strategy=Exact(), **kw) -> MultitaskLMDP:
     """What ``MultitaskLMDP(model).presolve(...)`` made before: a basis, then its composition."""
     return MultitaskLMDP(presolve(model, strategy, **kw))
 
 
-def random_model(seed: int, n: int, n_T: int) -> LMDP:
-    rng = np.random.default_rng(seed)
-    P = rng.random((n, n)) * (rng.random((n, n)) < 0.6)
-    P[: n - n_T, n - n_T:] += 0.05  # every non-terminal state can end
-    terminal = np.arange(n) >= n - n_T
-    P[terminal] = 0.0
-    P[terminal, terminal] = 1.0
-    P /= P.sum(axis=1, keepdims=True)
-    r = np.where(terminal, rng.uniform(-2, 2, n), -rng.uniform(0.1, 2, n))
-    return LMDP(P, r, terminal, temperature=float(rng.uniform(0.5, 2)))
-
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10_000), n=st.integers(3, 9), n_T=st.integers(1, 3), data=st.data())
 def test_blended_task_equals_blend_of_solutions(seed, n, n_T, data):
     n_T = min(n_T, n - 1)
-    m = random_model(seed, n, n_T)
+    m = random_model(seed, n, n_T, terminal_rewards=True)
     mt = composed(m)
     r_T = np.array(data.draw(st.lists(st.floats(-3, 3), min_size=n_T, max_size=n_T)))
     sol = mt.solve_task(r_T)
@@ -87,7 +78,7 @@ def test_direct_presolve_underflows_and_says_so():
 
 
 def test_blend_outside_span_warns_and_nnls_is_non_negative():
-    m = random_model(1, 6, 3)
+    m = random_model(1, 6, 3, terminal_rewards=True)
     basis = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])  # a 2-dimensional span in R^3
     mt = composed(m, Q_T=basis)
     with warnings.catch_warnings():
@@ -124,13 +115,13 @@ def test_truncated_basis_keeps_the_peaks():
     ],
 )
 def test_errors(call, match):
-    mt = composed(random_model(2, 6, 3))
+    mt = composed(random_model(2, 6, 3, terminal_rewards=True))
     with pytest.raises(ValueError, match=match):
         call(mt)
 
 
 def test_constructor_errors():
-    m = random_model(3, 5, 2)
+    m = random_model(3, 5, 2, terminal_rewards=True)
     with pytest.raises(ValueError, match="basis must have shape"):
         MultitaskLMDP(m, basis=np.ones((3, 1)))
     with pytest.raises(ValueError, match="non-negative"):
@@ -158,12 +149,6 @@ def test_unchecked_blend_equals_checked():
     np.testing.assert_allclose(a.V[np.isfinite(a.V)], b.V[np.isfinite(a.V)], rtol=1e-12)
     assert np.isnan(b.residual) and a.residual < 1e-9 and a.converged and b.converged
 
-
-def goals_grid(size: int, k: int, seed: int) -> GridWorld:
-    rng = np.random.default_rng(seed)
-    cells = np.full((size, size), ".")
-    cells.flat[rng.choice(size * size, size=k, replace=False)] = "$"
-    return GridWorld.from_text("\n".join("".join(r) for r in cells))
 
 
 def test_margin_basis_composes_tasks_that_weight_every_region():
@@ -291,7 +276,7 @@ def test_the_deprecated_presolve_warns_and_solves_the_same_basis(kw, strategy):
 
 
 def test_the_deprecated_presolve_keeps_custom_tasks_and_two_argument_callbacks():
-    m = random_model(1, 6, 3)
+    m = random_model(1, 6, 3, terminal_rewards=True)
     basis = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
     seen = []
     with pytest.warns(DeprecationWarning):  # the method, and the callback of two arguments

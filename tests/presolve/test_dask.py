@@ -7,7 +7,7 @@ import pytest
 
 from lmdp.basis import Exact, OnDask, Truncated, presolve
 
-from ._models import goals_grid
+from toy_models import goals_grid
 
 distributed = pytest.importorskip("distributed")
 from lmdp.distributed import cluster  # noqa: E402

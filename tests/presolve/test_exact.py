@@ -8,7 +8,7 @@ import pytest
 from lmdp.basis import Exact, presolve
 from lmdp.domains import GridWorld
 
-from ._models import flat_columns, random_model
+from toy_models import flat_columns, random_model
 
 
 @pytest.mark.parametrize("method", ["auto", "direct", "stable"])

@@ -8,7 +8,7 @@ import pytest
 from lmdp.basis import Exact, SparseLogBasis, Truncated, presolve
 from lmdp.domains import GridWorld
 
-from ._models import goals_grid
+from toy_models import goals_grid
 
 
 @pytest.mark.parametrize("seed", [0, 4])

@@ -1,4 +1,4 @@
-"""Small models shared by the strategy tests."""
+"""Small models shared by the multitask, strategy, composition and cluster tests."""
 
 from __future__ import annotations
 
@@ -9,15 +9,28 @@ from lmdp.model import LMDP
 from lmdp.solve import solve
 
 
-def random_model(seed: int, n: int = 9, n_T: int = 3) -> LMDP:
+def random_model(seed: int, n: int = 9, n_T: int = 3, *, terminal_rewards: bool = False,
+                 unreachable: bool = False) -> LMDP:
+    """A dense random LMDP whose last ``n_T`` states are terminal; every other state can end.
+
+    ``terminal_rewards`` draws terminal rewards in [-2, 2] (else 0); ``unreachable`` makes
+    state 0 a self-loop that no state enters (no value). Same seed, same model.
+    """
     rng = np.random.default_rng(seed)
     P = rng.random((n, n)) * (rng.random((n, n)) < 0.6)
     P[: n - n_T, n - n_T:] += 0.05  # every non-terminal state can end
     terminal = np.arange(n) >= n - n_T
+    if unreachable:  # state 0 loops on itself: no value
+        P[0] = 0.0
+        P[0, 0] = 1.0
+        P[1:, 0] = 0.0
     P[terminal] = 0.0
     P[terminal, terminal] = 1.0
     P /= P.sum(axis=1, keepdims=True)
-    r = np.where(terminal, 0.0, -rng.uniform(0.1, 2, n))
+    r_T = rng.uniform(-2, 2, n) if terminal_rewards else 0.0
+    r = np.where(terminal, r_T, -rng.uniform(0.1, 2, n))
+    if unreachable:
+        r[0] = -1.0
     return LMDP(P, r, terminal, temperature=float(rng.uniform(0.5, 2)))
 
 
