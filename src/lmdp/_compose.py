@@ -33,6 +33,8 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
+from ._kernels import row_logsumexp
+
 _NEG_INF = -np.inf
 #: ``(Zr w)_i`` at or below this is recomputed by an exact log-sum-exp (cancellation, subnormals).
 TINY = 1e-290
@@ -283,19 +285,8 @@ def log_array(x, out):
 @njit(cache=True, nogil=True)
 def _exact_row(i, indptr, indices, logdata, logb_i, u):
     """``log(exp(logb_i) + sum_j exp(logdata_ij + u_j))`` (as :func:`lmdp._kernels.log_bellman`)."""
-    mx = logb_i
-    for t in range(indptr[i], indptr[i + 1]):
-        v = logdata[t] + u[indices[t]]
-        if v > mx:
-            mx = v
-    if mx == _NEG_INF:
-        return _NEG_INF
-    acc = np.exp(logb_i - mx) if logb_i > _NEG_INF else 0.0
-    for t in range(indptr[i], indptr[i + 1]):
-        v = logdata[t] + u[indices[t]]
-        if v > _NEG_INF:
-            acc += np.exp(v - mx)
-    return mx + np.log(acc)
+    mx, acc = row_logsumexp(indptr[i], indptr[i + 1], logdata, np.zeros(0), indices, u, 1.0, logb_i)
+    return _NEG_INF if mx == _NEG_INF else mx + np.log(acc)
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)

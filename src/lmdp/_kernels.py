@@ -264,24 +264,15 @@ def log_policy_data(indptr, indices, logdata, u, passive, out):
     entries of ``P``), i.e. keeps the passive dynamics. Returns ``out``.
     """
     n = indptr.size - 1
+    none = np.zeros(0)
     for i in range(n):
-        mx = _NEG_INF
+        mx, s = row_logsumexp(indptr[i], indptr[i + 1], logdata, none, indices, u, 1.0, _NEG_INF)
         for t in range(indptr[i], indptr[i + 1]):
-            v = logdata[t] + u[indices[t]]
-            if v > mx:
-                mx = v
-        if mx == _NEG_INF:
-            for t in range(indptr[i], indptr[i + 1]):
+            if mx == _NEG_INF:
                 out[t] = passive[t]
-            continue
-        s = 0.0
-        for t in range(indptr[i], indptr[i + 1]):
-            v = logdata[t] + u[indices[t]]
-            e = np.exp(v - mx) if v > _NEG_INF else 0.0
-            out[t] = e
-            s += e
-        for t in range(indptr[i], indptr[i + 1]):
-            out[t] /= s
+            else:
+                v = logdata[t] + u[indices[t]]
+                out[t] = (np.exp(v - mx) if v > _NEG_INF else 0.0) / s
     return out
 
 
