@@ -233,10 +233,6 @@ class Solution:
         gamma = 1.0 if self.discount is None else self.discount
         return PolicyMatrix(controlled_policy(self.model, self.log_z, gamma=gamma))
 
-    @property
-    def _policy(self) -> sp.csr_matrix:
-        return self.policy
-
     def sample(self, start: int, *, rng: RngLike = None, max_steps: int = 10_000) -> np.ndarray:
         """Sample a trajectory of the optimal policy (3.1.13) from ``start`` until a terminal state.
 
@@ -254,7 +250,7 @@ class Solution:
         ndarray of int
             Visited states, ``start`` first.
         """
-        return sample_trajectory(self._policy, start, self.model.terminal, rng=rng, max_steps=max_steps)
+        return sample_trajectory(self.policy, start, self.model.terminal, rng=rng, max_steps=max_steps)
 
     def expected_steps(self) -> np.ndarray:
         """Expected number of transitions to a terminal state under the optimal policy.
@@ -263,13 +259,13 @@ class Solution:
         """
         from ._absorbing import expected_steps
 
-        return expected_steps(self._policy, self.model.terminal, np.isfinite(self.V))
+        return expected_steps(self.policy, self.model.terminal, np.isfinite(self.V))
 
     def absorption_probability(self, targets: ArrayLike) -> np.ndarray:
         """Probability of ending in the terminal states ``targets`` (a mask) under the optimal policy."""
         from ._absorbing import absorption_probability
 
-        return absorption_probability(self._policy, self.model.terminal, np.asarray(targets, bool), np.isfinite(self.V))
+        return absorption_probability(self.policy, self.model.terminal, np.asarray(targets, bool), np.isfinite(self.V))
 
     def __repr__(self) -> str:
         return (
