@@ -31,6 +31,7 @@ _EXPORTS = {
     "MDP": "mdp",
     "LMDP": "model",
     "MultitaskLMDP": "multitask",
+    "resolve": "resolve",
     "PlanningResult": "planning", "policy_iteration": "planning", "value_iteration": "planning",
     "controlled_policy": "policy", "most_likely_path": "policy",
     "Progress": "_callbacks",
@@ -83,6 +84,7 @@ if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, 
     from .mdp import MDP
     from .model import LMDP
     from .multitask import MultitaskLMDP
+    from .resolve import resolve
     from .planning import PlanningResult, policy_iteration, value_iteration
     from .policy import controlled_policy, most_likely_path
     from ._callbacks import Progress

@@ -129,6 +129,9 @@ class Solution:
     underflow : int
         States whose ``z`` underflowed to 0 although their value is finite (0 for the
         log-domain methods).
+    touched : int or None
+        For :func:`lmdp.resolve`: the non-terminal states whose value was recomputed (the
+        region the change moved; all of ``N`` after a full solve). None from :func:`solve`.
     """
 
     model: LMDP
@@ -142,6 +145,7 @@ class Solution:
     seconds: float
     discount: float | None = None
     underflow: int = 0
+    touched: int | None = None
 
     @classmethod
     def from_log_z(cls, model: LMDP, log_z: ArrayLike, *, converged: bool, n_iter: int, trace: ArrayLike | None = None,
@@ -270,7 +274,8 @@ class Solution:
     def __repr__(self) -> str:
         return (
             f"Solution(method={self.method!r}, converged={self.converged}, n_iter={self.n_iter}, "
-            f"residual={self.residual:.3g}, seconds={self.seconds:.4g}, underflow={self.underflow})"
+            f"residual={self.residual:.3g}, seconds={self.seconds:.4g}, underflow={self.underflow}"
+            + ("" if self.touched is None else f", touched={self.touched}") + ")"
         )
 
 
