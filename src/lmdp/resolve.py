@@ -59,7 +59,7 @@ from .solve import ACCEPT_RESIDUAL, ROUNDING, Solution, solve
 __all__ = ["resolve", "MAX_FRACTION"]
 
 #: Beyond this fraction of the non-terminal states the region is abandoned for a full solve.
-MAX_FRACTION = 0.03
+MAX_FRACTION = 0.02
 #: The region grows to at least this many states in a round.
 _MIN_GROWTH = 64
 _NEG_INF = -np.inf
@@ -408,9 +408,9 @@ def resolve(
         ``converged=False``). A full solve reports as :func:`lmdp.solve` does.
     max_fraction : float
         In ``(0, 1]``: a region larger than this fraction of the non-terminal states is given
-        up for a full solve (default :data:`MAX_FRACTION`, 3%: the region's rounds cost about
+        up for a full solve (default :data:`MAX_FRACTION`, 2%: the rounds of a region cost about
         twice its size in sweeps, so a change that moves everything costs a full solve and a few
-        per cent more).
+        per cent more; a change that moves up to about 1% of the values is solved in place).
 
     Returns
     -------

@@ -1,0 +1,201 @@
+"""Incremental re-solves (``lmdp.resolve``) against full solves on a changing 1000 x 1000 grid (issue 13).
+
+The map: ``--size`` x ``--size`` cells (default 1000), 15% obstacles drawn with a fixed seed, no
+holes, the goal near the top-left corner (20, 20), step reward -1, goal +10; in the far corner a
+20 x 20 room behind a wall, entered by a corridor of 5 cells. The previous solution is a full
+``lmdp.solve`` of it. For each change the changed map is built (``GridWorld`` + ``to_lmdp``, timed
+apart: "build s") and solved twice, in alternation, ``--repeat`` times each (median of the
+process CPU time, and of the wall-clock time):
+
+- ``full``: ``lmdp.solve(changed)``, the baseline;
+- ``resolve``: ``lmdp.resolve(previous, changed, states=old_to_new)``.
+
+The changes: the six of issue 13 (an obstacle far from the goal, behind the room; one next to the
+goal; the room's corridor closed, which cuts the room off: ``V = -inf`` there; a second door
+into the room opened, a shortcut out of it; a goal added next to the start; the goal's reward
+10 -> 12) and an obstacle in the middle of the map, whose shadow (the states behind it, seen
+from the goal) is some 10% of the map.
+
+Each call gets a fresh copy of the changed model (the validated arrays, none of the cached
+systems), so neither reuses what the other computed. The table gives both medians, the speed-up,
+the fraction of non-terminal states whose value moved (``|Delta log z| > 1e-9``, the old value
+carried through the state map, new states and a changed ``-inf`` pattern included: the
+change's own size, from the two full solves), the fraction ``resolve`` touched, the worst
+relative error of its V against the full solve (``|V - V_full| / max(1, |V_full|)`` over the
+finite values; the ``-inf`` pattern is checked to be identical), its method and the target of
+issue 13 that applies: >= 20x faster where the change moves V on <= 1% of the states,
+<= 1.1x a full solve's time elsewhere; an error <= 1e-8 always. Peak RSS at the end.
+
+Run: ``.venv/bin/python benchmarks/bench_dynamic.py [--size 1000] [--repeat 5]``
+(about 4 minutes at the default size on 2 cores, most of it full solves and map builds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import peak_rss_mib  # noqa: E402
+
+GOAL = (20, 20)
+ROOM = 20  #: side of the room in the far corner
+CORRIDOR = 5  #: length of its entrance corridor
+
+
+def draw_map(size: int, seed: int = 0) -> np.ndarray:
+    """15% obstacles, the goal at (20, 20), the start in the middle of the bottom row, a room
+    with one corridor in the far corner (its cells listed by :func:`room_cells`)."""
+    rng = np.random.default_rng(seed)
+    cells = np.where(rng.random((size, size)) < 0.15, "#", ".")
+    r0 = c0 = size - ROOM - 3  # the room's top-left free cell; walls one cell thick around it
+    cells[r0 - 1:r0 + ROOM + 1, c0 - 1:c0 + ROOM + 1] = "#"
+    cells[r0:r0 + ROOM, c0:c0 + ROOM] = "."
+    cells[r0 + ROOM // 2, c0 - CORRIDOR:c0] = "."  # the corridor leaves the room to the left
+    cells[r0 + ROOM // 2 - 1, c0 - CORRIDOR:c0 - 1] = "#"  # with walls along it
+    cells[r0 + ROOM // 2 + 1, c0 - CORRIDOR:c0 - 1] = "#"
+    cells[GOAL] = "$"
+    cells[size - 1, size // 2] = "X"
+    return cells
+
+
+def room_corner(size: int) -> int:
+    return size - ROOM - 3
+
+
+def changes(cells: np.ndarray) -> list[tuple[str, dict, dict | None]]:
+    """``(name, cell edits, reward edits)`` of the benchmark."""
+    size = cells.shape[0]
+    r0 = room_corner(size)
+
+    def free_near(r, c):
+        while cells[r, c] != ".":
+            c += 1
+        return r, c
+
+    far = free_near(size - 2, size - 40)  # behind the room, as far from the goal as it gets
+    corridor = (r0 + ROOM // 2, r0 - 2)  # a cell of the corridor
+    door = (r0 - 1, r0 + ROOM // 2)  # a second door in the room's top wall, towards the goal
+    start = (size - 1, size // 2)
+    return [
+        ("obstacle far from the goal", {far: "#"}, None),
+        ("obstacle next to the goal", {(GOAL[0] + 1, GOAL[1]): "#"}, None),
+        ("obstacle in the middle", {free_near(size // 2, size // 2): "#"}, None),
+        ("corridor closed (room cut off)", {corridor: "#"}, None),
+        ("shortcut opened (2nd door)", {door: "."}, None),
+        ("goal added next to the start", {(start[0] - 1, start[1]): "$"}, None),
+        ("goal reward 10 -> 12", {}, {GOAL: 12.0}),
+    ]
+
+
+def state_index(cells: np.ndarray) -> np.ndarray:
+    """State of every cell in GridWorld's numbering (row-major over the non-obstacle cells), -1 on obstacles."""
+    free = cells != "#"
+    return np.where(free, np.cumsum(free).reshape(cells.shape) - 1, -1)
+
+
+def fresh(model):
+    """A copy of a validated LMDP without its cached systems (what a newly built model has)."""
+    from lmdp.model import LMDP
+
+    new = object.__new__(LMDP)
+    for k in ("P", "n_states", "temperature", "rewards", "terminal", "N", "T", "transition_rewards"):
+        new.__dict__[k] = model.__dict__[k]
+    return new
+
+
+def build(cells: np.ndarray, rewards: dict | None):
+    import lmdp
+    from lmdp.model import LMDP
+
+    g = lmdp.GridWorld(cells)
+    model = g.to_lmdp()
+    if rewards:
+        idx = state_index(cells)
+        r = model.rewards.copy()
+        for cell, value in rewards.items():
+            r[idx[cell]] = value
+        model = LMDP(model.P, r, model.terminal, temperature=model.temperature)
+    return model
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=5)
+    a = ap.parse_args()
+    import lmdp
+
+    tiny = draw_map(40)  # load every compiled kernel once (numba's cache), through the same paths
+    tiny_new = tiny.copy()
+    tiny_new[21, 20] = "#"
+    i0, i1 = state_index(tiny), state_index(tiny_new)
+    tiny_states = np.full(int((i0 >= 0).sum()), -1, np.int64)
+    tiny_states[i0[i0 >= 0]] = i1[i0 >= 0]
+    lmdp.resolve(lmdp.solve(build(tiny, None)), build(tiny_new, None), states=tiny_states, max_fraction=1.0)
+    cells = draw_map(a.size)
+    t = time.perf_counter()
+    base = build(cells, None)
+    t_base = time.perf_counter() - t
+    previous = lmdp.solve(fresh(base))
+    idx0 = state_index(cells)
+    N = base.N.size
+    print(f"# {a.size} x {a.size} grid, 15% obstacles, {base.n_states:,} states; previous: {previous.method}, "
+          f"{previous.n_iter} sweeps, {previous.seconds:.2f} s; map build {t_base:.2f} s; median of {a.repeat}")
+    head = (f"{'change':<32}{'build s':>8}{'full s':>8}{'resolve s':>10}{'speed-up':>9}{'wall':>15}{'moved':>8}"
+            f"{'touched':>9}{'rel err':>9}  {'method':<16}{'target':>7}{'met':>5}")
+    print(head)
+    print("-" * len(head))
+    rows = []
+    for name, edits, rewards in changes(cells):
+        new_cells = cells.copy()
+        for cell, ch in edits.items():
+            new_cells[cell] = ch
+        t = time.perf_counter()
+        model = build(new_cells, rewards)
+        t_build = time.perf_counter() - t
+        idx1 = state_index(new_cells)
+        states = np.full(base.n_states, -1, np.int64)
+        states[idx0[idx0 >= 0]] = idx1[idx0 >= 0]  # every old state's cell, in the new numbering (-1: blocked)
+        t_full, t_inc, w_full, w_inc = [], [], [], []
+        for _ in range(a.repeat):  # alternate, so that both see the same machine load
+            m = fresh(model)
+            t, w = time.process_time(), time.perf_counter()
+            full = lmdp.solve(m)
+            t_full.append(time.process_time() - t)
+            w_full.append(time.perf_counter() - w)
+            m = fresh(model)
+            t, w = time.process_time(), time.perf_counter()
+            inc = lmdp.resolve(previous, m, states=states)
+            t_inc.append(time.process_time() - t)
+            w_inc.append(time.perf_counter() - w)
+        tf, ti = float(np.median(t_full)), float(np.median(t_inc))
+        wf, wi = float(np.median(w_full)), float(np.median(w_inc))
+        fin = np.isfinite(full.V)
+        same_inf = bool(np.array_equal(fin, np.isfinite(inc.V)))
+        err = float(np.max(np.abs(inc.V[fin] - full.V[fin]) / np.maximum(1.0, np.abs(full.V[fin])), initial=0.0))
+        old_u = np.full(model.n_states, np.nan)
+        old_u[states[states >= 0]] = previous.log_z[states >= 0]
+        new_u = full.log_z
+        with np.errstate(invalid="ignore"):
+            moved = ~((old_u == new_u) | (np.abs(new_u - old_u) <= 1e-9))
+        moved_frac = float(moved[model.N].mean())
+        touched = inc.touched / model.N.size
+        local = moved_frac <= 0.01
+        met = (tf / ti >= 20 if local else ti <= 1.1 * tf) and err <= 1e-8 and same_inf and inc.converged
+        rows.append(met)
+        print(f"{name:<32}{t_build:>8.2f}{tf:>8.3f}{ti:>10.4f}{tf / ti:>8.1f}x{wf:>7.3f}/{wi:<7.4f}{moved_frac:>8.2%}"
+              f"{touched:>9.2%}"
+              f"{err:>9.1e}  {inc.method:<16}{'>=20x' if local else '<=1.1x':>7}{'yes' if met else 'NO':>5}"
+              + ("" if same_inf else "  (-inf pattern differs!)"))
+    print(f"peak RSS {peak_rss_mib():.0f} MiB; {N:,} non-terminal states; targets met on {sum(rows)} of {len(rows)} changes")
+    print("full s / resolve s: medians of the process CPU time (both single-threaded; the CPU time is what a shared "
+          "machine's load leaves least disturbed); wall: the medians of the wall-clock time, full/resolve")
+
+
+if __name__ == "__main__":
+    main()
