@@ -26,7 +26,7 @@ finite values; the ``-inf`` pattern is checked to be identical), its method and 
 issue 13 that applies: >= 20x faster where the change moves V on <= 1% of the states,
 <= 1.1x a full solve's time elsewhere; an error <= 1e-8 always. Peak RSS at the end.
 
-Run: ``.venv/bin/python benchmarks/bench_dynamic.py [--size 1000] [--repeat 5]``
+Run: ``.venv/bin/python benchmarks/bench_dynamic.py [--size 1000] [--repeat 7]``
 (about 4 minutes at the default size on 2 cores, most of it full solves and map builds).
 """
 
@@ -126,7 +126,7 @@ def build(cells: np.ndarray, rewards: dict | None):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=1000)
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=7)
     a = ap.parse_args()
     import lmdp
 

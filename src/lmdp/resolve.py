@@ -31,9 +31,9 @@ Bellman equation (3.1.20) in log form only on the region whose value moves:
 4. **A change that moves most values** (a new goal next to the start) makes the region grow past
    ``max_fraction`` of the non-terminal states; a full :func:`lmdp.solve` is then cheaper and
    is made instead (its method is reported as ``"resolve(<method>)"``). So is one for a change of
-   temperature, a discounted or unconverged ``previous``, or a region whose sweeps would take
-   longer than :func:`lmdp._positive.sweep_budget` allows (a diffusive walk that ``auto`` solves
-   by factorization).
+   temperature, an unconverged ``previous`` (or one less accurate than ``10 tol``), or a region
+   whose sweeps would exceed ``stable``'s budget (``max(2000, 20 sqrt(m))`` sweeps: a diffusive
+   walk, which ``auto`` solves by factorization). A discounted ``previous`` is an error.
 
 The work is proportional to the region (plus one pass over the rows of both models to find the
 changes and the transposed structure of the new one), not to the model.
@@ -398,13 +398,15 @@ def resolve(
         sweep, as :func:`lmdp.solve`'s ``stable``), and of the boundary, where a residual of the
         log Bellman equation above ``tol`` (beyond the rounding of ``log z``) makes the region grow.
     max_iter : int, optional
-        Most sweeps of one region solve (default :func:`lmdp._positive.sweep_budget` of the
-        region: a region that needs more is left to a full solve), and ``max_iter`` of that
-        full solve.
+        Most sweeps of one region solve, and ``max_iter`` of a full solve. Default: for a region
+        of ``m`` states ``max(2000, 20 sqrt(m))`` sweeps (up to 20,000 states; 100,000 above),
+        and a region that needs more is left to a full solve (a slowly mixing walk, which
+        ``auto`` factorizes); with ``max_iter`` given, a region that needs more ends the call
+        with ``converged=False``.
     callback : callable, optional
         ``callback(progress)`` with an :class:`lmdp.Progress` (stage ``"resolve"``, ``done`` the
-        rounds so far, ``value`` the boundary states still changing, ``detail`` the region's
-        size) after each round; returning True stops (the result then says
+        rounds so far, ``value`` the number of boundary states still changing, by which the
+        region grows) after each round; returning True stops (the result then says
         ``converged=False``). A full solve reports as :func:`lmdp.solve` does.
     max_fraction : float
         In ``(0, 1]``: a region larger than this fraction of the non-terminal states is given
@@ -474,15 +476,16 @@ def resolve(
                                 rule="in (0, 1]")
     notify = notifier(callback, "resolve")
 
-    def full(reason: str, sweeps: int = 0) -> Solution:
+    def full(sweeps: int = 0) -> Solution:
+        """A full solve of ``model`` (after ``sweeps`` sweeps of regions), reported as the re-solve's result."""
         sol = solve(model, tol=tol, max_iter=max_iter, callback=callback)
         return dataclasses.replace(sol, method=f"resolve({sol.method})", n_iter=sol.n_iter + sweeps,
                                    seconds=time.perf_counter() - t0, touched=int(model.N.size))
 
-    if model.temperature != old.temperature:
-        return full("temperature")
+    if model.temperature != old.temperature:  # every coefficient q_i Lambda_ij changed
+        return full()
     if not previous.converged or not previous.residual <= 10 * tol or previous.underflow:
-        return full("previous")
+        return full()  # the values outside the region would not be accurate
     tau = model.temperature
     n = model.n_states
     P = model.P
@@ -529,12 +532,12 @@ def resolve(
     flagged = np.empty(n, np.int64)
     while m:
         if m > limit:
-            return full("region", sweeps)
+            return full(sweeps)  # the change moves too much: a full solve is cheaper
         r = region[:m]
         # the values now are a lower bound of the region's solution where no row loses: start there
         warm = _lowest_gain(P.indptr, P.indices, P.data, logw, ru, u, r, m, tol, ROUNDING)
         lptr, lind, ldat, logb = _region_system(P.indptr, P.indices, P.data, logw, ru, u, r, m, loc)
-        budget = int(sweep_budget(m, max_iter or 100_000)) if max_iter is None else max_iter
+        budget = max_iter if max_iter is not None else int(sweep_budget(m))
         res = solve_positive_system(lptr, lind, ldat, logb, tol=tol, max_iter=budget,
                                     x0=u[r] if warm else None)
         if res.converged:
@@ -549,7 +552,7 @@ def resolve(
         traces.append(res.trace)
         if not res.converged:
             if max_iter is None:
-                return full("slow", sweeps)  # a diffusive region: auto factorizes instead
+                return full(sweeps)  # a diffusive region: auto factorizes instead
             converged = False
         u[r] = res.log_x
         rounds += 1
