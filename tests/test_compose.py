@@ -4,6 +4,7 @@ MultitaskLMDP.solve_tasks equals solve_task (and a flat solve) task by task."""
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -286,15 +287,15 @@ def test_the_layouts_of_a_grid_give_the_sums_of_the_rows():
     assert c.runs_by_task is not None
     w = np.random.default_rng(0).uniform(0, 1, m.T.size)
     by_rows, by_runs = np.empty(m.N.size), np.empty(m.N.size)
-    _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, by_rows)
-    _compose.blend_runs(*c.runs_by_task, w, by_runs)
+    _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, by_rows, 0, m.N.size)
+    _compose.blend_runs(*c.runs_by_task, w, by_runs, 0, m.N.size)
     np.testing.assert_allclose(by_runs, by_rows, rtol=1e-14, atol=0)
     pad = c.dia[2]
     a_pad = np.zeros(m.N.size + 2 * pad)
     a_pad[pad:-pad] = by_rows
     dia, csr = np.empty(m.N.size), np.empty(m.N.size)
-    _compose.sum_dia(*c.dia, a_pad, dia)
-    _compose.blend_sparse(c.indptr, c.indices, c.C, by_rows, csr)
+    _compose.sum_dia(*c.dia, a_pad, dia, 0, m.N.size)
+    _compose.blend_sparse(c.indptr, c.indices, c.C, by_rows, csr, 0, m.N.size)
     np.testing.assert_allclose(dia, csr, rtol=1e-14, atol=0)
     assert MultitaskLMDP(presolve(random_model(0, 12, 3, terminal_rewards=True)))._comp().dia is None  # no main diagonals: by rows
 
@@ -306,7 +307,7 @@ def test_solve_task_is_the_same_whatever_the_layout():
     sol = mt.solve_task(r_T)
     plain = MultitaskLMDP(mt.basis)
     c = plain._comp()
-    plain._composer = type(c)(**{**c.__dict__, "dia": None, "runs_by_task": None})  # rows only
+    plain._composer = _compose.cut(replace(c, dia=None, runs_by_task=None), 1)  # rows only
     other = plain.solve_task(r_T)
     np.testing.assert_allclose(sol.V, other.V, rtol=1e-13)
     assert sol.converged == other.converged and abs(sol.residual - other.residual) < 1e-12
@@ -324,3 +325,40 @@ def test_threads_compose_side_by_side():
         together = list(pool.map(lambda r: mt.solve_task(r).V, R))
     for a, b in zip(alone, together):
         np.testing.assert_array_equal(a, b)
+
+
+def walled_model() -> LMDP:
+    text = "\n".join(["$....#....", ".##..#.##.", "....$#....", "#####...##", "..O......$", "....######", ".$...#..O."])
+    return GridWorld.from_text(text).to_lmdp()
+
+
+@pytest.mark.parametrize("case", ["exact", "truncated", "runs"])
+def test_the_parts_of_a_pass_give_the_same_tasks(case):
+    """Cut into parts (a thread each, :mod:`lmdp._threads`), a blend, its check and a batch of
+    tasks are the same as in one pass: the runs, the truncated basis's runs and the diagonal
+    layout's other entries are cut at the parts' boundaries, every row counted once."""
+    m = goals_model(50, 6, seed=2) if case == "runs" else walled_model()
+    mt = MultitaskLMDP(presolve(m, Exact() if case == "exact" else Truncated(margin=50 if case == "runs" else 30)))
+    assert mt.is_truncated == (case != "exact")
+    assert case != "runs" or mt._comp().runs_by_task is not None
+    rng = np.random.default_rng(5)
+    R = rng.uniform(-5, 10, (6, m.T.size))
+    if case != "runs":
+        R[1, :2] = -np.inf  # some states off the valued ones
+    one = MultitaskLMDP(mt.basis)
+    one._composer = _compose.cut(one._comp(), 1)
+    ref = [one.solve_task(r) for r in R]
+    assert all(sol.method == "multitask" for sol in ref)
+    ref_batch = one.solve_tasks(R)
+    for k in (2, 3, 7):
+        many = MultitaskLMDP(mt.basis)
+        many._composer = _compose.cut(many._comp(), k)
+        assert len(many._composer.parts) == k
+        for r, sol in zip(R, ref):
+            got = many.solve_task(r)
+            np.testing.assert_array_equal(got.V, sol.V)
+            assert got.residual == sol.residual and got.converged == sol.converged
+        batch = many.solve_tasks(R)
+        np.testing.assert_array_equal(batch.V, ref_batch.V)
+        np.testing.assert_array_equal(batch.residual, ref_batch.residual)
+    np.testing.assert_allclose(ref_batch.V[0], solve(m.with_terminal_rewards(R[0])).V, rtol=1e-9)

@@ -25,7 +25,8 @@ The ``batch_*`` kernels do the same for a block of tasks at once (a column per t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from itertools import pairwise
 
 import numpy as np
 import scipy.sparse as sp
@@ -34,6 +35,7 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 from ._kernels import row_logsumexp
+from ._threads import each, row_parts
 
 _NEG_INF = -np.inf
 #: ``(Zr w)_i`` at or below this is recomputed by an exact log-sum-exp (cancellation, subnormals).
@@ -65,6 +67,20 @@ class Composer:
     plain: np.ndarray  # rowfast rows without terminal edges: the vectorised path of the check
     runs_by_task: tuple | None  # a truncated basis by task and runs of consecutive rows (blend_runs), or None
     dia: tuple | None  # (offsets, Cd, pad): the system by diagonals, where it has few (grids), else None
+    parts: tuple = ()  # the row ranges the passes are cut into, one per core (:class:`Part`)
+
+
+@dataclass(frozen=True)
+class Part:
+    """Rows ``[lo, hi)`` of a :class:`Composer`'s passes, run by one thread (:mod:`lmdp._threads`):
+    its ``runs`` of consecutive states, its share of ``runs_by_task`` and of the diagonal layout's
+    other entries, all cut at ``lo`` and ``hi``."""
+
+    lo: int
+    hi: int
+    runs: np.ndarray
+    by_task: tuple | None
+    ex: tuple  # (ex_rows, ex_cols, ex_C) of these rows (empty without a diagonal layout)
 
 
 def row_scaling(L) -> tuple[np.ndarray, object]:
@@ -95,9 +111,49 @@ def composer(model, L) -> Composer:
     runs = np.stack([starts, np.append(starts[1:], N.size), N[starts]], axis=1) if N.size else np.zeros((0, 3), np.int64)
     plain = rowfast.copy()
     plain[model.terminal_edges.rows] = False
-    return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast,
-                    np.ascontiguousarray(runs, dtype=np.int64), np.ones(N.size, dtype=bool), plain,
-                    None if isinstance(Zr, np.ndarray) else _runs_by_task(Zr), _diagonals(sysm.indptr, sysm.indices, C))
+    runs = np.ascontiguousarray(runs, dtype=np.int64)
+    by_task = None if isinstance(Zr, np.ndarray) else _runs_by_task(Zr)
+    dia = _diagonals(sysm.indptr, sysm.indices, C)
+    parts = tuple(_part(int(lo), int(hi), runs, by_task, dia) for lo, hi in pairwise(row_parts(N.size)))
+    return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast, runs,
+                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts)
+
+
+def cut(c: Composer, k: int) -> Composer:
+    """The composer ``c`` with its passes cut into ``k`` parts (whatever the machine's cores)."""
+    edges = np.linspace(0, c.s.size, k + 1).astype(np.int64)
+    parts = tuple(_part(int(lo), int(hi), c.runs, c.runs_by_task, c.dia) for lo, hi in pairwise(edges))
+    return replace(c, parts=parts)
+
+
+def _cut_runs(row0: np.ndarray, length: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The runs of rows ``[row0, row0 + length)`` cut to ``[lo, hi)``: ``(kept, new row0, new length)``."""
+    a = np.maximum(row0, lo)
+    b = np.minimum(row0 + length, hi)
+    kept = np.flatnonzero(b > a)
+    return kept, a[kept], (b - a)[kept]
+
+
+def _part(lo: int, hi: int, runs: np.ndarray, by_task, dia) -> Part:
+    """The :class:`Part` of rows ``[lo, hi)``."""
+    kept, r0, n = _cut_runs(runs[:, 0], runs[:, 1] - runs[:, 0], lo, hi)
+    my_runs = np.ascontiguousarray(np.stack([r0, r0 + n, runs[kept, 2] + (r0 - runs[kept, 0])], axis=1)
+                                   if kept.size else np.zeros((0, 3), np.int64), dtype=np.int64)
+    mine = None
+    if by_task is not None:
+        task_ptr, row0, start, length, data = by_task
+        kept, a, n = _cut_runs(row0, length, lo, hi)
+        task = np.repeat(np.arange(task_ptr.size - 1), np.diff(task_ptr))[kept]
+        ptr = np.zeros(task_ptr.size, dtype=np.int64)
+        np.cumsum(np.bincount(task, minlength=task_ptr.size - 1), out=ptr[1:])
+        mine = (ptr, a.astype(np.int64), (start[kept] + (a - row0[kept])).astype(np.int64), n.astype(np.int64), data)
+    if dia is None:
+        ex = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    else:
+        rows = dia[3]
+        sel = slice(int(np.searchsorted(rows, lo)), int(np.searchsorted(rows, hi)))  # the entries are by row
+        ex = (rows[sel], dia[4][sel], dia[5][sel])
+    return Part(lo, hi, my_runs, mine, ex)
 
 
 #: A truncated basis is blended by runs (:func:`blend_runs`) when its runs are at least this long on average.
@@ -168,10 +224,10 @@ def _coefficients(indptr, indices, logdata, s, clip):
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def blend_dense(Zr, w, acc):
-    """``acc = Zr w`` row by row: one streaming read of the C-ordered scaled basis."""
+def blend_dense(Zr, w, acc, lo, hi):
+    """``acc = Zr w`` on the rows ``[lo, hi)``: one streaming read of the C-ordered scaled basis."""
     K = w.size
-    for i in range(Zr.shape[0]):
+    for i in range(lo, hi):
         x = 0.0
         for k in range(K):
             x += Zr[i, k] * w[k]
@@ -179,9 +235,10 @@ def blend_dense(Zr, w, acc):
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def blend_sparse(indptr, indices, data, w, acc):
-    """``acc = Zr w`` for a CSR ``Zr`` (a truncated basis); also the check's ``tot = C a`` by rows."""
-    for i in range(indptr.size - 1):
+def blend_sparse(indptr, indices, data, w, acc, lo, hi):
+    """``acc = Zr w`` on the rows ``[lo, hi)`` of a CSR ``Zr`` (a truncated basis); also the check's
+    ``tot = C a`` by rows."""
+    for i in range(lo, hi):
         x = 0.0
         for t in range(indptr[i], indptr[i + 1]):
             x += data[t] * w[indices[t]]
@@ -189,50 +246,57 @@ def blend_sparse(indptr, indices, data, w, acc):
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def blend_runs(task_ptr, row0, start, length, data, w, acc):
-    """``acc = Zr w`` task by task, one vectorised ``acc[rows] += w_k Zr[rows, k]`` per run of
-    consecutive rows (a truncated basis of a grid: each task's region is rows of cells)."""
-    acc[:] = 0.0
+def blend_runs(task_ptr, row0, start, length, data, w, acc, lo, hi):
+    """``acc = Zr w`` on the rows ``[lo, hi)``, task by task, one vectorised ``acc[rows] += w_k
+    Zr[rows, k]`` per run of consecutive rows (a truncated basis of a grid: each task's region
+    is rows of cells); the runs given are those of these rows (:class:`Part`)."""
+    acc[lo:hi] = 0.0
     for k in range(task_ptr.size - 1):
         wk = w[k]
         if wk == 0.0:
             continue
         for r in range(task_ptr[k], task_ptr[k + 1]):
-            a0, d0 = row0[r], start[r]
-            for j in range(length[r]):
-                acc[a0 + j] += wk * data[d0 + j]
+            dst = acc[row0[r]:row0[r] + length[r]]
+            src = data[start[r]:start[r] + length[r]]
+            for j in range(dst.size):
+                dst[j] += wk * src[j]
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V):
-    """From the scaled blend ``a = Zr w``: ``u = s + shift + log a`` over N and the Solution's ``z``
-    and ``V`` at the states ``N`` (``z = a exp(s) exp(shift)``, ``V = tau u``), one vectorised pass
-    over each run of consecutive non-terminal states (``runs``: rows ``[r0, r1)`` are the states
-    ``k0, k0 + 1, ...``). Rows off ``valued`` get ``u = -inf``, ``a = 0`` (all True: no mask).
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
+def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
+    """From the scaled blend ``a = Zr w`` on the rows ``[lo, hi)``: ``u = s + shift + log a`` and the
+    Solution's ``z`` and ``V`` at their states (``z = a exp(s) exp(shift)``, ``V = tau u``), one
+    vectorised pass over each run of consecutive non-terminal states (``runs``, those of these
+    rows: rows ``[r0, r1)`` are the states ``k0, k0 + 1, ...``). Rows off ``valued`` get ``u =
+    -inf``, ``a = 0`` (all True: no mask).
 
     Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
-    number by that product (the caller takes ``exp(u)`` there and checks ``V``).
+    number by that product (the caller takes ``exp(u)`` there and checks ``V``). The counts are
+    summed in floating point (exact below 2^53): a vectorised reduction.
     """
-    redo = 0
-    for i in range(a.size):  # vectorised (as are the loops below: no branch, few arrays)
+    redo = 0.0
+    for i in range(lo, hi):  # vectorised (as is the loop below: selects, no branch)
         x = a[i]
         ui = s[i] + shift + _log(x)
         off = not valued[i]
-        ok = x > TINY and x < np.inf
-        redo += not off and not ok
+        ok = (x > TINY) & (x < np.inf)
+        redo += 1.0 if (not off) & (not ok) else 0.0
         a[i] = 0.0 if off else x
         u[i] = _NEG_INF if off else (ui if ok else np.nan)
-    odd = 0
+    odd = 0.0
     for r in range(runs.shape[0]):
         r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
-        for i in range(r0, r1):
-            zi = a[i] * (es[i] * eshift)  # 0 off valued
-            vi = u[i] * tau  # -inf off valued; NaN where the caller recomputes
-            odd += u[i] > _NEG_INF and not (zi > 1e-300 and zi < 1e300 and abs(vi) < np.inf)
-            z[k0 + i - r0] = zi
-            V[k0 + i - r0] = vi
-    return redo, odd
+        ar, ur, er = a[r0:r1], u[r0:r1], es[r0:r1]
+        zo, Vo = z[k0:k0 + r1 - r0], V[k0:k0 + r1 - r0]
+        for j in range(r1 - r0):
+            zi = ar[j] * (er[j] * eshift)  # 0 off valued
+            vi = ur[j] * tau  # -inf off valued; NaN where the caller recomputes
+            bad = (ur[j] > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
+            odd += 1.0 if bad else 0.0
+            zo[j] = zi
+            Vo[j] = vi
+    return int(redo), int(odd)
 
 
 # fdlibm's __ieee754_log (error below 1 ulp) without its special cases, so that it vectorises:
@@ -290,38 +354,40 @@ def _exact_row(i, indptr, indices, logdata, logb_i, u):
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, tot):
-    """:func:`blend_sparse` of the check (``tot = C a``) for a system stored by its main diagonals, ``tot_i = sum_d Cd[d, i]
-    a[i + offsets[d]]`` (``a_pad``: ``a`` with ``pad`` zeros on each side; vectorised, no
-    gathers), and the other entries one by one."""
-    m = tot.size
-    tot[:] = 0.0
+def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, tot, lo, hi):
+    """:func:`blend_sparse` of the check (``tot = C a``) on the rows ``[lo, hi)`` for a system stored
+    by its main diagonals, ``tot_i = sum_d Cd[d, i] a[i + offsets[d]]`` (``a_pad``: ``a`` with
+    ``pad`` zeros on each side; vectorised, no gathers), and these rows' other entries one by one."""
+    tot[lo:hi] = 0.0
     for d in range(offsets.size):
         o = offsets[d] + pad
-        for i in range(m):
+        for i in range(lo, hi):
             tot[i] += Cd[d, i] * a_pad[i + o]
     for t in range(ex_rows.size):
         tot[ex_rows[t]] += ex_C[t] * a_pad[ex_cols[t] + pad]
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def ratios(a, tot, valued, plain, ratio, odd):
-    """``ratio_i = a_i / (Q Lambda z)_i`` (scaled) on the plain rows (no terminal edge, coefficients
-    representable) where ``a_i`` is a normal number, 1 elsewhere (vectorised); the valued rows
-    that need more (:func:`odd_rows`: the others, and those off by more than ``NEAR_ONE``) are
-    listed in ``odd``, their number returned."""
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
+def ratios(a, tot, valued, plain, odd, lo, hi):
+    """On the rows ``[lo, hi)``: the extremes ``(n, low, high)`` of ``ratio_i = a_i / (Q Lambda z)_i``
+    (scaled) over the plain rows (no terminal edge, coefficients representable) where ``a_i`` is
+    a normal number (1 if none, vectorised); the valued rows that need more (:func:`odd_rows`:
+    the others, and those off by more than ``NEAR_ONE``) are listed in ``odd[lo:lo + n]``."""
     flag = odd  # first a 0/1 flag per row, in place
-    for i in range(a.size):
+    low, high = 1.0, 1.0
+    for i in range(lo, hi):
         ai, t = a[i], tot[i]
-        fine = valued[i] and plain[i] and ai > FAST_FLOOR
-        ratio[i] = ai / t if fine else 1.0
-        flag[i] = valued[i] and (not fine or abs(ai - t) > NEAR_ONE * t)
-    n = 0
-    for i in range(a.size):
+        fine = valued[i] & plain[i] & (ai > FAST_FLOOR)
+        ratio = ai / t if fine else 1.0
+        low = min(low, ratio)
+        high = max(high, ratio)
+        flag[i] = valued[i] & ((not fine) | (abs(ai - t) > NEAR_ONE * t))
+    n = lo
+    for i in range(lo, hi):
         if flag[i]:
             odd[n] = i  # n <= i: never overwrites a flag still to be read
             n += 1
-    return n
+    return n - lo, low, high
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -364,7 +430,7 @@ class Scratch:
         self.m, self.pad = m, pad
         self.a_pad = np.zeros(m + 2 * pad)
         self.a = self.a_pad[pad:pad + m]
-        self.u, self.tot, self.ratio = np.empty(m), np.empty(m), np.empty(m)
+        self.u, self.tot = np.empty(m), np.empty(m)
         self.rows = np.empty(m, dtype=np.int64)
 
 
@@ -384,24 +450,30 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
     in: ``a_i = exp(u_i - s_i - shift)`` there). ``beyond`` is the largest ``|u_i - G_i| -
     rounding |u_i|`` over the rows off by more than ``NEAR_ONE`` (0 if none): every other row is
     below ``ACCEPT_RESIDUAL`` anyway. Three passes: the sparse product (by diagonals where the
-    system has few, :class:`Composer`), the ratios of the plain rows (vectorised), and the few
-    rows left (:func:`odd_rows`). The temporaries are ``scratch``'s (new ones without it).
+    system has few, :class:`Composer`) and the ratios of the plain rows (vectorised), both by
+    :class:`Part` on the machine's cores, then the few rows left (:func:`odd_rows`). The
+    temporaries are ``scratch``'s (new ones without it).
     """
     sc = scratch_for(c, scratch)
     if a is not sc.a:
         sc.a[:] = a
         a = sc.a
-    tot, ratio, rows = sc.tot, sc.ratio, sc.rows
-    if c.dia is not None:
-        sum_dia(*c.dia, sc.a_pad, tot)
-    else:
-        blend_sparse(c.indptr, c.indices, c.C, a, tot)
-    n_odd = ratios(a, tot, valued, c.plain, ratio, rows)
-    hi, lo = float(np.max(ratio, initial=1.0)), float(np.min(ratio, initial=1.0))
+    tot, rows = sc.tot, sc.rows
+
+    def part(p: Part) -> tuple[int, float, float]:
+        if c.dia is not None:
+            sum_dia(c.dia[0], c.dia[1], c.dia[2], *p.ex, sc.a_pad, tot, p.lo, p.hi)
+        else:
+            blend_sparse(c.indptr, c.indices, c.C, a, tot, p.lo, p.hi)
+        return ratios(a, tot, valued, c.plain, rows, p.lo, p.hi)
+
+    done = each(part, c.parts)
+    lo, hi = min(d[1] for d in done), max(d[2] for d in done)
+    odd = [rows[p.lo:p.lo + d[0]] for p, d in zip(c.parts, done) if d[0]]
     worst = beyond = 0.0
-    if n_odd:
-        lo2, hi2, worst, beyond, lost = odd_rows(rows[:n_odd], c.indptr, c.indices, c.logdata, c.rowfast, logb, c.s, shift, u,
-                                                  a, tot, rounding)
+    if odd:
+        lo2, hi2, worst, beyond, lost = odd_rows(np.concatenate(odd), c.indptr, c.indices, c.logdata, c.rowfast, logb,
+                                                  c.s, shift, u, a, tot, rounding)
         if lost:
             return np.inf, np.inf, int(lost)
         lo, hi = min(lo, lo2), max(hi, hi2)
@@ -410,44 +482,46 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
 
 
 # ---------------------------------------------------------------------------- blocks of tasks
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
 def batch_finish(A, s, shifts, tau, valued, runs, U, out):
-    """:func:`finish` for a block ``A = Zr W`` (one column per task): ``U = s + shift + log A`` and
-    the values ``out[b, k] = tau U[i, b]`` at each row's state ``k`` (``out`` has a row per task
-    and a column per state: the terminal columns are left to the caller). Rows off ``valued``
-    get ``U = -inf``, ``A = 0``; entries where ``A`` is not safely positive get ``U`` NaN.
-    Returns ``(redo, over)``: the NaN entries (the caller recomputes them exactly, ``out`` too)
-    and the values that overflow."""
-    n, B = A.shape
-    for i in range(n):  # vectorised over the tasks
-        si = s[i]
-        for b in range(B):
-            U[i, b] = si + shifts[b] + _log(A[i, b])
-    redo = 0
-    over = 0
-    for i in range(n):  # vectorised over the tasks
-        off = not valued[i]
-        for b in range(B):
-            x = A[i, b]
-            ok = x > TINY and x < np.inf
-            redo += not off and not ok
-            ui = _NEG_INF if off else (U[i, b] if ok else np.nan)
-            over += ok and not off and not abs(ui * tau) < np.inf
-            A[i, b] = 0.0 if off else x
-            U[i, b] = ui
-    for r in range(runs.shape[0]):  # the transpose, by tiles of rows that stay in the cache
+    """:func:`finish` for a block ``A = Zr W`` (one column per task) on the rows of ``runs`` (a
+    :class:`Part`'s): ``U = s + shift + log A`` and the values ``out[b, k] = tau U[i, b]`` at
+    each row's state ``k`` (``out`` has a row per task and a column per state: the terminal
+    columns are left to the caller). Rows off ``valued`` get ``U = -inf``, ``A = 0``; entries
+    where ``A`` is not safely positive get ``U`` NaN. One pass, by tiles of 64 rows that stay in
+    the cache for the transpose. Returns ``(redo, over)``: the NaN entries (the caller
+    recomputes them exactly, ``out`` too) and the values that overflow."""
+    B = A.shape[1]
+    redo = 0.0
+    over = 0.0
+    for r in range(runs.shape[0]):
         r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
         for t0 in range(r0, r1, 64):
             t1 = min(t0 + 64, r1)
-            for b in range(B):
-                for i in range(t0, t1):
-                    out[b, k0 + i - r0] = U[i, b] * tau
-    return redo, over
+            for i in range(t0, t1):
+                si = s[i]
+                off = not valued[i]
+                Ai, Ui = A[i], U[i]
+                for b in range(B):  # vectorised over the tasks
+                    x = Ai[b]
+                    ok = (x > TINY) & (x < np.inf)
+                    ui = _NEG_INF if off else (si + shifts[b] + _log(x) if ok else np.nan)
+                    redo += 1.0 if (not off) & (not ok) else 0.0
+                    over += 1.0 if ok & (not off) & (np.abs(ui * tau) == np.inf) else 0.0
+                    Ai[b] = 0.0 if off else x
+                    Ui[b] = ui
+            for b in range(B):  # the transpose of the tile
+                ob = out[b, k0 + t0 - r0:k0 + t1 - r0]
+                for i in range(t1 - t0):
+                    ob[i] = U[t0 + i, b] * tau
+    return int(redo), int(over)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def batch_residual(indptr, indices, C, logdata, rowfast, brow, logB, s, shifts, U, A, valued, rounding):
-    """:func:`residual` of every column of a block: arrays ``(residual, beyond, lost)``, one entry per task.
+def batch_residual(indptr, indices, C, logdata, rowfast, brow, logB, s, shifts, U, A, valued, rounding, first, last):
+    """:func:`residual` of every column of a block over the rows ``[first, last)``: arrays
+    ``(residual, beyond, lost)``, one entry per task (the parts of a block combine by maximum,
+    maximum and sum).
 
     ``logB[brow[i], b]`` is ``log b_i`` of task ``b`` for the rows with terminal edges
     (``brow[i] >= 0``); it is ``-inf`` on every other row. The sparse product runs once per row
@@ -461,7 +535,7 @@ def batch_residual(indptr, indices, C, logdata, rowfast, brow, logB, s, shifts, 
     lost = np.zeros(B, np.int64)
     tot = np.empty(B)
     col = np.full(m, _NEG_INF)  # one column of U, for the exact rows
-    for i in range(m):
+    for i in range(first, last):
         if not valued[i]:
             continue
         tot[:] = 0.0

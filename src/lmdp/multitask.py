@@ -29,6 +29,7 @@ from ._presolve._common import task_sources  # noqa: F401  (imported from here b
 from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
 from . import _compose
+from ._threads import each
 from .model import LMDP
 from ._logspace import inverse_index, segment_logsumexp
 from ._validate import check_count
@@ -327,16 +328,21 @@ class MultitaskLMDP:
         a, u = sc.a, sc.u  # temporaries, kept: the next call overwrites them
         z, V = np.empty(m.n_states), np.empty(m.n_states)
         w = np.ascontiguousarray(w, dtype=np.float64)
-        if isinstance(c.Zr, np.ndarray):
-            _compose.blend_dense(c.Zr, w, a)
-        elif c.runs_by_task is not None:
-            _compose.blend_runs(*c.runs_by_task, w, a)
-        else:
-            _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a)
         with np.errstate(over="ignore", under="ignore"):
             eshift = float(np.exp(shift))
-        redo, odd = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, c.every if valued is None else valued,
-                                    c.runs, u, z, V)
+        mask = c.every if valued is None else valued
+
+        def part(p: _compose.Part) -> tuple[int, int]:  # the blend and its logarithm, rows [lo, hi)
+            if isinstance(c.Zr, np.ndarray):
+                _compose.blend_dense(c.Zr, w, a, p.lo, p.hi)
+            elif p.by_task is not None:
+                _compose.blend_runs(*p.by_task, w, a, p.lo, p.hi)
+            else:
+                _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a, p.lo, p.hi)
+            return _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
+
+        done = each(part, c.parts)
+        redo, odd = sum(d[0] for d in done), sum(d[1] for d in done)
         if redo:  # zero weight on every column that matters, signed weights that cancel, subnormals
             idx = np.flatnonzero(np.isnan(u))
             u[idx] = self._exact_rows(idx, w) + shift
@@ -757,7 +763,9 @@ class MultitaskLMDP:
             A[:] = c.Zr @ W
         masked = valued is not None
         full = out if cols is None else np.empty((R.shape[0], m.n_states))
-        redo, over = _compose.batch_finish(A, c.s, shifts, m.temperature, valued if masked else c.every, c.runs, U, full)
+        mask = valued if masked else c.every
+        done = each(lambda p: _compose.batch_finish(A, c.s, shifts, m.temperature, mask, p.runs, U, full), c.parts)
+        redo, over = sum(d[0] for d in done), sum(d[1] for d in done)
         if redo:
             for b in np.flatnonzero(np.isnan(U).any(axis=0)):
                 rows = np.flatnonzero(np.isnan(U[:, b]))
@@ -775,8 +783,12 @@ class MultitaskLMDP:
             return None
         brow, edges, at = self._terminal_rows()
         logB = segment_logsumexp(edges.logc[:, None] + (R / m.temperature)[:, edges.cols].T, at, brow.max() + 1)
-        return _compose.batch_residual(c.indptr, c.indices, c.C, c.logdata, c.rowfast, brow, logB, c.s, shifts, U, A,
-                                       valued, ROUNDING)
+        done = each(lambda p: _compose.batch_residual(c.indptr, c.indices, c.C, c.logdata, c.rowfast, brow, logB, c.s,
+                                                      shifts, U, A, valued, ROUNDING, p.lo, p.hi), c.parts)
+        res, beyond, lost = done[0]
+        for r, b, n in done[1:]:
+            res, beyond, lost = np.maximum(res, r), np.maximum(beyond, b), lost + n
+        return res, beyond, lost
 
     def _terminal_rows(self):
         """``(brow, edges, at)``: the rows of N with terminal edges numbered ``brow`` (-1 for the
