@@ -262,7 +262,7 @@ def blend_runs(task_ptr, row0, start, length, data, w, acc, lo, hi):
                 dst[j] += wk * src[j]
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
+@njit(cache=True, nogil=True, error_model="numpy")
 def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
     """From the scaled blend ``a = Zr w`` on the rows ``[lo, hi)``: ``u = s + shift + log a`` and the
     Solution's ``z`` and ``V`` at their states (``z = a exp(s) exp(shift)``, ``V = tau u``), one
@@ -272,18 +272,25 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
 
     Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
-    number by that product (the caller takes ``exp(u)`` there and checks ``V``). The counts are
-    summed in floating point (exact below 2^53): a vectorised reduction.
+    number by that product (the caller takes ``exp(u)`` there and checks ``V``).
     """
-    redo = 0.0
-    for i in range(lo, hi):  # vectorised (as is the loop below: selects, no branch)
-        x = a[i]
-        ui = s[i] + shift + _log(x)
-        off = not valued[i]
-        ok = (x > TINY) & (x < np.inf)
-        redo += 1.0 if (not off) & (not ok) else 0.0
-        a[i] = 0.0 if off else x
-        u[i] = _NEG_INF if off else (ui if ok else np.nan)
+    redo = 0
+    ar, sr, vr, ur = a[lo:hi], s[lo:hi], valued[lo:hi], u[lo:hi]  # slices: the loops vectorise
+    for i in range(ar.size):
+        x = ar[i]
+        ui = sr[i] + shift + _log(x)
+        off = not vr[i]
+        ok = x > TINY and x < np.inf
+        redo += not off and not ok
+        ar[i] = 0.0 if off else x
+        ur[i] = _NEG_INF if off else (ui if ok else np.nan)
+    return redo, int(_outputs(a, u, es, eshift, tau, runs, z, V))
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
+def _outputs(a, u, es, eshift, tau, runs, z, V):
+    """:func:`finish`'s ``z`` and ``V`` by runs; the count of odd rows (in floating point, exact
+    below 2^53: a vectorised reduction)."""
     odd = 0.0
     for r in range(runs.shape[0]):
         r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
@@ -296,7 +303,7 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
             odd += 1.0 if bad else 0.0
             zo[j] = zi
             Vo[j] = vi
-    return int(redo), int(odd)
+    return odd
 
 
 # fdlibm's __ieee754_log (error below 1 ulp) without its special cases, so that it vectorises:
@@ -358,11 +365,13 @@ def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, tot, lo, hi):
     """:func:`blend_sparse` of the check (``tot = C a``) on the rows ``[lo, hi)`` for a system stored
     by its main diagonals, ``tot_i = sum_d Cd[d, i] a[i + offsets[d]]`` (``a_pad``: ``a`` with
     ``pad`` zeros on each side; vectorised, no gathers), and these rows' other entries one by one."""
-    tot[lo:hi] = 0.0
+    out = tot[lo:hi]  # slices: the loops vectorise
+    out[:] = 0.0
     for d in range(offsets.size):
-        o = offsets[d] + pad
-        for i in range(lo, hi):
-            tot[i] += Cd[d, i] * a_pad[i + o]
+        o = offsets[d] + pad + lo
+        c, x = Cd[d, lo:hi], a_pad[o:o + hi - lo]
+        for i in range(out.size):
+            out[i] += c[i] * x[i]
     for t in range(ex_rows.size):
         tot[ex_rows[t]] += ex_C[t] * a_pad[ex_cols[t] + pad]
 
@@ -373,21 +382,21 @@ def ratios(a, tot, valued, plain, odd, lo, hi):
     (scaled) over the plain rows (no terminal edge, coefficients representable) where ``a_i`` is
     a normal number (1 if none, vectorised); the valued rows that need more (:func:`odd_rows`:
     the others, and those off by more than ``NEAR_ONE``) are listed in ``odd[lo:lo + n]``."""
-    flag = odd  # first a 0/1 flag per row, in place
+    ar, tr, vr, pr, flag = a[lo:hi], tot[lo:hi], valued[lo:hi], plain[lo:hi], odd[lo:hi]  # first a 0/1 flag per row
     low, high = 1.0, 1.0
-    for i in range(lo, hi):
-        ai, t = a[i], tot[i]
-        fine = valued[i] & plain[i] & (ai > FAST_FLOOR)
+    for i in range(ar.size):
+        ai, t = ar[i], tr[i]
+        fine = vr[i] and pr[i] and ai > FAST_FLOOR
         ratio = ai / t if fine else 1.0
         low = min(low, ratio)
         high = max(high, ratio)
-        flag[i] = valued[i] & ((not fine) | (abs(ai - t) > NEAR_ONE * t))
-    n = lo
-    for i in range(lo, hi):
+        flag[i] = vr[i] and (not fine or abs(ai - t) > NEAR_ONE * t)
+    n = 0
+    for i in range(flag.size):
         if flag[i]:
-            odd[n] = i  # n <= i: never overwrites a flag still to be read
+            flag[n] = lo + i  # n <= i: never overwrites a flag still to be read
             n += 1
-    return n - lo, low, high
+    return n, low, high
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
