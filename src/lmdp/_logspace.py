@@ -53,7 +53,13 @@ def segment_logsumexp(values: np.ndarray, segments: np.ndarray, n: int, *,
 
 def _few_terms(values: np.ndarray, segments: np.ndarray, n: int, weights) -> np.ndarray:
     """:func:`segment_logsumexp` over the groups that have terms only (then one array of ``n``)."""
-    used, at = np.unique(segments, return_inverse=True)
+    if segments.ndim == 1 and np.all(segments[1:] >= segments[:-1]):  # sorted (a model's edges by row): no sort
+        first = np.empty(segments.size, dtype=bool)
+        first[:1] = True
+        np.not_equal(segments[1:], segments[:-1], out=first[1:])
+        used, at = segments[first], np.cumsum(first) - 1
+    else:
+        used, at = np.unique(segments, return_inverse=True)
     out = np.full((n,) + values.shape[1:], -np.inf)
     out[used] = segment_logsumexp(values, at.reshape(segments.shape), used.size, weights=weights)
     return out
