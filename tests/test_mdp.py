@@ -100,3 +100,43 @@ def test_grid_to_mdp_slip_and_hole_penalty():
     assert m.R[s, ACTIONS.index("right")] == pytest.approx(-1.0 + 0.6 * -50.0)
     with pytest.raises(ValueError, match="slip"):
         g.to_mdp(slip=1.5)
+
+
+def brute_force_grid_mdp(g: GridWorld, slip: float, hole_penalty: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(P[a, s, s'], R[s, a])`` of a grid, cell by cell and move by move."""
+    moves = {"up": (-1, 0), "down": (1, 0), "left": (0, -1), "right": (0, 1), "stay": (0, 0)}
+    cells = g.cells
+    H, W = cells.shape
+    n, A = g.n_states, len(ACTIONS)
+    P, R = np.zeros((A, n, n)), np.zeros((n, A))
+    for s in range(n):
+        r, c = g.cell_of(s)
+        if cells[r, c] in "O$":
+            P[:, s, s] = 1.0
+            continue
+        for a in range(A):
+            for b, name in enumerate(ACTIONS):
+                p = (1.0 - slip) * (a == b) + slip / A
+                dr, dc = moves[name]
+                rr, cc = r + dr, c + dc
+                t = g.state_of(rr, cc) if 0 <= rr < H and 0 <= cc < W and cells[rr, cc] != "#" else s
+                P[a, s, t] += p
+                bonus = {"$": g.goal_reward, "O": hole_penalty}.get(cells[g.cell_of(t)], 0.0)
+                R[s, a] += p * (g.step_reward + bonus)
+    return P, R
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("slip", [0.0, 0.3])
+def test_grid_to_mdp_equals_the_cell_by_cell_model(seed, slip):
+    """to_mdp builds the stacked arrays at once (no validation: right by construction): the
+    same as a cell-by-cell construction, and the validating constructor accepts it as it is."""
+    g = GridWorld.random(7, 9, p_obstacle=0.2, p_hole=0.08, rng=seed)
+    m = g.to_mdp(slip=slip, hole_penalty=-40.0)
+    P, R = brute_force_grid_mdp(g, slip, -40.0)
+    for a in range(len(ACTIONS)):
+        np.testing.assert_allclose(m.P[a].toarray(), P[a], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(m.R, R, rtol=1e-14, atol=1e-12)
+    checked = MDP(m.P, m.R, m.terminal)
+    np.testing.assert_array_equal(checked.dead, m.dead)
+    assert (checked.P_stack != m.P_stack).nnz == 0

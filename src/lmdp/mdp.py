@@ -88,6 +88,25 @@ class MDP:
         if self.discount == 1.0:
             self._check_proper()
 
+    @classmethod
+    def _from_stack(cls, P_stack: sp.csr_matrix, R_stack: np.ndarray, terminal: np.ndarray, *, n_actions: int,
+                    discount: float = 1.0) -> MDP:
+        """An MDP from its stacked arrays, built by the library (a domain's ``to_mdp``): the
+        stochastic rows, absorbing terminals and rewards are right by construction, so only the
+        discount is checked and, undiscounted, the states that cannot end (as the constructor)."""
+        self = object.__new__(cls)
+        S = P_stack.shape[1]
+        self.n_states, self.n_actions = S, int(n_actions)
+        self.terminal = np.asarray(terminal, dtype=bool)
+        self.discount = cls._check_discount(discount)
+        self.P_stack, self.R_stack = P_stack, R_stack
+        self.N = np.flatnonzero(~self.terminal)
+        self.T = np.flatnonzero(self.terminal)
+        self.dead = np.zeros(S, dtype=bool)
+        if self.discount == 1.0:
+            self._check_proper()
+        return self
+
     # ------------------------------------------------------------------ validation
     @staticmethod
     def _check_P(P) -> list[sp.csr_matrix]:

@@ -655,21 +655,21 @@ class GridWorld:
         n, A = cells.size, len(ACTIONS)
         flat = codes.ravel()[cells]
         bonus = np.where(flat == ord(GOAL), self._goal_reward, np.where(flat == ord(HOLE), hole_penalty, 0.0))
-        eye = np.eye(A)
-        choice = (1.0 - slip) * eye + slip / A  # choice[a, b]: probability that action a does b
-        P, R = [], []
-        rows = np.repeat(np.arange(n), A)
-        for a in range(A):
-            probs = np.where(terminal[:, None], eye[4], choice[a][None, :]).ravel()
-            Pa = sp.csr_matrix((probs, (rows, target.ravel())), shape=(n, n))
-            Pa.sum_duplicates()
-            Pa.eliminate_zeros()
-            Ra = Pa.copy()
-            src = np.repeat(np.arange(n), np.diff(Ra.indptr))
-            Ra.data = np.where(terminal[src], 0.0, self._step_reward + bonus[Ra.indices])
-            P.append(Pa)
-            R.append(Ra)
-        return MDP(P, R, terminal, discount=discount)
+        choice = (1.0 - slip) * np.eye(A) + slip / A  # choice[a, b]: probability that action a does b
+        # the stacked rows (s, a) at once: each holds the A moves b with probability choice[a, b]
+        # (a terminal cell: its own cell with probability 1), duplicates summed
+        probs = np.broadcast_to(choice, (n, A, A)).copy()
+        probs[terminal] = 0.0
+        probs[terminal, :, 4] = 1.0
+        to = np.broadcast_to(target[:, None, :], (n, A, A))
+        rows = np.broadcast_to(np.arange(n * A).reshape(n, A, 1), (n, A, A))
+        stack = sp.csr_matrix((probs.ravel(), (rows.ravel(), to.ravel())), shape=(n * A, n))
+        stack.sum_duplicates()
+        stack.eliminate_zeros()
+        stack.sort_indices()
+        src = np.repeat(np.arange(n * A) // A, np.diff(stack.indptr))
+        R = np.where(terminal[src], 0.0, self._step_reward + bonus[stack.indices])
+        return MDP._from_stack(stack, R, terminal, n_actions=A, discount=discount)
 
     # ------------------------------------------------------------------ text
     @property
