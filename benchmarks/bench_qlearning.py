@@ -1,7 +1,8 @@
 """Q-learning, 2,500 episodes on the `paper` map: median in-process time after the JIT warm-up,
 and the one-off compile cost against a fresh process that loads the on-disk cache.
 
-The essay reports 1.354 s per run in MATLAB (chapter 5). Target: <= 10 ms.
+The essay reports 1.354 s per run in MATLAB (chapter 5). Target: <= 10 ms; ``q_learning(grid)`` end
+to end (the grid's MDP built in the call) within 1.2x of its compiled loop alone.
 
 Run: ``.venv/bin/python benchmarks/bench_qlearning.py [--runs 30]``
 """
@@ -56,6 +57,13 @@ def main() -> None:
         t = time.perf_counter()
         lmdp.q_learning(mdp, start=g.start, rng=s)
         wall.append(time.perf_counter() - t)
+    grid_wall, grid_loop = [], []  # end to end from the grid: the MDP built in each call
+    for s in range(a.runs):
+        t = time.perf_counter()
+        r = lmdp.q_learning(g, rng=s)
+        grid_wall.append(time.perf_counter() - t)
+        grid_loop.append(r.seconds)
+    e2e = np.median(np.array(grid_wall) / np.array(grid_loop))
     vi = lmdp.value_iteration(mdp)
     same = np.mean([np.array_equal(r.greedy_path, runs[0].greedy_path) or
                     np.isclose(r.V[g.start], vi.V[g.start]) for r in runs])
@@ -68,6 +76,8 @@ def main() -> None:
           f"({np.median(steps):,.0f} steps: {1e9 * np.median(secs) / np.median(steps):.1f} ns/step)")
     print(f"essay (MATLAB) {ESSAY_SECONDS} s -> {ESSAY_SECONDS / np.median(wall):.0f}x faster; target <= 10 ms: "
           f"{'OK' if np.median(wall) <= 0.010 else 'MISSED'}")
+    print(f"q_learning(grid) end to end {1e3 * np.median(grid_wall):.2f} ms median: {e2e:.2f}x its compiled loop "
+          f"(median of per-call ratios); target <= 1.2x: {'OK' if e2e <= 1.2 else 'MISSED'}")
     print(f"greedy value equals value iteration's optimum from the start in {100 * same:.0f}% of seeds")
     print(f"median episodes until the greedy path's return stops changing: "
           f"{np.median([r.value_stable_episode for r in runs]):.0f}; until the path itself stops changing: "
