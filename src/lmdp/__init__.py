@@ -33,6 +33,7 @@ _EXPORTS = {
     "MultitaskLMDP": "multitask",
     "PlanningResult": "planning", "policy_iteration": "planning", "value_iteration": "planning",
     "controlled_policy": "policy", "most_likely_path": "policy",
+    "DefaultRepresentation": "representation",
     "Progress": "_callbacks",
     "METHODS": "solve", "Solution": "solve", "solve": "solve",
 }
@@ -85,5 +86,6 @@ if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, 
     from .multitask import MultitaskLMDP
     from .planning import PlanningResult, policy_iteration, value_iteration
     from .policy import controlled_policy, most_likely_path
+    from .representation import DefaultRepresentation
     from ._callbacks import Progress
     from .solve import METHODS, Solution, solve

@@ -1,0 +1,508 @@
+"""Piray & Daw's default representation ``M = (diag(exp(-r_N / T)) - P_NN)^-1``, kept up to date
+when the world changes (Piray & Daw 2021).
+
+With the library's conventions (``q = exp(r / T)``, 3.1.17), the first-exit equation (3.1.20)
+``z_N = Q_N P_NN z_N + Q_N P_NT z_T`` is ``(Q_N^-1 - P_NN) z_N = P_NT q_T``, so
+
+    z_N = M P_NT q_T,    M = (diag(exp(-r_N / T)) - P_NN)^-1.
+
+``M`` depends on the non-terminal rewards and the dynamics among non-terminal states only:
+a new goal or new terminal rewards are a product with ``M`` (:meth:`DefaultRepresentation.solve`);
+a barrier or a reward change alters a few rows of ``A = diag(exp(-r_N / T)) - P_NN``, ``A' =
+A + U V^T`` with ``U`` the ``k`` unit columns of the changed rows, and the Sherman-Morrison-
+Woodbury identity
+
+    (A + U V^T)^-1 = M - M U (I_k + V^T M U)^-1 V^T M
+
+updates ``M`` at the cost of ``k`` columns of ``M`` and a ``k x k`` solve
+(:meth:`DefaultRepresentation.update`). With transition rewards ``P`` is ``Lambda`` (3.2.4).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import ArrayLike
+
+from ._changes import check_states
+from ._validate import check_count
+from .model import LMDP
+from .solve import Solution
+
+__all__ = ["DefaultRepresentation"]
+
+#: ``method="dense"`` refuses more non-terminal states than this (``8 n^2`` bytes: 3.2 GB) unless forced.
+DENSE_LIMIT = 20_000
+#: ``method="auto"`` is dense up to this many non-terminal states (200 MB), sparse beyond.
+AUTO_DENSE_LIMIT = 5_000
+#: ``|r_N / T|`` above this: ``exp(-r_N / T)`` over- or underflows the double range.
+LOG_Q_LIMIT = 700.0
+#: A capacitance matrix ``I + V^T M U`` worse conditioned than this: factorize again instead.
+COND_LIMIT = 1e10
+
+
+class DefaultRepresentation:
+    """The default representation ``M = (diag(exp(-r_N / T)) - P_NN)^-1`` of an LMDP (Piray & Daw 2021).
+
+    Parameters
+    ----------
+    model : LMDP
+        The model. Its non-terminal rewards must satisfy ``|r_N / temperature| <= 700`` (or be
+        ``-inf``: such a state is never entered, its row becomes the identity); else
+        ``exp(-r_N / T)`` leaves the double range and the log-domain solvers
+        (:func:`lmdp.solve`) are the tool.
+    method : {"auto", "dense", "sparse"}
+        ``"dense"``: the inverse ``M`` itself, ``8 |N|^2`` bytes (200 MB at 5,000 non-terminal
+        states, 3.2 GB at 20,000) and ``O(|N|^3)`` time; refused beyond 20,000 non-terminal
+        states unless ``force=True``. ``"sparse"``: a sparse LU factorization of ``A``
+        (:func:`scipy.sparse.linalg.splu`) applied on demand instead of ``M``. ``"auto"``
+        (default): dense up to 5,000 non-terminal states, sparse beyond.
+    force : bool
+        Build a dense ``M`` beyond 20,000 non-terminal states.
+    max_rank : int, optional
+        The most rank the low-rank corrections of :meth:`update` may accumulate before the
+        representation is factorized again from the changed model (default
+        ``min(512, max(16, |N| // 4))``).
+
+    Attributes
+    ----------
+    model : LMDP
+        The model represented.
+    method : str
+        ``"dense"`` or ``"sparse"``.
+    rank : int
+        Rank of the Woodbury corrections accumulated since the last factorization (0 after one).
+    last_rank : int
+        ``k``, the rows changed by the :meth:`update` that made this object (0 for a build).
+    how : str
+        How this object was obtained: ``"dense inverse"``, ``"sparse LU"``, ``"woodbury rank k"``,
+        ``"unchanged"``, or ``"rebuilt (...)"`` when an update factorized again.
+    seconds : float
+        Wall-clock time of the build or of the update that made this object.
+
+    Raises
+    ------
+    ValueError
+        For rewards outside the range above, a dense representation beyond 20,000 non-terminal
+        states without ``force``, an unknown ``method``, or a system whose inverse is not finite.
+    TypeError
+        For a model that is not an :class:`lmdp.LMDP`.
+
+    Notes
+    -----
+    ``A = Q_N^-1 - Lambda_NN`` and ``z_N = M Lambda_NT q_T`` (3.1.20 multiplied by ``Q_N^-1``).
+    The representation is computed in ``z``-space, not in logs: like ``lmdp.solve(method=
+    "direct")`` it is norm-wise accurate, and a ``z`` far below ``max z`` (a value hundreds of
+    nats below the best) has a large relative error or underflows; the :class:`lmdp.Solution`
+    it returns reports that in its element-wise ``residual``, ``converged`` and ``underflow``.
+
+    Updates never change ``self``: :meth:`update` returns a new representation sharing the
+    factorization, ``M_t = M_0 - X Y`` with ``X`` the columns ``M U`` and ``Y = (I + V^T M U)^-1
+    V^T M`` of every update since (``2 |N| rank`` numbers); beyond ``max_rank``, or when a
+    capacitance matrix is ill conditioned (condition above 1e10), it factorizes the changed
+    model again. Removed states and states that became terminal keep an identity row (their
+    ``z`` is 0, nothing enters them) until then; added states are appended.
+
+    References
+    ----------
+    Piray, P. and Daw, N. D. (2021). Linear reinforcement learning in planning, grid fields,
+    and cognitive control. *Nature Communications* 12, 4942.
+
+    Woodbury, M. A. (1950). Inverting modified matrices. Memorandum Report 42, Statistical
+    Research Group, Princeton University.
+
+    Examples
+    --------
+    >>> import numpy as np, lmdp
+    >>> grid = lmdp.GridWorld.open(6, 6, goal=(0, 0))
+    >>> dr = lmdp.DefaultRepresentation(grid.to_lmdp())
+    >>> dr.method, dr.M.shape
+    ('dense', (35, 35))
+    >>> sol = dr.solve()
+    >>> bool(np.allclose(sol.V, lmdp.solve(grid.to_lmdp()).V))
+    True
+    """
+
+    def __init__(self, model: LMDP, *, method: str = "auto", force: bool = False,
+                 max_rank: int | None = None) -> None:
+        t0 = time.perf_counter()
+        if not isinstance(model, LMDP):
+            raise TypeError(f"DefaultRepresentation needs an lmdp.LMDP, got {type(model).__name__}")
+        if method not in ("auto", "dense", "sparse"):
+            raise ValueError(f"unknown method {method!r}; choose auto, dense or sparse")
+        if not isinstance(force, (bool, np.bool_)):
+            raise TypeError(f"force must be True or False, got {force!r}")
+        if max_rank is not None:
+            max_rank = check_count("max_rank", max_rank, 0)
+        n = model.N.size
+        if method == "auto":
+            method = "dense" if n <= AUTO_DENSE_LIMIT else "sparse"
+        if method == "dense" and n > DENSE_LIMIT and not force:
+            raise ValueError(
+                f"a dense default representation of {n} non-terminal states takes {8 * n * n / 1e9:.3g} GB (8 n^2 "
+                f"bytes) and O(n^3) time; the limit is {DENSE_LIMIT}: use method='sparse' (a sparse LU), or "
+                "force=True")
+        A = _system(model)
+        self._init(model, method, A, np.arange(n, dtype=np.int64), max_rank)
+        self.how = "dense inverse" if method == "dense" else "sparse LU"
+        self.seconds = time.perf_counter() - t0
+
+    def _init(self, model: LMDP, method: str, A: sp.csr_matrix, live: np.ndarray, max_rank: int | None) -> None:
+        """Factorize ``A`` (over the slots ``live``'s values index; here every slot is live)."""
+        m = A.shape[0]
+        self.model = model
+        self.method = method
+        self._max_rank_arg = max_rank
+        self._max_rank = max_rank if max_rank is not None else min(512, max(16, m // 4))
+        self._m0 = m
+        self._A = A
+        self._live = live
+        if method == "dense":
+            if m:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    M = sla.inv(A.toarray(), overwrite_a=True, check_finite=False)
+                if not np.all(np.isfinite(M)):
+                    raise ValueError("the default representation is not finite (the system is singular or its "
+                                     "inverse overflows): use lmdp.solve")
+            else:
+                M = np.zeros((0, 0))
+            M.setflags(write=False)
+            self._M0, self._lu = M, None
+        else:
+            self._M0 = None
+            self._lu = spla.splu(A.tocsc()) if m else None
+        self._X = np.zeros((m, 0))
+        self._Y = np.zeros((0, m))
+        self.rank = 0
+        self.last_rank = 0
+        self._dense_cache: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ the operator M_t = Base - X Y
+    @property
+    def _m(self) -> int:
+        return self._A.shape[0]
+
+    def _base(self, B: np.ndarray, trans: bool = False) -> np.ndarray:
+        """``Base B`` (``Base^T B``), ``Base`` the factorized ``M_0`` with the identity on the slots added since."""
+        m0 = self._m0
+        out = np.array(B, dtype=np.float64, copy=True)
+        if m0:
+            top = B[:m0]
+            if self._M0 is not None:
+                out[:m0] = (self._M0.T if trans else self._M0) @ top
+            else:
+                out[:m0] = self._lu.solve(np.ascontiguousarray(top), trans="T" if trans else "N")
+        return out
+
+    def _apply(self, B: np.ndarray) -> np.ndarray:
+        """``M_t B`` over the slots."""
+        out = self._base(B)
+        if self.rank:
+            out -= self._X @ (self._Y @ B)
+        return out
+
+    def _columns(self, c: np.ndarray) -> np.ndarray:
+        """``M_t[:, c]``."""
+        m, m0 = self._m, self._m0
+        if self._M0 is not None:
+            out = np.zeros((m, c.size))
+            inb = c < m0
+            out[:m0, inb] = self._M0[:, c[inb]]
+            out[c[~inb], np.flatnonzero(~inb)] = 1.0
+        else:
+            E = np.zeros((m, c.size))
+            E[c, np.arange(c.size)] = 1.0
+            out = self._base(E)
+        if self.rank:
+            out -= self._X @ self._Y[:, c]
+        return out
+
+    def _rows_times(self, Vt: sp.csr_matrix) -> np.ndarray:
+        """``V^T M_t`` for a sparse ``k x m`` matrix ``V^T``."""
+        m0 = self._m0
+        k = Vt.shape[0]
+        out = np.zeros((k, self._m))
+        if m0:
+            left = Vt[:, :m0]
+            if self._M0 is not None:
+                out[:, :m0] = np.asarray(left @ self._M0)
+            else:
+                out[:, :m0] = self._lu.solve(np.ascontiguousarray(left.T.toarray()), trans="T").T
+        out[:, m0:] = Vt[:, m0:].toarray()
+        if self.rank:
+            out -= (Vt @ self._X) @ self._Y
+        return out
+
+    def _dense(self) -> np.ndarray:
+        """``M_t`` over the slots, materialized (dense method only)."""
+        if self._dense_cache is None:
+            m, m0 = self._m, self._m0
+            if m == m0:
+                D = self._M0.copy() if self.rank else self._M0
+            else:
+                D = np.eye(m)
+                D[:m0, :m0] = self._M0
+            if self.rank:
+                D -= self._X @ self._Y
+            D.setflags(write=False)
+            self._dense_cache = D
+        return self._dense_cache
+
+    # ------------------------------------------------------------------ public
+    @property
+    def M(self) -> np.ndarray:
+        """``M`` itself, ``(|N|, |N|)`` over ``model.N`` in order (read-only; dense method only).
+
+        After updates it is materialized once (``O(|N|^2 rank)``) and kept.
+        """
+        if self.method != "dense":
+            raise ValueError("a sparse default representation holds no dense M (that is its point): use dot(B) for "
+                             "M B, or build it with method='dense'")
+        D = self._dense()
+        live = self._live
+        if live.size == D.shape[0] and np.array_equal(live, np.arange(live.size)):
+            return D
+        out = D[np.ix_(live, live)]
+        out.setflags(write=False)
+        return out
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held: ``M_0`` (dense) or the LU factors (sparse), the corrections ``X``, ``Y`` and ``A``."""
+        if self._M0 is not None:
+            base = self._M0.nbytes
+        elif self._lu is not None:
+            base = 12 * (self._lu.L.nnz + self._lu.U.nnz)
+        else:
+            base = 0
+        A = self._A
+        return int(base + self._X.nbytes + self._Y.nbytes + A.data.nbytes + A.indices.nbytes + A.indptr.nbytes)
+
+    def dot(self, B: ArrayLike) -> np.ndarray:
+        """``M B``, rows and columns of ``M`` over ``model.N`` in order.
+
+        Parameters
+        ----------
+        B : array_like, shape (|N|,) or (|N|, k)
+            Vectors over the non-terminal states.
+
+        Returns
+        -------
+        ndarray
+            ``M B``, the shape of ``B``.
+        """
+        X = np.asarray(B, dtype=np.float64)
+        n = self.model.N.size
+        if X.ndim not in (1, 2) or X.shape[0] != n:
+            raise ValueError(f"B must have shape ({n},) or ({n}, k) (the non-terminal states), got {X.shape}")
+        full = np.zeros((self._m,) + X.shape[1:])
+        full[self._live] = X
+        return self._apply(full)[self._live]
+
+    def solve(self, r_T: ArrayLike | None = None) -> Solution:
+        """The solution for terminal rewards ``r_T``: ``z_N = M P_NT q_T`` (Piray & Daw's new goals).
+
+        Parameters
+        ----------
+        r_T : array_like, shape (n_terminal,), optional
+            Terminal rewards over ``model.T`` (default the model's own). ``-inf`` switches a goal
+            off; a goal appears by giving it a finite reward. ``q_T`` is scaled by its largest
+            entry, so terminal rewards do not overflow; those more than about 745 nats below the
+            largest vanish.
+
+        Returns
+        -------
+        Solution
+            Of the model with these terminal rewards; ``method`` names the representation
+            (``"default representation (dense)"``, ``"... (sparse LU, woodbury rank 12)"``),
+            ``seconds`` the product alone. Its residual is checked element-wise.
+
+        Raises
+        ------
+        ValueError
+            For ``r_T`` of another shape, NaN or ``+inf``.
+        """
+        t0 = time.perf_counter()
+        m = self.model
+        if r_T is None:
+            task, r = m, m.rewards[m.T]
+        else:
+            r = np.asarray(r_T, dtype=np.float64)
+            if r.shape != (m.T.size,):
+                raise ValueError(f"r_T must have shape ({m.T.size},) (the terminal states), got {r.shape}")
+            if np.any(np.isnan(r)) or np.any(r == np.inf):
+                raise ValueError("r_T must not be NaN or +inf")
+            task = m.with_terminal_rewards(r)
+        u = r / m.temperature
+        fin = np.isfinite(u)
+        shift = float(u[fin].max()) if fin.any() else 0.0
+        with np.errstate(under="ignore"):
+            q = np.where(fin, np.exp(np.where(fin, u, 0.0) - shift), 0.0)
+        b = _rhs(m) @ q
+        full = np.zeros(self._m)
+        full[self._live] = b
+        z = self._apply(full)[self._live]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_z = np.where(z > 0, np.log(np.where(z > 0, z, 1.0)), -np.inf) + shift
+        label = "dense" if self.method == "dense" else "sparse LU"
+        if self.rank:
+            label += f", woodbury rank {self.rank}"
+        return Solution.from_log_z(task, log_z, converged=True, n_iter=1, method=f"default representation ({label})",
+                                   seconds=time.perf_counter() - t0)
+
+    def update(self, model: LMDP, *, states: ArrayLike | None = None) -> DefaultRepresentation:
+        """The representation of a changed model, by a Woodbury update of rank ``k`` (the rows that changed).
+
+        Parameters
+        ----------
+        model : LMDP
+            The changed model: other rows of ``P`` (a barrier: transitions into blocked states
+            removed, rows renormalised), other non-terminal rewards, states added or removed,
+            states that became terminal (a new goal) or stopped being terminal.
+        states : array_like of int, optional
+            ``states[i]``: the index in ``model`` of old state ``i``, or -1 where it was removed
+            (length ``self.model.n_states``); None: the same numbering (then the state counts
+            must agree). States of ``model`` that no old state maps to are new.
+
+        Returns
+        -------
+        DefaultRepresentation
+            Of ``model``; ``self`` is unchanged. ``how`` is ``"woodbury rank k"`` (``last_rank``
+            is ``k``), ``"unchanged"``, or ``"rebuilt (...)"`` where the accumulated rank would
+            pass ``max_rank`` or the update would be ill conditioned; ``seconds`` its time.
+
+        Raises
+        ------
+        ValueError
+            For bad ``states``, or a changed model outside the representable range (as the
+            constructor).
+
+        Notes
+        -----
+        The changed rows are found by comparing ``A' = diag(exp(-r'_N / T)) - P'_NN`` with
+        ``A`` row by row (bit for bit), in the old numbering extended by the new states; then
+        ``A' = A + U V^T`` with ``U`` the unit columns of the ``k`` changed rows and ``V^T``
+        their differences, and ``M' = M - (M U) (I_k + V^T M U)^-1 (V^T M)``: ``k`` columns of
+        ``M`` (triangular solves with the sparse LU), ``V^T M`` (``nnz(V) |N|``) and a ``k x k``
+        solve. Dense or sparse, ``M'`` is kept in that factored form.
+        """
+        t0 = time.perf_counter()
+        if not isinstance(model, LMDP):
+            raise TypeError(f"update needs an lmdp.LMDP, got {type(model).__name__}")
+        new_of_old = check_states(states, self.model.n_states, model.n_states)
+        old = self.model
+        slot_of_old = np.full(old.n_states, -1, dtype=np.int64)
+        slot_of_old[old.N] = self._live
+        # slots of the new non-terminal states: an old non-terminal state keeps its slot
+        slot_of_new = np.full(model.n_states, -1, dtype=np.int64)
+        keep = (new_of_old >= 0) & (slot_of_old >= 0)
+        keep[keep] &= ~model.terminal[new_of_old[keep]]
+        slot_of_new[new_of_old[keep]] = slot_of_old[keep]
+        fresh = model.N[slot_of_new[model.N] < 0]
+        m_old = self._m
+        slot_of_new[fresh] = m_old + np.arange(fresh.size)
+        m = m_old + fresh.size
+        live = slot_of_new[model.N]
+        A_N = _system(model)
+        dead = np.ones(m, dtype=bool)
+        dead[live] = False
+        Ac = A_N.tocoo()
+        dslots = np.flatnonzero(dead)
+        A_new = sp.csr_matrix((np.r_[Ac.data, np.ones(dslots.size)],
+                               (np.r_[live[Ac.row], dslots], np.r_[live[Ac.col], dslots])), shape=(m, m))
+        A_old = self._A if fresh.size == 0 else sp.block_diag((self._A, sp.identity(fresh.size)), format="csr")
+        D = (A_new - A_old).tocsr()
+        D.eliminate_zeros()
+        changed = np.flatnonzero(np.diff(D.indptr))
+        k = changed.size
+        if k == 0 and fresh.size == 0:
+            out = self._derived(model, A_new, live, self._X, self._Y, "unchanged", 0)
+            out.seconds = time.perf_counter() - t0
+            return out
+        if self.rank + k > self._max_rank:
+            return self._rebuilt(model, f"rank {self.rank + k} > max_rank {self._max_rank}", t0)
+        # pad the slots added (identity rows, untouched by the corrections so far)
+        X = np.vstack([self._X, np.zeros((fresh.size, self.rank))]) if fresh.size else self._X
+        Y = np.hstack([self._Y, np.zeros((self.rank, fresh.size))]) if fresh.size else self._Y
+        grown = self._derived(model, A_old, live, X, Y, "", 0)  # the operator on m slots, before the change
+        Vt = D[changed]
+        MU = grown._columns(changed)  # (m, k)
+        VM = grown._rows_times(Vt)  # (k, m)
+        C = np.eye(k) + VM[:, changed]
+        try:
+            cond = np.linalg.cond(C) if k else 1.0
+        except np.linalg.LinAlgError:
+            cond = np.inf
+        if not np.isfinite(cond) or cond > COND_LIMIT:
+            return self._rebuilt(model, f"capacitance condition {cond:.3g}", t0)
+        W = np.linalg.solve(C, VM) if k else VM
+        out = self._derived(model, A_new, live, np.hstack([X, MU]), np.vstack([Y, W]), f"woodbury rank {k}", k)
+        out.seconds = time.perf_counter() - t0
+        return out
+
+    def _derived(self, model: LMDP, A: sp.csr_matrix, live: np.ndarray, X: np.ndarray, Y: np.ndarray, how: str,
+                 k: int) -> DefaultRepresentation:
+        """A representation sharing this one's factorization, with other corrections."""
+        out = object.__new__(DefaultRepresentation)
+        out.__dict__.update(self.__dict__)
+        out.model, out._A, out._live, out._X, out._Y = model, A, live, X, Y
+        out.rank = X.shape[1]
+        out.last_rank = k
+        out.how = how
+        out._dense_cache = None
+        out.seconds = 0.0
+        return out
+
+    def _rebuilt(self, model: LMDP, why: str, t0: float) -> DefaultRepresentation:
+        out = DefaultRepresentation(model, method=self.method, force=True, max_rank=self._max_rank_arg)
+        out.how = f"rebuilt ({why})"
+        out.seconds = time.perf_counter() - t0
+        return out
+
+    def __repr__(self) -> str:
+        return (f"DefaultRepresentation({self.method}, n_nonterminal={self.model.N.size}, rank={self.rank}, "
+                f"how={self.how!r}, seconds={self.seconds:.3g})")
+
+
+def _check_range(model: LMDP) -> None:
+    u = model.rewards[model.N] / model.temperature
+    bad = np.flatnonzero(np.isfinite(u) & (np.abs(u) > LOG_Q_LIMIT))
+    if bad.size:
+        s = int(model.N[bad[0]])
+        raise ValueError(
+            f"the default representation needs |r / temperature| <= {LOG_Q_LIMIT:g} on the non-terminal states "
+            f"(exp(-r / T) leaves the double range beyond): {bad.size} states are outside, first: state {s} "
+            f"(r / T = {u[bad[0]]:.4g}); use lmdp.solve (log domain) or a larger temperature")
+
+
+def _system(model: LMDP) -> sp.csr_matrix:
+    """``A = diag(exp(-r_N / T)) - Lambda_NN`` over ``model.N`` (rows of ``q = 0``: the identity)."""
+    _check_range(model)
+    N = model.N
+    L = model.Lambda[N][:, N].tocsr()
+    if L.nnz and not np.all(np.isfinite(L.data)):
+        raise ValueError("P * exp(R / temperature) overflows: the default representation needs finite transition "
+                         "weights; use lmdp.solve")
+    u = model.rewards[N] / model.temperature
+    never = ~np.isfinite(u)  # q = 0: z = 0, the row becomes e_i
+    d = np.exp(-np.where(never, 0.0, u))
+    A = (sp.diags(d) - L).tocsr() if not never.any() else (sp.diags(np.where(never, 1.0, d))
+                                                           - sp.diags((~never).astype(float)) @ L).tocsr()
+    A.sum_duplicates()
+    A.eliminate_zeros()
+    A.sort_indices()
+    return A
+
+
+def _rhs(model: LMDP) -> sp.csr_matrix:
+    """``Lambda_NT`` with the rows of ``q = 0`` removed: ``b = Lambda_NT q_T``."""
+    L = model.Lambda[model.N][:, model.T].tocsr()
+    never = ~np.isfinite(model.rewards[model.N])
+    if never.any():
+        L = (sp.diags((~never).astype(float)) @ L).tocsr()
+    return L
+
