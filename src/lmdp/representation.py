@@ -101,11 +101,18 @@ class DefaultRepresentation:
     it returns reports that in its element-wise ``residual``, ``converged`` and ``underflow``.
 
     Updates never change ``self``: :meth:`update` returns a new representation sharing the
-    factorization, ``M_t = M_0 - X Y`` with ``X`` the columns ``M U`` and ``Y = (I + V^T M U)^-1
-    V^T M`` of every update since (``2 |N| rank`` numbers); beyond ``max_rank``, or when a
-    capacitance matrix is ill conditioned (condition above 1e10), it factorizes the changed
-    model again. Removed states and states that became terminal keep an identity row (their
-    ``z`` is 0, nothing enters them) until then; added states are appended.
+    factorization and one correction per update since, ``M_j = M_(j-1) - (M_(j-1) U_j) C_j^-1
+    V_j^T M_(j-1)`` with the ``|N| x k_j`` columns ``M_(j-1) U_j`` and the LU of the ``k_j x k_j``
+    capacitance matrix ``C_j = I + V_j^T M_(j-1) U_j`` (``|N| rank`` numbers in all): a product
+    ``M b`` costs one product with ``M_0`` (or one LU solve) and ``O(|N| rank)``. It factorizes
+    the changed model again instead when the accumulated rank would pass ``max_rank``, when a
+    capacitance matrix is ill conditioned (condition above 1e10), or, for the sparse method
+    without an explicit ``max_rank``, when ``k`` exceeds the break-even rank measured at the
+    factorization (its time over that of one solve: an update costs about ``k`` solves).
+    Removed states and states that became terminal keep their last row of ``A`` (nothing enters
+    them any more, so the block of ``M`` over the live states is the inverse of theirs: the
+    matrix is block triangular), which keeps the rank to the rows that really changed; added
+    states are appended.
 
     References
     ----------
@@ -152,7 +159,7 @@ class DefaultRepresentation:
         self.seconds = time.perf_counter() - t0
 
     def _init(self, model: LMDP, method: str, A: sp.csr_matrix, live: np.ndarray, max_rank: int | None) -> None:
-        """Factorize ``A`` (over the slots ``live``'s values index; here every slot is live)."""
+        """Factorize ``A`` (every slot live)."""
         m = A.shape[0]
         self.model = model
         self.method = method
@@ -161,6 +168,7 @@ class DefaultRepresentation:
         self._m0 = m
         self._A = A
         self._live = live
+        self._break_even = np.inf
         if method == "dense":
             if m:
                 with np.errstate(over="ignore", invalid="ignore"):
@@ -174,81 +182,78 @@ class DefaultRepresentation:
             self._M0, self._lu = M, None
         else:
             self._M0 = None
-            self._lu = spla.splu(A.tocsc()) if m else None
-        self._X = np.zeros((m, 0))
-        self._Y = np.zeros((0, m))
+            self._lu = None
+            if m:
+                t0 = time.perf_counter()
+                self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
+                t1 = time.perf_counter()
+                self._solve_lu(np.ones((m, 2)))
+                t2 = time.perf_counter()
+                # an update of rank k costs about k solves: beyond this, factorizing again is cheaper
+                self._break_even = (t1 - t0) / max((t2 - t1) / 2, 1e-9)
+        self._levels: tuple = ()
         self.rank = 0
         self.last_rank = 0
         self._dense_cache: np.ndarray | None = None
 
-    # ------------------------------------------------------------------ the operator M_t = Base - X Y
+    # ------------------------------------------------------------------ the operator
+    # M_t = M_0 (the identity on the slots added since), corrected by one level per update:
+    # M_j = M_(j-1) - (M_(j-1) U_j) C_j^-1 V_j^T M_(j-1), applied in order; a level touches only
+    # the slots that existed when it was made.
     @property
     def _m(self) -> int:
         return self._A.shape[0]
 
-    def _base(self, B: np.ndarray, trans: bool = False) -> np.ndarray:
-        """``Base B`` (``Base^T B``), ``Base`` the factorized ``M_0`` with the identity on the slots added since."""
+    def _apply(self, B: np.ndarray, *, levels: tuple | None = None) -> np.ndarray:
+        """``M_t B`` over the slots (``B``: (m,) or (m, k)); ``levels`` default all."""
         m0 = self._m0
         out = np.array(B, dtype=np.float64, copy=True)
         if m0:
-            top = B[:m0]
+            top = out[:m0]
             if self._M0 is not None:
-                out[:m0] = (self._M0.T if trans else self._M0) @ top
+                out[:m0] = self._M0 @ top
             else:
-                out[:m0] = self._lu.solve(np.ascontiguousarray(top), trans="T" if trans else "N")
-        return out
+                out[:m0] = self._solve_lu(top)
+        return self._correct(out, levels)
 
-    def _apply(self, B: np.ndarray) -> np.ndarray:
-        """``M_t B`` over the slots."""
-        out = self._base(B)
-        if self.rank:
-            out -= self._X @ (self._Y @ B)
+    def _solve_lu(self, B: np.ndarray) -> np.ndarray:
+        """``A_0^-1 B`` with the sparse LU, column by column (SuperLU is slower on blocks of them)."""
+        if B.ndim == 1 or B.shape[1] == 1:
+            return self._lu.solve(np.ascontiguousarray(B))
+        out = np.empty(B.shape)
+        for j in range(B.shape[1]):
+            out[:, j] = self._lu.solve(np.ascontiguousarray(B[:, j]))
         return out
 
     def _columns(self, c: np.ndarray) -> np.ndarray:
-        """``M_t[:, c]``."""
+        """``M_t[:, c]``: columns of ``M_0`` (dense; ``|c|`` solves with the LU), corrected."""
         m, m0 = self._m, self._m0
-        if self._M0 is not None:
-            out = np.zeros((m, c.size))
-            inb = c < m0
-            out[:m0, inb] = self._M0[:, c[inb]]
-            out[c[~inb], np.flatnonzero(~inb)] = 1.0
-        else:
-            E = np.zeros((m, c.size))
-            E[c, np.arange(c.size)] = 1.0
-            out = self._base(E)
-        if self.rank:
-            out -= self._X @ self._Y[:, c]
-        return out
+        E = np.zeros((m, c.size))
+        E[c, np.arange(c.size)] = 1.0
+        if self._M0 is None:
+            return self._apply(E)
+        inb = np.flatnonzero(c < m0)
+        E[:m0, inb] = self._M0[:, c[inb]]  # the slots added since M_0 keep their unit columns
+        return self._correct(E)
 
-    def _rows_times(self, Vt: sp.csr_matrix) -> np.ndarray:
-        """``V^T M_t`` for a sparse ``k x m`` matrix ``V^T``."""
-        m0 = self._m0
-        k = Vt.shape[0]
-        out = np.zeros((k, self._m))
-        if m0:
-            left = Vt[:, :m0]
-            if self._M0 is not None:
-                out[:, :m0] = np.asarray(left @ self._M0)
-            else:
-                out[:, :m0] = self._lu.solve(np.ascontiguousarray(left.T.toarray()), trans="T").T
-        out[:, m0:] = Vt[:, m0:].toarray()
-        if self.rank:
-            out -= (Vt @ self._X) @ self._Y
+    def _correct(self, out: np.ndarray, levels: tuple | None = None) -> np.ndarray:
+        """Apply the levels (default all) to ``out``, ``M_0`` already applied, in place."""
+        for MU, C, Vt in self._levels if levels is None else levels:
+            mj = MU.shape[0]
+            out[:mj] -= MU @ sla.lu_solve(C, Vt @ out[:mj], check_finite=False)
         return out
 
     def _dense(self) -> np.ndarray:
         """``M_t`` over the slots, materialized (dense method only)."""
         if self._dense_cache is None:
             m, m0 = self._m, self._m0
-            if m == m0:
-                D = self._M0.copy() if self.rank else self._M0
+            if m == m0 and not self._levels:
+                D = self._M0
             else:
                 D = np.eye(m)
                 D[:m0, :m0] = self._M0
-            if self.rank:
-                D -= self._X @ self._Y
-            D.setflags(write=False)
+                self._correct(D)
+                D.setflags(write=False)
             self._dense_cache = D
         return self._dense_cache
 
@@ -280,7 +285,8 @@ class DefaultRepresentation:
         else:
             base = 0
         A = self._A
-        return int(base + self._X.nbytes + self._Y.nbytes + A.data.nbytes + A.indices.nbytes + A.indptr.nbytes)
+        levels = sum(MU.nbytes + C[0].nbytes + Vt.data.nbytes + Vt.indices.nbytes for MU, C, Vt in self._levels)
+        return int(base + levels + A.data.nbytes + A.indices.nbytes + A.indptr.nbytes)
 
     def dot(self, B: ArrayLike) -> np.ndarray:
         """``M B``, rows and columns of ``M`` over ``model.N`` in order.
@@ -384,11 +390,12 @@ class DefaultRepresentation:
         Notes
         -----
         The changed rows are found by comparing ``A' = diag(exp(-r'_N / T)) - P'_NN`` with
-        ``A`` row by row (bit for bit), in the old numbering extended by the new states; then
+        ``A`` row by row (bit for bit), in the old numbering extended by the new states (a
+        blocked cell changes the rows of its neighbours, not its own: see the class notes); then
         ``A' = A + U V^T`` with ``U`` the unit columns of the ``k`` changed rows and ``V^T``
         their differences, and ``M' = M - (M U) (I_k + V^T M U)^-1 (V^T M)``: ``k`` columns of
-        ``M`` (triangular solves with the sparse LU), ``V^T M`` (``nnz(V) |N|``) and a ``k x k``
-        solve. Dense or sparse, ``M'`` is kept in that factored form.
+        ``M`` (``k`` solves with the sparse LU), ``V^T M U`` and the LU of a ``k x k`` matrix.
+        Dense or sparse, ``M'`` is kept in that factored form.
         """
         t0 = time.perf_counter()
         if not isinstance(model, LMDP):
@@ -407,50 +414,50 @@ class DefaultRepresentation:
         slot_of_new[fresh] = m_old + np.arange(fresh.size)
         m = m_old + fresh.size
         live = slot_of_new[model.N]
-        A_N = _system(model)
+        A_N = _system(model).tocoo()
+        A_old = self._A if fresh.size == 0 else sp.block_diag((self._A, sp.identity(fresh.size)), format="csr")
+        # dead slots (removed states, states now terminal) keep their old rows: nothing enters them,
+        # so the live block of the inverse is the inverse of the live block (block triangular)
         dead = np.ones(m, dtype=bool)
         dead[live] = False
-        Ac = A_N.tocoo()
+        Ad = A_old[np.flatnonzero(dead)].tocoo()
         dslots = np.flatnonzero(dead)
-        A_new = sp.csr_matrix((np.r_[Ac.data, np.ones(dslots.size)],
-                               (np.r_[live[Ac.row], dslots], np.r_[live[Ac.col], dslots])), shape=(m, m))
-        A_old = self._A if fresh.size == 0 else sp.block_diag((self._A, sp.identity(fresh.size)), format="csr")
+        A_new = sp.csr_matrix((np.r_[A_N.data, Ad.data], (np.r_[live[A_N.row], dslots[Ad.row]],
+                                                          np.r_[live[A_N.col], Ad.col])), shape=(m, m))
         D = (A_new - A_old).tocsr()
         D.eliminate_zeros()
         changed = np.flatnonzero(np.diff(D.indptr))
         k = changed.size
-        if k == 0 and fresh.size == 0:
-            out = self._derived(model, A_new, live, self._X, self._Y, "unchanged", 0)
+        if k == 0:
+            out = self._derived(model, A_new, live, self._levels, "unchanged", 0)
             out.seconds = time.perf_counter() - t0
             return out
         if self.rank + k > self._max_rank:
             return self._rebuilt(model, f"rank {self.rank + k} > max_rank {self._max_rank}", t0)
-        # pad the slots added (identity rows, untouched by the corrections so far)
-        X = np.vstack([self._X, np.zeros((fresh.size, self.rank))]) if fresh.size else self._X
-        Y = np.hstack([self._Y, np.zeros((self.rank, fresh.size))]) if fresh.size else self._Y
-        grown = self._derived(model, A_old, live, X, Y, "", 0)  # the operator on m slots, before the change
+        if self._max_rank_arg is None and k > self._break_even:
+            return self._rebuilt(model, f"rank {k}: a new sparse LU is cheaper than {k} solves", t0)
+        grown = self._derived(model, A_old, live, self._levels, "", 0)  # on m slots, before the change
         Vt = D[changed]
-        MU = grown._columns(changed)  # (m, k)
-        VM = grown._rows_times(Vt)  # (k, m)
-        C = np.eye(k) + VM[:, changed]
+        MU = grown._columns(changed)  # (m, k): k columns of M (k solves with the LU)
+        C = np.eye(k) + np.asarray(Vt @ MU)  # the capacitance matrix I + V^T M U
         try:
-            cond = np.linalg.cond(C) if k else 1.0
+            cond = float(np.linalg.cond(C))
         except np.linalg.LinAlgError:
             cond = np.inf
         if not np.isfinite(cond) or cond > COND_LIMIT:
             return self._rebuilt(model, f"capacitance condition {cond:.3g}", t0)
-        W = np.linalg.solve(C, VM) if k else VM
-        out = self._derived(model, A_new, live, np.hstack([X, MU]), np.vstack([Y, W]), f"woodbury rank {k}", k)
+        level = (MU, sla.lu_factor(C, check_finite=False), Vt)
+        out = self._derived(model, A_new, live, self._levels + (level,), f"woodbury rank {k}", k)
         out.seconds = time.perf_counter() - t0
         return out
 
-    def _derived(self, model: LMDP, A: sp.csr_matrix, live: np.ndarray, X: np.ndarray, Y: np.ndarray, how: str,
+    def _derived(self, model: LMDP, A: sp.csr_matrix, live: np.ndarray, levels: tuple, how: str,
                  k: int) -> DefaultRepresentation:
         """A representation sharing this one's factorization, with other corrections."""
         out = object.__new__(DefaultRepresentation)
         out.__dict__.update(self.__dict__)
-        out.model, out._A, out._live, out._X, out._Y = model, A, live, X, Y
-        out.rank = X.shape[1]
+        out.model, out._A, out._live, out._levels = model, A, live, levels
+        out.rank = int(sum(lv[0].shape[1] for lv in levels))
         out.last_rank = k
         out.how = how
         out._dense_cache = None
