@@ -284,9 +284,12 @@ class Basis:
     entries : int
         Entries of ``log Z_N`` that are finite (``z > 0``): the basis's real size.
     seconds : float
-        Wall-clock time of the presolve.
+        Wall-clock time of the presolve (of the update, for a basis from :meth:`updated`).
     dask_workers : int or None
         The Dask workers that solved it, or None (solved on this machine).
+    recomputed : int or None
+        For a basis from :meth:`updated`: how many of its tasks were solved again (new tasks
+        included); None for a fresh presolve (and for a basis read from a file).
 
     Notes
     -----
@@ -307,6 +310,7 @@ class Basis:
     entries: int = 0
     seconds: float = 0.0
     dask_workers: Optional[int] = None
+    recomputed: Optional[int] = None
     _inputs: tuple = field(default=(), repr=False)  # what a basis kept on a cluster needs to recompute a block
 
     def __post_init__(self):
@@ -339,7 +343,7 @@ class Basis:
                 problem = f"NaN or +inf entries in {cols.size} basis tasks, first: {cols[:5].tolist()}"
         if problem is not None:
             raise ValueError(f"log_Z_N is not a basis of this model: {problem}")
-        for name in ("entries", "unconverged", "sweeps", "dask_workers"):
+        for name in ("entries", "unconverged", "sweeps", "dask_workers", "recomputed"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 0):
                 raise ValueError(f"{name} must be a count >= 0 (or None), got {v!r}")
@@ -388,6 +392,69 @@ class Basis:
 
             return compute(L)
         return L
+
+    def updated(self, model: LMDP, *, states: ArrayLike | None = None, workers: int | None = None) -> Basis:
+        """The basis of a changed model, solving again only the tasks whose desirability the change moves.
+
+        Parameters
+        ----------
+        model : LMDP
+            The changed model: rows of ``P`` or non-terminal rewards changed, states added or
+            removed, goals (terminal states) added or removed. Its terminal rewards are
+            ignored, as :func:`presolve` ignores them.
+        states : array_like of int, optional
+            ``states[i]``: the index in ``model`` of old state ``i``, or -1 where it was removed
+            (length ``self.model.n_states``); None: the same numbering (the state counts must
+            agree). States of ``model`` that no old state maps to are new.
+        workers : int, optional
+            Threads for the log-domain solves (as :func:`presolve`).
+
+        Returns
+        -------
+        Basis
+            Equal to ``presolve(model, self.strategy, Q_T=...)`` to the solver's tolerance, with
+            ``recomputed`` the tasks solved again and ``seconds`` the time of the update. The
+            tasks: for the identity basis, one per terminal state of ``model`` (a new goal is a
+            new column, a removed goal drops its column); for other ``Q_T``, the old tasks on
+            the terminals that remain (a task left with no terminal is dropped, a task that lost
+            one is solved again), then a unit task for each new terminal.
+
+        Raises
+        ------
+        ValueError
+            For bad ``states``, a changed model without terminal states, or a basis kept on a
+            Dask cluster (:meth:`gather` it first).
+        TypeError
+            For a model that is not an :class:`lmdp.LMDP`.
+
+        Notes
+        -----
+        Task ``k`` is solved again when its old support (the states with ``z_k > 0``; its
+        region, for a truncated basis) contains a state whose equation (3.1.20) changed, or
+        when a changed state reaches one of its terminals in the changed model (within the
+        radius, for ``Truncated(radius=)``). Otherwise its old column solves the changed
+        system exactly and is kept (see :mod:`lmdp._presolve._update`). On a connected map with
+        an exact basis every task reaches every state, so a change there moves every task but
+        the new ones are still just new columns; a truncated basis, or a map of separate
+        regions, moves only the tasks near the change. A margin-truncated basis
+        (``Truncated(margin=)``) depends on all tasks together and is presolved again.
+
+        Examples
+        --------
+        >>> import numpy as np, lmdp
+        >>> grid = lmdp.GridWorld.from_text("$...#...$\n....#....")
+        >>> basis = lmdp.presolve(grid.to_lmdp())
+        >>> cells = np.array(grid.cells, copy=True); cells[1, 7] = "#"  # block a cell on the right
+        >>> new = lmdp.GridWorld(cells)
+        >>> states = np.array([new.state_of(*grid.cell_of(s)) if grid.cell_of(s) != (1, 7) else -1
+        ...                    for s in range(grid.n_states)])
+        >>> up = basis.updated(new.to_lmdp(), states=states)
+        >>> up.recomputed, up.n_tasks  # the left goal's task does not see the change
+        (1, 2)
+        """
+        from ._presolve._update import updated_basis
+
+        return updated_basis(self, model, states, workers=workers)
 
     def gather(self) -> Basis:
         """A basis kept on a Dask cluster, brought into local memory (the same basis otherwise)."""

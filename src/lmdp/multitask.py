@@ -282,6 +282,37 @@ class MultitaskLMDP:
         self._scaled = self._composer = None
         return self
 
+    def update(self, model: LMDP, *, states: ArrayLike | None = None, workers: int | None = None) -> MultitaskLMDP:
+        """The multitask LMDP of a changed model: :meth:`lmdp.Basis.updated` of its basis.
+
+        Only the basis tasks whose desirability the change moves are solved again; a new goal
+        (terminal state) is a new basis column, a removed goal drops one. ``self`` is unchanged.
+
+        Parameters
+        ----------
+        model : LMDP
+            The changed model (rows of ``P``, non-terminal rewards, states or goals changed).
+        states : array_like of int, optional
+            ``states[i]``: the index in ``model`` of old state ``i``, or -1 where it was removed;
+            None: the same numbering.
+        workers : int, optional
+            Threads for the log-domain solves.
+
+        Returns
+        -------
+        MultitaskLMDP
+            On the updated basis; ``basis.recomputed`` says how many tasks were solved again.
+
+        Examples
+        --------
+        >>> import lmdp
+        >>> grid = lmdp.GridWorld.named("paper")
+        >>> mt = lmdp.MultitaskLMDP(lmdp.presolve(grid.to_lmdp()))
+        >>> mt.update(grid.to_lmdp()).basis.recomputed  # nothing changed: nothing solved
+        0
+        """
+        return MultitaskLMDP(self._require().updated(model, states=states, workers=workers))
+
     @property
     def is_truncated(self) -> bool:
         """Whether the basis was truncated (an :class:`lmdp.Truncated` strategy)."""

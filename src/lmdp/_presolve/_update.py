@@ -1,0 +1,192 @@
+"""A presolved basis brought up to date with a changed model (:meth:`lmdp.Basis.updated`): only
+the basis tasks whose desirability the change moves are solved again.
+
+Which tasks move. The change alters the equations of some states (:mod:`lmdp._changes`):
+``C_old`` in the old numbering (removed states, states that became terminal, non-terminal
+states with another row or reward) and ``C_new`` in the new one (added states, states that
+stopped being terminal, the same changed rows). Task ``k``'s old column still solves the new
+system unless (a) its old support (the states with ``z_k > 0``; its region, for a truncated
+basis) meets ``C_old``, or (b) some state of ``C_new`` reaches one of its sources (the states
+stepping into its terminals with ``q > 0``) in the new system, within ``radius`` hops for a
+``Truncated(radius=)`` basis. Otherwise every state whose equation changed has ``z_k = 0``
+before and after, paths to task ``k``'s terminals avoid the changed states, and the old column
+is the new one (the same numbers: the solve of the new model would repeat the old one). A
+margin truncation depends on all tasks together (``z_all``): such a basis is presolved again.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .. import _kernels
+from .._changes import compare
+from .._logspace import inverse_index
+from ..model import LMDP
+from .truncated import Truncated
+
+__all__ = ["updated_basis"]
+
+
+def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, workers: int | None = None):
+    """See :meth:`lmdp.Basis.updated`."""
+    from ..basis import Basis, SparseLogBasis, presolve_with
+
+    t0 = time.perf_counter()
+    if not isinstance(model, LMDP):
+        raise TypeError(f"model must be an lmdp.LMDP, got {type(model).__name__}")
+    if model.T.size == 0:
+        raise ValueError("a multitask basis needs terminal states: the changed model has none")
+    if basis.on_cluster:
+        raise ValueError("this basis is kept on a Dask cluster: gather() it first, then update it")
+    old = basis.model
+    ch = compare(old, model, states)
+    tol = 1e-10 if basis.tol is None else basis.tol
+    strategy = basis.strategy
+
+    # ---- the tasks of the changed model: old columns (src >= 0) and new ones (src = -1)
+    t_new_of_old = ch.new_of_old[old.T]
+    alive = t_new_of_old >= 0
+    alive[alive] &= model.terminal[t_new_of_old[alive]]
+    tpos = inverse_index(model.T, model.n_states)
+    old_row_of_new_T = np.full(model.T.size, -1, dtype=np.int64)
+    old_row_of_new_T[tpos[t_new_of_old[alive]]] = np.flatnonzero(alive)
+    moved_Q = np.zeros(0, dtype=bool)
+    if basis.Q_T is None:
+        src = old_row_of_new_T.copy()  # identity: task j is terminal T[j]
+        Q_new = None
+    else:
+        Q = basis.Q_T
+        rows = np.where(old_row_of_new_T >= 0, old_row_of_new_T, 0)
+        Q_kept = np.where((old_row_of_new_T >= 0)[:, None], Q[rows], 0.0)
+        keep_col = np.flatnonzero(np.any(Q_kept > 0, axis=0))
+        moved_Q = np.any(Q[~alive][:, keep_col] > 0, axis=0)  # weight on a terminal that is gone
+        fresh_T = np.flatnonzero(old_row_of_new_T < 0)
+        units = np.zeros((model.T.size, fresh_T.size))
+        units[fresh_T, np.arange(fresh_T.size)] = 1.0
+        Q_new = np.hstack([Q_kept[:, keep_col], units])
+        src = np.r_[keep_col, np.full(fresh_T.size, -1)].astype(np.int64)
+    K = src.size
+
+    if isinstance(strategy, Truncated) and strategy.margin is not None:
+        todo = np.arange(K)  # a margin truncation depends on every task at once
+    else:
+        todo = np.flatnonzero(_moved(basis, model, ch, src, Q_new, moved_Q, strategy))
+    if todo.size:
+        Q_sub = np.eye(model.T.size)[:, todo] if Q_new is None else Q_new[:, todo]
+        if todo.size == K and Q_new is None:
+            Q_sub = None
+        sub = presolve_with(model, strategy, Q_T=Q_sub, tol=tol, workers=workers)
+    else:
+        sub = None
+
+    # ---- assemble log Z_N over the new N and the new tasks
+    old_pos = inverse_index(old.N, old.n_states)
+    from_old = ch.old_of_new[model.N]
+    row_src = np.where(from_old >= 0, old_pos[np.maximum(from_old, 0)], -1)  # old row of each new row, or -1
+    kept = np.setdiff1d(np.flatnonzero(src >= 0), todo)
+    L = basis.log_Z_N
+    if isinstance(L, SparseLogBasis):
+        log_Z = _assemble_entries(L, sub, row_src, src, kept, todo, (model.N.size, K))
+    else:
+        log_Z = np.full((model.N.size, K), -np.inf)
+        have = np.flatnonzero(row_src >= 0)
+        if kept.size and have.size:
+            log_Z[np.ix_(have, kept)] = L[np.ix_(row_src[have], src[kept])]
+        if sub is not None:
+            log_Z[:, todo] = sub.toarray()
+        log_Z = np.ascontiguousarray(log_Z)
+    methods = {sub.method} if sub is not None else set()
+    if kept.size or sub is None:
+        methods.add(basis.method)
+    method = methods.pop() if len(methods) == 1 else "direct+stable"
+    unconverged = (sub.unconverged or 0) if sub is not None else 0
+    if not basis.converged:
+        unconverged += basis.unconverged or 1
+    entries = int(log_Z.nnz) if isinstance(log_Z, SparseLogBasis) else int(np.isfinite(log_Z).sum())
+    sweeps = max(basis.sweeps or 0, sub.sweeps or 0) if sub is not None else basis.sweeps
+    return Basis(model=model, log_Z_N=log_Z, Q_T=Q_new, strategy=strategy, method=method, tol=float(tol),
+                 converged=unconverged == 0, unconverged=int(unconverged), sweeps=sweeps, entries=entries,
+                 seconds=time.perf_counter() - t0, recomputed=int(todo.size))
+
+
+def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, strategy) -> np.ndarray:
+    """Mask over the new tasks: those to solve again (new ones included)."""
+    from ..basis import SparseLogBasis
+
+    old = basis.model
+    K = src.size
+    moved = src < 0
+    if moved_Q.size:
+        moved[: moved_Q.size] |= moved_Q
+    # (a) the old support meets a changed old state
+    old_pos = inverse_index(old.N, old.n_states)
+    rows = old_pos[np.flatnonzero(ch.changed_old & ~old.terminal)]
+    if rows.size:
+        L = basis.log_Z_N
+        if isinstance(L, SparseLogBasis):
+            at, _ = L._entries_of(rows)
+            touched = np.zeros(L.shape[1], dtype=bool)
+            touched[L.indices[at]] = True
+        else:
+            touched = np.isfinite(L[rows]).any(axis=0)
+        moved[src >= 0] |= touched[src[src >= 0]]
+    # (b) a changed new state reaches a task's sources in the new system (within the radius)
+    new_pos = inverse_index(model.N, model.n_states)
+    C = new_pos[np.flatnonzero(ch.changed_new & ~model.terminal)]
+    if C.size:
+        s = model.log_system
+        start = np.zeros(model.N.size, dtype=np.bool_)
+        start[C] = True
+        hops = -1
+        if isinstance(strategy, Truncated) and strategy.radius is not None:
+            hops = min(int(strategy.radius), model.N.size)
+        # along the forward edges i -> j: the structure itself passed as the "transpose"
+        _, dist = _kernels.reverse_bfs_t(s.indptr, s.indices, start, np.ones(model.N.size, np.bool_), hops)
+        e = model.terminal_edges
+        live = (e.logc > -np.inf) & (dist[e.rows] >= 0)
+        hit_T = np.zeros(model.T.size, dtype=bool)
+        hit_T[e.cols[live]] = True
+        if Q_new is None:
+            moved |= hit_T
+        else:
+            moved |= np.any(Q_new[hit_T] > 0, axis=0)
+    return moved
+
+
+def _assemble_entries(L, sub, row_src: np.ndarray, src: np.ndarray, kept: np.ndarray, todo: np.ndarray,
+                      shape: tuple[int, int]):
+    """The entries of the updated truncated basis: the kept tasks' old entries, renumbered, and
+    the tasks solved again."""
+    from ..basis import SparseLogBasis
+
+    col_of_old = np.full(L.shape[1], -1, dtype=np.int64)
+    col_of_old[src[kept]] = kept
+    new_row_of_old = np.full(L.shape[0], -1, dtype=np.int64)
+    have = np.flatnonzero(row_src >= 0)
+    new_row_of_old[row_src[have]] = have
+    r_old = L.rows()
+    c_new = col_of_old[L.indices]
+    r_new = new_row_of_old[r_old]
+    ok = (c_new >= 0) & (r_new >= 0)
+    rows, cols, vals = [r_new[ok]], [c_new[ok]], [L.data[ok]]
+    if sub is not None:
+        S = sub.log_Z_N
+        if isinstance(S, SparseLogBasis):
+            rows.append(S.rows())
+            cols.append(todo[S.indices])
+            vals.append(S.data)
+        else:
+            rr, cc = np.nonzero(np.isfinite(S))
+            rows.append(rr)
+            cols.append(todo[cc])
+            vals.append(S[rr, cc])
+    r, c, v = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    order = np.lexsort((c, r))
+    r, c, v = r[order], c[order], v[order]
+    indptr = np.zeros(shape[0] + 1, dtype=np.int64)
+    np.cumsum(np.bincount(r, minlength=shape[0]), out=indptr[1:])
+    return SparseLogBasis(indptr, c.astype(np.int32 if shape[1] < 2**31 else np.int64), v.astype(np.float64), shape)
+
