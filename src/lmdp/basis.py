@@ -394,7 +394,7 @@ class Basis:
         return L
 
     def updated(self, model: LMDP, *, states: ArrayLike | None = None, workers: int | None = None) -> Basis:
-        """The basis of a changed model, solving again only the tasks whose desirability the change moves.
+        r"""The basis of a changed model, solving again only the tasks whose desirability the change moves.
 
         Parameters
         ----------
