@@ -180,7 +180,7 @@ def test_dynamics_match_cell_by_cell_reference(rows, stay_weight):
 
 
 @pytest.mark.parametrize(
-    "name", ["paper", "corridor", "rooms4", "tiny"],
+    "name", ["paper", "corridor", "detour", "rooms4", "tiny"],
 )
 def test_builtin_rows_sum_to_one_and_terminals_absorb(name):
     g = GridWorld.named(name)
@@ -521,12 +521,12 @@ def test_unknown_parameter():
 
 
 def test_named_unknown_lists_the_maps():
-    with pytest.raises(ValueError, match="corridor, paper, rooms4, tiny"):
+    with pytest.raises(ValueError, match="corridor, detour, paper, rooms4, tiny"):
         GridWorld.named("nope")
 
 
 def test_names():
-    assert GridWorld.names() == ["corridor", "paper", "rooms4", "tiny"]
+    assert GridWorld.names() == ["corridor", "detour", "paper", "rooms4", "tiny"]
 
 
 def test_open_grid():

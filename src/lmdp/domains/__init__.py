@@ -5,7 +5,7 @@ decision problem (:mod:`.gridworld`) and Taxi (:mod:`.taxi`).
 """
 
 from .gridworld import ACTIONS, GridWorld
-from .maps import LEGEND, Map, MapError
+from .maps import LEGEND, GridChange, Map, MapError
 from .taxi import Taxi
 
-__all__ = ["ACTIONS", "GridWorld", "LEGEND", "Map", "MapError", "Taxi"]
+__all__ = ["ACTIONS", "GridChange", "GridWorld", "LEGEND", "Map", "MapError", "Taxi"]

@@ -35,9 +35,9 @@ from ..mdp import MDP
 from ..model import LMDP
 from . import generators
 from ._checks import number as _number
-from .maps import GOAL, HOLE, LEGEND, OBSTACLE, START, SUBTASK, Map, MapError, names
+from .maps import GOAL, HOLE, LEGEND, OBSTACLE, START, SUBTASK, GridChange, Map, MapError, names
 
-__all__ = ["ACTIONS", "GridWorld"]  # LEGEND and MapError are importable here too (defined in .maps)
+__all__ = ["ACTIONS", "GridChange", "GridWorld"]  # LEGEND and MapError are importable here too (defined in .maps)
 
 #: The MDP actions of :meth:`GridWorld.to_mdp`, in order (essay chapter 5).
 ACTIONS = ("up", "down", "left", "right", "stay")
@@ -116,7 +116,8 @@ class GridWorld:
         if isinstance(cells, Map):
             m = cells
             if comments is not None or source is not None:
-                m = Map(m.cells, m.comments if comments is None else comments, m.source if source is None else source)
+                m = Map(m.cells, m.comments if comments is None else comments, m.source if source is None else source,
+                        schedule=m.schedule)
         else:
             m = Map(cells, () if comments is None else comments, "<array>" if source is None else source)
         self._map = m
@@ -205,7 +206,7 @@ class GridWorld:
         Examples
         --------
         >>> GridWorld.names()
-        ['corridor', 'paper', 'rooms4', 'tiny']
+        ['corridor', 'detour', 'paper', 'rooms4', 'tiny']
         """
         return names()
 
@@ -549,6 +550,157 @@ class GridWorld:
             raise ValueError(f"state {s} is out of range [0, {self.n_states})")
         r, c = divmod(int(self._cell_index[s]), self.shape[1])
         return r, c
+
+    # ------------------------------------------------------------------ changes
+    @property
+    def schedule(self) -> tuple[tuple[int, GridChange], ...]:
+        """The map's scheduled changes, ``(step, change)`` pairs with increasing steps (empty for most maps)."""
+        return self._map.schedule
+
+    def _params(self) -> dict:
+        return {k: getattr(self, k) for k in ("step_reward", "goal_reward", "hole_reward", "stay_weight",
+                                              "temperature")}
+
+    def apply(self, change: GridChange) -> GridWorld:
+        """A new grid world: this one with ``change`` made, the same parameters (this one is unchanged).
+
+        Parameters
+        ----------
+        change : GridChange
+            What the cells become.
+
+        Returns
+        -------
+        GridWorld
+            Its states are numbered afresh, in row-major order of its non-obstacle cells (see
+            Notes); :meth:`state_map` maps this grid's states onto them. It has no schedule.
+
+        Raises
+        ------
+        ValueError
+            For a cell outside the grid, a change that leaves no goal, or one that makes the
+            start ``X`` a wall, goal, hole or subtask state without moving it (``start=``).
+        TypeError
+            For a ``change`` that is not a :class:`~lmdp.domains.GridChange`.
+
+        Notes
+        -----
+        States are always the non-obstacle cells in row-major order, so blocking a cell
+        removes its state and every later state's index drops by one; freeing an obstacle
+        adds a state and every later index rises by one; turning a free cell into a goal or a
+        hole (or back) keeps every index. ``state_of`` and ``cell_of`` of the new grid follow
+        its own numbering.
+
+        Examples
+        --------
+        >>> g = GridWorld.from_text("X..\\n...\\n..$")
+        >>> g2 = g.apply(GridChange(block=[(0, 1)]))
+        >>> g.n_states, g2.n_states, g2.state_of(0, 2), g.state_map(g2).tolist()
+        (9, 8, 1, [0, -1, 1, 2, 3, 4, 5, 6, 7])
+        """
+        return GridWorld(self._map.apply(change), **self._params())
+
+    def edit(self, *, block: Sequence[tuple[int, int]] = (), free: Sequence[tuple[int, int]] = (),
+             goal: Sequence[tuple[int, int]] = (), hole: Sequence[tuple[int, int]] = (),
+             subtask: Sequence[tuple[int, int]] = (), start: tuple[int, int] | None = None) -> GridWorld:
+        """A new grid world with some cells changed: ``apply(GridChange(block=..., ...))``.
+
+        Parameters
+        ----------
+        block : sequence of (int, int), optional
+            Cells that become obstacles ``#``.
+        free : sequence of (int, int), optional
+            Cells that become free ``.`` (a freed goal or hole is removed; the start stays ``X``).
+        goal : sequence of (int, int), optional
+            Cells that become goals ``$``.
+        hole : sequence of (int, int), optional
+            Cells that become holes ``O``.
+        subtask : sequence of (int, int), optional
+            Cells that become subtask states ``S``.
+        start : (int, int), optional
+            Where the start ``X`` moves (the old one becomes ``.``).
+
+        Returns
+        -------
+        GridWorld
+            As :meth:`apply`.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`apply`, and for a cell named twice.
+        TypeError
+            For a cell that is not a pair of integers.
+
+        Examples
+        --------
+        >>> print(GridWorld.from_text("X..\\n..$").edit(block=[(0, 1)], hole=[(1, 1)]))
+        X#.
+        .O$
+        """
+        return self.apply(GridChange(block=block, free=free, goal=goal, hole=hole, subtask=subtask, start=start))
+
+    def state_map(self, new: GridWorld) -> np.ndarray:
+        """Where each state of this grid is in another grid of the same shape: the same cell's state, or -1.
+
+        The interface between a change of the map and the solvers: ``lmdp.resolve`` and the
+        learners carry values and tables over from this grid's states to ``new``'s with it.
+
+        Parameters
+        ----------
+        new : GridWorld
+            A grid of the same shape (e.g. ``self.apply(change)``).
+
+        Returns
+        -------
+        ndarray of int64, shape (self.n_states,)
+            Entry ``i`` is ``new.state_of(*self.cell_of(i))``, or -1 where that cell is an
+            obstacle in ``new``. States of ``new`` that no entry names are new states (freed
+            cells).
+
+        Raises
+        ------
+        ValueError
+            For grids of different shapes.
+        TypeError
+            For a ``new`` that is not a GridWorld.
+
+        Examples
+        --------
+        >>> g = GridWorld.from_text("X.#\\n..$")
+        >>> g.state_map(g.edit(block=[(0, 1)], free=[(0, 2)])).tolist()
+        [0, -1, 2, 3, 4]
+        """
+        if not isinstance(new, GridWorld):
+            raise TypeError(f"new must be a GridWorld, got {type(new).__name__}")
+        if new.shape != self.shape:
+            raise ValueError(f"grids of different shapes: {self.shape} and {new.shape}")
+        return new._state_index.ravel()[self._cell_index].astype(np.int64)
+
+    def at_step(self, step: int) -> GridWorld:
+        """The grid world after its scheduled changes of steps ``<= step`` (without a schedule).
+
+        Parameters
+        ----------
+        step : int
+            Steps taken, ``>= 0``; 0 is the map as drawn (without its schedule).
+
+        Returns
+        -------
+        GridWorld
+
+        Raises
+        ------
+        ValueError
+            For a negative step.
+
+        Examples
+        --------
+        >>> g = GridWorld.named("detour")
+        >>> [t for t, _ in g.schedule], g.at_step(0).n_states - g.at_step(g.schedule[-1][0]).n_states
+        ([5], 1)
+        """
+        return GridWorld(self._map.at_step(step), **self._params())
 
     # ------------------------------------------------------------------ the LMDP
     def to_lmdp(self) -> LMDP:
