@@ -1,14 +1,16 @@
-"""Gymnasium environments: the chapter-5 grid world (MDP actions) and LMDPs with concurrent actions.
+"""Gymnasium environments: the chapter-5 grid world (MDP actions), LMDPs with concurrent actions, and a
+grid world that changes while the agent walks it.
 
 Importing this module registers, in the ``lmdp`` namespace:
 
-=========================  ====================================================  =================
-id                         environment                                           max_episode_steps
-=========================  ====================================================  =================
-``lmdp/GridWorld-v0``      :class:`GridWorldEnv`, ``map="paper"``                500
-``lmdp/GridWorldLMDP-v0``  :class:`GridWorldLMDPEnv`, ``map="paper"``            500
-``lmdp/LMDP-v0``           :class:`LMDPEnv` (pass ``model=``)                    none
-=========================  ====================================================  =================
+==============================  ====================================================  =================
+id                              environment                                           max_episode_steps
+==============================  ====================================================  =================
+``lmdp/GridWorld-v0``           :class:`GridWorldEnv`, ``map="paper"``                500
+``lmdp/GridWorldLMDP-v0``       :class:`GridWorldLMDPEnv`, ``map="paper"``            500
+``lmdp/LMDP-v0``                :class:`LMDPEnv` (pass ``model=``)                    none
+``lmdp/DynamicGridWorld-v0``    :class:`DynamicGridWorldEnv`, ``map="detour"``        500
+==============================  ====================================================  =================
 
 ``gymnasium.make("lmdp.envs:lmdp/GridWorld-v0")`` imports this module itself. gymnasium
 (1.x has no plugin entry points) is an optional dependency: ``pip install lmdp[gym]``;
@@ -33,17 +35,19 @@ except ImportError as exc:  # pragma: no cover - exercised in a subprocess by th
     ) from exc
 
 from .concurrent import GridWorldLMDPEnv, LMDPEnv
+from .dynamic import DynamicGridWorldEnv
 from .gridworld import GridWorldEnv, InvalidActionError
 
-__all__ = ["GridWorldEnv", "GridWorldLMDPEnv", "InvalidActionError", "LMDPEnv", "ENV_IDS"]
+__all__ = ["DynamicGridWorldEnv", "GridWorldEnv", "GridWorldLMDPEnv", "InvalidActionError", "LMDPEnv", "ENV_IDS"]
 
 #: The ids this module registers.
-ENV_IDS = ("lmdp/GridWorld-v0", "lmdp/GridWorldLMDP-v0", "lmdp/LMDP-v0")
+ENV_IDS = ("lmdp/GridWorld-v0", "lmdp/GridWorldLMDP-v0", "lmdp/LMDP-v0", "lmdp/DynamicGridWorld-v0")
 
 _SPECS = (
     ("lmdp/GridWorld-v0", "lmdp.envs.gridworld:GridWorldEnv", 500, {"map": "paper"}),
     ("lmdp/GridWorldLMDP-v0", "lmdp.envs.concurrent:GridWorldLMDPEnv", 500, {"map": "paper"}),
     ("lmdp/LMDP-v0", "lmdp.envs.concurrent:LMDPEnv", None, {}),
+    ("lmdp/DynamicGridWorld-v0", "lmdp.envs.dynamic:DynamicGridWorldEnv", 500, {"map": "detour"}),
 )
 
 
