@@ -20,12 +20,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import gymnasium as gym
 import numpy as np
 
 from .._replan import replan
 from .._validate import RngLike, check_number, resolve_rng
 from ..domains.gridworld import GridWorld
 from ..learning.qlearning import q_update
+from .dynamic import DynamicGridWorldEnv
 
 __all__ = ["Episode", "LMDPAgent", "QLearningAgent", "ZLearningAgent", "action_towards", "run_episode"]
 
@@ -109,14 +111,15 @@ class LMDPAgent:
         self._solution = None
         self._hierarchy = None
         self._path: list[int] = []
-        self._plans: dict[int, tuple] = {}  # the last few maps planned, for episodes that go back to one
+        self._plans: dict[tuple, tuple] = {}  # the last few maps planned, for episodes that go back to one
 
     def _plan(self, grid: GridWorld) -> None:
         import time
 
-        cached = self._plans.get(id(grid))
-        if cached is not None and cached[0] is grid:  # back on a map planned before (a new episode)
-            _, self._solution, self._hierarchy = cached
+        key = (grid.shape, grid.cells.tobytes(), tuple(grid._params().values()))
+        cached = self._plans.get(key)
+        if cached is not None:  # back on a map planned before (a new episode on it)
+            self._solution, self._hierarchy = cached
             self._grid, self._path = grid, []
             return
         t0 = time.perf_counter()
@@ -132,9 +135,9 @@ class LMDPAgent:
         self.plan_seconds += time.perf_counter() - t0
         if len(self._plans) >= 4:
             self._plans.pop(next(iter(self._plans)))
-        self._plans[id(grid)] = (grid, self._solution, self._hierarchy)
+        self._plans[key] = (self._solution, self._hierarchy)
 
-    def begin(self, env) -> None:
+    def begin(self, env: DynamicGridWorldEnv) -> None:
         """Start an episode on ``env`` (its unwrapped :class:`~lmdp.envs.DynamicGridWorldEnv`).
 
         Parameters
@@ -230,7 +233,7 @@ class QLearningAgent:
         self.rng = resolve_rng(rng, where="QLearningAgent")
         self._episodes = 0
 
-    def begin(self, env) -> None:
+    def begin(self, env: DynamicGridWorldEnv) -> None:
         """Start an episode (epsilon decays once per episode after the first).
 
         Parameters
@@ -320,7 +323,7 @@ class ZLearningAgent:
                 self._log_q = m.rewards / m.temperature
         return self._grid
 
-    def begin(self, env) -> None:
+    def begin(self, env: DynamicGridWorldEnv) -> None:
         """Start an episode on ``env``.
 
         Parameters
@@ -415,7 +418,7 @@ class Episode:
     grids: list = field(default_factory=list, repr=False)
 
 
-def run_episode(env, agent, *, learn: bool = True, explore: bool = True, seed: int | None = None,
+def run_episode(env: gym.Env, agent: LMDPAgent | QLearningAgent | ZLearningAgent, *, learn: bool = True, explore: bool = True, seed: int | None = None,
                 options: dict | None = None, max_steps: int | None = None) -> Episode:
     """Run one episode of ``agent`` on ``env`` (a :class:`~lmdp.envs.DynamicGridWorldEnv`, wrapped or not).
 

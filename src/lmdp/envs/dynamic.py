@@ -80,12 +80,15 @@ class DynamicGridWorldEnv(GridFrames, gym.Env):
     ``clock="total"`` the steps are counted over the environment's life (across resets,
     from its construction) and a change, once made, stays. A part of a change that would
     make the agent's own cell a wall, a hole or a goal waits until the agent has left that
-    cell. :meth:`apply` changes the map now and for every later episode.
+    cell. :meth:`apply` changes the map now and for every later episode. With
+    ``clock="total"`` two episodes from the same seed can differ (the world does not start
+    over), by design.
 
     ## Information
 
     ``info["position"]``: the agent's ``(row, col)``; ``info["prob"]``: the probability of
-    the transition taken (1 after ``reset``); ``info["step"]``: the schedule clock;
+    the transition taken (1 after ``reset``); ``info["step"]``: the steps of this episode (the
+    schedule's clock is :attr:`steps`);
     ``info["changed"]``: whether the map changed after this step (or at this reset);
     ``info["n_states"]``: the number of states of the map as it is now.
 
@@ -180,6 +183,7 @@ class DynamicGridWorldEnv(GridFrames, gym.Env):
         if self._start_cell is not None:
             self._check_start(self._start_cell, "start")
         self._clock = 0
+        self._episode_steps = 0
         self._state: int | None = None
         self.last_action: int | None = None
 
@@ -234,6 +238,11 @@ class DynamicGridWorldEnv(GridFrames, gym.Env):
     def cell(self) -> tuple[int, int] | None:
         """The agent's ``(row, col)`` (None before the first :meth:`reset`)."""
         return None if self._state is None else self.grid.cell_of(self._state)
+
+    @property
+    def steps(self) -> int:
+        """The schedule's clock: steps of this episode (``clock="episode"``) or of the environment's life."""
+        return self._clock
 
     @property
     def schedule(self) -> tuple[tuple[int, GridChange], ...]:
@@ -323,6 +332,7 @@ class DynamicGridWorldEnv(GridFrames, gym.Env):
             s = int(starts[self.np_random.integers(starts.size)])
         self._state = int(s)
         self.last_action = None
+        self._episode_steps = 0
         return int(self._cells[s]), self._info(1.0, changed)
 
     def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
@@ -361,6 +371,7 @@ class DynamicGridWorldEnv(GridFrames, gym.Env):
         self.last_action = a
         terminated = bool(self._terminal[s])
         self._clock += 1
+        self._episode_steps += 1
         changed = False
         if not terminated:
             new = self._timeline.advance(self._clock, self.grid.cell_of(s))
@@ -386,5 +397,5 @@ class DynamicGridWorldEnv(GridFrames, gym.Env):
         return self._frame()
 
     def _info(self, prob: float, changed: bool) -> dict:
-        return {"position": self.grid.cell_of(self._state), "prob": prob, "step": self._clock,
+        return {"position": self.grid.cell_of(self._state), "prob": prob, "step": self._episode_steps,
                 "changed": bool(changed), "n_states": self.grid.n_states}
