@@ -280,9 +280,13 @@ def _cmd_paper(args) -> int:
 def _cmd_run(args) -> int:
     if args.agent != "hlmdp" and (args.workers is not None or args.scheduler is not None):
         raise ValueError("--workers and --scheduler apply to --agent hlmdp (its presolve) only")
+    if args.out is not None:
+        _check_figure_out(args.out)
     grid = load_grid(args.map, **_grid_params(args))
     if grid.start is None:
         raise ValueError(f"{args.map}: the map has no start cell 'X'")
+    if grid.schedule or args.out is not None:
+        return _run_changing(args, grid)
     rewards = grid.to_lmdp().rewards
     events = None
     if args.agent == "lmdp":
@@ -310,6 +314,151 @@ def _cmd_run(args) -> int:
     print(f"{args.agent}: {len(path) - 1} steps, return {float(np.sum(rewards[path])):.6g}, "
           f"{'reaches the goal' if reached else 'does not reach the goal'}{extra}")
     return 0
+
+
+def _check_figure_out(out) -> None:
+    """``--out`` names a figure file this command can write (and matplotlib is there)."""
+    from pathlib import Path
+
+    path = Path(out)
+    if path.suffix.lower() not in PLOT_FORMATS:
+        what = repr(path.suffix) if path.suffix else "(no suffix)"
+        raise ValueError(f"--out {out}: unsupported figure format {what}; use {', '.join(PLOT_FORMATS)}")
+    check_destination(path)
+    try:
+        _use_agg()
+        from . import plot
+
+        plot._plt()
+    except ImportError:
+        raise ValueError("--out draws a figure and needs matplotlib: pip install lmdp[plot]") from None
+
+
+class _Walker:
+    """One agent of ``lmdp run`` on a map that changes: walks up to ``k`` steps, re-plans after a change."""
+
+    def __init__(self, args, grid: GridWorld, client) -> None:
+        self.args, self.client = args, client
+        self.rng = np.random.default_rng(args.seed)
+        self.seconds = 0.0
+        self._plan(None, None, grid)
+
+    def _plan(self, old: GridWorld | None, states: np.ndarray | None, grid: GridWorld) -> None:
+        import time
+
+        from ._replan import replan
+
+        t0 = time.perf_counter()
+        agent = self.args.agent
+        if agent == "lmdp":
+            self.solution = replan(getattr(self, "solution", None), old, grid)
+        elif agent == "hlmdp":
+            from .hierarchy import HierarchicalLMDP
+
+            self.h = HierarchicalLMDP.from_grid(grid).presolve(client=self.client)  # presolved again, whole
+        else:
+            from .learning.qlearning import q_learning
+
+            Q0 = None
+            if old is not None:  # the table so far, its rows moved to the new numbering (new cells: 0)
+                Q0 = np.zeros((grid.n_states, self.Q.shape[1]))
+                kept = states >= 0
+                Q0[states[kept]] = self.Q[kept]
+            start = grid.start if old is None else int(states[self.state])  # where it stands, renumbered
+            res = q_learning(grid.to_mdp(), start=start, episodes=self.args.episodes, Q0=Q0,
+                             rng=int(self.rng.integers(2**63)))
+            self.Q, self.mdp = res.Q, grid.to_mdp()
+        self.grid = grid
+        self.seconds += time.perf_counter() - t0
+
+    def replan(self, new: GridWorld, states: np.ndarray, state: int) -> None:
+        """Plan for ``new``; ``states`` maps the old states onto it, the agent stands on old ``state``."""
+        self.state = state
+        self._plan(self.grid, states, new)
+
+    def walk(self, state: int, k: int) -> np.ndarray:
+        """States visited from ``state`` in at most ``k`` steps (fewer at a terminal state)."""
+        agent = self.args.agent
+        if agent == "lmdp":
+            return self.solution.sample(state, rng=self.rng, max_steps=k)
+        if agent == "hlmdp":
+            run = self.h.run(start=state, rng=self.rng, max_steps=k)
+            self.unreachable = run.outcome == "unreachable"
+            return run.trajectory
+        # q: the greedy action and its most likely successor, k times
+        st = self.mdp.P_stack
+        A = self.Q.shape[1]
+        path = [state]
+        for _ in range(k):
+            s = path[-1]
+            if self.mdp.terminal[s]:
+                break
+            row = s * A + int(np.argmax(self.Q[s]))
+            lo, hi = st.indptr[row], st.indptr[row + 1]
+            path.append(int(st.indices[lo + int(np.argmax(st.data[lo:hi]))]))
+        return np.asarray(path, dtype=np.int64)
+
+
+def _run_changing(args, grid: GridWorld) -> int:
+    """``lmdp run`` on a map with a schedule: walk, and re-plan at each change (``_replan``)."""
+    from .distributed import cluster
+    from .domains._timeline import Timeline
+    from .domains.maps import GridChange
+
+    timeline = Timeline(grid.at_step(0), grid.schedule)
+    g = timeline.grid
+    segments: list[tuple] = []
+    with cluster(args.workers, args.scheduler) if args.agent == "hlmdp" else _nullcontext() as client:
+        walker = _Walker(args, g, client)
+        state, t, path = int(g.start), 0, [int(g.start)]
+        while t < args.max_steps and not g.to_lmdp().terminal[state]:
+            nxt = timeline.next_step
+            k = args.max_steps - t if nxt is None else min(max(nxt - t, 1), args.max_steps - t)
+            if timeline.pending:
+                k = 1
+            seg = walker.walk(state, k)
+            path += [int(x) for x in seg[1:]]
+            t += len(seg) - 1
+            state = int(seg[-1])
+            if len(seg) - 1 < k or (nxt is None and not timeline.pending):
+                break  # at a terminal state, stopped (no goal reachable), or no change to come
+            new = timeline.advance(t, g.cell_of(state))
+            if new is not None:
+                states = g.state_map(new)
+                segments.append((g, path, t))
+                walker.replan(new, states, state)
+                g, state, path = new, int(states[state]), [int(states[state])]
+    segments.append((g, path, t))
+    total = 0.0
+    for k, (sg, sp_, _) in enumerate(segments):
+        r = sg.to_lmdp().rewards[np.asarray(sp_, dtype=np.int64)]
+        total += float(np.sum(r if k == 0 else r[1:]))
+        head = "the map as drawn" if k == 0 else f"after the change at step {segments[k - 1][2]}: " + ", ".join(
+            f"{rc[0]},{rc[1]} -> {ch}" for *rc, ch in GridChange.between(segments[k - 1][0], sg).edits)
+        print(f"[{head}]")
+        print(sg.render(path=sp_))
+    reached = bool(g.cells[g.cell_of(state)] == "$")
+    n_changes = len(segments) - 1
+    print(f"{args.agent}: {t} steps, return {total:.6g}, {'reaches the goal' if reached else 'does not reach the goal'}"
+          f", {n_changes} change{'s' if n_changes != 1 else ''} of the map, re-planned {n_changes} "
+          f"time{'s' if n_changes != 1 else ''} ({walker.seconds:.3g} s planning in all)")
+    if args.out is not None:
+        from . import plot
+
+        name = grid.title.split(":")[0] if grid.title else args.map
+        ax = plot.plot_detour([(sg, sp_) for sg, sp_, _ in segments],
+                              title=f"{args.agent} on {name}: re-planning when the map changes")
+        plot.save(ax, args.out)
+        print(args.out)
+    return 0
+
+
+class _nullcontext:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc):
+        return False
 
 
 def _cmd_basis(args) -> int:
@@ -563,10 +712,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     ru = command("run", "map", "seed", "temperature", "scale_out", help="sample and draw one episode of an agent",
                  description="Sample one episode of the LMDP policy, of the hierarchical LMDP "
-                             "(Algorithm 3) or of Q-learning's greedy path, and draw it on the map.")
+                             "(Algorithm 3) or of Q-learning's greedy path, and draw it on the map. On a map "
+                             "with a schedule of changes ('@ STEP: ROW,COL -> CHAR' lines, e.g. the built-in "
+                             "detour) the agent re-plans after each change: lmdp solves the changed map again, "
+                             "hlmdp presolves its hierarchy again, q keeps learning (--episodes more episodes "
+                             "from where it stands, from its table so far); the walk is drawn on each map.")
     ru.add_argument("--agent", choices=("lmdp", "hlmdp", "q"), default="lmdp", help="default: lmdp")
     ru.add_argument("--episodes", type=_count(1, 10**8), default=2500, help="Q-learning episodes (default: 2500)")
     ru.add_argument("--max-steps", type=_count(0, 10**12), default=10_000, help="longest episode (default: 10000)")
+    ru.add_argument("--out", default=None, metavar="FILE",
+                    help="also draw the walk, each stretch between two changes of the map in its own colour "
+                         "(a detour figure): .png, .pdf or .svg (needs matplotlib)")
     ru.set_defaults(func=_cmd_run)
 
     ba = command("basis", "map", "temperature", "json", "quiet", "scale_out",

@@ -10,8 +10,9 @@ Chapter 5's figures: :func:`plot_map` (Figure 5.1), :func:`plot_learning_curves`
 :func:`plot_convergence_traces` (Figure 5.6, with the predicted rate), :func:`plot_throughput`
 (Figure 2.4). Paper-style figures (6 x 4.5 in at 150 dpi, or sized to the grid, with labelled
 axes, colour bars and legends): :func:`plot_value` (value or desirability heatmap),
-:func:`plot_policy` (flow arrows), :func:`plot_trajectories` and :func:`plot_hierarchy`
-(subtask states per layer and the edges of the layer above). The command
+:func:`plot_policy` (flow arrows), :func:`plot_trajectories`, :func:`plot_hierarchy`
+(subtask states per layer and the edges of the layer above) and :func:`plot_detour` (a walk
+through a map that changes on the way: Tolman's detour). The command
 ``lmdp plot KIND MAP_OR_NAME --out FILE`` draws each of them.
 
 The first generation of the curve figures, ``plot_learning_curve`` and ``plot_convergence``,
@@ -702,6 +703,104 @@ def plot_trajectories(grid: GridWorld, paths: Sequence[Sequence[int]], *, labels
     handles += _map_handles(grid)
     ax.legend(handles=handles, loc="center left", bbox_to_anchor=(1.02, 0.5), frameon=False, fontsize=8)
     ax.set_title(title if title is not None else f"{K} sampled trajector{'y' if K == 1 else 'ies'}", fontsize=10)
+    return ax
+
+
+def plot_detour(segments: Sequence[tuple[GridWorld, Sequence[int]]], *, ax: Axes | None = None,
+                title: str | None = None, labels: Sequence[str] | None = None, spread: float = 0.3) -> Axes:
+    """A walk through a changing map (Tolman's detour): each stretch between two changes in its
+    own colour, over the map as it is at the end, the changed cells marked.
+
+    Parameters
+    ----------
+    segments : sequence of (GridWorld, sequence of int)
+        The map of each stretch and the states visited on it, in that map's own numbering
+        (a change renumbers the states, :meth:`lmdp.GridWorld.state_map`); the first state
+        of a stretch is the last of the one before. ``lmdp run MAP --out FILE`` draws its
+        walk with this.
+    ax : matplotlib.axes.Axes, optional
+    title : str, optional
+    labels : sequence of str, optional
+        One per stretch; default ``"before the change"`` / ``"after change k"``. Each legend
+        entry adds the number of steps.
+    spread : float
+        Stretch ``k`` of ``K`` is shifted by up to ``spread / 2`` of a cell so that a stretch
+        that walks back along the one before stays visible (default 0.3; 0: none).
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+        The final map, one line per stretch, a star where the agent re-planned, the cells
+        that changed outlined in red, and the legend.
+
+    Raises
+    ------
+    ValueError
+        For no stretches, maps of different shapes, a state out of range or a wrong number
+        of labels.
+
+    Examples
+    --------
+    >>> import lmdp
+    >>> from lmdp import plot
+    >>> g = lmdp.GridWorld.named("detour")
+    >>> g2 = g.at_step(5)
+    >>> before = [g.state_of(7 - k, 3) for k in range(6)]
+    >>> after = [g2.state_of(*cell) for cell in [(2, 3), (3, 3), (4, 3)]]
+    >>> ax = plot.plot_detour([(g, before), (g2, after)])
+    >>> [t.get_text() for t in ax.get_legend().get_texts()][:2]
+    ['before the change: 5 steps', 'after the change at step 5: 2 steps']
+    >>> plot.close(ax)
+    """
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch, Rectangle
+
+    from .domains.maps import GridChange
+
+    segments = [(g, np.asarray(p, dtype=np.int64).ravel()) for g, p in segments]
+    if not segments:
+        raise ValueError("segments must hold at least one stretch of the walk")
+    shape = segments[0][0].shape
+    if any(g.shape != shape for g, _ in segments):
+        raise ValueError("the maps of a walk must all have one shape")
+    for k, (g, p) in enumerate(segments):
+        if p.size and (p.min() < 0 or p.max() >= g.n_states):
+            raise ValueError(f"stretch {k}: states must be in [0, {g.n_states})")
+    steps_at = np.cumsum([0] + [max(p.size - 1, 0) for _, p in segments])
+    if labels is None:
+        labels = ["before the change" if len(segments) == 2 else "before any change"] if len(segments) > 1 else ["walk"]
+        labels += [f"after the change at step {steps_at[k]}" if len(segments) == 2 else
+                   f"after change {k} (step {steps_at[k]})" for k in range(1, len(segments))]
+    labels = list(labels)
+    if len(labels) != len(segments):
+        raise ValueError(f"{len(labels)} labels for {len(segments)} stretches")
+    final = segments[-1][0]
+    width, height = _grid_figsize(final)
+    ax = _paper_axes(ax, (width, height + 1.2))  # room for the legend under the map
+    _draw_map(ax, final)
+    handles = []
+    K = len(segments)
+    offsets = np.linspace(-spread / 2, spread / 2, K) if K > 1 else np.zeros(1)
+    for k, ((g, p), lab) in enumerate(zip(segments, labels)):
+        rc = _state_cells(g)[p].astype(float) + offsets[k]
+        colour = _LINE_COLORS[k % len(_LINE_COLORS)]
+        (line,) = ax.plot(rc[:, 1], rc[:, 0], color=colour, linewidth=2.0, alpha=0.85, zorder=3 + k * 0.01,
+                          solid_capstyle="round", label=f"{lab}: {max(p.size - 1, 0)} steps")
+        handles.append(line)
+        if k and p.size:
+            ax.plot(rc[0, 1], rc[0, 0], marker="*", markersize=13, color=colour, markeredgecolor="black",
+                    markeredgewidth=0.6, zorder=5)
+    for (a, _), (b, _) in zip(segments, segments[1:]):
+        for r, c in GridChange.between(a, b).cells:
+            ax.add_patch(Rectangle((c - 0.5, r - 0.5), 1, 1, fill=False, edgecolor="#e00000", linewidth=2.2, zorder=4))
+    if len(segments) > 1:
+        handles.append(Line2D([], [], color="#444444", marker="*", linestyle="none", markersize=11,
+                              markeredgecolor="black", label="re-planned here"))
+        handles.append(Patch(facecolor="none", edgecolor="#e00000", linewidth=2.0, label="changed cell"))
+    handles += _map_handles(final)
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False, fontsize=8, ncol=2)
+    total = int(steps_at[-1])
+    ax.set_title(title if title is not None else f"A walk of {total} steps through a changing map", fontsize=10)
     return ax
 
 
