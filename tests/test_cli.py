@@ -474,3 +474,48 @@ def test_shared_options_are_defined_once():
     assert seen["--quiet commands"] == {"learn", "paper", "basis", "sweep"}
     args = parser.parse_args(["plot", "value", "tiny", "--out", "x.png", "--seed", "3", "--temperature", "2"])
     assert (args.kind, args.map, args.seed, args.temperature) == ("value", "tiny", 3, 2.0)
+
+
+# ---------------------------------------------------------------------------- run on a changing map
+@pytest.mark.parametrize("agent", ["lmdp", "hlmdp", "q"])
+def test_run_replans_at_each_scheduled_change(capsys, agent):
+    code, out, err = run(capsys, "run", "detour", "--agent", agent, "--episodes", "300")
+    assert code == 0, err
+    lines = out.splitlines()
+    assert lines[0] == "[the map as drawn]" and "[after the change at step 5: 1,3 -> #]" in lines
+    after = lines[lines.index("[after the change at step 5: 1,3 -> #]") + 1:][:8]
+    assert after[1] == ".########." or after[1] == "*########."  # the wall is drawn on the second map
+    summary = lines[-1]
+    assert summary.startswith(f"{agent}: ") and "reaches the goal" in summary and "1 change of the map" in summary
+    assert "re-planned 1 time" in summary
+
+
+def test_run_draws_the_detour_figure(capsys, tmp_path):
+    pytest.importorskip("matplotlib")
+    out_file = tmp_path / "detour.png"
+    code, out, err = run(capsys, "run", "detour", "--out", str(out_file))
+    assert code == 0, err
+    assert out_file.stat().st_size > 0 and out.splitlines()[-1] == str(out_file)
+    code, out, err = run(capsys, "run", "detour", "--out", str(tmp_path / "detour.txt"))
+    assert code == 2 and "unsupported figure format '.txt'" in err
+
+
+def test_run_without_a_schedule_is_unchanged(capsys):
+    code, out, err = run(capsys, "run", "tiny")
+    assert code == 0 and "change" not in out and out.splitlines()[-1].startswith("lmdp: ")
+
+
+def test_run_uses_the_replan_function(capsys, monkeypatch):
+    """Every re-plan of `lmdp run` goes through lmdp._replan.replan (the one place to swap in lmdp.resolve)."""
+    import lmdp._replan as rp
+
+    calls = []
+    real = rp.replan
+
+    def spy(previous, before, after, **kw):
+        calls.append((previous is None, None if before is None else before.n_states, after.n_states))
+        return real(previous, before, after, **kw)
+
+    monkeypatch.setattr(rp, "replan", spy)
+    code, out, err = run(capsys, "run", "detour")
+    assert code == 0 and calls == [(True, None, 38), (False, 38, 37)]
