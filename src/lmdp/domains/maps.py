@@ -23,7 +23,31 @@ from it: trailing whitespace, a space or tab inside a row, a control character (
 or any other character is an error at its line and column (:class:`MapError`,
 ``file:line:col: reason``).
 
-A :class:`Map` is the checked text: its cells, comments and source. What the cells mean as a
+A map file can end with a **schedule**: changes of the map during an episode, one line each,
+after the rows (blank lines between are ignored)::
+
+    ; detour: the short corridor closes
+    ...$......
+    .##.#####.
+    ...X......
+
+    @ 5: 1,3 -> #         ; after the agent's 5th step, cell row 1, column 3 becomes a wall
+    @ 9: 1,3 0,0 -> .     ; several cells, one character; ';' starts a comment
+
+``@ STEP: ROW,COL [ROW,COL ...] -> CHAR``: after the agent's ``STEP``-th step (``STEP >= 1``)
+the cells (``(row, col)`` from ``(0, 0)`` at the top left, as :meth:`lmdp.GridWorld.state_of`
+counts them) become ``CHAR``: ``#`` a wall, ``.`` free (a goal or hole removed, a wall
+opened), ``$`` a goal, ``O`` a hole, ``S`` a subtask state, ``X`` the start moves there.
+Steps are listed in order; the lines of one step make one :class:`GridChange`. Spaces and
+tabs between the parts are free; ``;`` comment lines and blank lines may come between
+``@`` lines (they are not kept: :meth:`Map.to_text` writes the schedule back as one line per
+step and character). Errors are :class:`MapError` at the line and column of the step or the
+cell: a line that does not read, steps out of order or below 1, a cell outside the grid or
+named twice in one step, and a change that does not apply to the map as it then is (the last
+goal removed, the start walled in without moving it). Rows of cells all come before the first
+``@`` line. A cell that already is what it becomes is left as it is.
+
+A :class:`Map` is the checked text: its cells, comments, source and schedule. What the cells mean as a
 decision problem (rewards, dynamics) is :class:`lmdp.domains.gridworld.GridWorld`'s; maps made
 by a program (random, rooms, open) are :mod:`lmdp.domains.generators`'.
 """
