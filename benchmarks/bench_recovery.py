@@ -7,7 +7,9 @@ on working, episode by episode. After every episode on the changed map (and once
 change, before any) its return is measured greedily (``explore=False``, no learning; the
 hierarchical agent's return is the mean of ``--evals`` sampled episodes, its policy being a
 sampled one). The agent has recovered when that return is within ``--within`` percent of the
-optimal path's cost of the new optimum (the return of value iteration on the changed MDP).
+optimal path's cost of its target: the new optimum (the return of value iteration on the changed
+MDP) for a learner, and for a planner its own return when it plans on the changed map from the
+start (the hierarchical agent's sampled policy stays below the optimum wherever it starts).
 
 An LMDP agent re-plans at once (episodes to recover: 0); a Q-learner or a Z-learner has to
 relearn. Seeds fixed (``--seeds``): medians over them.
@@ -59,7 +61,10 @@ def one(name: str, seed: int, args) -> dict:
     new = env.apply(change)
     opt = float(value_iteration(new.to_mdp()).V[new.start])
     opt_steps = (new.goal_reward - opt) / -new.step_reward
-    threshold = opt - args.within / 100.0 * opt_steps * -new.step_reward
+    target = opt
+    if not learner:  # a planner's own best on the new map: a fresh agent that plans on it from the start
+        target = greedy_return(env, make_agent(name, env.observation_space.n, seed + 1), name, args.evals, seed + 1)
+    threshold = target - args.within / 100.0 * opt_steps * -new.step_reward
     t0 = time.perf_counter()
     episodes = steps = 0
     right_after = ret = greedy_return(env, agent, name, args.evals, seed)  # a planner re-plans in here
@@ -68,7 +73,7 @@ def one(name: str, seed: int, args) -> dict:
         episodes += 1
         ret = greedy_return(env, agent, name, args.evals, seed)
     seconds = time.perf_counter() - t0
-    return {"agent": name, "before": before, "optimum": opt, "right_after": right_after, "recovered": ret >= threshold,
+    return {"agent": name, "before": before, "optimum": opt, "target": target, "right_after": right_after, "recovered": ret >= threshold,
             "episodes": episodes, "steps": steps, "seconds": seconds}
 
 
@@ -84,21 +89,23 @@ def main() -> None:
     rows = []
     for name in args.agents.split(","):
         runs = [one(name, s, args) for s in range(args.seeds)]
-        med = {k: statistics.median(r[k] for r in runs) for k in ("before", "optimum", "right_after", "episodes",
+        med = {k: statistics.median(r[k] for r in runs) for k in ("before", "optimum", "target", "right_after", "episodes",
                                                                   "steps", "seconds")}
         rows.append((name, med, sum(r["recovered"] for r in runs)))
     print(f"detour map: the short corridor (7 steps) closes; the new optimum is the 13-step detour. "
           f"Medians over {args.seeds} seeds; recovered = greedy return within {args.within:g}% of the new "
           f"optimal path's cost; learners trained {args.train} episodes before the change.\n")
-    print("| agent | return before | new optimum | return right after | episodes to recover | steps to recover "
-          "| recovered (seeds) | seconds |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| agent | return before | new optimum | target | return right after | episodes to recover "
+          "| steps to recover | recovered (seeds) | seconds |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, m, ok in rows:
-        print(f"| {name} | {m['before']:.3g} | {m['optimum']:.3g} | {m['right_after']:.3g} | {m['episodes']:g} | "
+        print(f"| {name} | {m['before']:.3g} | {m['optimum']:.3g} | {m['target']:.3g} | {m['right_after']:.3g} | "
+              f"{m['episodes']:g} | "
               f"{m['steps']:g} | {ok}/{args.seeds} | {m['seconds']:.3g} |")
-    print("\nlmdp and hlmdp re-plan at the change (seconds: the re-plan and the evaluations); hlmdp's policy is "
-          "sampled, so its return is a mean over sampled episodes and any 'episodes to recover' it shows is that "
-          "mean's noise, not learning. q and z relearn from their tables (cell-indexed: no remapping needed).")
+    print("\ntarget: the new optimum for the learners (their greedy return converges to it); for a planner its own "
+          "return when it plans on the changed map from the start (hlmdp's policy is sampled: the mean of --evals "
+          "episodes, below the optimum by the cost of sampling). lmdp and hlmdp re-plan at the change (seconds: "
+          "the re-plan and the evaluations); q and z relearn from their tables (cell-indexed: no remapping).")
 
 
 if __name__ == "__main__":
