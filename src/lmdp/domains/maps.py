@@ -236,12 +236,12 @@ _FIELD_CHARS = (("block", OBSTACLE), ("free", FREE), ("hole", HOLE), ("goal", GO
 _CHAR_FIELDS = {ch: name for name, ch in _FIELD_CHARS}
 
 
-class _CellError(ValueError):
-    """A change that cannot be made at one cell (the parser places it at that cell's text)."""
-
-    def __init__(self, reason: str, cell: Cell | None = None):
-        super().__init__(reason)
-        self.cell = cell
+def _cell_error(reason: str, cell: Cell | None = None) -> ValueError:
+    """A ValueError for a change that cannot be made at one cell, the cell in its ``cell``
+    attribute (the parser places the error at that cell's text)."""
+    exc = ValueError(reason)
+    exc.cell = cell
+    return exc
 
 
 def _cell(value, what: str) -> Cell:
@@ -448,13 +448,13 @@ def _apply(cells: np.ndarray, change: GridChange) -> np.ndarray:
     out = np.array(cells, dtype=CHARS)
     for r, c, _ in change.edits:
         if r >= h or c >= w:
-            raise _CellError(f"cell {(r, c)} is outside the {h} x {w} grid", (r, c))
+            raise _cell_error(f"cell {(r, c)} is outside the {h} x {w} grid", (r, c))
     xs = np.argwhere(out == START)
     old_start = (int(xs[0][0]), int(xs[0][1])) if xs.size else None
     for name, ch in _FIELD_CHARS:
         for r, c in getattr(change, name):
             if (r, c) == old_start and change.start is None and ch != FREE:
-                raise _CellError(f"cell {(r, c)} is the start 'X': it cannot become {ch!r} unless the start "
+                raise _cell_error(f"cell {(r, c)} is the start 'X': it cannot become {ch!r} unless the start "
                                  "moves in the same change (start=...)", (r, c))
             if (r, c) == old_start and ch == FREE and change.start is None:
                 continue  # the start is a free cell already
@@ -465,7 +465,7 @@ def _apply(cells: np.ndarray, change: GridChange) -> np.ndarray:
         out[change.start] = START
     if not np.any(out == GOAL):
         removed = [cell for cell in change.cells if cells[cell] == GOAL]
-        raise _CellError(f"the change leaves no goal {GOAL!r} (it removes the last one, at {removed[-1]})",
+        raise _cell_error(f"the change leaves no goal {GOAL!r} (it removes the last one, at {removed[-1]})",
                          removed[-1] if removed else None)
     return out
 
@@ -596,10 +596,11 @@ def _located_schedule(cells: np.ndarray, parsed: list, source: str) -> tuple[tup
         change = GridChange.from_edits((r, c, v[0]) for (r, c), v in here.items())
         try:
             current = _apply(current, change)
-        except _CellError as exc:
-            ch, lineno, col = here.get(exc.cell, next(iter(here.values())))
+        except ValueError as exc:
+            cell = getattr(exc, "cell", None)
+            ch, lineno, col = here.get(cell, next(iter(here.values())))
             raise MapError(f"at step {step}: {exc}", source=source, line=lineno, column=col + 1,
-                           char=str(exc.cell[0])[0] if exc.cell else None) from None
+                           char=str(cell[0])[0] if cell else None) from None
         out.append((step, change))
     return tuple(out)
 
@@ -631,7 +632,7 @@ def _checked_schedule(cells: np.ndarray, schedule) -> tuple[tuple[int, GridChang
             raise TypeError(f"schedule step {step}: expected a GridChange, got {type(change).__name__}")
         try:
             current = _apply(current, change)
-        except _CellError as exc:
+        except ValueError as exc:
             raise ValueError(f"schedule step {step}: {exc}") from None
         out.append((int(step), change))
         prev = step
