@@ -18,7 +18,7 @@ from ._version import __version__
 _EXPORTS = {
     "Basis": "basis", "Exact": "basis", "OnDask": "basis", "Truncated": "basis", "presolve": "basis",
     "convergence_rate": "convergence",
-    "GridWorld": "domains", "Taxi": "domains",
+    "GridChange": "domains", "GridWorld": "domains", "Taxi": "domains",
     "EmbeddingReport": "embed", "decode": "embed", "embed": "embed",
     "BlendWarning": "errors", "EmbeddingWarning": "errors", "FormatError": "errors", "MapError": "errors",
     "PresolveError": "errors", "SweepError": "errors",
@@ -72,7 +72,7 @@ sys.modules[__name__].__class__ = _Package
 if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, imported eagerly
     from .basis import Basis, Exact, OnDask, Truncated, presolve
     from .convergence import convergence_rate
-    from .domains import GridWorld, Taxi
+    from .domains import GridChange, GridWorld, Taxi
     from .embed import EmbeddingReport, decode, embed
     from .errors import BlendWarning, EmbeddingWarning, FormatError, MapError, PresolveError, SweepError
     from .hierarchy import HierarchicalLMDP, LocalHierarchicalLMDP
