@@ -431,6 +431,17 @@ def test_random_edits_on_random_maps(seed, h, w, k):
     assert_equal_to_full(new, model)
 
 
+@pytest.mark.skipif(not hasattr(GridWorld, "state_map"), reason="GridWorld.state_map not in this tree")
+def test_gridworld_state_map_is_the_states_argument():
+    before = grid(TWO_ROUTES)
+    after = edit(before, {(1, 0): ".", (0, 5): "#", (2, 9): "$"})
+    np.testing.assert_array_equal(before.state_map(after), state_map(before, after))
+    old = solve(before.to_lmdp())
+    new = resolve(old, after.to_lmdp(), states=before.state_map(after), max_fraction=1.0)
+    assert new.method == "resolve"
+    assert_equal_to_full(new, new.model)
+
+
 def test_solution_touched_field():
     sol = solve(GridWorld.named("tiny").to_lmdp())
     assert sol.touched is None and "touched" not in repr(sol)

@@ -18,7 +18,7 @@ from ._version import __version__
 _EXPORTS = {
     "Basis": "basis", "Exact": "basis", "OnDask": "basis", "Truncated": "basis", "presolve": "basis",
     "convergence_rate": "convergence",
-    "GridWorld": "domains", "Taxi": "domains",
+    "GridChange": "domains", "GridWorld": "domains", "Taxi": "domains",
     "EmbeddingReport": "embed", "decode": "embed", "embed": "embed",
     "BlendWarning": "errors", "EmbeddingWarning": "errors", "FormatError": "errors", "MapError": "errors",
     "PresolveError": "errors", "SweepError": "errors",
@@ -34,6 +34,7 @@ _EXPORTS = {
     "resolve": "resolve",
     "PlanningResult": "planning", "policy_iteration": "planning", "value_iteration": "planning",
     "controlled_policy": "policy", "most_likely_path": "policy",
+    "DefaultRepresentation": "representation",
     "Progress": "_callbacks",
     "METHODS": "solve", "Solution": "solve", "solve": "solve",
 }
@@ -72,7 +73,7 @@ sys.modules[__name__].__class__ = _Package
 if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, imported eagerly
     from .basis import Basis, Exact, OnDask, Truncated, presolve
     from .convergence import convergence_rate
-    from .domains import GridWorld, Taxi
+    from .domains import GridChange, GridWorld, Taxi
     from .embed import EmbeddingReport, decode, embed
     from .errors import BlendWarning, EmbeddingWarning, FormatError, MapError, PresolveError, SweepError
     from .hierarchy import HierarchicalLMDP, LocalHierarchicalLMDP
@@ -87,5 +88,6 @@ if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, 
     from .resolve import resolve
     from .planning import PlanningResult, policy_iteration, value_iteration
     from .policy import controlled_policy, most_likely_path
+    from .representation import DefaultRepresentation
     from ._callbacks import Progress
     from .solve import METHODS, Solution, solve

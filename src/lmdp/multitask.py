@@ -29,6 +29,7 @@ from ._presolve._common import task_sources  # noqa: F401  (imported from here b
 from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
 from . import _compose
+from ._threads import each
 from .model import LMDP
 from ._logspace import inverse_index, segment_logsumexp
 from ._validate import check_count
@@ -282,6 +283,37 @@ class MultitaskLMDP:
         self._scaled = self._composer = None
         return self
 
+    def update(self, model: LMDP, *, states: ArrayLike | None = None, workers: int | None = None) -> MultitaskLMDP:
+        """The multitask LMDP of a changed model: :meth:`lmdp.Basis.updated` of its basis.
+
+        Only the basis tasks whose desirability the change moves are solved again; a new goal
+        (terminal state) is a new basis column, a removed goal drops one. ``self`` is unchanged.
+
+        Parameters
+        ----------
+        model : LMDP
+            The changed model (rows of ``P``, non-terminal rewards, states or goals changed).
+        states : array_like of int, optional
+            ``states[i]``: the index in ``model`` of old state ``i``, or -1 where it was removed;
+            None: the same numbering.
+        workers : int, optional
+            Threads for the log-domain solves.
+
+        Returns
+        -------
+        MultitaskLMDP
+            On the updated basis; ``basis.recomputed`` says how many tasks were solved again.
+
+        Examples
+        --------
+        >>> import lmdp
+        >>> grid = lmdp.GridWorld.named("paper")
+        >>> mt = lmdp.MultitaskLMDP(lmdp.presolve(grid.to_lmdp()))
+        >>> mt.update(grid.to_lmdp()).basis.recomputed  # nothing changed: nothing solved
+        0
+        """
+        return MultitaskLMDP(self._require().updated(model, states=states, workers=workers))
+
     @property
     def is_truncated(self) -> bool:
         """Whether the basis was truncated (an :class:`lmdp.Truncated` strategy)."""
@@ -327,16 +359,21 @@ class MultitaskLMDP:
         a, u = sc.a, sc.u  # temporaries, kept: the next call overwrites them
         z, V = np.empty(m.n_states), np.empty(m.n_states)
         w = np.ascontiguousarray(w, dtype=np.float64)
-        if isinstance(c.Zr, np.ndarray):
-            _compose.blend_dense(c.Zr, w, a)
-        elif c.runs_by_task is not None:
-            _compose.blend_runs(*c.runs_by_task, w, a)
-        else:
-            _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a)
         with np.errstate(over="ignore", under="ignore"):
             eshift = float(np.exp(shift))
-        redo, odd = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, c.every if valued is None else valued,
-                                    c.runs, u, z, V)
+        mask = c.every if valued is None else valued
+
+        def part(p: _compose.Part) -> tuple[int, int]:  # the blend and its logarithm, rows [lo, hi)
+            if isinstance(c.Zr, np.ndarray):
+                _compose.blend_dense(c.Zr, w, a, p.lo, p.hi)
+            elif p.by_task is not None:
+                _compose.blend_runs(*p.by_task, w, a, p.lo, p.hi)
+            else:
+                _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a, p.lo, p.hi)
+            return _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
+
+        done = each(part, c.parts)
+        redo, odd = sum(d[0] for d in done), sum(d[1] for d in done)
         if redo:  # zero weight on every column that matters, signed weights that cancel, subnormals
             idx = np.flatnonzero(np.isnan(u))
             u[idx] = self._exact_rows(idx, w) + shift
@@ -757,7 +794,9 @@ class MultitaskLMDP:
             A[:] = c.Zr @ W
         masked = valued is not None
         full = out if cols is None else np.empty((R.shape[0], m.n_states))
-        redo, over = _compose.batch_finish(A, c.s, shifts, m.temperature, valued if masked else c.every, c.runs, U, full)
+        mask = valued if masked else c.every
+        done = each(lambda p: _compose.batch_finish(A, c.s, shifts, m.temperature, mask, p.runs, U, full), c.parts)
+        redo, over = sum(d[0] for d in done), sum(d[1] for d in done)
         if redo:
             for b in np.flatnonzero(np.isnan(U).any(axis=0)):
                 rows = np.flatnonzero(np.isnan(U[:, b]))
@@ -775,8 +814,12 @@ class MultitaskLMDP:
             return None
         brow, edges, at = self._terminal_rows()
         logB = segment_logsumexp(edges.logc[:, None] + (R / m.temperature)[:, edges.cols].T, at, brow.max() + 1)
-        return _compose.batch_residual(c.indptr, c.indices, c.C, c.logdata, c.rowfast, brow, logB, c.s, shifts, U, A,
-                                       valued, ROUNDING)
+        done = each(lambda p: _compose.batch_residual(c.indptr, c.indices, c.C, c.logdata, c.rowfast, brow, logB, c.s,
+                                                      shifts, U, A, valued, ROUNDING, p.lo, p.hi), c.parts)
+        res, beyond, lost = done[0]
+        for r, b, n in done[1:]:
+            res, beyond, lost = np.maximum(res, r), np.maximum(beyond, b), lost + n
+        return res, beyond, lost
 
     def _terminal_rows(self):
         """``(brow, edges, at)``: the rows of N with terminal edges numbered ``brow`` (-1 for the
