@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Optional
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from numba import njit
 from numpy.typing import ArrayLike
 
 from . import _kernels
@@ -79,19 +80,70 @@ def augment(model: LMDP, sites: ArrayLike, *, exit_probability: float = 0.1) -> 
         raise ValueError(f"subtask sites must be non-terminal, got terminal states {sites[model.terminal[sites]][:5].tolist()}")
     if not 0.0 < exit_probability < 1.0:
         raise ValueError(f"exit_probability must be in (0, 1), got {exit_probability}")
-    scale = np.ones(n)
-    scale[sites] = 1.0 - exit_probability
-    P = sp.diags(scale) @ model.P
-    exits = sp.csr_matrix((np.full(K, exit_probability), (sites, np.arange(K))), shape=(n, K))
-    top = sp.hstack([P, exits])
-    bottom = sp.hstack([sp.csr_matrix((K, n)), sp.identity(K)])
-    Paug = sp.vstack([top, bottom]).tocsr()
+    P = model.P
+    site_of = np.full(n, -1, np.int64)
+    site_of[sites] = np.arange(K)
+    nnz = P.nnz + 2 * K
+    itype = np.int32 if n + K < 2**31 and nnz < 2**31 else np.int64
+    indptr = np.empty(n + K + 1, itype)
+    indices = np.empty(nnz, itype)
+    data = np.empty(nnz)
+    # [P (site rows scaled by 1 - exit_probability), P_NS; 0, I], written row by row (no COO copies)
+    _augment_rows(P.indptr, P.indices, P.data, site_of, float(exit_probability), n, K, indptr, indices, data)
+    Paug = sp.csr_matrix((data, indices, indptr), shape=(n + K, n + K))
     rewards = np.concatenate([model.rewards, np.zeros(K)])
     terminal = np.concatenate([model.terminal, np.ones(K, dtype=bool)])
     R = None
     if model.transition_rewards is not None:
         R = sp.block_diag([model.transition_rewards, sp.csr_matrix((K, K))]).tocsr()
     return LMDP(Paug, rewards, terminal, temperature=model.temperature, transition_rewards=R)
+
+
+@njit(cache=True, nogil=True)
+def _augment_rows(indptr, indices, data, site_of, p_exit, n, K, out_ptr, out_ind, out_val):
+    """The CSR arrays of :func:`augment`'s ``P``: row ``i`` of ``P`` (times ``1 - p_exit`` at a
+    site, then its exit column ``n + k``), then the absorbing subtask rows."""
+    w = 0
+    for i in range(n):
+        out_ptr[i] = w
+        k = site_of[i]
+        scale = 1.0 - p_exit if k >= 0 else 1.0
+        for e in range(indptr[i], indptr[i + 1]):
+            out_ind[w] = indices[e]
+            out_val[w] = scale * data[e]
+            w += 1
+        if k >= 0:
+            out_ind[w] = n + k
+            out_val[w] = p_exit
+            w += 1
+    for k in range(K):
+        out_ptr[n + k] = w
+        out_ind[w] = n + k
+        out_val[w] = 1.0
+        w += 1
+    out_ptr[n + K] = w
+
+
+@njit(cache=True, nogil=True)
+def _blend_rows(indptr, indices, data, logw, rows, out):
+    """``out[a] = logsumexp_e(data[e] + logw[indices[e]])`` over the stored entries of CSR row
+    ``rows[a]`` (``-inf`` where none is finite): the log desirability of a blend of a sparse basis."""
+    for a in range(rows.size):
+        i = rows[a]
+        mx = -np.inf
+        for e in range(indptr[i], indptr[i + 1]):
+            x = data[e] + logw[indices[e]]
+            if x > mx:
+                mx = x
+        if mx == -np.inf:
+            out[a] = -np.inf
+            continue
+        acc = 0.0
+        for e in range(indptr[i], indptr[i + 1]):
+            x = data[e] + logw[indices[e]]
+            if x > -np.inf:
+                acc += np.exp(x - mx)
+        out[a] = mx + np.log(acc)
 
 
 def higher_layer(aug: LMDP, n_base: int, sites: ArrayLike, *, step_reward: float = -1.0) -> tuple[LMDP, sp.csr_matrix]:
@@ -331,13 +383,17 @@ class _Walker:
     among those, and it stops where there is none.
     """
 
-    def __init__(self, model: LMDP, L, reach: np.ndarray) -> None:
+    def __init__(self, model: LMDP, L, reach: np.ndarray, tpos: np.ndarray | None = None,
+                 posN: np.ndarray | None = None) -> None:
         self.model, self.L, self.reach = model, L, reach
         self.P, self.logL = model.P, model.log_Lambda_data
-        self.tpos = np.full(model.n_states, -1)
-        self.tpos[model.T] = np.arange(model.T.size)
-        self.posN = np.full(model.n_states, -1)
-        self.posN[model.N] = np.arange(model.N.size)
+        if tpos is None:
+            tpos = np.full(model.n_states, -1)
+            tpos[model.T] = np.arange(model.T.size)
+        if posN is None:
+            posN = np.full(model.n_states, -1)
+            posN[model.N] = np.arange(model.N.size)
+        self.tpos, self.posN = tpos, posN
         self.dense = isinstance(L, np.ndarray)
         self._u = np.full(model.n_states, np.nan)  # log z of the states evaluated since the weights changed
         self._seen: list[np.ndarray] = []
@@ -345,7 +401,8 @@ class _Walker:
     def set_weights(self, logw: np.ndarray) -> None:
         """``log w``: the log desirability of every terminal state (``model.T`` order)."""
         self.logw = np.asarray(logw, dtype=np.float64)
-        self.cols = np.flatnonzero(np.isfinite(self.logw))
+        if self.dense:
+            self.cols = np.flatnonzero(np.isfinite(self.logw))
         for s in self._seen:
             self._u[s] = np.nan
         self._seen = []
@@ -362,13 +419,15 @@ class _Walker:
             if rows.size:
                 if self.dense:
                     X = self.L[rows][:, self.cols] + self.logw[self.cols]
-                else:
-                    X = _basis_rows(self.L, rows) + self.logw
-                with np.errstate(invalid="ignore", under="ignore"):
-                    mx = np.max(X, axis=1, initial=-np.inf)
-                    safe = np.where(np.isfinite(mx), mx, 0.0)
-                    acc = np.exp(X - safe[:, None]).sum(axis=1)
-                v[~term] = np.where(np.isfinite(mx), safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
+                    with np.errstate(invalid="ignore", under="ignore"):
+                        mx = np.max(X, axis=1, initial=-np.inf)
+                        safe = np.where(np.isfinite(mx), mx, 0.0)
+                        acc = np.exp(X - safe[:, None]).sum(axis=1)
+                    v[~term] = np.where(np.isfinite(mx), safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
+                else:  # only the stored entries of these rows: O(entries), not O(tasks)
+                    out = np.empty(rows.size)
+                    _blend_rows(self.L.indptr, self.L.indices, self.L.data, self.logw, rows, out)
+                    v[~term] = out
             self._u[todo] = v
             self._seen.append(todo)
             u = self._u[states]
@@ -956,7 +1015,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
         self.aug = augment(base, self.sites, exit_probability=exit_probability)
         self.basis: Basis | None = None
         self.presolve_seconds: float | None = None
-        self._log_Z: sp.csr_matrix | None = None
+        self._top_cache: tuple | None = None
 
     @classmethod
     def from_grid(cls, grid: GridWorld, *, subtasks: Sequence[tuple[int, int]] | None = None,
@@ -1009,9 +1068,8 @@ class LocalHierarchicalLMDP(_Hierarchy):
         return cut if client is None else OnDask(client, truncation=cut)
 
     def _install(self, bases: list[Basis]) -> None:
-        self.basis = bases[0]
-        E = self.basis.log_Z_N
-        self._log_Z = sp.csr_matrix((E.data, E.indices, E.indptr), shape=E.shape)  # states x tasks, log z
+        self.basis = bases[0]  # its log_Z_N (CSR by state) is what the runs read: no second copy
+        self._top_cache = None
 
     @property
     def presolve_converged(self) -> bool:
@@ -1025,36 +1083,62 @@ class LocalHierarchicalLMDP(_Hierarchy):
 
     @property
     def log_Z(self) -> sp.csr_matrix:
-        """``log Z`` of the local basis, states by tasks (CSR of the entries: a stored 0 is ``z = 1``)."""
-        self._presolved_basis()
-        return self._log_Z
+        """``log Z`` of the local basis, states by tasks (CSR of the entries: a stored 0 is ``z = 1``).
+
+        A new :class:`scipy.sparse.csr_matrix` on each access, built from ``basis.log_Z_N``
+        (12 bytes an entry): the hierarchy itself keeps only the basis.
+        """
+        E = self._presolved_basis().log_Z_N
+        return sp.csr_matrix((E.data, E.indices, E.indptr), shape=E.shape)
 
     @property
     def basis_entries(self) -> int:
         """Stored entries of the local basis (its memory is 12 bytes each)."""
         return self._presolved_basis().log_Z_N.nnz
 
+    def _positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(tpos, posN)`` of the augmented layer: each state's column among its terminals and row
+        among its non-terminals (-1 elsewhere), computed once."""
+        cached = getattr(self, "_pos_cache", None)
+        if cached is None:
+            aug = self.aug
+            tpos = np.full(aug.n_states, -1, np.int64)
+            tpos[aug.T] = np.arange(aug.T.size)
+            posN = np.full(aug.n_states, -1, np.int64)
+            posN[aug.N] = np.arange(aug.N.size)
+            cached = self._pos_cache = (tpos, posN)
+        return cached
+
     def _top(self, r_T: np.ndarray) -> np.ndarray:
-        """``log z_S`` of every subtask for base terminal rewards ``r_T`` (the composed layer above)."""
+        """``log z_S`` of every subtask for base terminal rewards ``r_T`` (the composed layer above;
+        the last one is kept: the runs of one task share it)."""
+        key = np.asarray(r_T, np.float64).tobytes()
+        if self._top_cache is not None and self._top_cache[0] == key:
+            return self._top_cache[1]
         aug, n0, K = self.aug, self.base.n_states, self.sites.size
-        tpos = np.full(aug.n_states, -1)
-        tpos[aug.T] = np.arange(aug.T.size)
+        tpos, posN = self._positions()
         col_kind = np.full(aug.T.size, -1)  # task column -> subtask index, or -1 for a base terminal
         col_kind[tpos[n0:]] = np.arange(K)
         logq = np.full(aug.T.size, -np.inf)
         logq[tpos[self.base.T]] = r_T / self.base.temperature
-        posN = np.full(aug.n_states, -1)
-        posN[aug.N] = np.arange(aug.N.size)
-        Z = self.log_Z[posN[self.sites]].tocoo()  # rows: subtasks (their sites), columns: tasks
-        to_S = col_kind[Z.col] >= 0
-        A = sp.csr_matrix((Z.data[to_S], (Z.row[to_S], col_kind[Z.col[to_S]])), shape=(K, K))
+        E = self._presolved_basis().log_Z_N
+        rows = posN[self.sites]  # the sites' rows of the basis: subtasks by tasks
+        lens = E.indptr[rows + 1] - E.indptr[rows]
+        row = np.repeat(np.arange(K), lens)
+        at = np.repeat(E.indptr[rows] - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(lens.sum())
+        col, data = E.indices[at].astype(np.int64), E.data[at]
+        to_S = col_kind[col] >= 0
+        A = sp.csr_matrix((data[to_S], (row[to_S], col_kind[col[to_S]])), shape=(K, K))
         A.sum_duplicates()
         A.sort_indices()
-        bt = Z.data[~to_S] + logq[Z.col[~to_S]]
+        bt = data[~to_S] + logq[col[~to_S]]
         logb = np.full(K, -np.inf)
-        np.logaddexp.at(logb, Z.row[~to_S], bt)
-        return solve_positive_system(A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data, logb,
-                                     tol=1e-12).log_x
+        np.logaddexp.at(logb, row[~to_S], bt)
+        log_zS = solve_positive_system(A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data, logb,
+                                       tol=1e-12).log_x
+        log_zS.setflags(write=False)
+        self._top_cache = (key, log_zS)
+        return log_zS
 
     def _episode(self, r_T: np.ndarray, start: int, rng: np.random.Generator, max_steps: int, reach: np.ndarray):
         """The base policy of the blend ``[r_T, r_S]``, evaluated where the agent is; each entry
@@ -1062,8 +1146,8 @@ class LocalHierarchicalLMDP(_Hierarchy):
         just entered is not re-entered before another)."""
         base, aug = self.base, self.aug
         n0 = base.n_states
-        walker = _Walker(aug, self.log_Z, reach)
-        tpos = walker.tpos
+        tpos, posN = self._positions()
+        walker = _Walker(aug, self.basis.log_Z_N, reach, tpos, posN)
         logw = np.full(aug.T.size, -np.inf)  # log q of every augmented terminal: the blend weights
         logw[tpos[base.T]] = r_T / base.temperature
         log_zS = self._top(r_T)
