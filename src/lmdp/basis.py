@@ -53,6 +53,21 @@ def _index_type(n_tasks: int):
     return np.int32 if n_tasks < 2**31 else np.int64
 
 
+#: entries per slice of the checks over a basis' values: their temporaries stay small (a basis
+#: of 10^8 entries is checked without masks of its size)
+_CHECK_CHUNK = 1 << 22
+
+
+def _any_nan_or_inf(values: np.ndarray) -> bool:
+    """Whether ``values`` holds a NaN or ``+inf``, checked slice by slice."""
+    flat = np.asarray(values).ravel(order="K")
+    for a in range(0, flat.size, _CHECK_CHUNK):
+        part = flat[a:a + _CHECK_CHUNK]
+        if np.isnan(part).any() or (part == np.inf).any():
+            return True
+    return False
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
     """``a`` made read-only without a copy where it owns its memory (the caller's array becomes
     read-only too: a basis can be gigabytes); a view of other memory is copied first, so that no
@@ -107,7 +122,7 @@ class SparseLogBasis:
                              f"rows, and indices match the entries")
         if ind.size and (ind.min() < 0 or ind.max() >= shape[1]):
             raise ValueError(f"SparseLogBasis.indices must be task numbers in [0, {shape[1]})")
-        if np.any(np.isnan(data)) or np.any(data == np.inf):
+        if _any_nan_or_inf(data):
             raise ValueError("SparseLogBasis.data (log z) must not be NaN or +inf")
         arrays["indptr"] = ptr.astype(np.int64, copy=False)
         arrays["indices"] = ind if ind.dtype in (np.int32, np.int64) else ind.astype(_index_type(shape[1]))
@@ -228,11 +243,13 @@ class SparseLogBasis:
             return "indptr is not a CSR row pointer of its entries"
         if self.data.size and (indices.min() < 0 or indices.max() >= K):
             return f"task indices outside 0..{K - 1}"
-        step = np.diff(indices.astype(np.int64))
-        row_start = np.zeros(self.data.size, bool)
-        row_start[indptr[:-1][np.diff(indptr) > 0]] = True
-        if np.any((step <= 0) & ~row_start[1:]):
-            return "task indices not strictly increasing within a row"
+        for a in range(1, self.data.size, _CHECK_CHUNK):  # entry e against e - 1, slice by slice
+            b = min(a + _CHECK_CHUNK, self.data.size)
+            step = indices[a:b].astype(np.int64) - indices[a - 1:b - 1]
+            row_start = np.zeros(b - a, bool)  # entry e begins a row (e < nnz is in indptr)
+            row_start[indptr[np.searchsorted(indptr, a):np.searchsorted(indptr, b)] - a] = True
+            if np.any((step <= 0) & ~row_start):
+                return "task indices not strictly increasing within a row"
         return None
 
 
@@ -332,7 +349,7 @@ class Basis:
             object.__setattr__(self, "log_Z_N", _frozen(L))
         if tuple(np.shape(L)) != (m.N.size, K):
             problem = f"shape {tuple(np.shape(L))}, expected {(m.N.size, K)} (non-terminal states, basis tasks)"
-        if problem is None and values is not None:
+        if problem is None and values is not None and _any_nan_or_inf(values):
             bad = np.isnan(values) | (values == np.inf)
             if bad.any():
                 cols = np.unique(L.indices[bad]) if isinstance(L, SparseLogBasis) else np.flatnonzero(bad.any(axis=0))

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections import deque
+import queue as queue_mod
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Optional
@@ -105,58 +106,118 @@ class Truncated:
         return Raw(res.log_X, self, "stable", int(res.sweeps), int(res.unconverged) + missed, int(res.entries))
 
 
-#: entries of one block of tasks in :func:`radius_basis` (16 bytes each while the block is in flight)
-BLOCK_ENTRIES = 1 << 22
+#: tasks between two progress reports of :func:`radius_basis` (per thread)
+REPORT_TASKS = 4096
 
 
 @njit(cache=True, nogil=True)
-def _ball_counts(tptr, tind, src_ptr, src_rows, src_logb, max_hops, row_count):
-    """The region of every task of a radius truncation (the states within ``max_hops`` reversed
-    edges of its support, exactly those :func:`lmdp._kernels.basis_block` solves on without a
-    floor): adds 1 to ``row_count`` at each of its states and returns each task's state count."""
-    n = tptr.size - 1
-    K = src_ptr.size - 1
-    dist = np.full(n, -1, np.int64)
-    queue = np.empty(n, np.int64)
-    task_count = np.zeros(K, np.int64)
-    for k in range(K):
-        tail = 0
-        for t in range(src_ptr[k], src_ptr[k + 1]):
-            s = src_rows[t]
-            if src_logb[t] == -np.inf or dist[s] >= 0:
-                continue
-            dist[s] = 0
-            queue[tail] = s
-            tail += 1
-        head = 0
-        while head < tail:
-            i = queue[head]
-            head += 1
-            if max_hops < 0 or dist[i] < max_hops:
-                for e in range(tptr[i], tptr[i + 1]):
-                    p = tind[e]
-                    if dist[p] < 0:
-                        dist[p] = dist[i] + 1
-                        queue[tail] = p
-                        tail += 1
+def _transpose(indptr, indices, itype):
+    """The transpose ``(tptr, tind)`` of a square CSR structure, ``tind`` of dtype ``itype``."""
+    n = indptr.size - 1
+    tptr = np.zeros(n + 1, np.int64)
+    for e in range(indices.size):
+        tptr[indices[e] + 1] += 1
+    for j in range(n):
+        tptr[j + 1] += tptr[j]
+    fill = tptr[:-1].copy()
+    tind = np.empty(indices.size, itype)
+    for i in range(n):
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            tind[fill[j]] = i
+            fill[j] += 1
+    return tptr, tind
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ball(k, tptr, tind, src_ptr, src_rows, src_logb, max_hops, dist, queue):
+    """Task ``k``'s region into ``queue`` (returns its size): breadth-first from its support
+    (the rows with ``b_k > 0``) along the reversed edges, the states within ``max_hops`` hops
+    (``max_hops < 0``: all), in the order of :func:`lmdp._kernels.basis_block` without a floor."""
+    tail = 0
+    for t in range(src_ptr[k], src_ptr[k + 1]):
+        s = src_rows[t]
+        if src_logb[t] == -np.inf or dist[s] >= 0:
+            continue
+        dist[s] = 0
+        queue[tail] = s
+        tail += 1
+    head = 0
+    while head < tail:
+        i = queue[head]
+        head += 1
+        if max_hops < 0 or dist[i] < max_hops:
+            for e in range(tptr[i], tptr[i + 1]):
+                p = tind[e]
+                if dist[p] < 0:
+                    dist[p] = dist[i] + 1
+                    queue[tail] = p
+                    tail += 1
+    return tail
+
+
+@njit(cache=True, nogil=True)
+def _ball_counts(tptr, tind, src_ptr, src_rows, src_logb, lo, hi, max_hops, row_count, dist, queue):
+    """Adds 1 to ``row_count`` at every state of the regions of tasks ``lo .. hi - 1``; returns
+    each one's state count. ``dist`` is -1 everywhere and is left so; ``queue`` scratch."""
+    task_count = np.zeros(hi - lo, np.int64)
+    for k in range(lo, hi):
+        tail = _ball(k, tptr, tind, src_ptr, src_rows, src_logb, max_hops, dist, queue)
         for a in range(tail):
             i = queue[a]
             row_count[i] += 1
             dist[i] = -1
-        task_count[k] = tail
+        task_count[k - lo] = tail
     return task_count
 
 
 @njit(cache=True, nogil=True)
-def _scatter(col_ptr, rows, vals, col0, fill, out_ind, out_val):
-    """Write a block of CSC columns (tasks ``col0 ..``) into the CSR rows at their fill positions."""
-    for k in range(col_ptr.size - 1):
-        for e in range(col_ptr[k], col_ptr[k + 1]):
-            i = rows[e]
+def _radius_solve(indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_logb, lo, hi, max_hops, tol,
+                  max_sweeps, dist, loc, queue, trace, fill, out_ind, out_val):
+    """Solve tasks ``lo .. hi - 1`` on their regions (:func:`_ball`), as
+    :func:`lmdp._kernels.basis_block` does without a floor, writing task ``k``'s ``log x`` at
+    state ``i`` to ``out_ind[fill[i]] = k``, ``out_val[fill[i]]`` (then ``fill[i] += 1``).
+    Returns ``(sweeps, unconverged, entries, status)``: status 1 if some ``q_i P_ii >= 1``."""
+    most = 0
+    entries = 0
+    unconverged = 0
+    for k in range(lo, hi):
+        m = _ball(k, tptr, tind, src_ptr, src_rows, src_logb, max_hops, dist, queue)
+        for a in range(m):
+            loc[queue[a]] = a
+        lbl = np.full(m, -np.inf)
+        for t in range(src_ptr[k], src_ptr[k + 1]):  # the support comes first in the region
+            if src_logb[t] == -np.inf:
+                continue
+            a = loc[src_rows[t]]
+            lbl[a] = src_logb[t] if lbl[a] == -np.inf else np.logaddexp(lbl[a], src_logb[t])
+        pptr, pind, plog, logdiag = _kernels._region_system(indptr, indices, logdata, queue, m, loc)
+        u = np.full(m, -np.inf)
+        if not _kernels.log_sweep(pptr, pind, plog, logdiag, lbl, u):
+            return most, unconverged, entries, 1
+        total = 0
+        status = 0
+        while total < max_sweeps and status != 1:
+            done, status = _kernels.rescaled_gauss_seidel(pptr, pind, plog, logdiag, lbl, u, tol, max_sweeps - total,
+                                                          trace)
+            total += done
+            if status == 2:  # the bound is far below the solution somewhere: lift it in log form
+                _kernels.log_sweep(pptr, pind, plog, logdiag, lbl, u)
+                total += 1
+        if status != 1:
+            unconverged += 1
+        if total > most:
+            most = total
+        entries += m
+        for a in range(m):
+            i = queue[a]
             p = fill[i]
             fill[i] = p + 1
-            out_ind[p] = col0 + k
-            out_val[p] = vals[e]
+            out_ind[p] = k
+            out_val[p] = u[a]
+            loc[i] = -1
+            dist[i] = -1
+    return most, unconverged, entries, 0
 
 
 def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndarray, max_hops: int | None, *,
@@ -164,13 +225,12 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
     """The basis of a radius truncation straight into its CSR by state, 12 bytes an entry.
 
     The regions do not depend on the solution (every state within ``max_hops`` hops of a
-    task's support), so one breadth-first pass counts each row's entries first; the tasks are
-    then solved in blocks of about :data:`BLOCK_ENTRIES` entries (``workers`` threads, a few
-    blocks in flight) and each block is written into the rows as it comes back, in task
-    order, so that the columns of a row are sorted. The peak memory is the basis itself plus
-    the model and a few blocks, instead of the CSC structure, its concatenation and its
-    transpose side by side. The values are those of :func:`lmdp._positive.solve_basis` (the
-    same kernel, task by task).
+    task's support), so a breadth-first pass first counts each row's entries, per thread, for
+    its own contiguous range of tasks. Every thread then solves its tasks (the kernel of
+    :func:`lmdp._kernels.basis_block`, task by task, so the values are the same) and writes
+    each task's values into the rows at its own offsets (after the threads before it): no
+    CSC structure, no transpose of it, rows sorted by task. The memory is the basis itself, the
+    model, and per thread four arrays over the states.
 
     Returns
     -------
@@ -186,59 +246,90 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
     K = src_ptr.size - 1
     if not (np.isfinite(tol) and tol > 0):
         raise ValueError(f"tol must be a positive number, got {tol!r}")
+    if workers is not None and (int(workers) != workers or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
     hops = -1 if max_hops is None else min(int(max_hops), n)
-    tptr, tind = _kernels.transpose_structure(s.indptr, s.indices)
-    row_count = np.zeros(n, np.int64)
-    task_count = _ball_counts(tptr, tind, src_ptr, src_rows, src_logb, hops, row_count)
+    itype = np.int32 if n < 2**31 - 1 else np.int64
+    tptr, tind = _transpose(s.indptr, s.indices, itype)
+    workers = max(1, min(default_workers() if workers is None else int(workers), K))
+    # each thread its own contiguous range of tasks (neighbouring tasks, regions of like size),
+    # its own scratch over the states and its own count of every row's entries
+    parts = np.linspace(0, K, workers + 1).astype(np.int64)
+    scratch = [(np.full(n, -1, itype), np.empty(n, itype)) for _ in range(workers)]
+    counts = [np.zeros(n, np.int64) for _ in range(workers)]
+
+    def count(w: int):
+        return _ball_counts(tptr, tind, src_ptr, src_rows, src_logb, parts[w], parts[w + 1], hops, counts[w],
+                            *scratch[w])
+
+    if workers > 1:
+        with ThreadPoolExecutor(workers) as pool:
+            list(pool.map(count, range(workers)))
+    else:
+        count(0)
     indptr = np.zeros(n + 1, np.int64)
-    np.cumsum(row_count, out=indptr[1:])
-    del row_count
+    for c in counts:
+        indptr[1:] += c
+    np.cumsum(indptr, out=indptr)
     E = int(indptr[-1])
+    counted = [int(c.sum()) for c in counts]
+    # thread w writes row i from indptr[i] + (the entries of the threads before it): counts -> offsets
+    start = indptr[:-1].copy()
+    for c in counts:
+        nxt = start + c
+        c[:] = start
+        start = nxt
+    del start, nxt
     out_ind = np.empty(E, _index_type(K))
     out_val = np.empty(E, np.float64)
-    fill = indptr[:-1].copy()
-    workers = min(default_workers() if workers is None else int(workers), max(K, 1))
-    n_blocks = min(max(K, 1), max(4 * workers, -(-E // BLOCK_ENTRIES)))
-    cum = np.concatenate([[0], np.cumsum(task_count)])
-    edges = np.unique(np.concatenate([[0, K], np.searchsorted(cum, np.linspace(0, E, n_blocks + 1)[1:-1])]))
-    edges = edges[(edges >= 0) & (edges <= K)]
-    n_blocks = edges.size - 1
-    fl, none = np.empty(0), np.empty((0, 0))
+    chunks = [np.append(np.arange(parts[w], parts[w + 1], REPORT_TASKS), parts[w + 1]) for w in range(workers)]
+    total_chunks = sum(max(c.size - 1, 0) for c in chunks)
+    reports: queue_mod.Queue = queue_mod.Queue()
+    stop = threading.Event()
 
-    def block(lo: int, hi: int):
-        a, b = src_ptr[lo], src_ptr[hi]
-        return _kernels.basis_block(s.indptr, s.indices, s.logdata, tptr, tind, src_ptr[lo:hi + 1] - a,
-                                    src_rows[a:b], src_logb[a:b], hops, fl, tol, max_sweeps, none, 0)
-
-    sweeps = unconverged = 0
-    pool = ThreadPoolExecutor(max(workers, 1))
-    pending: deque = deque()
-    nxt = 0
-    try:
-        while nxt < n_blocks and len(pending) <= workers:
-            pending.append((int(edges[nxt]), pool.submit(block, int(edges[nxt]), int(edges[nxt + 1]))))
-            nxt += 1
-        done = 0
-        while pending:
-            lo, fut = pending.popleft()
-            col_ptr, rows, vals, most, missed, status = fut.result()
-            del fut
-            if nxt < n_blocks:
-                pending.append((int(edges[nxt]), pool.submit(block, int(edges[nxt]), int(edges[nxt + 1]))))
-                nxt += 1
+    def solve(w: int):
+        dist, q = scratch[w]
+        loc = np.full(n, -1, itype)
+        trace = np.empty(max_sweeps + 1)
+        most = missed = written = 0
+        c = chunks[w]
+        for a, b in zip(c[:-1], c[1:]):
+            if stop.is_set():
+                break
+            sw, un, ne, status = _radius_solve(s.indptr, s.indices, s.logdata, tptr, tind, src_ptr, src_rows, src_logb,
+                                           int(a), int(b), hops, tol, max_sweeps, dist, loc, q, trace, counts[w],
+                                           out_ind, out_val)
             if status:
+                stop.set()
                 raise ValueError("the value is unbounded: some state has q_i * P_ii >= 1 (a rewarding self-loop)")
-            _scatter(col_ptr, rows, vals, lo, fill, out_ind, out_val)
-            del col_ptr, rows, vals
-            sweeps, unconverged = max(sweeps, int(most)), unconverged + int(missed)
-            done += 1
-            if notify is not None:
-                notify(done, n_blocks)
-    except BaseException:  # Ctrl-C or an error: drop the queued blocks (running ones finish)
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
-    if not np.array_equal(fill, indptr[1:]):  # pragma: no cover - the count and the kernel disagree
-        raise RuntimeError("radius_basis: the counted regions differ from the solved ones")
-    del fill
-    return SparseLogBasis(indptr, out_ind, out_val, (n, K)), sweeps, unconverged
+            most, missed, written = max(most, int(sw)), missed + int(un), written + int(ne)
+            reports.put(1)
+        return most, missed, written
+
+    if workers == 1 and notify is None:
+        results = [solve(0)]
+    else:
+        pool = ThreadPoolExecutor(workers)
+        try:
+            futures = [pool.submit(solve, w) for w in range(workers)]
+            done = 0
+            while not all(f.done() for f in futures) or not reports.empty():
+                try:
+                    reports.get(timeout=0.05)
+                except queue_mod.Empty:
+                    continue
+                done += 1
+                if notify is not None:
+                    notify(done, total_chunks)
+            results = [f.result() for f in futures]
+        except BaseException:  # Ctrl-C or an error: the threads stop after their current chunk
+            stop.set()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown()
+    if [r[2] for r in results] != counted or not np.array_equal(counts[-1], indptr[1:]):
+        # never expected: the counted regions are those solved
+        raise RuntimeError("radius_basis: the counted regions differ from the solved ones")  # pragma: no cover
+    del counts, scratch, tptr, tind
+    return (SparseLogBasis(indptr, out_ind, out_val, (n, K)), max(r[0] for r in results),
+            sum(r[1] for r in results))
