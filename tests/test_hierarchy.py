@@ -482,3 +482,108 @@ def test_exit_distribution_4_2_2_library_reading_against_monte_carlo():
     assert np.max(np.abs(printed - mc) / se) > 20  # measured: the printed reading is off by up to 0.095, the library 0.007
     _, H = higher_layer(aug, m.n_states, sites)
     np.testing.assert_allclose(H.toarray(), library, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------- the local form at scale
+def _csc_radius_basis(model, radius, Q_T=None, tol=1e-10):
+    """The radius basis the way it was built before :func:`radius_basis`: CSC blocks, then transposed."""
+    from lmdp._positive import solve_basis
+    from lmdp._presolve._common import sources
+    from lmdp.basis import SparseLogBasis
+
+    ptr, rows, logb = sources(model, Q_T)
+    res = solve_basis(model.log_system, ptr, rows, logb, tol=tol, max_hops=radius, dense=False)
+    return SparseLogBasis.from_csc(*res.log_X, shape=(model.N.size, ptr.size - 1))
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+@pytest.mark.parametrize("rooms, radius", [(3, 4), (6, 30), (12, 26)])
+def test_the_radius_basis_written_in_place_is_the_csc_one(rooms, radius, workers):
+    from lmdp.basis import Truncated, presolve
+
+    g = GridWorld.rooms(rooms, 9, rng=rooms)
+    aug = LocalHierarchicalLMDP.from_grid(g, radius=radius).aug
+    b = presolve(aug, Truncated(radius=radius), workers=workers)
+    ref = _csc_radius_basis(aug, radius)
+    L = b.log_Z_N
+    assert L.indices.dtype == np.int32 and b.entries == L.nnz == ref.nnz
+    for name in ("indptr", "indices", "data"):  # bit for bit: the same kernel, task by task
+        np.testing.assert_array_equal(getattr(L, name), getattr(ref, name))
+    assert L.check() is None and b.converged
+
+
+def test_the_radius_basis_of_blended_tasks_and_its_progress():
+    from lmdp.basis import Truncated, presolve
+    from lmdp import Progress
+
+    m = GridWorld.rooms(5, 5, rng=1).to_lmdp()
+    Q = np.random.default_rng(0).random((m.T.size, 3))
+    Q[:, 0] = 0.0
+    Q[0, 0] = 1.0
+    got = []
+    b = presolve(m, Truncated(radius=7), Q_T=Q, workers=2, callback=lambda p: got.append((p.done, p.total)))
+    ref = _csc_radius_basis(m, 7, Q_T=Q)
+    np.testing.assert_array_equal(b.log_Z_N.data, ref.data)
+    np.testing.assert_array_equal(b.log_Z_N.indices, ref.indices)
+    assert got and got[-1][0] == got[-1][1] and [d for d, _ in got] == sorted(d for d, _ in got)
+
+
+def test_the_radius_basis_refuses_a_rewarding_self_loop():
+    from lmdp.basis import Truncated, presolve
+    from lmdp.model import LMDP
+
+    P = sp.csr_matrix(np.array([[0.5, 0.5, 0.0], [0.0, 0.9, 0.1], [0.0, 0.0, 1.0]]))
+    with pytest.raises(ValueError, match="unbounded|singular"):
+        presolve(LMDP(P, [-1.0, 0.2, 0.0], [False, False, True]), Truncated(radius=3))
+
+
+def test_augment_is_the_block_matrix_of_4_2():
+    m = GridWorld.rooms(3, 4, rng=2).to_lmdp()
+    sites = np.array([3, 17, 40])
+    aug = augment(m, sites, exit_probability=0.25)
+    n, K = m.n_states, sites.size
+    scale = np.ones(n)
+    scale[sites] = 0.75
+    exits = sp.csr_matrix((np.full(K, 0.25), (sites, np.arange(K))), shape=(n, K))
+    ref = sp.bmat([[sp.diags(scale) @ m.P, exits], [None, sp.identity(K)]]).tocsr()
+    assert (aug.P != ref).nnz == 0 and aug.P.has_sorted_indices
+    np.testing.assert_array_equal(aug.P.toarray(), ref.toarray())
+
+
+def test_the_walker_blends_a_sparse_basis_as_the_dense_one():
+    from lmdp.hierarchy import _Walker
+
+    h = LocalHierarchicalLMDP.from_grid(GridWorld.rooms(4, 5, rng=0)).presolve()
+    aug, L = h.aug, h.basis.log_Z_N
+    reach = np.ones(aug.n_states, bool)
+    logw = np.random.default_rng(1).uniform(-5, 0, aug.T.size)
+    logw[::3] = -np.inf
+    sparse, dense = _Walker(aug, L, reach), _Walker(aug, L.toarray(), reach)
+    for w in (sparse, dense):
+        w.set_weights(logw)
+    states = np.arange(aug.n_states)
+    np.testing.assert_allclose(sparse._log_z(states), dense._log_z(states), rtol=1e-13, atol=0)
+
+
+def test_the_local_hierarchy_keeps_one_copy_of_its_basis_and_one_top_per_task():
+    h = LocalHierarchicalLMDP.from_grid(GridWorld.rooms(4, 5, rng=0)).presolve()
+    assert not hasattr(h, "_log_Z")
+    Z = h.log_Z
+    assert sp.isspmatrix_csr(Z) and Z.nnz == h.basis_entries
+    np.testing.assert_array_equal(Z.data, h.basis.log_Z_N.data)
+    top = h._top(h.base.rewards[h.base.T])
+    assert h._top(h.base.rewards[h.base.T]) is top  # the runs of one task share the layer above
+    other = h._top(h.base.rewards[h.base.T] - 1.0)
+    assert other is not top and np.all(other < top)
+
+
+@pytest.mark.parametrize("rooms", [20, pytest.param(60, marks=pytest.mark.slow)])
+def test_the_local_hierarchy_reaches_the_goal_on_a_large_rooms_map(rooms):
+    g = GridWorld.rooms(rooms, 9, rng=rooms)
+    h = LocalHierarchicalLMDP.from_grid(g).presolve()
+    assert h.presolve_converged and h.basis.log_Z_N.check() is None
+    runs = [h.run(rng=s, max_steps=10**6) for s in range(20)]
+    assert sum(r.reached_goal for r in runs) >= 19
+    flat = __import__("lmdp").solve(g.to_lmdp())
+    mean_flat = np.mean([len(flat.sample(g.start, rng=s, max_steps=10**6)) - 1 for s in range(20)])
+    assert np.mean([r.steps for r in runs]) < 1.25 * mean_flat
