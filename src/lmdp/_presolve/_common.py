@@ -20,7 +20,8 @@ class Raw:
     """What a strategy returns to :func:`lmdp.presolve`.
 
     ``log_X`` is the dense ``(|N|, K)`` array of ``log Z_N`` (NumPy, or a :mod:`dask.array`
-    left on a cluster) or the CSC structure ``(col_ptr, rows, values)`` of its finite entries;
+    left on a cluster), the CSC structure ``(col_ptr, rows, values)`` of its finite entries, or
+    already a :class:`lmdp.basis.SparseLogBasis` (a radius truncation writes its rows in place);
     ``strategy`` what was solved (an :class:`~lmdp.Exact` or a :class:`~lmdp.Truncated`);
     ``method`` how; ``unconverged`` the solves that missed ``tol``; ``inputs`` what a basis
     kept on a cluster needs to recompute a lost block.

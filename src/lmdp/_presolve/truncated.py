@@ -41,6 +41,11 @@ class Truncated:
     -----
     At least one of ``margin`` and ``radius``; with both, a state must pass both tests.
 
+    With ``radius`` alone the regions are known before any solve, so the basis is written
+    straight into its rows (:func:`radius_basis`): its peak memory is the basis (12 bytes an
+    entry) and the model, not the basis two or three times over; 10^7 states of a rooms map
+    (2.2 x 10^8 entries) fit in under 8 GB.
+
     With ``margin``, task ``k``'s region grows from its terminal and a state joins it when a
     lower bound of ``z_k`` there is at least ``exp(-margin) z_all`` (first the bound of one
     sweep, then, for the states that failed, one update from the solved region). If beyond the
