@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import queue as queue_mod
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+from numba import njit
 
-from .._positive import solve_basis, solve_positive_system
+from .. import _kernels
+from .._positive import default_workers, solve_basis, solve_positive_system
 from ..model import LMDP
 from ._common import Notify, Raw, sources
 from .._validate import check_count, check_tol
@@ -35,6 +40,11 @@ class Truncated:
     Notes
     -----
     At least one of ``margin`` and ``radius``; with both, a state must pass both tests.
+
+    With ``radius`` alone the regions are known before any solve, so the basis is written
+    straight into its rows (:func:`radius_basis`): its peak memory is the basis (12 bytes an
+    entry) and the model, not the basis two or three times over; 10^7 states of a rooms map
+    (2.2 x 10^8 entries) fit in under 8 GB.
 
     With ``margin``, task ``k``'s region grows from its terminal and a state joins it when a
     lower bound of ``z_k`` there is at least ``exp(-margin) z_all`` (first the bound of one
@@ -92,6 +102,239 @@ class Truncated:
     def _solve(self, model: LMDP, Q_T: np.ndarray | None, *, tol: float, workers: int | None,
                notify: Notify) -> Raw:
         ptr, rows, logb, hops, floor, missed = self._inputs(model, Q_T, tol)
+        if floor is None:  # radius only: the regions are known in advance, the rows written in place
+            log_Z, sweeps, unconverged = radius_basis(model.log_system, ptr, rows, logb, hops, tol=tol,
+                                                      workers=workers, notify=notify)
+            return Raw(log_Z, self, "stable", sweeps, unconverged, int(log_Z.data.size))
         res = solve_basis(model.log_system, ptr, rows, logb, tol=tol, max_hops=hops, floor=floor, dense=False,
                           workers=workers, callback=notify)
         return Raw(res.log_X, self, "stable", int(res.sweeps), int(res.unconverged) + missed, int(res.entries))
+
+
+#: tasks between two progress reports of :func:`radius_basis` (per thread)
+REPORT_TASKS = 4096
+
+
+@njit(cache=True, nogil=True)
+def _transpose(indptr, indices, itype):
+    """The transpose ``(tptr, tind)`` of a square CSR structure, ``tind`` of dtype ``itype``."""
+    n = indptr.size - 1
+    tptr = np.zeros(n + 1, np.int64)
+    for e in range(indices.size):
+        tptr[indices[e] + 1] += 1
+    for j in range(n):
+        tptr[j + 1] += tptr[j]
+    fill = tptr[:-1].copy()
+    tind = np.empty(indices.size, itype)
+    for i in range(n):
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            tind[fill[j]] = i
+            fill[j] += 1
+    return tptr, tind
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ball(k, tptr, tind, src_ptr, src_rows, src_logb, max_hops, dist, queue):
+    """Task ``k``'s region into ``queue`` (returns its size): breadth-first from its support
+    (the rows with ``b_k > 0``) along the reversed edges, the states within ``max_hops`` hops
+    (``max_hops < 0``: all), in the order of :func:`lmdp._kernels.basis_block` without a floor."""
+    tail = 0
+    for t in range(src_ptr[k], src_ptr[k + 1]):
+        s = src_rows[t]
+        if src_logb[t] == -np.inf or dist[s] >= 0:
+            continue
+        dist[s] = 0
+        queue[tail] = s
+        tail += 1
+    head = 0
+    while head < tail:
+        i = queue[head]
+        head += 1
+        if max_hops < 0 or dist[i] < max_hops:
+            for e in range(tptr[i], tptr[i + 1]):
+                p = tind[e]
+                if dist[p] < 0:
+                    dist[p] = dist[i] + 1
+                    queue[tail] = p
+                    tail += 1
+    return tail
+
+
+@njit(cache=True, nogil=True)
+def _ball_counts(tptr, tind, src_ptr, src_rows, src_logb, lo, hi, max_hops, row_count, dist, queue):
+    """Adds 1 to ``row_count`` at every state of the regions of tasks ``lo .. hi - 1``; returns
+    each one's state count. ``dist`` is -1 everywhere and is left so; ``queue`` scratch."""
+    task_count = np.zeros(hi - lo, np.int64)
+    for k in range(lo, hi):
+        tail = _ball(k, tptr, tind, src_ptr, src_rows, src_logb, max_hops, dist, queue)
+        for a in range(tail):
+            i = queue[a]
+            row_count[i] += 1
+            dist[i] = -1
+        task_count[k - lo] = tail
+    return task_count
+
+
+@njit(cache=True, nogil=True)
+def _radius_solve(indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_logb, lo, hi, max_hops, tol,
+                  max_sweeps, dist, loc, queue, trace, fill, out_ind, out_val):
+    """Solve tasks ``lo .. hi - 1`` on their regions (:func:`_ball`), as
+    :func:`lmdp._kernels.basis_block` does without a floor, writing task ``k``'s ``log x`` at
+    state ``i`` to ``out_ind[fill[i]] = k``, ``out_val[fill[i]]`` (then ``fill[i] += 1``).
+    Returns ``(sweeps, unconverged, entries, status)``: status 1 if some ``q_i P_ii >= 1``."""
+    most = 0
+    entries = 0
+    unconverged = 0
+    for k in range(lo, hi):
+        m = _ball(k, tptr, tind, src_ptr, src_rows, src_logb, max_hops, dist, queue)
+        for a in range(m):
+            loc[queue[a]] = a
+        lbl = np.full(m, -np.inf)
+        for t in range(src_ptr[k], src_ptr[k + 1]):  # the support comes first in the region
+            if src_logb[t] == -np.inf:
+                continue
+            a = loc[src_rows[t]]
+            lbl[a] = src_logb[t] if lbl[a] == -np.inf else np.logaddexp(lbl[a], src_logb[t])
+        pptr, pind, plog, logdiag = _kernels._region_system(indptr, indices, logdata, queue, m, loc)
+        u = np.full(m, -np.inf)
+        if not _kernels.log_sweep(pptr, pind, plog, logdiag, lbl, u):
+            return most, unconverged, entries, 1
+        total = 0
+        status = 0
+        while total < max_sweeps and status != 1:
+            done, status = _kernels.rescaled_gauss_seidel(pptr, pind, plog, logdiag, lbl, u, tol, max_sweeps - total,
+                                                          trace)
+            total += done
+            if status == 2:  # the bound is far below the solution somewhere: lift it in log form
+                _kernels.log_sweep(pptr, pind, plog, logdiag, lbl, u)
+                total += 1
+        if status != 1:
+            unconverged += 1
+        if total > most:
+            most = total
+        entries += m
+        for a in range(m):
+            i = queue[a]
+            p = fill[i]
+            fill[i] = p + 1
+            out_ind[p] = k
+            out_val[p] = u[a]
+            loc[i] = -1
+            dist[i] = -1
+    return most, unconverged, entries, 0
+
+
+def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndarray, max_hops: int | None, *,
+                 tol: float, workers: int | None = None, notify: Notify = None, max_sweeps: int = 100_000):
+    """The basis of a radius truncation straight into its CSR by state, 12 bytes an entry.
+
+    The regions do not depend on the solution (every state within ``max_hops`` hops of a
+    task's support), so a breadth-first pass first counts each row's entries, per thread, for
+    its own contiguous range of tasks. Every thread then solves its tasks (the kernel of
+    :func:`lmdp._kernels.basis_block`, task by task, so the values are the same) and writes
+    each task's values into the rows at its own offsets (after the threads before it): no
+    CSC structure, no transpose of it, rows sorted by task. The memory is the basis itself, the
+    model, and per thread four arrays over the states.
+
+    Returns
+    -------
+    log_Z : SparseLogBasis
+    sweeps : int
+        The largest sweep count of a task.
+    unconverged : int
+        Tasks that ran out of sweeps.
+    """
+    from ..basis import SparseLogBasis, _index_type
+
+    n = s.indptr.size - 1
+    K = src_ptr.size - 1
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    if workers is not None and (int(workers) != workers or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    hops = -1 if max_hops is None else min(int(max_hops), n)
+    itype = np.int32 if n < 2**31 - 1 else np.int64
+    tptr, tind = _transpose(s.indptr, s.indices, itype)
+    workers = max(1, min(default_workers() if workers is None else int(workers), K))
+    # each thread its own contiguous range of tasks (neighbouring tasks, regions of like size),
+    # its own scratch over the states and its own count of every row's entries
+    parts = np.linspace(0, K, workers + 1).astype(np.int64)
+    scratch = [(np.full(n, -1, itype), np.empty(n, itype)) for _ in range(workers)]
+    counts = [np.zeros(n, np.int64) for _ in range(workers)]
+
+    def count(w: int):
+        return _ball_counts(tptr, tind, src_ptr, src_rows, src_logb, parts[w], parts[w + 1], hops, counts[w],
+                            *scratch[w])
+
+    if workers > 1:
+        with ThreadPoolExecutor(workers) as pool:
+            list(pool.map(count, range(workers)))
+    else:
+        count(0)
+    indptr = np.zeros(n + 1, np.int64)
+    for c in counts:
+        indptr[1:] += c
+    np.cumsum(indptr, out=indptr)
+    E = int(indptr[-1])
+    counted = [int(c.sum()) for c in counts]
+    # thread w writes row i from indptr[i] + (the entries of the threads before it): counts -> offsets
+    start = indptr[:-1].copy()
+    for c in counts:
+        nxt = start + c
+        c[:] = start
+        start = nxt
+    del start, nxt
+    out_ind = np.empty(E, _index_type(K))
+    out_val = np.empty(E, np.float64)
+    chunks = [np.append(np.arange(parts[w], parts[w + 1], REPORT_TASKS), parts[w + 1]) for w in range(workers)]
+    total_chunks = sum(max(c.size - 1, 0) for c in chunks)
+    reports: queue_mod.Queue = queue_mod.Queue()
+    stop = threading.Event()
+
+    def solve(w: int):
+        dist, q = scratch[w]
+        loc = np.full(n, -1, itype)
+        trace = np.empty(max_sweeps + 1)
+        most = missed = written = 0
+        c = chunks[w]
+        for a, b in zip(c[:-1], c[1:]):
+            if stop.is_set():
+                break
+            sw, un, ne, status = _radius_solve(s.indptr, s.indices, s.logdata, tptr, tind, src_ptr, src_rows, src_logb,
+                                           int(a), int(b), hops, tol, max_sweeps, dist, loc, q, trace, counts[w],
+                                           out_ind, out_val)
+            if status:
+                stop.set()
+                raise ValueError("the value is unbounded: some state has q_i * P_ii >= 1 (a rewarding self-loop)")
+            most, missed, written = max(most, int(sw)), missed + int(un), written + int(ne)
+            reports.put(1)
+        return most, missed, written
+
+    if workers == 1 and notify is None:
+        results = [solve(0)]
+    else:
+        pool = ThreadPoolExecutor(workers)
+        try:
+            futures = [pool.submit(solve, w) for w in range(workers)]
+            done = 0
+            while not all(f.done() for f in futures) or not reports.empty():
+                try:
+                    reports.get(timeout=0.05)
+                except queue_mod.Empty:
+                    continue
+                done += 1
+                if notify is not None:
+                    notify(done, total_chunks)
+            results = [f.result() for f in futures]
+        except BaseException:  # Ctrl-C or an error: the threads stop after their current chunk
+            stop.set()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown()
+    if [r[2] for r in results] != counted or not np.array_equal(counts[-1], indptr[1:]):
+        # never expected: the counted regions are those solved
+        raise RuntimeError("radius_basis: the counted regions differ from the solved ones")  # pragma: no cover
+    del counts, scratch, tptr, tind
+    return (SparseLogBasis(indptr, out_ind, out_val, (n, K)), max(r[0] for r in results),
+            sum(r[1] for r in results))
