@@ -506,7 +506,7 @@ def test_run_without_a_schedule_is_unchanged(capsys):
 
 
 def test_run_uses_the_replan_function(capsys, monkeypatch):
-    """Every re-plan of `lmdp run` goes through lmdp._replan.replan (the one place to swap in lmdp.resolve)."""
+    """Every re-plan of `lmdp run` goes through lmdp._replan.replan (lmdp.resolve after the first plan)."""
     import lmdp._replan as rp
 
     calls = []

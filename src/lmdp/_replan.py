@@ -1,8 +1,8 @@
 """Re-planning after a change of a grid world: the one place that chooses how.
 
-Today a full :func:`lmdp.solve` of the changed grid's LMDP; where the library has an incremental
-``lmdp.resolve(previous, model, *, states=...)``, that, from the previous solution, with the
-states of the old grid mapped onto the new one (:meth:`lmdp.GridWorld.state_map`).
+With the solution before the change, :func:`lmdp.resolve` (the incremental re-solve), with the
+states of the old grid mapped onto the new one (:meth:`lmdp.GridWorld.state_map`); without it, a
+full :func:`lmdp.solve` of the changed grid's LMDP.
 """
 
 from __future__ import annotations
@@ -16,10 +16,12 @@ if TYPE_CHECKING:
 
 def replan(previous: Solution | None, grid_before: GridWorld | None, grid_after: GridWorld, *,
            method: str = "auto", tol: float = 1e-10) -> Solution:
-    """The optimal LMDP solution of ``grid_after``, re-using ``previous`` (of ``grid_before``) where it can."""
-    import lmdp
+    """The optimal LMDP solution of ``grid_after``, re-using ``previous`` (of ``grid_before``) where it can
+    (``method`` is that of a full solve: the first one, or where ``resolve`` falls back on its own)."""
+    from .resolve import resolve
+    from .solve import solve
 
     model = grid_after.to_lmdp()
-    if previous is not None and grid_before is not None and hasattr(lmdp, "resolve"):
-        return lmdp.resolve(previous, model, states=grid_before.state_map(grid_after))
-    return lmdp.solve(model, method=method, tol=tol)
+    if previous is not None and grid_before is not None:
+        return resolve(previous, model, states=grid_before.state_map(grid_after), tol=tol)
+    return solve(model, method=method, tol=tol)

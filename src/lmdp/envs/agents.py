@@ -94,8 +94,8 @@ class LMDPAgent:
     -----
     The flat agent samples the next state from ``u(.|s)`` (3.1.13) (``explore=True``) or
     takes the most likely one (``explore=False``) and moves there. Re-planning is
-    :func:`lmdp._replan.replan`: a full solve of the changed grid today, the incremental
-    ``lmdp.resolve`` from the previous solution where the library has one. The hierarchical
+    :func:`lmdp._replan.replan`: the incremental :func:`lmdp.resolve` from the previous
+    solution (a full solve for the first plan). The hierarchical
     agent samples one episode of Algorithm 3 from where it stands and follows it; it samples
     again after a change or when a slip took it off its path.
     """
