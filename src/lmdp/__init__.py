@@ -35,6 +35,8 @@ _EXPORTS = {
     "controlled_policy": "policy", "most_likely_path": "policy",
     "Progress": "_callbacks",
     "METHODS": "solve", "Solution": "solve", "solve": "solve",
+    # beyond the essay (issue 15): average cost, inverse optimal control, logical composition
+    "AverageCostSolution": "average", "solve_average_cost": "average",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -87,3 +89,4 @@ if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, 
     from .policy import controlled_policy, most_likely_path
     from ._callbacks import Progress
     from .solve import METHODS, Solution, solve
+    from .average import AverageCostSolution, solve_average_cost

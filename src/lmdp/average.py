@@ -556,7 +556,7 @@ def solve_average_cost(model: LMDP | sp.spmatrix | ArrayLike, rewards: ArrayLike
     >>> import numpy as np, lmdp
     >>> P = np.array([[0.5, 0.5, 0.0], [0.25, 0.5, 0.25], [0.0, 0.5, 0.5]])
     >>> sol = lmdp.solve_average_cost(P, rewards=[0.0, -1.0, 1.0])
-    >>> sol.converged, sol.V.max()
+    >>> sol.converged, float(sol.V.max())
     (True, 0.0)
     >>> lo, hi = sol.average_reward_bounds
     >>> bool(lo <= sol.average_reward <= hi and hi - lo < 1e-9)
