@@ -79,7 +79,7 @@ def child(which: str, size: int, tau: float) -> None:
         sol = lmdp.solve_average_cost(P, rewards=r, temperature=tau, method=which, tol=1e-10)
         secs = time.perf_counter() - t
         out = {"seconds": secs, "average_reward": sol.average_reward, "residual": sol.residual,
-               "not_positive": int(np.sum(~(sol.z > 0))), "method": sol.method, "n_iter": sol.n_iter,
+               "not_positive": int(np.sum(~np.isfinite(sol.V))), "method": sol.method, "n_iter": sol.n_iter,
                "converged": sol.converged, "log_z_span": float(-sol.log_z.min())}
     out["peak_rss_mib"] = peak_rss_mib()
     print(json.dumps(out))
@@ -103,7 +103,7 @@ def main() -> None:
         results[which] = res
         extra = f", {res['n_iter']} steps, log z spans {res['log_z_span']:.4g} nats" if "n_iter" in res else ""
         print(f"  {res['method']:>14}: {res['seconds']:8.3f} s  residual {res['residual']:.3g}  "
-              f"average reward {res['average_reward']:.10f}  z not positive: {res['not_positive']:,}  "
+              f"average reward {res['average_reward']:.10f}  states without a finite value: {res['not_positive']:,}  "
               f"peak RSS {res['peak_rss_mib']:.0f} MiB{extra}")
     e = results["eigs"]
     for which in args.methods.split(","):

@@ -37,6 +37,7 @@ _EXPORTS = {
     "METHODS": "solve", "Solution": "solve", "solve": "solve",
     # beyond the essay (issue 15): average cost, inverse optimal control, logical composition
     "AverageCostSolution": "average", "solve_average_cost": "average",
+    "Task": "logic", "TaskAlgebra": "logic",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -90,3 +91,4 @@ if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, 
     from ._callbacks import Progress
     from .solve import METHODS, Solution, solve
     from .average import AverageCostSolution, solve_average_cost
+    from .logic import Task, TaskAlgebra

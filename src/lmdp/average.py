@@ -22,7 +22,9 @@ The methods (``method=``):
   ratio ``(M z)_i / z_i / lambda0``; a block is short enough that its vector stays in range,
   and every product adds non-negative terms, so each entry keeps its relative accuracy (as in
   log form, at the cost of a sparse product per step, about 10x cheaper than a log-sum-exp).
-  Periodic chains get the lazy shift ``(A + theta I) / 2`` (plain power iteration cycles there).
+  Periodic chains get the lazy shift ``(A + theta I) / 2`` (plain power iteration cycles there),
+  and so does any chain whose residual has not halved over 1,000 steps (nearly periodic: an
+  eigenvalue close to the spectral circle but not near ``lambda``).
   It converges at the rate ``|lambda_2| / lambda_1``: the mixing of the optimal controlled
   chain (which is ``D^-1 M D / lambda``).
 - ``"krylov"``: implicitly restarted Arnoldi (ARPACK, :func:`scipy.sparse.linalg.eigs`, the
@@ -33,9 +35,9 @@ The methods (``method=``):
   short of ``tol`` (``method`` then says ``"krylov+power"``). Fewer matrix products than
   ``power`` where the chain mixes slowly, but each ARPACK restart costs more than the
   products it saves on the grids measured (``benchmarks/bench_average.py``).
-- ``"auto"`` (default): ``power``; after 1,000 steps, when its contraction over the last 100
-  steps predicts more than 20 times the steps done, ``krylov`` from its iterate
-  (``"power+krylov"``).
+- ``"auto"`` (default): ``power``, the faster of the two on every torus grid measured (90,000
+  to 10^6 states: ARPACK's restarts at the tolerance that element-wise accuracy needs cost
+  more than the products they save).
 
 Every method reports the same measure. For any positive ``z`` the Collatz-Wielandt bounds
 ``min_i (M z)_i / z_i <= lambda <= max_i (M z)_i / z_i`` hold, so the returned
@@ -82,15 +84,11 @@ WARM_TOL = 1e-2
 BLOCK_STEPS = 64
 #: ... and of at most this many nats of spread (the entries of a block's vector stay in range).
 BLOCK_SPREAD = 200.0
+#: ``power`` turns the lazy shift on when the residual has not halved over this many steps.
+LAZY_CHECK = 1000
 #: Rescaled eigensolves of ``krylov`` before it polishes by power steps.
 KRYLOV_PASSES = 4
 _DEFAULT_MAX_ITER = {"power": 1_000_000, "krylov": 100_000, "auto": 1_000_000}
-#: ``auto`` runs this many power steps before it judges their contraction ...
-AUTO_POWER_STEPS = 1000
-#: ... over this many last steps.
-AUTO_WINDOW = 100
-#: ... and goes on with power steps while the steps still needed are at most this many times those done.
-AUTO_PATIENCE = 20
 
 
 @dataclass(frozen=True)
@@ -252,6 +250,8 @@ def _power(L: _LogMatrix, u: np.ndarray, *, tol: float, max_iter: int, notify, t
             stop = notify(k, res)
             if res <= tol or stop:
                 break
+            if not lazy and k % LAZY_CHECK == 0 and len(trace) > LAZY_CHECK and res > 0.5 * trace[-1 - LAZY_CHECK]:
+                lazy = True  # stalled: an eigenvalue near the spectral circle (a nearly periodic chain)
             if lazy:  # (A + theta I) / 2: the same eigenvector, no other eigenvalue on its circle
                 Ay += np.sqrt(r_lo * r_hi) * y
             y = Ay / np.max(Ay)
@@ -267,22 +267,6 @@ def _rescaled(L: _LogMatrix, u: np.ndarray, shift: float) -> sp.csr_matrix:
     with np.errstate(under="ignore"):
         data = np.exp(L.logdata + u[L.indices] - u[L.rows] - shift)
     return sp.csr_matrix((data, L.indices, L.indptr), shape=(m, m))
-
-
-def _auto(L: _LogMatrix, *, tol: float, max_iter: int, notify, trace: list) -> _Raw:
-    """``power`` while its observed contraction promises to finish soon, else ``krylov`` from its iterate."""
-    u, done, k = _power(L, np.zeros(L.live.size), tol=tol, max_iter=min(AUTO_POWER_STEPS, max_iter), notify=notify,
-                        trace=trace)
-    if done or k >= max_iter or len(trace) < 2 * AUTO_WINDOW:
-        return _Raw(u, done, k, trace, "power")
-    t = np.asarray(trace[-AUTO_WINDOW:])
-    rate = (t[-1] / t[0]) ** (1.0 / (AUTO_WINDOW - 1)) if t[0] > 0 and np.all(np.isfinite(t)) else 1.0
-    left = np.log(tol / t[-1]) / np.log(rate) if 0.0 < rate < 1.0 else np.inf
-    if left <= AUTO_PATIENCE * k:
-        u, done, k2 = _power(L, u, tol=tol, max_iter=max_iter - k, notify=notify, trace=trace)
-        return _Raw(u, done, k + k2, trace, "power")
-    raw = _krylov(L, tol=tol, max_iter=max_iter - k, notify=notify, trace=trace, u=u)
-    return _Raw(raw.u, raw.converged, k + raw.n_iter, trace, "power+" + raw.method)
 
 
 def _krylov(L: _LogMatrix, *, tol: float, max_iter: int, notify, trace: list, u: np.ndarray | None = None) -> _Raw:
@@ -575,13 +559,13 @@ def solve_average_cost(model: LMDP | sp.spmatrix | ArrayLike, rewards: ArrayLike
     notify_ = notifier(callback, "average_cost", detail=chosen)
     notify = lambda k, value: notify_(k, iters, value)  # noqa: E731
     trace: list = []
-    if chosen == "power":
+    if chosen in ("power", "auto"):
         u, ok, k = _power(L, np.zeros(L.live.size), tol=tol, max_iter=iters, notify=notify, trace=trace)
         raw = _Raw(u, ok, k, trace, "power")
     else:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            raw = (_krylov if chosen == "krylov" else _auto)(L, tol=tol, max_iter=iters, notify=notify, trace=trace)
+            raw = _krylov(L, tol=tol, max_iter=iters, notify=notify, trace=trace)
     G = np.empty(L.live.size)
     u = raw.u - np.max(raw.u)
     lo, hi = _ratios(L, u, G)
