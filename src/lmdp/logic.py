@@ -49,7 +49,7 @@ import os
 import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -57,6 +57,12 @@ import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike
 
 from .model import LMDP
+
+if TYPE_CHECKING:
+    from .basis import Basis
+    from .domains import GridWorld
+    from .multitask import MultitaskLMDP
+    from .solve import Solution
 
 __all__ = ["Task", "TaskAlgebra", "conjunction", "disjunction", "negation", "plot_composition"]
 
@@ -92,7 +98,7 @@ class TaskAlgebra:
     (True, True)
     """
 
-    def __init__(self, source, *, r_min: float | None = None, r_max: float | None = None) -> None:
+    def __init__(self, source: Basis | MultitaskLMDP | LMDP, *, r_min: float | None = None, r_max: float | None = None) -> None:
         from .basis import Basis
         from .multitask import MultitaskLMDP
 
@@ -271,7 +277,7 @@ class Task:
 
         return controlled_policy(self.algebra.model, self.V / self.algebra.model.temperature)
 
-    def solve(self):
+    def solve(self) -> Solution:
         """The task it stands for, solved directly (blend on the basis, or :func:`lmdp.solve`).
 
         Returns
@@ -522,7 +528,7 @@ def policy_value(model: LMDP, r_T: ArrayLike, V: ArrayLike) -> np.ndarray:
     return out
 
 
-def plot_composition(grid, tasks: dict, path: str | os.PathLike, *, title: str | None = None) -> None:
+def plot_composition(grid: GridWorld, tasks: dict[str, Any], path: str | os.PathLike, *, title: str | None = None) -> None:
     """Value maps of tasks and their compositions side by side (one panel per entry of ``tasks``).
 
     Parameters
