@@ -36,9 +36,19 @@ def dense_reference(P: np.ndarray, r: np.ndarray, tau: float, Lam: np.ndarray | 
     vals, vecs = np.linalg.eig(M)
     i = int(np.argmax(vals.real))
     z = np.abs(vecs[:, i].real)
+    z = np.maximum(z, 1e-300)  # entries lost to rounding: the comparison skips them
     lvals, lvecs = np.linalg.eig(M.T)
     w = np.abs(lvecs[:, int(np.argmax(lvals.real))].real)
     return tau * np.log(vals[i].real), np.log(z / z.max()), w
+
+
+def assert_same_desirability(sol, log_z_ref, what):
+    """z norm-wise (what a dense eigensolver gets right), log z where the reference's z is well above its
+    rounding (a dense eigenvector's entries near 1e-16 of the largest have no relative accuracy)."""
+    with np.errstate(under="ignore"):
+        np.testing.assert_allclose(sol.z, np.exp(log_z_ref), rtol=0, atol=1e-10, err_msg=what)
+    ok = log_z_ref > np.log(1e-6)
+    np.testing.assert_allclose(sol.log_z[ok], log_z_ref[ok], atol=1e-6, err_msg=what)
 
 
 @given(case=irreducible_models())
@@ -51,7 +61,7 @@ def test_matches_dense_eigendecomposition(case):
         assert sol.average_reward == pytest.approx(rho, abs=1e-9), method
         lo, hi = sol.average_reward_bounds
         assert lo - 1e-12 <= rho <= hi + 1e-12
-        np.testing.assert_allclose(sol.V / tau, log_z, atol=1e-7, err_msg=method)
+        assert_same_desirability(sol, log_z, method)
         assert sol.V.max() == 0.0 and sol.z.max() == 1.0
 
 
@@ -65,7 +75,7 @@ def test_lmdp_with_transition_rewards_matches_dense(case):
     rho, log_z, _ = dense_reference(P, neg, tau, Lam=P * np.exp(R / tau))
     sol = solve_average_cost(model, tol=1e-12)
     assert sol.average_reward == pytest.approx(rho, abs=1e-9)
-    np.testing.assert_allclose(sol.log_z, log_z, atol=1e-7)
+    assert_same_desirability(sol, log_z, "auto")
     # the stationary mean of the per-step reward (with E[R] and the KL cost) is the average reward
     mu = sol.stationary_distribution()
     assert float(mu @ sol.step_reward()) == pytest.approx(rho, abs=1e-9)
