@@ -37,6 +37,9 @@ _EXPORTS = {
     "DefaultRepresentation": "representation",
     "Progress": "_callbacks",
     "METHODS": "solve", "Solution": "solve", "solve": "solve",
+    # beyond the essay (issue 15): average cost, inverse optimal control, logical composition
+    "AverageCostSolution": "average", "solve_average_cost": "average",
+    "Task": "logic", "TaskAlgebra": "logic",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -91,3 +94,5 @@ if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, 
     from .representation import DefaultRepresentation
     from ._callbacks import Progress
     from .solve import METHODS, Solution, solve
+    from .average import AverageCostSolution, solve_average_cost
+    from .logic import Task, TaskAlgebra
