@@ -1,9 +1,12 @@
-"""What a change of an LMDP is, for the incremental updates: the state numbering after it and
-the states whose equation of (3.1.20) differs.
+"""What a change of an LMDP is, for the incremental updates (:func:`lmdp.resolve`,
+:meth:`lmdp.Basis.updated`, :meth:`lmdp.DefaultRepresentation.update`): the state numbering
+after it and the states whose equation of (3.1.20) differs.
 
 A changed model comes with ``states``: an int array of length ``old.n_states``, ``states[i]``
 the new index of old state ``i`` or ``-1`` where the state was removed (None: the same
 numbering). New states are those of the new model that no old state maps to.
+:func:`check_states` checks it; :func:`compare` finds the changed states (one compiled pass
+over the rows of both models).
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
+from numba import njit
 from numpy.typing import ArrayLike
 
 from .model import LMDP
@@ -19,27 +22,36 @@ from .model import LMDP
 __all__ = ["Change", "check_states", "compare"]
 
 
-def check_states(states: ArrayLike | None, n_old: int, n_new: int) -> np.ndarray:
-    """``states`` as an int64 array ``new_of_old`` (length ``n_old``, values in ``[-1, n_new)``,
-    no new index twice); None is the identity, which needs ``n_old == n_new``."""
+def check_states(states: ArrayLike | None, n_old: int, n_new: int, *,
+                 dtype_error: type[Exception] = ValueError) -> np.ndarray:
+    """``states`` as a contiguous int64 array ``new_of_old``, checked.
+
+    Length ``n_old``, values in ``[-1, n_new)``, no new index twice; None is the identity,
+    which needs ``n_old == n_new``. An array that does not hold integers raises
+    ``dtype_error`` (:func:`lmdp.resolve` documents a TypeError there, the updates of a basis
+    and of a default representation a ValueError); every other mistake a ValueError.
+    """
     if states is None:
         if n_old != n_new:
-            raise ValueError(f"the changed model has {n_new} states, the old one {n_old}: give states= (an int array "
-                             f"of length {n_old}, the new index of each old state or -1 where it was removed)")
+            raise ValueError(f"the changed model has {n_new} states and the previous one {n_old}: give states= (an "
+                             f"int array of length {n_old}, the new index of each old state or -1 where it was "
+                             "removed)")
         return np.arange(n_old, dtype=np.int64)
     s = np.asarray(states)
-    if s.shape != (n_old,) or not (np.issubdtype(s.dtype, np.integer) or s.size == 0):
-        raise ValueError(f"states must be an int array of shape ({n_old},) (the new index of each old state, -1 "
-                         f"where it was removed), got {s.dtype} of shape {s.shape}")
-    s = s.astype(np.int64)
+    if s.size and (s.dtype == np.bool_ or not np.issubdtype(s.dtype, np.integer)):
+        raise dtype_error(f"states must be an int array (integer state indices: the new index of each old state, -1 "
+                          f"where it was removed), got an array of {s.dtype}")
+    if s.shape != (n_old,):
+        raise ValueError(f"states must be an int array of shape ({n_old},) (one entry per old state: its new index, "
+                         f"-1 where it was removed), got shape {s.shape}")
+    s = np.ascontiguousarray(s, dtype=np.int64)
     bad = np.flatnonzero((s < -1) | (s >= n_new))
     if bad.size:
-        raise ValueError(f"states must hold new indices in [0, {n_new}) or -1: {bad.size} do not, first at old "
-                         f"state {int(bad[0])} ({int(s[bad[0]])})")
-    kept = s[s >= 0]
-    if np.unique(kept).size != kept.size:
-        dup = np.flatnonzero(np.bincount(kept, minlength=n_new) > 1)
-        raise ValueError(f"states maps two old states to the same new state {int(dup[0])}")
+        raise ValueError(f"states must hold new indices in [0, {n_new}) or -1 (removed): {bad.size} do not, first "
+                         f"states[{int(bad[0])}] = {int(s[bad[0]])}")
+    _, twice = _invert(s, n_new)
+    if twice >= 0:
+        raise ValueError(f"states must be one to one: it maps two old states to the same new state {twice}")
     return s
 
 
@@ -50,9 +62,10 @@ class Change:
     ``new_of_old`` (length old n) and ``old_of_new`` (length new n) map the states (-1: none);
     ``changed_old`` / ``changed_new`` are masks of the states whose equation differs, in the
     old and the new numbering: removed or added states, states that became or stopped being
-    terminal, and non-terminal states whose reward or row of ``Lambda`` (``P`` with the
-    transition rewards of 3.2.4, columns mapped) is not the same to the last bit. Terminal
-    rewards are not part of the equation of a basis task and are ignored.
+    terminal, states whose reward is not the same to the last bit, and non-terminal states
+    whose row of ``P`` (``log Lambda`` with the transition rewards of 3.2.4; columns through
+    the mapping) is not the same to the last bit. A basis task's equation has no terminal
+    rewards: its update looks at the non-terminal states of the masks only.
     """
 
     new_of_old: np.ndarray
@@ -61,44 +74,95 @@ class Change:
     changed_new: np.ndarray
 
 
-def compare(old: LMDP, new: LMDP, states: ArrayLike | None = None) -> Change:
-    """The :class:`Change` from ``old`` to ``new`` (``states`` as :func:`check_states`)."""
-    n_old, n_new = old.n_states, new.n_states
-    new_of_old = check_states(states, n_old, n_new)
-    old_of_new = np.full(n_new, -1, dtype=np.int64)
-    kept = np.flatnonzero(new_of_old >= 0)
-    old_of_new[new_of_old[kept]] = kept
-    changed_new = old_of_new < 0  # added states
-    changed_old = new_of_old < 0  # removed states
+def compare(old: LMDP, new: LMDP, states: ArrayLike | None = None, *,
+            dtype_error: type[Exception] = ValueError) -> Change:
+    """The :class:`Change` from ``old`` to ``new`` (``states`` and ``dtype_error`` as :func:`check_states`).
+
+    Another temperature changes every coefficient ``q_i Lambda_ij``: every state is changed.
+    """
+    identity = states is None
+    new_of_old = check_states(states, old.n_states, new.n_states, dtype_error=dtype_error)
+    old_of_new, _ = _invert(new_of_old, new.n_states)
     if old.temperature != new.temperature:
-        changed_old[:] = True
-        changed_new[:] = True
-        return Change(new_of_old, old_of_new, changed_old, changed_new)
-    # states kept: terminal status, and for non-terminal ones the reward and the row
-    flip = old.terminal[kept] != new.terminal[new_of_old[kept]]
-    both_N = kept[~old.terminal[kept] & ~new.terminal[new_of_old[kept]]]
-    diff = np.zeros(n_old, dtype=bool)
-    diff[kept[flip]] = True
-    diff[both_N] |= old.rewards[both_N] != new.rewards[new_of_old[both_N]]
-    # rows of Lambda: map the old rows of both_N into the new numbering and subtract
-    L_old, L_new = old.Lambda, new.Lambda
-    sel = np.zeros(n_old, dtype=bool)
-    sel[both_N] = True
-    rows = np.repeat(np.arange(n_old), np.diff(L_old.indptr))
-    take = sel[rows]
-    r, c, v = rows[take], L_old.indices[take], L_old.data[take]
-    c_new = new_of_old[c]
-    lost = c_new < 0  # an entry into a removed state
-    diff[np.unique(r[lost])] = True
-    keep = ~lost
-    mapped = sp.csr_matrix((v[keep], (new_of_old[r[keep]], c_new[keep])), shape=(n_new, n_new))
-    sel_new = np.zeros(n_new, dtype=bool)
-    sel_new[new_of_old[both_N]] = True
-    L_sel = sp.diags(sel_new.astype(np.float64)) @ L_new
-    D = (mapped - L_sel).tocsr()
-    D.eliminate_zeros()
-    moved_new = np.flatnonzero(np.diff(D.indptr))
-    diff[old_of_new[moved_new]] = True
-    changed_old |= diff
-    changed_new[new_of_old[kept]] |= diff[kept]
+        changed_new = np.ones(new.n_states, dtype=bool)
+    elif identity and new is old:
+        changed_new = np.zeros(new.n_states, dtype=bool)
+    else:
+        if old.transition_rewards is None and new.transition_rewards is None:
+            o_val, n_val = old.P.data, new.P.data
+        else:
+            o_val, n_val = old.log_Lambda_data, new.log_Lambda_data
+        changed_new = _changed_states(old.P.indptr, old.P.indices, o_val, new.P.indptr, new.P.indices, n_val,
+                                      old.rewards, new.rewards, old.terminal, new.terminal, new_of_old, old_of_new,
+                                      identity)
+    kept = new_of_old >= 0
+    changed_old = ~kept
+    changed_old[kept] = changed_new[new_of_old[kept]]
     return Change(new_of_old, old_of_new, changed_old, changed_new)
+
+
+# ---------------------------------------------------------------------------- compiled loops
+@njit(cache=True, nogil=True)
+def _invert(states, n_new):
+    """``inv[s]``: the old state that became new state ``s`` (-1: a new state); ``(inv, -1)``, or
+    ``(inv, s)`` for the first new state ``s`` that two old states map onto."""
+    inv = np.full(n_new, -1, np.int64)
+    for i in range(states.size):
+        s = states[i]
+        if s >= 0:
+            if inv[s] >= 0:
+                return inv, s
+            inv[s] = i
+    return inv, -1
+
+
+@njit(cache=True, nogil=True)
+def _changed_states(optr, oind, oval, nptr, nind, nval, o_r, n_r, o_term, n_term, states, inv, identity):
+    """Mask of the new model's states that differ from their old counterparts (or have none).
+
+    ``states[i]`` is the new index of old state ``i`` (-1: removed; unused with ``identity``),
+    ``inv`` its inverse; ``oval``/``nval`` the entries compared (``P`` or ``log Lambda``). Rows
+    are compared entry by entry (a numbering that keeps the order of the columns), else as sets
+    of (mapped column, value).
+    """
+    n_new = nptr.size - 1
+    changed = np.zeros(n_new, np.bool_)
+    stamp = np.full(0 if identity else n_new, -1, np.int64)
+    val = np.empty(0 if identity else n_new)
+    for s in range(n_new):
+        o = s if identity else inv[s]
+        if o < 0 or n_term[s] != o_term[o] or n_r[s] != o_r[o]:
+            changed[s] = True
+            continue
+        if n_term[s]:
+            continue  # absorbing in both, same reward
+        lo, hi = optr[o], optr[o + 1]
+        if nptr[s + 1] - nptr[s] != hi - lo:
+            changed[s] = True
+            continue
+        d = nptr[s] - lo
+        same = True
+        for e in range(lo, hi):
+            j = oind[e] if identity else states[oind[e]]
+            if j != nind[e + d] or oval[e] != nval[e + d]:
+                same = False
+                break
+        if same or identity:
+            changed[s] = not same
+            continue
+        same = True  # the numbering reorders the columns: compare as sets
+        for e in range(lo, hi):
+            j = states[oind[e]]
+            if j < 0:  # a successor was removed
+                same = False
+                break
+            stamp[j] = s
+            val[j] = oval[e]
+        if same:
+            for e in range(nptr[s], nptr[s + 1]):
+                j = nind[e]
+                if stamp[j] != s or val[j] != nval[e]:
+                    same = False
+                    break
+        changed[s] = not same
+    return changed

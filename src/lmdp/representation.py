@@ -28,7 +28,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike
 
-from ._changes import check_states
+from ._changes import Change, compare
 from ._validate import check_count
 from .model import LMDP
 from .solve import Solution
@@ -400,8 +400,9 @@ class DefaultRepresentation:
         t0 = time.perf_counter()
         if not isinstance(model, LMDP):
             raise TypeError(f"update needs an lmdp.LMDP, got {type(model).__name__}")
-        new_of_old = check_states(states, self.model.n_states, model.n_states)
         old = self.model
+        change = compare(old, model, states)
+        new_of_old = change.new_of_old
         slot_of_old = np.full(old.n_states, -1, dtype=np.int64)
         slot_of_old[old.N] = self._live
         # slots of the new non-terminal states: an old non-terminal state keeps its slot
@@ -424,9 +425,13 @@ class DefaultRepresentation:
         dslots = np.flatnonzero(dead)
         A_new = sp.csr_matrix((np.r_[A_N.data, Ad.data], (np.r_[live[A_N.row], dslots[Ad.row]],
                                                           np.r_[live[A_N.col], Ad.col])), shape=(m, m))
-        D = (A_new - A_old).tocsr()
+        # only the rows of the changed non-terminal states, and of those stepping into a state that
+        # became or stopped being terminal (the entry leaves or joins P_NN), can differ
+        slots = np.sort(slot_of_new[_rows_that_can_change(old, model, change)])
+        D = (A_new[slots] - A_old[slots]).tocsr()
         D.eliminate_zeros()
-        changed = np.flatnonzero(np.diff(D.indptr))
+        differ = np.diff(D.indptr) > 0
+        changed = slots[differ]
         k = changed.size
         if k == 0:
             out = self._derived(model, A_new, live, self._levels, "unchanged", 0)
@@ -437,7 +442,7 @@ class DefaultRepresentation:
         if self._max_rank_arg is None and k > self._break_even:
             return self._rebuilt(model, f"rank {k}: a new sparse LU is cheaper than {k} solves", t0)
         grown = self._derived(model, A_old, live, self._levels, "", 0)  # on m slots, before the change
-        Vt = D[changed]
+        Vt = D[np.flatnonzero(differ)]
         MU = grown._columns(changed)  # (m, k): k columns of M (k solves with the LU)
         C = np.eye(k) + np.asarray(Vt @ MU)  # the capacitance matrix I + V^T M U
         try:
@@ -473,6 +478,21 @@ class DefaultRepresentation:
     def __repr__(self) -> str:
         return (f"DefaultRepresentation({self.method}, n_nonterminal={self.model.N.size}, rank={self.rank}, "
                 f"how={self.how!r}, seconds={self.seconds:.3g})")
+
+
+def _rows_that_can_change(old: LMDP, new: LMDP, change: Change) -> np.ndarray:
+    """The non-terminal states of ``new`` whose row of ``A`` may differ from the old one: those
+    :func:`~lmdp._changes.compare` finds changed, and their predecessors that step into a state
+    that became or stopped being terminal."""
+    flip = np.zeros(new.n_states, dtype=bool)
+    kept = np.flatnonzero(change.new_of_old >= 0)
+    flip[change.new_of_old[kept]] = old.terminal[kept] != new.terminal[change.new_of_old[kept]]
+    maybe = change.changed_new.copy()
+    if flip.any():
+        P = new.P
+        into = flip[P.indices]
+        maybe[np.repeat(np.arange(new.n_states), np.diff(P.indptr))[into]] = True
+    return np.flatnonzero(maybe & ~new.terminal)
 
 
 def _check_range(model: LMDP) -> None:

@@ -51,6 +51,7 @@ from numpy.typing import ArrayLike
 
 from . import _kernels
 from ._callbacks import notifier
+from ._changes import compare
 from ._positive import SlowWatch, solve_positive_system, sweep_budget
 from ._validate import check_count, check_number, check_tol
 from .model import LMDP
@@ -66,20 +67,6 @@ _NEG_INF = -np.inf
 
 
 # ---------------------------------------------------------------------------- compiled loops
-@njit(cache=True, nogil=True)
-def _invert(states, n_new):
-    """``inv[s]``: the old state that became new state ``s`` (-1: a new state); ``(inv, -1)``, or
-    ``(inv, s)`` for the first new state ``s`` that two old states map onto."""
-    inv = np.full(n_new, -1, np.int64)
-    for i in range(states.size):
-        s = states[i]
-        if s >= 0:
-            if inv[s] >= 0:
-                return inv, s
-            inv[s] = i
-    return inv, -1
-
-
 @njit(cache=True, nogil=True)
 def _carry(inv, old_V, old_z, tau, n_r, n_term, V, z, u):
     """The previous values in the new numbering: ``V``, ``z`` and ``log z = V / tau`` (-inf, 0 for
@@ -97,58 +84,6 @@ def _carry(inv, old_V, old_z, tau, n_r, n_term, V, z, u):
             V[s] = _NEG_INF
             z[s] = 0.0
             u[s] = _NEG_INF
-
-
-@njit(cache=True, nogil=True)
-def _changed_states(optr, oind, oval, nptr, nind, nval, o_r, n_r, o_term, n_term, states, inv, identity):
-    """Mask of the new model's states that differ from their old counterparts (or have none).
-
-    ``states[i]`` is the new index of old state ``i`` (-1: removed; unused with ``identity``),
-    ``inv`` its inverse; ``oval``/``nval`` the entries compared (``P`` or ``log Lambda``). Rows
-    are compared entry by entry (a numbering that keeps the order of the columns), else as sets
-    of (mapped column, value).
-    """
-    n_new = nptr.size - 1
-    changed = np.zeros(n_new, np.bool_)
-    stamp = np.full(0 if identity else n_new, -1, np.int64)
-    val = np.empty(0 if identity else n_new)
-    for s in range(n_new):
-        o = s if identity else inv[s]
-        if o < 0 or n_term[s] != o_term[o] or n_r[s] != o_r[o]:
-            changed[s] = True
-            continue
-        if n_term[s]:
-            continue  # absorbing in both, same reward
-        lo, hi = optr[o], optr[o + 1]
-        if nptr[s + 1] - nptr[s] != hi - lo:
-            changed[s] = True
-            continue
-        d = nptr[s] - lo
-        same = True
-        for e in range(lo, hi):
-            j = oind[e] if identity else states[oind[e]]
-            if j != nind[e + d] or oval[e] != nval[e + d]:
-                same = False
-                break
-        if same or identity:
-            changed[s] = not same
-            continue
-        same = True  # the numbering reorders the columns: compare as sets
-        for e in range(lo, hi):
-            j = states[oind[e]]
-            if j < 0:  # a successor was removed
-                same = False
-                break
-            stamp[j] = s
-            val[j] = oval[e]
-        if same:
-            for e in range(nptr[s], nptr[s + 1]):
-                j = nind[e]
-                if stamp[j] != s or val[j] != nval[e]:
-                    same = False
-                    break
-        changed[s] = not same
-    return changed
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -348,26 +283,6 @@ def _grow(tptr, tind, term, loc, region, m, flagged, nf, target):
 
 
 # ---------------------------------------------------------------------------- the function
-def _check_states(states, n_old: int, n_new: int) -> np.ndarray | None:
-    """The old-to-new state map as int64 (None: the same numbering), checked."""
-    if states is None:
-        if n_new != n_old:
-            raise ValueError(f"the changed model has {n_new} states and the previous one {n_old}: give states= (the "
-                             "new index of every old state, -1 where it was removed)")
-        return None
-    arr = np.asarray(states)
-    if arr.dtype == np.bool_ or not np.issubdtype(arr.dtype, np.integer):
-        raise TypeError(f"states must be an array of integer state indices, got an array of {arr.dtype}")
-    if arr.shape != (n_old,):
-        raise ValueError(f"states must have shape ({n_old},) (one entry per state of previous.model), got {arr.shape}")
-    arr = np.ascontiguousarray(arr, dtype=np.int64)
-    if arr.size and (arr.min() < -1 or arr.max() >= n_new):
-        bad = np.flatnonzero((arr < -1) | (arr >= n_new))
-        raise ValueError(f"states must be -1 (removed) or a state of the changed model in [0, {n_new}): "
-                         f"states[{bad[0]}] = {arr[bad[0]]}")
-    return arr
-
-
 def resolve(
     previous: Solution,
     model: LMDP,
@@ -468,7 +383,7 @@ def resolve(
     if previous.discount is not None:
         raise ValueError("resolve re-solves first-exit solutions (3.1.20) only; previous is discounted: use lmdp.solve")
     old = previous.model
-    mapping = _check_states(states, old.n_states, model.n_states)
+    change = compare(old, model, states, dtype_error=TypeError)  # checks states (a full solve needs them right too)
     tol = check_tol("tol", tol)
     if max_iter is not None:
         max_iter = check_count("max_iter", max_iter, 1)
@@ -491,24 +406,9 @@ def resolve(
     P = model.P
     ru = model.rewards / tau
     term = model.terminal
-    if old.transition_rewards is None and model.transition_rewards is None:
-        o_val, n_val, logw = old.P.data, P.data, np.zeros(0)
-    else:
-        o_val, n_val = old.log_Lambda_data, model.log_Lambda_data
-        logw = n_val
-    identity = mapping is None
-    if identity:
-        states_arr = inv = np.arange(n, dtype=np.int64)
-    else:
-        inv, twice = _invert(mapping, n)
-        if twice >= 0:
-            raise ValueError(f"states maps several old states onto new state {twice}: it must be one to one")
-        states_arr = mapping
-    if identity and model is old:
-        changed = np.zeros(n, dtype=bool)
-    else:
-        changed = _changed_states(old.P.indptr, old.P.indices, o_val, P.indptr, P.indices, n_val, old.rewards,
-                                  model.rewards, old.terminal, term, states_arr, inv, identity)
+    plain = old.transition_rewards is None and model.transition_rewards is None
+    logw = np.zeros(0) if plain else model.log_Lambda_data  # empty: log P
+    changed, inv = change.changed_new, change.old_of_new
     # the previous values in the new numbering (-inf for new states), log z = V / tau
     V, z, u = np.empty(n), np.empty(n), np.empty(n)
     with np.errstate(under="ignore", over="ignore"):
