@@ -85,6 +85,19 @@ def resolve_state(spec, n_states: int, terminal: np.ndarray, *, grid: GridWorld 
     return int(s)
 
 
+def warn_no_render_mode(env, default_id: str, mode: str) -> None:
+    """Gymnasium's warning for ``render()`` on an environment without a render mode (``render``
+    then returns None): ``gym.make(<its id, else default_id>, render_mode=mode)`` is the hint."""
+    import gymnasium as gym  # here, not above: the drawing helpers do not need gymnasium
+
+    spec = getattr(env.spec, "id", None) or default_id
+    gym.logger.warn(
+        "You are calling render method without specifying any render mode. "
+        "You can specify the render_mode at initialization, "
+        f'e.g. gym.make("{spec}", render_mode="{mode}")'
+    )
+
+
 def check_render_mode(render_mode, metadata: dict) -> str | None:
     """``render_mode`` if it is None or one of ``metadata["render_modes"]``, else a ValueError."""
     modes = metadata["render_modes"]

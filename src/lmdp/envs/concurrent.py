@@ -29,6 +29,7 @@ from ._common import (
     check_render_mode,
     reset_state,
     resolve_state,
+    warn_no_render_mode,
 )
 from .gridworld import InvalidActionError
 
@@ -389,13 +390,7 @@ class LMDPEnv(gym.Env):
     def render(self) -> str | np.ndarray | None:
         """The current frame for the render mode (None, with a gymnasium warning, without one)."""
         if self.render_mode is None:
-            spec = getattr(self.spec, "id", None) or "lmdp/LMDP-v0"
-            gym.logger.warn(
-                "You are calling render method without specifying any render mode. "
-                "You can specify the render_mode at initialization, "
-                f'e.g. gym.make("{spec}", render_mode="{self.metadata["render_modes"][0]}")'
-            )
-            return None
+            return warn_no_render_mode(self, "lmdp/LMDP-v0", self.metadata["render_modes"][0])
         return self._frame()
 
     def _frame(self):

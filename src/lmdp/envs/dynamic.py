@@ -15,14 +15,12 @@ from typing import Any, Sequence
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.error import ResetNeeded
 
-from .._kernels import draw_entry, row_cumsum
 from ..domains._timeline import Timeline
 from ..domains.gridworld import ACTIONS, GridWorld
 from ..domains.maps import GOAL, HOLE, OBSTACLE, GridChange, Map
-from ._common import GridFrames, check_cell_size, check_render_mode, start_option
-from .gridworld import _discrete_action
+from ._common import check_cell_size, check_render_mode, start_option
+from .gridworld import _GridWalk
 
 __all__ = ["CLOCKS", "DynamicGridWorldEnv"]
 
@@ -30,7 +28,7 @@ __all__ = ["CLOCKS", "DynamicGridWorldEnv"]
 CLOCKS = ("episode", "total")
 
 
-class DynamicGridWorldEnv(GridFrames, gym.Env):
+class DynamicGridWorldEnv(_GridWalk, gym.Env):
     """The chapter-5 grid world whose map changes during the run (the essay's chapter 6).
 
     ## Description
@@ -147,6 +145,7 @@ class DynamicGridWorldEnv(GridFrames, gym.Env):
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
+    _env_id = "lmdp/DynamicGridWorld-v0"
 
     def __init__(
         self,
@@ -191,11 +190,7 @@ class DynamicGridWorldEnv(GridFrames, gym.Env):
     def _install(self, grid: GridWorld) -> None:
         self.grid = grid
         self.mdp = grid.to_mdp(slip=self.slip, hole_penalty=self.hole_penalty)
-        st = self.mdp.P_stack
-        self._indptr, self._indices, self._prob = st.indptr, st.indices, st.data
-        self._cum = row_cumsum(st.indptr, st.data)
-        self._reward = self.mdp.R_stack
-        self._terminal = self.mdp.terminal
+        self._load(self.mdp)
         self._cells = np.flatnonzero(grid.cells.ravel() != OBSTACLE)  # cell index of each state
         self.__dict__.pop("_background", None)  # the rgb_array background of the old map
 
@@ -360,15 +355,7 @@ class DynamicGridWorldEnv(GridFrames, gym.Env):
         InvalidActionError
             For an action that is not an integer in ``[0, 5)``.
         """
-        if self._state is None:
-            raise ResetNeeded("call reset() before step()")
-        a = _discrete_action(action, self.action_space.n)
-        row = self._state * self.action_space.n + a
-        t = int(draw_entry(self._indptr, self._cum, row, self.np_random.random()))
-        s = int(self._indices[t])
-        reward, prob = float(self._reward[t]), float(self._prob[t])
-        self._state = s
-        self.last_action = a
+        s, reward, prob = self._walk(action)
         terminated = bool(self._terminal[s])
         self._clock += 1
         self._episode_steps += 1
@@ -381,20 +368,6 @@ class DynamicGridWorldEnv(GridFrames, gym.Env):
                 self._move_to(new)
                 changed = True
         return int(self._cells[self._state]), reward, terminated, False, self._info(prob, changed)
-
-    def render(self) -> str | np.ndarray | None:
-        """The current frame: map text (``ansi``, the agent as ``@``) or an ``(H, W, 3)`` uint8 image.
-
-        Returns None, with a gymnasium warning, when the environment has no render mode.
-        """
-        if self.render_mode is None:
-            gym.logger.warn(
-                "You are calling render method without specifying any render mode. "
-                "You can specify the render_mode at initialization, "
-                'e.g. gym.make("lmdp/DynamicGridWorld-v0", render_mode="rgb_array")'
-            )
-            return None
-        return self._frame()
 
     def _info(self, prob: float, changed: bool) -> dict:
         return {"position": self.grid.cell_of(self._state), "prob": prob, "step": self._episode_steps,

@@ -24,6 +24,7 @@ from ._common import (
     check_render_mode,
     reset_state,
     resolve_state,
+    warn_no_render_mode,
 )
 
 __all__ = ["GridWorldEnv", "InvalidActionError"]
@@ -33,7 +34,44 @@ class InvalidActionError(InvalidAction, ValueError):
     """An action outside the action space: a :class:`gymnasium.error.InvalidAction` that is also a ValueError."""
 
 
-class GridWorldEnv(GridFrames, gym.Env):
+class _GridWalk(GridFrames):
+    """What the grid environments share (:class:`GridWorldEnv`, :class:`~lmdp.envs.dynamic.DynamicGridWorldEnv`):
+    the walk on the stacked transitions of ``self.mdp`` (one row per state and action) and the
+    frames of ``self.grid`` (``_env_id``: the id the no-render-mode warning names)."""
+
+    _env_id = "lmdp/GridWorld-v0"
+
+    def _load(self, mdp: MDP) -> None:
+        """Sample ``mdp``'s transitions from now on."""
+        st = mdp.P_stack
+        self._indptr, self._indices, self._prob = st.indptr, st.indices, st.data
+        self._cum = row_cumsum(st.indptr, st.data)
+        self._reward = mdp.R_stack
+        self._terminal = mdp.terminal
+
+    def _walk(self, action) -> tuple[int, float, float]:
+        """Take ``action`` (checked) from ``self._state``: ``(next state, reward, probability)`` of the transition drawn."""
+        if self._state is None:
+            raise ResetNeeded("call reset() before step()")
+        a = _discrete_action(action, self.action_space.n)
+        row = self._state * self.action_space.n + a
+        t = int(draw_entry(self._indptr, self._cum, row, self.np_random.random()))
+        s = int(self._indices[t])
+        self._state = s
+        self.last_action = a
+        return s, float(self._reward[t]), float(self._prob[t])
+
+    def render(self) -> str | np.ndarray | None:
+        """The current frame: map text (``ansi``, the agent as ``@``) or an ``(H, W, 3)`` uint8 image (``rgb_array``).
+
+        Returns None, with a gymnasium warning, when the environment has no render mode.
+        """
+        if self.render_mode is None:
+            return warn_no_render_mode(self, self._env_id, "rgb_array")
+        return self._frame()
+
+
+class GridWorldEnv(_GridWalk, gym.Env):
     """The grid world of the essay's chapter 5 (Figure 5.1) with the actions up, down, left, right, stay.
 
     ## Description
@@ -181,12 +219,7 @@ class GridWorldEnv(GridFrames, gym.Env):
         else:
             self._start = self.grid.start
         self.cell_size = check_cell_size(cell_size, self.grid.shape)
-        st = self.mdp.P_stack
-        self._indptr, self._indices = st.indptr, st.indices
-        self._prob = st.data
-        self._cum = row_cumsum(st.indptr, st.data)
-        self._reward = self.mdp.R_stack
-        self._terminal = terminal
+        self._load(self.mdp)
         self._state: int | None = None
         self.last_action: int | None = None
 
@@ -265,30 +298,8 @@ class GridWorldEnv(GridFrames, gym.Env):
             For an action that is not an integer in ``[0, 5)`` (a
             :class:`gymnasium.error.InvalidAction` and a ValueError).
         """
-        if self._state is None:
-            raise ResetNeeded("call reset() before step()")
-        a = _discrete_action(action, self.action_space.n)
-        row = self._state * self.action_space.n + a
-        t = int(draw_entry(self._indptr, self._cum, row, self.np_random.random()))
-        s = int(self._indices[t])
-        self._state = s
-        self.last_action = a
-        return s, float(self._reward[t]), bool(self._terminal[s]), False, self._info(s, float(self._prob[t]))
-
-    def render(self) -> str | np.ndarray | None:
-        """The current frame: map text (``ansi``) or an ``(H, W, 3)`` uint8 image (``rgb_array``).
-
-        Returns None, with a gymnasium warning, when the environment has no render mode.
-        """
-        if self.render_mode is None:
-            spec = getattr(self.spec, "id", None)
-            gym.logger.warn(
-                "You are calling render method without specifying any render mode. "
-                "You can specify the render_mode at initialization, "
-                f'e.g. gym.make("{spec or "lmdp/GridWorld-v0"}", render_mode="rgb_array")'
-            )
-            return None
-        return self._frame()
+        s, reward, prob = self._walk(action)
+        return s, reward, bool(self._terminal[s]), False, self._info(s, prob)
 
     def _info(self, s: int, prob: float) -> dict:
         return {"position": self.grid.cell_of(s), "prob": prob}
