@@ -34,6 +34,20 @@ __all__ = ["Episode", "LMDPAgent", "QLearningAgent", "ZLearningAgent", "action_t
 _STAY = 4
 
 
+def _state_at(grid: GridWorld, cell: int) -> int:
+    """The state of ``grid`` at cell index ``cell`` (``row * width + col``)."""
+    return grid.state_of(*divmod(int(cell), grid.shape[1]))
+
+
+def _next_index(nxt: np.ndarray, p: np.ndarray, s: int, rng: np.random.Generator, explore: bool,
+                mass: float = 1.0) -> int:
+    """Which of the successors ``nxt`` of state ``s`` to go to: one drawn from ``p`` (summing to
+    ``mass``; ``explore``) or the most likely one bar staying put (ties: the first)."""
+    if explore:
+        return min(int(np.searchsorted(np.cumsum(p), rng.random() * mass, side="right")), nxt.size - 1)
+    return int(np.argmax(np.where(nxt == s, -1.0, p)))
+
+
 def action_towards(width: int, cell: int, next_cell: int) -> int:
     """The action of :data:`~lmdp.domains.gridworld.ACTIONS` that moves from one cell index to a neighbour.
 
@@ -167,11 +181,11 @@ class LMDPAgent:
         if grid is not self._grid:
             self._plan(grid)
         w = grid.shape[1]
-        s = grid.state_of(*divmod(int(obs), w))
+        s = _state_at(grid, obs)
         if self.hierarchical:
             if len(self._path) < 2 or self._path[0] != obs:
                 run = self._hierarchy.run(start=s, rng=self.rng, max_steps=10 * grid.n_states + 100)
-                self._path = [int(np.ravel_multi_index(grid.cell_of(int(t)), grid.shape)) for t in run.trajectory]
+                self._path = [int(grid._cell_index[t]) for t in run.trajectory]
             if len(self._path) < 2:
                 return _STAY
             self._path.pop(0)
@@ -179,12 +193,8 @@ class LMDPAgent:
         pol = self._solution.policy
         lo, hi = pol.indptr[s], pol.indptr[s + 1]
         nxt, p = pol.indices[lo:hi], pol.data[lo:hi]
-        if explore:
-            j = int(nxt[min(int(np.searchsorted(np.cumsum(p), self.rng.random() * p.sum(), side="right")),
-                            nxt.size - 1)])
-        else:
-            j = int(nxt[np.argmax(np.where(nxt == s, -1.0, p))]) if np.any(nxt != s) else s
-        return action_towards(w, obs, int(np.ravel_multi_index(grid.cell_of(j), grid.shape)))
+        j = nxt[_next_index(nxt, p, s, self.rng, explore, p.sum())]
+        return action_towards(w, obs, int(grid._cell_index[j]))
 
     def observe(self, obs: int, action: int, reward: float, next_obs: int, terminated: bool, *,
                 learn: bool = True) -> None:
@@ -318,7 +328,7 @@ class ZLearningAgent:
             m = grid.to_lmdp()
             self._grid, self._P, self._T = grid, m.P, m.temperature
             self._terminal = m.terminal
-            self._cells = np.flatnonzero(grid.cells.ravel() != "#")
+            self._cells = grid._cell_index  # the cell of each state
             with np.errstate(divide="ignore"):
                 self._log_q = m.rewards / m.temperature
         return self._grid
@@ -348,7 +358,7 @@ class ZLearningAgent:
         int
         """
         grid = self._model(self._env.grid)
-        s = grid.state_of(*divmod(int(obs), grid.shape[1]))
+        s = _state_at(grid, obs)
         lo, hi = self._P.indptr[s], self._P.indptr[s + 1]
         nxt = self._P.indices[lo:hi]
         cells = self._cells[nxt]
@@ -361,8 +371,7 @@ class ZLearningAgent:
             u = np.exp(logw - top)
             u /= u.sum()
         self._u = (s, nxt, u)
-        k = (min(int(np.searchsorted(np.cumsum(u), self.rng.random(), side="right")), u.size - 1) if explore
-             else int(np.argmax(np.where(nxt == s, -1.0, u))))
+        k = _next_index(nxt, u, s, self.rng, explore)
         return action_towards(grid.shape[1], obs, int(cells[k]))
 
     def observe(self, obs: int, action: int, reward: float, next_obs: int, terminated: bool, *,
@@ -380,7 +389,7 @@ class ZLearningAgent:
             return
         s, nxt, u = self._u
         grid = self._grid
-        j = grid.state_of(*divmod(int(next_obs), grid.shape[1])) if grid.cells.ravel()[next_obs] != "#" else -1
+        j = int(grid._state_index.ravel()[next_obs])  # -1: a wall
         hit = np.flatnonzero(nxt == j)
         if hit.size == 0 or u[hit[0]] == 0.0:
             return

@@ -191,7 +191,7 @@ class DynamicGridWorldEnv(_GridWalk, gym.Env):
         self.grid = grid
         self.mdp = grid.to_mdp(slip=self.slip, hole_penalty=self.hole_penalty)
         self._load(self.mdp)
-        self._cells = np.flatnonzero(grid.cells.ravel() != OBSTACLE)  # cell index of each state
+        self._cells = grid._cell_index  # the cell of each state
         self.__dict__.pop("_background", None)  # the rgb_array background of the old map
 
     def _cell(self, spec, name: str) -> tuple[int, int]:
