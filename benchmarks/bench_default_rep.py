@@ -60,18 +60,10 @@ def maze(size: int) -> GridWorld:
 
 def barrier(grid: GridWorld, row: int, col: int, length: int) -> tuple[GridWorld, np.ndarray]:
     """The grid with the first ``length`` free cells from ``(row, col)`` rightwards blocked, and the state map."""
-    cells = np.array(grid.cells, copy=True)
-    blocked = [(row, c) for c in range(col, grid.shape[1]) if cells[row, c] == "."][:length]
+    blocked = [(row, c) for c in range(col, grid.shape[1]) if grid.cells[row, c] == "."][:length]
     assert len(blocked) == length, "the row has too few free cells for the barrier"
-    for r, c in blocked:
-        cells[r, c] = "#"
-    new = GridWorld(cells)
-    states = np.full(grid.n_states, -1, dtype=np.int64)
-    for s in range(grid.n_states):
-        r, c = grid.cell_of(s)
-        if new.cells[r, c] != "#":
-            states[s] = new.state_of(r, c)
-    return new, states
+    new = grid.edit(block=blocked)
+    return new, grid.state_map(new)
 
 
 def system(model: lmdp.LMDP) -> sp.csr_matrix:

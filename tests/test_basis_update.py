@@ -8,23 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import lmdp
-from lmdp.domains import GridWorld
+from lmdp.domains import GridChange, GridWorld
 from lmdp.model import LMDP
 from toy_models import random_model
-
-
-def edited(grid: GridWorld, cells: dict) -> tuple[GridWorld, np.ndarray]:
-    """``grid`` with cells set (``{(r, c): char}``) and the map of old states to new (-1: blocked)."""
-    a = np.array(grid.cells, copy=True)
-    for (r, c), ch in cells.items():
-        a[r, c] = ch
-    new = GridWorld(a, step_reward=grid.step_reward, temperature=grid.temperature)
-    states = np.full(grid.n_states, -1, dtype=np.int64)
-    for s in range(grid.n_states):
-        r, c = grid.cell_of(s)
-        if new.cells[r, c] != "#":
-            states[s] = new.state_of(r, c)
-    return new, states
 
 
 def assert_same(up: lmdp.Basis, fresh: lmdp.Basis):
@@ -55,7 +41,8 @@ ROOMS = "\n".join([
 def test_change_in_one_room_recomputes_its_task_only(strategy):
     grid = GridWorld.from_text(ROOMS)
     basis = lmdp.presolve(grid.to_lmdp(), strategy)
-    new, states = edited(grid, {(1, 5): "#"})  # in the top right room
+    new = grid.edit(block=[(1, 5)])  # in the top right room
+    states = grid.state_map(new)
     up = basis.updated(new.to_lmdp(), states=states)
     assert up.recomputed == 1 and up.n_tasks == 4
     assert_same(up, lmdp.presolve(new.to_lmdp(), strategy))
@@ -66,11 +53,13 @@ def test_change_in_one_room_recomputes_its_task_only(strategy):
 def test_new_goal_is_a_new_column_and_a_removed_goal_drops_one(strategy):
     grid = GridWorld.from_text(ROOMS)
     basis = lmdp.presolve(grid.to_lmdp(), strategy)
-    g1, s1 = edited(grid, {(3, 1): "$"})  # a second goal in the bottom left room
+    g1 = grid.edit(goal=[(3, 1)])  # a second goal in the bottom left room
+    s1 = grid.state_map(g1)
     up = basis.updated(g1.to_lmdp(), states=s1)
     assert up.n_tasks == 5 and up.recomputed == 2  # the new goal's task and its neighbour's
     assert_same(up, lmdp.presolve(g1.to_lmdp(), strategy))
-    g2, s2 = edited(g1, {(0, 6): "."})  # the top right goal removed
+    g2 = g1.edit(free=[(0, 6)])  # the top right goal removed
+    s2 = g1.state_map(g2)
     up2 = up.updated(g2.to_lmdp(), states=s2)
     assert up2.n_tasks == 4 and up2.recomputed == 0  # its room has no other goal: nothing else moves
     assert_same(up2, lmdp.presolve(g2.to_lmdp(), strategy))
@@ -86,7 +75,8 @@ def test_truncated_basis_on_an_open_grid_moves_only_nearby_tasks():
     basis = lmdp.presolve(grid.to_lmdp(), strategy)
     free = [(r, c) for r in range(20) for c in range(20) if cells[r, c] == "."]
     r, c = free[len(free) // 2]
-    new, states = edited(grid, {(r, c): "#"})
+    new = grid.edit(block=[(r, c)])
+    states = grid.state_map(new)
     up = basis.updated(new.to_lmdp(), states=states)
     assert 0 <= up.recomputed < 6
     assert_same(up, lmdp.presolve(new.to_lmdp(), strategy))
@@ -95,7 +85,8 @@ def test_truncated_basis_on_an_open_grid_moves_only_nearby_tasks():
 def test_freed_cell_adds_a_state():
     grid = GridWorld.from_text(ROOMS)
     basis = lmdp.presolve(grid.to_lmdp())
-    new, states = edited(grid, {(2, 1): "."})  # a doorway between the left rooms
+    new = grid.edit(free=[(2, 1)])  # a doorway between the left rooms
+    states = grid.state_map(new)
     up = basis.updated(new.to_lmdp(), states=states)
     assert up.model.n_states == grid.n_states + 1 and up.recomputed == 2
     assert_same(up, lmdp.presolve(new.to_lmdp()))
@@ -133,7 +124,8 @@ def test_margin_truncation_is_presolved_again():
     grid = GridWorld.from_text(ROOMS)
     strategy = lmdp.Truncated(margin=20)
     basis = lmdp.presolve(grid.to_lmdp(), strategy)
-    new, states = edited(grid, {(1, 5): "#"})
+    new = grid.edit(block=[(1, 5)])
+    states = grid.state_map(new)
     up = basis.updated(new.to_lmdp(), states=states)
     assert up.recomputed == 4
     assert_same(up, lmdp.presolve(new.to_lmdp(), strategy))
@@ -145,12 +137,14 @@ def test_general_tasks():
     Q = np.array([[1.0, 0.0, 0.5], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.5]])  # terminals x tasks
     basis = lmdp.presolve(m, Q_T=Q)
     # the bottom left goal (T[2]) removed: task 1 (on it alone) is dropped; a new goal appended
-    g1, s1 = edited(grid, {(4, 0): ".", (3, 5): "$"})
+    g1 = grid.edit(free=[(4, 0)], goal=[(3, 5)])
+    s1 = grid.state_map(g1)
     up = basis.updated(g1.to_lmdp(), states=s1)
     assert up.n_tasks == 3 and up.Q_T.shape == (4, 3)
     assert_same(up, lmdp.presolve(g1.to_lmdp(), Q_T=up.Q_T))
     # a change in the top right room (terminal T[1]) moves task 0 only, the one with weight there
-    g2, s2 = edited(grid, {(1, 4): "#"})
+    g2 = grid.edit(block=[(1, 4)])
+    s2 = grid.state_map(g2)
     up2 = basis.updated(g2.to_lmdp(), states=s2)
     assert up2.recomputed == 1
     assert_same(up2, lmdp.presolve(g2.to_lmdp(), Q_T=Q))
@@ -187,9 +181,13 @@ def test_random_cell_edits_on_random_maps(seed, radius, data):
     for _ in range(data.draw(st.integers(1, 3))):
         r, c = int(rng.integers(6)), int(rng.integers(7))
         edits[(r, c)] = data.draw(st.sampled_from(["#", ".", "$"]))
-    new, states = edited(grid, edits)
-    if new.to_lmdp().T.size == 0:
-        return
+    try:
+        new = grid.apply(GridChange.from_edits((r, c, ch) for (r, c), ch in edits.items()))
+    except ValueError as exc:
+        if "leaves no goal" in str(exc):
+            return
+        raise
+    states = grid.state_map(new)
     up = basis.updated(new.to_lmdp(), states=states)
     fresh = lmdp.presolve(new.to_lmdp(), strategy)
     assert_same(up, fresh)
@@ -199,7 +197,8 @@ def test_random_cell_edits_on_random_maps(seed, radius, data):
 def test_multitask_update_solves_tasks_of_the_changed_model():
     grid = GridWorld.from_text(ROOMS)
     mt = lmdp.MultitaskLMDP(lmdp.presolve(grid.to_lmdp()))
-    new, states = edited(grid, {(1, 5): "#", (3, 1): "$"})
+    new = grid.edit(block=[(1, 5)], goal=[(3, 1)])
+    states = grid.state_map(new)
     mt2 = mt.update(new.to_lmdp(), states=states)
     assert mt2 is not mt and mt2.n_tasks == 5 and mt2.basis.recomputed == 3  # top right, bottom left, new
     m2 = new.to_lmdp()

@@ -72,20 +72,6 @@ def changed_rows(rng: np.random.Generator, model: LMDP, k: int, *, rewards: bool
     return LMDP(P, r, model.terminal, temperature=model.temperature), rows
 
 
-def edited(grid: GridWorld, cells: dict) -> tuple[GridWorld, np.ndarray]:
-    """``grid`` with cells set (``{(r, c): char}``) and the map of old states to new (-1: blocked)."""
-    a = np.array(grid.cells, copy=True)
-    for (r, c), ch in cells.items():
-        a[r, c] = ch
-    new = GridWorld(a, step_reward=grid.step_reward, goal_reward=grid.goal_reward, temperature=grid.temperature)
-    states = np.full(grid.n_states, -1, dtype=np.int64)
-    for s in range(grid.n_states):
-        r, c = grid.cell_of(s)
-        if new.cells[r, c] != "#":
-            states[s] = new.state_of(r, c)
-    return new, states
-
-
 # ------------------------------------------------------------------ the representation itself
 @pytest.mark.parametrize("method", ["dense", "sparse"])
 @given(case=st.one_of(lmdp_cases(max_states=7), lmdp_cases(max_states=7, transition_rewards=True)))
@@ -147,19 +133,22 @@ def test_grid_barrier_goal_and_freed_cells(method):
     grid = GridWorld.open(9, 9, goal=(0, 0))
     dr = DefaultRepresentation(grid.to_lmdp(), method=method, max_rank=200)
     # a barrier of 5 cells: only the rows of their neighbours change (the blocked rows are kept)
-    g1, s1 = edited(grid, {(4, c): "#" for c in range(1, 6)})
+    g1 = grid.edit(block=[(4, c) for c in range(1, 6)])
+    s1 = grid.state_map(g1)
     d1 = dr.update(g1.to_lmdp(), states=s1)
     assert d1.how == "woodbury rank 12" and d1.last_rank == 12  # 5 above, 5 below, 2 at the ends
     assert_M(d1, g1.to_lmdp())
     assert_V(d1.solve(), g1.to_lmdp())
     # a new goal (a state becomes terminal) and a freed cell (a state is added)
-    g2, s2 = edited(g1, {(8, 8): "$", (4, 3): "."})
+    g2 = g1.edit(goal=[(8, 8)], free=[(4, 3)])
+    s2 = g1.state_map(g2)
     d2 = d1.update(g2.to_lmdp(), states=s2)
     assert d2.how.startswith("woodbury") and d2.model.N.size == g2.to_lmdp().N.size
     assert_M(d2, g2.to_lmdp())
     assert_V(d2.solve(), g2.to_lmdp())
     # the first goal removed (a terminal state becomes non-terminal)
-    g3, s3 = edited(g2, {(0, 0): "."})
+    g3 = g2.edit(free=[(0, 0)])
+    s3 = g2.state_map(g3)
     d3 = d2.update(g3.to_lmdp(), states=s3)
     assert_M(d3, g3.to_lmdp())
     assert_V(d3.solve(), g3.to_lmdp())
@@ -177,7 +166,8 @@ def test_grid_barrier_goal_and_freed_cells(method):
 def test_rebuilds_past_max_rank(method):
     grid = GridWorld.open(6, 6, goal=(0, 0))
     dr = DefaultRepresentation(grid.to_lmdp(), method=method, max_rank=3)
-    g1, s1 = edited(grid, {(3, c): "#" for c in range(0, 3)})
+    g1 = grid.edit(block=[(3, c) for c in range(0, 3)])
+    s1 = grid.state_map(g1)
     d1 = dr.update(g1.to_lmdp(), states=s1)
     assert d1.how.startswith("rebuilt (rank") and d1.rank == 0
     assert_M(d1, g1.to_lmdp())
