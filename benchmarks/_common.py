@@ -23,6 +23,19 @@ def median_time(fn, *, repeat: int = 5, warmup: int = 1) -> tuple[float, object]
     return statistics.median(times), out
 
 
+def interleaved(fns: dict, rounds: int) -> dict:
+    """Median seconds of each ``fns[name]()`` over ``rounds`` rounds, the functions taking turns (after one warm-up each)."""
+    for f in fns.values():
+        f()
+    times: dict = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, f in fns.items():
+            t = time.perf_counter()
+            f()
+            times[name].append(time.perf_counter() - t)
+    return {name: statistics.median(v) for name, v in times.items()}
+
+
 def peak_rss_mib() -> float:
     """Peak resident set size of this process so far, in MiB (Linux reports KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import time
 import tracemalloc
@@ -34,7 +33,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import peak_rss_mib  # noqa: E402
+from _common import interleaved, peak_rss_mib  # noqa: E402
 
 import lmdp  # noqa: E402
 from lmdp.domains import GridWorld  # noqa: E402
@@ -68,18 +67,6 @@ def barrier(grid: GridWorld, row: int, col: int, length: int) -> tuple[GridWorld
 
 def system(model: lmdp.LMDP) -> sp.csr_matrix:
     return (sp.diags(np.exp(-model.rewards[model.N] / model.temperature)) - model.P_NN).tocsr()
-
-
-def interleaved(fns: dict, rounds: int) -> dict:
-    for f in fns.values():
-        f()
-    times: dict = {name: [] for name in fns}
-    for _ in range(rounds):
-        for name, f in fns.items():
-            t = time.perf_counter()
-            f()
-            times[name].append(time.perf_counter() - t)
-    return {name: statistics.median(v) for name, v in times.items()}
 
 
 def peak_mib(fn) -> float:

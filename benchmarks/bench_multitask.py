@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import median_time, peak_rss_mib  # noqa: E402
+from _common import interleaved, median_time, peak_rss_mib  # noqa: E402
 
 import lmdp  # noqa: E402
 
@@ -36,19 +36,6 @@ def grid_with_goals(size: int, k: int, seed: int = 0) -> lmdp.GridWorld:
     flat = rng.choice(size * size, size=k, replace=False)
     cells.flat[flat] = "$"
     return lmdp.GridWorld.from_text("\n".join("".join(r) for r in cells))
-
-
-def interleaved(fns: dict, rounds: int) -> dict:
-    """Median seconds of each ``fns[name]()`` over ``rounds`` rounds, the functions taking turns."""
-    for f in fns.values():  # warm-up
-        f()
-    times: dict = {name: [] for name in fns}
-    for _ in range(rounds):
-        for name, f in fns.items():
-            t = time.perf_counter()
-            f()
-            times[name].append(time.perf_counter() - t)
-    return {name: statistics.median(v) for name, v in times.items()}
 
 
 def max_rel(a: np.ndarray, b: np.ndarray) -> float:

@@ -31,12 +31,18 @@ def check_states(states: ArrayLike | None, n_old: int, n_new: int, *,
     ``dtype_error`` (:func:`lmdp.resolve` documents a TypeError there, the updates of a basis
     and of a default representation a ValueError); every other mistake a ValueError.
     """
+    return _checked(states, n_old, n_new, dtype_error)[0]
+
+
+def _checked(states, n_old: int, n_new: int, dtype_error) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`check_states` and the inverse map ``old_of_new`` (-1: a new state)."""
     if states is None:
         if n_old != n_new:
             raise ValueError(f"the changed model has {n_new} states and the previous one {n_old}: give states= (an "
                              f"int array of length {n_old}, the new index of each old state or -1 where it was "
                              "removed)")
-        return np.arange(n_old, dtype=np.int64)
+        ident = np.arange(n_old, dtype=np.int64)
+        return ident, ident.copy()
     s = np.asarray(states)
     if s.size and (s.dtype == np.bool_ or not np.issubdtype(s.dtype, np.integer)):
         raise dtype_error(f"states must be an int array (integer state indices: the new index of each old state, -1 "
@@ -45,14 +51,14 @@ def check_states(states: ArrayLike | None, n_old: int, n_new: int, *,
         raise ValueError(f"states must be an int array of shape ({n_old},) (one entry per old state: its new index, "
                          f"-1 where it was removed), got shape {s.shape}")
     s = np.ascontiguousarray(s, dtype=np.int64)
-    bad = np.flatnonzero((s < -1) | (s >= n_new))
-    if bad.size:
+    if s.size and (s.min() < -1 or s.max() >= n_new):
+        bad = np.flatnonzero((s < -1) | (s >= n_new))
         raise ValueError(f"states must hold new indices in [0, {n_new}) or -1 (removed): {bad.size} do not, first "
                          f"states[{int(bad[0])}] = {int(s[bad[0]])}")
-    _, twice = _invert(s, n_new)
+    inv, twice = _invert(s, n_new)
     if twice >= 0:
         raise ValueError(f"states must be one to one: it maps two old states to the same new state {twice}")
-    return s
+    return s, inv
 
 
 @dataclass(frozen=True)
@@ -81,8 +87,7 @@ def compare(old: LMDP, new: LMDP, states: ArrayLike | None = None, *,
     Another temperature changes every coefficient ``q_i Lambda_ij``: every state is changed.
     """
     identity = states is None
-    new_of_old = check_states(states, old.n_states, new.n_states, dtype_error=dtype_error)
-    old_of_new, _ = _invert(new_of_old, new.n_states)
+    new_of_old, old_of_new = _checked(states, old.n_states, new.n_states, dtype_error)
     if old.temperature != new.temperature:
         changed_new = np.ones(new.n_states, dtype=bool)
     elif identity and new is old:

@@ -316,8 +316,9 @@ def _cmd_run(args) -> int:
     return 0
 
 
-def _check_figure_out(out) -> None:
-    """``--out`` names a figure file this command can write (and matplotlib is there)."""
+def _check_figure_out(out, needs: str = "--out draws a figure and needs") -> None:
+    """``--out`` names a figure file this command can write (and matplotlib is there: else
+    ``"<needs> matplotlib"``)."""
     from pathlib import Path
 
     path = Path(out)
@@ -331,7 +332,7 @@ def _check_figure_out(out) -> None:
 
         plot._plt()
     except ImportError:
-        raise ValueError("--out draws a figure and needs matplotlib: pip install lmdp[plot]") from None
+        raise ValueError(f"{needs} matplotlib: pip install lmdp[plot]") from None
 
 
 class _Walker:
@@ -558,17 +559,9 @@ def _cmd_plot(args) -> int:
     from pathlib import Path
 
     out = Path(args.out)
-    if out.suffix.lower() not in PLOT_FORMATS:
-        what = repr(out.suffix) if out.suffix else "(no suffix)"
-        raise ValueError(f"--out {args.out}: unsupported figure format {what}; use {', '.join(PLOT_FORMATS)}")
-    check_destination(out)
+    _check_figure_out(args.out, "lmdp plot needs")
     from . import plot
 
-    try:
-        _use_agg()
-        plot._plt()
-    except ImportError:
-        raise ValueError("lmdp plot needs matplotlib: pip install lmdp[plot]") from None
     if args.samples is not None and args.samples < 1:
         raise ValueError(f"--samples must be >= 1, got {args.samples}")
     if args.episodes < 1:

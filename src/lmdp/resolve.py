@@ -114,6 +114,14 @@ def _bellman(i, indptr, indices, data, logw, ru, u):
     return ru[i] + mx + np.log(s)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _add(s, region, loc, m):
+    """Append state ``s`` to the region of ``m`` states (``loc[s]``: its position plus one); the new size."""
+    region[m] = s
+    loc[s] = m + 1
+    return m + 1
+
+
 @njit(cache=True, nogil=True)
 def _seed(changed, term, tptr, tind, loc, region):
     """Start the region: the changed non-terminal states and the non-terminal predecessors of the
@@ -124,16 +132,12 @@ def _seed(changed, term, tptr, tind, loc, region):
             continue
         if not term[s]:
             if loc[s] == 0:
-                region[m] = s
-                m += 1
-                loc[s] = m
+                m = _add(s, region, loc, m)
             continue
         for t in range(tptr[s], tptr[s + 1]):
             p = tind[t]
             if loc[p] == 0 and not term[p]:
-                region[m] = p
-                m += 1
-                loc[p] = m
+                m = _add(p, region, loc, m)
     return m
 
 
@@ -264,9 +268,7 @@ def _grow(tptr, tind, term, loc, region, m, flagged, nf, target):
     for k in range(nf):
         p = flagged[k]
         if loc[p] == 0:
-            region[m] = p
-            m += 1
-            loc[p] = m
+            m = _add(p, region, loc, m)
     head = start
     while head < m and m < target:
         i = region[head]
@@ -274,9 +276,7 @@ def _grow(tptr, tind, term, loc, region, m, flagged, nf, target):
         for t in range(tptr[i], tptr[i + 1]):
             p = tind[t]
             if loc[p] == 0 and not term[p]:
-                region[m] = p
-                m += 1
-                loc[p] = m
+                m = _add(p, region, loc, m)
                 if m >= target:
                     break
     return m
