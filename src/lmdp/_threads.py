@@ -8,6 +8,7 @@ where each part has at least :data:`MIN_PART_ROWS` rows.
 
 from __future__ import annotations
 
+import itertools
 import os
 import threading
 from collections.abc import Callable, Sequence
@@ -16,8 +17,10 @@ from typing import TypeVar
 
 import numpy as np
 
-#: Rows below which a pass is not cut (its dispatch would cost more than the part saves).
-MIN_PART_ROWS = 20_000
+#: Rows below which a part is not cut further (its dispatch would cost more than it saves).
+MIN_PART_ROWS = 12_500
+#: Parts per core at most.
+PARTS_PER_CORE = 4
 
 _T = TypeVar("_T")
 _P = TypeVar("_P")
@@ -34,9 +37,12 @@ def cores() -> int:
 
 
 def row_parts(m: int, *, min_rows: int = MIN_PART_ROWS) -> np.ndarray:
-    """Boundaries ``[0, b_1, ..., m]`` of the parts a pass over ``m`` rows is cut into: one per
-    core, each of at least ``min_rows`` rows (one part for a small model or a single core)."""
-    k = max(1, min(cores(), m // max(min_rows, 1)))
+    """Boundaries ``[0, b_1, ..., m]`` of the parts a pass over ``m`` rows is cut into: up to
+    :data:`PARTS_PER_CORE` per core, each of at least ``min_rows`` rows (one part for a small
+    model or a single core). More parts than cores let :func:`each` balance the load: a core
+    that another process keeps busy takes fewer of them."""
+    c = cores()
+    k = 1 if c == 1 else max(1, min(PARTS_PER_CORE * c, m // max(min_rows, 1)))
     return np.linspace(0, m, k + 1).astype(np.int64)
 
 
@@ -49,19 +55,28 @@ def _the_pool() -> ThreadPoolExecutor:
 
 
 def each(fn: Callable[[_P], _T], parts: Sequence[_P]) -> list[_T]:
-    """``[fn(p) for p in parts]``: the first part in this thread, the others on the pool, side by side.
+    """``[fn(p) for p in parts]``, side by side: this thread and the pool's take the next part
+    left until none is (so a busy core does fewer of them).
 
     Every part has finished when this returns or raises (the first error is raised), so the
     caller's buffers are never written after it.
     """
-    if len(parts) == 1:
+    n = len(parts)
+    if n == 1:
         return [fn(parts[0])]
-    futures = [_the_pool().submit(fn, p) for p in parts[1:]]
+    out: list = [None] * n
+    ticket = itertools.count()  # next() on a count is atomic under the GIL
+
+    def take() -> None:
+        while (i := next(ticket)) < n:
+            out[i] = fn(parts[i])
+
+    helpers = [_the_pool().submit(take) for _ in range(min(cores() - 1, n - 1))]
     try:
-        first = fn(parts[0])
+        take()
     finally:
-        rest = [f.exception() for f in futures]  # waits for every part
-    for f, err in zip(futures, rest):
+        errors = [f.exception() for f in helpers]  # waits for every part
+    for err in errors:
         if err is not None:
             raise err
-    return [first] + [f.result() for f in futures]
+    return out
