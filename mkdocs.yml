@@ -57,6 +57,8 @@ nav:
       - Convergence rate: api/convergence.md
       - Multitask LMDPs: api/multitask.md
       - Hierarchical LMDPs: api/hierarchy.md
+      - Changing environments: api/changes.md
+      - Beyond the essay: api/beyond.md
       - MDPs and planning: api/mdp.md
       - Markov chains: api/markov.md
       - Domains: api/domains.md
