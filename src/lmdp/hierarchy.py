@@ -942,8 +942,22 @@ def _grid_sites(grid: GridWorld, base: LMDP, subtasks, spacing) -> np.ndarray:
     if subtasks is None:
         subtasks = grid.subtasks
     if len(subtasks):
-        return np.array([grid.state_of(r, c) for r, c in subtasks], dtype=np.int64)
+        return _cell_states(grid, subtasks)
     return place_subtasks(base, spacing=spacing)
+
+
+def _cell_states(grid: GridWorld, cells) -> np.ndarray:
+    """``grid.state_of`` of every cell, at once (its errors for a cell outside or an obstacle)."""
+    try:
+        rc = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        h, w = grid.shape
+        if rc.size and (rc.min(axis=0) >= 0).all() and rc[:, 0].max() < h and rc[:, 1].max() < w:
+            s = grid._state_index[rc[:, 0], rc[:, 1]].astype(np.int64)
+            if (s >= 0).all():
+                return s
+    except (TypeError, ValueError):
+        pass
+    return np.array([grid.state_of(r, c) for r, c in cells], dtype=np.int64)
 
 
 def _run_inputs(h, r_T, start, max_steps) -> tuple[np.ndarray, int]:
@@ -1012,9 +1026,11 @@ class LocalHierarchicalLMDP(_Hierarchy):
         self.grid = grid
         self.sites = np.asarray(sites, dtype=np.int64)
         self.radius = check_count("radius", radius, 1)
+        self.exit_probability = float(exit_probability)
         self.aug = augment(base, self.sites, exit_probability=exit_probability)
         self.basis: Basis | None = None
         self.presolve_seconds: float | None = None
+        self.recomputed: int | None = None
         self._top_cache: tuple | None = None
 
     @classmethod
@@ -1048,6 +1064,132 @@ class LocalHierarchicalLMDP(_Hierarchy):
             radius = 2 * int(max(d.max(), 1))
         return cls(base, sites, radius=radius, grid=grid, **params)
 
+    def update(self, change, *, states: ArrayLike | None = None, subtasks=None,
+               workers: int | None = None) -> LocalHierarchicalLMDP:
+        """The presolved hierarchy of a changed map: only the local tasks whose neighbourhood
+        contains a changed state are solved again (issue 13; a door closed or opened, an
+        obstacle, a goal moved).
+
+        The augmented layer of the changed map is built (:func:`augment`, the same
+        ``radius`` and ``exit_probability``), and its local basis is :meth:`lmdp.Basis.updated`
+        of this one: a task is solved again when its neighbourhood (its region within
+        ``radius`` hops) contains a state whose equation changed, or when a changed state now
+        reaches its terminal within the radius; a new subtask or goal is a new task, a removed
+        one drops its task; every other task keeps its column as it is. The layer above is
+        composed again from the updated basis (lazily, as after :meth:`presolve`, at the first
+        :meth:`run` or :meth:`subtask_values` of each ``r_T``). ``self`` is unchanged, as
+        :meth:`lmdp.MultitaskLMDP.update` leaves its object.
+
+        How the subtasks follow the change: with ``subtasks`` given, they are the new
+        subtasks, as :meth:`from_grid`'s ``subtasks`` (cells on a grid, states on a model).
+        Else, on a grid, if this hierarchy's sites are its grid's ``S`` cells (what
+        :meth:`from_grid` takes by default) and the changed grid has ``S`` cells, the sites
+        are the changed grid's ``S`` cells, as :meth:`from_grid` would take them: closing a
+        door (blocking its ``S`` cell) removes its subtask, opening one with
+        ``grid.edit(subtask=[cell])`` adds one. Otherwise the sites are the old ones carried
+        through ``states``, those removed (blocked) or turned terminal (a goal placed on a
+        site) dropped, in their old order.
+
+        Parameters
+        ----------
+        change : GridWorld or LMDP
+            The changed map (a grid of the same shape as :attr:`grid`, e.g.
+            ``grid.edit(block=[door])``), or the changed base model.
+        states : array_like of int, optional
+            ``states[i]``: the state of the changed model of old base state ``i``, or -1 where
+            it was removed (as :meth:`lmdp.Basis.updated`). Default: on a grid,
+            ``self.grid.state_map(change)``; on a model, the same numbering.
+        subtasks : sequence, optional
+            The subtasks of the changed hierarchy: ``(row, col)`` cells on a grid, base states
+            on a model. Default: as described above.
+        workers : int, optional
+            Threads for the local solves (as :meth:`presolve`).
+
+        Returns
+        -------
+        LocalHierarchicalLMDP
+            Presolved, on the changed model (its :attr:`grid` the changed grid, None for a
+            model), with :attr:`recomputed` the basis tasks solved again (of
+            ``basis.n_tasks``) and ``presolve_seconds`` the time of the update. It equals
+            ``LocalHierarchicalLMDP.from_grid(change, radius=self.radius).presolve()`` to the
+            tolerance of the solves (the same sites in the same order, the same basis).
+
+        Raises
+        ------
+        ValueError
+            Before :meth:`presolve`, for ``states`` that do not fit, or for sites that are
+            not non-terminal states of the changed model.
+        TypeError
+            For a ``change`` that is neither a GridWorld nor an LMDP.
+
+        Notes
+        -----
+        The ``radius`` is kept: :meth:`from_grid` on the changed grid may choose another (a
+        closed door can lengthen the way to the nearest site), so compare with
+        ``from_grid(change, radius=self.radius)``. The cost is that of the tasks solved again,
+        about ``recomputed / n_tasks`` of a presolve, plus passes over the model that are
+        linear in its size (building the changed augmented layer, finding the changed
+        states, copying the kept entries). Where ``radius`` is large against the distance
+        between sites, many tasks see one cell: on ``GridWorld.rooms(30, 9)`` (radius 32)
+        one closed door re-solves 32 of 1,741 tasks.
+
+        Examples
+        --------
+        >>> import lmdp
+        >>> g = lmdp.GridWorld.rooms(4, 5, rng=0)
+        >>> h = lmdp.LocalHierarchicalLMDP.from_grid(g).presolve()
+        >>> closed = g.edit(block=[g.subtasks[0]])  # close a door
+        >>> h2 = h.update(closed)
+        >>> h2.sites.size == h.sites.size - 1, h2.recomputed < h2.basis.n_tasks
+        (True, True)
+        >>> h2.run(rng=0).reached_goal
+        True
+        """
+        from .domains import GridWorld
+
+        t0 = time.perf_counter()
+        basis = self._presolved_basis()
+        old_base = self.base
+        if isinstance(change, GridWorld):
+            grid, base = change, change.to_lmdp()
+            if states is None and self.grid is not None:
+                states = self.grid.state_map(change)
+        elif isinstance(change, LMDP):
+            grid, base = None, change
+        else:
+            raise TypeError(f"change must be a GridWorld or an LMDP, got {type(change).__name__}")
+        from ._changes import check_states
+
+        new_of_old = check_states(states, old_base.n_states, base.n_states)
+        sites = self._updated_sites(grid, base, new_of_old, subtasks)
+        new = LocalHierarchicalLMDP(base, sites, radius=self.radius, exit_probability=self.exit_probability,
+                                    grid=grid)
+        # the augmented states: base states as new_of_old, subtask k to its new subtask (or -1)
+        site_pos = np.full(base.n_states, -1, np.int64)
+        site_pos[sites] = np.arange(sites.size)
+        to = new_of_old[self.sites]
+        sub = np.where(to >= 0, site_pos[np.maximum(to, 0)], -1)
+        aug_states = np.concatenate([new_of_old, np.where(sub >= 0, base.n_states + sub, -1)])
+        new.basis = basis.updated(new.aug, states=aug_states, workers=workers)
+        new.recomputed = int(new.basis.recomputed)
+        new.presolve_seconds = time.perf_counter() - t0
+        return new
+
+    def _updated_sites(self, grid, base: LMDP, new_of_old: np.ndarray, subtasks) -> np.ndarray:
+        """The sites of :meth:`update`'s hierarchy (see there)."""
+        if subtasks is not None:
+            if grid is not None:
+                return _grid_sites(grid, base, subtasks, None)
+            return np.asarray(subtasks, dtype=np.int64).reshape(-1)
+        if grid is not None and self.grid is not None and grid.subtasks:
+            old_cells = self.grid.subtasks
+            if len(old_cells) == self.sites.size and np.array_equal(_cell_states(self.grid, old_cells), self.sites):
+                return _cell_states(grid, grid.subtasks)
+        to = new_of_old[self.sites]
+        keep = to >= 0
+        keep[keep] = ~base.terminal[to[keep]]
+        return to[keep]
+
     @property
     def bases(self) -> tuple[Basis, ...]:
         """``(basis,)``: the local basis of the base layer (empty before :meth:`presolve`)."""
@@ -1069,6 +1211,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
 
     def _install(self, bases: list[Basis]) -> None:
         self.basis = bases[0]  # its log_Z_N (CSR by state) is what the runs read: no second copy
+        self.recomputed = None
         self._top_cache = None
 
     @property
