@@ -37,8 +37,9 @@ def check_states(states: ArrayLike | None, n_old: int, n_new: int) -> np.ndarray
         raise ValueError(f"states must hold new indices in [0, {n_new}) or -1: {bad.size} do not, first at old "
                          f"state {int(bad[0])} ({int(s[bad[0]])})")
     kept = s[s >= 0]
-    if np.unique(kept).size != kept.size:
-        dup = np.flatnonzero(np.bincount(kept, minlength=n_new) > 1)
+    hits = np.bincount(kept, minlength=n_new)  # one pass, not a sort (np.unique)
+    if kept.size and hits.max() > 1:
+        dup = np.flatnonzero(hits > 1)
         raise ValueError(f"states maps two old states to the same new state {int(dup[0])}")
     return s
 

@@ -674,6 +674,13 @@ class HierarchicalLMDP(_Hierarchy):
     re-planning is a blend (section 4.1). :meth:`run` evaluates the blended base policy only
     where the agent is (no solve of the whole base layer per re-planning); before
     :meth:`presolve` it is a ``ValueError``.
+
+    It has no ``update`` for a changed map: in an exact basis every task's support is the
+    whole connected region of its terminal, so a change anywhere moves nearly every task and
+    :meth:`lmdp.Basis.updated` would solve them all again (and each layer above, composed and
+    re-augmented, would follow). After a change build it again, or use
+    :meth:`LocalHierarchicalLMDP.update`, which solves only the neighbourhoods the change
+    reaches.
     """
 
     def __init__(self, base: LMDP, sites: Sequence[ArrayLike], *, exit_probability: float = 0.1,
@@ -963,8 +970,17 @@ def _cell_states(grid: GridWorld, cells) -> np.ndarray:
 def _run_inputs(h, r_T, start, max_steps) -> tuple[np.ndarray, int]:
     """The checked inputs of ``run``: terminal rewards of the base model's shape and a start state
     (the grid's ``X`` when not given); ``max_steps`` a count >= 0."""
-    base = h.base
     check_count("max_steps", max_steps, 0)
+    r_T = _terminal_rewards(h.base, r_T)
+    if start is None:
+        start = getattr(h.grid, "start", None)
+        if start is None:
+            raise ValueError("no start state: pass start= (the map has no 'X')")
+    return r_T, check_state("start", start, h.base.n_states)
+
+
+def _terminal_rewards(base: LMDP, r_T) -> np.ndarray:
+    """``r_T`` checked: one reward per terminal state of ``base`` (default its own), no NaN or +inf."""
     if r_T is None:
         r_T = base.rewards[base.T]
     else:
@@ -976,11 +992,7 @@ def _run_inputs(h, r_T, start, max_steps) -> tuple[np.ndarray, int]:
             raise ValueError(f"r_T must have shape ({base.T.size},) (one reward per terminal state), got {r_T.shape}")
         if np.any(np.isnan(r_T)) or np.any(r_T == np.inf):
             raise ValueError("r_T must not contain NaN or +inf")
-    if start is None:
-        start = getattr(h.grid, "start", None)
-        if start is None:
-            raise ValueError("no start state: pass start= (the map has no 'X')")
-    return r_T, check_state("start", start, base.n_states)
+    return r_T
 
 
 
@@ -1013,11 +1025,19 @@ class LocalHierarchicalLMDP(_Hierarchy):
         The grid the base model comes from (:meth:`from_grid` passes it): its ``X`` is the
         default start of :meth:`run`.
 
+    Attributes
+    ----------
+    recomputed : int or None
+        After :meth:`update`: the basis tasks it solved again (the others kept their
+        columns); None after :meth:`presolve` (every task solved).
+
     Notes
     -----
     Construction builds the augmented layer (cheap); :meth:`presolve` solves its local basis;
     :meth:`run` before :meth:`presolve` is a ``ValueError``, as are :attr:`log_Z` and
-    :attr:`basis_entries`.
+    :attr:`basis_entries`. When the map changes, :meth:`update` returns the presolved
+    hierarchy of the changed map, solving again only the tasks whose neighbourhood the
+    change reaches.
     """
 
     def __init__(self, base: LMDP, sites: ArrayLike, *, radius: int, exit_probability: float = 0.1,
@@ -1064,7 +1084,8 @@ class LocalHierarchicalLMDP(_Hierarchy):
             radius = 2 * int(max(d.max(), 1))
         return cls(base, sites, radius=radius, grid=grid, **params)
 
-    def update(self, change, *, states: ArrayLike | None = None, subtasks=None,
+    def update(self, change: GridWorld | LMDP, *, states: ArrayLike | None = None,
+               subtasks: Sequence[tuple[int, int]] | ArrayLike | None = None,
                workers: int | None = None) -> LocalHierarchicalLMDP:
         """The presolved hierarchy of a changed map: only the local tasks whose neighbourhood
         contains a changed state are solved again (issue 13; a door closed or opened, an
@@ -1251,6 +1272,32 @@ class LocalHierarchicalLMDP(_Hierarchy):
             posN[aug.N] = np.arange(aug.N.size)
             cached = self._pos_cache = (tpos, posN)
         return cached
+
+    def subtask_values(self, r_T: ArrayLike | None = None) -> np.ndarray:
+        """The values of the layer above: ``V_S = temperature * log z_S`` of every subtask.
+
+        Composed from the local basis (the positive system over the subtasks of the class
+        docstring) for base terminal rewards ``r_T``; the last ``r_T``'s values are kept, and
+        :meth:`run` uses the same ones as the subtask rewards of the base layer.
+
+        Parameters
+        ----------
+        r_T : array_like, optional
+            Rewards of the base terminal states (default: the base model's own).
+
+        Returns
+        -------
+        ndarray, shape (K,)
+            One value per subtask, in the order of :attr:`sites` (``-inf`` where no goal
+            can be reached through the basis).
+
+        Raises
+        ------
+        ValueError
+            Before :meth:`presolve`, or for an ``r_T`` of the wrong shape.
+        """
+        self._presolved_basis()
+        return self.aug.temperature * self._top(_terminal_rewards(self.base, r_T))
 
     def _top(self, r_T: np.ndarray) -> np.ndarray:
         """``log z_S`` of every subtask for base terminal rewards ``r_T`` (the composed layer above;

@@ -70,12 +70,29 @@ def sources(model: LMDP, Q_T: np.ndarray | None, logB: np.ndarray | None = None)
     """Each basis task's right-hand side by its support: CSR by task of ``(rows, log b)``."""
     if Q_T is None:
         return task_sources(model)
+    if logB is None:
+        unit = _unit_columns(Q_T)
+        if unit is not None:  # tasks of one terminal each (q = 1 there): those of the identity, selected
+            return select(*task_sources(model), unit)
     logB = log_rhs(model, Q_T) if logB is None else logB
     K = logB.shape[1]
     cols, rows = np.nonzero(np.isfinite(logB).T)
     ptr = np.zeros(K + 1, np.int64)
     np.cumsum(np.bincount(cols, minlength=K), out=ptr[1:])
     return ptr, rows.astype(np.int64), logB[rows, cols]
+
+
+def _unit_columns(Q_T: np.ndarray) -> np.ndarray | None:
+    """The terminal of each column of ``Q_T`` if every column is a unit vector (``q = 1`` at one
+    terminal, 0 elsewhere: a subset of the identity's tasks), else None."""
+    Q = np.asarray(Q_T)
+    if Q.ndim != 2 or Q.shape[1] == 0:
+        return None
+    nz = Q != 0
+    if not np.all(nz.sum(axis=0) == 1):
+        return None
+    at = np.argmax(nz, axis=0)
+    return at.astype(np.int64) if np.all(Q[at, np.arange(Q.shape[1])] == 1.0) else None
 
 
 def select(ptr: np.ndarray, rows: np.ndarray, logb: np.ndarray, todo: np.ndarray):

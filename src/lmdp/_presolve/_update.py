@@ -19,6 +19,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike
 
 from .. import _kernels
@@ -159,34 +160,63 @@ def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, 
 def _assemble_entries(L, sub, row_src: np.ndarray, src: np.ndarray, kept: np.ndarray, todo: np.ndarray,
                       shape: tuple[int, int]):
     """The entries of the updated truncated basis: the kept tasks' old entries, renumbered, and
-    the tasks solved again."""
-    from ..basis import SparseLogBasis
+    the tasks solved again, row by row in one linear pass (:func:`_merge_rows`)."""
+    from ..basis import SparseLogBasis, _index_type
 
     col_of_old = np.full(L.shape[1], -1, dtype=np.int64)
     col_of_old[src[kept]] = kept
-    new_row_of_old = np.full(L.shape[0], -1, dtype=np.int64)
-    have = np.flatnonzero(row_src >= 0)
-    new_row_of_old[row_src[have]] = have
-    r_old = L.rows()
-    c_new = col_of_old[L.indices]
-    r_new = new_row_of_old[r_old]
-    ok = (c_new >= 0) & (r_new >= 0)
-    rows, cols, vals = [r_new[ok]], [c_new[ok]], [L.data[ok]]
-    if sub is not None:
+    if sub is None:
+        s_ptr, s_ind, s_val = np.zeros(shape[0] + 1, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    else:
         S = sub.log_Z_N
-        if isinstance(S, SparseLogBasis):
-            rows.append(S.rows())
-            cols.append(todo[S.indices])
-            vals.append(S.data)
-        else:
-            rr, cc = np.nonzero(np.isfinite(S))
-            rows.append(rr)
-            cols.append(todo[cc])
-            vals.append(S[rr, cc])
-    r, c, v = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    order = np.lexsort((c, r))
-    r, c, v = r[order], c[order], v[order]
-    indptr = np.zeros(shape[0] + 1, dtype=np.int64)
-    np.cumsum(np.bincount(r, minlength=shape[0]), out=indptr[1:])
-    return SparseLogBasis(indptr, c.astype(np.int32 if shape[1] < 2**31 else np.int64), v.astype(np.float64), shape)
+        if not isinstance(S, SparseLogBasis):
+            S = SparseLogBasis.from_dense(S)
+        s_ptr, s_ind, s_val = S.indptr, S.indices, S.data
+    indptr, ind, val = _merge_rows(L.indptr, L.indices, L.data, row_src.astype(np.int64), col_of_old, s_ptr, s_ind,
+                                   s_val, todo.astype(np.int64), np.dtype(_index_type(shape[1])).type(0))
+    return SparseLogBasis(indptr, ind, val, shape)
 
+
+@njit(cache=True, nogil=True)
+def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, todo, itype_zero):
+    """CSR of the updated basis: new row ``i`` holds old row ``row_src[i]``'s entries of kept
+    tasks (column ``col_of_old[c]``, dropped where -1) and row ``i`` of the tasks solved again
+    (column ``todo[c]``), sorted by column."""
+    n = row_src.size
+    indptr = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        c = s_ptr[i + 1] - s_ptr[i]
+        o = row_src[i]
+        if o >= 0:
+            for e in range(o_ptr[o], o_ptr[o + 1]):
+                if col_of_old[o_ind[e]] >= 0:
+                    c += 1
+        indptr[i + 1] = indptr[i] + c
+    E = indptr[n]
+    ind = np.empty(E, type(itype_zero))
+    val = np.empty(E, np.float64)
+    for i in range(n):
+        w = indptr[i]
+        o = row_src[i]
+        if o >= 0:
+            for e in range(o_ptr[o], o_ptr[o + 1]):
+                k = col_of_old[o_ind[e]]
+                if k >= 0:
+                    ind[w] = k
+                    val[w] = o_val[e]
+                    w += 1
+        for e in range(s_ptr[i], s_ptr[i + 1]):
+            ind[w] = todo[s_ind[e]]
+            val[w] = s_val[e]
+            w += 1
+        a = indptr[i]
+        for p in range(a + 1, w):  # insertion sort: rows are short and mostly in order already
+            k, v = ind[p], val[p]
+            q = p - 1
+            while q >= a and ind[q] > k:
+                ind[q + 1] = ind[q]
+                val[q + 1] = val[q]
+                q -= 1
+            ind[q + 1] = k
+            val[q + 1] = v
+    return indptr, ind, val
