@@ -28,6 +28,20 @@ issue 13 that applies: >= 20x faster where the change moves V on <= 1% of the st
 
 Run: ``.venv/bin/python benchmarks/bench_dynamic.py [--size 1000] [--repeat 7]``
 (about 4 minutes at the default size on 2 cores, most of it full solves and map builds).
+
+``--part rooms`` (also part of the default ``--part all``): ``LocalHierarchicalLMDP.update`` on
+``GridWorld.rooms(--rooms, 9, rng=0)`` (default 30 x 30 rooms, 74,640 states, 1,740 doorways) when
+one door closes (the doorway ``S`` cell in the middle of the list is blocked: its subtask goes).
+The previous hierarchy is ``from_grid(grid).presolve()``; each of ``--repeat`` rounds times, in
+alternation: ``fresh``, the full presolve of the changed map, ``from_grid(closed,
+radius=h.radius)`` then ``presolve()`` (the radius kept, as the update keeps it); ``update``,
+``h.update(closed)`` from the grid (its ``to_lmdp`` included); and ``update(model)``,
+``h.update(model, states=state_map)`` given the changed model (the map build apart, as in the
+grid part), each followed by ``subtask_values()``: the layer above composed for the map's goal.
+Medians of the process CPU time and of the wall-clock time; the tasks solved again, and the
+update against the fresh presolve: the same sites, the same basis entries (structure, worst
+``|Delta log z|``), the same values of the layer above, a run that reaches the goal. Target of
+issue 13: >= 50x faster than the full presolve.
 """
 
 from __future__ import annotations
@@ -123,11 +137,85 @@ def build(cells: np.ndarray, rewards: dict | None):
     return model
 
 
+def rooms_part(n_rooms: int, repeat: int) -> None:
+    """The local hierarchy brought up to date after one door closes (see the module docstring)."""
+    import lmdp
+    from lmdp.hierarchy import LocalHierarchicalLMDP
+
+    tiny = lmdp.GridWorld.rooms(3, 4, rng=0)  # load every compiled kernel through the same paths
+    LocalHierarchicalLMDP.from_grid(tiny).presolve().update(tiny.edit(block=[tiny.subtasks[0]])).subtask_values()
+    g = lmdp.GridWorld.rooms(n_rooms, 9, rng=0)
+    h = LocalHierarchicalLMDP.from_grid(g).presolve()
+    door = g.subtasks[len(g.subtasks) // 2]
+    closed = g.edit(block=[door])
+    t = time.perf_counter()
+    model = closed.to_lmdp()
+    t_build = time.perf_counter() - t
+    states = g.state_map(closed)
+    print(f"\n# GridWorld.rooms({n_rooms}, 9, rng=0): {g.n_states:,} states, {len(g.subtasks):,} doorways S, radius "
+          f"{h.radius}, {h.basis.n_tasks:,} local tasks, {h.basis_entries:,} entries; door {door} closed; previous "
+          f"presolve {h.presolve_seconds:.2f} s; changed map's to_lmdp {t_build:.3f} s; median of {repeat}")
+    cpu: dict[str, list] = {"fresh": [], "update": [], "update(model)": []}
+    wall: dict[str, list] = {k: [] for k in cpu}
+    out: dict = {}
+    for _ in range(repeat):  # alternate, so that all three see the same machine load
+        for name in cpu:
+            t, w = time.process_time(), time.perf_counter()
+            if name == "fresh":
+                r = LocalHierarchicalLMDP.from_grid(closed, radius=h.radius).presolve()
+            elif name == "update":
+                r = h.update(closed)
+            else:
+                r = h.update(model, states=states)
+            r.subtask_values()
+            cpu[name].append(time.process_time() - t)
+            wall[name].append(time.perf_counter() - w)
+            out[name] = r
+    fresh, up = out["fresh"], out["update"]
+    A, B = up.log_Z, fresh.log_Z
+    same_structure = bool(A.shape == B.shape and np.array_equal(A.indptr, B.indptr)
+                          and np.array_equal(A.indices, B.indices))
+    err = float(np.max(np.abs(A.data - B.data), initial=0.0)) if same_structure else float("nan")
+    V, W = up.subtask_values(), fresh.subtask_values()
+    fin = np.isfinite(W)
+    v_err = float(np.max(np.abs(V[fin] - W[fin]), initial=0.0)) if np.array_equal(np.isfinite(V), fin) else float("nan")
+    same_sites = bool(np.array_equal(up.sites, fresh.sites)) and bool(np.array_equal(out["update(model)"].sites, up.sites))
+    reached = up.run(rng=0).reached_goal
+    med = {k: (float(np.median(cpu[k])), float(np.median(wall[k]))) for k in cpu}
+    head = f"{'':<16}{'CPU s':>9}{'wall s':>9}{'speed-up (CPU)':>16}{'(wall)':>8}"
+    print(head)
+    print("-" * len(head))
+    for k in cpu:
+        c, w = med[k]
+        print(f"{k:<16}{c:>9.4f}{w:>9.4f}{med['fresh'][0] / c:>15.1f}x{med['fresh'][1] / w:>7.1f}x")
+    speed = med["fresh"][0] / med["update"][0]
+    ok = same_sites and same_structure and err <= 1e-9 and v_err <= 1e-9 and reached
+    print(f"tasks solved again {up.recomputed} of {up.basis.n_tasks:,} (the solves' own ceiling: "
+          f"{up.basis.n_tasks / max(up.recomputed, 1):.0f}x); sites {len(up.sites):,} (the door's gone), same as fresh: "
+          f"{same_sites}; basis entries same structure: {same_structure}, worst |d log z| {err:.1e}; layer above worst "
+          f"|d V_S| {v_err:.1e}; run reaches the goal: {reached}")
+    print(f"target >= 50x (update from the grid against the fresh presolve, CPU): {speed:.1f}x "
+          f"{'met' if speed >= 50 and ok else 'NOT met'}; peak RSS {peak_rss_mib():.0f} MiB")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=1000)
     ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--part", choices=("grid", "rooms", "all"), default="all")
+    ap.add_argument("--rooms", type=int, default=30, help="rooms per side of the rooms part (default 30)")
     a = ap.parse_args()
+    if a.part in ("grid", "all"):
+        grid_part(a.size, a.repeat)
+    if a.part in ("rooms", "all"):
+        rooms_part(a.rooms, a.repeat)
+
+
+def grid_part(size: int, repeat: int) -> None:
+    """The seven changes of a ``size`` x ``size`` grid (see the module docstring)."""
+    from types import SimpleNamespace
+
+    a = SimpleNamespace(size=size, repeat=repeat)
     import lmdp
 
     tiny = draw_map(40)  # load every compiled kernel once (numba's cache), through the same paths

@@ -76,7 +76,11 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
     else:
         todo = np.flatnonzero(_moved(basis, model, ch, src, Q_new, moved_Q, strategy))
     if todo.size:
-        Q_sub = np.eye(model.T.size)[:, todo] if Q_new is None else Q_new[:, todo]
+        if Q_new is None:  # the unit tasks of todo's terminals, without the whole identity
+            Q_sub = np.zeros((model.T.size, todo.size))
+            Q_sub[todo, np.arange(todo.size)] = 1.0
+        else:
+            Q_sub = Q_new[:, todo]
         if todo.size == K and Q_new is None:
             Q_sub = None
         sub = presolve_with(model, strategy, Q_T=Q_sub, tol=tol, workers=workers)
@@ -172,19 +176,21 @@ def _assemble_entries(L, sub, row_src: np.ndarray, src: np.ndarray, kept: np.nda
         if not isinstance(S, SparseLogBasis):
             S = SparseLogBasis.from_dense(S)
         s_ptr, s_ind, s_val = S.indptr, S.indices, S.data
-    indptr, ind, val = _merge_rows(L.indptr, L.indices, L.data, row_src.astype(np.int64), col_of_old, s_ptr, s_ind,
-                                   s_val, todo.astype(np.int64), np.dtype(_index_type(shape[1])).type(0))
+    row_src = row_src.astype(np.int64)
+    indptr = np.zeros(shape[0] + 1, np.int64)
+    _count_rows(L.indptr, L.indices, row_src, col_of_old, s_ptr, indptr)
+    # allocated here, not in the kernel: arrays that own their memory become the basis without a copy
+    ind = np.empty(int(indptr[-1]), _index_type(shape[1]))
+    val = np.empty(int(indptr[-1]), np.float64)
+    _merge_rows(L.indptr, L.indices, L.data, row_src, col_of_old, s_ptr, s_ind, s_val, todo.astype(np.int64), indptr,
+                ind, val)
     return SparseLogBasis(indptr, ind, val, shape)
 
 
 @njit(cache=True, nogil=True)
-def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, todo, itype_zero):
-    """CSR of the updated basis: new row ``i`` holds old row ``row_src[i]``'s entries of kept
-    tasks (column ``col_of_old[c]``, dropped where -1) and row ``i`` of the tasks solved again
-    (column ``todo[c]``), sorted by column."""
-    n = row_src.size
-    indptr = np.zeros(n + 1, np.int64)
-    for i in range(n):
+def _count_rows(o_ptr, o_ind, row_src, col_of_old, s_ptr, indptr):
+    """``indptr`` of :func:`_merge_rows`' rows."""
+    for i in range(row_src.size):
         c = s_ptr[i + 1] - s_ptr[i]
         o = row_src[i]
         if o >= 0:
@@ -192,9 +198,14 @@ def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, t
                 if col_of_old[o_ind[e]] >= 0:
                     c += 1
         indptr[i + 1] = indptr[i] + c
-    E = indptr[n]
-    ind = np.empty(E, type(itype_zero))
-    val = np.empty(E, np.float64)
+
+
+@njit(cache=True, nogil=True)
+def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, todo, indptr, ind, val):
+    """The CSR entries of the updated basis into ``ind``, ``val``: new row ``i`` holds old row
+    ``row_src[i]``'s entries of kept tasks (column ``col_of_old[c]``, dropped where -1) and row
+    ``i`` of the tasks solved again (column ``todo[c]``), sorted by column."""
+    n = row_src.size
     for i in range(n):
         w = indptr[i]
         o = row_src[i]
@@ -219,4 +230,3 @@ def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, t
                 q -= 1
             ind[q + 1] = k
             val[q + 1] = v
-    return indptr, ind, val
