@@ -40,6 +40,7 @@ _EXPORTS = {
     # beyond the essay (issue 15): average cost, inverse optimal control, logical composition
     "AverageCostSolution": "average", "solve_average_cost": "average",
     "Task": "logic", "TaskAlgebra": "logic",
+    "InverseResult": "inverse", "infer_rewards": "inverse",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -96,3 +97,4 @@ if TYPE_CHECKING:  # for type checkers and documentation tools: the same names, 
     from .solve import METHODS, Solution, solve
     from .average import AverageCostSolution, solve_average_cost
     from .logic import Task, TaskAlgebra
+    from .inverse import InverseResult, infer_rewards

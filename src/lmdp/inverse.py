@@ -1,0 +1,637 @@
+"""Inverse optimal control for LMDPs (Dvijotham & Todorov 2010, "OptV"): values from observed behaviour.
+
+Beyond the essay, which solves LMDPs forwards (rewards to values to policy). Here the passive
+dynamics ``P`` are known and the rewards are not; what is observed is transitions ``(s, s')``
+of an agent acting optimally, ``pi(s'|s) = p(s'|s) exp(v(s')) / sum_k p(k|s) exp(v(k))`` (3.1.13,
+``v = V / temperature``). The log-likelihood of the observations,
+
+    l(v) = sum over observed (s, s') of [ v(s') - log sum_k p(k|s) exp(v(k)) ]  (+ sum log p(s'|s)),
+
+is *concave* in ``v`` (linear minus log-sum-exp; Dvijotham & Todorov 2010, "OptV"): the
+maximum-likelihood value is one convex problem, no forward solve inside. With ``c(s, s')`` the
+number of times each pair was seen, ``a(k) = sum_s c(s, k)`` (arrivals) and ``n(s) = sum_k c(s, k)``
+(departures), ``l(v) = a . v - n . log(P exp(v))``, so one evaluation costs ``O(nnz(P))`` whatever
+the number of observations. Its gradient is ``a - Pi^T n`` (observed arrivals minus the arrivals
+the current policy ``Pi`` predicts) and its Hessian ``-(diag(Pi^T n) - Pi^T diag(n) Pi)``, sparse
+with the pattern of ``P^T P``.
+
+What the data identify
+----------------------
+``l`` depends on ``v`` only through the differences ``v(k) - v(k')`` between successors of
+the same observed source: ``v`` is identified up to an additive constant on each connected
+part of that relation, and not at all on states that are never a possible successor of an
+observed source. A possible successor that is never observed drives the unregularised
+maximum to ``v = -inf``. So :func:`infer_rewards` maximises the penalised likelihood
+
+    l(v) - (regularization / 2) sum_s sum_s' p(s'|s) (v(s) - v(s'))^2,
+
+a Laplacian (smoothness) penalty over the passive graph, in nats squared: still concave, now
+with a finite maximiser, unique up to one constant per (weakly) connected component of ``P``.
+A state without data takes the value that makes the penalty stationary there: the average of
+its neighbours' values weighted by the passive probabilities in both directions,
+``v(s) = (sum_k p(k|s) v(k) + sum_k p(s|k) v(k)) / (1 + sum_k p(s|k))`` (harmonic interpolation;
+never NaN). Where data exist the penalty is a bias of order ``regularization / n(s)`` against a
+sampling error of order ``1 / sqrt(n(s))``; the default weight ``1e-2`` counts for about a
+hundredth of one observation per edge.
+
+The constant is then fixed by normalisation, ``max V = 0`` on each connected component of the
+passive graph, and the rewards are those that make ``V`` optimal (the Bellman equation 3.1.12
+solved for ``r``):
+
+- ``form="first-exit"``: ``r(s) = V(s) - T log sum_k p(k|s) exp(V(k) / T)`` on the non-terminal
+  states, which does *not* depend on the constant, and ``r(t) = V(t)`` on the terminal states,
+  which does: terminal rewards are identified only up to one common constant (and only as far
+  as the data reach them: a terminal state the agent avoids, such as a hole of reward
+  ``-inf``, gets a finite, regularised reward, as low as the penalty allows). Shift ``V`` and
+  the terminal rewards together by any constant to match a known terminal reward.
+- ``form="average"`` (Todorov 2009; no terminal states): ``r = V - T log(P exp(V / T)) + c``,
+  where ``c`` is the optimal average reward, which the data cannot identify (adding a
+  constant to every reward changes no policy): it is ``average_reward`` (default 0), so that
+  ``lmdp.solve_average_cost(P, rewards=r)`` gives back ``V`` and the average reward ``c``.
+
+In both forms, the LMDP with the returned rewards has the returned ``V`` as its optimal value
+(up to the solver's tolerance): its optimal policy is the maximum-likelihood policy.
+
+The methods (``method=``): ``"newton"`` (default), Newton's method with the sparse Hessian, a
+sparse LU factorisation per step and a backtracking (Armijo) line search; ``"lbfgs"``, scipy's
+L-BFGS-B with the analytic gradient (no factorisation: less memory per step, more steps).
+
+References
+----------
+.. [1] K. Dvijotham, E. Todorov, "Inverse optimal control with linearly-solvable MDPs",
+   ICML 2010.
+.. [2] E. Todorov, "Efficient computation of optimal actions", PNAS 106(28):11478-11483 (2009).
+.. [3] B. D. Ziebart, A. Maas, J. A. Bagnell, A. K. Dey, "Maximum entropy inverse
+   reinforcement learning", AAAI 2008 (the baseline of ``benchmarks/bench_inverse.py``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike
+
+from ._validate import as_csr, check_count, check_mask, check_number, check_stochastic, check_tol, input_eps
+from ._validate import first as _first
+from .model import LMDP
+
+__all__ = ["InverseResult", "ObservedCounts", "infer_rewards", "INVERSE_METHODS", "FORMS"]
+
+INVERSE_METHODS = ("newton", "lbfgs")
+FORMS = ("first-exit", "average")
+
+#: Default weight of the Laplacian penalty (nats squared per unit of passive probability).
+DEFAULT_REGULARIZATION = 1e-2
+#: The Newton system is shifted by this times its largest diagonal entry (the constant directions).
+_SHIFT = 1e-12
+_DEFAULT_MAX_ITER = {"newton": 200, "lbfgs": 20_000}
+
+
+@dataclass(frozen=True)
+class ObservedCounts:
+    """What was observed: the transition counts behind an :class:`InverseResult`.
+
+    Attributes
+    ----------
+    n_transitions : int
+        Observed transitions ``(s, s')`` in all.
+    n_pairs : int
+        Distinct observed pairs.
+    departures : ndarray of int, shape (n,)
+        ``n(s)``: how often each state was observed as a source.
+    arrivals : ndarray of int, shape (n,)
+        ``a(s)``: how often each state was observed as a successor.
+    n_sources : int
+        States observed as a source at least once.
+    n_identified : int
+        States that are a possible successor (``p(s'|s) > 0``) of some observed source: the
+        states that enter the likelihood. The others take the regularised value only.
+    n_unobserved : int
+        States never observed, neither as a source nor as a successor.
+    """
+
+    n_transitions: int
+    n_pairs: int
+    departures: np.ndarray = field(repr=False)
+    arrivals: np.ndarray = field(repr=False)
+    n_sources: int
+    n_identified: int
+    n_unobserved: int
+
+
+@dataclass(frozen=True, eq=False)
+class InverseResult:
+    """The result of :func:`infer_rewards`: the maximum-likelihood value and the rewards it implies.
+
+    Attributes
+    ----------
+    P : scipy.sparse.csr_matrix
+        The passive dynamics.
+    terminal : ndarray of bool, shape (n,)
+        The terminal states (all False in the average form).
+    temperature : float
+        ``v = V / temperature``.
+    form : str
+        ``"first-exit"`` or ``"average"``.
+    V : ndarray, shape (n,)
+        The maximum-likelihood value (penalised, see the module notes), normalised to
+        ``max V = 0`` on each weakly connected component of ``P``.
+    rewards : ndarray, shape (n,)
+        The rewards that make ``V`` optimal (module notes): ``V - T log(P exp(V / T))`` on the
+        non-terminal states (plus ``average_reward`` in the average form), ``V`` on the
+        terminal states.
+    average_reward : float or None
+        The optimal average reward of the returned rewards (average form), None otherwise.
+    log_likelihood : float
+        ``sum log pi(s'|s)`` over the observed transitions at ``V``, the ``log p(s'|s)`` terms
+        included (the log-probability of the observed successors given the sources).
+    penalty : float
+        The Laplacian penalty at ``V`` (the objective maximised is ``log_likelihood - penalty``).
+    regularization : float
+        The penalty's weight.
+    n_iter : int
+        Newton steps, or L-BFGS iterations.
+    converged : bool
+        Whether the largest gradient entry, per observed transition, is at most ``tol``.
+    method : str
+        ``"newton"`` or ``"lbfgs"``.
+    seconds : float
+        Wall-clock time, counting included.
+    gradient_norm : float
+        The largest entry of the gradient of the penalised objective at ``V`` (units:
+        transitions).
+    trace : ndarray
+        ``gradient_norm`` after each iteration.
+    counts : ObservedCounts
+        The observations, summarised.
+    """
+
+    P: sp.csr_matrix = field(repr=False)
+    terminal: np.ndarray = field(repr=False)
+    temperature: float
+    form: str
+    V: np.ndarray = field(repr=False)
+    rewards: np.ndarray = field(repr=False)
+    average_reward: float | None
+    log_likelihood: float
+    penalty: float
+    regularization: float
+    n_iter: int
+    converged: bool
+    method: str
+    seconds: float
+    gradient_norm: float
+    trace: np.ndarray = field(repr=False)
+    counts: ObservedCounts = field(repr=False)
+
+    @property
+    def log_z(self) -> np.ndarray:
+        """``log z = V / temperature``, the quantity the likelihood identifies."""
+        return self.V / self.temperature
+
+    @property
+    def n_states(self) -> int:
+        """Number of states."""
+        return self.P.shape[0]
+
+    @cached_property
+    def policy(self) -> sp.csr_matrix:
+        """The maximum-likelihood policy ``pi(s'|s) = p(s'|s) z(s') / sum_k p(k|s) z(k)`` (3.1.13),
+        CSR with ``P``'s sparsity pattern: the optimal policy of the returned rewards."""
+        P = self.P
+        _, pi = _row_softmax(np.log(P.data) + self.log_z[P.indices], P.indptr)
+        return sp.csr_matrix((pi, P.indices.copy(), P.indptr.copy()), shape=P.shape)
+
+    def to_lmdp(self) -> LMDP:
+        """The first-exit LMDP with the inferred rewards (solve it forwards with :func:`lmdp.solve`).
+
+        Returns
+        -------
+        LMDP
+            ``LMDP(P, rewards, terminal, temperature=temperature)``.
+
+        Raises
+        ------
+        ValueError
+            In the average form (use ``lmdp.solve_average_cost(result.P, rewards=result.rewards,
+            temperature=result.temperature)``), or where :class:`~lmdp.LMDP` refuses the model.
+        """
+        if self.form != "first-exit":
+            raise ValueError("an average-form result has no first-exit LMDP: use lmdp.solve_average_cost(result.P, "
+                             "rewards=result.rewards, temperature=result.temperature)")
+        return LMDP(self.P, self.rewards, self.terminal, temperature=self.temperature)
+
+    def __repr__(self) -> str:
+        return (f"InverseResult(form={self.form!r}, method={self.method!r}, n_transitions="
+                f"{self.counts.n_transitions}, converged={self.converged}, n_iter={self.n_iter}, "
+                f"gradient_norm={self.gradient_norm:.3g}, seconds={self.seconds:.4g})")
+
+
+# ---------------------------------------------------------------------------- input
+def _passive(P, terminal, temperature, form):
+    """``(P, terminal mask, temperature)`` from an LMDP or a matrix, checked."""
+    if form not in FORMS:
+        raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
+    if isinstance(P, LMDP):
+        if terminal is not None:
+            raise TypeError("infer_rewards(model): terminal= is the model's own; pass it only with a transition "
+                            "matrix P")
+        tau = P.temperature if temperature is None else LMDP._check_temperature(temperature)
+        term = P.terminal
+        if form == "average" and term.any():
+            raise ValueError(f"the model has {int(term.sum())} terminal states (first: {_first(np.flatnonzero(term))})"
+                             ": the average-cost form has none; use form='first-exit'")
+        return P.P, term, tau
+    eps = input_eps(P)
+    M = as_csr(P, "P")
+    n = M.shape[0]
+    if n == 0:
+        raise ValueError("P has no states")
+    check_stochastic(M, eps=eps)
+    tau = LMDP._check_temperature(1.0 if temperature is None else temperature)
+    if form == "average":
+        term = np.zeros(n, dtype=bool) if terminal is None else check_mask(terminal, n)
+        if term.any():
+            raise ValueError(f"the average-cost form has no terminal states; terminal marks {int(term.sum())} "
+                             f"(first: {_first(np.flatnonzero(term))})")
+    elif terminal is None:
+        term = _absorbing(M)
+    else:
+        term = check_mask(terminal, n)
+        bad = np.flatnonzero(term & ~_absorbing(M))
+        if bad.size:
+            raise ValueError(f"terminal states must be absorbing (P[t, t] = 1): {bad.size} are not, first: "
+                             f"{_first(bad)}")
+    term = np.array(term, dtype=bool)
+    term.setflags(write=False)
+    return M, term, tau
+
+
+def _absorbing(P: sp.csr_matrix) -> np.ndarray:
+    """Mask of the rows whose only entry is the diagonal."""
+    n = P.shape[0]
+    lens = np.diff(P.indptr)
+    firsts = P.indices[np.minimum(P.indptr[:-1], max(P.indices.size - 1, 0))] if P.nnz else np.zeros(n, np.int64)
+    return (lens == 1) & (firsts == np.arange(n))
+
+
+def _integers(a, what: str) -> np.ndarray:
+    arr = np.asarray(a)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+                                   or arr.dtype == np.bool_):
+        raise TypeError(f"{what} must hold integer state indices, got an array of {arr.dtype}")
+    if arr.dtype == np.bool_:
+        raise TypeError(f"{what} must hold integer state indices, got booleans")
+    if np.issubdtype(arr.dtype, np.floating):
+        if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
+            raise TypeError(f"{what} must hold integer state indices, got non-integral numbers")
+    return arr.astype(np.int64)
+
+
+def _pairs(transitions, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(sources, targets)`` from an (m, 2) array, an array (k, L) of trajectories or a sequence of them."""
+    if isinstance(transitions, (str, bytes)) or transitions is None or np.isscalar(transitions):
+        raise TypeError(f"transitions must be an (m, 2) array of (s, s') pairs or a list of trajectories, got "
+                        f"{type(transitions).__name__}")
+    if isinstance(transitions, np.ndarray) and transitions.ndim == 2:
+        arr = _integers(transitions, "transitions")
+        if arr.shape[1] < 2:
+            raise ValueError(f"transitions must have shape (m, 2) (pairs) or (k, L) with L >= 2 (trajectories), got "
+                             f"{arr.shape}")
+        src, dst = arr[:, :-1].ravel(), arr[:, 1:].ravel()
+    else:
+        try:
+            trajs = list(transitions)
+        except TypeError:
+            raise TypeError(f"transitions must be an (m, 2) array of (s, s') pairs or a list of trajectories, got "
+                            f"{type(transitions).__name__}") from None
+        src_parts, dst_parts = [], []
+        for i, t in enumerate(trajs):
+            a = _integers(t, f"trajectory {i}")
+            if a.ndim != 1:
+                raise ValueError(f"trajectory {i} must be a 1-D sequence of states, got shape {a.shape}")
+            src_parts.append(a[:-1])
+            dst_parts.append(a[1:])
+        src = np.concatenate(src_parts) if src_parts else np.zeros(0, np.int64)
+        dst = np.concatenate(dst_parts) if dst_parts else np.zeros(0, np.int64)
+    if src.size == 0:
+        raise ValueError("no transitions observed: give at least one (s, s') pair (a trajectory of two states)")
+    for what, a in (("source", src), ("successor", dst)):
+        bad = np.flatnonzero((a < 0) | (a >= n))
+        if bad.size:
+            raise ValueError(f"{bad.size} observed transitions have a {what} state out of range (states are "
+                             f"numbered 0 to {n - 1}), first: transition {int(bad[0])} = "
+                             f"({int(src[bad[0]])}, {int(dst[bad[0]])})")
+    return src, dst
+
+
+def _counts(P: sp.csr_matrix, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Counts aligned with ``P.data``; a ValueError naming the pairs with ``p(s'|s) = 0``."""
+    n = P.shape[0]
+    key = src * np.int64(n) + dst
+    keys, cnt = np.unique(key, return_counts=True)
+    keyP = np.repeat(np.arange(n, dtype=np.int64), np.diff(P.indptr)) * np.int64(n) + P.indices
+    pos = np.searchsorted(keyP, keys)
+    posc = np.minimum(pos, keyP.size - 1)
+    found = keyP[posc] == keys
+    if not found.all():
+        bad = keys[~found]
+        pairs = ", ".join(f"({int(k // n)}, {int(k % n)})" for k in bad[:5])
+        raise ValueError(f"{bad.size} observed pairs (s, s') have passive probability p(s'|s) = 0, which no LMDP "
+                         f"policy can take (3.1.13), first: {pairs}; check the state numbering against P")
+    c = np.zeros(P.nnz)
+    c[posc] = cnt
+    return c
+
+
+def _counts_from_matrix(P: sp.csr_matrix, C) -> np.ndarray:
+    C = sp.csr_matrix(C)
+    if C.shape != P.shape:
+        raise ValueError(f"a count matrix must have P's shape {P.shape}, got {C.shape}")
+    C = C.astype(np.float64)
+    C.sum_duplicates()
+    C.eliminate_zeros()
+    C.sort_indices()
+    if np.any(C.data < 0) or np.any(C.data != np.round(C.data)) or not np.all(np.isfinite(C.data)):
+        raise ValueError("a count matrix must hold non-negative integers")
+    rows = np.repeat(np.arange(C.shape[0], dtype=np.int64), np.diff(C.indptr))
+    return _counts(P, np.repeat(rows, C.data.astype(np.int64)), np.repeat(C.indices.astype(np.int64),
+                                                                         C.data.astype(np.int64)))
+
+
+# ---------------------------------------------------------------------------- the objective
+def _row_softmax(x: np.ndarray, indptr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(lse, pi)``: per row ``log sum exp(x)`` and ``exp(x - lse)`` (rows non-empty)."""
+    starts = indptr[:-1]
+    lens = np.diff(indptr)
+    mx = np.maximum.reduceat(x, starts)
+    shifted = x - np.repeat(mx, lens)
+    e = np.exp(shifted)
+    s = np.add.reduceat(e, starts)
+    lse = mx + np.log(s)
+    return lse, e / np.repeat(s, lens)
+
+
+@dataclass
+class _Problem:
+    """The penalised log-likelihood over ``v = V / T``: ``f(v) = a.v - n.log(P e^v) - (lam/2) v'Lv``."""
+
+    P: sp.csr_matrix
+    logp: np.ndarray
+    rows: np.ndarray
+    c: np.ndarray  #: counts aligned with P.data
+    a: np.ndarray  #: arrivals
+    nd: np.ndarray  #: departures
+    lam: float
+    L: sp.csr_matrix  #: the Laplacian sum_s sum_k p(k|s) (v_s - v_k)^2 = v' L v
+    labels: np.ndarray  #: weak components of P
+    n_comp: int
+
+    def value(self, v: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(f, lse, pi)``."""
+        lse, pi = _row_softmax(self.logp + v[self.P.indices], self.P.indptr)
+        Lv = self.L @ v
+        f = float(self.a @ v - self.nd @ lse - 0.5 * self.lam * (v @ Lv))
+        return f, lse, pi
+
+    def gradient(self, v: np.ndarray, pi: np.ndarray) -> np.ndarray:
+        n = self.P.shape[0]
+        pred = np.bincount(self.P.indices, weights=self.nd[self.rows] * pi, minlength=n)
+        return self._project(self.a - pred - self.lam * (self.L @ v))
+
+    def hessian(self, pi: np.ndarray) -> sp.csr_matrix:
+        """``-`` the Hessian of ``f``: ``diag(Pi^T n) - Pi^T diag(n) Pi + lam L`` (positive semi-definite)."""
+        P = self.P
+        n = P.shape[0]
+        w = self.nd[self.rows] * pi
+        keep = w > 0
+        W = sp.csr_matrix((np.sqrt(self.nd[self.rows][keep]) * pi[keep], P.indices[keep],
+                           np.concatenate([[0], np.cumsum(np.bincount(self.rows[keep], minlength=n))])),
+                          shape=P.shape)
+        D = sp.diags(np.bincount(P.indices, weights=w, minlength=n))
+        return (D - (W.T @ W) + self.lam * self.L).tocsc()
+
+    def _project(self, g: np.ndarray) -> np.ndarray:
+        """``g`` less its mean on each component (the objective is flat along their constants)."""
+        if self.n_comp == 1:
+            return g - g.mean()
+        means = np.bincount(self.labels, weights=g, minlength=self.n_comp) / np.bincount(self.labels)
+        return g - means[self.labels]
+
+
+def _laplacian(P: sp.csr_matrix) -> sp.csr_matrix:
+    n = P.shape[0]
+    colsum = np.bincount(P.indices, weights=P.data, minlength=n)
+    return (sp.diags(1.0 + colsum) - P - P.T).tocsr()
+
+
+def _newton(prob: _Problem, v: np.ndarray, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int]:
+    import scipy.sparse.linalg as spla
+
+    f, _, pi = prob.value(v)
+    g = prob.gradient(v, pi)
+    k = 0
+    while True:
+        gn = float(np.max(np.abs(g)))
+        trace.append(gn)
+        if gn <= tol_abs or k >= max_iter:
+            return v, k
+        H = prob.hessian(pi)
+        shift = _SHIFT * max(1.0, float(H.diagonal().max()))
+        d = spla.spsolve(H + shift * sp.identity(H.shape[0], format="csc"), g, permc_spec="MMD_AT_PLUS_A")
+        d = prob._project(d)
+        slope = float(g @ d)
+        if not slope > 0:  # no ascent (rounding at the optimum): take the gradient instead
+            d, slope = g, float(g @ g)
+        t = 1.0
+        while True:
+            v_new = v + t * d
+            f_new, _, pi_new = prob.value(v_new)
+            if f_new >= f + 1e-4 * t * slope or t < 1e-12:
+                break
+            t *= 0.5
+        k += 1
+        if not f_new >= f and t < 1e-12:  # stalled at rounding
+            trace.append(gn)
+            return v, k
+        v, f, pi = v_new, f_new, pi_new
+        g = prob.gradient(v, pi)
+
+
+def _lbfgs(prob: _Problem, v: np.ndarray, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int]:
+    from scipy.optimize import minimize
+
+    scale = 1.0 / max(tol_abs, 1e-300)  # the objective in units of the tolerance: gtol = 1
+
+    def fun(x):
+        f, _, pi = prob.value(x)
+        return -f * scale, -prob.gradient(x, pi) * scale
+
+    def cb(xk):
+        _, _, pi = prob.value(xk)
+        trace.append(float(np.max(np.abs(prob.gradient(xk, pi)))))
+
+    res = minimize(fun, v, jac=True, method="L-BFGS-B", callback=cb,
+                   options={"maxiter": max_iter, "gtol": 1.0, "ftol": 1e-15, "maxcor": 20, "maxls": 50})
+    return res.x, int(res.nit)
+
+
+# ---------------------------------------------------------------------------- the entry point
+def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Sequence[ArrayLike] | sp.spmatrix, *,
+                  terminal: ArrayLike | None = None, temperature: float | None = None, form: str = "first-exit",
+                  regularization: float = DEFAULT_REGULARIZATION, average_reward: float = 0.0,
+                  method: str = "newton", tol: float = 1e-9, max_iter: int | None = None) -> InverseResult:
+    """The maximum-likelihood value and rewards behind observed optimal behaviour (OptV, Dvijotham & Todorov 2010).
+
+    Parameters
+    ----------
+    P : LMDP, or scipy.sparse matrix or array_like of shape (n, n)
+        The known passive dynamics: a row-stochastic matrix, or an :class:`lmdp.LMDP` whose
+        ``P``, terminal states and temperature are used (its rewards, and transition rewards,
+        are ignored).
+    transitions : array_like or sequence of array_like or scipy.sparse matrix
+        The observations: an array of shape ``(m, 2)`` of ``(s, s')`` pairs; a sequence of
+        trajectories (1-D sequences of states, each giving its consecutive pairs; an array of
+        shape ``(k, L)`` is ``k`` trajectories, so that ``(m, 2)`` reads either way); or an
+        ``(n, n)`` sparse matrix of counts. Every pair must have ``p(s'|s) > 0``.
+    terminal : array_like of bool, shape (n,), optional
+        With a matrix ``P`` only: the terminal states of the first-exit form (absorbing rows).
+        Default: every absorbing state (``P[s, s] = 1``) in the first-exit form, none in the
+        average form.
+    temperature : float, optional
+        ``V = temperature * v``; default the model's, or 1 with a matrix.
+    form : {"first-exit", "average"}
+        How the rewards follow from ``V`` (module notes): the first-exit form (terminal states
+        have ``r = V``) or the average-cost form (no terminal states).
+    regularization : float
+        Weight (``> 0``) of the Laplacian penalty
+        ``(regularization / 2) sum_s sum_s' p(s'|s) (v(s) - v(s'))^2`` in nats squared, which keeps
+        the estimate finite where the data do not reach (module notes). Default 1e-2.
+    average_reward : float
+        Average form only: the optimal average reward the returned rewards are given (the data
+        cannot identify it). Default 0.
+    method : {"newton", "lbfgs"}
+        Newton's method with the sparse Hessian (default), or scipy's L-BFGS-B.
+    tol : float
+        Stop when the largest entry of the gradient of the penalised log-likelihood, divided
+        by the number of observed transitions, is at most ``tol``.
+    max_iter : int, optional
+        Most iterations (default 200 Newton steps, 20,000 L-BFGS iterations).
+
+    Returns
+    -------
+    InverseResult
+        ``V``, ``rewards``, ``log_likelihood``, ``n_iter``, ``converged``, ``method``,
+        ``seconds``, ``gradient_norm``, ``counts``, ``policy``, ``to_lmdp()``.
+
+    Raises
+    ------
+    ValueError
+        For no observations, a state out of range, an observed pair with ``p(s'|s) = 0`` (the
+        first five named), a terminal state that is not absorbing, terminal states in the
+        average form, or a bad parameter.
+    TypeError
+        For observations that are not integer states, or ``terminal`` with an LMDP.
+
+    Notes
+    -----
+    The log-likelihood of (3.1.13) in ``v = V / T`` is concave; with the counts it is
+    ``a . v - n . log(P exp(v))`` (module notes), ``O(nnz(P))`` per evaluation; Newton's
+    Hessian has the pattern of ``P^T P``. ``V`` is unique up to one additive constant per
+    weakly connected component of ``P`` and returned with ``max V = 0`` on each. First-exit
+    rewards of non-terminal states do not depend on that constant; terminal rewards do (they
+    are identified up to one common constant); states the data do not reach get the
+    penalty's harmonic interpolation of their neighbours.
+
+    References
+    ----------
+    .. [1] K. Dvijotham, E. Todorov, "Inverse optimal control with linearly-solvable MDPs",
+       ICML 2010.
+
+    Examples
+    --------
+    A two-state chain with a terminal state: from 0 the agent moved on 3 times of 4, where
+    the passive dynamics move on half the time, so ``pi(1|0) = 1 / (1 + exp(v0 - v1)) = 3/4``:
+
+    >>> import numpy as np, lmdp
+    >>> P = np.array([[0.5, 0.5], [0.0, 1.0]])
+    >>> res = lmdp.infer_rewards(P, [[0, 1], [0, 1], [0, 1], [0, 0]], regularization=1e-9)
+    >>> res.converged, bool(np.isclose(res.V[0] - res.V[1], -np.log(3), atol=1e-6))
+    (True, True)
+    >>> bool(np.allclose(lmdp.solve(res.to_lmdp()).V, res.V))
+    True
+    """
+    t0 = time.perf_counter()
+    if method not in INVERSE_METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(INVERSE_METHODS)}")
+    if isinstance(tol, str):
+        raise TypeError(f"tol must be a positive number, got {tol!r} (str)")
+    tol = check_tol("tol", tol)
+    lam = check_number("regularization", regularization, 0.0, np.inf, lo_open=True, kind="a positive number",
+                       rule="a positive finite number")
+    if not np.isfinite(lam):
+        raise ValueError(f"regularization must be a positive finite number, got {regularization!r}")
+    c_avg = check_number("average_reward", average_reward, -np.inf, np.inf)
+    if not np.isfinite(c_avg):
+        raise ValueError(f"average_reward must be finite, got {average_reward!r}")
+    iters = _DEFAULT_MAX_ITER[method] if max_iter is None else check_count("max_iter", max_iter, 1)
+    M, term, tau = _passive(P, terminal, temperature, form)
+    n = M.shape[0]
+    if sp.issparse(transitions):
+        c = _counts_from_matrix(M, transitions)
+    else:
+        c = _counts(M, *_pairs(transitions, n))
+    m_total = float(c.sum())
+    if m_total == 0:
+        raise ValueError("no transitions observed: the count matrix is empty")
+    rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(M.indptr))
+    logp = np.log(M.data)
+    a = np.bincount(M.indices, weights=c, minlength=n)
+    nd = np.bincount(rows, weights=c, minlength=n)
+    from scipy.sparse.csgraph import connected_components
+
+    n_comp, labels = connected_components(M, directed=True, connection="weak")
+    prob = _Problem(M, logp, rows, c, a, nd, lam, _laplacian(M), labels, int(n_comp))
+    trace: list = []
+    solver = _newton if method == "newton" else _lbfgs
+    v, k = solver(prob, np.zeros(n), tol_abs=tol * m_total, max_iter=iters, trace=trace)
+    # the constant of each component: max V = 0
+    if n_comp == 1:
+        v = v - v.max()
+    else:
+        mx = np.full(n_comp, -np.inf)
+        np.maximum.at(mx, labels, v)
+        v = v - mx[labels]
+    f, lse, pi = prob.value(v)
+    g = prob.gradient(v, pi)
+    gn = float(np.max(np.abs(g)))
+    penalty = 0.5 * lam * float(v @ (prob.L @ v))
+    loglik = f + penalty + float(c @ logp)
+    V = tau * v
+    r = tau * (v - lse)
+    if form == "average":
+        r = r + c_avg
+    else:
+        r[term] = V[term]
+    for arr in (V, r):
+        arr.setflags(write=False)
+    ident = np.zeros(n, dtype=bool)
+    ident[M.indices[nd[rows] > 0]] = True
+    observed = (nd > 0) | (a > 0)
+    dep, arr_ = nd.astype(np.int64), a.astype(np.int64)
+    dep.setflags(write=False)
+    arr_.setflags(write=False)
+    counts = ObservedCounts(n_transitions=int(m_total), n_pairs=int(np.count_nonzero(c)), departures=dep,
+                            arrivals=arr_, n_sources=int(np.count_nonzero(nd)), n_identified=int(ident.sum()),
+                            n_unobserved=int(n - observed.sum()))
+    tr = np.asarray(trace, dtype=np.float64)
+    tr.setflags(write=False)
+    return InverseResult(P=M, terminal=term, temperature=tau, form=form, V=V, rewards=r,
+                         average_reward=c_avg if form == "average" else None, log_likelihood=loglik,
+                         penalty=penalty, regularization=lam, n_iter=k, converged=bool(gn <= tol * m_total),
+                         method=method, seconds=time.perf_counter() - t0, gradient_norm=gn, trace=tr, counts=counts)

@@ -1,0 +1,294 @@
+"""infer_rewards (OptV, Dvijotham & Todorov 2010): recovery from sampled optimal behaviour, the round trip
+through lmdp.solve, the gradient against finite differences, a hand-computed case, validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+import lmdp
+from lmdp.inverse import _counts, _laplacian, _pairs, _Problem, infer_rewards
+
+
+def sample_pairs(policy: sp.csr_matrix, sources: np.ndarray, m: int, rng) -> np.ndarray:
+    """``m`` transitions ``(s, s')``: ``s`` uniform over ``sources``, ``s' ~ policy(.|s)`` (inverse CDF per row)."""
+    gen = np.random.default_rng(rng)
+    s = gen.choice(sources, size=m)
+    cs = np.cumsum(policy.data)
+    start = np.concatenate([[0.0], cs])[policy.indptr[:-1]]
+    end = cs[policy.indptr[1:] - 1]
+    u = start[s] + gen.random(m) * (end[s] - start[s])
+    j = np.clip(np.searchsorted(cs, u, side="right"), policy.indptr[s], policy.indptr[s + 1] - 1)
+    return np.stack([s, policy.indices[j]], axis=1)
+
+
+def arrival_weights(model: lmdp.LMDP, policy: sp.csr_matrix) -> np.ndarray:
+    """The share of observed successors each state has when sources are uniform over N."""
+    mu = np.zeros(model.n_states)
+    mu[model.N] = 1.0 / model.N.size
+    return policy.T @ mu
+
+
+def value_error(res, true_log_z: np.ndarray, weights: np.ndarray) -> float:
+    """Weighted RMS error of ``v = V / T`` after removing the best additive constant (the invariance)."""
+    ok = np.isfinite(true_log_z) & (weights > 0)
+    w = weights[ok] / weights[ok].sum()
+    diff = (res.log_z - true_log_z)[ok]
+    diff = diff - w @ diff
+    return float(np.sqrt(w @ diff**2))
+
+
+def policy_kl(true_pi: sp.csr_matrix, est_pi: sp.csr_matrix, weights: np.ndarray) -> float:
+    """``sum_s w(s) KL(true(.|s) || est(.|s))`` with ``w`` normalised (same sparsity pattern)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(true_pi.data > 0, true_pi.data * (np.log(true_pi.data) - np.log(est_pi.data)), 0.0)
+    rows = np.repeat(np.arange(true_pi.shape[0]), np.diff(true_pi.indptr))
+    kl = np.bincount(rows, weights=terms, minlength=true_pi.shape[0])
+    return float(weights @ kl / weights.sum())
+
+
+# ---------------------------------------------------------------------------- hand-computed cases
+def test_two_states_closed_form():
+    # from 0 the passive chain moves on half the time; the agent moved on k times of m: the maximum-likelihood
+    # pi(1|0) = k/m = 1 / (1 + exp(v0 - v1)), so v0 - v1 = log((m - k) / k)
+    P = np.array([[0.5, 0.5], [0.0, 1.0]])
+    X = np.array([[0, 1]] * 7 + [[0, 0]] * 3)
+    res = infer_rewards(P, X, regularization=1e-10, tol=1e-12)
+    assert res.converged
+    assert res.V[0] - res.V[1] == pytest.approx(np.log(3 / 7), abs=1e-8)
+    assert res.V.max() == 0.0  # the normalisation
+    # first exit: r0 = V0 - log(0.5 e^V0 + 0.5 e^V1); the terminal reward is V1
+    assert res.rewards[0] == pytest.approx(res.V[0] - np.log(0.5 * np.exp(res.V[0]) + 0.5 * np.exp(res.V[1])))
+    assert res.rewards[1] == res.V[1]
+    # the log-likelihood: 7 log(0.7) + 3 log(0.3)
+    assert res.log_likelihood == pytest.approx(7 * np.log(0.7) + 3 * np.log(0.3), abs=1e-8)
+    assert res.counts.n_transitions == 10 and res.counts.n_pairs == 2
+    assert res.counts.departures.tolist() == [10, 0] and res.counts.arrivals.tolist() == [3, 7]
+
+
+def test_three_state_chain_closed_form_with_temperature():
+    # 0 -> {0, 1, 2} uniformly, 1 -> {0, 1, 2} uniformly, 2 terminal. Counts from 0: 2, 3, 5; from 1: 1, 2, 7.
+    # Both rows share the softmax over (v0, v1, v2): the MLE is pi = pooled frequencies (3, 5, 12) / 20.
+    P = np.array([[1 / 3, 1 / 3, 1 / 3], [1 / 3, 1 / 3, 1 / 3], [0.0, 0.0, 1.0]])
+    X = [[0, 0]] * 2 + [[0, 1]] * 3 + [[0, 2]] * 5 + [[1, 0]] * 1 + [[1, 1]] * 2 + [[1, 2]] * 7
+    tau = 2.5
+    res = infer_rewards(P, np.array(X), temperature=tau, regularization=1e-10, tol=1e-12)
+    freq = np.array([3.0, 5.0, 12.0]) / 20.0
+    expected = tau * np.log(freq / freq.max())  # V up to a constant, max 0
+    np.testing.assert_allclose(res.V, expected, atol=1e-7)
+    # rewards: r_N = V - tau log(P exp(V / tau)); the terminal reward is V_2
+    lse = tau * np.log(np.exp(expected / tau).mean())
+    np.testing.assert_allclose(res.rewards, [expected[0] - lse, expected[1] - lse, expected[2]], atol=1e-7)
+    assert res.log_likelihood == pytest.approx(float(np.sum(np.array([3, 5, 12]) * np.log(freq))), abs=1e-7)
+    # the round trip: solving the LMDP of the rewards forwards gives V back
+    np.testing.assert_allclose(lmdp.solve(res.to_lmdp()).V, res.V, atol=1e-9)
+
+
+def test_gradient_and_hessian_against_finite_differences():
+    rng = np.random.default_rng(4)
+    n = 7
+    W = (rng.random((n, n)) < 0.5) * rng.random((n, n)) + np.eye(n) * 0.1
+    P = sp.csr_matrix(W / W.sum(axis=1, keepdims=True))
+    src = rng.integers(0, n, 200)
+    dst = np.array([rng.choice(P.indices[P.indptr[s]:P.indptr[s + 1]]) for s in src])
+    c = _counts(P, src, dst)
+    rows = np.repeat(np.arange(n), np.diff(P.indptr))
+    prob = _Problem(P, np.log(P.data), rows, c, np.bincount(P.indices, weights=c, minlength=n),
+                    np.bincount(rows, weights=c, minlength=n), 0.3, _laplacian(P), np.zeros(n, dtype=np.int64), 1)
+    v = rng.normal(size=n)
+    _, _, pi = prob.value(v)
+    g = prob.gradient(v, pi)
+    H = prob.hessian(pi).toarray()
+    h = 1e-6
+    fd = np.array([(prob.value(v + h * e)[0] - prob.value(v - h * e)[0]) / (2 * h) for e in np.eye(n)])
+    fd -= fd.mean()  # the gradient is returned projected off the constant direction
+    np.testing.assert_allclose(g, fd, atol=1e-6)
+    fdH = np.array([(prob.gradient(v + h * e, prob.value(v + h * e)[2]) - prob.gradient(v - h * e, prob.value(v - h * e)[2]))
+                    / (2 * h) for e in np.eye(n)])
+    J = np.eye(n) - 1.0 / n  # the projection the gradient carries
+    np.testing.assert_allclose(-fdH, J @ H, atol=1e-5)
+    # the penalty is the Laplacian of the passive graph: (1/2) v'Lv = (1/2) sum p_sk (v_s - v_k)^2
+    dense = P.toarray()
+    assert v @ (prob.L @ v) == pytest.approx(float(np.sum(dense * (v[:, None] - v[None, :]) ** 2)))
+    assert np.all(np.linalg.eigvalsh(H + H.T) >= -1e-9)  # concave objective
+
+
+# ---------------------------------------------------------------------------- recovery from samples
+@pytest.mark.parametrize("grid", [
+    lmdp.GridWorld.named("paper", temperature=3.0),
+    lmdp.GridWorld.random(12, 12, rng=3, temperature=3.0),
+], ids=["paper", "random"])
+def test_value_error_falls_as_one_over_sqrt_samples(grid):
+    """At temperature 3 every successor the optimal policy can take is seen from 10^3 samples on (the default
+    temperature 1 makes some successors so unlikely, p ~ 1e-3, that 10^3 samples are not yet in the 1/sqrt(m)
+    regime). Mean of 4 seeds per size; the ratio per decade must be sqrt(10) = 3.16 within a factor 2."""
+    model = grid.to_lmdp()
+    sol = lmdp.solve(model)
+    w = arrival_weights(model, sol.policy)
+    errors = []
+    for m in (10**3, 10**4, 10**5):
+        errs = []
+        for seed in range(4):
+            res = infer_rewards(model, sample_pairs(sol.policy, model.N, m, rng=seed))
+            assert res.converged and np.all(np.isfinite(res.V)) and np.all(np.isfinite(res.rewards))
+            errs.append(value_error(res, sol.log_z, w))
+        errors.append(float(np.mean(errs)))
+    ratios = np.array(errors[:-1]) / np.array(errors[1:])
+    assert np.all((ratios > np.sqrt(10) / 2) & (ratios < 2 * np.sqrt(10))), (errors, ratios)
+    assert errors[-1] < 0.2  # nats, at 10^5 samples
+
+
+@pytest.mark.parametrize("grid", [lmdp.GridWorld.named("paper"), lmdp.GridWorld.random(12, 12, rng=5)],
+                         ids=["paper", "random"])
+def test_forward_solve_of_recovered_rewards_gives_a_close_policy(grid):
+    """Asymptotically (Wilks) the expected source-weighted KL of the maximum-likelihood policy is
+    (n - 1) / (2 m), n - 1 the free values; the bound asserted is twice that."""
+    model = grid.to_lmdp()
+    sol = lmdp.solve(model)
+    m = 10**5
+    res = infer_rewards(model, sample_pairs(sol.policy, model.N, m, rng=11))
+    forward = lmdp.solve(res.to_lmdp())
+    assert forward.converged
+    # the forward solve reproduces V and the maximum-likelihood policy
+    finite = np.isfinite(forward.V)
+    assert finite.all()
+    np.testing.assert_allclose(forward.V, res.V, atol=1e-6)
+    np.testing.assert_allclose(forward.policy.toarray(), res.policy.toarray(), atol=1e-9)
+    weights = np.zeros(model.n_states)
+    weights[model.N] = 1.0  # the visits: sources uniform over N
+    kl = policy_kl(sol.policy, forward.policy, weights)
+    bound = (model.n_states - 1) / m
+    assert kl < bound, (kl, bound)
+    passive = policy_kl(sol.policy, sp.csr_matrix(model.P), weights)
+    assert kl < passive / 100  # and far closer than the passive dynamics are
+
+
+def test_trajectories_from_solution_sample():
+    model = lmdp.GridWorld.named("paper").to_lmdp()
+    sol = lmdp.solve(model)
+    rng = np.random.default_rng(0)
+    starts = rng.choice(model.N[np.isfinite(sol.V[model.N])], size=400)
+    trajs = [sol.sample(int(s), rng=rng) for s in starts]
+    res = infer_rewards(model, trajs)
+    pairs = np.concatenate([np.stack([t[:-1], t[1:]], 1) for t in trajs])
+    same = infer_rewards(model, pairs)
+    np.testing.assert_array_equal(res.V, same.V)
+    assert res.counts.n_transitions == pairs.shape[0]
+    kl = policy_kl(sol.policy, res.policy, res.counts.departures.astype(float))
+    assert kl < (model.n_states - 1) / pairs.shape[0], kl
+    # a sparse count matrix is the same observation
+    C = sp.coo_matrix((np.ones(pairs.shape[0]), (pairs[:, 0], pairs[:, 1])), shape=model.P.shape)
+    np.testing.assert_allclose(infer_rewards(model, C).V, res.V, atol=1e-12)
+
+
+def test_average_cost_form_round_trip():
+    n = 12
+    P = np.zeros((n, n))
+    for i in range(n):
+        P[i, [i - 1, i, (i + 1) % n]] = 1.0 / 3.0
+    r = np.sin(np.arange(n) / 2.0)
+    truth = lmdp.solve_average_cost(P, rewards=r, temperature=0.7)
+    # sources uniform (a long path of the chain would leave the low-reward states nearly unvisited)
+    X = sample_pairs(truth.policy, np.arange(n), 200_000, rng=3)
+    res = infer_rewards(P, X, temperature=0.7, form="average", average_reward=truth.average_reward)
+    assert res.converged and res.form == "average"
+    d = res.V - truth.V
+    assert np.max(np.abs(d - d.mean())) < 0.05  # 0.027 measured (16,700 samples a state)
+    # rewards up to a constant: with average_reward = rho*, the rewards themselves
+    assert np.max(np.abs(res.rewards - r)) < 0.1  # 0.022 measured
+    again = lmdp.solve_average_cost(P, rewards=res.rewards, temperature=0.7)
+    np.testing.assert_allclose(again.V, res.V, atol=1e-8)
+    assert again.average_reward == pytest.approx(truth.average_reward, abs=1e-8)
+    with pytest.raises(ValueError, match="average-form"):
+        res.to_lmdp()
+
+
+def test_methods_agree():
+    model = lmdp.GridWorld.named("tiny").to_lmdp()
+    sol = lmdp.solve(model)
+    X = sample_pairs(sol.policy, model.N, 5000, rng=2)
+    a = infer_rewards(model, X)
+    b = infer_rewards(model, X, method="lbfgs", tol=1e-7)
+    assert a.converged and b.converged and a.method == "newton" and b.method == "lbfgs"
+    np.testing.assert_allclose(a.V, b.V, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------- unobserved states
+def test_unobserved_states_get_the_harmonic_value_never_nan():
+    # a chain 0 - 1 - 2 - 3 - 4 (terminal), observations only from state 0
+    n = 5
+    P = np.zeros((n, n))
+    for i in range(n - 1):
+        nb = [j for j in (i - 1, i, i + 1) if 0 <= j < n]
+        P[i, nb] = 1.0 / len(nb)
+    P[n - 1, n - 1] = 1.0
+    res = infer_rewards(P, [[0, 1], [0, 1], [0, 0]], regularization=0.5)
+    assert np.all(np.isfinite(res.V)) and np.all(np.isfinite(res.rewards))
+    assert res.counts.n_identified == 2 and res.counts.n_unobserved == 3
+    # states 2, 3, 4 are stationary points of the penalty: the passive-weighted mean of neighbours, both ways
+    v = res.log_z
+    for s in (2, 3, 4):
+        num = P[s] @ v + P[:, s] @ v
+        assert v[s] == pytest.approx(num / (1.0 + P[:, s].sum()), abs=1e-8)
+
+
+def test_unreached_terminal_gets_a_finite_low_reward():
+    model = lmdp.GridWorld.named("paper").to_lmdp()  # holes: reward -inf, never entered
+    sol = lmdp.solve(model)
+    res = infer_rewards(model, sample_pairs(sol.policy, model.N, 20_000, rng=1))
+    holes = model.T[~np.isfinite(model.rewards[model.T])]
+    assert np.all(np.isfinite(res.rewards[holes]))
+    goal = model.T[np.isfinite(model.rewards[model.T])]
+    assert np.all(res.rewards[holes] < res.rewards[goal].min() - 5)  # far below the goal: avoided
+
+
+# ---------------------------------------------------------------------------- validation
+def test_validation_messages():
+    P = np.array([[0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.0, 0.0, 1.0]])
+    with pytest.raises(ValueError, match=r"p\(s'\|s\) = 0.*\(0, 2\)"):
+        infer_rewards(P, [[0, 1], [0, 2]])
+    with pytest.raises(ValueError, match="out of range.*0 to 2.*\\(1, 3\\)"):
+        infer_rewards(P, np.array([[0, 1], [1, 3]]))
+    with pytest.raises(ValueError, match="out of range"):
+        infer_rewards(P, np.array([[-1, 0]]))
+    with pytest.raises(ValueError, match="no transitions"):
+        infer_rewards(P, np.zeros((0, 2), dtype=int))
+    with pytest.raises(ValueError, match="no transitions"):
+        infer_rewards(P, [[0], [1]])
+    with pytest.raises(ValueError, match="no transitions"):
+        infer_rewards(P, sp.csr_matrix((3, 3)))
+    with pytest.raises(TypeError, match="integer"):
+        infer_rewards(P, np.array([[0.5, 1.0]]))
+    with pytest.raises(TypeError, match="trajectories"):
+        infer_rewards(P, 3)
+    with pytest.raises(ValueError, match="absorbing"):
+        infer_rewards(P, [[0, 1]], terminal=[True, False, True])
+    with pytest.raises(ValueError, match="no terminal states"):
+        infer_rewards(P, [[0, 1]], terminal=[False, False, True], form="average")
+    with pytest.raises(ValueError, match="unknown form"):
+        infer_rewards(P, [[0, 1]], form="discounted")
+    with pytest.raises(ValueError, match="unknown method"):
+        infer_rewards(P, [[0, 1]], method="bfgs")
+    with pytest.raises(ValueError, match="regularization"):
+        infer_rewards(P, [[0, 1]], regularization=0.0)
+    model = lmdp.LMDP(P, rewards=[-1.0, -1.0, 0.0], terminal=[False, False, True])
+    with pytest.raises(TypeError, match="terminal="):
+        infer_rewards(model, [[0, 1]], terminal=[False, False, True])
+    with pytest.raises(ValueError, match="average-cost form"):
+        infer_rewards(model, [[0, 1]], form="average")
+
+
+def test_pairs_accepts_every_layout():
+    n = 4
+    a, b = _pairs(np.array([[0, 1], [1, 2]]), n)
+    assert a.tolist() == [0, 1] and b.tolist() == [1, 2]
+    a, b = _pairs([[0, 1, 2, 3], [2, 3]], n)  # ragged trajectories
+    assert a.tolist() == [0, 1, 2, 2] and b.tolist() == [1, 2, 3, 3]
+    a, b = _pairs(np.array([[0, 1, 2], [1, 2, 3]]), n)  # (k, L) trajectories
+    assert a.tolist() == [0, 1, 1, 2] and b.tolist() == [1, 2, 2, 3]
+
+
+def test_public_export():
+    assert lmdp.infer_rewards is infer_rewards
+    assert "infer_rewards" in lmdp.__all__ and "InverseResult" in lmdp.__all__
