@@ -34,7 +34,7 @@ def value_error(res, true_log_z: np.ndarray, weights: np.ndarray) -> float:
     """Weighted RMS error of ``v = V / T`` after removing the best additive constant (the invariance)."""
     ok = np.isfinite(true_log_z) & (weights > 0)
     w = weights[ok] / weights[ok].sum()
-    diff = (res.log_z - true_log_z)[ok]
+    diff = res.log_z[ok] - true_log_z[ok]
     diff = diff - w @ diff
     return float(np.sqrt(w @ diff**2))
 
@@ -131,7 +131,10 @@ def test_value_error_falls_as_one_over_sqrt_samples(grid):
         errs = []
         for seed in range(4):
             res = infer_rewards(model, sample_pairs(sol.policy, model.N, m, rng=seed))
-            assert res.converged and np.all(np.isfinite(res.V)) and np.all(np.isfinite(res.rewards))
+            assert res.converged
+            # finite exactly where a terminal state can be reached (-inf elsewhere: no first-exit value)
+            np.testing.assert_array_equal(np.isfinite(res.V), model.reaches_terminal)
+            np.testing.assert_array_equal(np.isfinite(res.rewards), model.reaches_terminal)
             errs.append(value_error(res, sol.log_z, w))
         errors.append(float(np.mean(errs)))
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
@@ -243,6 +246,16 @@ def test_unreached_terminal_gets_a_finite_low_reward():
     assert np.all(res.rewards[holes] < res.rewards[goal].min() - 5)  # far below the goal: avoided
 
 
+def test_states_that_cannot_exit_get_minus_inf_and_a_valid_lmdp():
+    # 0 <-> 1 closed (never reaches the terminal 3); 2 -> {2, 3}; observations from 2 only
+    P = np.array([[0.5, 0.5, 0, 0], [0.5, 0.5, 0, 0], [0, 0, 0.5, 0.5], [0, 0, 0, 1.0]])
+    res = infer_rewards(P, [[2, 3], [2, 3], [2, 2]])
+    assert np.isneginf(res.V[:2]).all() and np.isneginf(res.rewards[:2]).all()
+    assert np.isfinite(res.V[2:]).all()
+    np.testing.assert_allclose(res.policy.toarray()[:2], P[:2])  # passive where nothing has a value
+    np.testing.assert_allclose(lmdp.solve(res.to_lmdp()).V, res.V)
+
+
 # ---------------------------------------------------------------------------- validation
 def test_validation_messages():
     P = np.array([[0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.0, 0.0, 1.0]])
@@ -266,6 +279,8 @@ def test_validation_messages():
         infer_rewards(P, [[0, 1]], terminal=[True, False, True])
     with pytest.raises(ValueError, match="no terminal states"):
         infer_rewards(P, [[0, 1]], terminal=[False, False, True], form="average")
+    with pytest.raises(ValueError, match="needs a terminal state"):
+        infer_rewards(np.full((2, 2), 0.5), [[0, 1]])
     with pytest.raises(ValueError, match="unknown form"):
         infer_rewards(P, [[0, 1]], form="discounted")
     with pytest.raises(ValueError, match="unknown method"):

@@ -1,0 +1,238 @@
+"""Inverse optimal control on a 100 x 100 grid: ``lmdp.infer_rewards`` (OptV) against maximum-entropy IRL.
+
+The truth: ``GridWorld.random(100, 100, p_obstacle=0.1, p_hole=0, rng=0)`` (step reward -1, goal +10,
+temperature 1) solved with ``lmdp.solve``; the data: complete trajectories of its optimal policy
+from start states drawn uniformly over the non-terminal states that reach the goal, until ``m`` transitions
+(``--samples``, default 10^5 and 10^6) are collected (seeded).
+
+The two estimators see the same trajectories:
+
+- **OptV** (Dvijotham & Todorov 2010): ``lmdp.infer_rewards(model, pairs)``, one concave
+  maximisation over ``V`` (Newton, sparse Hessian), counting of the pairs included. Median of
+  ``--repeat`` runs.
+- **Maximum-entropy IRL** (Ziebart et al. 2008) on the equivalent MDP: one deterministic action
+  per passive successor, the passive probability its prior (so the MaxEnt trajectory
+  distribution is exactly the LMDP's optimal policy, ``pi(s'|s) ~ p(s'|s) exp(v(s'))``),
+  linear state-reward features, one-hot per state (``theta``, in nats; non-terminal
+  ``theta <= 0`` so that every soft value iteration has a fixed point). Gradient ascent on the
+  trajectory log-likelihood (Adam steps, learning rate ``--lr``), whose gradient is the
+  empirical state-visit counts minus the expected ones: each step needs a *forward* pass, the
+  soft value iteration ``z_N = exp(theta_N) (P_NN z_N + P_NT z_T)``, and the expected state
+  visitation from the empirical start states under the soft policy. Both are solved here
+  exactly, by one sparse LU factorisation per step (the visitation system is the transpose of
+  the value system up to a diagonal similarity): a *stronger* baseline than iterating either
+  to convergence. Capped at ``--maxent-seconds`` (default 40 s) or ``--maxent-iter`` steps;
+  reported as capped.
+
+Measures, on the states the data visit (weights: departures in the data): the RMS error of
+``v = V / T`` after removing the best constant (the invariance), and the visit-weighted
+``KL(pi_true(.|s) || pi_est(.|s))``. Prints seconds (OptV: median; MaxEnt: the capped run, and
+the time it first reached OptV's policy error, if it did), errors, the speed ratio, and peak
+traced memory (tracemalloc: numpy's arrays; SuperLU's factors are C allocations outside it).
+
+Run: ``.venv/bin/python benchmarks/bench_inverse.py [--samples 100000,1000000] [--maxent-seconds 40]``
+(the default keeps a 2-core machine under about 3 minutes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import peak_rss_mib  # noqa: E402
+
+
+def sample_trajectories(policy: sp.csr_matrix, terminal: np.ndarray, sources: np.ndarray, m: int, rng):
+    """Complete trajectories (vectorised walkers, seeded) until ``m`` transitions: ``(pairs, starts)``."""
+    gen = np.random.default_rng(rng)
+    cs = np.cumsum(policy.data)
+    start = np.concatenate([[0.0], cs])[policy.indptr[:-1]]
+    end = cs[policy.indptr[1:] - 1]
+    pairs, starts, total, length = [], [], 0, None
+    while total < m:
+        batch = 64 if length is None else max(16, int((m - total) / length))
+        before = total
+        s = gen.choice(sources, size=batch)
+        starts.append(s.copy())
+        alive = np.ones(batch, dtype=bool)
+        while alive.any():
+            cur = s[alive]
+            u = start[cur] + gen.random(cur.size) * (end[cur] - start[cur])
+            j = np.clip(np.searchsorted(cs, u, side="right"), policy.indptr[cur], policy.indptr[cur + 1] - 1)
+            nxt = policy.indices[j]
+            pairs.append(np.stack([cur, nxt], axis=1))
+            total += cur.size
+            s[alive] = nxt
+            alive[alive] = ~terminal[nxt]
+        length = max(1.0, (total - before) / batch)  # the mean trajectory length so far
+    return np.concatenate(pairs), np.concatenate(starts)
+
+
+def value_error(log_z, true_log_z, w) -> float:
+    ok = np.isfinite(true_log_z) & (w > 0)
+    ww = w[ok] / w[ok].sum()
+    d = log_z[ok] - true_log_z[ok]
+    d = d - ww @ d
+    return float(np.sqrt(ww @ d**2))
+
+
+def policy_kl(true_pi, est_data, w) -> float:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(true_pi.data > 0, true_pi.data * (np.log(true_pi.data) - np.log(est_data)), 0.0)
+    rows = np.repeat(np.arange(true_pi.shape[0]), np.diff(true_pi.indptr))
+    kl = np.bincount(rows, weights=t, minlength=true_pi.shape[0])
+    return float(w @ kl / w.sum())
+
+
+class MaxEntIRL:
+    """Ziebart et al. (2008) with one-hot state features on the LMDP-equivalent MDP (see the module notes)."""
+
+    def __init__(self, model, pairs, starts):
+        P = model.P
+        n = model.n_states
+        # the states with a path to the goal (the others: reward -inf, never entered, as in the truth)
+        live = model.reaches_terminal
+        self.model, self.N, self.T = model, model.N[live[model.N]], model.T
+        self.P_NN = P[self.N][:, self.N].tocsr()
+        self.P_NT = P[self.N][:, self.T].tocsr()
+        self.dead = np.flatnonzero(~live)
+        # empirical visit counts: every state a trajectory occupies (sources on N, the final terminal state)
+        self.f = np.bincount(pairs[:, 0], minlength=n).astype(float)
+        self.f[self.T] = np.bincount(pairs[:, 1], minlength=n)[self.T]
+        self.d0 = np.bincount(starts, minlength=n).astype(float)
+        self.n_traj = starts.size
+        self.P = P
+
+    def forward(self, theta):
+        """Soft values ``log z`` and expected visits under ``theta`` (one sparse LU)."""
+        N, T = self.N, self.T
+        qN = np.exp(theta[N])
+        zT = np.exp(theta[T])
+        A = (sp.identity(N.size, format="csc") - sp.diags(qN) @ self.P_NN).tocsc()
+        lu = spla.splu(A)
+        zN = lu.solve(qN * (self.P_NT @ zT))
+        z = np.zeros(theta.size)
+        z[N], z[T] = zN, zT
+        # visitation: D_N = d0_N + Pi_NN^T D_N with Pi_NN = Z^-1 Q P_NN Z, so (I - Pi_NN^T) = Z^-1 A^T Z... solved by lu
+        DN = zN * lu.solve(self.d0[N] / zN, trans="T")
+        D = np.zeros(theta.size)
+        D[N] = DN
+        # arrivals in T: d0_T + sum_s D_s pi(t|s), pi(t|s) = q_s p_st z_t / z_s
+        D[T] = self.d0[T] + (self.P_NT.T @ (DN * qN / zN)) * zT
+        with np.errstate(divide="ignore"):
+            return np.log(z), D
+
+    def policy_data(self, log_z):
+        P = self.P
+        x = np.log(P.data) + log_z[P.indices]
+        rows = np.repeat(np.arange(P.shape[0]), np.diff(P.indptr))
+        x = np.where(np.isin(rows, self.dead), np.log(P.data), x)  # no value: passive (as lmdp does)
+        starts = P.indptr[:-1]
+        mx = np.maximum.reduceat(x, starts)
+        e = np.exp(x - np.repeat(mx, np.diff(P.indptr)))
+        s = np.add.reduceat(e, starts)
+        return e / np.repeat(s, np.diff(P.indptr))
+
+    def fit(self, *, lr, max_iter, seconds, monitor=None, every=10):
+        theta = np.zeros(self.P.shape[0])
+        mom, sq = np.zeros_like(theta), np.zeros_like(theta)
+        b1, b2, eps = 0.9, 0.999, 1e-8
+        t0 = time.perf_counter()
+        k, reached = 0, None
+        while k < max_iter and time.perf_counter() - t0 < seconds:
+            log_z, D = self.forward(theta)
+            if monitor is not None and k % every == 0 and reached is None and monitor(log_z):
+                reached = (k, time.perf_counter() - t0)
+            g = (self.f - D) / self.n_traj
+            k += 1
+            mom = b1 * mom + (1 - b1) * g
+            sq = b2 * sq + (1 - b2) * g * g
+            theta = theta + lr * (mom / (1 - b1**k)) / (np.sqrt(sq / (1 - b2**k)) + eps)
+            theta[self.N] = np.minimum(theta[self.N], 0.0)
+        log_z, _ = self.forward(theta)
+        if monitor is not None and reached is None and monitor(log_z):
+            reached = (k, time.perf_counter() - t0)
+        return theta, log_z, k, time.perf_counter() - t0, reached
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=100)
+    ap.add_argument("--samples", default="100000,1000000")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--maxent-seconds", type=float, default=40.0)
+    ap.add_argument("--maxent-iter", type=int, default=100_000)
+    ap.add_argument("--lr", type=float, default=0.05)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    import lmdp
+
+    grid = lmdp.GridWorld.random(args.size, args.size, p_obstacle=0.1, p_hole=0.0, rng=args.seed)
+    model = grid.to_lmdp()
+    truth = lmdp.solve(model)
+    pi = truth.policy
+    print(f"grid {args.size} x {args.size}: {model.n_states} states, {model.T.size} terminal, nnz(P) = {model.P.nnz}; "
+          f"truth V in [{truth.V[np.isfinite(truth.V)].min():.1f}, {truth.V.max():.1f}]")
+    lmdp.infer_rewards(model, np.array([[int(model.N[0]), int(model.N[0])]]))  # warm-up (imports)
+    rows = []
+    for m in (int(float(s)) for s in args.samples.split(",")):
+        valued = model.N[np.isfinite(truth.V[model.N])]  # starts that can reach the goal
+        pairs, starts = sample_trajectories(pi, model.terminal, valued, m, rng=args.seed + 1)
+        m_real = pairs.shape[0]
+        w = np.bincount(pairs[:, 0], minlength=model.n_states).astype(float)
+        # OptV
+        times = []
+        for _ in range(args.repeat):
+            t = time.perf_counter()
+            res = lmdp.infer_rewards(model, pairs)
+            times.append(time.perf_counter() - t)
+        tracemalloc.start()
+        lmdp.infer_rewards(model, pairs)
+        optv_peak = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+        optv_t = statistics.median(times)
+        optv_err = value_error(res.log_z, truth.log_z, w)
+        optv_kl = policy_kl(pi, res.policy.data, w)
+        # forward check: the recovered rewards, solved with lmdp.solve, give the same policy
+        fwd = lmdp.solve(res.to_lmdp())
+        fwd_kl = policy_kl(pi, fwd.policy.data, w)
+        # MaxEnt IRL
+        me = MaxEntIRL(model, pairs, starts)
+        monitor = lambda log_z: policy_kl(pi, me.policy_data(log_z), w) <= optv_kl  # noqa: E731
+        tracemalloc.start()
+        theta, me_log_z, me_iter, me_t, reached = me.fit(lr=args.lr, max_iter=args.maxent_iter,
+                                                         seconds=args.maxent_seconds, monitor=monitor)
+        me_peak = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+        me_err = value_error(me_log_z, truth.log_z, w)
+        me_kl = policy_kl(pi, me.policy_data(me_log_z), w)
+        capped = me_iter >= args.maxent_iter or me_t >= args.maxent_seconds
+        print(f"\nm = {m_real:,} transitions ({starts.size:,} trajectories), {res.counts.n_sources:,} states visited")
+        print(f"  OptV (lmdp.infer_rewards): {optv_t:8.3f} s (median of {args.repeat}), {res.n_iter} Newton steps, "
+              f"converged={res.converged}; V error {optv_err:.4f} nats, policy KL {optv_kl:.3e} "
+              f"(forward lmdp.solve of its rewards: KL {fwd_kl:.3e}); peak traced {optv_peak:.1f} MiB")
+        print(f"  MaxEnt IRL (Ziebart 2008): {me_t:8.3f} s, {me_iter} gradient steps"
+              f"{' (CAPPED)' if capped else ''}; V error {me_err:.4f} nats, policy KL {me_kl:.3e}; "
+              f"peak traced {me_peak:.1f} MiB")
+        if reached is None:
+            print(f"  MaxEnt never reached OptV's policy error within its cap: ratio > {me_t / optv_t:,.0f}x "
+                  f"(time of the capped run / OptV), at a policy KL {me_kl / optv_kl:.1f}x OptV's")
+        else:
+            print(f"  MaxEnt first reached OptV's policy error after {reached[0]} steps, {reached[1]:.2f} s: "
+                  f"ratio {reached[1] / optv_t:,.0f}x")
+        rows.append((m_real, optv_t, me_t, reached))
+    print(f"\npeak RSS of the process: {peak_rss_mib():.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
