@@ -184,7 +184,6 @@ def main() -> None:
     print(f"grid {args.size} x {args.size}: {model.n_states} states, {model.T.size} terminal, nnz(P) = {model.P.nnz}; "
           f"truth V in [{truth.V[np.isfinite(truth.V)].min():.1f}, {truth.V.max():.1f}]")
     lmdp.infer_rewards(model, np.array([[int(model.N[0]), int(model.N[0])]]))  # warm-up (imports)
-    rows = []
     for m in (int(float(s)) for s in args.samples.split(",")):
         valued = model.N[np.isfinite(truth.V[model.N])]  # starts that can reach the goal
         pairs, starts = sample_trajectories(pi, model.terminal, valued, m, rng=args.seed + 1)
@@ -230,7 +229,6 @@ def main() -> None:
         else:
             print(f"  MaxEnt first reached OptV's policy error after {reached[0]} steps, {reached[1]:.2f} s: "
                   f"ratio {reached[1] / optv_t:,.0f}x")
-        rows.append((m_real, optv_t, me_t, reached))
     print(f"\npeak RSS of the process: {peak_rss_mib():.0f} MiB")
 
 
