@@ -145,15 +145,6 @@ def log_sweep(pptr, pind, plog, logdiag, logb, u):
 
 
 @njit(cache=True, nogil=True)
-def _scale(pptr, pind, plog, logb, phi, a, b):
-    m = phi.size
-    for k in range(m):
-        for t in range(pptr[k], pptr[k + 1]):
-            a[t] = np.exp(plog[t] + phi[pind[t]] - phi[k])
-        b[k] = np.exp(logb[k] - phi[k]) if logb[k] > _NEG_INF else 0.0
-
-
-@njit(cache=True, nogil=True)
 def rescaled_gauss_seidel(pptr, pind, plog, logdiag, logb, u, tol, max_iter, trace):
     """Gauss-Seidel on ``z = exp(phi) * y`` for the permuted system, starting from ``phi = u``.
 
@@ -174,31 +165,14 @@ def rescaled_gauss_seidel(pptr, pind, plog, logdiag, logb, u, tol, max_iter, tra
     phi = u.copy()
     a = np.empty(plog.size)
     b = np.empty(m)
-    inv = np.empty(m)
-    for k in range(m):
-        inv[k] = 1.0 / (1.0 - np.exp(logdiag[k]))
-    _scale(pptr, pind, plog, logb, phi, a, b)
+    scale_rows(pptr, pind, plog, logdiag, logb, phi, a, b, 0, m)
     y = np.ones(m)
     n_sweeps = 0
     status = 0
     while n_sweeps < max_iter:
-        change = 0.0
-        big = 0.0
-        for k in range(m):
-            s = b[k]
-            for t in range(pptr[k], pptr[k + 1]):
-                s += a[t] * y[pind[t]]
-            new = s * inv[k]
-            if not new <= 1e250:
-                status = 2
-                break
-            d = abs(new - y[k])
-            # a change below the rounding of log z itself (|phi| > 1e15 or so) is no change
-            if d > change * new and d > _EPS8 * abs(phi[k]) * new:
-                change = d / new
-            y[k] = new
-            big = max(big, new)
-        if status == 2:
+        change, big, stop = scaled_rows(pptr, pind, a, b, phi, y, 0, m)
+        if stop >= 0:
+            status = 2
             break
         trace[n_sweeps] = change
         n_sweeps += 1
@@ -206,10 +180,8 @@ def rescaled_gauss_seidel(pptr, pind, plog, logdiag, logb, u, tol, max_iter, tra
             status = 1
             break
         if big > 1e100:  # y only grows (the start is a lower bound): re-centre before it overflows
-            for k in range(m):
-                phi[k] += np.log(y[k])
-                y[k] = 1.0
-            _scale(pptr, pind, plog, logb, phi, a, b)
+            recentre_rows(phi, y, 0, m)
+            scale_rows(pptr, pind, plog, logdiag, logb, phi, a, b, 0, m)
     for k in range(m):
         u[k] = phi[k] + np.log(y[k])
     return n_sweeps, status
@@ -533,3 +505,95 @@ def basis_block(indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_log
             dist[i] = -1
             lb[i] = _NEG_INF
     return col_ptr, rows_out[:0 if dense else nnz], vals_out[:0 if dense else nnz], most, unconverged, 0
+
+
+# ---------------------------------------------------------------- sweeps over row ranges (threads)
+@njit(cache=True, nogil=True)
+def scale_rows(pptr, pind, plog, logdiag, logb, phi, a, b, lo, hi):
+    """Rows ``[lo, hi)`` of the scaled system of :func:`scaled_rows` around ``phi``, the self-loop
+    folded in: ``a_kj = q_k Lambda_kj exp(phi_j - phi_k) / (1 - q_k P_kk)`` and
+    ``b_k = b_k exp(-phi_k) / (1 - q_k P_kk)``."""
+    for k in range(lo, hi):
+        c = -phi[k] - np.log1p(-np.exp(logdiag[k]))
+        for t in range(pptr[k], pptr[k + 1]):
+            a[t] = np.exp(plog[t] + phi[pind[t]] + c)
+        b[k] = np.exp(logb[k] + c) if logb[k] > _NEG_INF else 0.0
+
+
+@njit(cache=True, nogil=True)
+def scaled_rows(pptr, pind, a, b, phi, y, lo, hi):
+    """One Gauss-Seidel pass over rows ``[lo, hi)`` of ``y = A y + b`` (scaled by
+    :func:`scale_rows`), in place: ``y_k = b_k + sum_j a_kj y_j``.
+
+    Returns ``(change, big, stop)``: the largest relative change of the pass (changes below
+    ``8 eps |phi_k|``, the rounding of ``log z``, count as none), the largest new ``y`` and
+    ``-1``, or the row at which the pass stopped, unwritten, because its ``y`` would exceed
+    ``1e250`` (the bound was too far below the solution there)."""
+    change = 0.0
+    big = 0.0
+    for k in range(lo, hi):
+        s = b[k]
+        for t in range(pptr[k], pptr[k + 1]):
+            s += a[t] * y[pind[t]]
+        if not s <= 1e250:
+            return change, big, k
+        d = abs(s - y[k])
+        if d > change * s and d > _EPS8 * abs(phi[k]) * s:
+            change = d / s
+        y[k] = s
+        if s > big:
+            big = s
+    return change, big, -1
+
+
+@njit(cache=True, nogil=True)
+def recentre_rows(phi, y, lo, hi):
+    """``phi += log y``, ``y = 1`` on rows ``[lo, hi)`` (the same ``z = exp(phi) y``)."""
+    for k in range(lo, hi):
+        phi[k] += np.log(y[k])
+        y[k] = 1.0
+
+
+@njit(cache=True, nogil=True)
+def block_plan(pptr, pind, cuts):
+    """How the rows ``[cuts[p], cuts[p+1])`` of a system in sweep order may be swept block by block
+    side by side with exactly the values of one Gauss-Seidel sweep over all rows in order.
+
+    Returns ``(head_end, tail_start, ok)``. Block ``p``'s head ``[cuts[p], head_end[p])`` holds
+    its rows that read block ``p-1`` and the rows block ``p-1`` reads; its tail
+    ``[tail_start[p], cuts[p+1])`` those for block ``p+1``. ``ok`` is False when a row reads a
+    block beyond its neighbours or a block's head and tail overlap (no such schedule then).
+    """
+    B = cuts.size - 1
+    head_end = cuts[:-1].copy()
+    tail_start = cuts[1:].copy()
+    ok = True
+    p = 0
+    for i in range(cuts[B]):
+        while i >= cuts[p + 1]:
+            p += 1
+        for t in range(pptr[i], pptr[i + 1]):
+            j = pind[t]
+            if cuts[p] <= j < cuts[p + 1]:
+                continue
+            if p + 1 < B and cuts[p + 1] <= j < cuts[p + 2]:
+                tail_start[p] = min(tail_start[p], i)
+                head_end[p + 1] = max(head_end[p + 1], j + 1)
+            elif p > 0 and cuts[p - 1] <= j < cuts[p]:
+                head_end[p] = max(head_end[p], i + 1)
+                tail_start[p - 1] = min(tail_start[p - 1], j)
+            else:
+                ok = False
+    for p in range(B):
+        if head_end[p] > tail_start[p]:
+            ok = False
+    return head_end, tail_start, ok
+
+
+@njit(cache=True, nogil=True)
+def log_bellman_rows(indptr, indices, logdata, logb, u, gamma, out, lo, hi):
+    """Rows ``[lo, hi)`` of :func:`log_bellman`."""
+    none = np.zeros(0)
+    for i in range(lo, hi):
+        mx, s = row_logsumexp(indptr[i], indptr[i + 1], logdata, none, indices, u, gamma, logb[i])
+        out[i] = _NEG_INF if mx == _NEG_INF else mx + np.log(s)

@@ -14,10 +14,16 @@ from typing import Callable
 
 import numpy as np
 
-from . import _kernels
+from . import _kernels, _threads
 
 #: :func:`sweep_budget` is never below this many sweeps.
 SWEEPS = 2000
+#: A system in sweep order is cut into this many blocks that threads sweep side by side
+#: (:func:`lmdp._threads.pipelined`): a constant, so that the result never depends on the number
+#: of threads ...
+SWEEP_BLOCKS = 4
+#: ... each of at least this many rows (a smaller system is swept by one compiled loop).
+MIN_BLOCK_ROWS = 50_000
 
 
 @dataclass
@@ -54,6 +60,8 @@ def solve_positive_system(
     first: int | None = None,
     x0: np.ndarray | None = None,
     permuted: tuple | None = None,
+    workers: int | None = None,
+    blocks: tuple | None = None,
 ) -> PositiveSolution:
     """Solve ``x = A x + b`` with ``log A`` in CSR (``logdata``) and ``log b``, in log form.
 
@@ -67,7 +75,14 @@ def solve_positive_system(
     ``permuted`` is :func:`lmdp._kernels.permute_system` of the system in ``order``, when the
     caller keeps it (:attr:`lmdp.LMDP.ordered_system`).
     ``x0`` (``log x``, indexed like ``logb``) is a lower bound to start from, e.g. an earlier
-    run's result (every iterate is one). ``callback(k, change)`` is called after ``first`` sweeps (default ``every``), then every
+    run's result (every iterate is one).
+
+    A system of at least ``2 * MIN_BLOCK_ROWS`` rows whose rows in ``order`` read only nearby
+    rows (a grid by hop distance) is cut into up to :data:`SWEEP_BLOCKS` blocks swept side by
+    side by ``workers`` threads (default: the machine's cores) with exactly the values of plain
+    sweeps (:func:`lmdp._threads.pipelined`): the result does not depend on ``workers``.
+    ``blocks`` is :func:`sweep_blocks` of the permuted system, when the caller keeps it.
+    ``callback(k, change)`` is called after ``first`` sweeps (default ``every``), then every
     ``every`` sweeps (each call restarts the compiled loop, which rescales the system: about two
     sweeps' work); returning True stops.
 
@@ -85,6 +100,15 @@ def solve_positive_system(
     u = np.full(order.size, -np.inf) if x0 is None else np.array(x0, dtype=np.float64)[order]
     if not _kernels.log_sweep(pptr, pind, plog, logdiag, lb, u):
         raise ValueError("the value is unbounded: some state has q_i * P_ii >= 1 (a rewarding self-loop)")
+    if blocks is None:
+        blocks = sweep_blocks(pptr, pind)
+    if blocks is not False:
+        w = _threads.check_workers(workers)
+        converged, total, trace = _pipelined_solve(permuted, lb, u, blocks, tol=tol, max_iter=max_iter,
+                                                   callback=callback, every=every, first=first, workers=w)
+        log_x = np.full(logb.size, -np.inf)
+        log_x[order] = u
+        return PositiveSolution(log_x, converged, total, trace)
     trace = np.zeros(min(max_iter, 1024))  # grown as sweeps are made, never max_iter up front
     total = 0
     status = 0
@@ -109,6 +133,76 @@ def solve_positive_system(
     log_x = np.full(logb.size, -np.inf)
     log_x[order] = u
     return PositiveSolution(log_x, bool(converged), total, trace[:total].copy())
+
+
+def sweep_blocks(pptr: np.ndarray, pind: np.ndarray) -> "tuple[np.ndarray, np.ndarray] | bool":
+    """``(cuts, tails)`` of the blocks of a system in sweep order (:func:`lmdp._kernels.block_plan`),
+    about equal in entries: :data:`SWEEP_BLOCKS` of them or fewer, each of at least
+    :data:`MIN_BLOCK_ROWS` rows; False where fewer than two such blocks can be swept side by
+    side."""
+    m = pptr.size - 1
+    for B in range(min(SWEEP_BLOCKS, m // MIN_BLOCK_ROWS), 1, -1):
+        cuts = np.searchsorted(pptr, np.linspace(0, pptr[-1], B + 1)[1:-1]).astype(np.int64)
+        cuts = np.concatenate([[0], cuts, [m]]).astype(np.int64)
+        if np.any(np.diff(cuts) < MIN_BLOCK_ROWS // 2):
+            continue
+        _, tails, ok = _kernels.block_plan(pptr, pind, cuts)
+        if ok:
+            return cuts, tails
+    return False
+
+
+def _pipelined_solve(permuted, lb, u, blocks, *, tol, max_iter, callback, every, first, workers):
+    """:func:`solve_positive_system`'s rescaled sweeps block by block (``u``, a lower bound of
+    ``log x`` in sweep order, is updated in place). Returns ``(converged, sweeps, trace)``."""
+    pptr, pind, plog, logdiag = permuted
+    cuts, tails = blocks
+    m = u.size
+    phi = u.copy()
+    a = np.empty(plog.size)
+    b = np.empty(m)
+    y = np.ones(m)
+    parts = [(int(lo), int(hi)) for lo, hi in zip(cuts[:-1], cuts[1:])]
+
+    def rescale() -> None:
+        _threads.each(lambda p: _kernels.scale_rows(pptr, pind, plog, logdiag, lb, phi, a, b, p[0], p[1]), parts,
+                      workers)
+
+    def recentre(big: float) -> None:
+        if big > 1e100:  # y only grows (the start is a lower bound): re-centre before it overflows
+            _threads.each(lambda p: _kernels.recentre_rows(phi, y, p[0], p[1]), parts, workers)
+            rescale()
+
+    trace: list[float] = []
+    state = {"converged": False, "report": (every if first is None else first) if callback is not None else -1}
+
+    def done(k: int, change: float) -> bool:
+        trace.append(change)
+        if change <= tol:
+            state["converged"] = True
+            return True
+        if len(trace) == state["report"]:
+            state["report"] += every
+            return bool(callback(len(trace), change))
+        return False
+
+    rescale()
+    while len(trace) < max_iter:
+        _, stopped = _threads.pipelined(lambda lo, hi: _kernels.scaled_rows(pptr, pind, a, b, phi, y, lo, hi),
+                                        cuts, tails, max_sweeps=max_iter - len(trace), workers=workers, done=done,
+                                        between=recentre)
+        if not stopped:
+            break
+        # a sweep would overflow y (the bound far below the solution somewhere): lift it in log form
+        np.log(y, out=y)
+        phi += y
+        _kernels.log_sweep(pptr, pind, plog, logdiag, lb, phi)
+        trace.append(np.inf)
+        y[:] = 1.0
+        rescale()
+    np.log(y, out=y)
+    u[:] = phi + y
+    return state["converged"], len(trace), np.asarray(trace, dtype=np.float64)
 
 
 #: Systems up to this size may be factorized when their sweeps would take too long; above it a

@@ -54,16 +54,19 @@ def _the_pool() -> ThreadPoolExecutor:
         return _pool
 
 
-def each(fn: Callable[[_P], _T], parts: Sequence[_P]) -> list[_T]:
+def each(fn: Callable[[_P], _T], parts: Sequence[_P], workers: int | None = None) -> list[_T]:
     """``[fn(p) for p in parts]``, side by side: this thread and the pool's take the next part
-    left until none is (so a busy core does fewer of them).
+    left until none is (so a busy core does fewer of them). ``workers``: the most threads
+    (this one included) that take parts (default and at most :func:`cores`; 1 runs them here,
+    in order).
 
     Every part has finished when this returns or raises (the first error is raised), so the
     caller's buffers are never written after it.
     """
     n = len(parts)
-    if n == 1:
-        return [fn(parts[0])]
+    w = cores() if workers is None else max(1, min(int(workers), cores()))
+    if n == 1 or w == 1:
+        return [fn(p) for p in parts]
     out: list = [None] * n
     ticket = itertools.count()  # next() on a count is atomic under the GIL
 
@@ -71,7 +74,7 @@ def each(fn: Callable[[_P], _T], parts: Sequence[_P]) -> list[_T]:
         while (i := next(ticket)) < n:
             out[i] = fn(parts[i])
 
-    helpers = [_the_pool().submit(take) for _ in range(min(cores() - 1, n - 1))]
+    helpers = [_the_pool().submit(take) for _ in range(min(w - 1, n - 1))]
     try:
         take()
     finally:
@@ -80,3 +83,64 @@ def each(fn: Callable[[_P], _T], parts: Sequence[_P]) -> list[_T]:
         if err is not None:
             raise err
     return out
+
+
+def check_workers(workers: int | None) -> int:
+    """``workers`` as a thread count: None is :func:`cores`; a positive integer is kept."""
+    if workers is None:
+        return cores()
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+    return int(workers)
+
+
+def pipelined(run: Callable[[int, int], tuple], cuts: np.ndarray, tails: np.ndarray, *, max_sweeps: int,
+              workers: int | None, done: Callable[[int, float], bool],
+              between: Callable[[float], None] | None = None) -> tuple[int, bool]:
+    """Gauss-Seidel sweeps over rows in blocks, the blocks side by side, each row getting exactly
+    the values of plain sweeps over all rows in order (so the result is the same whatever the
+    number of threads).
+
+    ``cuts`` and ``tails`` come from :func:`lmdp._kernels.block_plan`: block ``p`` is the rows
+    ``[cuts[p], cuts[p+1])`` and reads only its neighbours', block ``p-1``'s tail from its head
+    ``[cuts[p], h_p)``, block ``p+1``'s head from its tail ``[tails[p], cuts[p+1])``. Block ``p``
+    runs one sweep behind block ``p-1``: in round ``r`` every block ``p <= r`` makes its sweep
+    ``r - p`` over ``[cuts[p], tails[p])`` (side by side: no block reads rows another writes
+    then), and after that the tails (block ``p+1``'s head, which they read, is then at the sweep
+    before, as in a plain sweep). So the first blocks run up to ``len(cuts) - 2`` sweeps ahead
+    of the last; no block makes more than ``max_sweeps``.
+
+    ``run(lo, hi)`` sweeps rows ``[lo, hi)`` in place and returns ``(change, big, stop)``
+    (:func:`lmdp._kernels.scaled_rows`); ``done(k, change)`` is called in order as sweep ``k`` is
+    complete on every block, with its largest change, and returns True to stop;
+    ``between(big)`` after every round with the round's largest ``big``. Returns ``(sweeps
+    complete, stopped)``: ``stopped`` is True when a ``run`` stopped at a row (``stop >= 0``)
+    and the round was left unfinished (the rows are then at mixed sweeps: start again).
+    """
+    B = cuts.size - 1
+    pending: dict[int, float] = {}
+    complete = 0
+    r = 0
+    while complete < max_sweeps:
+        active = [p for p in range(B) if 0 <= r - p < max_sweeps]
+        first = each(lambda p: run(int(cuts[p]), int(tails[p])), active, workers)
+        if any(f[2] >= 0 for f in first):
+            return complete, True
+        big = max(f[1] for f in first)
+        for p, f in zip(active, first):
+            c = f[0]
+            if p < B - 1 and tails[p] < cuts[p + 1]:
+                c2, b2, stop = run(int(tails[p]), int(cuts[p + 1]))
+                if stop >= 0:
+                    return complete, True
+                c, big = max(c, c2), max(big, b2)
+            pending[r - p] = max(pending.get(r - p, 0.0), c)
+        if between is not None:
+            between(big)
+        r += 1
+        k = r - B  # the sweep the last block has just finished
+        if k >= 0:
+            complete += 1
+            if done(k, pending.pop(k)):
+                break
+    return complete, False

@@ -367,7 +367,20 @@ class LMDP:
         from ._kernels import permute_system
 
         s = self.log_system
-        return permute_system(s.indptr, s.indices, s.logdata, self.valued_order)
+        pptr, pind, plog, logdiag = permute_system(s.indptr, s.indices, s.logdata, self.valued_order)
+        if pptr[-1] < 2**31 - 1:  # 32-bit positions: a sweep reads a third less
+            pptr, pind = pptr.astype(np.int32), pind.astype(np.int32)
+        return pptr, pind, plog, logdiag
+
+    @cached_property
+    def sweep_blocks(self) -> "tuple[np.ndarray, np.ndarray] | bool":
+        """How :attr:`ordered_system`'s rows are cut into blocks that threads sweep side by side
+        (:func:`lmdp._positive.sweep_blocks`; False for a small system or one whose rows read
+        far-off rows)."""
+        from ._positive import sweep_blocks
+
+        pptr, pind, _, _ = self.ordered_system
+        return sweep_blocks(pptr, pind)
 
     def log_rhs(self, gamma: float = 1.0) -> np.ndarray:
         """``log(Q_N Lambda_NT z_T^gamma)`` over N: the terminal part of (3.1.21), or of (3.1.22)."""

@@ -389,11 +389,11 @@ def _krylov(model: LMDP, *, tol, max_iter, callback, **_) -> _Raw:
 
 
 def _stable(model: LMDP, *, tol, max_iter, callback, every: int = 10, first: int | None = None,
-            u0: np.ndarray | None = None, **_) -> _Raw:
+            u0: np.ndarray | None = None, workers: int | None = None, **_) -> _Raw:
     s = model.log_system
     res = solve_positive_system(s.indptr, s.indices, s.logdata, s.logb, tol=tol, max_iter=max_iter,
                                 callback=callback, order=model.valued_order, every=every, first=first, x0=u0,
-                                permuted=model.ordered_system)
+                                permuted=model.ordered_system, workers=workers, blocks=model.sweep_blocks)
     return _Raw(res.log_x, res.converged, res.n_iter, res.trace)
 
 
