@@ -597,3 +597,62 @@ def log_bellman_rows(indptr, indices, logdata, logb, u, gamma, out, lo, hi):
     for i in range(lo, hi):
         mx, s = row_logsumexp(indptr[i], indptr[i + 1], logdata, none, indices, u, gamma, logb[i])
         out[i] = _NEG_INF if mx == _NEG_INF else mx + np.log(s)
+
+
+@njit(cache=True, nogil=True)
+def mdp_layout(indptr, indices, data, r, A, order, pos, dead):
+    """The stacked MDP ``(S * A, S)`` CSR restricted to the states ``order`` and laid out in that
+    order: row ``k * A + a`` is action ``a`` of ``order[k]``, columns are positions in ``order``
+    (``pos``, -1 elsewhere). Entries into other states are dropped (terminals are worth 0); a
+    row with a positive probability of entering a ``dead`` state gets reward ``-inf``.
+    Returns ``(pptr, pind, pdata, pr)``."""
+    m = order.size
+    pptr = np.zeros(m * A + 1, np.int64)
+    for k in range(m):
+        for a in range(A):
+            row = order[k] * A + a
+            c = 0
+            for t in range(indptr[row], indptr[row + 1]):
+                if pos[indices[t]] >= 0:
+                    c += 1
+            pptr[k * A + a + 1] = pptr[k * A + a] + c
+    pind = np.empty(pptr[m * A], np.int32)
+    pdata = np.empty(pptr[m * A])
+    pr = np.empty(m * A)
+    for k in range(m):
+        for a in range(A):
+            row = order[k] * A + a
+            w = pptr[k * A + a]
+            rr = r[row]
+            for t in range(indptr[row], indptr[row + 1]):
+                j = indices[t]
+                if pos[j] >= 0:
+                    pind[w] = pos[j]
+                    pdata[w] = data[t]
+                    w += 1
+                elif dead[j] and data[t] > 0:
+                    rr = _NEG_INF
+            pr[k * A + a] = rr
+    return pptr, pind, pdata, pr
+
+
+@njit(cache=True, nogil=True)
+def bellman_rows(pptr, pind, pdata, r, A, V, gamma, lo, hi):
+    """One Gauss-Seidel pass of the Bellman optimality backup (2.3.6) over states ``[lo, hi)`` of
+    an :func:`mdp_layout`, in place. Returns ``(change, 0.0, -1)``: the largest ``|change|``."""
+    change = 0.0
+    for k in range(lo, hi):
+        best = _NEG_INF
+        for a in range(A):
+            row = k * A + a
+            acc = 0.0
+            for t in range(pptr[row], pptr[row + 1]):
+                acc += pdata[t] * V[pind[t]]
+            q = r[row] + gamma * acc
+            if q > best:
+                best = q
+        d = abs(best - V[k])
+        if d > change:
+            change = d
+        V[k] = best
+    return change, 0.0, -1

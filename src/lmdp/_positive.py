@@ -135,16 +135,17 @@ def solve_positive_system(
     return PositiveSolution(log_x, bool(converged), total, trace[:total].copy())
 
 
-def sweep_blocks(pptr: np.ndarray, pind: np.ndarray) -> "tuple[np.ndarray, np.ndarray] | bool":
+def sweep_blocks(pptr: np.ndarray, pind: np.ndarray, min_rows: int | None = None) -> "tuple[np.ndarray, np.ndarray] | bool":
     """``(cuts, tails)`` of the blocks of a system in sweep order (:func:`lmdp._kernels.block_plan`),
-    about equal in entries: :data:`SWEEP_BLOCKS` of them or fewer, each of at least
-    :data:`MIN_BLOCK_ROWS` rows; False where fewer than two such blocks can be swept side by
-    side."""
+    about equal in entries: :data:`SWEEP_BLOCKS` of them or fewer, each of at least ``min_rows``
+    rows (default :data:`MIN_BLOCK_ROWS`); False where fewer than two such blocks can be swept
+    side by side."""
     m = pptr.size - 1
-    for B in range(min(SWEEP_BLOCKS, m // MIN_BLOCK_ROWS), 1, -1):
+    min_rows = MIN_BLOCK_ROWS if min_rows is None else int(min_rows)
+    for B in range(min(SWEEP_BLOCKS, m // max(min_rows, 1)), 1, -1):
         cuts = np.searchsorted(pptr, np.linspace(0, pptr[-1], B + 1)[1:-1]).astype(np.int64)
         cuts = np.concatenate([[0], cuts, [m]]).astype(np.int64)
-        if np.any(np.diff(cuts) < MIN_BLOCK_ROWS // 2):
+        if np.any(np.diff(cuts) < min_rows // 2):
             continue
         _, tails, ok = _kernels.block_plan(pptr, pind, cuts)
         if ok:

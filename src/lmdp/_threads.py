@@ -8,10 +8,11 @@ where each part has at least :data:`MIN_PART_ROWS` rows.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
@@ -26,6 +27,7 @@ _T = TypeVar("_T")
 _P = TypeVar("_P")
 _pool: ThreadPoolExecutor | None = None
 _lock = threading.Lock()
+_local = threading.local()  # .limit: the threads each() may use in this thread (see limited())
 
 
 def cores() -> int:
@@ -57,14 +59,16 @@ def _the_pool() -> ThreadPoolExecutor:
 def each(fn: Callable[[_P], _T], parts: Sequence[_P], workers: int | None = None) -> list[_T]:
     """``[fn(p) for p in parts]``, side by side: this thread and the pool's take the next part
     left until none is (so a busy core does fewer of them). ``workers``: the most threads
-    (this one included) that take parts (default and at most :func:`cores`; 1 runs them here,
-    in order).
+    (this one included) that take parts (default: :func:`limited`'s, else :func:`cores`; at
+    most :func:`cores`; 1 runs them here, in order).
 
     Every part has finished when this returns or raises (the first error is raised), so the
     caller's buffers are never written after it.
     """
     n = len(parts)
-    w = cores() if workers is None else max(1, min(int(workers), cores()))
+    if workers is None:
+        workers = getattr(_local, "limit", None) or cores()
+    w = max(1, min(int(workers), cores()))
     if n == 1 or w == 1:
         return [fn(p) for p in parts]
     out: list = [None] * n
@@ -85,10 +89,22 @@ def each(fn: Callable[[_P], _T], parts: Sequence[_P], workers: int | None = None
     return out
 
 
+@contextlib.contextmanager
+def limited(workers: int | None) -> Iterator[None]:
+    """Within the block, :func:`each` called from this thread without ``workers`` uses at most
+    ``workers`` threads (None: no limit)."""
+    old = getattr(_local, "limit", None)
+    _local.limit = None if workers is None else check_workers(workers)
+    try:
+        yield
+    finally:
+        _local.limit = old
+
+
 def check_workers(workers: int | None) -> int:
     """``workers`` as a thread count: None is :func:`cores`; a positive integer is kept."""
     if workers is None:
-        return cores()
+        return getattr(_local, "limit", None) or cores()
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
     return int(workers)

@@ -16,9 +16,10 @@ from typing import Sequence
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from numba import njit
 
-from ._kernels import hop_distance, reverse_bfs_order, reverse_reach
+from ._kernels import bellman_rows, hop_distance, mdp_layout, reverse_bfs_order, reverse_reach
+from ._positive import MIN_BLOCK_ROWS, sweep_blocks
+from ._threads import check_workers, pipelined
 from ._validate import check_count, check_mdp, check_number, first
 from .mdp import MDP
 
@@ -56,27 +57,6 @@ class PlanningResult:
     seconds: float
 
 
-@njit(cache=True)
-def _gs_sweep(indptr, indices, pdata, r, A, order, V, gamma):
-    """One Gauss-Seidel sweep of the Bellman optimality backup (2.3.6) over ``order``."""
-    change = 0.0
-    for s in order:
-        best = -np.inf
-        for a in range(A):
-            row = s * A + a
-            acc = 0.0
-            for t in range(indptr[row], indptr[row + 1]):
-                acc += pdata[t] * V[indices[t]]
-            q = r[row] + gamma * acc
-            if q > best:
-                best = q
-        d = abs(best - V[s])
-        if d > change:
-            change = d
-        V[s] = best
-    return change
-
-
 def _sweep_order(mdp: MDP) -> tuple[np.ndarray, int]:
     """Non-terminal states by hop distance to a terminal state, then the others (index order),
     and how many of the first kind there are."""
@@ -103,7 +83,7 @@ def _finish(mdp: MDP, V: np.ndarray, converged: bool, n_iter: int, method: str, 
 
 
 def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
-                    V0: np.ndarray | Sequence[float] | None = None) -> PlanningResult:
+                    V0: np.ndarray | Sequence[float] | None = None, workers: int | None = None) -> PlanningResult:
     """Value iteration (2.3.6) by Gauss-Seidel sweeps in order of hop distance to the terminals.
 
     Parameters
@@ -118,6 +98,11 @@ def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
         Initial values. Default for a deterministic MDP: a lower bound (``-inf`` on states that
         can reach a terminal state, which the first sweep makes finite), so the sweeps rise
         monotonically; otherwise 0.
+    workers : int, optional
+        Threads for the sweeps (default: the CPUs this process may use). A large MDP whose
+        states in sweep order reach only nearby states (a grid) is cut into a fixed number of
+        blocks swept side by side with exactly the values of one sweep over all states in order,
+        so the result is the same, bit for bit, for every ``workers``.
 
     Returns
     -------
@@ -125,7 +110,8 @@ def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
 
     Notes
     -----
-    Updating states in place, nearest to a terminal first, propagates a terminal reward
+    The MDP is laid out in sweep order once (kept with it), so that a sweep reads memory in
+    order. Updating states in place, nearest to a terminal first, propagates a terminal reward
     through the whole state space in one sweep, where synchronous (Jacobi) value iteration
     needs one iteration per step of distance. Undiscounted problems converge when every
     policy that never ends has value ``-inf`` (negative step rewards), as in the grid worlds.
@@ -143,11 +129,9 @@ def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
     max_iter = check_count("max_iter", max_iter, 1)
     t0 = time.perf_counter()
     S, A, g = mdp.n_states, mdp.n_actions, mdp.discount
-    st = mdp.P_stack
     r = mdp.R.ravel()
-    order, n_reach = _sweep_order(mdp)
-    order = order[~mdp.dead[order]]
-    if V0 is None and np.all(np.diff(st.indptr)[np.repeat(mdp.N * A, A) + np.tile(np.arange(A), mdp.N.size)] == 1):
+    order, n_reach, deterministic, (pptr, pind, pdata, pr, blocks) = _layout(mdp)
+    if V0 is None and deterministic:
         # deterministic: start from a lower bound, -inf where a terminal is reachable (the first
         # sweep, nearest first, makes it finite) and the worst discounted reward elsewhere
         V = np.full(S, -np.inf)
@@ -163,13 +147,50 @@ def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
     V[mdp.terminal] = 0.0
     V[mdp.dead] = -np.inf
     stop = tol * (1.0 - g) if g < 1.0 else tol
-    converged = False
+    w = check_workers(workers)
+    Vk = V[order]  # in sweep order
     k = 0
-    for k in range(1, int(max_iter) + 1):
-        if _gs_sweep(st.indptr, st.indices, st.data, r, A, order, V, g) <= stop:
-            converged = True
-            break
+    converged = False
+    if blocks is False:
+        for k in range(1, int(max_iter) + 1):
+            if bellman_rows(pptr, pind, pdata, pr, A, Vk, g, 0, order.size)[0] <= stop:
+                converged = True
+                break
+    else:
+        def done(sweep: int, change: float) -> bool:
+            nonlocal converged
+            converged = change <= stop
+            return converged
+
+        k, _ = pipelined(lambda lo, hi: bellman_rows(pptr, pind, pdata, pr, A, Vk, g, lo, hi), *blocks,
+                         max_sweeps=int(max_iter), workers=w, done=done)
+    V[order] = Vk
     return _finish(mdp, V, converged, k, "value-iteration (gauss-seidel)", t0)
+
+
+def _layout(mdp: MDP):
+    """``(order, n_reach, deterministic, layout)``: :func:`_sweep_order` without the dead states,
+    whether every non-terminal row has one successor, and the stacked MDP in that order
+    (:func:`lmdp._kernels.mdp_layout`) with its blocks (:func:`lmdp._positive.sweep_blocks`),
+    made once and kept with the MDP."""
+    got = mdp.__dict__.get("_sweep_layout")
+    if got is not None:
+        return got
+    st = mdp.P_stack
+    A = mdp.n_actions
+    order, n_reach = _sweep_order(mdp)
+    order = order[~mdp.dead[order]]
+    deterministic = bool(np.all(np.diff(st.indptr)[np.repeat(mdp.N * A, A) + np.tile(np.arange(A), mdp.N.size)] == 1))
+    pos = np.full(mdp.n_states, -1, np.int64)
+    pos[order] = np.arange(order.size)
+    pptr, pind, pdata, pr = mdp_layout(st.indptr, st.indices, st.data, mdp.R.ravel(), mdp.n_actions, order, pos,
+                                       mdp.dead)
+    if pptr[-1] < 2**31 - 1:
+        pptr = pptr.astype(np.int32)
+    blocks = sweep_blocks(np.ascontiguousarray(pptr[::A]), pind, min_rows=max(1000, MIN_BLOCK_ROWS // A))
+    got = (order, n_reach, deterministic, (pptr, pind, pdata, pr, blocks))
+    mdp.__dict__["_sweep_layout"] = got
+    return got
 
 
 def _proper_policy(mdp: MDP) -> np.ndarray:

@@ -53,7 +53,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import ArrayLike
 
-from . import _kernels
+from . import _kernels, _threads
 from ._callbacks import notifier
 from ._logspace import inverse_index
 from .model import LMDP
@@ -580,6 +580,7 @@ def solve(
     max_iter: int | None = None,
     callback: Callback | None = None,
     discount: float | None = None,
+    workers: int | None = None,
 ) -> Solution:
     """Solve an LMDP for its desirability ``z``, value ``V`` and optimal policy.
 
@@ -604,6 +605,12 @@ def solve(
         ``callback(k, value)`` still works, with a DeprecationWarning.
     discount : float, optional
         Solve the discounted form ``z = Q P z^gamma`` (3.1.22) with ``0 < gamma < 1``.
+    workers : int, optional
+        Threads for the sweeps of ``stable`` and the residual check (default: the CPUs this
+        process may use). A large model in hop order (at least 100,000 valued states whose rows
+        read only nearby states, as a grid's) is cut into a fixed number of blocks swept side by
+        side with exactly the values of one sweep over all states in order, so the result is
+        the same, bit for bit, for every ``workers``.
 
     Returns
     -------
@@ -654,6 +661,13 @@ def solve(
             raise ValueError(f"method {method!r} solves the first-exit problem only; use 'newton' or 'power' with discount")
     if max_iter is not None:
         max_iter = check_count("max_iter", max_iter, 1)
+    workers = _threads.check_workers(workers)
+    with _threads.limited(workers):
+        return _solve(model, method, tol, max_iter, callback, discount, gamma)
+
+
+def _solve(model: LMDP, method: str, tol: float, max_iter: int | None, callback: Callback | None,
+           discount: float | None, gamma: float) -> Solution:
     t0 = time.perf_counter()
     if callback is not None:  # the methods call cb(k, value): one Progress protocol for the user
         limit = None if max_iter is None else int(max_iter)
@@ -683,8 +697,11 @@ def _residual(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) ->
     ulps of a value near 1e10 is 2e-6, and no method can do better); and the valued states whose
     ``u`` is not finite (both residuals ``inf`` then)."""
     s = model.log_system
-    G = _kernels.log_bellman(s.indptr, s.indices, s.logdata, model.log_rhs(gamma), np.where(valued, u_N, -np.inf), gamma,
-                             np.empty(u_N.size))
+    G = np.empty(u_N.size)
+    logb, u = model.log_rhs(gamma), np.where(valued, u_N, -np.inf)
+    parts = _threads.row_parts(u_N.size)
+    _threads.each(lambda p: _kernels.log_bellman_rows(s.indptr, s.indices, s.logdata, logb, u, gamma, G, p[0], p[1]),
+                  list(zip(parts[:-1].tolist(), parts[1:].tolist())))
     lost = valued & ~np.isfinite(u_N)
     if lost.any():
         return float("inf"), float("inf"), int(lost.sum())
