@@ -531,18 +531,26 @@ def scaled_rows(pptr, pind, a, b, phi, y, lo, hi):
     ``1e250`` (the bound was too far below the solution there)."""
     change = 0.0
     big = 0.0
-    for k in range(lo, hi):
+    # unsigned positions: numba then checks no index for wrap-around (a third of the time)
+    one = np.uint64(1)
+    k = np.uint64(lo)
+    end = np.uint64(hi)
+    t = np.uint64(pptr[k])
+    while k < end:
         s = b[k]
-        for t in range(pptr[k], pptr[k + 1]):
+        e = np.uint64(pptr[k + one])
+        while t < e:
             s += a[t] * y[pind[t]]
+            t += one
         if not s <= 1e250:
-            return change, big, k
+            return change, big, np.int64(k)
         d = abs(s - y[k])
         if d > change * s and d > _EPS8 * abs(phi[k]) * s:
             change = d / s
         y[k] = s
         if s > big:
             big = s
+        k += one
     return change, big, -1
 
 
@@ -573,7 +581,7 @@ def block_plan(pptr, pind, cuts):
         while i >= cuts[p + 1]:
             p += 1
         for t in range(pptr[i], pptr[i + 1]):
-            j = pind[t]
+            j = np.int64(pind[t])
             if cuts[p] <= j < cuts[p + 1]:
                 continue
             if p + 1 < B and cuts[p + 1] <= j < cuts[p + 2]:
@@ -616,7 +624,7 @@ def mdp_layout(indptr, indices, data, r, A, order, pos, dead):
                 if pos[indices[t]] >= 0:
                     c += 1
             pptr[k * A + a + 1] = pptr[k * A + a] + c
-    pind = np.empty(pptr[m * A], np.int32)
+    pind = np.empty(pptr[m * A], np.uint32)
     pdata = np.empty(pptr[m * A])
     pr = np.empty(m * A)
     for k in range(m):
@@ -641,18 +649,27 @@ def bellman_rows(pptr, pind, pdata, r, A, V, gamma, lo, hi):
     """One Gauss-Seidel pass of the Bellman optimality backup (2.3.6) over states ``[lo, hi)`` of
     an :func:`mdp_layout`, in place. Returns ``(change, 0.0, -1)``: the largest ``|change|``."""
     change = 0.0
-    for k in range(lo, hi):
+    one = np.uint64(1)
+    nA = np.uint64(A)
+    k = np.uint64(lo)
+    end = np.uint64(hi)
+    row = k * nA
+    t = np.uint64(pptr[row])
+    while k < end:  # unsigned positions, as in scaled_rows
         best = _NEG_INF
-        for a in range(A):
-            row = k * A + a
+        for _ in range(A):
             acc = 0.0
-            for t in range(pptr[row], pptr[row + 1]):
+            e = np.uint64(pptr[row + one])
+            while t < e:
                 acc += pdata[t] * V[pind[t]]
+                t += one
             q = r[row] + gamma * acc
             if q > best:
                 best = q
+            row += one
         d = abs(best - V[k])
         if d > change:
             change = d
         V[k] = best
+        k += one
     return change, 0.0, -1

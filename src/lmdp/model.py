@@ -368,8 +368,8 @@ class LMDP:
 
         s = self.log_system
         pptr, pind, plog, logdiag = permute_system(s.indptr, s.indices, s.logdata, self.valued_order)
-        if pptr[-1] < 2**31 - 1:  # 32-bit positions: a sweep reads a third less
-            pptr, pind = pptr.astype(np.int32), pind.astype(np.int32)
+        if pptr[-1] < 2**32 - 1:  # unsigned 32-bit positions: a sweep reads a third less
+            pptr, pind = pptr.astype(np.uint32), pind.astype(np.uint32)
         return pptr, pind, plog, logdiag
 
     @cached_property

@@ -185,8 +185,8 @@ def _layout(mdp: MDP):
     pos[order] = np.arange(order.size)
     pptr, pind, pdata, pr = mdp_layout(st.indptr, st.indices, st.data, mdp.R.ravel(), mdp.n_actions, order, pos,
                                        mdp.dead)
-    if pptr[-1] < 2**31 - 1:
-        pptr = pptr.astype(np.int32)
+    if pptr[-1] < 2**32 - 1:  # unsigned 32-bit positions (pind is): see bellman_rows
+        pptr = pptr.astype(np.uint32)
     blocks = sweep_blocks(np.ascontiguousarray(pptr[::A]), pind, min_rows=max(1000, MIN_BLOCK_ROWS // A))
     got = (order, n_reach, deterministic, (pptr, pind, pdata, pr, blocks))
     mdp.__dict__["_sweep_layout"] = got
