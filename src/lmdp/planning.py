@@ -187,7 +187,7 @@ def _layout(mdp: MDP):
                                        mdp.dead)
     if pptr[-1] < 2**32 - 1:  # unsigned 32-bit positions (pind is): see bellman_rows
         pptr = pptr.astype(np.uint32)
-    blocks = sweep_blocks(np.ascontiguousarray(pptr[::A]), pind, min_rows=max(1000, MIN_BLOCK_ROWS // A))
+    blocks = sweep_blocks(np.ascontiguousarray(pptr[::A]), pind, min_rows=max(1, MIN_BLOCK_ROWS // A))
     got = (order, n_reach, deterministic, (pptr, pind, pdata, pr, blocks))
     mdp.__dict__["_sweep_layout"] = got
     return got
