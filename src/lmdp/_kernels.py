@@ -148,8 +148,8 @@ def log_sweep(pptr, pind, plog, logdiag, logb, u):
 def rescaled_gauss_seidel(pptr, pind, plog, logdiag, logb, u, tol, max_iter, trace):
     """Gauss-Seidel on ``z = exp(phi) * y`` for the permuted system, starting from ``phi = u``.
 
-    The scaled system ``y_k = sum_j a_kj y_j + b_k`` with ``a_kj = q_k Lambda_kj exp(phi_j - phi_k)``
-    has entries of order one, and so has ``y`` as long as ``phi`` is close to ``log z``.
+    The scaled system ``y_k = sum_j a_kj y_j + b_k`` with ``a_kj = q_k Lambda_kj exp(phi_j - phi_k)
+    / (1 - q_k P_kk)`` (:func:`scale_rows`: the self-loop solved exactly) has entries of order one, and so has ``y`` as long as ``phi`` is close to ``log z``.
     ``u`` must be a lower bound of the solution (a sub-solution): then ``y >= 1`` only grows, and
     ``phi`` is re-centred (``phi += log y``) whenever ``y`` exceeds ``1e100`` after a sweep.
     Every update is a sum of non-negative terms, so the iteration is monotone and element-wise

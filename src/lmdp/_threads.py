@@ -82,7 +82,9 @@ def each(fn: Callable[[_P], _T], parts: Sequence[_P], workers: int | None = None
     try:
         take()
     finally:
-        errors = [f.exception() for f in helpers]  # waits for every part
+        for f in helpers:  # not started yet: nothing left for it (and a pool busy with callers of
+            f.cancel()     # each() from its own threads cannot deadlock on it)
+        errors = [f.exception() for f in helpers if not f.cancelled()]  # waits for every part
     for err in errors:
         if err is not None:
             raise err

@@ -13,7 +13,10 @@ The methods (``method=``):
   terminals, one log-domain sweep gives a lower bound ``phi`` of ``log z``, and Gauss-Seidel
   sweeps then solve for the bounded ratio ``y = z / exp(phi)`` (re-centring ``phi`` whenever
   ``y`` drifts). Every update adds non-negative terms, so ``V`` is element-wise accurate for
-  every state, however small its ``z``.
+  every state, however small its ``z``. The ordered system is kept with the model; a large one
+  whose states read only nearby states (a grid) is swept in a fixed number of blocks side by
+  side, block ``p`` one sweep behind block ``p - 1``, with exactly the values of plain sweeps
+  (``workers`` threads; the result is the same for every ``workers``).
 - ``"newton"``: Newton's method on the log-domain Bellman equation ``log z = log(Q Lambda z)``
   (3.1.16, 3.2.5); each step solves a sparse system in the (well-scaled) controlled dynamics,
   i.e. soft policy iteration. Element-wise accurate; also solves the discounted form (3.1.22).
