@@ -37,6 +37,17 @@ def test_segment_logsumexp_matches_scipy(terms, weighted):
     np.testing.assert_allclose(got, reference(values, segments, 6, weights), rtol=1e-12, atol=0)
 
 
+@given(st.lists(st.tuples(finite_or_neg_inf, st.integers(0, 4)), min_size=1, max_size=30))
+def test_sorted_segments_take_the_compiled_pass_and_match_scipy(terms):
+    """Sorted 1-d segments (a model's edges by row) go through one compiled pass: the same as scipy."""
+    terms = sorted(terms, key=lambda t: t[1])
+    values = np.array([t[0] for t in terms], dtype=np.float64)
+    segments = np.array([t[1] for t in terms], dtype=np.int64)
+    with np.errstate(all="raise"):
+        got = segment_logsumexp(values, segments, 6)
+    np.testing.assert_allclose(got, reference(values, segments, 6), rtol=1e-12, atol=0)
+
+
 def test_segment_logsumexp_edge_cases():
     v = np.array([-np.inf, 0.0, 1e300, 1e300, -1e300, -np.inf])
     s = np.array([0, 1, 2, 2, 3, 3])

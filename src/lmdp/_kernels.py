@@ -188,6 +188,31 @@ def rescaled_gauss_seidel(pptr, pind, plog, logdiag, logb, u, tol, max_iter, tra
 
 
 @njit(cache=True, nogil=True)
+def sorted_segment_logsumexp(values, segments, out):
+    """``out[k] = log(sum_{i: segments[i] = k} exp(values_i))`` for segments sorted ascending
+    (a model's edges by row), ``-inf`` for a group without terms or with ``-inf`` terms only:
+    :func:`lmdp._logspace.segment_logsumexp`'s 1-d case in one pass over each group."""
+    out[:] = -np.inf
+    m = values.size
+    i = 0
+    while i < m:
+        k = segments[i]
+        j = i
+        mx = -np.inf
+        while j < m and segments[j] == k:
+            mx = max(mx, values[j])
+            j += 1
+        if mx == np.inf:
+            out[k] = np.inf
+        elif mx > -np.inf:
+            acc = 0.0
+            for t in range(i, j):
+                acc += np.exp(values[t] - mx)
+            out[k] = mx + np.log(acc)
+        i = j
+
+
+@njit(cache=True, nogil=True)
 def row_logsumexp(lo, hi, logw, extra, indices, u, gamma, base):
     """``(mx, s)`` with ``log(exp(base) + sum_{lo <= t < hi} exp(logw_t + extra_t + gamma u_{indices_t}))
     = mx + log(s)``: the one compiled log-sum-exp of a CSR row (``extra`` may be empty: no term).

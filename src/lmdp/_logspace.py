@@ -32,6 +32,14 @@ def segment_logsumexp(values: np.ndarray, segments: np.ndarray, n: int, *,
     """
     values = np.asarray(values, dtype=np.float64)
     segments = np.asarray(segments)
+    if (values.ndim == 1 and weights is None and segments.shape == values.shape and values.size
+            and np.issubdtype(segments.dtype, np.integer) and segments[0] >= 0 and segments[-1] < n
+            and np.all(segments[1:] >= segments[:-1])):  # sorted (a model's edges by row): one compiled pass
+        from ._kernels import sorted_segment_logsumexp
+
+        out = np.empty(n)
+        sorted_segment_logsumexp(values, segments, out)
+        return out
     if 0 < 8 * np.shape(values)[0] < n:  # few terms for many groups (a task's terminal edges): on the groups used
         return _few_terms(values, segments, n, weights)
     mx = segment_max(values, segments, n)
