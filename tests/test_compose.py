@@ -332,18 +332,21 @@ def walled_model() -> LMDP:
     return GridWorld.from_text(text).to_lmdp()
 
 
-@pytest.mark.parametrize("case", ["exact", "truncated", "runs"])
+@pytest.mark.parametrize("case", ["exact", "truncated", "runs", "blocks"])
 def test_the_parts_of_a_pass_give_the_same_tasks(case):
     """Cut into parts (a thread each, :mod:`lmdp._threads`), a blend, its check and a batch of
     tasks are the same as in one pass: the runs, the truncated basis's runs and the diagonal
     layout's other entries are cut at the parts' boundaries, every row counted once."""
-    m = goals_model(50, 6, seed=2) if case == "runs" else walled_model()
-    mt = MultitaskLMDP(presolve(m, Exact() if case == "exact" else Truncated(margin=50 if case == "runs" else 30)))
-    assert mt.is_truncated == (case != "exact")
+    # "blocks": more rows than one block of the check (lmdp._compose.CHECK_BLOCK), whatever the parts
+    m = {"runs": goals_model(50, 6, seed=2), "blocks": goals_model(95, 5, seed=3)}.get(case) or walled_model()
+    assert case != "blocks" or m.N.size > 2 * _compose.CHECK_BLOCK
+    mt = MultitaskLMDP(presolve(m, Exact() if case in ("exact", "blocks") else
+                                Truncated(margin=50 if case == "runs" else 30)))
+    assert mt.is_truncated == (case in ("truncated", "runs"))
     assert case != "runs" or mt._comp().runs_by_task is not None
     rng = np.random.default_rng(5)
     R = rng.uniform(-5, 10, (6, m.T.size))
-    if case != "runs":
+    if case in ("exact", "truncated"):
         R[1, :2] = -np.inf  # some states off the valued ones
     one = MultitaskLMDP(mt.basis)
     one._composer = _compose.cut(one._comp(), 1)
@@ -362,3 +365,6 @@ def test_the_parts_of_a_pass_give_the_same_tasks(case):
         np.testing.assert_array_equal(batch.V, ref_batch.V)
         np.testing.assert_array_equal(batch.residual, ref_batch.residual)
     np.testing.assert_allclose(ref_batch.V[0], solve(m.with_terminal_rewards(R[0])).V, rtol=1e-9)
+    for r, sol in zip(R[:2], ref):  # the check is solve()'s residual
+        res, conv, lost = solve_residual(m.with_terminal_rewards(r), sol.V)
+        assert abs(sol.residual - res) <= 1e-12 and sol.converged == conv

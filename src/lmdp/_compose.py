@@ -399,6 +399,34 @@ def ratios(a, tot, valued, plain, odd, lo, hi):
     return n, low, high
 
 
+#: Rows per block of :func:`dia_ratios`: its sums and ratios stay in the core's cache between the two.
+CHECK_BLOCK = 4096
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def dia_ratios(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, a, tot, valued, plain, odd, lo, hi):
+    """:func:`sum_dia` and then :func:`ratios` on the rows ``[lo, hi)``, block by block of
+    :data:`CHECK_BLOCK` rows (each block's sums are still in the cache for its ratios; ``ex_*``
+    are these rows' other entries, by row). Returns ``ratios``' ``(n, low, high)``, the odd rows
+    in ``odd[lo:lo + n]``."""
+    n = 0
+    low, high = 1.0, 1.0
+    e0 = 0
+    for b0 in range(lo, hi, CHECK_BLOCK):
+        b1 = min(b0 + CHECK_BLOCK, hi)
+        e1 = e0
+        while e1 < ex_rows.size and ex_rows[e1] < b1:
+            e1 += 1
+        sum_dia(offsets, Cd, pad, ex_rows[e0:e1], ex_cols[e0:e1], ex_C[e0:e1], a_pad, tot, b0, b1)
+        e0 = e1
+        k, lb, hb = ratios(a, tot, valued, plain, odd, b0, b1)
+        low, high = min(low, lb), max(high, hb)
+        for t in range(k):  # the block's odd rows after the earlier blocks' (lo + n <= b0: no overlap ahead)
+            odd[lo + n + t] = odd[b0 + t]
+        n += k
+    return n, low, high
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def odd_rows(rows, indptr, indices, logdata, rowfast, logb, s, shift, u, a, tot, rounding):
     """``(lo, hi, worst, beyond, lost)`` over the rows :func:`ratios` left: a terminal edge (its
@@ -460,7 +488,8 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
     rounding |u_i|`` over the rows off by more than ``NEAR_ONE`` (0 if none): every other row is
     below ``ACCEPT_RESIDUAL`` anyway. Three passes: the sparse product (by diagonals where the
     system has few, :class:`Composer`) and the ratios of the plain rows (vectorised), both by
-    :class:`Part` on the machine's cores, then the few rows left (:func:`odd_rows`). The
+    :class:`Part` on the machine's cores (by diagonals: block by block, :func:`dia_ratios`),
+    then the few rows left (:func:`odd_rows`). The
     temporaries are ``scratch``'s (new ones without it).
     """
     sc = scratch_for(c, scratch)
@@ -471,9 +500,8 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
 
     def part(p: Part) -> tuple[int, float, float]:
         if c.dia is not None:
-            sum_dia(c.dia[0], c.dia[1], c.dia[2], *p.ex, sc.a_pad, tot, p.lo, p.hi)
-        else:
-            blend_sparse(c.indptr, c.indices, c.C, a, tot, p.lo, p.hi)
+            return dia_ratios(c.dia[0], c.dia[1], c.dia[2], *p.ex, sc.a_pad, a, tot, valued, c.plain, rows, p.lo, p.hi)
+        blend_sparse(c.indptr, c.indices, c.C, a, tot, p.lo, p.hi)
         return ratios(a, tot, valued, c.plain, rows, p.lo, p.hi)
 
     done = each(part, c.parts)
