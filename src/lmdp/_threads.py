@@ -1,9 +1,11 @@
 """The machine's cores for compiled passes over row ranges (the kernels release the GIL).
 
-A pass over a model's rows (a blend, its residual check) is cut into :func:`row_parts`, one per
-core, and :func:`each` runs one part in the calling thread and the others on a small pool of
-threads kept for the process: a dispatch costs tens of microseconds, so a model is cut only
-where each part has at least :data:`MIN_PART_ROWS` rows.
+A pass over a model's rows (a blend, its residual check) is cut into :func:`row_parts`, up to
+:data:`PARTS_PER_CORE` per core, and :func:`each` runs them in the calling thread and on a small
+pool of threads kept for the process, each thread taking the next part left (a core that
+another process keeps busy takes fewer). A dispatch costs tens of microseconds, so a model is
+cut only where each part has at least :data:`MIN_PART_ROWS` rows. :func:`pipelined` runs
+Gauss-Seidel sweeps by blocks side by side (the solvers' ``workers=``; :func:`limited`).
 """
 
 from __future__ import annotations
