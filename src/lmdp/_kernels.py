@@ -349,11 +349,10 @@ def _row_bound(i, indptr, indices, logdata, loc, bound, lbi):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _join(i, m, loc, region, bound, val, dist, tptr, tind, queue, tail, max_hops):
-    """Add state ``i`` to the region with bound ``val`` and queue its unseen predecessors."""
-    loc[i] = m
-    region[m] = i
-    bound[m] = val
+def enqueue_predecessors(i, dist, tptr, tind, queue, tail, max_hops):
+    """One step of a breadth-first search along the reversed edges (``tptr``/``tind``): queue the
+    unseen predecessors of ``i`` at ``queue[tail:]`` with their hop distance (none once ``i`` is
+    ``max_hops`` away; ``max_hops < 0``: no limit); returns the new tail."""
     if max_hops < 0 or dist[i] < max_hops:
         for e in range(tptr[i], tptr[i + 1]):
             p = tind[e]
@@ -362,6 +361,30 @@ def _join(i, m, loc, region, bound, val, dist, tptr, tind, queue, tail, max_hops
                 queue[tail] = p
                 tail += 1
     return tail
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _join(i, m, loc, region, bound, val, dist, tptr, tind, queue, tail, max_hops):
+    """Add state ``i`` to the region with bound ``val`` and queue its unseen predecessors."""
+    loc[i] = m
+    region[m] = i
+    bound[m] = val
+    return enqueue_predecessors(i, dist, tptr, tind, queue, tail, max_hops)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def sweep_region(pptr, pind, plog, logdiag, lbl, u, tol, max_sweeps, total, trace):
+    """A task's region solved in place from the lower bound ``u`` (:func:`rescaled_gauss_seidel`,
+    lifted by a :func:`log_sweep` where the bound is far below the solution) until converged or
+    ``max_sweeps`` sweeps in all (``total`` already made); returns ``(total, status)``."""
+    status = 0
+    while total < max_sweeps and status != 1:
+        done, status = rescaled_gauss_seidel(pptr, pind, plog, logdiag, lbl, u, tol, max_sweeps - total, trace)
+        total += done
+        if status == 2:  # the bound is far below the solution somewhere: lift it in log form
+            log_sweep(pptr, pind, plog, logdiag, lbl, u)
+            total += 1
+    return total, status
 
 
 @njit(cache=True, nogil=True)
@@ -482,14 +505,7 @@ def basis_block(indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_log
                 u[:] = _NEG_INF
                 if not log_sweep(pptr, pind, plog, logdiag, lbl, u):
                     return col_ptr, rows_out[:0 if dense else nnz], vals_out[:0 if dense else nnz], most, unconverged, 1
-            status = 0
-            while total < max_sweeps and status != 1:
-                done, status = rescaled_gauss_seidel(pptr, pind, plog, logdiag, lbl, u, tol, max_sweeps - total,
-                                                     trace)
-                total += done
-                if status == 2:  # the bound is far below the solution somewhere: lift it in log form
-                    log_sweep(pptr, pind, plog, logdiag, lbl, u)
-                    total += 1
+            total, status = sweep_region(pptr, pind, plog, logdiag, lbl, u, tol, max_sweeps, total, trace)
             if status != 1 or not use_floor:
                 break
             joined = 0

@@ -149,15 +149,8 @@ def _ball(k, tptr, tind, src_ptr, src_rows, src_logb, max_hops, dist, queue):
         tail += 1
     head = 0
     while head < tail:
-        i = queue[head]
+        tail = _kernels.enqueue_predecessors(queue[head], dist, tptr, tind, queue, tail, max_hops)
         head += 1
-        if max_hops < 0 or dist[i] < max_hops:
-            for e in range(tptr[i], tptr[i + 1]):
-                p = tind[e]
-                if dist[p] < 0:
-                    dist[p] = dist[i] + 1
-                    queue[tail] = p
-                    tail += 1
     return tail
 
 
@@ -200,15 +193,7 @@ def _radius_solve(indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_l
         u = np.full(m, -np.inf)
         if not _kernels.log_sweep(pptr, pind, plog, logdiag, lbl, u):
             return most, unconverged, entries, 1
-        total = 0
-        status = 0
-        while total < max_sweeps and status != 1:
-            done, status = _kernels.rescaled_gauss_seidel(pptr, pind, plog, logdiag, lbl, u, tol, max_sweeps - total,
-                                                          trace)
-            total += done
-            if status == 2:  # the bound is far below the solution somewhere: lift it in log form
-                _kernels.log_sweep(pptr, pind, plog, logdiag, lbl, u)
-                total += 1
+        total, status = _kernels.sweep_region(pptr, pind, plog, logdiag, lbl, u, tol, max_sweeps, 0, trace)
         if status != 1:
             unconverged += 1
         if total > most:
