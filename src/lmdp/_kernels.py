@@ -15,16 +15,17 @@ _EPS8 = 8 * np.finfo(np.float64).eps  #: a change of log z below this times |log
 
 
 @njit(cache=True, nogil=True)
-def _transpose_structure(indptr, indices, n_cols):
+def transpose_as(indptr, indices, itype):
+    """The transpose ``(tptr, tind)`` of a square CSR structure, ``tind`` of dtype ``itype``
+    (int32 halves the memory of a large model's transpose)."""
     n = indptr.size - 1
-    counts = np.zeros(n_cols + 1, np.int64)
+    tptr = np.zeros(n + 1, np.int64)
     for k in range(indices.size):
-        counts[indices[k] + 1] += 1
-    for j in range(n_cols):
-        counts[j + 1] += counts[j]
-    tptr = counts.copy()
-    tind = np.empty(indices.size, np.int64)
-    fill = counts[:-1].copy()
+        tptr[indices[k] + 1] += 1
+    for j in range(n):
+        tptr[j + 1] += tptr[j]
+    tind = np.empty(indices.size, itype)
+    fill = tptr[:-1].copy()
     for i in range(n):
         for k in range(indptr[i], indptr[i + 1]):
             j = indices[k]
@@ -64,12 +65,12 @@ def reverse_bfs_t(tptr, tind, sources, passable, max_hops=-1):
 @njit(cache=True, nogil=True)
 def transpose_structure(indptr, indices):
     """The transpose ``(tptr, tind)`` of a square CSR structure."""
-    return _transpose_structure(indptr, indices, indptr.size - 1)
+    return transpose_as(indptr, indices, np.int64)
 
 
 @njit(cache=True, nogil=True)
 def _reverse_bfs(indptr, indices, sources, passable, max_hops=-1):
-    tptr, tind = _transpose_structure(indptr, indices, indptr.size - 1)
+    tptr, tind = transpose_as(indptr, indices, np.int64)
     return reverse_bfs_t(tptr, tind, sources, passable, max_hops)
 
 

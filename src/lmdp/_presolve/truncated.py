@@ -115,25 +115,6 @@ class Truncated:
 REPORT_TASKS = 4096
 
 
-@njit(cache=True, nogil=True)
-def _transpose(indptr, indices, itype):
-    """The transpose ``(tptr, tind)`` of a square CSR structure, ``tind`` of dtype ``itype``."""
-    n = indptr.size - 1
-    tptr = np.zeros(n + 1, np.int64)
-    for e in range(indices.size):
-        tptr[indices[e] + 1] += 1
-    for j in range(n):
-        tptr[j + 1] += tptr[j]
-    fill = tptr[:-1].copy()
-    tind = np.empty(indices.size, itype)
-    for i in range(n):
-        for e in range(indptr[i], indptr[i + 1]):
-            j = indices[e]
-            tind[fill[j]] = i
-            fill[j] += 1
-    return tptr, tind
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _ball(k, tptr, tind, src_ptr, src_rows, src_logb, max_hops, dist, queue):
     """Task ``k``'s region into ``queue`` (returns its size): breadth-first from its support
@@ -240,7 +221,7 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     hops = -1 if max_hops is None else min(int(max_hops), n)
     itype = np.int32 if n < 2**31 - 1 else np.int64
-    tptr, tind = _transpose(s.indptr, s.indices, itype)
+    tptr, tind = _kernels.transpose_as(s.indptr, s.indices, itype)
     workers = max(1, min(default_workers() if workers is None else int(workers), K))
     # each thread its own contiguous range of tasks (neighbouring tasks, regions of like size),
     # its own scratch over the states and its own count of every row's entries
