@@ -209,13 +209,12 @@ class InverseResult:
     def policy(self) -> sp.csr_matrix:
         """The maximum-likelihood policy ``pi(s'|s) = p(s'|s) z(s') / sum_k p(k|s) z(k)`` (3.1.13),
         CSR with ``P``'s sparsity pattern: the optimal policy of the returned rewards."""
+        from ._kernels import log_policy_data
+
         P = self.P
-        x = np.log(P.data) + self.log_z[P.indices]
-        rows = np.repeat(np.arange(P.shape[0]), np.diff(P.indptr))
-        dead = np.isneginf(np.maximum.reduceat(x, P.indptr[:-1]))  # no successor with a value: passive
-        x = np.where(dead[rows], np.log(P.data), x)
-        with np.errstate(invalid="ignore"):
-            _, pi = _row_softmax(x, P.indptr)
+        with np.errstate(divide="ignore"):
+            logp = np.log(P.data)
+        pi = log_policy_data(P.indptr, P.indices, logp, self.log_z, P.data, np.empty(P.nnz))  # passive where no value
         return sp.csr_matrix((pi, P.indices.copy(), P.indptr.copy()), shape=P.shape)
 
     def to_lmdp(self) -> LMDP:
