@@ -337,12 +337,8 @@ class DefaultRepresentation:
         if r_T is None:
             task, r = m, m.rewards[m.T]
         else:
-            r = np.asarray(r_T, dtype=np.float64)
-            if r.shape != (m.T.size,):
-                raise ValueError(f"r_T must have shape ({m.T.size},) (the terminal states), got {r.shape}")
-            if np.any(np.isnan(r)) or np.any(r == np.inf):
-                raise ValueError("r_T must not be NaN or +inf")
-            task = m.with_terminal_rewards(r)
+            task = m.with_terminal_rewards(r_T)  # checks the shape, NaN and +inf
+            r = task.rewards[m.T]
         u = r / m.temperature
         fin = np.isfinite(u)
         shift = float(u[fin].max()) if fin.any() else 0.0
