@@ -64,6 +64,16 @@ def _per_action(st, A):
     return [st[a::A].tocsr() for a in range(A)]
 
 
+def _sparse_check(P, R) -> None:
+    """pymdptoolbox's ``util.check`` (square, row-stochastic P per action; R of shape (S, A)), sparsely."""
+    S = P[0].shape[0]
+    for Pa in P:
+        if Pa.shape != (S, S) or np.abs(np.asarray(Pa.sum(axis=1)).ravel() - 1.0).max() > 1e-10:
+            raise ValueError("transition matrices must be square and row-stochastic")
+    if np.shape(R) != (S, len(P)):
+        raise ValueError("R must have shape (S, A)")
+
+
 def child(peer: str, config: str, path: str, out: str) -> None:
     """One peer configuration on the model in ``path``: writes V and the seconds to ``out``."""
     st, R, terminal, A, g = load(path)
@@ -111,6 +121,13 @@ def child(peer: str, config: str, path: str, out: str) -> None:
         Ps = _per_action(st, A)
         cls = getattr(tb_mdp, config)
         kw = {"epsilon": TOL, "max_iter": 100_000} if "ValueIteration" in config else {"max_iter": 100_000}
+        if peer == "hiive":
+            kw["skip_check"] = True  # its input check goes dense on sparse input (below); it offers this switch
+        else:
+            # pymdptoolbox's input check subtracts a vector from the (S, 1) numpy matrix of a sparse row
+            # sum, which broadcasts to a dense S x S array (60 GiB at 90,000 states) and fails before
+            # any solving. It offers no switch, so the same check is done sparsely in its place.
+            tb_mdp._util.check = _sparse_check
         tb = time.perf_counter()
         solver = cls(Ps, R, g, **kw)  # checks and converts its input
         t_build = time.perf_counter() - tb

@@ -164,3 +164,18 @@ def test_unbounded_undiscounted_policy_is_refused():
 def test_more_bad_arguments(kw, error, match):
     with pytest.raises(error, match=match):
         value_iteration(chain(), **kw)
+
+
+@pytest.mark.parametrize("gamma", [0.99, 1.0])
+def test_stochastic_value_iteration_starts_low_not_at_zero(gamma):
+    # from V = 0 the values of a negative-reward problem start too high and fall about one step's
+    # reward per sweep (a sweep per hop of the diameter); the default start is the worst reward per
+    # hop, which needs far fewer sweeps for the same answer
+    mdp = GridWorld.open(40, 40, goal=(0, 0)).to_mdp(slip=0.2, discount=gamma)
+    default = value_iteration(mdp, tol=1e-10)
+    zero = value_iteration(mdp, tol=1e-10, V0=np.zeros(mdp.n_states))
+    exact = policy_iteration(mdp)
+    assert default.converged and zero.converged
+    assert default.n_iter < 0.6 * zero.n_iter
+    np.testing.assert_allclose(default.V, exact.V, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(zero.V, exact.V, rtol=0, atol=1e-7)

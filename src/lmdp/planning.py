@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ._kernels import bellman_rows, hop_distance, mdp_layout, reverse_bfs_order, reverse_reach
+from ._kernels import _reverse_bfs, bellman_rows, hop_distance, mdp_layout, reverse_reach
 from ._positive import MIN_BLOCK_ROWS, sweep_blocks
 from ._threads import check_workers, pipelined
 from ._validate import check_count, check_mdp, check_number, first
@@ -57,16 +57,16 @@ class PlanningResult:
     seconds: float
 
 
-def _sweep_order(mdp: MDP) -> tuple[np.ndarray, int]:
+def _sweep_order(mdp: MDP) -> tuple[np.ndarray, int, np.ndarray]:
     """Non-terminal states by hop distance to a terminal state, then the others (index order),
-    and how many of the first kind there are."""
+    how many of the first kind there are, and their hop distances."""
     U = mdp.union_graph()
-    order = reverse_bfs_order(U.indptr, U.indices, mdp.terminal.copy(), np.ones(mdp.n_states, np.bool_))
+    order, dist = _reverse_bfs(U.indptr, U.indices, mdp.terminal.copy(), np.ones(mdp.n_states, np.bool_))
     seen = np.zeros(mdp.n_states, bool)
     seen[order] = True
     order = order[~mdp.terminal[order]]
     rest = np.flatnonzero(~seen & ~mdp.terminal)
-    return np.concatenate([order, rest]).astype(np.int64), order.size
+    return np.concatenate([order, rest]).astype(np.int64), order.size, dist[order]
 
 
 def _finish(mdp: MDP, V: np.ndarray, converged: bool, n_iter: int, method: str, t0: float) -> PlanningResult:
@@ -97,7 +97,10 @@ def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
     V0 : array_like, optional
         Initial values. Default for a deterministic MDP: a lower bound (``-inf`` on states that
         can reach a terminal state, which the first sweep makes finite), so the sweeps rise
-        monotonically; otherwise 0.
+        monotonically. Otherwise the worst reward (if negative) once per hop to a terminal
+        state, and at least ``min(R) / (1 - gamma)``: from 0, values of a problem with
+        negative rewards start too high and fall by about one step's reward per sweep, one
+        sweep per hop of the state space's diameter.
     workers : int, optional
         Threads for the sweeps (default: the CPUs this process may use). A large MDP whose
         states in sweep order reach only nearby states (a grid) is cut into a fixed number of
@@ -130,14 +133,20 @@ def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
     t0 = time.perf_counter()
     S, A, g = mdp.n_states, mdp.n_actions, mdp.discount
     r = mdp.R.ravel()
-    order, n_reach, deterministic, (pptr, pind, pdata, pr, blocks) = _layout(mdp)
+    order, n_reach, hops, deterministic, (pptr, pind, pdata, pr, blocks) = _layout(mdp)
+    r_min = min(float(r.min(initial=0.0)), 0.0)
+    floor = r_min / (1.0 - g) if g < 1.0 else 0.0
     if V0 is None and deterministic:
         # deterministic: start from a lower bound, -inf where a terminal is reachable (the first
         # sweep, nearest first, makes it finite) and the worst discounted reward elsewhere
         V = np.full(S, -np.inf)
-        V[order[n_reach:]] = min(float(r.min(initial=0.0)), 0.0) / (1.0 - g) if g < 1.0 else 0.0
+        V[order[n_reach:]] = floor
     elif V0 is None:
-        V = np.zeros(S)
+        # stochastic: the worst reward once per hop to a terminal (at least the discounted
+        # floor). From 0 a negative-reward problem starts optimistic, and every sweep can lower
+        # a value only by about one step's reward: a sweep per hop of the diameter.
+        V = np.full(S, floor)
+        V[order[:n_reach]] = np.maximum(r_min * hops, floor) if g < 1.0 else r_min * hops
     else:
         V = np.array(V0, dtype=np.float64)
         if V.shape != (S,):
@@ -169,7 +178,7 @@ def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
 
 
 def _layout(mdp: MDP):
-    """``(order, n_reach, deterministic, layout)``: :func:`_sweep_order` without the dead states,
+    """``(order, n_reach, hops, deterministic, layout)``: :func:`_sweep_order` without the dead states,
     whether every non-terminal row has one successor, and the stacked MDP in that order
     (:func:`lmdp._kernels.mdp_layout`) with its blocks (:func:`lmdp._positive.sweep_blocks`),
     made once and kept with the MDP."""
@@ -178,8 +187,9 @@ def _layout(mdp: MDP):
         return got
     st = mdp.P_stack
     A = mdp.n_actions
-    order, n_reach = _sweep_order(mdp)
-    order = order[~mdp.dead[order]]
+    order, n_reach, hops = _sweep_order(mdp)
+    live = ~mdp.dead[order]
+    order, n_reach, hops = order[live], int(live[:n_reach].sum()), hops[live[:n_reach]]
     deterministic = bool(np.all(np.diff(st.indptr)[np.repeat(mdp.N * A, A) + np.tile(np.arange(A), mdp.N.size)] == 1))
     pos = np.full(mdp.n_states, -1, np.int64)
     pos[order] = np.arange(order.size)
@@ -188,7 +198,7 @@ def _layout(mdp: MDP):
     if pptr[-1] < 2**32 - 1:  # unsigned 32-bit positions (pind is): see bellman_rows
         pptr = pptr.astype(np.uint32)
     blocks = sweep_blocks(np.ascontiguousarray(pptr[::A]), pind, min_rows=max(1, MIN_BLOCK_ROWS // A))
-    got = (order, n_reach, deterministic, (pptr, pind, pdata, pr, blocks))
+    got = (order, n_reach, hops.astype(np.float64), deterministic, (pptr, pind, pdata, pr, blocks))
     mdp.__dict__["_sweep_layout"] = got
     return got
 
