@@ -16,6 +16,7 @@ margin truncation depends on all tasks together (``z_all``): such a basis is pre
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -31,8 +32,14 @@ from .truncated import Truncated
 __all__ = ["updated_basis"]
 
 
-def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, workers: int | None = None):
-    """See :meth:`lmdp.Basis.updated`."""
+def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, workers: int | None = None,
+                  change=None):
+    """See :meth:`lmdp.Basis.updated`.
+
+    ``change``: the :class:`lmdp._changes.Change` from ``basis.model`` to ``model`` when the
+    caller already knows it (:meth:`lmdp.LocalHierarchicalLMDP.update` finds it from the cells
+    that changed, :func:`lmdp._changes.compare` with ``rows=``); then ``states`` is not read.
+    """
     from ..basis import Basis, SparseLogBasis, presolve_with
 
     t0 = time.perf_counter()
@@ -43,7 +50,7 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
     if basis.on_cluster:
         raise ValueError("this basis is kept on a Dask cluster: gather() it first, then update it")
     old = basis.model
-    ch = compare(old, model, states)
+    ch = compare(old, model, states) if change is None else change
     tol = 1e-10 if basis.tol is None else basis.tol
     strategy = basis.strategy
 
@@ -112,9 +119,32 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
         unconverged += basis.unconverged or 1
     entries = int(log_Z.nnz) if isinstance(log_Z, SparseLogBasis) else int(np.isfinite(log_Z).sum())
     sweeps = max(basis.sweeps or 0, sub.sweeps or 0) if sub is not None else basis.sweeps
-    return Basis(model=model, log_Z_N=log_Z, Q_T=Q_new, strategy=strategy, method=method, tol=float(tol),
-                 converged=unconverged == 0, unconverged=int(unconverged), sweeps=sweeps, entries=entries,
-                 seconds=time.perf_counter() - t0, recomputed=int(todo.size))
+    fields = dict(model=model, log_Z_N=log_Z, Q_T=Q_new, strategy=strategy, method=method, tol=float(tol),
+                  converged=unconverged == 0, unconverged=int(unconverged), sweeps=None if sweeps is None else int(sweeps),
+                  entries=entries, seconds=time.perf_counter() - t0, recomputed=int(todo.size))
+    if isinstance(log_Z, SparseLogBasis) and Q_new is None:
+        # built here from a checked basis and checked solves: its structure holds by construction,
+        # and the checks of the constructor are passes over every entry
+        return _unchecked(Basis, **fields)
+    return Basis(**fields)
+
+
+def _unchecked(cls, **values):
+    """An instance of the frozen dataclass ``cls`` with these fields (the others their
+    defaults), without its ``__post_init__`` checks: for values this module assembled from
+    checked parts (the old basis, the solves of the changed model)."""
+    obj = object.__new__(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in values:
+            v = values.pop(f.name)
+        elif f.default is not dataclasses.MISSING:
+            v = f.default
+        else:
+            v = f.default_factory()
+        object.__setattr__(obj, f.name, v)
+    if values:  # pragma: no cover - a field name misspelt here
+        raise TypeError(f"{cls.__name__} has no fields {sorted(values)}")
+    return obj
 
 
 def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, strategy) -> np.ndarray:
@@ -177,51 +207,87 @@ def _assemble_entries(L, sub, row_src: np.ndarray, src: np.ndarray, kept: np.nda
             S = SparseLogBasis.from_dense(S)
         s_ptr, s_ind, s_val = S.indptr, S.indices, S.data
     row_src = row_src.astype(np.int64)
-    indptr = np.zeros(shape[0] + 1, np.int64)
-    _count_rows(L.indptr, L.indices, row_src, col_of_old, s_ptr, indptr)
-    # allocated here, not in the kernel: arrays that own their memory become the basis without a copy
-    ind = np.empty(int(indptr[-1]), _index_type(shape[1]))
-    val = np.empty(int(indptr[-1]), np.float64)
-    _merge_rows(L.indptr, L.indices, L.data, row_src, col_of_old, s_ptr, s_ind, s_val, todo.astype(np.int64), indptr,
-                ind, val)
-    return SparseLogBasis(indptr, ind, val, shape)
+    todo = todo.astype(np.int64)
+    # the kept tasks keep their order and the solved ones come sorted: each row is a merge of
+    # two sorted runs (else, never for the updates of this module, an insertion sort)
+    in_order = bool(np.all(np.diff(kept) > 0) and np.all(np.diff(src[kept]) > 0) and np.all(np.diff(todo) > 0))
+    # at most the old entries of the rows kept and the new ones: written in one pass, then cut
+    # to size (the arrays that own their memory become the basis, without a copy)
+    have = row_src >= 0
+    bound = int((L.indptr[row_src[have] + 1] - L.indptr[row_src[have]]).sum()) + int(s_ptr[-1])
+    indptr = np.empty(shape[0] + 1, np.int64)
+    ind = np.empty(bound, _index_type(shape[1]))
+    val = np.empty(bound, np.float64)
+    w = _merge_rows(L.indptr, L.indices, L.data, row_src, col_of_old, s_ptr, s_ind, s_val, todo, indptr, ind, val,
+                    in_order)
+    if w < bound:  # some old entries dropped (tasks solved again or gone): shrink in place
+        ind = _shrunk(ind, w)
+        val = _shrunk(val, w)
+    out = object.__new__(SparseLogBasis)  # its structure holds by construction: no pass over it to check
+    for name, a in (("indptr", indptr), ("indices", ind), ("data", val)):
+        a.setflags(write=False)
+        object.__setattr__(out, name, a)
+    object.__setattr__(out, "shape", (int(shape[0]), int(shape[1])))
+    return out
+
+
+def _shrunk(a: np.ndarray, n: int) -> np.ndarray:
+    """The first ``n`` entries of ``a`` as an array that owns its memory (resized in place where
+    numpy can, else copied)."""
+    try:
+        a.resize(n, refcheck=False)
+        return a
+    except ValueError:  # pragma: no cover - another reference holds it
+        return a[:n].copy()
 
 
 @njit(cache=True, nogil=True)
-def _count_rows(o_ptr, o_ind, row_src, col_of_old, s_ptr, indptr):
-    """``indptr`` of :func:`_merge_rows`' rows."""
-    for i in range(row_src.size):
-        c = s_ptr[i + 1] - s_ptr[i]
-        o = row_src[i]
-        if o >= 0:
-            for e in range(o_ptr[o], o_ptr[o + 1]):
-                if col_of_old[o_ind[e]] >= 0:
-                    c += 1
-        indptr[i + 1] = indptr[i] + c
-
-
-@njit(cache=True, nogil=True)
-def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, todo, indptr, ind, val):
-    """The CSR entries of the updated basis into ``ind``, ``val``: new row ``i`` holds old row
-    ``row_src[i]``'s entries of kept tasks (column ``col_of_old[c]``, dropped where -1) and row
-    ``i`` of the tasks solved again (column ``todo[c]``), sorted by column."""
+def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, todo, indptr, ind, val, in_order):
+    """The CSR entries of the updated basis into ``ind``, ``val`` and ``indptr`` (returns the
+    entry count): new row ``i`` holds old row ``row_src[i]``'s entries of kept tasks (column
+    ``col_of_old[c]``, dropped where -1) and row ``i`` of the tasks solved again (column
+    ``todo[c]``), sorted by column: merged where both runs are in order (``in_order``), else
+    sorted by insertion."""
     n = row_src.size
+    w = 0
     for i in range(n):
-        w = indptr[i]
+        indptr[i] = w
         o = row_src[i]
+        lo, hi = 0, 0
         if o >= 0:
-            for e in range(o_ptr[o], o_ptr[o + 1]):
+            lo, hi = o_ptr[o], o_ptr[o + 1]
+        t, t_end = s_ptr[i], s_ptr[i + 1]
+        if in_order:
+            for e in range(lo, hi):
                 k = col_of_old[o_ind[e]]
-                if k >= 0:
-                    ind[w] = k
-                    val[w] = o_val[e]
+                if k < 0:
+                    continue
+                while t < t_end and todo[s_ind[t]] < k:
+                    ind[w] = todo[s_ind[t]]
+                    val[w] = s_val[t]
                     w += 1
-        for e in range(s_ptr[i], s_ptr[i + 1]):
+                    t += 1
+                ind[w] = k
+                val[w] = o_val[e]
+                w += 1
+            while t < t_end:
+                ind[w] = todo[s_ind[t]]
+                val[w] = s_val[t]
+                w += 1
+                t += 1
+            continue
+        a = w
+        for e in range(lo, hi):
+            k = col_of_old[o_ind[e]]
+            if k >= 0:
+                ind[w] = k
+                val[w] = o_val[e]
+                w += 1
+        for e in range(t, t_end):
             ind[w] = todo[s_ind[e]]
             val[w] = s_val[e]
             w += 1
-        a = indptr[i]
-        for p in range(a + 1, w):  # insertion sort: rows are short and mostly in order already
+        for p in range(a + 1, w):  # insertion sort
             k, v = ind[p], val[p]
             q = p - 1
             while q >= a and ind[q] > k:
@@ -230,3 +296,5 @@ def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, t
                 q -= 1
             ind[q + 1] = k
             val[q + 1] = v
+    indptr[n] = w
+    return w
