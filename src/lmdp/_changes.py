@@ -81,10 +81,13 @@ class Change:
 
 
 def compare(old: LMDP, new: LMDP, states: ArrayLike | None = None, *,
-            dtype_error: type[Exception] = ValueError) -> Change:
+            dtype_error: type[Exception] = ValueError, rows: np.ndarray | None = None) -> Change:
     """The :class:`Change` from ``old`` to ``new`` (``states`` and ``dtype_error`` as :func:`check_states`).
 
     Another temperature changes every coefficient ``q_i Lambda_ij``: every state is changed.
+    ``rows``, when the caller knows that only these new states can differ (those next to the
+    changed cells of a grid: :meth:`lmdp.LocalHierarchicalLMDP.update`): only they are compared,
+    the others are taken as unchanged (new states, with no old one, are always changed).
     """
     identity = states is None
     new_of_old, old_of_new = _checked(states, old.n_states, new.n_states, dtype_error)
@@ -97,9 +100,12 @@ def compare(old: LMDP, new: LMDP, states: ArrayLike | None = None, *,
             o_val, n_val = old.P.data, new.P.data
         else:
             o_val, n_val = old.log_Lambda_data, new.log_Lambda_data
+        which = np.arange(new.n_states, dtype=np.int64) if rows is None else np.asarray(rows, dtype=np.int64)
         changed_new = _changed_states(old.P.indptr, old.P.indices, o_val, new.P.indptr, new.P.indices, n_val,
                                       old.rewards, new.rewards, old.terminal, new.terminal, new_of_old, old_of_new,
-                                      identity)
+                                      identity, which)
+        if rows is not None:
+            changed_new |= old_of_new < 0
     kept = new_of_old >= 0
     changed_old = ~kept
     changed_old[kept] = changed_new[new_of_old[kept]]
@@ -122,8 +128,9 @@ def _invert(states, n_new):
 
 
 @njit(cache=True, nogil=True)
-def _changed_states(optr, oind, oval, nptr, nind, nval, o_r, n_r, o_term, n_term, states, inv, identity):
-    """Mask of the new model's states that differ from their old counterparts (or have none).
+def _changed_states(optr, oind, oval, nptr, nind, nval, o_r, n_r, o_term, n_term, states, inv, identity, rows):
+    """Mask of the new model's states that differ from their old counterparts (or have none),
+    looking at the new states ``rows`` only (the others: False).
 
     ``states[i]`` is the new index of old state ``i`` (-1: removed; unused with ``identity``),
     ``inv`` its inverse; ``oval``/``nval`` the entries compared (``P`` or ``log Lambda``). Rows
@@ -134,7 +141,7 @@ def _changed_states(optr, oind, oval, nptr, nind, nval, o_r, n_r, o_term, n_term
     changed = np.zeros(n_new, np.bool_)
     stamp = np.full(0 if identity else n_new, -1, np.int64)
     val = np.empty(0 if identity else n_new)
-    for s in range(n_new):
+    for s in rows:
         o = s if identity else inv[s]
         if o < 0 or n_term[s] != o_term[o] or n_r[s] != o_r[o]:
             changed[s] = True

@@ -70,6 +70,12 @@ def augment(model: LMDP, sites: ArrayLike, *, exit_probability: float = 0.1) -> 
         States ``0 .. n-1`` as in ``model``, then the subtask states ``n .. n + K - 1``
         (terminal, absorbing, reward 0 until a task sets it).
     """
+    return _augment(model, sites, exit_probability)
+
+
+def _augment(model: LMDP, sites: ArrayLike, exit_probability: float, _trusted: bool = False) -> LMDP:
+    """:func:`augment`; with ``_trusted``, the augmented model is not checked again (a model
+    without transition rewards: :func:`_unchecked_lmdp`)."""
     sites = np.asarray(sites, dtype=np.int64)
     n, K = model.n_states, sites.size
     if K == 0:
@@ -96,7 +102,28 @@ def augment(model: LMDP, sites: ArrayLike, *, exit_probability: float = 0.1) -> 
     R = None
     if model.transition_rewards is not None:
         R = sp.block_diag([model.transition_rewards, sp.csr_matrix((K, K))]).tocsr()
+    elif _trusted:  # a valid model, augmented: valid (see _unchecked_lmdp)
+        return _unchecked_lmdp(Paug, rewards, terminal, model.temperature)
     return LMDP(Paug, rewards, terminal, temperature=model.temperature, transition_rewards=R)
+
+
+def _unchecked_lmdp(P: sp.csr_matrix, rewards: np.ndarray, terminal: np.ndarray, temperature: float) -> LMDP:
+    """An :class:`LMDP` of these fields without the constructor's checks (passes over the whole
+    model), for :meth:`LocalHierarchicalLMDP.update`'s models, valid by construction: rows of a
+    checked model and rows of ``to_lmdp`` of a checked grid window, with every non-terminal
+    reward negative (so no closed class can be singular), or such a model augmented (the site
+    rows scaled by ``1 - exit_probability`` and absorbing subtask states: row sums stay one,
+    and the system's spectral radius can only fall). The fields are those the constructor
+    sets; everything else is computed on first use, as for any model."""
+    model = object.__new__(LMDP)
+    rewards = np.asarray(rewards, np.float64)
+    terminal = np.asarray(terminal, np.bool_)
+    rewards.setflags(write=False)
+    terminal.setflags(write=False)
+    model.__dict__.update(P=P, n_states=int(P.shape[0]), temperature=float(temperature), rewards=rewards,
+                          terminal=terminal, N=np.flatnonzero(~terminal), T=np.flatnonzero(terminal),
+                          transition_rewards=None)
+    return model
 
 
 @njit(cache=True, nogil=True)
@@ -953,6 +980,219 @@ def _grid_sites(grid: GridWorld, base: LMDP, subtasks, spacing) -> np.ndarray:
     return place_subtasks(base, spacing=spacing)
 
 
+def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld,
+                        new_of_old: np.ndarray) -> tuple[LMDP, np.ndarray] | None:
+    """``new_grid.to_lmdp()`` made from ``old_base = old_grid.to_lmdp()`` where the grids differ in
+    a few cells: ``(model, rows)``, ``rows`` the new states whose rows were built again; None
+    where this does not apply (another shape or parameters, changed cells spread over more than
+    a sixteenth of the map, a window that is not a valid grid), and the caller builds the model.
+
+    A row of ``to_lmdp`` depends on its cell and its four neighbours only, a reward and a
+    terminal flag on the cell alone. So the states within one step of a changed cell take their
+    rows, rewards and flags from ``to_lmdp`` of a window of ``new_grid`` around the changed cells
+    (two cells wider on each side, so that every neighbour of those states is in it; the same
+    computation, so the same numbers), the columns renumbered into the new states; every other
+    state keeps its old row, the columns renumbered through ``new_of_old``. The model is not
+    checked again (:func:`_unchecked_lmdp`) when the step reward is negative; else it is.
+    """
+    from .domains import GridWorld
+    from .domains.maps import GOAL, OBSTACLE
+
+    if old_grid.shape != new_grid.shape or old_grid._params() != new_grid._params():
+        return None
+    codes0 = old_grid._map.cells.view("<u4")
+    codes1 = new_grid._map.cells.view("<u4")
+    n = new_grid.n_states
+    old_of_new = np.full(n, -1, np.int64)
+    kept = np.flatnonzero(new_of_old >= 0)
+    old_of_new[new_of_old[kept]] = kept
+    diff = np.argwhere(codes0 != codes1)
+    P0 = old_base.P
+    rep_at = np.full(n, -1, np.int64)
+    if diff.size:
+        H, W = codes1.shape
+        lo, hi = diff.min(axis=0), diff.max(axis=0)
+        r0, c0 = max(int(lo[0]) - 2, 0), max(int(lo[1]) - 2, 0)
+        r1, c1 = min(int(hi[0]) + 3, H), min(int(hi[1]) + 3, W)
+        if (r1 - r0) * (c1 - c0) > max(64, codes1.size // 16):
+            return None
+        # the window, then a column of walls (a wall and the border are alike to to_lmdp) and one
+        # with the goal a map needs, next to the walls only. The passable cells of its outer ring
+        # (beyond one step of the changed cells) become goals: to the rows built, a neighbour is
+        # passable or not, whatever it holds, and with an exit from every region the window's
+        # model is checked at once (no closed classes to look into)
+        cut = np.array(np.asarray(new_grid.cells)[r0:r1, c0:c1])
+        gr, gc = np.ogrid[r0:r1, c0:c1]
+        outer = (gr < lo[0] - 1) | (gr > hi[0] + 1) | (gc < lo[1] - 1) | (gc > hi[1] + 1)
+        cut[outer & (cut != OBSTACLE)] = GOAL
+        pad = np.full((r1 - r0, 2), OBSTACLE, dtype=cut.dtype)
+        pad[0, 1] = GOAL
+        try:
+            window = GridWorld(np.concatenate([cut, pad], axis=1), **new_grid._params())
+            wm = window.to_lmdp()
+        except ValueError:  # e.g. a closed region of the window with reward 0: the whole map decides
+            return None
+        wr, wc = np.divmod(window._cell_index, c1 - c0 + 2)
+        inside = wc < c1 - c0
+        wr, wc = wr + r0, wc + c0
+        full = np.full(wr.size, -1, np.int64)  # window state -> new state (-1: the padding's goal)
+        full[inside] = new_grid._state_index[wr[inside], wc[inside]]
+        near = inside & (wr >= lo[0] - 1) & (wr <= hi[0] + 1) & (wc >= lo[1] - 1) & (wc <= hi[1] + 1)
+        rows_w = np.flatnonzero(near)  # window states of the rows built again, in the new states' order
+        rows = full[rows_w]
+        rep_at[rows] = np.arange(rows.size)
+        WP = wm.P
+        lens_w = np.diff(WP.indptr)[rows_w]
+        r_ptr = np.zeros(rows.size + 1, np.int64)
+        np.cumsum(lens_w, out=r_ptr[1:])
+        at = np.repeat(WP.indptr[rows_w] - r_ptr[:-1], lens_w) + np.arange(int(r_ptr[-1]))
+        r_ind = full[WP.indices[at]]
+        r_val = WP.data[at]
+        r_rew, r_term = wm.rewards[rows_w], wm.terminal[rows_w]
+    else:
+        rows = np.zeros(0, np.int64)
+        r_ptr, r_ind, r_val = np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        r_rew, r_term = np.zeros(0), np.zeros(0, bool)
+    same = rep_at < 0
+    if np.any(old_of_new[same] < 0):  # a new state whose row was not built: never for a grid
+        return None  # pragma: no cover
+    lens = np.empty(n, np.int64)
+    lens[same] = np.diff(P0.indptr)[old_of_new[same]]
+    lens[~same] = np.diff(r_ptr)
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(lens, out=indptr[1:])
+    ind = np.empty(int(indptr[-1]), np.int64)
+    val = np.empty(int(indptr[-1]), np.float64)
+    if not _patch_rows(P0.indptr, P0.indices, P0.data, old_of_new, new_of_old, rep_at, r_ptr, r_ind, r_val, indptr,
+                       ind, val):
+        return None  # pragma: no cover - a kept row stepping into a removed state: never for a grid
+    P = sp.csr_matrix((val, ind, indptr), shape=(n, n))  # as to_lmdp builds it (the same index types)
+    rewards = np.empty(n)
+    rewards[same] = old_base.rewards[old_of_new[same]]
+    rewards[rows] = r_rew
+    terminal = np.empty(n, bool)
+    terminal[same] = old_base.terminal[old_of_new[same]]
+    terminal[rows] = r_term
+    if new_grid.step_reward < 0:
+        model = _unchecked_lmdp(P, rewards, terminal, old_base.temperature)
+    else:
+        model = LMDP(P, rewards, terminal, temperature=old_base.temperature)
+    return model, rows
+
+
+@njit(cache=True, nogil=True)
+def _patch_rows(o_ptr, o_ind, o_val, old_of_new, new_of_old, rep_at, r_ptr, r_ind, r_val, indptr, ind, val):
+    """The CSR rows of :func:`_patched_grid_model`: new state ``s``'s row is the built row
+    ``rep_at[s]`` or old row ``old_of_new[s]`` with its columns through ``new_of_old``; False if
+    such a column was removed."""
+    for s in range(indptr.size - 1):
+        w = indptr[s]
+        k = rep_at[s]
+        if k >= 0:
+            for e in range(r_ptr[k], r_ptr[k + 1]):
+                ind[w] = r_ind[e]
+                val[w] = r_val[e]
+                w += 1
+            continue
+        o = old_of_new[s]
+        for e in range(o_ptr[o], o_ptr[o + 1]):
+            j = new_of_old[o_ind[e]]
+            if j < 0:
+                return False
+            ind[w] = j
+            val[w] = o_val[e]
+            w += 1
+    return True
+
+
+def _carry_log_system(old: LMDP, new: LMDP, old_of_new: np.ndarray, redo: np.ndarray) -> None:
+    """Give ``new`` its :attr:`LMDP.log_system` (and the terminal edges and ``log Lambda``
+    entries it comes with) from ``old``'s, where ``new``'s rows are ``old``'s rows
+    ``old_of_new`` renumbered except at the states ``redo`` (a mask; every state whose row,
+    reward or terminal flag may differ, or that has a neighbour whose flag may): ``log P`` is
+    taken from ``old`` on the kept rows and computed on the others, then the system is written
+    as :attr:`LMDP.log_system` writes it (the same numbers, in one compiled pass instead of
+    passes over every entry). Only for models without transition rewards."""
+    P, P0 = new.P, old.P
+    lens = np.diff(P.indptr)[redo]
+    at = np.repeat(P.indptr[:-1][redo], lens) + (np.arange(int(lens.sum())) - np.repeat(np.cumsum(lens) - lens, lens))
+    with np.errstate(divide="ignore"):
+        r_lld = np.log(P.data[at])  # log Lambda = log P of the rows computed again
+    u = new.rewards / new.temperature
+    pos = np.full(new.n_states, -1, np.int64)
+    pos[new.N] = np.arange(new.N.size)
+    tpos = np.full(new.n_states, -1, np.int64)
+    tpos[new.T] = np.arange(new.T.size)
+    lld = np.empty(P.data.size)
+    n_nn, n_t = _carry_log_counts(P.indptr, P.indices, P0.indptr, old.log_Lambda_data, old_of_new, redo, r_lld, u,
+                                  new.terminal, lld)
+    indptr = np.zeros(new.N.size + 1, np.int64)
+    indices = np.empty(n_nn, np.int64)
+    logdata = np.empty(n_nn)
+    e_rows, e_cols, e_logc = np.empty(n_t, np.int64), np.empty(n_t, np.int64), np.empty(n_t)
+    _carry_log_rows(P.indptr, P.indices, lld, u, new.terminal, pos, tpos, indptr, indices, logdata, e_rows, e_cols,
+                    e_logc)
+    from .model import LogSystem, TerminalEdges
+
+    new.__dict__["log_Lambda_data"] = lld
+    new.__dict__["_terminal_edges"] = TerminalEdges(e_rows, e_cols, e_logc)
+    logb = new.log_rhs(1.0)  # from the terminal edges, as log_system computes it
+    new.__dict__["log_system"] = LogSystem(indptr, indices, logdata, logb)
+
+
+@njit(cache=True, nogil=True)
+def _carry_log_counts(ptr, ind, o_ptr, o_lld, old_of_new, redo, r_lld, u, terminal, lld):
+    """``lld`` (``log P`` of every entry: the old row's where kept, ``r_lld`` in order where not)
+    and the entry counts of :func:`_carry_log_rows`: ``(N to N with a finite log, N to T)``."""
+    r = 0
+    n_nn = 0
+    n_t = 0
+    for s in range(ptr.size - 1):
+        a, b = ptr[s], ptr[s + 1]
+        if redo[s]:
+            for e in range(a, b):
+                lld[e] = r_lld[r]
+                r += 1
+        else:
+            d = o_ptr[old_of_new[s]] - a
+            for e in range(a, b):
+                lld[e] = o_lld[e + d]
+        if terminal[s]:
+            continue
+        for e in range(a, b):
+            if terminal[ind[e]]:
+                n_t += 1
+            elif u[s] + lld[e] > -np.inf:
+                n_nn += 1
+    return n_nn, n_t
+
+
+@njit(cache=True, nogil=True)
+def _carry_log_rows(ptr, ind, lld, u, terminal, pos, tpos, indptr, indices, logdata, e_rows, e_cols, e_logc):
+    """The system of :attr:`LMDP.log_system` from ``log P`` of every entry: ``log(q_i P_ij)``
+    from non-terminal ``i`` to non-terminal ``j`` where finite (CSR over N), and every edge from
+    non-terminal ``i`` into terminal ``j`` (row in N, column in T, the log)."""
+    w = 0
+    t = 0
+    for s in range(ptr.size - 1):
+        if terminal[s]:
+            continue
+        i = pos[s]
+        for e in range(ptr[s], ptr[s + 1]):
+            c = u[s] + lld[e]
+            j = ind[e]
+            if terminal[j]:
+                e_rows[t] = i
+                e_cols[t] = tpos[j]
+                e_logc[t] = c
+                t += 1
+            elif c > -np.inf:
+                indices[w] = pos[j]
+                logdata[w] = c
+                w += 1
+        indptr[i + 1] = w
+
+
 def _cell_states(grid: GridWorld, cells) -> np.ndarray:
     """``grid.state_of`` of every cell, at once (its errors for a cell outside or an obstacle)."""
     try:
@@ -1042,16 +1282,23 @@ class LocalHierarchicalLMDP(_Hierarchy):
 
     def __init__(self, base: LMDP, sites: ArrayLike, *, radius: int, exit_probability: float = 0.1,
                  grid: GridWorld | None = None) -> None:
+        self._setup(base, sites, radius, exit_probability, grid, None)
+
+    def _setup(self, base: LMDP, sites: ArrayLike, radius: int, exit_probability: float, grid, aug) -> None:
+        """The constructor's fields (``aug`` None: augmented here, checked)."""
         self.base = base
         self.grid = grid
         self.sites = np.asarray(sites, dtype=np.int64)
         self.radius = check_count("radius", radius, 1)
         self.exit_probability = float(exit_probability)
-        self.aug = augment(base, self.sites, exit_probability=exit_probability)
+        self.aug = augment(base, self.sites, exit_probability=exit_probability) if aug is None else aug
         self.basis: Basis | None = None
         self.presolve_seconds: float | None = None
         self.recomputed: int | None = None
         self._top_cache: tuple | None = None
+        #: whether ``base`` is ``grid.to_lmdp()`` (from_grid and update make it so): then update
+        #: may build the changed model from this one's rows
+        self._grid_model = False
 
     @classmethod
     def from_grid(cls, grid: GridWorld, *, subtasks: Sequence[tuple[int, int]] | None = None,
@@ -1082,7 +1329,9 @@ class LocalHierarchicalLMDP(_Hierarchy):
             P = base.P
             d = _kernels.hop_distance(P.indptr, P.indices, src, np.ones(base.n_states, np.bool_))
             radius = 2 * int(max(d.max(), 1))
-        return cls(base, sites, radius=radius, grid=grid, **params)
+        h = cls(base, sites, radius=radius, grid=grid, **params)
+        h._grid_model = True
+        return h
 
     def update(self, change: GridWorld | LMDP, *, states: ArrayLike | None = None,
                subtasks: Sequence[tuple[int, int]] | ArrayLike | None = None,
@@ -1168,30 +1417,48 @@ class LocalHierarchicalLMDP(_Hierarchy):
         """
         from .domains import GridWorld
 
+        from ._changes import check_states, compare
+        from ._presolve._update import updated_basis
+
         t0 = time.perf_counter()
         basis = self._presolved_basis()
         old_base = self.base
+        patched = None  # (base, the states whose rows were built again) when made from this model's rows
         if isinstance(change, GridWorld):
-            grid, base = change, change.to_lmdp()
             if states is None and self.grid is not None:
                 states = self.grid.state_map(change)
+                if self._grid_model:
+                    patched = _patched_grid_model(self.grid, old_base, change, states)
+            grid, base = change, (change.to_lmdp() if patched is None else patched[0])
         elif isinstance(change, LMDP):
             grid, base = None, change
         else:
             raise TypeError(f"change must be a GridWorld or an LMDP, got {type(change).__name__}")
-        from ._changes import check_states
 
         new_of_old = check_states(states, old_base.n_states, base.n_states)
         sites = self._updated_sites(grid, base, new_of_old, subtasks)
-        new = LocalHierarchicalLMDP(base, sites, radius=self.radius, exit_probability=self.exit_probability,
-                                    grid=grid)
+        new = object.__new__(LocalHierarchicalLMDP)
+        aug = None if patched is None else _augment(base, sites, self.exit_probability, _trusted=True)
+        new._setup(base, sites, self.radius, self.exit_probability, grid, aug)
+        new._grid_model = grid is not None  # its base is to_lmdp of the grid (built, or made from rows bit for bit)
         # the augmented states: base states as new_of_old, subtask k to its new subtask (or -1)
         site_pos = np.full(base.n_states, -1, np.int64)
         site_pos[sites] = np.arange(sites.size)
         to = new_of_old[self.sites]
         sub = np.where(to >= 0, site_pos[np.maximum(to, 0)], -1)
-        aug_states = np.concatenate([new_of_old, np.where(sub >= 0, base.n_states + sub, -1)])
-        new.basis = basis.updated(new.aug, states=aug_states, workers=workers)
+        n1 = base.n_states
+        aug_states = np.concatenate([new_of_old, np.where(sub >= 0, n1 + sub, -1)])
+        if patched is None:
+            new.basis = basis.updated(new.aug, states=aug_states, workers=workers)
+        else:
+            # only these augmented rows can differ: the base rows built again, the sites old and
+            # new (their exits), the subtask states; the others are this model's rows renumbered
+            rows = np.unique(np.concatenate([patched[1], sites, to[to >= 0], np.arange(n1, n1 + sites.size)]))
+            ch = compare(self.aug, new.aug, aug_states, rows=rows)
+            redo = np.zeros(new.aug.n_states, bool)
+            redo[rows] = True
+            _carry_log_system(self.aug, new.aug, ch.old_of_new, redo)
+            new.basis = updated_basis(basis, new.aug, workers=workers, change=ch)
         new.recomputed = int(new.basis.recomputed)
         new.presolve_seconds = time.perf_counter() - t0
         return new
