@@ -3,11 +3,13 @@ neighbourhood the change reaches are solved again, and the result is the fresh p
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from lmdp import GridWorld, LMDP
-from lmdp.hierarchy import LocalHierarchicalLMDP, composed_layer
+from lmdp._changes import compare
+from lmdp.hierarchy import LocalHierarchicalLMDP, _patched_grid_model, composed_layer
+from lmdp.model import LMDP as _LMDP
 
 
 def assert_same_hierarchy(up: LocalHierarchicalLMDP, fresh: LocalHierarchicalLMDP) -> None:
@@ -20,11 +22,10 @@ def assert_same_hierarchy(up: LocalHierarchicalLMDP, fresh: LocalHierarchicalLMD
     A, B = up.log_Z, fresh.log_Z
     assert A.shape == B.shape
     assert np.array_equal(A.indptr, B.indptr) and np.array_equal(A.indices, B.indices)
-    np.testing.assert_allclose(A.data, B.data, rtol=0, atol=1e-9)
+    assert np.array_equal(A.data, B.data)  # the same solves: the same numbers, to the last bit
     assert up.basis.converged
     V, W = up.subtask_values(), fresh.subtask_values()
-    assert np.array_equal(np.isfinite(V), np.isfinite(W))
-    np.testing.assert_allclose(V[np.isfinite(V)], W[np.isfinite(W)], rtol=1e-9, atol=1e-9)
+    assert np.array_equal(V, W)
 
 
 def fresh_of(grid: GridWorld, h: LocalHierarchicalLMDP, **kw) -> LocalHierarchicalLMDP:
@@ -218,3 +219,147 @@ def test_a_local_change_on_a_larger_map_resolves_a_small_fraction():
 def test_lmdp_import_for_type_check():
     assert isinstance(GridWorld.rooms(2, 3, rng=0).to_lmdp(), LMDP)
     assert composed_layer is not None
+
+
+# ---------------------------------------------------------------------------- the changed model from the old rows
+def assert_same_model(m: LMDP, f: LMDP) -> None:
+    """The same model to the last bit: P's arrays (and their types), rewards, terminal flags."""
+    for name in ("indptr", "indices", "data"):
+        a, b = getattr(m.P, name), getattr(f.P, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b), name
+    assert m.P.shape == f.P.shape
+    assert np.array_equal(m.rewards, f.rewards) and np.array_equal(m.terminal, f.terminal)
+    assert np.array_equal(m.N, f.N) and np.array_equal(m.T, f.T) and m.temperature == f.temperature
+
+
+def assert_same_log_system(m: LMDP) -> None:
+    """``m``'s log system (carried over by update) is the one a checked model of its arrays computes."""
+    f = _LMDP(m.P, m.rewards, m.terminal, temperature=m.temperature)
+    a, b = m.log_system, f.log_system
+    for name in ("indptr", "indices", "logdata", "logb"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and np.array_equal(x, y), name
+    for x, y in zip(m.terminal_edges, f.terminal_edges):
+        assert x.dtype == y.dtype and np.array_equal(x, y)
+    assert np.array_equal(m.log_Lambda_data, f.log_Lambda_data)
+
+
+def _any_edit(data, g: GridWorld) -> GridWorld:
+    """A random edit of any kind, anywhere (the border included), of one to three cells near each other."""
+    h, w = g.shape
+    r, c = data.draw(st.tuples(st.integers(0, h - 1), st.integers(0, w - 1)))
+    near = st.tuples(st.integers(max(r - 2, 0), min(r + 2, h - 1)), st.integers(max(c - 2, 0), min(c + 2, w - 1)))
+    cells = data.draw(st.lists(near, min_size=1, max_size=3, unique=True))
+    kinds = data.draw(st.lists(st.sampled_from(["block", "free", "goal", "hole", "subtask"]), min_size=len(cells),
+                               max_size=len(cells)))
+    edit: dict = {}
+    for cell, kind in zip(cells, kinds):
+        edit.setdefault(kind, []).append(cell)
+    start = g.cell_of(g.start) if g.start is not None else None
+    edit = {k: [c for c in v if c != start] for k, v in edit.items()}  # the start cell stays as it is
+    try:
+        return g.edit(**edit)
+    except ValueError:  # an edit the map refuses
+        assume(False)
+
+
+@given(n=st.integers(2, 3), size=st.integers(3, 5), seed=st.integers(0, 2**16), data=st.data(),
+       stay=st.sampled_from([1.0, 0.5, 0.0, 1 / 3]), step=st.sampled_from([-1.0, -0.3]))
+@settings(max_examples=40, deadline=None)
+def test_the_changed_model_from_the_old_rows_is_to_lmdp(n, size, seed, data, stay, step):
+    g = GridWorld.rooms(n, size, rng=seed)
+    g = GridWorld(g.cells, stay_weight=stay, step_reward=step)
+    new = _any_edit(data, g)
+    try:
+        fresh = new.to_lmdp()
+    except ValueError:
+        return
+    out = _patched_grid_model(g, g.to_lmdp(), new, g.state_map(new))
+    assert out is not None
+    model, rows = out
+    assert_same_model(model, fresh)
+    # every state whose row differs was built again
+    states = g.state_map(new)
+    ch = compare(g.to_lmdp(), fresh, states)
+    assert np.all(np.isin(np.flatnonzero(ch.changed_new), rows))
+
+
+def test_the_changed_model_where_the_old_rows_do_not_apply():
+    g = GridWorld.rooms(3, 4, rng=0)
+    base = g.to_lmdp()
+    other = GridWorld(g.cells, step_reward=-2.0)
+    assert _patched_grid_model(g, base, other, g.state_map(other)) is None  # other parameters
+    big = GridWorld.rooms(12, 9, rng=0)
+    h, w = big.shape
+    spread = big.edit(block=[(1, 1), (h - 2, w - 2)])  # changed cells over the whole map
+    assert _patched_grid_model(big, big.to_lmdp(), spread, big.state_map(spread)) is None
+    # a step reward of 0: the model is checked (here valid: every region reaches the goal)
+    z = GridWorld(g.cells, step_reward=0.0)
+    zn = z.edit(block=[z.subtasks[0]])
+    model, _ = _patched_grid_model(z, z.to_lmdp(), zn, z.state_map(zn))
+    assert_same_model(model, zn.to_lmdp())
+    assert "reaches_terminal" in model.__dict__  # the constructor's checks ran
+
+
+def test_a_zero_step_reward_and_a_closed_region_is_the_error_of_to_lmdp():
+    g = GridWorld.from_text("X....\n..#..\n..#.$", step_reward=0.0)
+    h = LocalHierarchicalLMDP.from_grid(g, radius=8).presolve()
+    closed = g.edit(block=[(0, 2)])  # the left side cut off from the goal: a closed class of reward 0
+    with pytest.raises(ValueError) as fresh:
+        closed.to_lmdp()
+    with pytest.raises(ValueError) as up:
+        h.update(closed)
+    assert type(up.value) is type(fresh.value) and "singular" in str(up.value)
+
+
+def test_the_grid_update_does_not_build_the_changed_model(rooms, monkeypatch):
+    g, h = rooms
+    closed = g.edit(block=[(14, 16)])
+    built = []
+    real = GridWorld.to_lmdp
+
+    def spy(self):
+        built.append(self.shape)
+        return real(self)
+
+    monkeypatch.setattr(GridWorld, "to_lmdp", spy)
+    up = h.update(closed)
+    monkeypatch.undo()
+    assert all(shape != g.shape for shape in built)  # only windows of the map were built
+    assert "log_system" in up.aug.__dict__  # carried over, not computed again
+    assert_same_model(up.base, closed.to_lmdp())
+    assert_same_log_system(up.aug)
+    assert_same_hierarchy(up, fresh_of(closed, h))
+
+
+@given(n=st.integers(2, 3), size=st.integers(3, 5), seed=st.integers(0, 2**16), steps=st.integers(1, 3),
+       data=st.data())
+@settings(max_examples=30, deadline=None)
+def test_random_edits_anywhere_are_the_fresh_presolve_to_the_last_bit(n, size, seed, steps, data):
+    g = GridWorld.rooms(n, size, rng=seed)
+    h = LocalHierarchicalLMDP.from_grid(g).presolve()
+    up, cur = h, g
+    for _ in range(steps):
+        nxt = _any_edit(data, cur)
+        try:
+            nxt.to_lmdp()
+            fresh = fresh_of(nxt, h)
+        except ValueError:  # e.g. no goal left, or no subtask: nothing to compare with
+            continue
+        up, cur = up.update(nxt), nxt
+        assert_same_model(up.base, cur.to_lmdp())
+        assert_same_log_system(up.aug)
+        assert_same_hierarchy(up, fresh)
+
+
+def test_compare_on_given_rows_is_the_full_compare(rooms):
+    g, _ = rooms
+    new = g.edit(block=[(14, 16), (6, 6)], free=[(4, 1)])
+    a, b = g.to_lmdp(), new.to_lmdp()
+    states = g.state_map(new)
+    full = compare(a, b, states)
+    near = np.flatnonzero(full.changed_new)
+    some = compare(a, b, states, rows=np.union1d(near, [0, 5]))
+    assert np.array_equal(some.changed_new, full.changed_new) and np.array_equal(some.changed_old, full.changed_old)
+    none = compare(a, b, states, rows=np.zeros(0, np.int64))  # only the new states (none here) are changed
+    assert np.array_equal(none.changed_new, full.old_of_new < 0)

@@ -984,8 +984,8 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
                         new_of_old: np.ndarray) -> tuple[LMDP, np.ndarray] | None:
     """``new_grid.to_lmdp()`` made from ``old_base = old_grid.to_lmdp()`` where the grids differ in
     a few cells: ``(model, rows)``, ``rows`` the new states whose rows were built again; None
-    where this does not apply (another shape or parameters, changed cells spread over more than
-    a sixteenth of the map, a window that is not a valid grid), and the caller builds the model.
+    where this does not apply (another shape or parameters, changed cells whose window is more
+    than an eighth of the map and 1,024 cells, a window that is not a valid grid), and the caller builds the model.
 
     A row of ``to_lmdp`` depends on its cell and its four neighbours only, a reward and a
     terminal flag on the cell alone. So the states within one step of a changed cell take their
@@ -1014,7 +1014,7 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
         lo, hi = diff.min(axis=0), diff.max(axis=0)
         r0, c0 = max(int(lo[0]) - 2, 0), max(int(lo[1]) - 2, 0)
         r1, c1 = min(int(hi[0]) + 3, H), min(int(hi[1]) + 3, W)
-        if (r1 - r0) * (c1 - c0) > max(64, codes1.size // 16):
+        if (r1 - r0) * (c1 - c0) > max(1024, codes1.size // 8):
             return None
         # the window, then a column of walls (a wall and the border are alike to to_lmdp) and one
         # with the goal a map needs, next to the walls only. The passable cells of its outer ring
@@ -1059,10 +1059,14 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
     lens = np.empty(n, np.int64)
     lens[same] = np.diff(P0.indptr)[old_of_new[same]]
     lens[~same] = np.diff(r_ptr)
-    indptr = np.zeros(n + 1, np.int64)
+    nnz = int(lens.sum())
+    # the index type scipy gives to_lmdp's matrix (int32 where it fits), so that it takes these
+    # arrays as they are, without a scan of their contents and a copy
+    itype = np.int32 if max(n, nnz) < 2**31 - 1 else np.int64
+    indptr = np.zeros(n + 1, itype)
     np.cumsum(lens, out=indptr[1:])
-    ind = np.empty(int(indptr[-1]), np.int64)
-    val = np.empty(int(indptr[-1]), np.float64)
+    ind = np.empty(nnz, itype)
+    val = np.empty(nnz, np.float64)
     if not _patch_rows(P0.indptr, P0.indices, P0.data, old_of_new, new_of_old, rep_at, r_ptr, r_ind, r_val, indptr,
                        ind, val):
         return None  # pragma: no cover - a kept row stepping into a removed state: never for a grid
