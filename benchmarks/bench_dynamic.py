@@ -35,7 +35,8 @@ one door closes (the doorway ``S`` cell in the middle of the list is blocked: it
 The previous hierarchy is ``from_grid(grid).presolve()``; each of ``--repeat`` rounds times, in
 alternation: ``fresh``, the full presolve of the changed map, ``from_grid(closed,
 radius=h.radius)`` then ``presolve()`` (the radius kept, as the update keeps it); ``update``,
-``h.update(closed)`` from the grid (its ``to_lmdp`` included); and ``update(model)``,
+``h.update(closed)`` from the grid (the changed model made from the previous one's rows, with
+``to_lmdp`` of a window around the changed cells only); and ``update(model)``,
 ``h.update(model, states=state_map)`` given the changed model (the map build apart, as in the
 grid part), each followed by ``subtask_values()``: the layer above composed for the map's goal.
 Medians of the process CPU time and of the wall-clock time; the tasks solved again, and the

@@ -1345,7 +1345,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
         obstacle, a goal moved).
 
         The augmented layer of the changed map is built (:func:`augment`, the same
-        ``radius`` and ``exit_probability``), and its local basis is :meth:`lmdp.Basis.updated`
+        ``radius`` and ``exit_probability``; see Notes for how), and its local basis is :meth:`lmdp.Basis.updated`
         of this one: a task is solved again when its neighbourhood (its region within
         ``radius`` hops) contains a state whose equation changed, or when a changed state now
         reaches its terminal within the radius; a new subtask or goal is a new task, a removed
@@ -1401,11 +1401,18 @@ class LocalHierarchicalLMDP(_Hierarchy):
         The ``radius`` is kept: :meth:`from_grid` on the changed grid may choose another (a
         closed door can lengthen the way to the nearest site), so compare with
         ``from_grid(change, radius=self.radius)``. The cost is that of the tasks solved again,
-        about ``recomputed / n_tasks`` of a presolve, plus passes over the model that are
-        linear in its size (building the changed augmented layer, finding the changed
-        states, copying the kept entries). Where ``radius`` is large against the distance
-        between sites, many tasks see one cell: on ``GridWorld.rooms(30, 9)`` (radius 32)
-        one closed door re-solves 32 of 1,741 tasks.
+        about ``recomputed / n_tasks`` of a presolve, plus a few compiled passes over the model
+        and the basis. Given a grid (with ``states`` left to its default), the changed model
+        is not built and checked whole: the rows of the states within one step of a changed
+        cell come from ``to_lmdp`` of a small window of the changed grid around those cells
+        (the same computation, so the same numbers), every other row is this model's,
+        renumbered; only those rows are compared, and the log-domain system of the changed
+        augmented layer is carried over from this one's. The result is the same, bit for bit,
+        as building the changed model (a step reward of 0 or more has the model checked as
+        the constructor does). Given a model, it is compared with this one row by row. Where
+        ``radius`` is large against the distance between sites, many tasks see one cell: on
+        ``GridWorld.rooms(30, 9)`` (radius 32) one closed door re-solves 32 of 1,741 tasks
+        (``benchmarks/bench_dynamic.py --part rooms``).
 
         Examples
         --------
