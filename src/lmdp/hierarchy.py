@@ -42,7 +42,8 @@ from ._callbacks import notifier
 from ._positive import solve_positive_system, support_order
 from ._validate import check_count, check_state, resolve_rng
 from .basis import Basis, Exact, OnDask, Truncated, presolve_with
-from .model import LMDP
+from ._presolve._update import _shrunk
+from .model import LMDP, LogSystem, TerminalEdges
 from .multitask import MultitaskLMDP
 from .policy import controlled_policy
 
@@ -1127,17 +1128,16 @@ def _carry_log_system(old: LMDP, new: LMDP, old_of_new: np.ndarray, redo: np.nda
     pos[new.N] = np.arange(new.N.size)
     tpos = np.full(new.n_states, -1, np.int64)
     tpos[new.T] = np.arange(new.T.size)
-    lld = np.empty(P.data.size)
-    n_nn, n_t = _carry_log_counts(P.indptr, P.indices, P0.indptr, old.log_Lambda_data, old_of_new, redo, r_lld, u,
-                                  new.terminal, lld)
+    nnz = P.data.size
+    lld = np.empty(nnz)
     indptr = np.zeros(new.N.size + 1, np.int64)
-    indices = np.empty(n_nn, np.int64)
-    logdata = np.empty(n_nn)
-    e_rows, e_cols, e_logc = np.empty(n_t, np.int64), np.empty(n_t, np.int64), np.empty(n_t)
-    _carry_log_rows(P.indptr, P.indices, lld, u, new.terminal, pos, tpos, indptr, indices, logdata, e_rows, e_cols,
-                    e_logc)
-    from .model import LogSystem, TerminalEdges
-
+    # at most every entry on either side: written in one pass, then cut to size
+    indices, logdata = np.empty(nnz, np.int64), np.empty(nnz)
+    e_rows, e_cols, e_logc = np.empty(nnz, np.int64), np.empty(nnz, np.int64), np.empty(nnz)
+    n_nn, n_t = _carry_log_rows(P.indptr, P.indices, P0.indptr, old.log_Lambda_data, old_of_new, redo, r_lld, u,
+                                new.terminal, pos, tpos, lld, indptr, indices, logdata, e_rows, e_cols, e_logc)
+    indices, logdata = _shrunk(indices, n_nn), _shrunk(logdata, n_nn)
+    e_rows, e_cols, e_logc = _shrunk(e_rows, n_t), _shrunk(e_cols, n_t), _shrunk(e_logc, n_t)
     new.__dict__["log_Lambda_data"] = lld
     new.__dict__["_terminal_edges"] = TerminalEdges(e_rows, e_cols, e_logc)
     logb = new.log_rhs(1.0)  # from the terminal edges, as log_system computes it
@@ -1145,12 +1145,16 @@ def _carry_log_system(old: LMDP, new: LMDP, old_of_new: np.ndarray, redo: np.nda
 
 
 @njit(cache=True, nogil=True)
-def _carry_log_counts(ptr, ind, o_ptr, o_lld, old_of_new, redo, r_lld, u, terminal, lld):
-    """``lld`` (``log P`` of every entry: the old row's where kept, ``r_lld`` in order where not)
-    and the entry counts of :func:`_carry_log_rows`: ``(N to N with a finite log, N to T)``."""
+def _carry_log_rows(ptr, ind, o_ptr, o_lld, old_of_new, redo, r_lld, u, terminal, pos, tpos, lld, indptr, indices,
+                    logdata, e_rows, e_cols, e_logc):
+    """:func:`_carry_log_system`'s pass: ``lld`` (``log P`` of every entry: the old row's where
+    kept, ``r_lld`` in order where not), then the system of :attr:`LMDP.log_system` from it:
+    ``log(q_i P_ij)`` from non-terminal ``i`` to non-terminal ``j`` where finite (CSR over N)
+    and every edge from non-terminal ``i`` into terminal ``j`` (row in N, column in T, the
+    log). Returns the counts of both."""
     r = 0
-    n_nn = 0
-    n_t = 0
+    w = 0
+    t = 0
     for s in range(ptr.size - 1):
         a, b = ptr[s], ptr[s + 1]
         if redo[s]:
@@ -1163,26 +1167,8 @@ def _carry_log_counts(ptr, ind, o_ptr, o_lld, old_of_new, redo, r_lld, u, termin
                 lld[e] = o_lld[e + d]
         if terminal[s]:
             continue
-        for e in range(a, b):
-            if terminal[ind[e]]:
-                n_t += 1
-            elif u[s] + lld[e] > -np.inf:
-                n_nn += 1
-    return n_nn, n_t
-
-
-@njit(cache=True, nogil=True)
-def _carry_log_rows(ptr, ind, lld, u, terminal, pos, tpos, indptr, indices, logdata, e_rows, e_cols, e_logc):
-    """The system of :attr:`LMDP.log_system` from ``log P`` of every entry: ``log(q_i P_ij)``
-    from non-terminal ``i`` to non-terminal ``j`` where finite (CSR over N), and every edge from
-    non-terminal ``i`` into terminal ``j`` (row in N, column in T, the log)."""
-    w = 0
-    t = 0
-    for s in range(ptr.size - 1):
-        if terminal[s]:
-            continue
         i = pos[s]
-        for e in range(ptr[s], ptr[s + 1]):
+        for e in range(a, b):
             c = u[s] + lld[e]
             j = ind[e]
             if terminal[j]:
@@ -1195,6 +1181,7 @@ def _carry_log_rows(ptr, ind, lld, u, terminal, pos, tpos, indptr, indices, logd
                 logdata[w] = c
                 w += 1
         indptr[i + 1] = w
+    return w, t
 
 
 def _cell_states(grid: GridWorld, cells) -> np.ndarray:
