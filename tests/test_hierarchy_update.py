@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from lmdp import GridWorld, LMDP
 from lmdp._changes import compare
-from lmdp.hierarchy import LocalHierarchicalLMDP, _patched_grid_model, composed_layer
+from lmdp.hierarchy import LocalHierarchicalLMDP, _cell_states, _patched_grid_model, _s_states, composed_layer
 from lmdp.model import LMDP as _LMDP
 
 
@@ -363,3 +363,10 @@ def test_compare_on_given_rows_is_the_full_compare(rooms):
     assert np.array_equal(some.changed_new, full.changed_new) and np.array_equal(some.changed_old, full.changed_old)
     none = compare(a, b, states, rows=np.zeros(0, np.int64))  # only the new states (none here) are changed
     assert np.array_equal(none.changed_new, full.old_of_new < 0)
+
+
+def test_the_states_of_the_s_cells_at_once():
+    for seed in range(3):
+        g = GridWorld.rooms(4, 3 + seed, rng=seed)
+        assert np.array_equal(_s_states(g), _cell_states(g, g.subtasks))
+    assert _s_states(GridWorld.from_text("X..$")).size == 0

@@ -1184,6 +1184,15 @@ def _carry_log_rows(ptr, ind, o_ptr, o_lld, old_of_new, redo, r_lld, u, terminal
     return w, t
 
 
+def _s_states(grid: GridWorld) -> np.ndarray:
+    """The states of ``grid.subtasks`` (its ``S`` cells, in row-major order as that list), from
+    the map's codes at once rather than cell by cell."""
+    from .domains.maps import SUBTASK
+
+    flat = np.flatnonzero(grid._map.cells.view("<u4").ravel() == ord(SUBTASK))
+    return grid._state_index.ravel()[flat].astype(np.int64)
+
+
 def _cell_states(grid: GridWorld, cells) -> np.ndarray:
     """``grid.state_of`` of every cell, at once (its errors for a cell outside or an obstacle)."""
     try:
@@ -1469,8 +1478,8 @@ class LocalHierarchicalLMDP(_Hierarchy):
             return np.asarray(subtasks, dtype=np.int64).reshape(-1)
         if grid is not None and self.grid is not None and grid.subtasks:
             old_cells = self.grid.subtasks
-            if len(old_cells) == self.sites.size and np.array_equal(_cell_states(self.grid, old_cells), self.sites):
-                return _cell_states(grid, grid.subtasks)
+            if len(old_cells) == self.sites.size and np.array_equal(_s_states(self.grid), self.sites):
+                return _s_states(grid)
         to = new_of_old[self.sites]
         keep = to >= 0
         keep[keep] = ~base.terminal[to[keep]]
