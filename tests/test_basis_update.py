@@ -227,3 +227,34 @@ def test_errors():
         basis.updated(no_goal, states=states)
     with pytest.raises(ValueError, match="has no basis"):
         lmdp.MultitaskLMDP(m).update(m)
+
+
+@pytest.mark.parametrize("reorder", [False, True])
+def test_assembled_entries_are_the_dense_assembly(reorder):
+    """The kept tasks' old entries (rows renumbered, some dropped) and the solved ones, merged
+    row by row; with the old columns in another order, by the insertion sort."""
+    from lmdp._presolve._update import _assemble_entries
+    from lmdp.basis import SparseLogBasis
+
+    rng = np.random.default_rng(3)
+    n_old, K_old, n_new = 30, 9, 28
+    dense_old = np.where(rng.random((n_old, K_old)) < 0.4, rng.normal(size=(n_old, K_old)), -np.inf)
+    L = SparseLogBasis.from_dense(dense_old)
+    K = 10
+    src = rng.permutation(np.r_[np.arange(K_old), [-1]])[:K] if reorder else np.r_[np.arange(K_old), -1]
+    todo = np.sort(np.r_[np.flatnonzero(src < 0), rng.choice(np.flatnonzero(src >= 0), 2, replace=False)])
+    kept = np.setdiff1d(np.flatnonzero(src >= 0), todo)
+    row_src = np.r_[rng.permutation(n_old)[:n_new - 2], [-1, -1]]
+    dense_sub = np.where(rng.random((n_new, todo.size)) < 0.5, rng.normal(size=(n_new, todo.size)), -np.inf)
+
+    class Sub:
+        log_Z_N = SparseLogBasis.from_dense(dense_sub)
+
+    got = _assemble_entries(L, Sub, row_src, src, kept, todo, (n_new, K))
+    want = np.full((n_new, K), -np.inf)
+    have = row_src >= 0
+    want[np.ix_(np.flatnonzero(have), kept)] = dense_old[np.ix_(row_src[have], src[kept])]
+    want[:, todo] = dense_sub
+    assert got.check() is None
+    assert np.array_equal(got.toarray(), want)
+    assert got.indptr.flags.owndata and got.indices.flags.owndata and got.data.flags.owndata

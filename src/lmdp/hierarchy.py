@@ -986,7 +986,8 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
     """``new_grid.to_lmdp()`` made from ``old_base = old_grid.to_lmdp()`` where the grids differ in
     a few cells: ``(model, rows)``, ``rows`` the new states whose rows were built again; None
     where this does not apply (another shape or parameters, changed cells whose window is more
-    than an eighth of the map and 1,024 cells, a window that is not a valid grid), and the caller builds the model.
+    than an eighth of the map and 1,024 cells, a window that is not a valid grid), and the
+    caller builds the model.
 
     A row of ``to_lmdp`` depends on its cell and its four neighbours only, a reward and a
     terminal flag on the cell alone. So the states within one step of a changed cell take their

@@ -120,8 +120,9 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
     entries = int(log_Z.nnz) if isinstance(log_Z, SparseLogBasis) else int(np.isfinite(log_Z).sum())
     sweeps = max(basis.sweeps or 0, sub.sweeps or 0) if sub is not None else basis.sweeps
     fields = dict(model=model, log_Z_N=log_Z, Q_T=Q_new, strategy=strategy, method=method, tol=float(tol),
-                  converged=unconverged == 0, unconverged=int(unconverged), sweeps=None if sweeps is None else int(sweeps),
-                  entries=entries, seconds=time.perf_counter() - t0, recomputed=int(todo.size))
+                  converged=unconverged == 0, unconverged=int(unconverged),
+                  sweeps=None if sweeps is None else int(sweeps), entries=entries,
+                  seconds=time.perf_counter() - t0, recomputed=int(todo.size))
     if isinstance(log_Z, SparseLogBasis) and Q_new is None:
         # built here from a checked basis and checked solves: its structure holds by construction,
         # and the checks of the constructor are passes over every entry
