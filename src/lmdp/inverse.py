@@ -79,6 +79,7 @@ from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from numpy.typing import ArrayLike
 
 from ._validate import as_csr, check_count, check_mask, check_number, check_stochastic, check_tol, input_eps
@@ -405,6 +406,31 @@ def _row_softmax(x: np.ndarray, indptr: np.ndarray) -> tuple[np.ndarray, np.ndar
     return lse, e / np.repeat(s, lens)
 
 
+@njit(cache=True, nogil=True)
+def _hessian_data(indptr, indices, base, pptr, pind, nd, pi):
+    """The data of ``diag(Pi^T n) - Pi^T diag(n) Pi`` on the sorted symmetric pattern ``(indptr, indices)``, plus ``base``.
+
+    Source ``s`` adds ``n(s) (diag(pi_s) - pi_s pi_s^T)`` over its successors (``pi`` aligned with
+    the CSR arrays ``pptr``, ``pind`` of ``P``); each entry is found by bisection in its row.
+    """
+    out = base.copy()
+    for s in range(pptr.size - 1):
+        ns = nd[s]
+        if ns == 0.0:
+            continue
+        for e1 in range(pptr[s], pptr[s + 1]):
+            wi = ns * pi[e1]
+            if wi == 0.0:
+                continue
+            i = pind[e1]
+            lo, hi = indptr[i], indptr[i + 1]
+            row = indices[lo:hi]
+            out[lo + np.searchsorted(row, i)] += wi
+            for e2 in range(pptr[s], pptr[s + 1]):
+                out[lo + np.searchsorted(row, pind[e2])] -= wi * pi[e2]
+    return out
+
+
 @dataclass
 class _Problem:
     """The penalised log-likelihood over ``v = V / T``: ``f(v) = a.v - n.log(P e^v) - (lam/2) v'Lv``."""
@@ -432,17 +458,36 @@ class _Problem:
         pred = np.bincount(self.P.indices, weights=self.nd[self.rows] * pi, minlength=n)
         return self._project(self.a - pred - self.lam * (self.L @ v))
 
-    def hessian(self, pi: np.ndarray) -> sp.csr_matrix:
-        """``-`` the Hessian of ``f``: ``diag(Pi^T n) - Pi^T diag(n) Pi + lam L`` (positive semi-definite)."""
+    def hessian(self, pi: np.ndarray, shifted: bool = False) -> sp.csc_matrix:
+        """``-`` the Hessian of ``f``: ``diag(Pi^T n) - Pi^T diag(n) Pi + lam L`` (positive semi-definite);
+        CSC with the fixed pattern of :attr:`_pattern` (symmetric). ``shifted``: plus ``_SHIFT`` times its
+        largest diagonal entry (at least 1) on the diagonal, positive definite (Newton's system)."""
+        indptr, indices, diag, base = self._pattern
+        data = _hessian_data(indptr, indices, base, self.P.indptr, self.P.indices, self.nd, pi)
+        if shifted:
+            data[diag] += _SHIFT * max(1.0, float(data[diag].max()))
+        n = self.P.shape[0]
+        return sp.csc_matrix((data, indices, indptr), shape=(n, n))
+
+    @cached_property
+    def _pattern(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The Hessian's sparsity, the same at every ``v``: ``(indptr, indices, diagonal positions, lam L there)``.
+
+        The union of the patterns of ``P^T diag(n > 0) P``, of ``L`` and of the identity, with
+        sorted indices (symmetric, so that the CSR arrays are also the CSC arrays).
+        """
         P = self.P
         n = P.shape[0]
-        w = self.nd[self.rows] * pi
-        keep = w > 0
-        W = sp.csr_matrix((np.sqrt(self.nd[self.rows][keep]) * pi[keep], P.indices[keep],
-                           np.concatenate([[0], np.cumsum(np.bincount(self.rows[keep], minlength=n))])),
-                          shape=P.shape)
-        D = sp.diags(np.bincount(P.indices, weights=w, minlength=n))
-        return (D - (W.T @ W) + self.lam * self.L).tocsc()
+        B = sp.csr_matrix(((self.nd[self.rows] > 0).astype(np.float64), P.indices, P.indptr), shape=P.shape)
+        S = (B.T @ B + abs(self.L) + sp.identity(n, format="csr")).tocsr()
+        S.sort_indices()
+        indptr, indices = S.indptr.astype(np.int64), S.indices.astype(np.int64)
+        keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr)) * n + indices  # sorted: row-major order
+        L = self.L.tocoo()
+        base = np.zeros(indices.size)
+        np.add.at(base, np.searchsorted(keys, L.row.astype(np.int64) * n + L.col), self.lam * L.data)
+        diag = np.searchsorted(keys, np.arange(n, dtype=np.int64) * (n + 1))
+        return indptr, indices, diag, base
 
     def _project(self, g: np.ndarray) -> np.ndarray:
         """``g`` less its mean on each component (the objective is flat along their constants)."""
@@ -458,24 +503,137 @@ def _laplacian(P: sp.csr_matrix) -> sp.csr_matrix:
     return (sp.diags(1.0 + colsum) - P - P.T).tocsr()
 
 
-def _newton(prob: _Problem, v: np.ndarray, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int]:
-    import scipy.sparse.linalg as spla
+#: Inexact Newton (module notes): a preconditioned CG step may take at most this many iterations before the
+#: Hessian is factorised afresh (one SuperLU factorisation costs about 50 solves with its factors on the
+#: 100 x 100 grid of ``benchmarks/bench_inverse.py``).
+_CG_MAX_ITER = 40
+#: Pseudo-observations per source, spread by the passive dynamics, in the smoothed frequencies of :func:`_start`.
+_START_PRIOR = 0.5
 
+
+class _NewtonSystem:
+    """The Newton systems ``(H + shift I) d = g`` of successive steps, solved with few factorisations.
+
+    The first system is factorised (SuperLU in symmetric mode: diagonal pivots, a minimum-degree
+    ordering of ``H + H^T``); the ordering is kept for every later factorisation (the sparsity
+    pattern of ``H`` is that of ``P^T P`` at every step), and a later system is solved by the
+    conjugate-gradient method preconditioned with the latest factors (``H`` changes little
+    between steps near the optimum), to the relative residual ``rtol`` the caller asks for. Where
+    that takes more than ``_CG_MAX_ITER`` iterations, the system is factorised afresh and solved
+    directly, and the new factors precondition the steps after it.
+    """
+
+    def __init__(self, n: int):
+        self.n = n
+        self.perm: np.ndarray | None = None  #: the fill-reducing symmetric ordering, from the first factorisation
+        self.lu = None
+        self.n_factor = 0
+        self.n_cg = 0
+
+    def _factor(self, A: sp.csc_matrix) -> None:
+        import scipy.sparse.linalg as spla
+
+        opts = {"SymmetricMode": True}
+        if self.perm is None:
+            lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", options=opts)
+            self.perm = lu.perm_c.copy()
+            self.iperm = np.argsort(self.perm)
+            self.lu = lu
+            self.solve = lu.solve
+        else:  # the kept ordering: factorise A[q][:, q], q = iperm (so that perm_c is the identity)
+            q = self.iperm
+            lu = spla.splu(A[q][:, q].tocsc(), permc_spec="NATURAL", options=opts)
+            self.lu = lu
+
+            def solve(b, lu=lu, q=q, perm=self.perm):
+                return lu.solve(b[q])[perm]
+
+            self.solve = solve
+        self.n_factor += 1
+
+    def direction(self, A: sp.csc_matrix, g: np.ndarray, rtol: float) -> np.ndarray:
+        """An approximate solution of ``A d = g`` (``A`` symmetric positive definite): residual at most ``rtol |g|``
+        (``rtol = 0``: factorise ``A``, solve exactly, and keep its factors)."""
+        if self.lu is None or rtol <= 0:
+            self._factor(A)
+            return self.solve(g)
+        d, ok = self._pcg(A, g, rtol)
+        if ok:
+            return d
+        self._factor(A)
+        return self.solve(g)
+
+    def _pcg(self, A: sp.csc_matrix, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
+        """Conjugate gradients on ``A x = b`` preconditioned by the kept factors; ``(x, converged)``."""
+        x = np.zeros_like(b)
+        r = b.copy()
+        target = rtol * float(np.linalg.norm(b))
+        z = self.solve(r)
+        p = z.copy()
+        rz = float(r @ z)
+        for _ in range(_CG_MAX_ITER):
+            Ap = A @ p
+            pAp = float(p @ Ap)
+            if not (pAp > 0 and rz > 0):
+                return x, False
+            alpha = rz / pAp
+            x += alpha * p
+            r -= alpha * Ap
+            self.n_cg += 1
+            if float(np.linalg.norm(r)) <= target:
+                return x, True
+            z = self.solve(r)
+            rz_new = float(r @ z)
+            p = z + (rz_new / rz) * p
+            rz = rz_new
+        return x, False
+
+
+def _start(prob: _Problem, system: _NewtonSystem) -> np.ndarray:
+    """The start of Newton's method: the Newton step from the smoothed empirical policy (factorises its Hessian).
+
+    Where the data are plentiful the maximum-likelihood policy is close to the observed
+    frequencies, smoothed here towards the passive dynamics by ``_START_PRIOR`` pseudo-observations
+    per source, ``q(s'|s) = (c(s, s') + alpha p(s'|s)) / (n(s) + alpha)``. Taking ``q`` for the
+    policy, the log-likelihood's quadratic model in ``v`` is a weighted least-squares fit of
+    ``v(s') - log Z(s)`` to ``log(q(s'|s) / p(s'|s))`` (weights ``n(s) q(s'|s)``); with the
+    normaliser ``log Z(s)`` eliminated and the penalty added, its normal equations are
+    ``(H(q) + shift I) v = b``, ``H`` being :meth:`_Problem.hessian` at ``q`` and ``b`` the weighted
+    residual arrivals below. The factors of ``H(q)``, close to the Hessian at the maximum, then
+    precondition every later Newton step (:class:`_NewtonSystem`). Where this start is worse than
+    ``v = 0`` (little data), ``v = 0`` is returned instead; either way the iteration after it is
+    the same globally convergent Newton method, and only its cost depends on the start.
+    """
+    P, rows, nd = prob.P, prob.rows, prob.nd
+    n = P.shape[0]
+    src = nd[rows]
+    q = np.where(src > 0, (prob.c + _START_PRIOR * P.data) / (src + _START_PRIOR), P.data)
+    y = np.log(q) - prob.logp  # log(q / p), finite: q > 0 wherever p > 0
+    ybar = np.bincount(rows, weights=q * y, minlength=n)  # the weighted mean per source (eliminates log Z)
+    b = prob._project(np.bincount(P.indices, weights=src * q * (y - ybar[rows]), minlength=n))
+    v = prob._project(system.direction(prob.hessian(q, shifted=True), b, 0.0))
+    zero = np.zeros(n)
+    return v if prob.value(v)[0] >= prob.value(zero)[0] else zero
+
+
+def _newton(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int]:
+    """Inexact Newton with a backtracking (Armijo) line search, from :func:`_start`; ``(v, steps)``."""
+    system = _NewtonSystem(prob.P.shape[0])
+    v = _start(prob, system)
     f, _, pi = prob.value(v)
     g = prob.gradient(v, pi)
+    g0 = None
     k = 0
     while True:
         gn = float(np.max(np.abs(g)))
         trace.append(gn)
         if gn <= tol_abs or k >= max_iter:
             return v, k
-        H = prob.hessian(pi)
-        shift = _SHIFT * max(1.0, float(H.diagonal().max()))
-        # symmetric: a minimum-degree ordering of H + H^T, diagonal pivots (10-20x faster than COLAMD's LU)
-        lu = spla.splu((H + shift * sp.identity(H.shape[0], format="csc")).tocsc(), permc_spec="MMD_AT_PLUS_A",
-                       options={"SymmetricMode": True})
-        d = lu.solve(g)
-        d = prob._project(d)
+        if g0 is None:
+            g0 = gn
+        # forcing term of the inexact step: superlinear (|g| / |g_start|), and no finer than the tolerance needs
+        rtol = max(min(0.5, gn / g0), 0.1 * tol_abs / gn)
+        d = prob._project(system.direction(prob.hessian(pi, shifted=True), g, rtol))
         slope = float(g @ d)
         if not slope > 0:  # no ascent (rounding at the optimum): take the gradient instead
             d, slope = g, float(g @ g)
@@ -494,9 +652,10 @@ def _newton(prob: _Problem, v: np.ndarray, *, tol_abs: float, max_iter: int, tra
         g = prob.gradient(v, pi)
 
 
-def _lbfgs(prob: _Problem, v: np.ndarray, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int]:
+def _lbfgs(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int]:
     from scipy.optimize import minimize
 
+    v = np.zeros(prob.P.shape[0])
     scale = 1.0 / max(tol_abs, 1e-300)  # the objective in units of the tolerance: gtol = 1
 
     def fun(x):
@@ -630,7 +789,7 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
     prob = _Problem(M, logp, rows, c, a, nd, lam, _laplacian(M), labels, int(n_comp))
     trace: list = []
     solver = _newton if method == "newton" else _lbfgs
-    v, k = solver(prob, np.zeros(n), tol_abs=tol * m_total, max_iter=iters, trace=trace)
+    v, k = solver(prob, tol_abs=tol * m_total, max_iter=iters, trace=trace)
     # the constant of each component: max V = 0
     if n_comp == 1:
         v = v - v.max()
