@@ -407,27 +407,82 @@ def _row_softmax(x: np.ndarray, indptr: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 @njit(cache=True, nogil=True)
-def _hessian_data(indptr, indices, base, pptr, pind, nd, pi):
-    """The data of ``diag(Pi^T n) - Pi^T diag(n) Pi`` on the sorted symmetric pattern ``(indptr, indices)``, plus ``base``.
+def _hessian_structure(pptr, pind, tptr, tind, observed):
+    """The Hessian's pattern ``(indptr, indices)``, sorted: row ``i`` holds ``i``, its successors and
+    predecessors under ``P`` (``L``), and the successors of each observed predecessor (``Pi^T diag(n) Pi``).
+    ``(tptr, tind)`` is the transpose of ``P``'s structure ``(pptr, pind)``."""
+    n = pptr.size - 1
+    indptr = np.zeros(n + 1, np.int64)
+    mark = np.full(n, -1, np.int64)
+    for fill in range(2):  # count, then fill
+        if fill:
+            indices = np.empty(indptr[n], np.int64)
+            mark[:] = -1
+        else:
+            indices = np.empty(0, np.int64)
+        for i in range(n):
+            cnt = indptr[i] if fill else 0
+            mark[i] = i
+            if fill:
+                indices[cnt] = i
+            cnt += 1
+            for k in range(pptr[i], pptr[i + 1]):
+                j = pind[k]
+                if mark[j] != i:
+                    mark[j] = i
+                    if fill:
+                        indices[cnt] = j
+                    cnt += 1
+            for k in range(tptr[i], tptr[i + 1]):
+                src = tind[k]
+                if mark[src] != i:
+                    mark[src] = i
+                    if fill:
+                        indices[cnt] = src
+                    cnt += 1
+                if observed[src]:
+                    for e in range(pptr[src], pptr[src + 1]):
+                        j = pind[e]
+                        if mark[j] != i:
+                            mark[j] = i
+                            if fill:
+                                indices[cnt] = j
+                            cnt += 1
+            if fill:
+                indices[indptr[i]:cnt].sort()
+            else:
+                indptr[i + 1] = indptr[i] + cnt
+    return indptr, indices
 
-    Source ``s`` adds ``n(s) (diag(pi_s) - pi_s pi_s^T)`` over its successors (``pi`` aligned with
-    the CSR arrays ``pptr``, ``pind`` of ``P``); each entry is found by bisection in its row.
+
+@njit(cache=True, nogil=True)
+def _hessian_data(indptr, indices, base, pptr, pind, tptr, tind, nd, pi):
+    """``base`` plus the data of ``diag(Pi^T n) - Pi^T diag(n) Pi`` on the pattern of :func:`_hessian_structure`.
+
+    Row ``i`` gathers, from each observed predecessor ``s`` (``pi`` aligned with ``P``'s CSR arrays
+    ``pptr``, ``pind``), ``n(s) pi(i|s)`` on the diagonal and ``-n(s) pi(i|s) pi(j|s)`` at each
+    successor ``j`` of ``s``.
     """
+    n = indptr.size - 1
     out = base.copy()
-    for s in range(pptr.size - 1):
-        ns = nd[s]
-        if ns == 0.0:
-            continue
-        for e1 in range(pptr[s], pptr[s + 1]):
+    where = np.empty(n, np.int64)
+    for i in range(n):
+        for k in range(indptr[i], indptr[i + 1]):
+            where[indices[k]] = k
+        for k in range(tptr[i], tptr[i + 1]):
+            src = tind[k]
+            ns = nd[src]
+            if ns == 0.0:
+                continue
+            e1 = pptr[src]
+            while pind[e1] != i:
+                e1 += 1
             wi = ns * pi[e1]
             if wi == 0.0:
                 continue
-            i = pind[e1]
-            lo, hi = indptr[i], indptr[i + 1]
-            row = indices[lo:hi]
-            out[lo + np.searchsorted(row, i)] += wi
-            for e2 in range(pptr[s], pptr[s + 1]):
-                out[lo + np.searchsorted(row, pind[e2])] -= wi * pi[e2]
+            out[where[i]] += wi
+            for e in range(pptr[src], pptr[src + 1]):
+                out[where[pind[e]]] -= wi * pi[e]
     return out
 
 
@@ -462,32 +517,33 @@ class _Problem:
         """``-`` the Hessian of ``f``: ``diag(Pi^T n) - Pi^T diag(n) Pi + lam L`` (positive semi-definite);
         CSC with the fixed pattern of :attr:`_pattern` (symmetric). ``shifted``: plus ``_SHIFT`` times its
         largest diagonal entry (at least 1) on the diagonal, positive definite (Newton's system)."""
-        indptr, indices, diag, base = self._pattern
-        data = _hessian_data(indptr, indices, base, self.P.indptr, self.P.indices, self.nd, pi)
+        indptr, indices, diag, base, tptr, tind = self._pattern
+        data = _hessian_data(indptr, indices, base, self.P.indptr, self.P.indices, tptr, tind, self.nd, pi)
         if shifted:
             data[diag] += _SHIFT * max(1.0, float(data[diag].max()))
         n = self.P.shape[0]
         return sp.csc_matrix((data, indices, indptr), shape=(n, n))
 
     @cached_property
-    def _pattern(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The Hessian's sparsity, the same at every ``v``: ``(indptr, indices, diagonal positions, lam L there)``.
+    def _pattern(self) -> tuple[np.ndarray, ...]:
+        """The Hessian's sparsity, the same at every ``v``: ``(indptr, indices, diagonal positions, lam L there,
+        tptr, tind)``, the last two the transpose of ``P``'s structure.
 
         The union of the patterns of ``P^T diag(n > 0) P``, of ``L`` and of the identity, with
         sorted indices (symmetric, so that the CSR arrays are also the CSC arrays).
         """
+        from ._kernels import transpose_structure
+
         P = self.P
         n = P.shape[0]
-        B = sp.csr_matrix(((self.nd[self.rows] > 0).astype(np.float64), P.indices, P.indptr), shape=P.shape)
-        S = (B.T @ B + abs(self.L) + sp.identity(n, format="csr")).tocsr()
-        S.sort_indices()
-        indptr, indices = S.indptr.astype(np.int64), S.indices.astype(np.int64)
+        tptr, tind = transpose_structure(P.indptr, P.indices)
+        indptr, indices = _hessian_structure(P.indptr, P.indices, tptr, tind, self.nd > 0)
         keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr)) * n + indices  # sorted: row-major order
         L = self.L.tocoo()
         base = np.zeros(indices.size)
-        np.add.at(base, np.searchsorted(keys, L.row.astype(np.int64) * n + L.col), self.lam * L.data)
+        base[np.searchsorted(keys, L.row.astype(np.int64) * n + L.col)] = self.lam * L.data  # L has no duplicates
         diag = np.searchsorted(keys, np.arange(n, dtype=np.int64) * (n + 1))
-        return indptr, indices, diag, base
+        return indptr, indices, diag, base, tptr, tind
 
     def _project(self, g: np.ndarray) -> np.ndarray:
         """``g`` less its mean on each component (the objective is flat along their constants)."""
