@@ -307,3 +307,95 @@ def test_pairs_accepts_every_layout():
 def test_public_export():
     assert lmdp.infer_rewards is infer_rewards
     assert "infer_rewards" in lmdp.__all__ and "InverseResult" in lmdp.__all__
+
+
+# ---------------------------------------------------------------------------- the Newton path, independently
+def _random_first_exit(n: int, rng) -> tuple[sp.csr_matrix, np.ndarray]:
+    """A sparse random chain of ``n`` states whose last two are terminal and reached from everywhere."""
+    W = (rng.random((n, n)) < 0.15) * rng.random((n, n))
+    W[np.arange(n - 2), np.arange(1, n - 1)] += 0.5  # a path along the states to the terminal ones
+    W[:, -2:] *= 0.3
+    W[-2:] = 0.0
+    W[[-2, -1], [-2, -1]] = 1.0
+    return sp.csr_matrix(W / W.sum(axis=1, keepdims=True)), np.arange(n) >= n - 2
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_newton_matches_an_independent_optimiser(seed):
+    """The penalised log-likelihood written densely here (no code of lmdp.inverse), maximised by scipy's BFGS to
+    a tight tolerance: the same v as infer_rewards' inexact Newton, up to the additive constant."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(seed)
+    n, lam = 25, 0.1
+    P, term = _random_first_exit(n, rng)
+    D = P.toarray()
+    src = rng.integers(0, n - 2, 400)
+    dst = np.array([rng.choice(n, p=D[s]) for s in src])
+    C = np.zeros((n, n))
+    np.add.at(C, (src, dst), 1.0)
+    with np.errstate(divide="ignore"):
+        logD = np.log(D)
+
+    def neg(v):
+        x = logD + v[None, :]
+        mx = x.max(axis=1, keepdims=True)
+        e = np.exp(x - mx)
+        lse = mx[:, 0] + np.log(e.sum(axis=1))
+        pi = e / e.sum(axis=1, keepdims=True)
+        diff = v[:, None] - v[None, :]
+        f = np.sum(C * (v[None, :] - lse[:, None])) - 0.5 * lam * np.sum(D * diff**2)
+        nd = C.sum(axis=1)
+        g = C.sum(axis=0) - pi.T @ nd - lam * ((D + D.T) * diff).sum(axis=1)
+        return -f, -g
+
+    ref = minimize(neg, np.zeros(n), jac=True, method="BFGS", options={"gtol": 1e-10, "maxiter": 10_000})
+    res = infer_rewards(P, np.stack([src, dst], axis=1), terminal=term, regularization=lam, tol=1e-12)
+    assert res.converged and res.method == "newton"
+    np.testing.assert_allclose(res.log_z, ref.x - ref.x.max(), atol=1e-6)
+
+
+def test_newton_refactorises_where_conjugate_gradients_stall(monkeypatch):
+    """With CG allowed a single iteration, later steps fall back to a fresh factorisation (the kept ordering):
+    the same maximum as the default path, to the tolerance."""
+    import lmdp.inverse as inv
+
+    model = lmdp.GridWorld.random(12, 12, rng=3, temperature=3.0).to_lmdp()
+    X = sample_pairs(lmdp.solve(model).policy, model.N, 20_000, rng=5)
+    default = infer_rewards(model, X)
+    calls = []
+    factor = inv._NewtonSystem._factor
+
+    def counted(self, A):
+        calls.append(self.perm is None)
+        factor(self, A)
+
+    monkeypatch.setattr(inv._NewtonSystem, "_factor", counted)
+    monkeypatch.setattr(inv, "_CG_MAX_ITER", 1)
+    forced = infer_rewards(model, X)
+    assert default.converged and forced.converged
+    assert calls[0] and len(calls) > 1 and not any(calls[1:])  # one fresh ordering, then the kept one
+    ok = np.isfinite(default.V)
+    assert np.array_equal(ok, np.isfinite(forced.V))
+    np.testing.assert_allclose(forced.V[ok], default.V[ok], rtol=0, atol=1e-4)  # both within tol of the maximum
+
+
+def test_newton_system_solves_against_dense():
+    """_NewtonSystem: the first factorisation, a refactorisation with the kept ordering, and a CG solve
+    preconditioned by old factors, each against numpy's dense solve."""
+    from lmdp.inverse import _NewtonSystem
+
+    rng = np.random.default_rng(7)
+    n = 40
+    G = sp.random(n, n, density=0.1, random_state=8)
+    lap = sp.diags(np.asarray((G + G.T).sum(axis=1)).ravel()) - (G + G.T)
+    A1 = (lap + 0.1 * sp.identity(n)).tocsc()
+    A2 = (lap + sp.diags(rng.random(n))).tocsc()
+    b = rng.normal(size=n)
+    system = _NewtonSystem(n)
+    np.testing.assert_allclose(system.direction(A1, b, 0.0), np.linalg.solve(A1.toarray(), b), rtol=1e-9, atol=1e-9)
+    x = system.direction(A2, b, 1e-10)  # CG, preconditioned by the factors of A1
+    assert system.n_factor == 1 and system.n_cg > 0
+    np.testing.assert_allclose(x, np.linalg.solve(A2.toarray(), b), rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(system.direction(A2, b, 0.0), np.linalg.solve(A2.toarray(), b), rtol=1e-9, atol=1e-9)
+    assert system.n_factor == 2  # the kept ordering

@@ -688,7 +688,8 @@ def _newton(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tu
         if g0 is None:
             g0 = gn
         # forcing term of the inexact step: superlinear (|g| / |g_start|), and no finer than the tolerance needs
-        rtol = max(min(0.5, gn / g0), 0.1 * tol_abs / gn)
+        # (a residual of 2-norm tol_abs / 10 leaves the linear model's gradient within the tolerance, entrywise)
+        rtol = max(min(0.5, gn / g0), 0.1 * tol_abs / float(np.linalg.norm(g)))
         d = prob._project(system.direction(prob.hessian(pi, shifted=True), g, rtol))
         slope = float(g @ d)
         if not slope > 0:  # no ascent (rounding at the optimum): take the gradient instead
