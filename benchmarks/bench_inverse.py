@@ -14,15 +14,20 @@ The two estimators see the same trajectories:
   per passive successor, the passive probability its prior (so the MaxEnt trajectory
   distribution is exactly the LMDP's optimal policy, ``pi(s'|s) ~ p(s'|s) exp(v(s'))``),
   linear state-reward features, one-hot per state (``theta``, in nats; non-terminal
-  ``theta <= 0`` so that every soft value iteration has a fixed point). Gradient ascent on the
-  trajectory log-likelihood (Adam steps, learning rate ``--lr``), whose gradient is the
-  empirical state-visit counts minus the expected ones: each step needs a *forward* pass, the
-  soft value iteration ``z_N = exp(theta_N) (P_NN z_N + P_NT z_T)``, and the expected state
-  visitation from the empirical start states under the soft policy. Both are solved here
-  exactly, by one sparse LU factorisation per step (the visitation system is the transpose of
-  the value system up to a diagonal similarity): a *stronger* baseline than iterating either
-  to convergence. Capped at ``--maxent-seconds`` (default 40 s) or ``--maxent-iter`` steps;
-  reported as capped.
+  ``theta <= 0`` so that every soft value iteration has a fixed point). The trajectory
+  log-likelihood ``(f . theta - d0 . log z) / trajectories`` is maximised; its gradient is the
+  empirical state-visit counts ``f`` minus the expected ones: each evaluation needs a *forward*
+  pass, the soft value iteration ``z_N = exp(theta_N) (P_NN z_N + P_NT z_T)``, and the expected
+  state visitation from the empirical start states under the soft policy. Both are solved here
+  exactly, by one sparse LU factorisation per evaluation (SuperLU in symmetric mode with a
+  minimum-degree ordering of ``A + A^T``, as ``infer_rewards`` uses: the matrix is diagonally
+  dominant; the visitation system is the transpose of the value system up to a diagonal
+  similarity): a *stronger* baseline than iterating either to convergence. Two optimisers
+  (``--maxent-optimizers``): ``adam``, gradient ascent with Adam steps (learning rate ``--lr``,
+  default 0.05), and ``lbfgs``, scipy's L-BFGS-B with the bound ``theta_N <= 0`` (no learning
+  rate to tune; far fewer forward passes). Each is capped at ``--maxent-seconds`` (default 40 s)
+  or ``--maxent-iter`` forward passes; reported as capped. The policy error is checked every
+  10 Adam steps and at every L-BFGS-B evaluation, and the time spent checking is *not* counted.
 
 Measures, on the states the data visit (weights: departures in the data): the RMS error of
 ``v = V / T`` after removing the best constant (the invariance), and the visit-weighted
@@ -30,8 +35,15 @@ Measures, on the states the data visit (weights: departures in the data): the RM
 the time it first reached OptV's policy error, if it did), errors, the speed ratio, and peak
 traced memory (tracemalloc: numpy's arrays; SuperLU's factors are C allocations outside it).
 
+The true reward here is the same step cost on every non-terminal state: an optimiser whose
+first steps move every ``theta`` alike (Adam normalises each coordinate's step, so from
+``theta = 0`` all of ``theta_N`` fall by about ``lr`` per step) passes close to the truth early,
+so that Adam's time to OptV's error depends strongly on ``--lr`` (on the 10^5 sample: 720 steps
+at 0.05, 30 at 0.1, 10 at 0.2, 1600 at 0.02). L-BFGS-B has no such parameter.
+
 Run: ``.venv/bin/python benchmarks/bench_inverse.py [--samples 100000,1000000] [--maxent-seconds 40]``
-(the default keeps a 2-core machine under about 3 minutes).
+(the default keeps a 2-core machine under about 4 minutes). BLAS runs single-threaded unless
+``OPENBLAS_NUM_THREADS`` is set.
 """
 
 from __future__ import annotations
@@ -43,9 +55,13 @@ import sys
 import time
 import tracemalloc
 
-import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
+# single-threaded BLAS (before numpy loads it): SuperLU's supernodes call BLAS, and on a small shared machine
+# OpenBLAS's threads, once woken (L-BFGS-B wakes them), made each MaxEnt forward pass about 2x slower (25 -> 50 ms)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import scipy.sparse as sp  # noqa: E402
+import scipy.sparse.linalg as spla  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import peak_rss_mib  # noqa: E402
@@ -118,7 +134,8 @@ class MaxEntIRL:
         qN = np.exp(theta[N])
         zT = np.exp(theta[T])
         A = (sp.identity(N.size, format="csc") - sp.diags(qN) @ self.P_NN).tocsc()
-        lu = spla.splu(A)
+        # diagonally dominant: diagonal pivots (a threshold of 1 would swap rows where theta_s = 0 meets a large p(s|s))
+        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3, options={"SymmetricMode": True})
         zN = lu.solve(qN * (self.P_NT @ zT))
         z = np.zeros(theta.size)
         z[N], z[T] = zN, zT
@@ -142,26 +159,82 @@ class MaxEntIRL:
         s = np.add.reduceat(e, starts)
         return e / np.repeat(s, np.diff(P.indptr))
 
-    def fit(self, *, lr, max_iter, seconds, monitor=None, every=10):
+    def objective(self, theta, log_z):
+        """The trajectory log-likelihood per trajectory, ``log p(s'|s)`` terms left out."""
+        return float(self.f @ theta - self.d0[self.d0 > 0] @ log_z[self.d0 > 0]) / self.n_traj
+
+    def fit(self, *, optimizer, lr, max_iter, seconds, monitor=None, every=10):
+        """``(theta, log z, forward passes, seconds, reached)``; ``reached`` = (passes, seconds) at the first
+        check where ``monitor(log z)`` held, None if none did. The monitor's own time is not counted."""
+        clock = {"t0": time.perf_counter(), "excluded": 0.0, "k": 0, "reached": None}
+
+        def elapsed():
+            return time.perf_counter() - clock["t0"] - clock["excluded"]
+
+        def check(log_z):
+            if monitor is None or clock["reached"] is not None:
+                return
+            t = time.perf_counter()
+            hit = monitor(log_z)
+            clock["excluded"] += time.perf_counter() - t
+            if hit:
+                clock["reached"] = (clock["k"], elapsed())
+
+        if optimizer == "adam":
+            theta = self._adam(lr, max_iter, seconds, clock, elapsed, check, every)
+        elif optimizer == "lbfgs":
+            theta = self._lbfgs(max_iter, seconds, clock, elapsed, check)
+        else:
+            raise ValueError(f"unknown MaxEnt optimizer {optimizer!r}")
+        t_end = elapsed()
+        log_z, _ = self.forward(theta)
+        return theta, log_z, clock["k"], t_end, clock["reached"]
+
+    def _adam(self, lr, max_iter, seconds, clock, elapsed, check, every):
         theta = np.zeros(self.P.shape[0])
         mom, sq = np.zeros_like(theta), np.zeros_like(theta)
         b1, b2, eps = 0.9, 0.999, 1e-8
-        t0 = time.perf_counter()
-        k, reached = 0, None
-        while k < max_iter and time.perf_counter() - t0 < seconds:
+        while clock["k"] < max_iter and elapsed() < seconds:
             log_z, D = self.forward(theta)
-            if monitor is not None and k % every == 0 and reached is None and monitor(log_z):
-                reached = (k, time.perf_counter() - t0)
+            if clock["k"] % every == 0:
+                check(log_z)
             g = (self.f - D) / self.n_traj
-            k += 1
+            clock["k"] += 1
+            k = clock["k"]
             mom = b1 * mom + (1 - b1) * g
             sq = b2 * sq + (1 - b2) * g * g
             theta = theta + lr * (mom / (1 - b1**k)) / (np.sqrt(sq / (1 - b2**k)) + eps)
             theta[self.N] = np.minimum(theta[self.N], 0.0)
-        log_z, _ = self.forward(theta)
-        if monitor is not None and reached is None and monitor(log_z):
-            reached = (k, time.perf_counter() - t0)
-        return theta, log_z, k, time.perf_counter() - t0, reached
+        check(self.forward(theta)[0])
+        return theta
+
+    def _lbfgs(self, max_iter, seconds, clock, elapsed, check):
+        from scipy.optimize import minimize
+
+        n = self.P.shape[0]
+        best = {"theta": np.zeros(n), "f": -np.inf}
+
+        def fun(theta):
+            if clock["k"] >= max_iter or elapsed() >= seconds:
+                raise StopIteration
+            log_z, D = self.forward(theta)
+            clock["k"] += 1
+            f = self.objective(theta, log_z)
+            if f > best["f"]:
+                best["theta"], best["f"] = theta.copy(), f
+            check(log_z)
+            return -f, -(self.f - D) / self.n_traj
+
+        upper = np.full(n, np.inf)
+        upper[self.N] = 0.0
+        bounds = list(zip(np.full(n, -np.inf), upper))
+        try:
+            res = minimize(fun, np.zeros(n), jac=True, method="L-BFGS-B", bounds=bounds,
+                           options={"maxiter": max_iter, "maxfun": max_iter, "maxcor": 20, "ftol": 1e-15,
+                                    "gtol": 1e-10})
+            return res.x
+        except StopIteration:
+            return best["theta"]
 
 
 def main() -> None:
@@ -171,7 +244,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--maxent-seconds", type=float, default=40.0)
     ap.add_argument("--maxent-iter", type=int, default=100_000)
-    ap.add_argument("--lr", type=float, default=0.05)
+    ap.add_argument("--lr", type=float, default=0.05, help="Adam's learning rate")
+    ap.add_argument("--maxent-optimizers", default="adam,lbfgs", help="comma-separated: adam, lbfgs")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -205,30 +279,32 @@ def main() -> None:
         # forward check: the recovered rewards, solved with lmdp.solve, give the same policy
         fwd = lmdp.solve(res.to_lmdp())
         fwd_kl = policy_kl(pi, fwd.policy.data, w)
-        # MaxEnt IRL
-        me = MaxEntIRL(model, pairs, starts)
-        monitor = lambda log_z: policy_kl(pi, me.policy_data(log_z), w) <= optv_kl  # noqa: E731
-        tracemalloc.start()
-        theta, me_log_z, me_iter, me_t, reached = me.fit(lr=args.lr, max_iter=args.maxent_iter,
-                                                         seconds=args.maxent_seconds, monitor=monitor)
-        me_peak = tracemalloc.get_traced_memory()[1] / 2**20
-        tracemalloc.stop()
-        me_err = value_error(me_log_z, truth.log_z, w)
-        me_kl = policy_kl(pi, me.policy_data(me_log_z), w)
-        capped = me_iter >= args.maxent_iter or me_t >= args.maxent_seconds
         print(f"\nm = {m_real:,} transitions ({starts.size:,} trajectories), {res.counts.n_sources:,} states visited")
         print(f"  OptV (lmdp.infer_rewards): {optv_t:8.3f} s (median of {args.repeat}), {res.n_iter} Newton steps, "
               f"converged={res.converged}; V error {optv_err:.4f} nats, policy KL {optv_kl:.3e} "
               f"(forward lmdp.solve of its rewards: KL {fwd_kl:.3e}); peak traced {optv_peak:.1f} MiB")
-        print(f"  MaxEnt IRL (Ziebart 2008): {me_t:8.3f} s, {me_iter} gradient steps"
-              f"{' (CAPPED)' if capped else ''}; V error {me_err:.4f} nats, policy KL {me_kl:.3e}; "
-              f"peak traced {me_peak:.1f} MiB")
-        if reached is None:
-            print(f"  MaxEnt never reached OptV's policy error within its cap: ratio > {me_t / optv_t:,.0f}x "
-                  f"(time of the capped run / OptV), at a policy KL {me_kl / optv_kl:.1f}x OptV's")
-        else:
-            print(f"  MaxEnt first reached OptV's policy error after {reached[0]} steps, {reached[1]:.2f} s: "
-                  f"ratio {reached[1] / optv_t:,.0f}x")
+        # MaxEnt IRL
+        me = MaxEntIRL(model, pairs, starts)
+        monitor = lambda log_z: policy_kl(pi, me.policy_data(log_z), w) <= optv_kl  # noqa: E731
+        for opt in args.maxent_optimizers.split(","):
+            label = {"adam": f"Adam, lr {args.lr:g}", "lbfgs": "L-BFGS-B"}.get(opt, opt)
+            tracemalloc.start()
+            theta, me_log_z, me_iter, me_t, reached = me.fit(optimizer=opt, lr=args.lr, max_iter=args.maxent_iter,
+                                                             seconds=args.maxent_seconds, monitor=monitor)
+            me_peak = tracemalloc.get_traced_memory()[1] / 2**20
+            tracemalloc.stop()
+            me_err = value_error(me_log_z, truth.log_z, w)
+            me_kl = policy_kl(pi, me.policy_data(me_log_z), w)
+            capped = me_iter >= args.maxent_iter or me_t >= args.maxent_seconds
+            print(f"  MaxEnt IRL (Ziebart 2008; {label}): {me_t:8.3f} s, {me_iter} forward passes"
+                  f"{' (CAPPED)' if capped else ''}; V error {me_err:.4f} nats, policy KL {me_kl:.3e}; "
+                  f"peak traced {me_peak:.1f} MiB")
+            if reached is None:
+                print(f"    never reached OptV's policy error within its cap: ratio > {me_t / optv_t:,.0f}x "
+                      f"(time of the capped run / OptV), at a policy KL {me_kl / optv_kl:.1f}x OptV's")
+            else:
+                print(f"    first reached OptV's policy error after {reached[0]} forward passes, {reached[1]:.2f} s: "
+                      f"ratio {reached[1] / optv_t:,.0f}x")
     print(f"\npeak RSS of the process: {peak_rss_mib():.0f} MiB")
 
 

@@ -56,10 +56,18 @@ solved for ``r``):
 In both forms, the LMDP with the returned rewards has the returned ``V`` as its optimal value
 (up to the solver's tolerance): its optimal policy is the maximum-likelihood policy.
 
-The methods (``method=``): ``"newton"`` (default), Newton's method with the sparse Hessian, a
-sparse LU factorisation per step (SuperLU in symmetric mode, minimum-degree ordering) and a
-backtracking (Armijo) line search; ``"lbfgs"``, scipy's
-L-BFGS-B with the analytic gradient (no factorisation: less memory per step, more steps).
+The methods (``method=``): ``"newton"`` (default), an inexact Newton method with the sparse
+Hessian and a backtracking (Armijo) line search. It starts from the Newton step taken as if the
+policy were the observed frequencies (smoothed towards ``P`` by half an observation per
+source): a weighted least-squares fit of the value to the empirical log-ratios
+``log(c(s, s') / (n(s) p(s'|s)))``, one sparse factorisation of that Hessian (SuperLU in
+symmetric mode, minimum-degree ordering); those factors, close to the Hessian at the maximum,
+then precondition conjugate gradients for every later step (solved to a relative residual
+``|g| / |g_start|``, superlinear), and a step whose CG stalls is factorised afresh (the
+ordering kept). On the 100 x 100 grid of ``benchmarks/bench_inverse.py`` this is one
+factorisation and about 25 solves with its factors, against six factorisations for exact
+Newton from ``v = 0``: 2.3x less time for the same maximum. ``"lbfgs"``, scipy's L-BFGS-B
+with the analytic gradient (no factorisation: less memory per step, more steps).
 
 References
 ----------
