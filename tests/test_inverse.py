@@ -399,3 +399,32 @@ def test_newton_system_solves_against_dense():
     np.testing.assert_allclose(x, np.linalg.solve(A2.toarray(), b), rtol=1e-7, atol=1e-7)
     np.testing.assert_allclose(system.direction(A2, b, 0.0), np.linalg.solve(A2.toarray(), b), rtol=1e-9, atol=1e-9)
     assert system.n_factor == 2  # the kept ordering
+
+
+def test_hessian_against_its_dense_formula_with_unobserved_sources():
+    """The compiled assembly on its fixed pattern: diag(Pi^T n) - Pi^T diag(n) Pi + lam L, written densely, on a
+    sparse P where some sources are never observed (their rows contribute nothing but the penalty)."""
+    rng = np.random.default_rng(11)
+    n, lam = 30, 0.2
+    P, _ = _random_first_exit(n, rng)
+    src = rng.integers(0, 12, 300)  # only the first 12 states are sources
+    dst = np.array([rng.choice(P.indices[P.indptr[s]:P.indptr[s + 1]]) for s in src])
+    c = _counts(P, src, dst)
+    rows = np.repeat(np.arange(n), np.diff(P.indptr))
+    nd = np.bincount(rows, weights=c, minlength=n)
+    prob = _Problem(P, np.log(P.data), rows, c, np.bincount(P.indices, weights=c, minlength=n), nd, lam,
+                    _laplacian(P), np.zeros(n, dtype=np.int64), 1)
+    _, _, pi = prob.value(rng.normal(size=n))
+    Pi = sp.csr_matrix((pi, P.indices, P.indptr), shape=P.shape).toarray()
+    D = P.toarray()
+    Ld = np.diag(1.0 + D.sum(axis=0)) - D - D.T
+    dense = np.diag(Pi.T @ nd) - Pi.T @ np.diag(nd) @ Pi + lam * Ld
+    H = prob.hessian(pi)
+    np.testing.assert_allclose(H.toarray(), dense, atol=1e-12)
+    T = sp.csr_matrix(H.T)  # the pattern is symmetric, so that the CSR arrays serve as CSC
+    T.sort_indices()
+    assert np.array_equal(T.indptr, H.indptr) and np.array_equal(T.indices, H.indices)
+    assert abs(H - H.T).max() <= 1e-12 * abs(H).max()
+    shifted = prob.hessian(pi, shifted=True).toarray()
+    np.testing.assert_allclose(shifted - H.toarray(), np.eye(n) * 1e-12 * max(1.0, dense.diagonal().max()),
+                               rtol=1e-3, atol=1e-18)

@@ -414,6 +414,17 @@ def _row_softmax(x: np.ndarray, indptr: np.ndarray) -> tuple[np.ndarray, np.ndar
     return lse, e / np.repeat(s, lens)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _visit(j, i, mark, indices, cnt, fill):
+    """Column ``j`` of row ``i`` once (``mark``), written at ``cnt`` when ``fill``; the next ``cnt``."""
+    if mark[j] == i:
+        return cnt
+    mark[j] = i
+    if fill:
+        indices[cnt] = j
+    return cnt + 1
+
+
 @njit(cache=True, nogil=True)
 def _hessian_structure(pptr, pind, tptr, tind, observed):
     """The Hessian's pattern ``(indptr, indices)``, sorted: row ``i`` holds ``i``, its successors and
@@ -421,41 +432,21 @@ def _hessian_structure(pptr, pind, tptr, tind, observed):
     ``(tptr, tind)`` is the transpose of ``P``'s structure ``(pptr, pind)``."""
     n = pptr.size - 1
     indptr = np.zeros(n + 1, np.int64)
-    mark = np.full(n, -1, np.int64)
-    for fill in range(2):  # count, then fill
+    indices = np.empty(0, np.int64)
+    for fill in (False, True):  # count, then fill
+        mark = np.full(n, -1, np.int64)
         if fill:
             indices = np.empty(indptr[n], np.int64)
-            mark[:] = -1
-        else:
-            indices = np.empty(0, np.int64)
         for i in range(n):
-            cnt = indptr[i] if fill else 0
-            mark[i] = i
-            if fill:
-                indices[cnt] = i
-            cnt += 1
+            cnt = _visit(i, i, mark, indices, indptr[i] if fill else 0, fill)
             for k in range(pptr[i], pptr[i + 1]):
-                j = pind[k]
-                if mark[j] != i:
-                    mark[j] = i
-                    if fill:
-                        indices[cnt] = j
-                    cnt += 1
+                cnt = _visit(pind[k], i, mark, indices, cnt, fill)
             for k in range(tptr[i], tptr[i + 1]):
                 src = tind[k]
-                if mark[src] != i:
-                    mark[src] = i
-                    if fill:
-                        indices[cnt] = src
-                    cnt += 1
+                cnt = _visit(src, i, mark, indices, cnt, fill)
                 if observed[src]:
                     for e in range(pptr[src], pptr[src + 1]):
-                        j = pind[e]
-                        if mark[j] != i:
-                            mark[j] = i
-                            if fill:
-                                indices[cnt] = j
-                            cnt += 1
+                        cnt = _visit(pind[e], i, mark, indices, cnt, fill)
             if fill:
                 indices[indptr[i]:cnt].sort()
             else:
