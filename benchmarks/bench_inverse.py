@@ -24,8 +24,9 @@ The two estimators see the same trajectories:
   dominant; the visitation system is the transpose of the value system up to a diagonal
   similarity): a *stronger* baseline than iterating either to convergence. Two optimisers
   (``--maxent-optimizers``): ``adam``, gradient ascent with Adam steps (learning rate ``--lr``,
-  default 0.05), and ``lbfgs``, scipy's L-BFGS-B with the bound ``theta_N <= 0`` (no learning
-  rate to tune; far fewer forward passes). Each is capped at ``--maxent-seconds`` (default 40 s)
+  default 0.05), and ``lbfgs``, scipy's L-BFGS-B with the bounds ``theta_N <= 0`` and
+  ``theta >= -30`` (no learning rate to tune; the floor keeps ``z`` from underflowing on the
+  states the data never visit, where the likelihood drives ``theta`` to ``-inf``). Each is capped at ``--maxent-seconds`` (default 40 s)
   or ``--maxent-iter`` forward passes; reported as capped. The policy error is checked every
   10 Adam steps and at every L-BFGS-B evaluation, and the time spent checking is *not* counted.
 
@@ -35,11 +36,13 @@ Measures, on the states the data visit (weights: departures in the data): the RM
 the time it first reached OptV's policy error, if it did), errors, the speed ratio, and peak
 traced memory (tracemalloc: numpy's arrays; SuperLU's factors are C allocations outside it).
 
-The true reward here is the same step cost on every non-terminal state: an optimiser whose
+By default the true reward is the same step cost on every non-terminal state: an optimiser whose
 first steps move every ``theta`` alike (Adam normalises each coordinate's step, so from
 ``theta = 0`` all of ``theta_N`` fall by about ``lr`` per step) passes close to the truth early,
 so that Adam's time to OptV's error depends strongly on ``--lr`` (on the 10^5 sample: 720 steps
 at 0.05, 30 at 0.1, 10 at 0.2, 1600 at 0.02). L-BFGS-B has no such parameter.
+``--random-costs X`` draws each state's step reward from ``-1 - X U(0, 1)`` instead (seeded),
+a landscape that no uniform move finds.
 
 Run: ``.venv/bin/python benchmarks/bench_inverse.py [--samples 100000,1000000] [--maxent-seconds 40]``
 (the default keeps a 2-core machine under about 4 minutes). BLAS runs single-threaded unless
@@ -107,6 +110,10 @@ def policy_kl(true_pi, est_data, w) -> float:
     rows = np.repeat(np.arange(true_pi.shape[0]), np.diff(true_pi.indptr))
     kl = np.bincount(rows, weights=t, minlength=true_pi.shape[0])
     return float(w @ kl / w.sum())
+
+
+#: L-BFGS-B's lower bound on theta (nats per step), see MaxEntIRL._lbfgs.
+THETA_FLOOR = 30.0
 
 
 class MaxEntIRL:
@@ -227,7 +234,9 @@ class MaxEntIRL:
 
         upper = np.full(n, np.inf)
         upper[self.N] = 0.0
-        bounds = list(zip(np.full(n, -np.inf), upper))
+        # below: the likelihood drives theta to -inf on the states the data never visit, where z underflows and
+        # the visitation's d0 / z overflows; a reward of -THETA_FLOOR nats per step is "never" at any sample size
+        bounds = list(zip(np.full(n, -THETA_FLOOR), upper))
         try:
             res = minimize(fun, np.zeros(n), jac=True, method="L-BFGS-B", bounds=bounds,
                            options={"maxiter": max_iter, "maxfun": max_iter, "maxcor": 20, "ftol": 1e-15,
@@ -247,12 +256,18 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=0.05, help="Adam's learning rate")
     ap.add_argument("--maxent-optimizers", default="adam,lbfgs", help="comma-separated: adam, lbfgs")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--random-costs", type=float, default=0.0,
+                    help="non-terminal step reward -1 - X u(s), u ~ U(0, 1) per state (seeded); 0: the grid's -1")
     args = ap.parse_args()
 
     import lmdp
 
     grid = lmdp.GridWorld.random(args.size, args.size, p_obstacle=0.1, p_hole=0.0, rng=args.seed)
     model = grid.to_lmdp()
+    if args.random_costs:
+        r = model.rewards.copy()
+        r[model.N] = -1.0 - args.random_costs * np.random.default_rng(args.seed + 2).random(model.N.size)
+        model = lmdp.LMDP(model.P, r, model.terminal, temperature=model.temperature)
     truth = lmdp.solve(model)
     pi = truth.policy
     print(f"grid {args.size} x {args.size}: {model.n_states} states, {model.T.size} terminal, nnz(P) = {model.P.nnz}; "
