@@ -65,6 +65,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 import scipy.sparse.linalg as spla  # noqa: E402
+from scipy.optimize import Bounds, minimize  # noqa: E402  (imported here: not on MaxEnt's clock)
 
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import peak_rss_mib  # noqa: E402
@@ -216,8 +217,6 @@ class MaxEntIRL:
         return theta
 
     def _lbfgs(self, max_iter, seconds, clock, elapsed, check):
-        from scipy.optimize import minimize
-
         n = self.P.shape[0]
         best = {"theta": np.zeros(n), "f": -np.inf}
 
@@ -236,7 +235,7 @@ class MaxEntIRL:
         upper[self.N] = 0.0
         # below: the likelihood drives theta to -inf on the states the data never visit, where z underflows and
         # the visitation's d0 / z overflows; a reward of -THETA_FLOOR nats per step is "never" at any sample size
-        bounds = list(zip(np.full(n, -THETA_FLOOR), upper))
+        bounds = Bounds(np.full(n, -THETA_FLOOR), upper)
         try:
             res = minimize(fun, np.zeros(n), jac=True, method="L-BFGS-B", bounds=bounds,
                            options={"maxiter": max_iter, "maxfun": max_iter, "maxcor": 20, "ftol": 1e-15,
