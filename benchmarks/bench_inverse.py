@@ -148,7 +148,8 @@ class MaxEntIRL:
         z = np.zeros(theta.size)
         z[N], z[T] = zN, zT
         # visitation: D_N = d0_N + Pi_NN^T D_N with Pi_NN = Z^-1 Q P_NN Z, so (I - Pi_NN^T) = Z^-1 A^T Z... solved by lu
-        DN = zN * lu.solve(self.d0[N] / zN, trans="T")
+        # (d0 / z only on the start states: elsewhere d0 = 0, and z may underflow to 0 where theta is very low)
+        DN = zN * lu.solve(np.divide(self.d0[N], zN, out=np.zeros(N.size), where=self.d0[N] > 0), trans="T")
         D = np.zeros(theta.size)
         D[N] = DN
         # arrivals in T: d0_T + sum_s D_s pi(t|s), pi(t|s) = q_s p_st z_t / z_s
