@@ -66,7 +66,7 @@ then precondition conjugate gradients for every later step (solved to a relative
 ``|g| / |g_start|``, superlinear), and a step whose CG stalls is factorised afresh (the
 ordering kept). On the 100 x 100 grid of ``benchmarks/bench_inverse.py`` this is one
 factorisation and about 25 solves with its factors, against six factorisations for exact
-Newton from ``v = 0``: 2.3x less time for the same maximum. ``"lbfgs"``, scipy's L-BFGS-B
+Newton from ``v = 0``: 2.5x less CPU time for the same maximum. ``"lbfgs"``, scipy's L-BFGS-B
 with the analytic gradient (no factorisation: less memory per step, more steps).
 
 References
