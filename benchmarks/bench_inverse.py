@@ -40,7 +40,9 @@ By default the true reward is the same step cost on every non-terminal state: an
 first steps move every ``theta`` alike (Adam normalises each coordinate's step, so from
 ``theta = 0`` all of ``theta_N`` fall by about ``lr`` per step) passes close to the truth early,
 so that Adam's time to OptV's error depends strongly on ``--lr`` (on the 10^5 sample: 720 steps
-at 0.05, 30 at 0.1, 10 at 0.2, 1600 at 0.02). L-BFGS-B has no such parameter.
+at 0.05, 30 at 0.1, 10 at 0.2, 1600 at 0.02). L-BFGS-B has no such parameter; it too passes
+OptV's error early (38 passes at 10^5) and then ends worse, the unpenalised likelihood
+overfitting the rarely visited states: "first reached" is the criterion, not the final error.
 ``--random-costs X`` draws each state's step reward from ``-1 - X U(0, 1)`` instead (seeded),
 a landscape that no uniform move finds.
 
