@@ -715,3 +715,235 @@ def bellman_rows(pptr, pind, pdata, r, A, V, gamma, lo, hi):
         V[k] = best
         k += one
     return change, 0.0, -1
+
+
+# ---------------------------------------------------------------- systems built from P itself (no copies)
+@njit(cache=True, nogil=True)
+def grid_passive(state_index, terminal, stay_weight, itype):
+    """The passive dynamics of a grid world as CSR arrays ``(indptr, indices, data)`` of index
+    dtype ``itype``, in one pass over the cells (:meth:`lmdp.GridWorld.to_lmdp`).
+
+    ``state_index`` is the ``(h, w)`` state of each cell (-1: obstacle), numbered row-major;
+    ``terminal`` the ``(h, w)`` mask of holes and goals. A terminal row is its own state with
+    probability 1; a free cell's row holds its admissible moves (a neighbour that is a state)
+    with weight 1 and the stay with weight ``stay_weight`` (1 where no move is admissible),
+    divided by their sum (summed in column order: up, left, stay, right, down, which is also
+    the order of the state indices), entries of weight 0 left out.
+    """
+    h, w = state_index.shape
+    n = 0
+    for r in range(h):
+        for c in range(w):
+            if state_index[r, c] >= 0:
+                n += 1
+    indptr = np.zeros(n + 1, itype)
+    nb = np.empty(5, np.int64)
+    wt = np.empty(5)
+    # row lengths, then the rows
+    for sweep in range(2):
+        if sweep == 1:
+            for i in range(n):
+                indptr[i + 1] += indptr[i]
+            nnz = indptr[n]
+            indices = np.empty(nnz, itype)
+            data = np.empty(nnz)
+        for r in range(h):
+            for c in range(w):
+                i = state_index[r, c]
+                if i < 0:
+                    continue
+                if terminal[r, c]:
+                    k = 1
+                    if sweep == 1:
+                        at = indptr[i]
+                        indices[at] = i
+                        data[at] = 1.0
+                    else:
+                        indptr[i + 1] = k
+                    continue
+                nb[0] = state_index[r - 1, c] if r > 0 else -1
+                nb[1] = state_index[r, c - 1] if c > 0 else -1
+                nb[2] = i
+                nb[3] = state_index[r, c + 1] if c + 1 < w else -1
+                nb[4] = state_index[r + 1, c] if r + 1 < h else -1
+                moves = 0
+                for d in (0, 1, 3, 4):
+                    wt[d] = 1.0 if nb[d] >= 0 else 0.0
+                    moves += nb[d] >= 0
+                wt[2] = stay_weight if moves > 0 else 1.0
+                k = 0
+                s = 0.0
+                for d in range(5):
+                    if wt[d] > 0.0:
+                        k += 1
+                        s += wt[d]
+                if sweep == 0:
+                    indptr[i + 1] = k
+                    continue
+                at = indptr[i]
+                for d in range(5):
+                    if wt[d] > 0.0:
+                        indices[at] = nb[d]
+                        data[at] = wt[d] / s
+                        at += 1
+    return indptr, indices, data
+
+
+@njit(cache=True, nogil=True)
+def _positions_in_N(terminal):
+    """``pos[i]``: the index of state ``i`` among the non-terminal states (-1 for a terminal one)."""
+    pos = np.empty(terminal.size, np.int64)
+    k = 0
+    for i in range(terminal.size):
+        if terminal[i]:
+            pos[i] = -1
+        else:
+            pos[i] = k
+            k += 1
+    return pos
+
+
+@njit(cache=True, nogil=True)
+def terminal_edge_entries(indptr, indices, terminal):
+    """``(rows, cols, entries)`` of the stored entries of ``P`` from a non-terminal state into a
+    terminal one, in CSR order: row in N, column in T, position in ``P.data``."""
+    n = indptr.size - 1
+    pos = _positions_in_N(terminal)
+    tpos = np.empty(n, np.int64)
+    k = 0
+    for i in range(n):
+        tpos[i] = k if terminal[i] else -1
+        k += terminal[i]
+    count = 0
+    for i in range(n):
+        if not terminal[i]:
+            for e in range(indptr[i], indptr[i + 1]):
+                count += terminal[indices[e]]
+    rows = np.empty(count, np.int64)
+    cols = np.empty(count, np.int64)
+    entries = np.empty(count, np.int64)
+    t = 0
+    for i in range(n):
+        if not terminal[i]:
+            for e in range(indptr[i], indptr[i + 1]):
+                j = indices[e]
+                if terminal[j]:
+                    rows[t] = pos[i]
+                    cols[t] = tpos[j]
+                    entries[t] = e
+                    t += 1
+    return rows, cols, entries
+
+
+@njit(cache=True, nogil=True)
+def nn_transpose(indptr, indices, u, terminal):
+    """The transpose ``(tptr, tind)``, over the non-terminal states, of the edges ``i -> j`` of
+    ``P`` (stored entries, all positive) between non-terminal states with ``u_i > -inf``: the
+    structure of :attr:`lmdp.LMDP.log_system` without transition rewards, transposed
+    (:func:`transpose_as`; ``tind`` of ``indices``' dtype), read from ``P`` itself."""
+    n = indptr.size - 1
+    pos = _positions_in_N(terminal)
+    m = 0
+    for i in range(n):
+        m += not terminal[i]
+    tptr = np.zeros(m + 1, np.int64)
+    for i in range(n):
+        if terminal[i] or u[i] == _NEG_INF:
+            continue
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            if not terminal[j]:
+                tptr[pos[j] + 1] += 1
+    for j in range(m):
+        tptr[j + 1] += tptr[j]
+    tind = np.empty(tptr[m], indices.dtype)
+    fill = tptr[:-1].copy()
+    for i in range(n):
+        if terminal[i] or u[i] == _NEG_INF:
+            continue
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            if not terminal[j]:
+                tind[fill[pos[j]]] = pos[i]
+                fill[pos[j]] += 1
+    return tptr, tind
+
+
+@njit(cache=True, nogil=True)
+def ordered_from_P(indptr, indices, logw, u, terminal, N, order, itype):
+    """:func:`permute_system` of :attr:`lmdp.LMDP.log_system` in ``order`` (indices into N),
+    read from ``P`` itself without building the log system: the coefficient of an edge is
+    ``u_i + logw_e`` (``log(q_i Lambda_ij)``), edges into terminal states and those of
+    coefficient ``-inf`` are left out, as :attr:`~lmdp.LMDP.log_system` leaves them. Index
+    arrays of dtype ``itype``."""
+    n = indptr.size - 1
+    pos = _positions_in_N(terminal)
+    m = order.size
+    loc = np.full(N.size, -1, np.int64)
+    for k in range(m):
+        loc[order[k]] = k
+    pptr = np.zeros(m + 1, itype)
+    for a in range(m):
+        i = N[order[a]]
+        c = 0
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            if j != i and not terminal[j] and loc[pos[j]] >= 0 and u[i] + logw[e] > _NEG_INF:
+                c += 1
+        pptr[a + 1] = pptr[a] + c
+    pind = np.empty(pptr[m], itype)
+    plog = np.empty(pptr[m])
+    logdiag = np.full(m, _NEG_INF)
+    for a in range(m):
+        i = N[order[a]]
+        t = pptr[a]
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            if terminal[j]:
+                continue
+            v = u[i] + logw[e]
+            if v == _NEG_INF:
+                continue
+            if j == i:
+                logdiag[a] = v
+            elif loc[pos[j]] >= 0:
+                pind[t] = loc[pos[j]]
+                plog[t] = v
+                t += 1
+    return pptr, pind, plog, logdiag
+
+
+@njit(cache=True, nogil=True)
+def ordered_bellman_rows(pptr, pind, plog, logdiag, lb, u, order, out, lo, hi):
+    """Rows ``[lo, hi)`` of :func:`log_bellman` (``gamma = 1``) on a system in sweep order
+    (:func:`permute_system`'s ``order``; ``lb`` and ``u`` in that order too), the terms summed in
+    exactly the order :func:`log_bellman` sums them on the system over N: the right side first,
+    then the row's entries by column in N, the diagonal among them where its column falls
+    (``order`` gives each row's column in N). Columns outside ``order`` hold ``u = -inf`` there
+    and add nothing, so the result is bit for bit the same."""
+    for k in range(lo, hi):
+        own = order[k]
+        dk = logdiag[k] + u[k]
+        mx = lb[k]
+        if dk > mx:
+            mx = dk
+        for t in range(pptr[k], pptr[k + 1]):
+            v = plog[t] + u[pind[t]]
+            if v > mx:
+                mx = v
+        if mx == _NEG_INF:
+            out[k] = _NEG_INF
+            continue
+        s = np.exp(lb[k] - mx) if lb[k] > _NEG_INF else 0.0
+        diag = dk > _NEG_INF
+        for t in range(pptr[k], pptr[k + 1]):
+            j = pind[t]
+            if diag and order[j] > own:
+                s += np.exp(dk - mx)
+                diag = False
+            v = plog[t] + u[j]
+            if v > _NEG_INF:
+                s += np.exp(v - mx)
+        if diag:
+            s += np.exp(dk - mx)
+        out[k] = mx + np.log(s)

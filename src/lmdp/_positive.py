@@ -47,9 +47,9 @@ def support_order(indptr: np.ndarray, indices: np.ndarray, logb: np.ndarray, max
 
 
 def solve_positive_system(
-    indptr: np.ndarray,
-    indices: np.ndarray,
-    logdata: np.ndarray,
+    indptr: np.ndarray | None,
+    indices: np.ndarray | None,
+    logdata: np.ndarray | None,
     logb: np.ndarray,
     *,
     tol: float = 1e-12,
@@ -73,7 +73,8 @@ def solve_positive_system(
     a path to ``b > 0`` get ``log x = -inf`` exactly.
 
     ``permuted`` is :func:`lmdp._kernels.permute_system` of the system in ``order``, when the
-    caller keeps it (:attr:`lmdp.LMDP.ordered_system`).
+    caller keeps it (:attr:`lmdp.LMDP.ordered_system`); given both, ``indptr``, ``indices`` and
+    ``logdata`` are not read (they may be None).
     ``x0`` (``log x``, indexed like ``logb``) is a lower bound to start from, e.g. an earlier
     run's result (every iterate is one).
 
@@ -159,7 +160,7 @@ def _pipelined_solve(permuted, lb, u, blocks, *, tol, max_iter, callback, every,
     pptr, pind, plog, logdiag = permuted
     cuts, tails = blocks
     m = u.size
-    phi = u.copy()
+    phi = u  # the bound itself, re-centred in place: u = phi + log y at the end
     a = np.empty(plog.size)
     b = np.empty(m)
     y = np.ones(m)
@@ -202,7 +203,7 @@ def _pipelined_solve(permuted, lb, u, blocks, *, tol, max_iter, callback, every,
         y[:] = 1.0
         rescale()
     np.log(y, out=y)
-    u[:] = phi + y
+    u += y
     return state["converged"], len(trace), np.asarray(trace, dtype=np.float64)
 
 

@@ -105,6 +105,54 @@ class LMDP:
         self.temperature = self._check_temperature(temperature)
         self.rewards = self._check_rewards(rewards, n)
         self.terminal = check_mask(terminal, n)
+        self._check_scale()
+        check_stochastic(P, eps=eps)
+        self.N = np.flatnonzero(~self.terminal)
+        self.T = np.flatnonzero(self.terminal)
+        self._check_absorbing()
+        self.transition_rewards = None
+        if transition_rewards is not None:
+            self.transition_rewards = self._check_transition_rewards(transition_rewards)
+        self._check_nonsingular()
+
+    @classmethod
+    def _trusted(cls, P: sp.csr_matrix, rewards: np.ndarray, terminal: np.ndarray, *,
+                 temperature: float = 1.0) -> LMDP:
+        """An LMDP from arrays the library built right by construction (a domain's ``to_lmdp``).
+
+        ``P`` must be canonical float64 CSR (sorted indices, no duplicates, every stored entry
+        positive) with rows that sum to one to rounding and absorbing terminal rows, ``rewards``
+        float64 without NaN or ``+inf``, ``terminal`` a boolean mask: the O(nnz) passes that
+        check these (and the canonicalising copy of ``P``) are skipped, and ``P``, ``rewards``
+        and ``terminal`` are kept, not copied (``rewards`` and ``terminal`` are made read-only).
+        What depends on the temperature (:meth:`_check_scale`) and the nonsingularity check are
+        run as by the constructor, so such a model raises the constructor's errors.
+        """
+        self = object.__new__(cls)
+        self.P = P
+        self.n_states = int(P.shape[0])
+        self.temperature = cls._check_temperature(temperature)
+        rewards.setflags(write=False)
+        terminal.setflags(write=False)
+        self.rewards, self.terminal = rewards, terminal
+        self._check_scale()
+        self.N = np.flatnonzero(~terminal)
+        self.T = np.flatnonzero(terminal)
+        self.transition_rewards = None
+        self._check_nonsingular()
+        return self
+
+    # ------------------------------------------------------------------ validation
+    @staticmethod
+    def _check_temperature(temperature) -> float:
+        t = check_number("temperature", temperature, 0.0, np.inf, lo_open=True, kind="a positive number",
+                         rule="a positive finite number")
+        if not np.isfinite(t):
+            raise ValueError(f"temperature must be a positive finite number, got {temperature!r}")
+        return t
+
+    def _check_scale(self) -> None:
+        """Reject rewards that overflow, or are lost to underflow, once divided by the temperature."""
         with np.errstate(over="ignore"):
             scaled = self.rewards / self.temperature
         bad = np.flatnonzero(np.isfinite(self.rewards) & ~np.isfinite(scaled))
@@ -124,23 +172,6 @@ class LMDP:
                 f"by the temperature underflows, so the rewards would be lost; use a temperature below "
                 f"{r_max / small:.3g}"
             )
-        check_stochastic(P, eps=eps)
-        self.N = np.flatnonzero(~self.terminal)
-        self.T = np.flatnonzero(self.terminal)
-        self._check_absorbing()
-        self.transition_rewards = None
-        if transition_rewards is not None:
-            self.transition_rewards = self._check_transition_rewards(transition_rewards)
-        self._check_nonsingular()
-
-    # ------------------------------------------------------------------ validation
-    @staticmethod
-    def _check_temperature(temperature) -> float:
-        t = check_number("temperature", temperature, 0.0, np.inf, lo_open=True, kind="a positive number",
-                         rule="a positive finite number")
-        if not np.isfinite(t):
-            raise ValueError(f"temperature must be a positive finite number, got {temperature!r}")
-        return t
 
     @staticmethod
     def _check_rewards(rewards, n: int) -> np.ndarray:
@@ -193,6 +224,8 @@ class LMDP:
         """Reject closed classes of non-terminal states whose z-iteration matrix has spectral radius >= 1."""
         from scipy.sparse.csgraph import connected_components
 
+        if self._rows_contract():
+            return
         reach = self.reaches_terminal
         stuck = self.N[~reach[self.N] & (self.q[self.N] > 0)]
         if stuck.size == 0 and not self._has_positive_rewards:
@@ -224,6 +257,25 @@ class LMDP:
                     f"reaches a terminal state (spectral radius {rho:.6g} >= 1), first: {_first(states)}; "
                     "give these states a negative reward or a path to a terminal state"
                 )
+
+    def _rows_contract(self) -> bool:
+        """Whether every row of ``Q_N Lambda_NN`` provably sums to less than ``1 - 1e-12``, the
+        threshold of :meth:`_check_nonsingular`, which then has nothing to find.
+
+        Without positive transition rewards ``Lambda <= P``, whose rows sum to at most ``1 + tol``
+        (the row-sum tolerance of :func:`~lmdp._validate.check_stochastic`, at most
+        ``max(1e-9, 4 L eps)`` for rows of ``L`` entries), so a row of ``Q_N Lambda_NN`` sums to
+        at most ``q_max (1 + tol)`` plus the rounding of its sum (``L eps``): below the
+        threshold when ``q_max (1 + 2 tol) <= 1 - 1e-9``, with ``tol = max(1e-9, 8 L eps)``.
+        One pass over the rewards, where the full check needs a search of the graph.
+        """
+        R = self.transition_rewards
+        if R is not None and bool(np.any(R.data > 0)):
+            return False
+        r_max = float(np.max(self.rewards, where=~self.terminal, initial=-np.inf))
+        longest = int(np.max(np.diff(self.P.indptr), initial=1))
+        tol = max(1e-9, 8.0 * longest * float(np.finfo(np.float64).eps))
+        return bool(np.exp(r_max / self.temperature) * (1.0 + 2.0 * tol) <= 1.0 - 1e-9)
 
     @cached_property
     def _has_positive_rewards(self) -> bool:
@@ -264,8 +316,7 @@ class LMDP:
     @cached_property
     def log_Lambda_data(self) -> np.ndarray:
         """``log Lambda`` on ``P``'s sparsity pattern (entries aligned with ``P.data``)."""
-        with np.errstate(divide="ignore"):
-            logd = np.log(self.P.data)
+        logd = _log(self.P.data)
         R = self.transition_rewards
         if R is not None:
             pos, _ = _positions(self.P, R)
@@ -309,19 +360,27 @@ class LMDP:
         np.cumsum(counts, out=indptr[1:])
         indices = pos[P.indices[kN]]
         logdata = logc[kN]
-        # Lambda_NT z_T part, kept per edge so that the discounted form can use z_T^gamma
-        kT = from_N & ~to_N
-        tpos = inverse_index(self.T, n)
-        self._terminal_edges = TerminalEdges(pos[rows[kT]], tpos[P.indices[kT]], logc[kT])
-        logb = self.log_rhs(1.0)
-        return LogSystem(indptr, indices.astype(np.int64), logdata, logb)
+        return LogSystem(indptr, indices.astype(np.int64), logdata, self.log_rhs(1.0))
+
+    @cached_property
+    def _terminal_edges(self) -> TerminalEdges:
+        from ._kernels import terminal_edge_entries
+
+        P = self.P
+        rows, cols, at = terminal_edge_entries(P.indptr, P.indices, self.terminal)
+        logw = self.log_Lambda_data[at] if self.transition_rewards is not None else _log(P.data[at])
+        return TerminalEdges(rows, cols, self.rewards[self.N[rows]] / self.temperature + logw)
 
     @property
     def terminal_edges(self) -> TerminalEdges:
-        """The transitions from N into T: row in N, column in T, ``log(q_i Lambda_ij)``."""
-        if "_terminal_edges" not in self.__dict__:
-            self.log_system  # noqa: B018 - computes the terminal edges
+        """The transitions from N into T (kept per edge so that the discounted form can use
+        ``z_T^gamma``): row in N, column in T, ``log(q_i Lambda_ij)``."""
         return self._terminal_edges
+
+    @cached_property
+    def _logb(self) -> np.ndarray:
+        """``log(Q_N Lambda_NT z_T)`` over N (:meth:`log_rhs` of ``gamma = 1``)."""
+        return self._log_rhs(1.0)
 
     def with_terminal_rewards(self, r_T: ArrayLike) -> LMDP:
         """The same model with other terminal rewards (a new task of section 4.1), without re-validation.
@@ -356,21 +415,39 @@ class LMDP:
         """
         from ._positive import support_order
 
-        s = self.log_system
-        return support_order(s.indptr, s.indices, s.logb)
+        if "log_system" in self.__dict__ or self.transition_rewards is not None:
+            s = self.log_system
+            return support_order(s.indptr, s.indices, s.logb)
+        # the same search on P's own structure (the log system's, transposed), not building it
+        from ._kernels import nn_transpose, reverse_bfs_t
+
+        P = self.P
+        tptr, tind = nn_transpose(P.indptr, P.indices, self.rewards / self.temperature, self.terminal)
+        logb = self._logb
+        return reverse_bfs_t(tptr, tind, logb > -np.inf, np.ones(logb.size, np.bool_), -1)[0]
 
     @cached_property
     def ordered_system(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The log system of :attr:`valued_order`'s states, rows and columns laid out in that order
         once: ``(indptr, indices, log data without the diagonal, log diagonal)``, what every sweep
-        of ``stable`` and ``newton``'s lower bound reads (:func:`lmdp._kernels.permute_system`)."""
-        from ._kernels import permute_system
+        of ``stable`` and ``newton``'s lower bound reads (:func:`lmdp._kernels.permute_system`).
 
-        s = self.log_system
-        pptr, pind, plog, logdiag = permute_system(s.indptr, s.indices, s.logdata, self.valued_order)
-        if pptr[-1] < 2**32 - 1:  # unsigned 32-bit positions: a sweep reads a third less
-            pptr, pind = pptr.astype(np.uint32), pind.astype(np.uint32)
-        return pptr, pind, plog, logdiag
+        Without transition rewards, and unless :attr:`log_system` is already built, it is read
+        from ``P`` itself (:func:`lmdp._kernels.ordered_from_P`, the same arrays): a first-exit
+        ``stable`` solve then never holds the log system and its ordered copy side by side.
+        """
+        from ._kernels import ordered_from_P, permute_system
+
+        if "log_system" in self.__dict__ or self.transition_rewards is not None:
+            s = self.log_system
+            pptr, pind, plog, logdiag = permute_system(s.indptr, s.indices, s.logdata, self.valued_order)
+            if pptr[-1] < 2**32 - 1:  # unsigned 32-bit positions: a sweep reads a third less
+                pptr, pind = pptr.astype(np.uint32), pind.astype(np.uint32)
+            return pptr, pind, plog, logdiag
+        P = self.P
+        itype = np.uint32 if P.nnz < 2**32 - 1 else np.int64  # at most P's entries
+        return ordered_from_P(P.indptr, P.indices, _log(P.data), self.rewards / self.temperature, self.terminal,
+                              self.N, self.valued_order, itype)
 
     @cached_property
     def sweep_blocks(self) -> "tuple[np.ndarray, np.ndarray] | bool":
@@ -383,9 +460,13 @@ class LMDP:
         return sweep_blocks(pptr, pind)
 
     def log_rhs(self, gamma: float = 1.0) -> np.ndarray:
-        """``log(Q_N Lambda_NT z_T^gamma)`` over N: the terminal part of (3.1.21), or of (3.1.22)."""
-        if gamma == 1.0 and "log_system" in self.__dict__:
-            return self.log_system.logb
+        """``log(Q_N Lambda_NT z_T^gamma)`` over N: the terminal part of (3.1.21), or of (3.1.22)
+        (for ``gamma = 1`` the array kept with the model, :attr:`log_system`'s ``logb``)."""
+        if gamma == 1.0:
+            return self._logb
+        return self._log_rhs(gamma)
+
+    def _log_rhs(self, gamma: float) -> np.ndarray:
         e = self.terminal_edges
         vals = e.logc + gamma * (self.rewards[self.T] / self.temperature)[e.cols]
         return segment_logsumexp(vals, e.rows, self.N.size)
@@ -416,6 +497,13 @@ class LMDP:
             f"LMDP(n_states={self.n_states}, n_terminal={self.T.size}, nnz={self.P.nnz}, "
             f"temperature={self.temperature:g}, transition_rewards={self.transition_rewards is not None})"
         )
+
+
+def _log(data: np.ndarray) -> np.ndarray:
+    """``log`` of probabilities (``-inf`` for 0, without a warning): ``log Lambda`` without
+    transition rewards, computed as :attr:`LMDP.log_Lambda_data` computes it."""
+    with np.errstate(divide="ignore"):
+        return np.log(data)
 
 
 def _spectral_radius(M: sp.spmatrix) -> float:

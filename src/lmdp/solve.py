@@ -295,13 +295,13 @@ class _Raw:
 
 def _lower_bound(model: LMDP) -> np.ndarray | None:
     """One log-domain Gauss-Seidel sweep in hop order: a lower bound of log z_N (None if unbounded)."""
-    s = model.log_system
+    logb = model.log_rhs(1.0)
     order = model.valued_order
     pptr, pind, plog, logdiag = model.ordered_system
     u = np.full(order.size, -np.inf)
-    if not _kernels.log_sweep(pptr, pind, plog, logdiag, s.logb[order], u):
+    if not _kernels.log_sweep(pptr, pind, plog, logdiag, logb[order], u):
         return None
-    out = np.full(s.logb.size, -np.inf)
+    out = np.full(logb.size, -np.inf)
     out[order] = u
     return out
 
@@ -393,8 +393,8 @@ def _krylov(model: LMDP, *, tol, max_iter, callback, **_) -> _Raw:
 
 def _stable(model: LMDP, *, tol, max_iter, callback, every: int = 10, first: int | None = None,
             u0: np.ndarray | None = None, workers: int | None = None, **_) -> _Raw:
-    s = model.log_system
-    res = solve_positive_system(s.indptr, s.indices, s.logdata, s.logb, tol=tol, max_iter=max_iter,
+    # the system in sweep order only (the model keeps it): not the log system over N as well
+    res = solve_positive_system(None, None, None, model.log_rhs(1.0), tol=tol, max_iter=max_iter,
                                 callback=callback, order=model.valued_order, every=every, first=first, x0=u0,
                                 permuted=model.ordered_system, workers=workers, blocks=model.sweep_blocks)
     return _Raw(res.log_x, res.converged, res.n_iter, res.trace)
@@ -507,7 +507,7 @@ def _direct_worthwhile(model: LMDP) -> bool:
     """Whether ``auto`` tries ``direct`` first: weak rewards (a diffusive walk), a small system and
     no terminal ``z`` or coefficient out of the double range (underflow of ``z_N`` shows in the
     residual check)."""
-    m = model.log_system.logb.size
+    m = model.N.size
     if m == 0 or m > AUTO_DIRECT_LIMIT or _log_growth(model) <= np.log(AUTO_GROWTH):
         return False
     return _z_in_range(model)
@@ -698,7 +698,14 @@ def _residual(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) ->
     the valued states; the largest part of a residual beyond the rounding of ``log z`` itself,
     ``max_i (|u_i - G_i| - ROUNDING |u_i|)`` (what ``converged`` judges: a residual of a few
     ulps of a value near 1e10 is 2e-6, and no method can do better); and the valued states whose
-    ``u`` is not finite (both residuals ``inf`` then)."""
+    ``u`` is not finite (both residuals ``inf`` then).
+
+    In the first-exit form (``gamma = 1``, ``valued`` the states of ``model.valued_order``) with
+    the system in sweep order already built, the residual is computed on that system
+    (:func:`lmdp._kernels.ordered_bellman_rows`, bit for bit the same), so that a ``stable``
+    solve never needs the log system over N as well."""
+    if gamma == 1.0 and "ordered_system" in model.__dict__:
+        return _ordered_residual(model, u_N)
     s = model.log_system
     G = np.empty(u_N.size)
     logb, u = model.log_rhs(gamma), np.where(valued, u_N, -np.inf)
@@ -712,6 +719,27 @@ def _residual(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) ->
         return 0.0, 0.0, 0
     d = np.abs(u_N[valued] - G[valued])
     return float(np.max(d)), float(np.max(d - ROUNDING * np.abs(u_N[valued]), initial=0.0)), 0
+
+
+def _ordered_residual(model: LMDP, u_N: np.ndarray) -> tuple[float, float, int]:
+    """:func:`_residual` of the first-exit form on :attr:`LMDP.ordered_system` (the valued states only)."""
+    order = model.valued_order
+    pptr, pind, plog, logdiag = model.ordered_system
+    u = u_N[order]
+    lost = int(np.count_nonzero(~np.isfinite(u)))
+    if lost:
+        return float("inf"), float("inf"), lost
+    if not order.size:
+        return 0.0, 0.0, 0
+    lb = model.log_rhs(1.0)[order]
+    G = np.empty(order.size)
+    parts = _threads.row_parts(order.size)
+    _threads.each(lambda p: _kernels.ordered_bellman_rows(pptr, pind, plog, logdiag, lb, u, order, G, p[0], p[1]),
+                  list(zip(parts[:-1].tolist(), parts[1:].tolist())))
+    d = np.abs(np.subtract(u, G, out=G), out=G)  # in place: a 10^7-state model's arrays are 80 MB each
+    worst = float(np.max(d))
+    d -= np.multiply(np.abs(u, out=lb), ROUNDING, out=lb)
+    return worst, float(np.max(d, initial=0.0)), 0
 
 
 def _beyond_rounding(model: LMDP, u_N: np.ndarray, valued: np.ndarray, gamma: float) -> float:

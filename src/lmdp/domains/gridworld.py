@@ -727,27 +727,26 @@ class GridWorld:
         >>> m.n_states, m.T.tolist()
         (9, [4, 8])
         """
+        from .._kernels import grid_passive
+
         codes = self._map.cells.view("<u4")
-        terminal = (codes == ord(HOLE)) | (codes == ord(GOAL))
-        free = (codes != ord(OBSTACLE)) & ~terminal
-        nb = self._neighbours()
-        weight = ((nb >= 0) & free[:, :, None]).astype(np.float64)
-        n_moves = weight.sum(axis=2) - free  # the "self" column counted each free cell once
-        # stay: absorbing terminals, forced where no move is admissible (obstacles: never gathered)
-        weight[:, :, 2] = np.where(terminal | (n_moves == 0), 1.0, self._stay_weight)
         cells = self._cell_index
-        W = weight.reshape(-1, 5)[cells]  # (n_states, 5)
-        cols = nb.reshape(-1, 5)[cells]
-        keep = W > 0
-        indptr = np.zeros(cells.size + 1, dtype=np.int64)
-        np.cumsum(keep.sum(axis=1), out=indptr[1:])
-        data = (W / W.sum(axis=1, keepdims=True))[keep]
-        P = sp.csr_matrix((data, cols[keep], indptr), shape=(cells.size, cells.size))
-        rewards = np.full(codes.size, self._step_reward)
-        flat = codes.ravel()
-        rewards[flat == ord(GOAL)] = self._goal_reward
-        rewards[flat == ord(HOLE)] = self._hole_reward
-        return LMDP(P, rewards[cells], terminal.ravel()[cells], temperature=self._temperature)
+        n = cells.size
+        # the CSR arrays in one compiled pass over the cells, 32-bit indices where they fit
+        # (at most 5 entries a row): no (h, w, 5) temporaries, no copy in scipy's constructor
+        itype = np.int32 if 5 * n < 2**31 else np.int64
+        indptr, indices, data = grid_passive(self._state_index, (codes == ord(HOLE)) | (codes == ord(GOAL)),
+                                             self._stay_weight, itype)
+        P = sp.csr_matrix((data, indices, indptr), shape=(n, n))
+        P.has_canonical_format = True  # sorted (up, left, stay, right, down), no duplicates, no zeros
+        flat = codes.ravel()[cells]
+        goal, hole = flat == ord(GOAL), flat == ord(HOLE)
+        rewards = np.full(n, self._step_reward)
+        rewards[goal] = self._goal_reward
+        rewards[hole] = self._hole_reward
+        # right by construction: rows sum to one, terminals absorbing, rewards checked numbers
+        # (LMDP._trusted skips those passes; tests/domains/test_gridworld_build.py compares)
+        return LMDP._trusted(P, rewards, goal | hole, temperature=self._temperature)
 
     def _neighbours(self) -> np.ndarray:
         """State index (or -1) of each cell's neighbours in CSR column order: up, left, self, right, down."""
