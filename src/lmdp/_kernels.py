@@ -719,9 +719,35 @@ def bellman_rows(pptr, pind, pdata, r, A, V, gamma, lo, hi):
 
 # ---------------------------------------------------------------- systems built from P itself (no copies)
 @njit(cache=True, nogil=True)
-def grid_passive(state_index, terminal, stay_weight, itype):
-    """The passive dynamics of a grid world as CSR arrays ``(indptr, indices, data)`` of index
-    dtype ``itype``, in one pass over the cells (:meth:`lmdp.GridWorld.to_lmdp`).
+def grid_entries(state_index, terminal, stay_weight):
+    """The number of entries of :func:`grid_passive`'s arrays, to allocate them."""
+    h, w = state_index.shape
+    nnz = 0
+    for r in range(h):
+        for c in range(w):
+            if state_index[r, c] < 0:
+                continue
+            if terminal[r, c]:
+                nnz += 1
+                continue
+            moves = 0
+            if r > 0 and state_index[r - 1, c] >= 0:
+                moves += 1
+            if c > 0 and state_index[r, c - 1] >= 0:
+                moves += 1
+            if c + 1 < w and state_index[r, c + 1] >= 0:
+                moves += 1
+            if r + 1 < h and state_index[r + 1, c] >= 0:
+                moves += 1
+            nnz += moves + (1 if moves == 0 or stay_weight > 0.0 else 0)
+    return nnz
+
+
+@njit(cache=True, nogil=True)
+def grid_passive(state_index, terminal, stay_weight, indptr, indices, data):
+    """The passive dynamics of a grid world written into CSR arrays ``(indptr, indices, data)``
+    (sized by :func:`grid_entries`; the caller allocates them, as numpy arrays of the index
+    dtype it wants) in one pass over the cells (:meth:`lmdp.GridWorld.to_lmdp`).
 
     ``state_index`` is the ``(h, w)`` state of each cell (-1: obstacle), numbered row-major;
     ``terminal`` the ``(h, w)`` mask of holes and goals. A terminal row is its own state with
@@ -731,62 +757,57 @@ def grid_passive(state_index, terminal, stay_weight, itype):
     the order of the state indices), entries of weight 0 left out.
     """
     h, w = state_index.shape
-    n = 0
-    for r in range(h):
+    indptr[0] = 0
+    t = 0
+    for r in range(h):  # states are numbered row-major: row i is written after row i - 1
         for c in range(w):
-            if state_index[r, c] >= 0:
-                n += 1
-    indptr = np.zeros(n + 1, itype)
-    nb = np.empty(5, np.int64)
-    wt = np.empty(5)
-    # row lengths, then the rows
-    for sweep in range(2):
-        if sweep == 1:
-            for i in range(n):
-                indptr[i + 1] += indptr[i]
-            nnz = indptr[n]
-            indices = np.empty(nnz, itype)
-            data = np.empty(nnz)
-        for r in range(h):
-            for c in range(w):
-                i = state_index[r, c]
-                if i < 0:
-                    continue
-                if terminal[r, c]:
-                    k = 1
-                    if sweep == 1:
-                        at = indptr[i]
-                        indices[at] = i
-                        data[at] = 1.0
-                    else:
-                        indptr[i + 1] = k
-                    continue
-                nb[0] = state_index[r - 1, c] if r > 0 else -1
-                nb[1] = state_index[r, c - 1] if c > 0 else -1
-                nb[2] = i
-                nb[3] = state_index[r, c + 1] if c + 1 < w else -1
-                nb[4] = state_index[r + 1, c] if r + 1 < h else -1
-                moves = 0
-                for d in (0, 1, 3, 4):
-                    wt[d] = 1.0 if nb[d] >= 0 else 0.0
-                    moves += nb[d] >= 0
-                wt[2] = stay_weight if moves > 0 else 1.0
-                k = 0
-                s = 0.0
-                for d in range(5):
-                    if wt[d] > 0.0:
-                        k += 1
-                        s += wt[d]
-                if sweep == 0:
-                    indptr[i + 1] = k
-                    continue
-                at = indptr[i]
-                for d in range(5):
-                    if wt[d] > 0.0:
-                        indices[at] = nb[d]
-                        data[at] = wt[d] / s
-                        at += 1
-    return indptr, indices, data
+            i = state_index[r, c]
+            if i < 0:
+                continue
+            if terminal[r, c]:
+                indices[t] = i
+                data[t] = 1.0
+                t += 1
+                indptr[i + 1] = t
+                continue
+            up = state_index[r - 1, c] if r > 0 else -1
+            left = state_index[r, c - 1] if c > 0 else -1
+            right = state_index[r, c + 1] if c + 1 < w else -1
+            down = state_index[r + 1, c] if r + 1 < h else -1
+            stay = stay_weight if (up >= 0 or left >= 0 or right >= 0 or down >= 0) else 1.0
+            s = 0.0
+            if up >= 0:
+                s += 1.0
+            if left >= 0:
+                s += 1.0
+            if stay > 0.0:
+                s += stay
+            if right >= 0:
+                s += 1.0
+            if down >= 0:
+                s += 1.0
+            one = 1.0 / s
+            if up >= 0:
+                indices[t] = up
+                data[t] = one
+                t += 1
+            if left >= 0:
+                indices[t] = left
+                data[t] = one
+                t += 1
+            if stay > 0.0:
+                indices[t] = i
+                data[t] = stay / s
+                t += 1
+            if right >= 0:
+                indices[t] = right
+                data[t] = one
+                t += 1
+            if down >= 0:
+                indices[t] = down
+                data[t] = one
+                t += 1
+            indptr[i + 1] = t
 
 
 @njit(cache=True, nogil=True)

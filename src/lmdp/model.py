@@ -275,7 +275,7 @@ class LMDP:
         r_max = float(np.max(self.rewards, where=~self.terminal, initial=-np.inf))
         longest = int(np.max(np.diff(self.P.indptr), initial=1))
         tol = max(1e-9, 8.0 * longest * float(np.finfo(np.float64).eps))
-        return bool(np.exp(r_max / self.temperature) * (1.0 + 2.0 * tol) <= 1.0 - 1e-9)
+        return bool(r_max / self.temperature <= np.log1p(-1e-9) - np.log1p(2.0 * tol))  # log q_max, no overflow
 
     @cached_property
     def _has_positive_rewards(self) -> bool:

@@ -66,7 +66,7 @@ GRIDS = [
 @pytest.mark.parametrize("make", GRIDS)
 @pytest.mark.parametrize("params", [{}, {"stay_weight": 0.0}, {"stay_weight": 0.1}, {"stay_weight": 3.7},
                                     {"stay_weight": 1e-3, "temperature": 2.5, "step_reward": -0.3},
-                                    {"hole_reward": -5.0, "goal_reward": 0.0}])
+                                    {"hole_reward": -5.0, "goal_reward": 0.0}, {"stay_weight": 1e308}, {"stay_weight": 1e-320}])
 def test_compiled_trusted_build_equals_the_checked_numpy_build(make, params):
     g = make()
     grid = GridWorld(g.map, **params)

@@ -727,16 +727,19 @@ class GridWorld:
         >>> m.n_states, m.T.tolist()
         (9, [4, 8])
         """
-        from .._kernels import grid_passive
+        from .._kernels import grid_entries, grid_passive
 
         codes = self._map.cells.view("<u4")
         cells = self._cell_index
         n = cells.size
         # the CSR arrays in one compiled pass over the cells, 32-bit indices where they fit
         # (at most 5 entries a row): no (h, w, 5) temporaries, no copy in scipy's constructor
+        # (allocated here: numpy asks the kernel for huge pages, a third of the time at 10^6 cells)
         itype = np.int32 if 5 * n < 2**31 else np.int64
-        indptr, indices, data = grid_passive(self._state_index, (codes == ord(HOLE)) | (codes == ord(GOAL)),
-                                             self._stay_weight, itype)
+        terminal = (codes == ord(HOLE)) | (codes == ord(GOAL))
+        nnz = grid_entries(self._state_index, terminal, self._stay_weight)
+        indptr, indices, data = np.empty(n + 1, itype), np.empty(nnz, itype), np.empty(nnz)
+        grid_passive(self._state_index, terminal, self._stay_weight, indptr, indices, data)
         P = sp.csr_matrix((data, indices, indptr), shape=(n, n))
         P.has_canonical_format = True  # sorted (up, left, stay, right, down), no duplicates, no zeros
         flat = codes.ravel()[cells]
