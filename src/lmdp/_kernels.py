@@ -811,49 +811,30 @@ def grid_passive(state_index, terminal, stay_weight, indptr, indices, data):
 
 
 @njit(cache=True, nogil=True)
-def _positions_in_N(terminal):
-    """``pos[i]``: the index of state ``i`` among the non-terminal states (-1 for a terminal one)."""
-    pos = np.empty(terminal.size, np.int64)
-    k = 0
-    for i in range(terminal.size):
-        if terminal[i]:
-            pos[i] = -1
-        else:
-            pos[i] = k
-            k += 1
-    return pos
-
-
-@njit(cache=True, nogil=True)
 def terminal_edge_entries(indptr, indices, terminal):
-    """``(rows, cols, entries)`` of the stored entries of ``P`` from a non-terminal state into a
-    terminal one, in CSR order: row in N, column in T, position in ``P.data``."""
+    """``(rows, entries)`` of the stored entries of ``P`` from a non-terminal state into a
+    terminal one, in CSR order: the row's index in N and the entry's position in ``P.data``."""
     n = indptr.size - 1
-    pos = _positions_in_N(terminal)
-    tpos = np.empty(n, np.int64)
-    k = 0
-    for i in range(n):
-        tpos[i] = k if terminal[i] else -1
-        k += terminal[i]
     count = 0
     for i in range(n):
         if not terminal[i]:
             for e in range(indptr[i], indptr[i + 1]):
-                count += terminal[indices[e]]
+                if terminal[indices[e]]:
+                    count += 1
     rows = np.empty(count, np.int64)
-    cols = np.empty(count, np.int64)
     entries = np.empty(count, np.int64)
     t = 0
+    k = 0  # i's index in N
     for i in range(n):
-        if not terminal[i]:
-            for e in range(indptr[i], indptr[i + 1]):
-                j = indices[e]
-                if terminal[j]:
-                    rows[t] = pos[i]
-                    cols[t] = tpos[j]
-                    entries[t] = e
-                    t += 1
-    return rows, cols, entries
+        if terminal[i]:
+            continue
+        for e in range(indptr[i], indptr[i + 1]):
+            if terminal[indices[e]]:
+                rows[t] = k
+                entries[t] = e
+                t += 1
+        k += 1
+    return rows, entries
 
 
 @njit(cache=True, nogil=True)
@@ -863,9 +844,10 @@ def nn_transpose(indptr, indices, u, terminal):
     structure of :attr:`lmdp.LMDP.log_system` without transition rewards, transposed
     (:func:`transpose_as`; ``tind`` of ``indices``' dtype), read from ``P`` itself."""
     n = indptr.size - 1
-    pos = _positions_in_N(terminal)
+    pos = np.empty(n, np.int64)  # index in N
     m = 0
     for i in range(n):
+        pos[i] = -1 if terminal[i] else m
         m += not terminal[i]
     tptr = np.zeros(m + 1, np.int64)
     for i in range(n):
@@ -878,60 +860,64 @@ def nn_transpose(indptr, indices, u, terminal):
     for j in range(m):
         tptr[j + 1] += tptr[j]
     tind = np.empty(tptr[m], indices.dtype)
-    fill = tptr[:-1].copy()
-    for i in range(n):
+    for i in range(n):  # tptr[j] is where column j's next entry goes, then column j + 1's start
         if terminal[i] or u[i] == _NEG_INF:
             continue
         for e in range(indptr[i], indptr[i + 1]):
             j = indices[e]
             if not terminal[j]:
-                tind[fill[pos[j]]] = pos[i]
-                fill[pos[j]] += 1
+                tind[tptr[pos[j]]] = pos[i]
+                tptr[pos[j]] += 1
+    for j in range(m, 0, -1):  # back to column starts
+        tptr[j] = tptr[j - 1]
+    tptr[0] = 0
     return tptr, tind
 
 
 @njit(cache=True, nogil=True)
-def ordered_from_P(indptr, indices, logw, u, terminal, N, order, itype):
-    """:func:`permute_system` of :attr:`lmdp.LMDP.log_system` in ``order`` (indices into N),
-    read from ``P`` itself without building the log system: the coefficient of an edge is
-    ``u_i + logw_e`` (``log(q_i Lambda_ij)``), edges into terminal states and those of
-    coefficient ``-inf`` are left out, as :attr:`~lmdp.LMDP.log_system` leaves them. Index
-    arrays of dtype ``itype``."""
-    n = indptr.size - 1
-    pos = _positions_in_N(terminal)
-    m = order.size
-    loc = np.full(N.size, -1, np.int64)
-    for k in range(m):
-        loc[order[k]] = k
-    pptr = np.zeros(m + 1, itype)
-    for a in range(m):
-        i = N[order[a]]
+def ordered_lengths(indptr, indices, logw, u, loc, pptr):
+    """Row lengths of :func:`ordered_fill`'s system into ``pptr[1:]`` (the caller allocates it
+    zeroed and sums it), in one pass over ``P`` in its own row order."""
+    for i in range(indptr.size - 1):
+        k = loc[i]
+        if k < 0:
+            continue
         c = 0
         for e in range(indptr[i], indptr[i + 1]):
             j = indices[e]
-            if j != i and not terminal[j] and loc[pos[j]] >= 0 and u[i] + logw[e] > _NEG_INF:
+            if j != i and loc[j] >= 0 and u[i] + logw[e] > _NEG_INF:
                 c += 1
-        pptr[a + 1] = pptr[a] + c
-    pind = np.empty(pptr[m], itype)
-    plog = np.empty(pptr[m])
-    logdiag = np.full(m, _NEG_INF)
-    for a in range(m):
-        i = N[order[a]]
-        t = pptr[a]
+        pptr[k + 1] = c
+
+
+@njit(cache=True, nogil=True)
+def ordered_fill(indptr, indices, logw, u, loc, pptr, pind, plog, logdiag):
+    """:func:`permute_system` of :attr:`lmdp.LMDP.log_system` in sweep order, read from ``P``
+    itself without building the log system, into arrays the caller allocates (``pptr`` from
+    :func:`ordered_lengths`, ``logdiag`` filled with ``-inf``).
+
+    ``loc[i]`` is state ``i``'s row in sweep order (-1 for a terminal state or one without a
+    value); the coefficient of an entry is ``u_i + logw_e`` (``log(q_i Lambda_ij)``), and
+    entries into terminal states or of coefficient ``-inf`` are left out, as the log system
+    leaves them. One pass over ``P`` in its own row order (each row written at its place in
+    sweep order), entries in ``P``'s column order: the arrays of :func:`permute_system`.
+    """
+    for i in range(indptr.size - 1):
+        k = loc[i]
+        if k < 0:
+            continue
+        t = pptr[k]
         for e in range(indptr[i], indptr[i + 1]):
-            j = indices[e]
-            if terminal[j]:
-                continue
             v = u[i] + logw[e]
             if v == _NEG_INF:
                 continue
+            j = indices[e]
             if j == i:
-                logdiag[a] = v
-            elif loc[pos[j]] >= 0:
-                pind[t] = loc[pos[j]]
+                logdiag[k] = v
+            elif loc[j] >= 0:
+                pind[t] = loc[j]
                 plog[t] = v
                 t += 1
-    return pptr, pind, plog, logdiag
 
 
 @njit(cache=True, nogil=True)

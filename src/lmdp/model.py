@@ -367,7 +367,8 @@ class LMDP:
         from ._kernels import terminal_edge_entries
 
         P = self.P
-        rows, cols, at = terminal_edge_entries(P.indptr, P.indices, self.terminal)
+        rows, at = terminal_edge_entries(P.indptr, P.indices, self.terminal)
+        cols = np.searchsorted(self.T, P.indices[at]).astype(np.int64)
         logw = self.log_Lambda_data[at] if self.transition_rewards is not None else _log(P.data[at])
         return TerminalEdges(rows, cols, self.rewards[self.N[rows]] / self.temperature + logw)
 
@@ -433,10 +434,10 @@ class LMDP:
         of ``stable`` and ``newton``'s lower bound reads (:func:`lmdp._kernels.permute_system`).
 
         Without transition rewards, and unless :attr:`log_system` is already built, it is read
-        from ``P`` itself (:func:`lmdp._kernels.ordered_from_P`, the same arrays): a first-exit
+        from ``P`` itself (:func:`lmdp._kernels.ordered_fill`, the same arrays): a first-exit
         ``stable`` solve then never holds the log system and its ordered copy side by side.
         """
-        from ._kernels import ordered_from_P, permute_system
+        from ._kernels import ordered_fill, ordered_lengths, permute_system
 
         if "log_system" in self.__dict__ or self.transition_rewards is not None:
             s = self.log_system
@@ -445,9 +446,19 @@ class LMDP:
                 pptr, pind = pptr.astype(np.uint32), pind.astype(np.uint32)
             return pptr, pind, plog, logdiag
         P = self.P
+        order = self.valued_order
+        m = order.size
+        loc = np.full(self.n_states, -1, dtype=np.int64)  # each state's row in sweep order
+        loc[self.N[order]] = np.arange(m)
+        logw, u = _log(P.data), self.rewards / self.temperature
         itype = np.uint32 if P.nnz < 2**32 - 1 else np.int64  # at most P's entries
-        return ordered_from_P(P.indptr, P.indices, _log(P.data), self.rewards / self.temperature, self.terminal,
-                              self.N, self.valued_order, itype)
+        pptr = np.zeros(m + 1, dtype=itype)
+        ordered_lengths(P.indptr, P.indices, logw, u, loc, pptr)
+        np.cumsum(pptr, out=pptr)
+        # allocated here, not in the kernel: numpy asks for huge pages (fewer page faults)
+        pind, plog, logdiag = np.empty(int(pptr[-1]), dtype=itype), np.empty(int(pptr[-1])), np.full(m, -np.inf)
+        ordered_fill(P.indptr, P.indices, logw, u, loc, pptr, pind, plog, logdiag)
+        return pptr, pind, plog, logdiag
 
     @cached_property
     def sweep_blocks(self) -> "tuple[np.ndarray, np.ndarray] | bool":
