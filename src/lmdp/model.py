@@ -152,11 +152,18 @@ class LMDP:
         return t
 
     def _check_scale(self) -> None:
-        """Reject rewards that overflow, or are lost to underflow, once divided by the temperature."""
+        """Reject rewards that overflow, or are lost to underflow, once divided by the temperature.
+
+        Both depend on the largest finite ``|r|`` only (division is monotone), found in one pass;
+        the states that overflow are looked for only when the largest one does.
+        """
+        r = self.rewards
+        r_max = float(np.max(np.abs(r), where=np.isfinite(r), initial=0.0))
         with np.errstate(over="ignore"):
-            scaled = self.rewards / self.temperature
-        bad = np.flatnonzero(np.isfinite(self.rewards) & ~np.isfinite(scaled))
-        if bad.size:
+            overflows = not np.isfinite(r_max / self.temperature)
+        if overflows:
+            with np.errstate(over="ignore"):
+                bad = np.flatnonzero(np.isfinite(r) & ~np.isfinite(r / self.temperature))
             raise ValueError(
                 f"rewards / temperature overflows in {bad.size} states (temperature {self.temperature:g}), first: "
                 f"{_first(bad)}; use a larger temperature"
@@ -164,8 +171,6 @@ class LMDP:
         # The largest reward of ordinary size (not itself near the underflow range) must stay a
         # normal double once divided by the temperature: else the rewards are lost to rounding.
         small = np.finfo(np.float64).tiny
-        fin_r = np.abs(self.rewards[np.isfinite(self.rewards)])
-        r_max = float(fin_r.max(initial=0.0))
         if r_max >= small * 2.0**52 and r_max / self.temperature < small:
             raise ValueError(
                 f"temperature {self.temperature:g} is too large for these rewards: the largest, {r_max:g}, divided "
