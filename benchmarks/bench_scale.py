@@ -1,14 +1,17 @@
 """10^6 and 10^7 states: ``lmdp.solve`` of open grids, each size in a fresh process (issue 14, target 4).
 
-For each size (an open ``side x side`` grid, goal in a corner): ``to_lmdp`` seconds and the same in
-SpMVs of ``P`` (one ``P @ x`` timed in the same process), ``lmdp.solve`` seconds (median of
-``--repeat``), sweeps, method, whether V is finite everywhere and the process's peak RSS. Then the
-ratio of the largest size's solve to the smallest's, against the ratio of their states.
+For each size (an open ``side x side`` grid, goal in a corner): ``to_lmdp`` seconds (median of
+``--builds`` builds, the first, on fresh memory, included; each model is dropped before the next
+is built) and the same in SpMVs of ``P`` (the median of 5 ``P @ x`` timed in the same process,
+after the builds), ``lmdp.solve`` seconds (median of ``--repeat``), sweeps, method, whether V is
+finite everywhere and the process's peak RSS (the builds hold one model at a time, so they do not
+raise it). Then the ratio of the largest size's solve to the smallest's, against the ratio of
+their states.
 
 Targets: the 10^7 solve within 12x the 10^6 one, peak RSS <= 3 GB at 10^7, ``to_lmdp`` of the 10^6
 grid within 25 SpMVs of ``P``.
 
-Run: ``.venv/bin/python benchmarks/bench_scale.py [--sides 1000,3162] [--repeat 1]``
+Run: ``.venv/bin/python benchmarks/bench_scale.py [--sides 1000,3162] [--repeat 1] [--builds 3]``
 """
 
 from __future__ import annotations
@@ -26,14 +29,17 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import peak_rss_mib, run_child  # noqa: E402
 
 
-def child(side: int, repeat: int) -> None:
+def child(side: int, repeat: int, builds: int) -> None:
     import lmdp
 
     grid = lmdp.GridWorld.open(side, side, goal=(0, 0))
     lmdp.solve(lmdp.GridWorld.open(20, 20, goal=(0, 0)).to_lmdp())  # kernels loaded
-    t = time.perf_counter()
-    model = grid.to_lmdp()
-    t_build = time.perf_counter() - t
+    build, model = [], None
+    for _ in range(builds):
+        model = None  # one model at a time
+        t = time.perf_counter()
+        model = grid.to_lmdp()
+        build.append(time.perf_counter() - t)
     x = np.ones(model.n_states)
     spmv = []
     for _ in range(5):
@@ -46,7 +52,8 @@ def child(side: int, repeat: int) -> None:
         t = time.perf_counter()
         sol = lmdp.solve(m)
         times.append(time.perf_counter() - t)
-    print(json.dumps({"states": model.n_states, "build": t_build, "spmv": statistics.median(spmv),
+    print(json.dumps({"states": model.n_states, "build": statistics.median(build), "builds": build,
+                      "spmv": statistics.median(spmv),
                       "solve": statistics.median(times), "sweeps": sol.n_iter, "method": sol.method,
                       "converged": bool(sol.converged), "finite": bool(np.all(np.isfinite(sol.V))),
                       "peak_mib": peak_rss_mib()}))
@@ -56,18 +63,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sides", default="1000,3162")
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--builds", type=int, default=3, help="to_lmdp calls timed per size (median)")
     ap.add_argument("--child", type=int)
     a = ap.parse_args()
     if a.child:
-        child(a.child, a.repeat)
+        child(a.child, a.repeat, a.builds)
         return
-    rows = [run_child(__file__, "--child", side, "--repeat", str(a.repeat)) for side in a.sides.split(",")]
+    rows = [run_child(__file__, "--child", side, "--repeat", str(a.repeat), "--builds", str(a.builds))
+            for side in a.sides.split(",")]
     print(f"# open grids, goal in a corner; each size in a fresh process; load average {os.getloadavg()[0]:.2f}")
-    print(f"{'states':>12}{'to_lmdp s':>11}{'= SpMVs':>9}{'solve s':>9}{'sweeps':>8}  {'method':<10}{'V finite':>9}"
-          f"{'peak MiB':>10}")
+    print(f"{'states':>12}{'to_lmdp s':>11}{'= SpMVs':>9}{'1st s':>7}{'solve s':>9}{'sweeps':>8}  {'method':<10}"
+          f"{'V finite':>9}{'peak MiB':>10}")
     for r in rows:
-        print(f"{r['states']:>12,}{r['build']:>11.2f}{r['build'] / r['spmv']:>9.0f}{r['solve']:>9.2f}{r['sweeps']:>8}  "
-              f"{r['method']:<10}{str(r['finite'] and r['converged']):>9}{r['peak_mib']:>10.0f}")
+        print(f"{r['states']:>12,}{r['build']:>11.2f}{r['build'] / r['spmv']:>9.0f}{r['builds'][0]:>7.2f}"
+              f"{r['solve']:>9.2f}{r['sweeps']:>8}  {r['method']:<10}{str(r['finite'] and r['converged']):>9}"
+              f"{r['peak_mib']:>10.0f}")
     if len(rows) >= 2:
         lo, hi = rows[0], rows[-1]
         ratio = hi["solve"] / lo["solve"]
@@ -75,7 +85,8 @@ def main() -> None:
               f"{hi['states'] / lo['states']:.1f}x the states; target <= 12x: {'OK' if ratio <= 12 else 'MISSED'}; "
               f"peak RSS {hi['peak_mib']:.0f} MiB, target <= 3072: {'OK' if hi['peak_mib'] <= 3072 else 'MISSED'}")
     spmvs = rows[0]["build"] / rows[0]["spmv"]
-    print(f"to_lmdp of {rows[0]['states']:,} states: {spmvs:.0f} SpMVs of P; target <= 25: "
+    print(f"to_lmdp of {rows[0]['states']:,} states: {spmvs:.0f} SpMVs of P (median of {a.builds} builds; the "
+          f"first, on fresh memory: {rows[0]['builds'][0] / rows[0]['spmv']:.0f}); target <= 25: "
           f"{'OK' if spmvs <= 25 else 'MISSED'}")
 
 
