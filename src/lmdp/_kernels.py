@@ -743,6 +743,17 @@ def grid_entries(state_index, terminal, stay_weight):
     return nnz
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _grid_entry(indices, data, t, j, weight, total):
+    """Entry ``t`` of a grid row: column ``j``, probability ``weight / total``, if ``weight > 0``;
+    returns the next entry's position."""
+    if weight > 0.0:
+        indices[t] = j
+        data[t] = weight / total
+        return t + 1
+    return t
+
+
 @njit(cache=True, nogil=True)
 def grid_passive(state_index, terminal, stay_weight, indptr, indices, data):
     """The passive dynamics of a grid world written into CSR arrays ``(indptr, indices, data)``
@@ -774,39 +785,15 @@ def grid_passive(state_index, terminal, stay_weight, indptr, indices, data):
             left = state_index[r, c - 1] if c > 0 else -1
             right = state_index[r, c + 1] if c + 1 < w else -1
             down = state_index[r + 1, c] if r + 1 < h else -1
-            stay = stay_weight if (up >= 0 or left >= 0 or right >= 0 or down >= 0) else 1.0
-            s = 0.0
-            if up >= 0:
-                s += 1.0
-            if left >= 0:
-                s += 1.0
-            if stay > 0.0:
-                s += stay
-            if right >= 0:
-                s += 1.0
-            if down >= 0:
-                s += 1.0
-            one = 1.0 / s
-            if up >= 0:
-                indices[t] = up
-                data[t] = one
-                t += 1
-            if left >= 0:
-                indices[t] = left
-                data[t] = one
-                t += 1
-            if stay > 0.0:
-                indices[t] = i
-                data[t] = stay / s
-                t += 1
-            if right >= 0:
-                indices[t] = right
-                data[t] = one
-                t += 1
-            if down >= 0:
-                indices[t] = down
-                data[t] = one
-                t += 1
+            wu, wl = (1.0 if up >= 0 else 0.0), (1.0 if left >= 0 else 0.0)
+            wr, wd = (1.0 if right >= 0 else 0.0), (1.0 if down >= 0 else 0.0)
+            stay = stay_weight if wu + wl + wr + wd > 0.0 else 1.0
+            s = wu + wl + stay + wr + wd  # in column order, as numpy sums a row of the five weights
+            t = _grid_entry(indices, data, t, up, wu, s)
+            t = _grid_entry(indices, data, t, left, wl, s)
+            t = _grid_entry(indices, data, t, i, stay, s)
+            t = _grid_entry(indices, data, t, right, wr, s)
+            t = _grid_entry(indices, data, t, down, wd, s)
             indptr[i + 1] = t
 
 

@@ -25,14 +25,7 @@ def numpy_build(grid: GridWorld) -> LMDP:
     codes = grid.cells.view("<u4")
     terminal = (codes == ord(HOLE)) | (codes == ord(GOAL))
     free = (codes != ord(OBSTACLE)) & ~terminal
-    idx = np.where(codes != ord(OBSTACLE), np.cumsum(codes != ord(OBSTACLE)).reshape(codes.shape) - 1, -1)
-    h, w = idx.shape
-    nb = np.full((h, w, 5), -1, dtype=np.int64)
-    nb[1:, :, 0] = idx[:-1, :]
-    nb[:, 1:, 1] = idx[:, :-1]
-    nb[:, :, 2] = idx
-    nb[:, :-1, 3] = idx[:, 1:]
-    nb[:-1, :, 4] = idx[1:, :]
+    nb = grid._neighbours()  # (h, w, 5) state of each cell's neighbours: up, left, self, right, down
     weight = ((nb >= 0) & free[:, :, None]).astype(np.float64)
     n_moves = weight.sum(axis=2) - free
     weight[:, :, 2] = np.where(terminal | (n_moves == 0), 1.0, grid.stay_weight)
