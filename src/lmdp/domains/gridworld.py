@@ -734,7 +734,8 @@ class GridWorld:
         n = cells.size
         # the CSR arrays in one compiled pass over the cells, 32-bit indices where they fit
         # (at most 5 entries a row): no (h, w, 5) temporaries, no copy in scipy's constructor
-        # (allocated here: numpy asks the kernel for huge pages, a third of the time at 10^6 cells)
+        # (allocated here: numpy asks for huge pages; the kernel's own allocation faulted in 4 KiB pages,
+        # 2-3x the time of the pass at 10^6 cells)
         itype = np.int32 if 5 * n < 2**31 else np.int64
         terminal = (codes == ord(HOLE)) | (codes == ord(GOAL))
         nnz = grid_entries(self._state_index, terminal, self._stay_weight)
