@@ -2,8 +2,8 @@
 
 For each size (an open ``side x side`` grid, goal in a corner): ``to_lmdp`` seconds (median of
 ``--builds`` builds, the first, on fresh memory, included; each model is dropped before the next
-is built) and the same in SpMVs of ``P`` (the median of 5 ``P @ x`` timed in the same process,
-after the builds), ``lmdp.solve`` seconds (median of ``--repeat``), sweeps, method, whether V is
+is built) and the same in SpMVs of ``P`` (the median of 5 ``P @ x`` after each build, in the same
+process; also as a ratio of thread CPU times, which a busy machine disturbs less), ``lmdp.solve`` seconds (median of ``--repeat``), sweeps, method, whether V is
 finite everywhere and the process's peak RSS (the builds hold one model at a time, so they do not
 raise it). Then the ratio of the largest size's solve to the smallest's, against the ratio of
 their states.
@@ -34,18 +34,19 @@ def child(side: int, repeat: int, builds: int) -> None:
 
     grid = lmdp.GridWorld.open(side, side, goal=(0, 0))
     lmdp.solve(lmdp.GridWorld.open(20, 20, goal=(0, 0)).to_lmdp())  # kernels loaded
-    build, model = [], None
-    for _ in range(builds):
+    x = np.ones(grid.n_states)
+    build, spmv, build_cpu, spmv_cpu, model = [], [], [], [], None
+    for _ in range(builds):  # builds and SpMVs interleaved: a change of load hits both
         model = None  # one model at a time
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         model = grid.to_lmdp()
         build.append(time.perf_counter() - t)
-    x = np.ones(model.n_states)
-    spmv = []
-    for _ in range(5):
-        t = time.perf_counter()
-        model.P @ x
-        spmv.append(time.perf_counter() - t)
+        build_cpu.append(time.thread_time() - c)
+        for _ in range(5):
+            t, c = time.perf_counter(), time.thread_time()
+            model.P @ x
+            spmv.append(time.perf_counter() - t)
+            spmv_cpu.append(time.thread_time() - c)
     times, sol = [], None
     for _ in range(repeat):
         m = grid.to_lmdp() if sol is not None else model  # a fresh model each time: nothing cached
@@ -54,6 +55,7 @@ def child(side: int, repeat: int, builds: int) -> None:
         times.append(time.perf_counter() - t)
     print(json.dumps({"states": model.n_states, "build": statistics.median(build), "builds": build,
                       "spmv": statistics.median(spmv),
+                      "cpu_ratio": statistics.median(build_cpu) / statistics.median(spmv_cpu),
                       "solve": statistics.median(times), "sweeps": sol.n_iter, "method": sol.method,
                       "converged": bool(sol.converged), "finite": bool(np.all(np.isfinite(sol.V))),
                       "peak_mib": peak_rss_mib()}))
@@ -86,8 +88,8 @@ def main() -> None:
               f"peak RSS {hi['peak_mib']:.0f} MiB, target <= 3072: {'OK' if hi['peak_mib'] <= 3072 else 'MISSED'}")
     spmvs = rows[0]["build"] / rows[0]["spmv"]
     print(f"to_lmdp of {rows[0]['states']:,} states: {spmvs:.0f} SpMVs of P (median of {a.builds} builds; the "
-          f"first, on fresh memory: {rows[0]['builds'][0] / rows[0]['spmv']:.0f}); target <= 25: "
-          f"{'OK' if spmvs <= 25 else 'MISSED'}")
+          f"first, on fresh memory: {rows[0]['builds'][0] / rows[0]['spmv']:.0f}; in thread CPU time: "
+          f"{rows[0]['cpu_ratio']:.0f}); target <= 25: {'OK' if spmvs <= 25 else 'MISSED'}")
 
 
 if __name__ == "__main__":
