@@ -3,7 +3,7 @@
 For each size (an open ``side x side`` grid, goal in a corner): ``to_lmdp`` seconds (median of
 ``--builds`` builds, the first, on fresh memory, included; each model is dropped before the next
 is built) and the same in SpMVs of ``P`` (the median of 5 ``P @ x`` after each build, in the same
-process; also as a ratio of thread CPU times, which a busy machine disturbs less), ``lmdp.solve`` seconds (median of ``--repeat``), sweeps, method, whether V is
+process; also as a ratio of thread CPU times, which a busy machine disturbs less), ``lmdp.solve`` seconds (median of ``--repeat``; the ratio is printed in process CPU time too), sweeps, method, whether V is
 finite everywhere and the process's peak RSS (the builds hold one model at a time, so they do not
 raise it). Then the ratio of the largest size's solve to the smallest's, against the ratio of
 their states.
@@ -47,16 +47,17 @@ def child(side: int, repeat: int, builds: int) -> None:
             model.P @ x
             spmv.append(time.perf_counter() - t)
             spmv_cpu.append(time.thread_time() - c)
-    times, sol = [], None
+    times, cpu, sol = [], [], None
     for _ in range(repeat):
         m = grid.to_lmdp() if sol is not None else model  # a fresh model each time: nothing cached
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         sol = lmdp.solve(m)
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
     print(json.dumps({"states": model.n_states, "build": statistics.median(build), "builds": build,
                       "spmv": statistics.median(spmv),
                       "cpu_ratio": statistics.median(build_cpu) / statistics.median(spmv_cpu),
-                      "solve": statistics.median(times), "sweeps": sol.n_iter, "method": sol.method,
+                      "solve": statistics.median(times), "solve_cpu": statistics.median(cpu), "sweeps": sol.n_iter, "method": sol.method,
                       "converged": bool(sol.converged), "finite": bool(np.all(np.isfinite(sol.V))),
                       "peak_mib": peak_rss_mib()}))
 
@@ -84,7 +85,8 @@ def main() -> None:
         lo, hi = rows[0], rows[-1]
         ratio = hi["solve"] / lo["solve"]
         print(f"solve, {hi['states']:,} against {lo['states']:,} states: {ratio:.1f}x the time for "
-              f"{hi['states'] / lo['states']:.1f}x the states; target <= 12x: {'OK' if ratio <= 12 else 'MISSED'}; "
+              f"{hi['states'] / lo['states']:.1f}x the states (process CPU time, all threads: "
+              f"{hi['solve_cpu'] / lo['solve_cpu']:.1f}x); target <= 12x: {'OK' if ratio <= 12 else 'MISSED'}; "
               f"peak RSS {hi['peak_mib']:.0f} MiB, target <= 3072: {'OK' if hi['peak_mib'] <= 3072 else 'MISSED'}")
     spmvs = rows[0]["build"] / rows[0]["spmv"]
     print(f"to_lmdp of {rows[0]['states']:,} states: {spmvs:.0f} SpMVs of P (median of {a.builds} builds; the "
