@@ -3,10 +3,11 @@
 For each size (an open ``side x side`` grid, goal in a corner): ``to_lmdp`` seconds (median of
 ``--builds`` builds, the first, on fresh memory, included; each model is dropped before the next
 is built) and the same in SpMVs of ``P`` (the median of 5 ``P @ x`` after each build, in the same
-process; also as a ratio of thread CPU times, which a busy machine disturbs less), ``lmdp.solve`` seconds (median of ``--repeat``; the ratio is printed in process CPU time too), sweeps, method, whether V is
-finite everywhere and the process's peak RSS (the builds hold one model at a time, so they do not
-raise it). Then the ratio of the largest size's solve to the smallest's, against the ratio of
-their states.
+process; also as a ratio of thread CPU times, which a busy machine disturbs less),
+``lmdp.solve`` seconds (median of ``--repeat``; the ratio of the sizes is printed in process CPU
+time too), sweeps, method, whether V is finite everywhere and the process's peak RSS (the builds
+hold one model at a time, so they do not raise it). Then the ratio of the largest size's solve
+to the smallest's, against the ratio of their states.
 
 Targets: the 10^7 solve within 12x the 10^6 one, peak RSS <= 3 GB at 10^7, ``to_lmdp`` of the 10^6
 grid within 25 SpMVs of ``P``.
