@@ -76,11 +76,11 @@ def main() -> None:
     rows = [run_child(__file__, "--child", side, "--repeat", str(a.repeat), "--builds", str(a.builds))
             for side in a.sides.split(",")]
     print(f"# open grids, goal in a corner; each size in a fresh process; load average {os.getloadavg()[0]:.2f}")
-    print(f"{'states':>12}{'to_lmdp s':>11}{'= SpMVs':>9}{'1st s':>7}{'solve s':>9}{'sweeps':>8}  {'method':<10}"
+    print(f"{'states':>12}{'to_lmdp s':>11}{'= SpMVs':>9}{'1st s':>7}{'solve s':>9}{'cpu s':>7}{'sweeps':>8}  {'method':<10}"
           f"{'V finite':>9}{'peak MiB':>10}")
     for r in rows:
         print(f"{r['states']:>12,}{r['build']:>11.2f}{r['build'] / r['spmv']:>9.0f}{r['builds'][0]:>7.2f}"
-              f"{r['solve']:>9.2f}{r['sweeps']:>8}  {r['method']:<10}{str(r['finite'] and r['converged']):>9}"
+              f"{r['solve']:>9.2f}{r['solve_cpu']:>7.2f}{r['sweeps']:>8}  {r['method']:<10}{str(r['finite'] and r['converged']):>9}"
               f"{r['peak_mib']:>10.0f}")
     if len(rows) >= 2:
         lo, hi = rows[0], rows[-1]
