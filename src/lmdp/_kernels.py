@@ -715,3 +715,229 @@ def bellman_rows(pptr, pind, pdata, r, A, V, gamma, lo, hi):
         V[k] = best
         k += one
     return change, 0.0, -1
+
+
+# ---------------------------------------------------------------- systems built from P itself (no copies)
+@njit(cache=True, nogil=True)
+def grid_entries(state_index, terminal, stay_weight):
+    """The number of entries of :func:`grid_passive`'s arrays, to allocate them."""
+    h, w = state_index.shape
+    nnz = 0
+    for r in range(h):
+        for c in range(w):
+            if state_index[r, c] < 0:
+                continue
+            if terminal[r, c]:
+                nnz += 1
+                continue
+            moves = 0
+            if r > 0 and state_index[r - 1, c] >= 0:
+                moves += 1
+            if c > 0 and state_index[r, c - 1] >= 0:
+                moves += 1
+            if c + 1 < w and state_index[r, c + 1] >= 0:
+                moves += 1
+            if r + 1 < h and state_index[r + 1, c] >= 0:
+                moves += 1
+            nnz += moves + (1 if moves == 0 or stay_weight > 0.0 else 0)
+    return nnz
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _grid_entry(indices, data, t, j, weight, total):
+    """Entry ``t`` of a grid row: column ``j``, probability ``weight / total``, if ``weight > 0``;
+    returns the next entry's position."""
+    if weight > 0.0:
+        indices[t] = j
+        data[t] = weight / total
+        return t + 1
+    return t
+
+
+@njit(cache=True, nogil=True)
+def grid_passive(state_index, terminal, stay_weight, indptr, indices, data):
+    """The passive dynamics of a grid world written into CSR arrays ``(indptr, indices, data)``
+    (sized by :func:`grid_entries`; the caller allocates them, as numpy arrays of the index
+    dtype it wants) in one pass over the cells (:meth:`lmdp.GridWorld.to_lmdp`).
+
+    ``state_index`` is the ``(h, w)`` state of each cell (-1: obstacle), numbered row-major;
+    ``terminal`` the ``(h, w)`` mask of holes and goals. A terminal row is its own state with
+    probability 1; a free cell's row holds its admissible moves (a neighbour that is a state)
+    with weight 1 and the stay with weight ``stay_weight`` (1 where no move is admissible),
+    divided by their sum (summed in column order: up, left, stay, right, down, which is also
+    the order of the state indices), entries of weight 0 left out.
+    """
+    h, w = state_index.shape
+    indptr[0] = 0
+    t = 0
+    for r in range(h):  # states are numbered row-major: row i is written after row i - 1
+        for c in range(w):
+            i = state_index[r, c]
+            if i < 0:
+                continue
+            if terminal[r, c]:
+                indices[t] = i
+                data[t] = 1.0
+                t += 1
+                indptr[i + 1] = t
+                continue
+            up = state_index[r - 1, c] if r > 0 else -1
+            left = state_index[r, c - 1] if c > 0 else -1
+            right = state_index[r, c + 1] if c + 1 < w else -1
+            down = state_index[r + 1, c] if r + 1 < h else -1
+            wu, wl = (1.0 if up >= 0 else 0.0), (1.0 if left >= 0 else 0.0)
+            wr, wd = (1.0 if right >= 0 else 0.0), (1.0 if down >= 0 else 0.0)
+            stay = stay_weight if wu + wl + wr + wd > 0.0 else 1.0
+            s = wu + wl + stay + wr + wd  # in column order, as numpy sums a row of the five weights
+            t = _grid_entry(indices, data, t, up, wu, s)
+            t = _grid_entry(indices, data, t, left, wl, s)
+            t = _grid_entry(indices, data, t, i, stay, s)
+            t = _grid_entry(indices, data, t, right, wr, s)
+            t = _grid_entry(indices, data, t, down, wd, s)
+            indptr[i + 1] = t
+
+
+@njit(cache=True, nogil=True)
+def terminal_edge_entries(indptr, indices, terminal):
+    """``(rows, entries)`` of the stored entries of ``P`` from a non-terminal state into a
+    terminal one, in CSR order: the row's index in N and the entry's position in ``P.data``."""
+    n = indptr.size - 1
+    count = 0
+    for i in range(n):
+        if not terminal[i]:
+            for e in range(indptr[i], indptr[i + 1]):
+                if terminal[indices[e]]:
+                    count += 1
+    rows = np.empty(count, np.int64)
+    entries = np.empty(count, np.int64)
+    t = 0
+    k = 0  # i's index in N
+    for i in range(n):
+        if terminal[i]:
+            continue
+        for e in range(indptr[i], indptr[i + 1]):
+            if terminal[indices[e]]:
+                rows[t] = k
+                entries[t] = e
+                t += 1
+        k += 1
+    return rows, entries
+
+
+@njit(cache=True, nogil=True)
+def nn_transpose(indptr, indices, u, terminal):
+    """The transpose ``(tptr, tind)``, over the non-terminal states, of the edges ``i -> j`` of
+    ``P`` (stored entries, all positive) between non-terminal states with ``u_i > -inf``: the
+    structure of :attr:`lmdp.LMDP.log_system` without transition rewards, transposed
+    (:func:`transpose_as`; ``tind`` of ``indices``' dtype), read from ``P`` itself."""
+    n = indptr.size - 1
+    pos = np.empty(n, np.int64)  # index in N
+    m = 0
+    for i in range(n):
+        pos[i] = -1 if terminal[i] else m
+        m += not terminal[i]
+    tptr = np.zeros(m + 1, np.int64)
+    for i in range(n):
+        if terminal[i] or u[i] == _NEG_INF:
+            continue
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            if not terminal[j]:
+                tptr[pos[j] + 1] += 1
+    for j in range(m):
+        tptr[j + 1] += tptr[j]
+    tind = np.empty(tptr[m], indices.dtype)
+    for i in range(n):  # tptr[j] is where column j's next entry goes, then column j + 1's start
+        if terminal[i] or u[i] == _NEG_INF:
+            continue
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            if not terminal[j]:
+                tind[tptr[pos[j]]] = pos[i]
+                tptr[pos[j]] += 1
+    for j in range(m, 0, -1):  # back to column starts
+        tptr[j] = tptr[j - 1]
+    tptr[0] = 0
+    return tptr, tind
+
+
+@njit(cache=True, nogil=True)
+def ordered_lengths(indptr, indices, logw, u, loc, pptr):
+    """Row lengths of :func:`ordered_fill`'s system into ``pptr[1:]`` (the caller allocates it
+    zeroed and sums it), in one pass over ``P`` in its own row order."""
+    for i in range(indptr.size - 1):
+        k = loc[i]
+        if k < 0:
+            continue
+        c = 0
+        for e in range(indptr[i], indptr[i + 1]):
+            j = indices[e]
+            if j != i and loc[j] >= 0 and u[i] + logw[e] > _NEG_INF:
+                c += 1
+        pptr[k + 1] = c
+
+
+@njit(cache=True, nogil=True)
+def ordered_fill(indptr, indices, logw, u, loc, pptr, pind, plog, logdiag):
+    """:func:`permute_system` of :attr:`lmdp.LMDP.log_system` in sweep order, read from ``P``
+    itself without building the log system, into arrays the caller allocates (``pptr`` from
+    :func:`ordered_lengths`, ``logdiag`` filled with ``-inf``).
+
+    ``loc[i]`` is state ``i``'s row in sweep order (-1 for a terminal state or one without a
+    value); the coefficient of an entry is ``u_i + logw_e`` (``log(q_i Lambda_ij)``), and
+    entries into terminal states or of coefficient ``-inf`` are left out, as the log system
+    leaves them. One pass over ``P`` in its own row order (each row written at its place in
+    sweep order), entries in ``P``'s column order: the arrays of :func:`permute_system`.
+    """
+    for i in range(indptr.size - 1):
+        k = loc[i]
+        if k < 0:
+            continue
+        t = pptr[k]
+        for e in range(indptr[i], indptr[i + 1]):
+            v = u[i] + logw[e]
+            if v == _NEG_INF:
+                continue
+            j = indices[e]
+            if j == i:
+                logdiag[k] = v
+            elif loc[j] >= 0:
+                pind[t] = loc[j]
+                plog[t] = v
+                t += 1
+
+
+@njit(cache=True, nogil=True)
+def ordered_bellman_rows(pptr, pind, plog, logdiag, lb, u, order, out, lo, hi):
+    """Rows ``[lo, hi)`` of :func:`log_bellman` (``gamma = 1``) on a system in sweep order
+    (:func:`permute_system`'s ``order``; ``lb`` and ``u`` in that order too), the terms summed in
+    exactly the order :func:`log_bellman` sums them on the system over N: the right side first,
+    then the row's entries by column in N, the diagonal among them where its column falls
+    (``order`` gives each row's column in N). Columns outside ``order`` hold ``u = -inf`` there
+    and add nothing, so the result is bit for bit the same."""
+    for k in range(lo, hi):
+        own = order[k]
+        dk = logdiag[k] + u[k]
+        mx = lb[k]
+        if dk > mx:
+            mx = dk
+        for t in range(pptr[k], pptr[k + 1]):
+            v = plog[t] + u[pind[t]]
+            if v > mx:
+                mx = v
+        if mx == _NEG_INF:
+            out[k] = _NEG_INF
+            continue
+        s = np.exp(lb[k] - mx) if lb[k] > _NEG_INF else 0.0
+        diag = dk > _NEG_INF
+        for t in range(pptr[k], pptr[k + 1]):
+            j = pind[t]
+            if diag and order[j] > own:
+                s += np.exp(dk - mx)
+                diag = False
+            v = plog[t] + u[j]
+            if v > _NEG_INF:
+                s += np.exp(v - mx)
+        if diag:
+            s += np.exp(dk - mx)
+        out[k] = mx + np.log(s)

@@ -105,25 +105,7 @@ class LMDP:
         self.temperature = self._check_temperature(temperature)
         self.rewards = self._check_rewards(rewards, n)
         self.terminal = check_mask(terminal, n)
-        with np.errstate(over="ignore"):
-            scaled = self.rewards / self.temperature
-        bad = np.flatnonzero(np.isfinite(self.rewards) & ~np.isfinite(scaled))
-        if bad.size:
-            raise ValueError(
-                f"rewards / temperature overflows in {bad.size} states (temperature {self.temperature:g}), first: "
-                f"{_first(bad)}; use a larger temperature"
-            )
-        # The largest reward of ordinary size (not itself near the underflow range) must stay a
-        # normal double once divided by the temperature: else the rewards are lost to rounding.
-        small = np.finfo(np.float64).tiny
-        fin_r = np.abs(self.rewards[np.isfinite(self.rewards)])
-        r_max = float(fin_r.max(initial=0.0))
-        if r_max >= small * 2.0**52 and r_max / self.temperature < small:
-            raise ValueError(
-                f"temperature {self.temperature:g} is too large for these rewards: the largest, {r_max:g}, divided "
-                f"by the temperature underflows, so the rewards would be lost; use a temperature below "
-                f"{r_max / small:.3g}"
-            )
+        self._check_scale()
         check_stochastic(P, eps=eps)
         self.N = np.flatnonzero(~self.terminal)
         self.T = np.flatnonzero(self.terminal)
@@ -133,6 +115,33 @@ class LMDP:
             self.transition_rewards = self._check_transition_rewards(transition_rewards)
         self._check_nonsingular()
 
+    @classmethod
+    def _trusted(cls, P: sp.csr_matrix, rewards: np.ndarray, terminal: np.ndarray, *,
+                 temperature: float = 1.0) -> LMDP:
+        """An LMDP from arrays the library built right by construction (a domain's ``to_lmdp``).
+
+        ``P`` must be canonical float64 CSR (sorted indices, no duplicates, every stored entry
+        positive) with rows that sum to one to rounding and absorbing terminal rows, ``rewards``
+        float64 without NaN or ``+inf``, ``terminal`` a boolean mask: the O(nnz) passes that
+        check these (and the canonicalising copy of ``P``) are skipped, and ``P``, ``rewards``
+        and ``terminal`` are kept, not copied (``rewards`` and ``terminal`` are made read-only).
+        What depends on the temperature (:meth:`_check_scale`) and the nonsingularity check are
+        run as by the constructor, so such a model raises the constructor's errors.
+        """
+        self = object.__new__(cls)
+        self.P = P
+        self.n_states = int(P.shape[0])
+        self.temperature = cls._check_temperature(temperature)
+        rewards.setflags(write=False)
+        terminal.setflags(write=False)
+        self.rewards, self.terminal = rewards, terminal
+        self._check_scale()
+        self.N = np.flatnonzero(~terminal)
+        self.T = np.flatnonzero(terminal)
+        self.transition_rewards = None
+        self._check_nonsingular()
+        return self
+
     # ------------------------------------------------------------------ validation
     @staticmethod
     def _check_temperature(temperature) -> float:
@@ -141,6 +150,33 @@ class LMDP:
         if not np.isfinite(t):
             raise ValueError(f"temperature must be a positive finite number, got {temperature!r}")
         return t
+
+    def _check_scale(self) -> None:
+        """Reject rewards that overflow, or are lost to underflow, once divided by the temperature.
+
+        Both depend on the largest finite ``|r|`` only (division is monotone), found in one pass;
+        the states that overflow are looked for only when the largest one does.
+        """
+        r = self.rewards
+        r_max = float(np.max(np.abs(r), where=np.isfinite(r), initial=0.0))
+        with np.errstate(over="ignore"):
+            overflows = not np.isfinite(r_max / self.temperature)
+        if overflows:
+            with np.errstate(over="ignore"):
+                bad = np.flatnonzero(np.isfinite(r) & ~np.isfinite(r / self.temperature))
+            raise ValueError(
+                f"rewards / temperature overflows in {bad.size} states (temperature {self.temperature:g}), first: "
+                f"{_first(bad)}; use a larger temperature"
+            )
+        # The largest reward of ordinary size (not itself near the underflow range) must stay a
+        # normal double once divided by the temperature: else the rewards are lost to rounding.
+        small = np.finfo(np.float64).tiny
+        if r_max >= small * 2.0**52 and r_max / self.temperature < small:
+            raise ValueError(
+                f"temperature {self.temperature:g} is too large for these rewards: the largest, {r_max:g}, divided "
+                f"by the temperature underflows, so the rewards would be lost; use a temperature below "
+                f"{r_max / small:.3g}"
+            )
 
     @staticmethod
     def _check_rewards(rewards, n: int) -> np.ndarray:
@@ -193,6 +229,8 @@ class LMDP:
         """Reject closed classes of non-terminal states whose z-iteration matrix has spectral radius >= 1."""
         from scipy.sparse.csgraph import connected_components
 
+        if self._rows_contract():
+            return
         reach = self.reaches_terminal
         stuck = self.N[~reach[self.N] & (self.q[self.N] > 0)]
         if stuck.size == 0 and not self._has_positive_rewards:
@@ -224,6 +262,25 @@ class LMDP:
                     f"reaches a terminal state (spectral radius {rho:.6g} >= 1), first: {_first(states)}; "
                     "give these states a negative reward or a path to a terminal state"
                 )
+
+    def _rows_contract(self) -> bool:
+        """Whether every row of ``Q_N Lambda_NN`` provably sums to less than ``1 - 1e-12``, the
+        threshold of :meth:`_check_nonsingular`, which then has nothing to find.
+
+        Without positive transition rewards ``Lambda <= P``, whose rows sum to at most ``1 + tol``
+        (the row-sum tolerance of :func:`~lmdp._validate.check_stochastic`, at most
+        ``max(1e-9, 4 L eps)`` for rows of ``L`` entries), so a row of ``Q_N Lambda_NN`` sums to
+        at most ``q_max (1 + tol)`` plus the rounding of its sum (``L eps``): below the
+        threshold when ``q_max (1 + 2 tol) <= 1 - 1e-9``, with ``tol = max(1e-9, 8 L eps)``.
+        One pass over the rewards, where the full check needs a search of the graph.
+        """
+        R = self.transition_rewards
+        if R is not None and bool(np.any(R.data > 0)):
+            return False
+        r_max = float(np.max(self.rewards, where=~self.terminal, initial=-np.inf))
+        longest = int(np.max(np.diff(self.P.indptr), initial=1))
+        tol = max(1e-9, 8.0 * longest * float(np.finfo(np.float64).eps))
+        return bool(r_max / self.temperature <= np.log1p(-1e-9) - np.log1p(2.0 * tol))  # log q_max, no overflow
 
     @cached_property
     def _has_positive_rewards(self) -> bool:
@@ -264,8 +321,7 @@ class LMDP:
     @cached_property
     def log_Lambda_data(self) -> np.ndarray:
         """``log Lambda`` on ``P``'s sparsity pattern (entries aligned with ``P.data``)."""
-        with np.errstate(divide="ignore"):
-            logd = np.log(self.P.data)
+        logd = _log(self.P.data)
         R = self.transition_rewards
         if R is not None:
             pos, _ = _positions(self.P, R)
@@ -309,19 +365,28 @@ class LMDP:
         np.cumsum(counts, out=indptr[1:])
         indices = pos[P.indices[kN]]
         logdata = logc[kN]
-        # Lambda_NT z_T part, kept per edge so that the discounted form can use z_T^gamma
-        kT = from_N & ~to_N
-        tpos = inverse_index(self.T, n)
-        self._terminal_edges = TerminalEdges(pos[rows[kT]], tpos[P.indices[kT]], logc[kT])
-        logb = self.log_rhs(1.0)
-        return LogSystem(indptr, indices.astype(np.int64), logdata, logb)
+        return LogSystem(indptr, indices.astype(np.int64), logdata, self.log_rhs(1.0))
+
+    @cached_property
+    def _terminal_edges(self) -> TerminalEdges:
+        from ._kernels import terminal_edge_entries
+
+        P = self.P
+        rows, at = terminal_edge_entries(P.indptr, P.indices, self.terminal)
+        cols = np.searchsorted(self.T, P.indices[at]).astype(np.int64)
+        logw = self.log_Lambda_data[at] if self.transition_rewards is not None else _log(P.data[at])
+        return TerminalEdges(rows, cols, self.rewards[self.N[rows]] / self.temperature + logw)
 
     @property
     def terminal_edges(self) -> TerminalEdges:
-        """The transitions from N into T: row in N, column in T, ``log(q_i Lambda_ij)``."""
-        if "_terminal_edges" not in self.__dict__:
-            self.log_system  # noqa: B018 - computes the terminal edges
+        """The transitions from N into T (kept per edge so that the discounted form can use
+        ``z_T^gamma``): row in N, column in T, ``log(q_i Lambda_ij)``."""
         return self._terminal_edges
+
+    @cached_property
+    def _logb(self) -> np.ndarray:
+        """``log(Q_N Lambda_NT z_T)`` over N (:meth:`log_rhs` of ``gamma = 1``)."""
+        return self._log_rhs(1.0)
 
     def with_terminal_rewards(self, r_T: ArrayLike) -> LMDP:
         """The same model with other terminal rewards (a new task of section 4.1), without re-validation.
@@ -356,20 +421,48 @@ class LMDP:
         """
         from ._positive import support_order
 
-        s = self.log_system
-        return support_order(s.indptr, s.indices, s.logb)
+        if "log_system" in self.__dict__ or self.transition_rewards is not None:
+            s = self.log_system
+            return support_order(s.indptr, s.indices, s.logb)
+        # the same search on P's own structure (the log system's, transposed), not building it
+        from ._kernels import nn_transpose, reverse_bfs_t
+
+        P = self.P
+        tptr, tind = nn_transpose(P.indptr, P.indices, self.rewards / self.temperature, self.terminal)
+        logb = self._logb
+        return reverse_bfs_t(tptr, tind, logb > -np.inf, np.ones(logb.size, np.bool_), -1)[0]
 
     @cached_property
     def ordered_system(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The log system of :attr:`valued_order`'s states, rows and columns laid out in that order
         once: ``(indptr, indices, log data without the diagonal, log diagonal)``, what every sweep
-        of ``stable`` and ``newton``'s lower bound reads (:func:`lmdp._kernels.permute_system`)."""
-        from ._kernels import permute_system
+        of ``stable`` and ``newton``'s lower bound reads (:func:`lmdp._kernels.permute_system`).
 
-        s = self.log_system
-        pptr, pind, plog, logdiag = permute_system(s.indptr, s.indices, s.logdata, self.valued_order)
-        if pptr[-1] < 2**32 - 1:  # unsigned 32-bit positions: a sweep reads a third less
-            pptr, pind = pptr.astype(np.uint32), pind.astype(np.uint32)
+        Without transition rewards, and unless :attr:`log_system` is already built, it is read
+        from ``P`` itself (:func:`lmdp._kernels.ordered_fill`, the same arrays): a first-exit
+        ``stable`` solve then never holds the log system and its ordered copy side by side.
+        """
+        from ._kernels import ordered_fill, ordered_lengths, permute_system
+
+        if "log_system" in self.__dict__ or self.transition_rewards is not None:
+            s = self.log_system
+            pptr, pind, plog, logdiag = permute_system(s.indptr, s.indices, s.logdata, self.valued_order)
+            if pptr[-1] < 2**32 - 1:  # unsigned 32-bit positions: a sweep reads a third less
+                pptr, pind = pptr.astype(np.uint32), pind.astype(np.uint32)
+            return pptr, pind, plog, logdiag
+        P = self.P
+        order = self.valued_order
+        m = order.size
+        loc = np.full(self.n_states, -1, dtype=np.int64)  # each state's row in sweep order
+        loc[self.N[order]] = np.arange(m)
+        logw, u = _log(P.data), self.rewards / self.temperature
+        itype = np.uint32 if P.nnz < 2**32 - 1 else np.int64  # at most P's entries
+        pptr = np.zeros(m + 1, dtype=itype)
+        ordered_lengths(P.indptr, P.indices, logw, u, loc, pptr)
+        np.cumsum(pptr, out=pptr)
+        # allocated here, not in the kernel: numpy asks for huge pages (fewer page faults)
+        pind, plog, logdiag = np.empty(int(pptr[-1]), dtype=itype), np.empty(int(pptr[-1])), np.full(m, -np.inf)
+        ordered_fill(P.indptr, P.indices, logw, u, loc, pptr, pind, plog, logdiag)
         return pptr, pind, plog, logdiag
 
     @cached_property
@@ -383,9 +476,13 @@ class LMDP:
         return sweep_blocks(pptr, pind)
 
     def log_rhs(self, gamma: float = 1.0) -> np.ndarray:
-        """``log(Q_N Lambda_NT z_T^gamma)`` over N: the terminal part of (3.1.21), or of (3.1.22)."""
-        if gamma == 1.0 and "log_system" in self.__dict__:
-            return self.log_system.logb
+        """``log(Q_N Lambda_NT z_T^gamma)`` over N: the terminal part of (3.1.21), or of (3.1.22)
+        (for ``gamma = 1`` the array kept with the model, :attr:`log_system`'s ``logb``)."""
+        if gamma == 1.0:
+            return self._logb
+        return self._log_rhs(gamma)
+
+    def _log_rhs(self, gamma: float) -> np.ndarray:
         e = self.terminal_edges
         vals = e.logc + gamma * (self.rewards[self.T] / self.temperature)[e.cols]
         return segment_logsumexp(vals, e.rows, self.N.size)
@@ -416,6 +513,13 @@ class LMDP:
             f"LMDP(n_states={self.n_states}, n_terminal={self.T.size}, nnz={self.P.nnz}, "
             f"temperature={self.temperature:g}, transition_rewards={self.transition_rewards is not None})"
         )
+
+
+def _log(data: np.ndarray) -> np.ndarray:
+    """``log`` of probabilities (``-inf`` for 0, without a warning): ``log Lambda`` without
+    transition rewards, computed as :attr:`LMDP.log_Lambda_data` computes it."""
+    with np.errstate(divide="ignore"):
+        return np.log(data)
 
 
 def _spectral_radius(M: sp.spmatrix) -> float:
