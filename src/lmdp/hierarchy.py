@@ -75,8 +75,10 @@ def augment(model: LMDP, sites: ArrayLike, *, exit_probability: float = 0.1) -> 
 
 
 def _augment(model: LMDP, sites: ArrayLike, exit_probability: float, _trusted: bool = False) -> LMDP:
-    """:func:`augment`; with ``_trusted``, the augmented model is not checked again (a model
-    without transition rewards: :func:`_unchecked_lmdp`)."""
+    """:func:`augment`; with ``_trusted``, the augmented model (of a model without transition
+    rewards) skips the constructor's passes over its entries (:meth:`LMDP._trusted`): the site
+    rows scaled by ``1 - exit_probability`` and the exit columns appended keep ``P`` canonical
+    and its rows summing to one, and the subtask states are absorbing."""
     sites = np.asarray(sites, dtype=np.int64)
     n, K = model.n_states, sites.size
     if K == 0:
@@ -103,28 +105,9 @@ def _augment(model: LMDP, sites: ArrayLike, exit_probability: float, _trusted: b
     R = None
     if model.transition_rewards is not None:
         R = sp.block_diag([model.transition_rewards, sp.csr_matrix((K, K))]).tocsr()
-    elif _trusted:  # a valid model, augmented: valid (see _unchecked_lmdp)
-        return _unchecked_lmdp(Paug, rewards, terminal, model.temperature)
+    elif _trusted:
+        return LMDP._trusted(Paug, rewards, terminal, temperature=model.temperature)
     return LMDP(Paug, rewards, terminal, temperature=model.temperature, transition_rewards=R)
-
-
-def _unchecked_lmdp(P: sp.csr_matrix, rewards: np.ndarray, terminal: np.ndarray, temperature: float) -> LMDP:
-    """An :class:`LMDP` of these fields without the constructor's checks (passes over the whole
-    model), for :meth:`LocalHierarchicalLMDP.update`'s models, valid by construction: rows of a
-    checked model and rows of ``to_lmdp`` of a checked grid window, with every non-terminal
-    reward negative (so no closed class can be singular), or such a model augmented (the site
-    rows scaled by ``1 - exit_probability`` and absorbing subtask states: row sums stay one,
-    and the system's spectral radius can only fall). The fields are those the constructor
-    sets; everything else is computed on first use, as for any model."""
-    model = object.__new__(LMDP)
-    rewards = np.asarray(rewards, np.float64)
-    terminal = np.asarray(terminal, np.bool_)
-    rewards.setflags(write=False)
-    terminal.setflags(write=False)
-    model.__dict__.update(P=P, n_states=int(P.shape[0]), temperature=float(temperature), rewards=rewards,
-                          terminal=terminal, N=np.flatnonzero(~terminal), T=np.flatnonzero(terminal),
-                          transition_rewards=None)
-    return model
 
 
 @njit(cache=True, nogil=True)
@@ -994,8 +977,9 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
     rows, rewards and flags from ``to_lmdp`` of a window of ``new_grid`` around the changed cells
     (two cells wider on each side, so that every neighbour of those states is in it; the same
     computation, so the same numbers), the columns renumbered into the new states; every other
-    state keeps its old row, the columns renumbered through ``new_of_old``. The model is not
-    checked again (:func:`_unchecked_lmdp`) when the step reward is negative; else it is.
+    state keeps its old row, the columns renumbered through ``new_of_old``. The model skips the
+    constructor's passes over its entries (:meth:`LMDP._trusted`, which still checks the reward
+    scale and that the system is nonsingular).
     """
     from .domains import GridWorld
     from .domains.maps import GOAL, OBSTACLE
@@ -1079,11 +1063,7 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
     terminal = np.empty(n, bool)
     terminal[same] = old_base.terminal[old_of_new[same]]
     terminal[rows] = r_term
-    if new_grid.step_reward < 0:
-        model = _unchecked_lmdp(P, rewards, terminal, old_base.temperature)
-    else:
-        model = LMDP(P, rewards, terminal, temperature=old_base.temperature)
-    return model, rows
+    return LMDP._trusted(P, rewards, terminal, temperature=old_base.temperature), rows
 
 
 @njit(cache=True, nogil=True)
