@@ -469,6 +469,23 @@ class Scratch:
         self.a = self.a_pad[pad:pad + m]
         self.u, self.tot = np.empty(m), np.empty(m)
         self.rows = np.empty(m, dtype=np.int64)
+        self._extra: Extra | None = None
+
+    def extra(self, n_states: int) -> Extra:
+        """The further temporaries of a task of a batch (:class:`Extra`), made on first use."""
+        if self._extra is None or self._extra.row.size != n_states:
+            self._extra = Extra(self.m, n_states)
+        return self._extra
+
+
+class Extra:
+    """A batch task's temporaries (:meth:`lmdp.MultitaskLMDP.solve_tasks`): its values over every
+    state (``row``, where the result's row cannot take them), ``z`` (not kept) and ``logb``
+    (``log b_i`` of the rows with terminal edges, set task by task; ``-inf`` on the others)."""
+
+    def __init__(self, m: int, n_states: int):
+        self.row, self.z = np.empty(n_states), np.empty(n_states)
+        self.logb = np.full(m, -np.inf)
 
 
 def scratch_for(c: Composer, held: Scratch | None) -> Scratch:

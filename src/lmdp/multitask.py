@@ -29,7 +29,7 @@ from ._presolve._common import task_sources  # noqa: F401  (imported from here b
 from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
 from . import _compose
-from ._threads import each
+from ._threads import each, limited
 from .model import LMDP
 from ._logspace import inverse_index, segment_logsumexp
 from ._validate import check_count
@@ -43,6 +43,10 @@ _EMPTY.setflags(write=False)
 
 #: A blend whose relative residual ``||Q_T w - q_T|| / ||q_T||`` exceeds this is out of the span.
 SPAN_TOL = 1e-9
+#: Tasks per block of :meth:`MultitaskLMDP.solve_tasks` at most (the product with the basis is
+#: efficient from about a hundred), and the most bytes of a block's product (one row per task).
+CHUNK = 256
+CHUNK_BYTES = 128 << 20
 
 
 from .errors import BlendWarning  # noqa: E402,F401  (defined in lmdp.errors)
@@ -373,7 +377,13 @@ class MultitaskLMDP:
             return _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
 
         done = each(part, c.parts)
-        redo, odd = sum(d[0] for d in done), sum(d[1] for d in done)
+        self._finished(w, shift, u, a, z, V, sum(d[0] for d in done), sum(d[1] for d in done))
+        return u, a, z, V
+
+    def _finished(self, w: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, z: np.ndarray, V: np.ndarray,
+                  redo: int, odd: int) -> None:
+        """The rows :func:`lmdp._compose.finish` left (its counts ``redo`` and ``odd``), filled in."""
+        m = self.model
         if redo:  # zero weight on every column that matters, signed weights that cancel, subnormals
             idx = np.flatnonzero(np.isnan(u))
             u[idx] = self._exact_rows(idx, w) + shift
@@ -384,7 +394,6 @@ class MultitaskLMDP:
             self._fill(idx, u, a, z, V, shift)
         if (redo or odd) and np.any(np.isfinite(u) & ~np.isfinite(V[m.N])):
             _overflow(m)
-        return u, a, z, V
 
     def _fill(self, idx: np.ndarray, u: np.ndarray, a: np.ndarray, z: np.ndarray, V: np.ndarray, shift: float) -> None:
         """``a``, ``z`` and ``V`` of the rows ``idx`` from their ``u``."""
@@ -633,7 +642,10 @@ class MultitaskLMDP:
         A block of ``chunk`` tasks is one matrix-matrix product with the basis, ``Z_N W``
         (weights ``W`` of every task of the block), the logarithm of the result and the residual
         check of all of them in one pass over ``P``'s entries: the basis is read once per block,
-        not once per task. The working memory is two ``(|N|, chunk)`` arrays beside the result.
+        not once per task. The product is written into the result's own rows (each task's first
+        ``|N|`` entries) and each task is then finished in place, the tasks side by side on the
+        machine's cores: no working memory beyond a few ``|N|`` arrays per thread (with
+        ``states=``, one ``(chunk, |N|)`` buffer for the products).
 
         Parameters
         ----------
@@ -649,7 +661,8 @@ class MultitaskLMDP:
             Keep the values at these states only: the result is ``(B, len(states))`` instead of
             ``(B, n_states)`` (the check still covers every state).
         chunk : int, optional
-            Tasks per block (default: as many as fit 64 MiB of working memory, at least 1).
+            Tasks per block (default: 256, fewer where a block's product would exceed 128 MiB; at
+            least 1).
         out : ndarray, optional
             A C-contiguous float64 array of the result's shape to write the values into (it
             becomes the batch's ``V``, left writeable): batches of a stream can reuse one buffer
@@ -715,11 +728,9 @@ class MultitaskLMDP:
         W = self._weights(Q[rest].T, method) if rest.size else np.zeros((self.n_tasks, 0))
         missed: list[int] = []
         patterns, group = np.unique(np.isfinite(R[rest]), axis=0, return_inverse=True)
-        size = chunk or max(1, (64 << 20) // (16 * max(m.N.size, 1)))
-        if chunk is None and size > 8:
-            size -= size % 8  # whole vectors of tasks in the compiled loops
+        size = chunk or max(1, min(CHUNK, (CHUNK_BYTES // 8) // max(m.N.size, 1)))
         size = min(size, max(rest.size, 1))
-        work = (np.empty((m.N.size, size)), np.empty((m.N.size, size)))  # reused by every block
+        work: list = []  # a (chunk, |N|) product buffer where the result's rows cannot hold it, made once
         for g in range(patterns.shape[0]):
             members = np.flatnonzero(group.ravel() == g)
             valued = self._valued(m.with_terminal_rewards(R[rest[members[0]]]), R[rest[members[0]]]) if check else None
@@ -779,57 +790,69 @@ class MultitaskLMDP:
         return st, inverse_index(m.N, m.n_states)[st], inverse_index(m.T, m.n_states)[st]
 
     def _solve_block(self, W: np.ndarray, shifts: np.ndarray, R: np.ndarray, valued: np.ndarray | None,
-                     out: np.ndarray, cols, work: tuple) -> tuple | None:
+                     out: np.ndarray, cols, work: list) -> tuple | None:
         """One block of :meth:`solve_tasks`: the values of the tasks ``R`` (one per row) into ``out``
-        (their rows of the result); their ``(residual, beyond, lost)``, or None without the check."""
+        (their rows of the result); their ``(residual, beyond, lost)``, or None without the check.
+
+        The block's product is transposed, ``W^T Zr^T`` (a row per task, each contiguous), and
+        written into ``out``'s own rows where they hold it (every state kept: the first ``|N|``
+        entries of each row), else into ``work``'s buffer. Then each task is finished on its own,
+        the tasks side by side on the machine's cores: its row copied into the thread's scratch
+        (:meth:`_scratch`), the logarithm and the values written into its row of ``out``
+        (:func:`lmdp._compose.finish`, as :meth:`solve_task`), and its residual check
+        (:func:`lmdp._compose.residual`) while the row is still in the core's cache.
+        """
         c = self._comp()
         m = self.model
-        width = W.shape[1]
-        A, U = work[0][:, :width], work[1][:, :width]
-        if width < work[0].shape[1]:  # the last block: contiguous buffers of its own width
-            A, U = np.empty((A.shape[0], width)), np.empty((A.shape[0], width))
-        if isinstance(c.Zr, np.ndarray):
-            np.matmul(c.Zr, W, out=A)  # (|N|, tasks): one read of the basis for the block
+        n, width = m.N.size, W.shape[1]
+        direct = cols is None and out.shape[1] >= n
+        if direct:
+            prod = out[:, :n]
         else:
-            A[:] = c.Zr @ W
-        masked = valued is not None
-        full = out if cols is None else np.empty((R.shape[0], m.n_states))
-        mask = valued if masked else c.every
-        done = each(lambda p: _compose.batch_finish(A, c.s, shifts, m.temperature, mask, p.runs, U, full), c.parts)
-        redo, over = sum(d[0] for d in done), sum(d[1] for d in done)
-        if redo:
-            for b in np.flatnonzero(np.isnan(U).any(axis=0)):
-                rows = np.flatnonzero(np.isnan(U[:, b]))
-                U[rows, b] = self._exact_rows(rows, W[:, b]) + shifts[b]
-                with np.errstate(under="ignore", invalid="ignore", over="ignore"):
-                    A[rows, b] = np.exp(U[rows, b] - c.s[rows] - shifts[b])
-                    full[b, m.N[rows]] = U[rows, b] * m.temperature
-                over += int(np.count_nonzero(np.isfinite(U[rows, b]) & ~np.isfinite(full[b, m.N[rows]])))
-        if over:
-            _overflow(m)
-        full[:, m.T] = R
-        if cols is not None:
-            out[:] = full[:, cols[0]]
-        if not masked:
+            if not work or work[0].shape[0] < width:
+                work[:] = [np.empty((width, n))]
+            prod = work[0][:width]
+        if isinstance(c.Zr, np.ndarray):
+            np.matmul(W.T, c.Zr.T, out=prod)  # one read of the basis for the block
+        else:
+            prod[:] = (c.Zr @ W).T
+        tau = m.temperature
+        mask = c.every if valued is None else valued
+        if valued is not None:
+            rows, edges, at = self._terminal_rows()
+            logB = segment_logsumexp(edges.logc[:, None] + (R / tau)[:, edges.cols].T, at, rows.size)
+        with np.errstate(over="ignore", under="ignore"):
+            eshifts = np.exp(shifts)
+
+        def task(b: int) -> tuple | None:
+            sc = self._scratch()
+            a, u = sc.a, sc.u
+            a[:] = prod[b]
+            extra = sc.extra(m.n_states)
+            row = out[b] if direct else extra.row
+            redo, odd = _compose.finish(a, c.s, c.es, shifts[b], eshifts[b], tau, mask, c.runs, u, extra.z, row, 0, n)
+            self._finished(W[:, b], float(shifts[b]), u, a, extra.z, row, redo, odd)
+            row[m.T] = R[b]
+            if not direct:
+                out[b] = row if cols is None else row[cols[0]]
+            if valued is None:
+                return None
+            extra.logb[rows] = logB[:, b]
+            with limited(1):  # this thread's part: the tasks are side by side already
+                return _compose.residual(c, extra.logb, float(shifts[b]), u, a, valued, ROUNDING, sc)
+
+        done = each(task, range(width))
+        if valued is None:
             return None
-        brow, edges, at = self._terminal_rows()
-        logB = segment_logsumexp(edges.logc[:, None] + (R / m.temperature)[:, edges.cols].T, at, brow.max() + 1)
-        done = each(lambda p: _compose.batch_residual(c.indptr, c.indices, c.C, c.logdata, c.rowfast, brow, logB, c.s,
-                                                      shifts, U, A, valued, ROUNDING, p.lo, p.hi), c.parts)
-        res, beyond, lost = done[0]
-        for r, b, n in done[1:]:
-            res, beyond, lost = np.maximum(res, r), np.maximum(beyond, b), lost + n
-        return res, beyond, lost
+        return tuple(np.array([d[k] for d in done]) for k in range(3))
 
     def _terminal_rows(self):
-        """``(brow, edges, at)``: the rows of N with terminal edges numbered ``brow`` (-1 for the
-        others), the model's terminal edges and each edge's row number."""
+        """``(rows, edges, at)``: the rows of N with terminal edges (sorted), the model's terminal
+        edges and each edge's row's position in ``rows``."""
         if self._brow is None:
             e = self.model.terminal_edges
             rows = np.unique(e.rows)
-            brow = np.full(self.model.N.size, -1, dtype=np.int64)
-            brow[rows] = np.arange(rows.size)
-            self._brow = (brow, e, brow[e.rows])
+            self._brow = (rows, e, np.searchsorted(rows, e.rows))
         return self._brow
 
     def _check_rewards(self, r_T: ArrayLike) -> np.ndarray:
