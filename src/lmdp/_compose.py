@@ -20,7 +20,8 @@ non-negative, so the sum is accurate to rounding wherever ``a_i`` is a normal nu
 it is not (``a_i <= 1e-280``, a coefficient the scaling cannot represent, a huge terminal term)
 are computed by the exact log-domain sum of :func:`lmdp._kernels.log_bellman` instead.
 
-The ``batch_*`` kernels do the same for a block of tasks at once (a column per task).
+A batch of tasks (:meth:`lmdp.MultitaskLMDP.solve_tasks`) is one matrix product per block of
+tasks, each task then finished and checked by the same kernels.
 """
 
 from __future__ import annotations
@@ -533,108 +534,3 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
         lo, hi = min(lo, lo2), max(hi, hi2)
     with np.errstate(divide="ignore"):
         return max(worst, float(np.log(hi)), -float(np.log(lo))), float(beyond), 0
-
-
-# ---------------------------------------------------------------------------- blocks of tasks
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
-def batch_finish(A, s, shifts, tau, valued, runs, U, out):
-    """:func:`finish` for a block ``A = Zr W`` (one column per task) on the rows of ``runs`` (a
-    :class:`Part`'s): ``U = s + shift + log A`` and the values ``out[b, k] = tau U[i, b]`` at
-    each row's state ``k`` (``out`` has a row per task and a column per state: the terminal
-    columns are left to the caller). Rows off ``valued`` get ``U = -inf``, ``A = 0``; entries
-    where ``A`` is not safely positive get ``U`` NaN. One pass, by tiles of 64 rows that stay in
-    the cache for the transpose. Returns ``(redo, over)``: the NaN entries (the caller
-    recomputes them exactly, ``out`` too) and the values that overflow."""
-    B = A.shape[1]
-    redo = 0.0
-    over = 0.0
-    for r in range(runs.shape[0]):
-        r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
-        for t0 in range(r0, r1, 64):
-            t1 = min(t0 + 64, r1)
-            for i in range(t0, t1):
-                si = s[i]
-                off = not valued[i]
-                Ai, Ui = A[i], U[i]
-                for b in range(B):  # vectorised over the tasks
-                    x = Ai[b]
-                    ok = (x > TINY) & (x < np.inf)
-                    ui = _NEG_INF if off else (si + shifts[b] + _log(x) if ok else np.nan)
-                    redo += 1.0 if (not off) & (not ok) else 0.0
-                    over += 1.0 if ok & (not off) & (np.abs(ui * tau) == np.inf) else 0.0
-                    Ai[b] = 0.0 if off else x
-                    Ui[b] = ui
-            for b in range(B):  # the transpose of the tile
-                ob = out[b, k0 + t0 - r0:k0 + t1 - r0]
-                for i in range(t1 - t0):
-                    ob[i] = U[t0 + i, b] * tau
-    return int(redo), int(over)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def batch_residual(indptr, indices, C, logdata, rowfast, brow, logB, s, shifts, U, A, valued, rounding, first, last):
-    """:func:`residual` of every column of a block over the rows ``[first, last)``: arrays
-    ``(residual, beyond, lost)``, one entry per task (the parts of a block combine by maximum,
-    maximum and sum).
-
-    ``logB[brow[i], b]`` is ``log b_i`` of task ``b`` for the rows with terminal edges
-    (``brow[i] >= 0``); it is ``-inf`` on every other row. The sparse product runs once per row
-    for the whole block, and the common row (no terminal edge, every task's ``a_i`` a normal
-    number within ``NEAR_ONE`` of its Bellman update) is vectorised over the tasks.
-    """
-    m = indptr.size - 1
-    B = U.shape[1]
-    lo, hi = np.ones(B), np.ones(B)
-    worst, beyond = np.zeros(B), np.zeros(B)
-    lost = np.zeros(B, np.int64)
-    tot = np.empty(B)
-    col = np.full(m, _NEG_INF)  # one column of U, for the exact rows
-    for i in range(first, last):
-        if not valued[i]:
-            continue
-        tot[:] = 0.0
-        for t in range(indptr[i], indptr[i + 1]):
-            c, j = C[t], indices[t]
-            for b in range(B):
-                tot[b] += c * A[j, b]
-        plain = rowfast[i] and brow[i] < 0
-        if plain:
-            odd = 0
-            for b in range(B):  # vectorised
-                ai, tb = A[i, b], tot[b]
-                fine = ai > FAST_FLOOR
-                ratio = ai / tb
-                rb = ratio if fine else 1.0
-                hi[b] = max(hi[b], rb)
-                lo[b] = min(lo[b], rb)
-                odd += not fine or abs(ai - tb) > NEAR_ONE * tb
-            if odd == 0:
-                continue
-        for b in range(B):  # the rows and tasks that need more
-            ui = U[i, b]
-            if not ui > _NEG_INF:
-                lost[b] += 1
-                continue
-            ai = A[i, b]
-            lb = logB[brow[i], b] if brow[i] >= 0 else _NEG_INF
-            xb = lb - s[i] - shifts[b]
-            if rowfast[i] and ai > FAST_FLOOR and not xb >= 600.0:
-                tb = tot[b] + (np.exp(xb) if xb > -745.2 else 0.0)
-                if not plain:
-                    hi[b] = max(hi[b], ai / tb)
-                    lo[b] = min(lo[b], ai / tb)
-                if abs(ai - tb) <= NEAR_ONE * tb:
-                    continue
-                d = abs(np.log(ai / tb))
-            else:
-                for t in range(indptr[i], indptr[i + 1]):
-                    col[indices[t]] = U[indices[t], b]
-                d = abs(ui - _exact_row(i, indptr, indices, logdata, lb, col))
-                worst[b] = max(worst[b], d)
-            beyond[b] = max(beyond[b], d - rounding * abs(ui))
-    res = np.empty(B)
-    for b in range(B):
-        res[b] = np.inf if lost[b] else max(worst[b], np.log(hi[b]), -np.log(lo[b]))
-        if lost[b]:
-            beyond[b] = np.inf
-    return res, beyond, lost
