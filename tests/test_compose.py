@@ -277,26 +277,42 @@ def goals_model(size: int, goals: int, seed: int) -> LMDP:
     return GridWorld.from_text("\n".join("".join(r) for r in cells)).to_lmdp()
 
 
-def test_the_layouts_of_a_grid_give_the_sums_of_the_rows():
-    """A grid's check runs by diagonals (and the other entries) and a truncated basis blends by runs
-    of rows: both equal the plain row-by-row sums."""
-    m = goals_model(50, 6, seed=2)
+@pytest.mark.parametrize("close", [False, True])
+def test_the_layouts_of_a_grid_give_the_sums_of_the_rows(close):
+    """A grid's check runs by diagonals, segments of the other offsets (the rows beside a terminal
+    state) and the entries left, and a truncated basis blends by runs of rows: all equal the
+    plain row-by-row sums, over any range of rows."""
+    if close:  # goals a few cells apart: short segments between them, summed one by one
+        cells = np.full((50, 50), ".")
+        for r, k in [(10, 10), (10, 13), (30, 5), (40, 40), (40, 41)]:
+            cells[r, k] = "$"
+        m = GridWorld.from_text("\n".join("".join(r) for r in cells)).to_lmdp()
+    else:
+        m = goals_model(50, 6, seed=2)
     mt = MultitaskLMDP(presolve(m, Truncated(margin=50)))
     c = mt._comp()
-    assert c.dia is not None and c.dia[0].tolist() == [-50, -1, 0, 1, 50] and c.dia[3].size > 0
-    assert c.runs_by_task is not None
+    assert c.dia is not None and c.dia[0].tolist() == [-50, -1, 0, 1, 50] and c.dia[7].size > 0
+    assert (c.dia[3].size > 0) == close
+    covered = c.dia[1].astype(bool).sum() + c.dia[3].size + c.dia[8].sum()
+    assert covered == c.C.size and np.all(c.dia[8] >= _compose.MIN_SEGMENT)
     w = np.random.default_rng(0).uniform(0, 1, m.T.size)
     by_rows, by_runs = np.empty(m.N.size), np.empty(m.N.size)
     _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, by_rows, 0, m.N.size)
     _compose.blend_runs(*c.runs_by_task, w, by_runs, 0, m.N.size)
-    np.testing.assert_allclose(by_runs, by_rows, rtol=1e-14, atol=0)
+    if c.runs_by_task is not None:
+        np.testing.assert_allclose(by_runs, by_rows, rtol=1e-14, atol=0)
     pad = c.dia[2]
     a_pad = np.zeros(m.N.size + 2 * pad)
     a_pad[pad:-pad] = by_rows
     dia, csr = np.empty(m.N.size), np.empty(m.N.size)
-    _compose.sum_dia(*c.dia, a_pad, dia, 0, m.N.size)
     _compose.blend_sparse(c.indptr, c.indices, c.C, by_rows, csr, 0, m.N.size)
+    _compose.sum_dia(*c.dia, a_pad, dia, 0, m.N.size)
     np.testing.assert_allclose(dia, csr, rtol=1e-14, atol=0)
+    lo, hi = 37, m.N.size - 5  # a range that starts and ends inside segments and blocks
+    ex = slice(*np.searchsorted(c.dia[3], [lo, hi]))
+    part = np.full(m.N.size, np.nan)
+    _compose.sum_dia(*c.dia[:3], c.dia[3][ex], c.dia[4][ex], c.dia[5][ex], *c.dia[6:], a_pad, part, lo, hi)
+    np.testing.assert_array_equal(part[lo:hi], dia[lo:hi])
     assert MultitaskLMDP(presolve(random_model(0, 12, 3, terminal_rewards=True)))._comp().dia is None  # no main diagonals: by rows
 
 

@@ -182,15 +182,23 @@ def _runs_by_task(Zr: sp.csr_matrix):
     return task_ptr, rows[start], start.astype(np.int64), length.astype(np.int64), np.ascontiguousarray(Zc.data)
 
 
+#: Entries off the main diagonals at one offset on at least this many consecutive rows are summed
+#: as a segment (vectorised), the others one by one.
+MIN_SEGMENT = 8
 #: The check stores the system's main diagonals (those holding an entry in at least half of the rows,
 #: at most this many: a grid's five) as arrays, when they hold at least 3/4 of the entries.
 MAX_DIAGONALS = 9
 
 
 def _diagonals(indptr: np.ndarray, indices: np.ndarray, C: np.ndarray):
-    """``(offsets, Cd, pad, ex_rows, ex_cols, ex_C)``: ``Cd[d, i] = C_ij`` for ``j = i + offsets[d]``
-    on the main diagonals (0 where there is no entry), and the other entries (by row); or None
-    when the system has no such diagonals (then the check's sparse product is by rows)."""
+    """``(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C)``:
+    ``Cd[d, i] = C_ij`` for ``j = i + offsets[d]`` on the main diagonals (0 where there is no
+    entry); the other entries as segments of consecutive rows at one offset (a grid's rows
+    beside a terminal state, whose neighbours' row numbers shift by one: ``C_ij`` for ``i = sg_row[g]
+    + t``, ``j = sg_col[g] + t``, ``t < sg_len[g]``, in ``sg_C[sg_start[g] + t]``; the segments cut
+    at multiples of :data:`CHECK_BLOCK` rows and listed by block, ``sg_ptr``) where they are at
+    least :data:`MIN_SEGMENT` rows long; and the entries left one by one (by row). None when the
+    system has no such diagonals (then the check's sparse product is by rows)."""
     m = indptr.size - 1
     rows = np.repeat(np.arange(m), np.diff(indptr))
     off = indices - rows
@@ -204,9 +212,27 @@ def _diagonals(indptr: np.ndarray, indices: np.ndarray, C: np.ndarray):
     Cd = np.zeros((main.size, m))
     on = d >= 0
     Cd[d[on], rows[on]] = C[on]
-    ex = ~on
-    return (offsets[main].astype(np.int64), Cd, int(np.max(np.abs(offsets[main]))), rows[ex].astype(np.int64),
-            indices[ex].astype(np.int64), np.ascontiguousarray(C[ex]))
+    ex = np.flatnonzero(~on)
+    order = ex[np.lexsort((rows[ex], off[ex]))]  # by offset, then row
+    r, o = rows[order], off[order]
+    new = np.ones(order.size, dtype=bool)
+    new[1:] = (o[1:] != o[:-1]) | (r[1:] != r[:-1] + 1) | (r[1:] // CHECK_BLOCK != r[:-1] // CHECK_BLOCK)
+    start = np.flatnonzero(new)
+    length = np.diff(np.append(start, order.size))
+    long = length >= MIN_SEGMENT
+    by_row = np.argsort(r[start[long]], kind="stable")
+    g0, gl = start[long][by_row], length[long][by_row]
+    pos = np.repeat(g0 - np.cumsum(np.append(0, gl[:-1])), gl) + np.arange(int(gl.sum()))  # each segment's entries
+    sg_C = np.ascontiguousarray(C[order[pos]])
+    sg_ptr = np.zeros(m // CHECK_BLOCK + 2, dtype=np.int64)
+    np.cumsum(np.bincount(r[g0] // CHECK_BLOCK, minlength=sg_ptr.size - 1), out=sg_ptr[1:])
+    sg_start = np.append(0, np.cumsum(gl)[:-1]).astype(np.int64)
+    single = np.ones(order.size, dtype=bool)
+    single[pos] = False
+    rest = np.sort(order[single])  # the entries are by row
+    return (offsets[main].astype(np.int64), Cd, int(np.max(np.abs(offsets[main]))), rows[rest].astype(np.int64),
+            indices[rest].astype(np.int64), np.ascontiguousarray(C[rest]), sg_ptr, r[g0].astype(np.int64),
+            gl.astype(np.int64), (r[g0] + o[g0]).astype(np.int64), sg_start, sg_C)
 
 
 @njit(cache=True, nogil=True)
@@ -362,10 +388,15 @@ def _exact_row(i, indptr, indices, logdata, logb_i, u):
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, tot, lo, hi):
+def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C, a_pad, tot, lo,
+            hi):
     """:func:`blend_sparse` of the check (``tot = C a``) on the rows ``[lo, hi)`` for a system stored
-    by its main diagonals, ``tot_i = sum_d Cd[d, i] a[i + offsets[d]]`` (``a_pad``: ``a`` with
-    ``pad`` zeros on each side; vectorised, no gathers), and these rows' other entries one by one."""
+    by its main diagonals (:func:`_diagonals`), ``tot_i = sum_d Cd[d, i] a[i + offsets[d]]``
+    (``a_pad``: ``a`` with ``pad`` zeros on each side; vectorised, no gathers), then the segments
+    that cross these rows (vectorised too), then the other entries given (``ex_*``, those of
+    these rows) one by one. Each row's sum is in the same order whatever ``lo`` and ``hi``."""
+    if hi <= lo:
+        return
     out = tot[lo:hi]  # slices: the loops vectorise
     out[:] = 0.0
     for d in range(offsets.size):
@@ -373,6 +404,15 @@ def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, tot, lo, hi):
         c, x = Cd[d, lo:hi], a_pad[o:o + hi - lo]
         for i in range(out.size):
             out[i] += c[i] * x[i]
+    for blk in range(lo // CHECK_BLOCK, (hi - 1) // CHECK_BLOCK + 1):
+        for g in range(sg_ptr[blk], sg_ptr[blk + 1]):
+            r0, r1 = max(sg_row[g], lo), min(sg_row[g] + sg_len[g], hi)
+            if r1 <= r0:
+                continue
+            k, j = sg_start[g] + r0 - sg_row[g], sg_col[g] + r0 - sg_row[g] + pad
+            dst, src, x = tot[r0:r1], sg_C[k:k + r1 - r0], a_pad[j:j + r1 - r0]
+            for t in range(dst.size):
+                dst[t] += src[t] * x[t]
     for t in range(ex_rows.size):
         tot[ex_rows[t]] += ex_C[t] * a_pad[ex_cols[t] + pad]
 
@@ -405,7 +445,8 @@ CHECK_BLOCK = 4096
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def dia_ratios(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, a, tot, valued, plain, odd, lo, hi):
+def dia_ratios(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C, a_pad, a, tot,
+               valued, plain, odd, lo, hi):
     """:func:`sum_dia` and then :func:`ratios` on the rows ``[lo, hi)``, block by block of
     :data:`CHECK_BLOCK` rows (each block's sums are still in the cache for its ratios; ``ex_*``
     are these rows' other entries, by row). Returns ``ratios``' ``(n, low, high)``, the odd rows
@@ -418,7 +459,8 @@ def dia_ratios(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, a, tot, valued, 
         e1 = e0
         while e1 < ex_rows.size and ex_rows[e1] < b1:
             e1 += 1
-        sum_dia(offsets, Cd, pad, ex_rows[e0:e1], ex_cols[e0:e1], ex_C[e0:e1], a_pad, tot, b0, b1)
+        sum_dia(offsets, Cd, pad, ex_rows[e0:e1], ex_cols[e0:e1], ex_C[e0:e1], sg_ptr, sg_row, sg_len, sg_col,
+                sg_start, sg_C, a_pad, tot, b0, b1)
         e0 = e1
         k, lb, hb = ratios(a, tot, valued, plain, odd, b0, b1)
         low, high = min(low, lb), max(high, hb)
@@ -518,7 +560,7 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
 
     def part(p: Part) -> tuple[int, float, float]:
         if c.dia is not None:
-            return dia_ratios(c.dia[0], c.dia[1], c.dia[2], *p.ex, sc.a_pad, a, tot, valued, c.plain, rows, p.lo, p.hi)
+            return dia_ratios(*c.dia[:3], *p.ex, *c.dia[6:], sc.a_pad, a, tot, valued, c.plain, rows, p.lo, p.hi)
         blend_sparse(c.indptr, c.indices, c.C, a, tot, p.lo, p.hi)
         return ratios(a, tot, valued, c.plain, rows, p.lo, p.hi)
 
