@@ -48,6 +48,8 @@ FAST_FLOOR = 1e-280
 NEAR_ONE = 1e-7
 #: Coefficients ``C_ij`` above ``exp(CLIP)`` make their row use the exact path.
 CLIP = 20.0
+#: ``z`` for :func:`finish` where only ``V`` is wanted (a task of a batch).
+NO_Z = np.zeros(0)
 _FM = {"reassoc", "contract"}  # reassociation (vectorised dots), fused multiply-add: no change of meaning
 
 
@@ -299,7 +301,8 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
 
     Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
-    number by that product (the caller takes ``exp(u)`` there and checks ``V``).
+    number by that product (the caller takes ``exp(u)`` there and checks ``V``). An empty ``z``:
+    ``V`` alone (a task of a batch), ``odd`` the rows whose ``V`` overflows.
     """
     redo = 0
     ar, sr, vr, ur = a[lo:hi], s[lo:hi], valued[lo:hi], u[lo:hi]  # slices: the loops vectorise
@@ -319,6 +322,15 @@ def _outputs(a, u, es, eshift, tau, runs, z, V):
     """:func:`finish`'s ``z`` and ``V`` by runs; the count of odd rows (in floating point, exact
     below 2^53: a vectorised reduction)."""
     odd = 0.0
+    if z.size == 0:
+        for r in range(runs.shape[0]):
+            r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
+            ur, Vo = u[r0:r1], V[k0:k0 + r1 - r0]
+            for j in range(r1 - r0):
+                vi = ur[j] * tau
+                odd += 1.0 if (ur[j] > _NEG_INF) & (np.abs(vi) == np.inf) else 0.0
+                Vo[j] = vi
+        return odd
     for r in range(runs.shape[0]):
         r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
         ar, ur, er = a[r0:r1], u[r0:r1], es[r0:r1]

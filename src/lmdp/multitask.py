@@ -830,8 +830,11 @@ class MultitaskLMDP:
             a[:] = prod[b]
             extra = sc.extra(m.n_states)
             row = out[b] if direct else extra.row
-            redo, odd = _compose.finish(a, c.s, c.es, shifts[b], eshifts[b], tau, mask, c.runs, u, extra.z, row, 0, n)
-            self._finished(W[:, b], float(shifts[b]), u, a, extra.z, row, redo, odd)
+            redo, over = _compose.finish(a, c.s, c.es, shifts[b], eshifts[b], tau, mask, c.runs, u, _compose.NO_Z, row,
+                                         0, n)
+            if over:
+                _overflow(m)
+            self._finished(W[:, b], float(shifts[b]), u, a, extra.z, row, redo, 0)  # z is not kept
             row[m.T] = R[b]
             if not direct:
                 out[b] = row if cols is None else row[cols[0]]
