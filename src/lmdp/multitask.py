@@ -13,6 +13,7 @@ entries per task.
 
 from __future__ import annotations
 
+import mmap
 import threading
 import time
 import warnings
@@ -700,7 +701,7 @@ class MultitaskLMDP:
         n_tasks = R.shape[0]
         shape = (n_tasks, m.n_states if cols is None else cols[0].size)
         if out is None:
-            V = np.empty(shape)
+            V = _fresh(shape)
         elif not (isinstance(out, np.ndarray) and out.shape == shape and out.dtype == np.float64
                   and out.flags.c_contiguous and out.flags.writeable):
             raise ValueError(f"out must be a writeable C-contiguous float64 array of shape {shape}")
@@ -882,6 +883,26 @@ class MultitaskLMDP:
             acc = E.row_reduce(np.add, np.nan_to_num(np.exp(x - safe[E.rows()]), nan=0.0), 0.0)
         with np.errstate(divide="ignore"):
             return np.where(acc > 0, safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
+
+
+#: A batch's result of at least this many bytes is mapped at once (:func:`_fresh`).
+POPULATE_BYTES = 64 << 20
+
+
+def _fresh(shape: tuple) -> np.ndarray:
+    """A new float64 array for a batch's values. A large one is mapped with all its pages at once
+    (``MAP_POPULATE``, where the system has it: one system call instead of a page fault per page
+    as the products first write it, about half the time of first touching a fresh array here);
+    it is an ordinary writeable array, its memory freed with it."""
+    nbytes = 8 * int(np.prod(shape))
+    populate = getattr(mmap, "MAP_POPULATE", 0)
+    if nbytes < POPULATE_BYTES or not populate:
+        return np.empty(shape)
+    try:
+        buf = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | populate)
+    except OSError:  # pragma: no cover - no memory for the mapping: let numpy say so
+        return np.empty(shape)
+    return np.frombuffer(buf, dtype=np.float64).reshape(shape)
 
 
 def _overflow(model: LMDP):
