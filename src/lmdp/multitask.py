@@ -640,12 +640,12 @@ class MultitaskLMDP:
                     out: np.ndarray | None = None) -> TaskBatch:
         """Solve many tasks at once: :meth:`solve_task` for every row of ``R_T``, by blocks of tasks.
 
-        A block of ``chunk`` tasks is one matrix-matrix product with the basis, ``Z_N W``
-        (weights ``W`` of every task of the block), the logarithm of the result and the residual
-        check of all of them in one pass over ``P``'s entries: the basis is read once per block,
-        not once per task. The product is written into the result's own rows (each task's first
-        ``|N|`` entries) and each task is then finished in place, the tasks side by side on the
-        machine's cores: no working memory beyond a few ``|N|`` arrays per thread (with
+        A block of ``chunk`` tasks is one matrix-matrix product with the basis, ``W^T Zr^T``
+        (weights ``W`` of every task of the block; a row per task): the basis is read once per
+        block, not once per task. The product is written into the result's own rows (each task's
+        first ``|N|`` entries) and each task is then finished in place, the tasks side by side on
+        the machine's cores: its logarithm and values, then its residual check, by the kernels
+        of :meth:`solve_task`. No working memory beyond a few ``|N|`` arrays per thread (with
         ``states=``, one ``(chunk, |N|)`` buffer for the products).
 
         Parameters
@@ -662,8 +662,8 @@ class MultitaskLMDP:
             Keep the values at these states only: the result is ``(B, len(states))`` instead of
             ``(B, n_states)`` (the check still covers every state).
         chunk : int, optional
-            Tasks per block (default: 256, fewer where a block's product would exceed 128 MiB; at
-            least 1).
+            Tasks per block (default: all of them where the result's rows hold the products, else
+            256, fewer where a block's product would exceed 128 MiB; at least 1).
         out : ndarray, optional
             A C-contiguous float64 array of the result's shape to write the values into (it
             becomes the batch's ``V``, left writeable): batches of a stream can reuse one buffer
@@ -729,12 +729,16 @@ class MultitaskLMDP:
         W = self._weights(Q[rest].T, method) if rest.size else np.zeros((self.n_tasks, 0))
         missed: list[int] = []
         patterns, group = np.unique(np.isfinite(R[rest]), axis=0, return_inverse=True)
-        size = chunk or max(1, min(CHUNK, (CHUNK_BYTES // 8) // max(m.N.size, 1)))
-        size = min(size, max(rest.size, 1))
+        buffered = chunk or max(1, min(CHUNK, (CHUNK_BYTES // 8) // max(m.N.size, 1)))
         work: list = []  # a (chunk, |N|) product buffer where the result's rows cannot hold it, made once
         for g in range(patterns.shape[0]):
             members = np.flatnonzero(group.ravel() == g)
             valued = self._valued(m.with_terminal_rewards(R[rest[members[0]]]), R[rest[members[0]]]) if check else None
+            span = rest[members]
+            # the products straight into the result's rows: one block (no memory beyond the result, and
+            # the threads of the product's library, which keep spinning a while after it, slow one
+            # block's finishing passes only)
+            size = chunk or (members.size if cols is None and span[-1] - span[0] + 1 == span.size else buffered)
             for lo in range(0, members.size, size):
                 sel = members[lo:lo + size]
                 idx = rest[sel]
@@ -892,7 +896,8 @@ POPULATE_BYTES = 64 << 20
 def _fresh(shape: tuple) -> np.ndarray:
     """A new float64 array for a batch's values. A large one is mapped with all its pages at once
     (``MAP_POPULATE``, where the system has it: one system call instead of a page fault per page
-    as the products first write it, about half the time of first touching a fresh array here);
+    as the products first write it: about half the time of first touching a fresh array, on the
+    2-core virtual machine the benchmarks ran on);
     it is an ordinary writeable array, its memory freed with it."""
     nbytes = 8 * int(np.prod(shape))
     populate = getattr(mmap, "MAP_POPULATE", 0)
