@@ -122,6 +122,11 @@ def composer(model, L) -> Composer:
                     np.ones(N.size, dtype=bool), plain, by_task, dia, parts)
 
 
+def whole(c: Composer) -> Part:
+    """All the rows of ``c``'s passes as one :class:`Part`."""
+    return _part(0, c.s.size, c.runs, c.runs_by_task, c.dia)
+
+
 def cut(c: Composer, k: int) -> Composer:
     """The composer ``c`` with its passes cut into ``k`` parts (whatever the machine's cores)."""
     edges = np.linspace(0, c.s.size, k + 1).astype(np.int64)
@@ -552,7 +557,7 @@ def scratch_for(c: Composer, held: Scratch | None) -> Scratch:
 
 
 def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, valued: np.ndarray,
-             rounding: float, scratch: Scratch | None = None) -> tuple[float, float, int]:
+             rounding: float, scratch: Scratch | None = None, parts: tuple | None = None) -> tuple[float, float, int]:
     """``(residual, beyond, lost)`` of a blend, as :func:`lmdp.solve._residual` defines them.
 
     ``u`` (``-inf`` off ``valued``) and ``a`` come from :func:`finish` (with the exact rows filled
@@ -562,7 +567,8 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
     system has few, :class:`Composer`) and the ratios of the plain rows (vectorised), both by
     :class:`Part` on the machine's cores (by diagonals: block by block, :func:`dia_ratios`),
     then the few rows left (:func:`odd_rows`). The
-    temporaries are ``scratch``'s (new ones without it).
+    temporaries are ``scratch``'s (new ones without it). ``parts``: other :class:`Part` than
+    ``c.parts`` (:func:`whole`: one pass, for a thread that checks one task of many).
     """
     sc = scratch_for(c, scratch)
     if a is not sc.a:
@@ -576,9 +582,10 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
         blend_sparse(c.indptr, c.indices, c.C, a, tot, p.lo, p.hi)
         return ratios(a, tot, valued, c.plain, rows, p.lo, p.hi)
 
-    done = each(part, c.parts)
+    parts = c.parts if parts is None else parts
+    done = each(part, parts)
     lo, hi = min(d[1] for d in done), max(d[2] for d in done)
-    odd = [rows[p.lo:p.lo + d[0]] for p, d in zip(c.parts, done) if d[0]]
+    odd = [rows[p.lo:p.lo + d[0]] for p, d in zip(parts, done) if d[0]]
     worst = beyond = 0.0
     if odd:
         lo2, hi2, worst, beyond, lost = odd_rows(np.concatenate(odd), c.indptr, c.indices, c.logdata, c.rowfast, logb,

@@ -30,7 +30,7 @@ from ._presolve._common import task_sources  # noqa: F401  (imported from here b
 from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
 from . import _compose
-from ._threads import each, limited
+from ._threads import each
 from .model import LMDP
 from ._logspace import inverse_index, segment_logsumexp
 from ._validate import check_count
@@ -828,6 +828,7 @@ class MultitaskLMDP:
             logB = segment_logsumexp(edges.logc[:, None] + (R / tau)[:, edges.cols].T, at, rows.size)
         with np.errstate(over="ignore", under="ignore"):
             eshifts = np.exp(shifts)
+        one = (_compose.whole(c),)  # a task's check in one pass, by its thread: the tasks are side by side already
 
         def task(b: int) -> tuple | None:
             sc = self._scratch()
@@ -846,8 +847,7 @@ class MultitaskLMDP:
             if valued is None:
                 return None
             extra.logb[rows] = logB[:, b]
-            with limited(1):  # this thread's part: the tasks are side by side already
-                return _compose.residual(c, extra.logb, float(shifts[b]), u, a, valued, ROUNDING, sc)
+            return _compose.residual(c, extra.logb, float(shifts[b]), u, a, valued, ROUNDING, sc, one)
 
         done = each(task, range(width))
         if valued is None:
