@@ -117,13 +117,17 @@ def main() -> None:
         into.append(time.perf_counter() - t0)
     t_one_task = statistics.median(one)
     per, per_into = statistics.median(many) / a.batch, statistics.median(into) / a.batch
+    Zr, n = mt._comp().Zr, model.N.size  # the batch's matrix product alone, into the reused buffer: its floor
+    Wq = np.exp(R - R.max(axis=1, keepdims=True))
+    t_prod, _ = median_time(lambda: np.matmul(Wq, Zr.T, out=buf[:, :n]), repeat=3)
     worst = max(max_rel(batch.V[i], mt.solve_task(R[i]).V) for i in range(0, a.batch, max(1, a.batch // 10)))
     chk = batch.solution(0)
     flat0 = lmdp.solve(model.with_terminal_rewards(R[0]))
     print(f"solve_tasks, a batch of {a.batch:,} new tasks: {1e3 * per:.2f} ms per task ({statistics.median(many):.2f} s "
           f"median, the {batch.V.nbytes / 2**20:.0f} MiB result included), {1e3 * per_into:.2f} ms per task into a "
           f"reused buffer (out=); one solve_task call {1e3 * t_one_task:.2f} ms median -> {t_one_task / per:.1f}x "
-          f"({t_one_task / per_into:.1f}x); {int(batch.converged.sum())} of {a.batch} converged, max residual "
+          f"({t_one_task / per_into:.1f}x), of which the product W^T Zr^T alone {1e3 * t_prod / a.batch:.2f} ms; "
+          f"{int(batch.converged.sum())} of {a.batch} converged, max residual "
           f"{np.max(batch.residual):.1e}; V against solve_task max relative {worst:.1e}, against a flat solve "
           f"{max_rel(chk.V, flat0.V):.1e}")
     print(f"targets: check <= 30% of the composition -> {check_cost:.0%} {ok(check_cost <= 0.3)}; composition "
