@@ -406,15 +406,16 @@ def _exact_row(i, indptr, indices, logdata, logb_i, u):
 
 @njit(cache=True, nogil=True, fastmath=_FM)
 def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C, a_pad, tot, lo,
-            hi):
+            hi, base=0):
     """:func:`blend_sparse` of the check (``tot = C a``) on the rows ``[lo, hi)`` for a system stored
     by its main diagonals (:func:`_diagonals`), ``tot_i = sum_d Cd[d, i] a[i + offsets[d]]``
     (``a_pad``: ``a`` with ``pad`` zeros on each side; vectorised, no gathers), then the segments
     that cross these rows (vectorised too), then the other entries given (``ex_*``, those of
-    these rows) one by one. Each row's sum is in the same order whatever ``lo`` and ``hi``."""
+    these rows) one by one. Each row's sum is in the same order whatever ``lo`` and ``hi``. Row
+    ``i``'s sum goes to ``tot[i - base]`` (``base``: a buffer of the block's rows alone)."""
     if hi <= lo:
         return
-    out = tot[lo:hi]  # slices: the loops vectorise
+    out = tot[lo - base:hi - base]  # slices: the loops vectorise
     out[:] = 0.0
     for d in range(offsets.size):
         o = offsets[d] + pad + lo
@@ -427,20 +428,22 @@ def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg
             if r1 <= r0:
                 continue
             k, j = sg_start[g] + r0 - sg_row[g], sg_col[g] + r0 - sg_row[g] + pad
-            dst, src, x = tot[r0:r1], sg_C[k:k + r1 - r0], a_pad[j:j + r1 - r0]
+            dst, src, x = tot[r0 - base:r1 - base], sg_C[k:k + r1 - r0], a_pad[j:j + r1 - r0]
             for t in range(dst.size):
                 dst[t] += src[t] * x[t]
     for t in range(ex_rows.size):
-        tot[ex_rows[t]] += ex_C[t] * a_pad[ex_cols[t] + pad]
+        tot[ex_rows[t] - base] += ex_C[t] * a_pad[ex_cols[t] + pad]
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
-def ratios(a, tot, valued, plain, odd, lo, hi):
+def ratios(a, tot, valued, plain, odd, lo, hi, base=0):
     """On the rows ``[lo, hi)``: the extremes ``(n, low, high)`` of ``ratio_i = a_i / (Q Lambda z)_i``
     (scaled) over the plain rows (no terminal edge, coefficients representable) where ``a_i`` is
     a normal number (1 if none, vectorised); the valued rows that need more (:func:`odd_rows`:
-    the others, and those off by more than ``NEAR_ONE``) are listed in ``odd[lo:lo + n]``."""
-    ar, tr, vr, pr, flag = a[lo:hi], tot[lo:hi], valued[lo:hi], plain[lo:hi], odd[lo:hi]  # first a 0/1 flag per row
+    the others, and those off by more than ``NEAR_ONE``) are listed in ``odd[lo - base:lo - base
+    + n]``. Row ``i``'s sum is ``tot[i - base]``."""
+    ar, vr, pr = a[lo:hi], valued[lo:hi], plain[lo:hi]
+    tr, flag = tot[lo - base:hi - base], odd[lo - base:hi - base]  # first a 0/1 flag per row
     low, high = 1.0, 1.0
     for i in range(ar.size):
         ai, t = ar[i], tr[i]
@@ -465,11 +468,16 @@ CHECK_BLOCK = 4096
 def dia_ratios(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C, a_pad, a, tot,
                valued, plain, odd, lo, hi):
     """:func:`sum_dia` and then :func:`ratios` on the rows ``[lo, hi)``, block by block of
-    :data:`CHECK_BLOCK` rows (each block's sums are still in the cache for its ratios; ``ex_*``
-    are these rows' other entries, by row). Returns ``ratios``' ``(n, low, high)``, the odd rows
-    in ``odd[lo:lo + n]``."""
+    :data:`CHECK_BLOCK` rows, each block's sums and flags in buffers of its own that stay in the
+    core's cache (``ex_*`` are these rows' other entries, by row). Returns ``ratios``' ``(n,
+    low, high)``, the odd rows in ``odd[lo:lo + n]``; ``tot`` gets the sums of those rows alone
+    (what :func:`odd_rows` reads)."""
     n = 0
     low, high = 1.0, 1.0
+    if hi <= lo:
+        return n, low, high
+    width = min(CHECK_BLOCK, hi - lo)
+    sums, flags = np.empty(width), np.empty(width, np.int64)
     e0 = 0
     for b0 in range(lo, hi, CHECK_BLOCK):
         b1 = min(b0 + CHECK_BLOCK, hi)
@@ -477,12 +485,14 @@ def dia_ratios(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len,
         while e1 < ex_rows.size and ex_rows[e1] < b1:
             e1 += 1
         sum_dia(offsets, Cd, pad, ex_rows[e0:e1], ex_cols[e0:e1], ex_C[e0:e1], sg_ptr, sg_row, sg_len, sg_col,
-                sg_start, sg_C, a_pad, tot, b0, b1)
+                sg_start, sg_C, a_pad, sums, b0, b1, b0)
         e0 = e1
-        k, lb, hb = ratios(a, tot, valued, plain, odd, b0, b1)
+        k, lb, hb = ratios(a, sums, valued, plain, flags, b0, b1, b0)
         low, high = min(low, lb), max(high, hb)
-        for t in range(k):  # the block's odd rows after the earlier blocks' (lo + n <= b0: no overlap ahead)
-            odd[lo + n + t] = odd[b0 + t]
+        for t in range(k):  # the block's odd rows after the earlier blocks'
+            i = flags[t]
+            odd[lo + n + t] = i
+            tot[i] = sums[i - b0]
         n += k
     return n, low, high
 
