@@ -20,7 +20,8 @@ non-negative, so the sum is accurate to rounding wherever ``a_i`` is a normal nu
 it is not (``a_i <= 1e-280``, a coefficient the scaling cannot represent, a huge terminal term)
 are computed by the exact log-domain sum of :func:`lmdp._kernels.log_bellman` instead.
 
-The ``batch_*`` kernels do the same for a block of tasks at once (a column per task).
+A batch of tasks (:meth:`lmdp.MultitaskLMDP.solve_tasks`) is one matrix product per block of
+tasks, each task then finished and checked by the same kernels.
 """
 
 from __future__ import annotations
@@ -47,6 +48,8 @@ FAST_FLOOR = 1e-280
 NEAR_ONE = 1e-7
 #: Coefficients ``C_ij`` above ``exp(CLIP)`` make their row use the exact path.
 CLIP = 20.0
+#: ``z`` for :func:`finish` where only ``V`` is wanted (a task of a batch).
+NO_Z = np.zeros(0)
 _FM = {"reassoc", "contract"}  # reassociation (vectorised dots), fused multiply-add: no change of meaning
 
 
@@ -119,6 +122,11 @@ def composer(model, L) -> Composer:
                     np.ones(N.size, dtype=bool), plain, by_task, dia, parts)
 
 
+def whole(c: Composer) -> Part:
+    """All the rows of ``c``'s passes as one :class:`Part`."""
+    return _part(0, c.s.size, c.runs, c.runs_by_task, c.dia)
+
+
 def cut(c: Composer, k: int) -> Composer:
     """The composer ``c`` with its passes cut into ``k`` parts (whatever the machine's cores)."""
     edges = np.linspace(0, c.s.size, k + 1).astype(np.int64)
@@ -181,15 +189,23 @@ def _runs_by_task(Zr: sp.csr_matrix):
     return task_ptr, rows[start], start.astype(np.int64), length.astype(np.int64), np.ascontiguousarray(Zc.data)
 
 
+#: Entries off the main diagonals at one offset on at least this many consecutive rows are summed
+#: as a segment (vectorised), the others one by one.
+MIN_SEGMENT = 8
 #: The check stores the system's main diagonals (those holding an entry in at least half of the rows,
 #: at most this many: a grid's five) as arrays, when they hold at least 3/4 of the entries.
 MAX_DIAGONALS = 9
 
 
 def _diagonals(indptr: np.ndarray, indices: np.ndarray, C: np.ndarray):
-    """``(offsets, Cd, pad, ex_rows, ex_cols, ex_C)``: ``Cd[d, i] = C_ij`` for ``j = i + offsets[d]``
-    on the main diagonals (0 where there is no entry), and the other entries (by row); or None
-    when the system has no such diagonals (then the check's sparse product is by rows)."""
+    """``(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C)``:
+    ``Cd[d, i] = C_ij`` for ``j = i + offsets[d]`` on the main diagonals (0 where there is no
+    entry); the other entries as segments of consecutive rows at one offset (a grid's rows
+    beside a terminal state, whose neighbours' row numbers shift by one: ``C_ij`` for ``i = sg_row[g]
+    + t``, ``j = sg_col[g] + t``, ``t < sg_len[g]``, in ``sg_C[sg_start[g] + t]``; the segments cut
+    at multiples of :data:`CHECK_BLOCK` rows and listed by block, ``sg_ptr``) where they are at
+    least :data:`MIN_SEGMENT` rows long; and the entries left one by one (by row). None when the
+    system has no such diagonals (then the check's sparse product is by rows)."""
     m = indptr.size - 1
     rows = np.repeat(np.arange(m), np.diff(indptr))
     off = indices - rows
@@ -203,9 +219,27 @@ def _diagonals(indptr: np.ndarray, indices: np.ndarray, C: np.ndarray):
     Cd = np.zeros((main.size, m))
     on = d >= 0
     Cd[d[on], rows[on]] = C[on]
-    ex = ~on
-    return (offsets[main].astype(np.int64), Cd, int(np.max(np.abs(offsets[main]))), rows[ex].astype(np.int64),
-            indices[ex].astype(np.int64), np.ascontiguousarray(C[ex]))
+    ex = np.flatnonzero(~on)
+    order = ex[np.lexsort((rows[ex], off[ex]))]  # by offset, then row
+    r, o = rows[order], off[order]
+    new = np.ones(order.size, dtype=bool)
+    new[1:] = (o[1:] != o[:-1]) | (r[1:] != r[:-1] + 1) | (r[1:] // CHECK_BLOCK != r[:-1] // CHECK_BLOCK)
+    start = np.flatnonzero(new)
+    length = np.diff(np.append(start, order.size))
+    long = length >= MIN_SEGMENT
+    by_row = np.argsort(r[start[long]], kind="stable")
+    g0, gl = start[long][by_row], length[long][by_row]
+    pos = np.repeat(g0 - np.cumsum(np.append(0, gl[:-1])), gl) + np.arange(int(gl.sum()))  # each segment's entries
+    sg_C = np.ascontiguousarray(C[order[pos]])
+    sg_ptr = np.zeros(m // CHECK_BLOCK + 2, dtype=np.int64)
+    np.cumsum(np.bincount(r[g0] // CHECK_BLOCK, minlength=sg_ptr.size - 1), out=sg_ptr[1:])
+    sg_start = np.append(0, np.cumsum(gl)[:-1]).astype(np.int64)
+    single = np.ones(order.size, dtype=bool)
+    single[pos] = False
+    rest = np.sort(order[single])  # the entries are by row
+    return (offsets[main].astype(np.int64), Cd, int(np.max(np.abs(offsets[main]))), rows[rest].astype(np.int64),
+            indices[rest].astype(np.int64), np.ascontiguousarray(C[rest]), sg_ptr, r[g0].astype(np.int64),
+            gl.astype(np.int64), (r[g0] + o[g0]).astype(np.int64), sg_start, sg_C)
 
 
 @njit(cache=True, nogil=True)
@@ -272,7 +306,8 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
 
     Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
-    number by that product (the caller takes ``exp(u)`` there and checks ``V``).
+    number by that product (the caller takes ``exp(u)`` there and checks ``V``). An empty ``z``:
+    ``V`` alone (a task of a batch), ``odd`` the rows whose ``V`` overflows.
     """
     redo = 0
     ar, sr, vr, ur = a[lo:hi], s[lo:hi], valued[lo:hi], u[lo:hi]  # slices: the loops vectorise
@@ -292,6 +327,15 @@ def _outputs(a, u, es, eshift, tau, runs, z, V):
     """:func:`finish`'s ``z`` and ``V`` by runs; the count of odd rows (in floating point, exact
     below 2^53: a vectorised reduction)."""
     odd = 0.0
+    if z.size == 0:
+        for r in range(runs.shape[0]):
+            r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
+            ur, Vo = u[r0:r1], V[k0:k0 + r1 - r0]
+            for j in range(r1 - r0):
+                vi = ur[j] * tau
+                odd += 1.0 if (ur[j] > _NEG_INF) & (np.abs(vi) == np.inf) else 0.0
+                Vo[j] = vi
+        return odd
     for r in range(runs.shape[0]):
         r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
         ar, ur, er = a[r0:r1], u[r0:r1], es[r0:r1]
@@ -361,28 +405,45 @@ def _exact_row(i, indptr, indices, logdata, logb_i, u):
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, tot, lo, hi):
+def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C, a_pad, tot, lo,
+            hi, base=0):
     """:func:`blend_sparse` of the check (``tot = C a``) on the rows ``[lo, hi)`` for a system stored
-    by its main diagonals, ``tot_i = sum_d Cd[d, i] a[i + offsets[d]]`` (``a_pad``: ``a`` with
-    ``pad`` zeros on each side; vectorised, no gathers), and these rows' other entries one by one."""
-    out = tot[lo:hi]  # slices: the loops vectorise
+    by its main diagonals (:func:`_diagonals`), ``tot_i = sum_d Cd[d, i] a[i + offsets[d]]``
+    (``a_pad``: ``a`` with ``pad`` zeros on each side; vectorised, no gathers), then the segments
+    that cross these rows (vectorised too), then the other entries given (``ex_*``, those of
+    these rows) one by one. Each row's sum is in the same order whatever ``lo`` and ``hi``. Row
+    ``i``'s sum goes to ``tot[i - base]`` (``base``: a buffer of the block's rows alone)."""
+    if hi <= lo:
+        return
+    out = tot[lo - base:hi - base]  # slices: the loops vectorise
     out[:] = 0.0
     for d in range(offsets.size):
         o = offsets[d] + pad + lo
         c, x = Cd[d, lo:hi], a_pad[o:o + hi - lo]
         for i in range(out.size):
             out[i] += c[i] * x[i]
+    for blk in range(lo // CHECK_BLOCK, (hi - 1) // CHECK_BLOCK + 1):
+        for g in range(sg_ptr[blk], sg_ptr[blk + 1]):
+            r0, r1 = max(sg_row[g], lo), min(sg_row[g] + sg_len[g], hi)
+            if r1 <= r0:
+                continue
+            k, j = sg_start[g] + r0 - sg_row[g], sg_col[g] + r0 - sg_row[g] + pad
+            dst, src, x = tot[r0 - base:r1 - base], sg_C[k:k + r1 - r0], a_pad[j:j + r1 - r0]
+            for t in range(dst.size):
+                dst[t] += src[t] * x[t]
     for t in range(ex_rows.size):
-        tot[ex_rows[t]] += ex_C[t] * a_pad[ex_cols[t] + pad]
+        tot[ex_rows[t] - base] += ex_C[t] * a_pad[ex_cols[t] + pad]
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
-def ratios(a, tot, valued, plain, odd, lo, hi):
+def ratios(a, tot, valued, plain, odd, lo, hi, base=0):
     """On the rows ``[lo, hi)``: the extremes ``(n, low, high)`` of ``ratio_i = a_i / (Q Lambda z)_i``
     (scaled) over the plain rows (no terminal edge, coefficients representable) where ``a_i`` is
     a normal number (1 if none, vectorised); the valued rows that need more (:func:`odd_rows`:
-    the others, and those off by more than ``NEAR_ONE``) are listed in ``odd[lo:lo + n]``."""
-    ar, tr, vr, pr, flag = a[lo:hi], tot[lo:hi], valued[lo:hi], plain[lo:hi], odd[lo:hi]  # first a 0/1 flag per row
+    the others, and those off by more than ``NEAR_ONE``) are listed in ``odd[lo - base:lo - base
+    + n]``. Row ``i``'s sum is ``tot[i - base]``."""
+    ar, vr, pr = a[lo:hi], valued[lo:hi], plain[lo:hi]
+    tr, flag = tot[lo - base:hi - base], odd[lo - base:hi - base]  # first a 0/1 flag per row
     low, high = 1.0, 1.0
     for i in range(ar.size):
         ai, t = ar[i], tr[i]
@@ -404,25 +465,34 @@ CHECK_BLOCK = 4096
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def dia_ratios(offsets, Cd, pad, ex_rows, ex_cols, ex_C, a_pad, a, tot, valued, plain, odd, lo, hi):
+def dia_ratios(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C, a_pad, a, tot,
+               valued, plain, odd, lo, hi):
     """:func:`sum_dia` and then :func:`ratios` on the rows ``[lo, hi)``, block by block of
-    :data:`CHECK_BLOCK` rows (each block's sums are still in the cache for its ratios; ``ex_*``
-    are these rows' other entries, by row). Returns ``ratios``' ``(n, low, high)``, the odd rows
-    in ``odd[lo:lo + n]``."""
+    :data:`CHECK_BLOCK` rows, each block's sums and flags in buffers of its own that stay in the
+    core's cache (``ex_*`` are these rows' other entries, by row). Returns ``ratios``' ``(n,
+    low, high)``, the odd rows in ``odd[lo:lo + n]``; ``tot`` gets the sums of those rows alone
+    (what :func:`odd_rows` reads)."""
     n = 0
     low, high = 1.0, 1.0
+    if hi <= lo:
+        return n, low, high
+    width = min(CHECK_BLOCK, hi - lo)
+    sums, flags = np.empty(width), np.empty(width, np.int64)
     e0 = 0
     for b0 in range(lo, hi, CHECK_BLOCK):
         b1 = min(b0 + CHECK_BLOCK, hi)
         e1 = e0
         while e1 < ex_rows.size and ex_rows[e1] < b1:
             e1 += 1
-        sum_dia(offsets, Cd, pad, ex_rows[e0:e1], ex_cols[e0:e1], ex_C[e0:e1], a_pad, tot, b0, b1)
+        sum_dia(offsets, Cd, pad, ex_rows[e0:e1], ex_cols[e0:e1], ex_C[e0:e1], sg_ptr, sg_row, sg_len, sg_col,
+                sg_start, sg_C, a_pad, sums, b0, b1, b0)
         e0 = e1
-        k, lb, hb = ratios(a, tot, valued, plain, odd, b0, b1)
+        k, lb, hb = ratios(a, sums, valued, plain, flags, b0, b1, b0)
         low, high = min(low, lb), max(high, hb)
-        for t in range(k):  # the block's odd rows after the earlier blocks' (lo + n <= b0: no overlap ahead)
-            odd[lo + n + t] = odd[b0 + t]
+        for t in range(k):  # the block's odd rows after the earlier blocks'
+            i = flags[t]
+            odd[lo + n + t] = i
+            tot[i] = sums[i - b0]
         n += k
     return n, low, high
 
@@ -469,6 +539,23 @@ class Scratch:
         self.a = self.a_pad[pad:pad + m]
         self.u, self.tot = np.empty(m), np.empty(m)
         self.rows = np.empty(m, dtype=np.int64)
+        self._extra: Extra | None = None
+
+    def extra(self, n_states: int) -> Extra:
+        """The further temporaries of a task of a batch (:class:`Extra`), made on first use."""
+        if self._extra is None or self._extra.row.size != n_states:
+            self._extra = Extra(self.m, n_states)
+        return self._extra
+
+
+class Extra:
+    """A batch task's temporaries (:meth:`lmdp.MultitaskLMDP.solve_tasks`): its values over every
+    state (``row``, where the result's row cannot take them), ``z`` (not kept) and ``logb``
+    (``log b_i`` of the rows with terminal edges, set task by task; ``-inf`` on the others)."""
+
+    def __init__(self, m: int, n_states: int):
+        self.row, self.z = np.empty(n_states), np.empty(n_states)
+        self.logb = np.full(m, -np.inf)
 
 
 def scratch_for(c: Composer, held: Scratch | None) -> Scratch:
@@ -480,7 +567,7 @@ def scratch_for(c: Composer, held: Scratch | None) -> Scratch:
 
 
 def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, valued: np.ndarray,
-             rounding: float, scratch: Scratch | None = None) -> tuple[float, float, int]:
+             rounding: float, scratch: Scratch | None = None, parts: tuple | None = None) -> tuple[float, float, int]:
     """``(residual, beyond, lost)`` of a blend, as :func:`lmdp.solve._residual` defines them.
 
     ``u`` (``-inf`` off ``valued``) and ``a`` come from :func:`finish` (with the exact rows filled
@@ -490,7 +577,8 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
     system has few, :class:`Composer`) and the ratios of the plain rows (vectorised), both by
     :class:`Part` on the machine's cores (by diagonals: block by block, :func:`dia_ratios`),
     then the few rows left (:func:`odd_rows`). The
-    temporaries are ``scratch``'s (new ones without it).
+    temporaries are ``scratch``'s (new ones without it). ``parts``: other :class:`Part` than
+    ``c.parts`` (:func:`whole`: one pass, for a thread that checks one task of many).
     """
     sc = scratch_for(c, scratch)
     if a is not sc.a:
@@ -500,13 +588,14 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
 
     def part(p: Part) -> tuple[int, float, float]:
         if c.dia is not None:
-            return dia_ratios(c.dia[0], c.dia[1], c.dia[2], *p.ex, sc.a_pad, a, tot, valued, c.plain, rows, p.lo, p.hi)
+            return dia_ratios(*c.dia[:3], *p.ex, *c.dia[6:], sc.a_pad, a, tot, valued, c.plain, rows, p.lo, p.hi)
         blend_sparse(c.indptr, c.indices, c.C, a, tot, p.lo, p.hi)
         return ratios(a, tot, valued, c.plain, rows, p.lo, p.hi)
 
-    done = each(part, c.parts)
+    parts = c.parts if parts is None else parts
+    done = each(part, parts)
     lo, hi = min(d[1] for d in done), max(d[2] for d in done)
-    odd = [rows[p.lo:p.lo + d[0]] for p, d in zip(c.parts, done) if d[0]]
+    odd = [rows[p.lo:p.lo + d[0]] for p, d in zip(parts, done) if d[0]]
     worst = beyond = 0.0
     if odd:
         lo2, hi2, worst, beyond, lost = odd_rows(np.concatenate(odd), c.indptr, c.indices, c.logdata, c.rowfast, logb,
@@ -516,108 +605,3 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
         lo, hi = min(lo, lo2), max(hi, hi2)
     with np.errstate(divide="ignore"):
         return max(worst, float(np.log(hi)), -float(np.log(lo))), float(beyond), 0
-
-
-# ---------------------------------------------------------------------------- blocks of tasks
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
-def batch_finish(A, s, shifts, tau, valued, runs, U, out):
-    """:func:`finish` for a block ``A = Zr W`` (one column per task) on the rows of ``runs`` (a
-    :class:`Part`'s): ``U = s + shift + log A`` and the values ``out[b, k] = tau U[i, b]`` at
-    each row's state ``k`` (``out`` has a row per task and a column per state: the terminal
-    columns are left to the caller). Rows off ``valued`` get ``U = -inf``, ``A = 0``; entries
-    where ``A`` is not safely positive get ``U`` NaN. One pass, by tiles of 64 rows that stay in
-    the cache for the transpose. Returns ``(redo, over)``: the NaN entries (the caller
-    recomputes them exactly, ``out`` too) and the values that overflow."""
-    B = A.shape[1]
-    redo = 0.0
-    over = 0.0
-    for r in range(runs.shape[0]):
-        r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
-        for t0 in range(r0, r1, 64):
-            t1 = min(t0 + 64, r1)
-            for i in range(t0, t1):
-                si = s[i]
-                off = not valued[i]
-                Ai, Ui = A[i], U[i]
-                for b in range(B):  # vectorised over the tasks
-                    x = Ai[b]
-                    ok = (x > TINY) & (x < np.inf)
-                    ui = _NEG_INF if off else (si + shifts[b] + _log(x) if ok else np.nan)
-                    redo += 1.0 if (not off) & (not ok) else 0.0
-                    over += 1.0 if ok & (not off) & (np.abs(ui * tau) == np.inf) else 0.0
-                    Ai[b] = 0.0 if off else x
-                    Ui[b] = ui
-            for b in range(B):  # the transpose of the tile
-                ob = out[b, k0 + t0 - r0:k0 + t1 - r0]
-                for i in range(t1 - t0):
-                    ob[i] = U[t0 + i, b] * tau
-    return int(redo), int(over)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def batch_residual(indptr, indices, C, logdata, rowfast, brow, logB, s, shifts, U, A, valued, rounding, first, last):
-    """:func:`residual` of every column of a block over the rows ``[first, last)``: arrays
-    ``(residual, beyond, lost)``, one entry per task (the parts of a block combine by maximum,
-    maximum and sum).
-
-    ``logB[brow[i], b]`` is ``log b_i`` of task ``b`` for the rows with terminal edges
-    (``brow[i] >= 0``); it is ``-inf`` on every other row. The sparse product runs once per row
-    for the whole block, and the common row (no terminal edge, every task's ``a_i`` a normal
-    number within ``NEAR_ONE`` of its Bellman update) is vectorised over the tasks.
-    """
-    m = indptr.size - 1
-    B = U.shape[1]
-    lo, hi = np.ones(B), np.ones(B)
-    worst, beyond = np.zeros(B), np.zeros(B)
-    lost = np.zeros(B, np.int64)
-    tot = np.empty(B)
-    col = np.full(m, _NEG_INF)  # one column of U, for the exact rows
-    for i in range(first, last):
-        if not valued[i]:
-            continue
-        tot[:] = 0.0
-        for t in range(indptr[i], indptr[i + 1]):
-            c, j = C[t], indices[t]
-            for b in range(B):
-                tot[b] += c * A[j, b]
-        plain = rowfast[i] and brow[i] < 0
-        if plain:
-            odd = 0
-            for b in range(B):  # vectorised
-                ai, tb = A[i, b], tot[b]
-                fine = ai > FAST_FLOOR
-                ratio = ai / tb
-                rb = ratio if fine else 1.0
-                hi[b] = max(hi[b], rb)
-                lo[b] = min(lo[b], rb)
-                odd += not fine or abs(ai - tb) > NEAR_ONE * tb
-            if odd == 0:
-                continue
-        for b in range(B):  # the rows and tasks that need more
-            ui = U[i, b]
-            if not ui > _NEG_INF:
-                lost[b] += 1
-                continue
-            ai = A[i, b]
-            lb = logB[brow[i], b] if brow[i] >= 0 else _NEG_INF
-            xb = lb - s[i] - shifts[b]
-            if rowfast[i] and ai > FAST_FLOOR and not xb >= 600.0:
-                tb = tot[b] + (np.exp(xb) if xb > -745.2 else 0.0)
-                if not plain:
-                    hi[b] = max(hi[b], ai / tb)
-                    lo[b] = min(lo[b], ai / tb)
-                if abs(ai - tb) <= NEAR_ONE * tb:
-                    continue
-                d = abs(np.log(ai / tb))
-            else:
-                for t in range(indptr[i], indptr[i + 1]):
-                    col[indices[t]] = U[indices[t], b]
-                d = abs(ui - _exact_row(i, indptr, indices, logdata, lb, col))
-                worst[b] = max(worst[b], d)
-            beyond[b] = max(beyond[b], d - rounding * abs(ui))
-    res = np.empty(B)
-    for b in range(B):
-        res[b] = np.inf if lost[b] else max(worst[b], np.log(hi[b]), -np.log(lo[b]))
-        if lost[b]:
-            beyond[b] = np.inf
-    return res, beyond, lost
