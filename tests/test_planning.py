@@ -179,3 +179,15 @@ def test_stochastic_value_iteration_starts_low_not_at_zero(gamma):
     assert default.n_iter < 0.6 * zero.n_iter
     np.testing.assert_allclose(default.V, exact.V, rtol=0, atol=1e-7)
     np.testing.assert_allclose(zero.V, exact.V, rtol=0, atol=1e-7)
+
+
+def test_stochastic_value_iteration_start_stays_finite_for_huge_penalties():
+    # the worst reward per hop overflows to -inf here; a -inf start could never rise again where
+    # every action may slip onto it, so the start is clipped to the finite range
+    grid = GridWorld.open(30, 30, goal=(0, 0)).to_mdp(slip=0.2, discount=1.0)
+    R = np.where(grid.R < 0, -1e306, grid.R)
+    mdp = MDP([grid.P_stack[a::5].tocsr() for a in range(5)], R, grid.terminal, discount=1.0)
+    res = value_iteration(mdp)
+    exact = policy_iteration(mdp)
+    assert res.converged and np.isfinite(res.V).all()
+    np.testing.assert_allclose(res.V, exact.V, rtol=1e-9, atol=0)

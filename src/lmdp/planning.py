@@ -145,8 +145,11 @@ def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
         # stochastic: the worst reward once per hop to a terminal (at least the discounted
         # floor). From 0 a negative-reward problem starts optimistic, and every sweep can lower
         # a value only by about one step's reward: a sweep per hop of the diameter.
-        V = np.full(S, floor)
-        V[order[:n_reach]] = np.maximum(r_min * hops, floor) if g < 1.0 else r_min * hops
+        # (finite: a -inf start would never rise where every action may slip onto it)
+        V = np.full(S, max(floor, -np.finfo(np.float64).max))
+        with np.errstate(over="ignore"):
+            start = np.maximum(r_min * hops, floor) if g < 1.0 else r_min * hops
+        V[order[:n_reach]] = np.maximum(start, -np.finfo(np.float64).max)
     else:
         V = np.array(V0, dtype=np.float64)
         if V.shape != (S,):
