@@ -185,9 +185,11 @@ def test_stochastic_value_iteration_start_stays_finite_for_huge_penalties():
     # the worst reward per hop overflows to -inf here; a -inf start could never rise again where
     # every action may slip onto it, so the start is clipped to the finite range
     grid = GridWorld.open(30, 30, goal=(0, 0)).to_mdp(slip=0.2, discount=1.0)
-    R = np.where(grid.R < 0, -1e306, grid.R)
+    R = grid.R.copy()
+    R[~grid.terminal, 4] = -1e307  # staying costs a fortune; the values stay modest
     mdp = MDP([grid.P_stack[a::5].tocsr() for a in range(5)], R, grid.terminal, discount=1.0)
     res = value_iteration(mdp)
     exact = policy_iteration(mdp)
     assert res.converged and np.isfinite(res.V).all()
+    assert np.abs(exact.V).max() < 1e3
     np.testing.assert_allclose(res.V, exact.V, rtol=1e-9, atol=0)
