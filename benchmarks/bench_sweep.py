@@ -52,7 +52,8 @@ def sweeps_vs_spmv(size: int, rounds: int) -> None:
 
     mdp = lmdp.GridWorld.open(size, size).to_mdp()
     lmdp.value_iteration(mdp, max_iter=1)  # lays it out
-    order, *_, (vptr, vind, vdata, vr, _) = mdp.__dict__["_sweep_layout"]
+    lay = mdp.__dict__["_sweep_layout"]
+    order, (vptr, vind, vdata, vr, _) = lay.order, lay.arrays
     A = mdp.n_actions
     V = np.zeros(order.size)
     L = sp.csr_matrix((vdata, vind, vptr), shape=(vptr.size - 1, order.size))

@@ -183,7 +183,7 @@ def test_value_iteration_same_for_every_worker_count(small_blocks):
     cut = 0
     for mdp in _mdps():
         res = [lmdp.value_iteration(mdp, workers=w) for w in (1, 2)]
-        cut += mdp.__dict__["_sweep_layout"][-1][4] is not False
+        cut += mdp.__dict__["_sweep_layout"].arrays[4] is not False
         np.testing.assert_array_equal(res[0].V, res[1].V)
         assert res[0].n_iter == res[1].n_iter and res[0].converged
         pi = lmdp.policy_iteration(mdp)
@@ -197,8 +197,8 @@ def test_value_iteration_blocks_give_plain_sweeps(small_blocks, monkeypatch):
 
     for mdp in _mdps():
         blocked = lmdp.value_iteration(mdp, max_iter=4, workers=2)
-        *head, lay = mdp.__dict__["_sweep_layout"]
-        mdp.__dict__["_sweep_layout"] = (*head, lay[:4] + (False,))
+        lay = mdp.__dict__["_sweep_layout"]
+        mdp.__dict__["_sweep_layout"] = lay._replace(arrays=lay.arrays[:4] + (False,))
         plain = lmdp.value_iteration(mdp, max_iter=4)
         np.testing.assert_array_equal(blocked.V, plain.V)
         assert blocked.n_iter == plain.n_iter

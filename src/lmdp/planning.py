@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -180,11 +180,20 @@ def value_iteration(mdp: MDP, *, tol: float = 1e-10, max_iter: int = 100_000,
     return _finish(mdp, V, converged, k, "value-iteration (gauss-seidel)", t0)
 
 
-def _layout(mdp: MDP):
-    """``(order, n_reach, hops, deterministic, layout)``: :func:`_sweep_order` without the dead states,
-    whether every non-terminal row has one successor, and the stacked MDP in that order
-    (:func:`lmdp._kernels.mdp_layout`) with its blocks (:func:`lmdp._positive.sweep_blocks`),
-    made once and kept with the MDP."""
+class _Layout(NamedTuple):
+    """An MDP laid out for :func:`value_iteration`'s sweeps (see :func:`_layout`)."""
+
+    order: np.ndarray  # the live states in sweep order (by hop distance to a terminal, then the rest)
+    n_reach: int  # how many of them reach a terminal state
+    hops: np.ndarray  # their hop distances (float)
+    deterministic: bool  # every non-terminal row has one successor
+    arrays: tuple  # (pptr, pind, pdata, pr, blocks): lmdp._kernels.mdp_layout and its sweep blocks
+
+
+def _layout(mdp: MDP) -> _Layout:
+    """:func:`_sweep_order` without the dead states, whether every non-terminal row has one
+    successor, and the stacked MDP in that order (:func:`lmdp._kernels.mdp_layout`) with its
+    blocks (:func:`lmdp._positive.sweep_blocks`), made once and kept with the MDP."""
     got = mdp.__dict__.get("_sweep_layout")
     if got is not None:
         return got
@@ -201,7 +210,7 @@ def _layout(mdp: MDP):
     if pptr[-1] < 2**32 - 1:  # unsigned 32-bit positions (pind is): see bellman_rows
         pptr = pptr.astype(np.uint32)
     blocks = sweep_blocks(np.ascontiguousarray(pptr[::A]), pind, min_rows=max(1, MIN_BLOCK_ROWS // A))
-    got = (order, n_reach, hops.astype(np.float64), deterministic, (pptr, pind, pdata, pr, blocks))
+    got = _Layout(order, n_reach, hops.astype(np.float64), deterministic, (pptr, pind, pdata, pr, blocks))
     mdp.__dict__["_sweep_layout"] = got
     return got
 
