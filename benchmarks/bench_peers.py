@@ -9,7 +9,9 @@ configuration gets a fresh model), and a time cap (reported as "> cap"). The sol
 timed; building a peer's own input format is reported beside it (for lmdp's value iteration: the
 ``MDP`` and its layout in sweep order, made once and kept with the model), and the ratio of solve
 plus build is printed too. Every V is checked against
-lmdp's policy iteration (its value iteration where that hit the cap) to 1e-6.
+lmdp's policy iteration (its value iteration where that hit the cap) to 1e-6. The toolboxes'
+input check turns sparse input into a dense S x S array, so hiive runs with its own
+``skip_check=True`` and pymdptoolbox with the same check done sparsely (:func:`_sparse_check`).
 
 Run: ``.venv/bin/python -m pip install -e '.[bench]' && .venv/bin/python benchmarks/bench_peers.py
 [--cap 60] [--cases det1000,slip300] [--peers lmdp,mdpsolver]``
