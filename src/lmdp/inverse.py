@@ -619,30 +619,16 @@ class _NewtonSystem:
         return self.solve(g)
 
     def _pcg(self, A: sp.csc_matrix, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
-        """Conjugate gradients on ``A x = b`` preconditioned by the kept factors; ``(x, converged)``."""
-        x = np.zeros_like(b)
-        r = b.copy()
-        target = rtol * float(np.linalg.norm(b))
-        z = self.solve(r)
-        p = z.copy()
-        rz = float(r @ z)
-        for _ in range(_CG_MAX_ITER):
-            Ap = A @ p
-            pAp = float(p @ Ap)
-            if not (pAp > 0 and rz > 0):
-                return x, False
-            alpha = rz / pAp
-            x += alpha * p
-            r -= alpha * Ap
-            self.n_cg += 1
-            if float(np.linalg.norm(r)) <= target:
-                return x, True
-            z = self.solve(r)
-            rz_new = float(r @ z)
-            p = z + (rz_new / rz) * p
-            rz = rz_new
-        return x, False
+        """Conjugate gradients on ``A x = b`` (scipy's ``cg``) preconditioned by the kept factors, at
+        most ``_CG_MAX_ITER`` iterations; ``(x, converged)``."""
+        import scipy.sparse.linalg as spla
 
+        def counted(_):
+            self.n_cg += 1
+
+        M = spla.LinearOperator(A.shape, matvec=self.solve, dtype=np.float64)
+        x, info = spla.cg(A, b, rtol=rtol, atol=0.0, maxiter=_CG_MAX_ITER, M=M, callback=counted)
+        return x, info == 0
 
 def _start(prob: _Problem, system: _NewtonSystem) -> np.ndarray:
     """The start of Newton's method: the Newton step from the smoothed empirical policy (factorises its Hessian).
