@@ -385,8 +385,11 @@ class LMDP:
 
     @cached_property
     def _logb(self) -> np.ndarray:
-        """``log(Q_N Lambda_NT z_T)`` over N (:meth:`log_rhs` of ``gamma = 1``)."""
-        return self._log_rhs(1.0)
+        """``log(Q_N Lambda_NT z_T)`` over N (:meth:`log_rhs` of ``gamma = 1``), read-only: it is kept
+        with the model and shared by every solve."""
+        logb = self._log_rhs(1.0)
+        logb.setflags(write=False)
+        return logb
 
     def with_terminal_rewards(self, r_T: ArrayLike) -> LMDP:
         """The same model with other terminal rewards (a new task of section 4.1), without re-validation.
