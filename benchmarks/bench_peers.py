@@ -67,11 +67,15 @@ def _per_action(st, A):
 
 
 def _sparse_check(P, R) -> None:
-    """pymdptoolbox's ``util.check`` (square, row-stochastic P per action; R of shape (S, A)), sparsely."""
+    """pymdptoolbox's ``util.check`` (square, row-stochastic P per action; R of shape (S, A)), sparsely,
+    by lmdp's own check of a stochastic matrix."""
+    from lmdp._validate import check_stochastic
+
     S = P[0].shape[0]
-    for Pa in P:
-        if Pa.shape != (S, S) or np.abs(np.asarray(Pa.sum(axis=1)).ravel() - 1.0).max() > 1e-10:
-            raise ValueError("transition matrices must be square and row-stochastic")
+    for a, Pa in enumerate(P):
+        if Pa.shape != (S, S):
+            raise ValueError(f"P[{a}] must be square ({S} x {S}), got {Pa.shape}")
+        check_stochastic(Pa.tocsr(), name=f"P[{a}]")
     if np.shape(R) != (S, len(P)):
         raise ValueError("R must have shape (S, A)")
 
