@@ -384,21 +384,3 @@ def test_the_parts_of_a_pass_give_the_same_tasks(case):
     for r, sol in zip(R[:2], ref):  # the check is solve()'s residual
         res, conv, lost = solve_residual(m.with_terminal_rewards(r), sol.V)
         assert abs(sol.residual - res) <= 1e-12 and sol.converged == conv
-
-
-def test_a_large_batch_result_is_mapped_at_once_and_is_an_ordinary_array(monkeypatch):
-    """Results above POPULATE_BYTES come from one populated mapping: the same values, writeable
-    with out=-like semantics before the batch freezes it, freed with the array."""
-    import lmdp.multitask as multitask
-
-    m = goals_model(20, 3, seed=1)
-    mt = MultitaskLMDP(presolve(m))
-    R = np.random.default_rng(4).uniform(-5, 10, (5, m.T.size))
-    ref = mt.solve_tasks(R)
-    monkeypatch.setattr(multitask, "POPULATE_BYTES", 1)
-    fresh = multitask._fresh((4, 3))
-    assert fresh.shape == (4, 3) and fresh.dtype == np.float64 and fresh.flags.writeable and not fresh.any()
-    got = mt.solve_tasks(R)
-    np.testing.assert_array_equal(got.V, ref.V)
-    np.testing.assert_array_equal(got.residual, ref.residual)
-    assert not got.V.flags.writeable and got.V.flags.c_contiguous

@@ -889,25 +889,19 @@ class MultitaskLMDP:
             return np.where(acc > 0, safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
 
 
-#: A batch's result of at least this many bytes is mapped at once (:func:`_fresh`).
-POPULATE_BYTES = 64 << 20
-
-
 def _fresh(shape: tuple) -> np.ndarray:
-    """A new float64 array for a batch's values. A large one is mapped with all its pages at once
-    (``MAP_POPULATE``, where the system has it: one system call instead of a page fault per page
-    as the products first write it: about half the time of first touching a fresh array, on the
-    2-core virtual machine the benchmarks ran on);
-    it is an ordinary writeable array, its memory freed with it."""
-    nbytes = 8 * int(np.prod(shape))
-    populate = getattr(mmap, "MAP_POPULATE", 0)
-    if nbytes < POPULATE_BYTES or not populate:
-        return np.empty(shape)
-    try:
-        buf = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | populate)
-    except OSError:  # pragma: no cover - no memory for the mapping: let numpy say so
-        return np.empty(shape)
-    return np.frombuffer(buf, dtype=np.float64).reshape(shape)
+    """A new float64 array for a batch's values, its pages faulted in by one write per page
+    before the products fill it. Left to the threads of the matrix product, the first touch of
+    a large result costs about half again the batch's time (1,000 tasks on 99,856 states: 1.25 s
+    against 0.84 s with this pass, 0.78 s into a reused buffer, on the 2-core machine of the
+    benchmarks); numpy's own allocation keeps its huge pages."""
+    V = np.empty(shape)
+    V.reshape(-1)[::PAGE_DOUBLES] = 0.0
+    return V
+
+
+#: float64 entries per memory page (:func:`_fresh`).
+PAGE_DOUBLES = max(1, mmap.PAGESIZE // 8)
 
 
 def _overflow(model: LMDP):
