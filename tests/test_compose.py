@@ -71,12 +71,17 @@ def test_the_check_is_solves_residual(seed, n, n_T, unreachable, data):
 
 
 @pytest.mark.parametrize("size", [1e-9, 1e-6, 1e-3, 1.0])
-def test_the_check_measures_a_wrong_blend_as_solve_does(size):
-    """Perturbed blends: large residuals, the rows beyond NEAR_ONE and the verdict are solve()'s."""
+@pytest.mark.parametrize("rewards", ["own", "other"])
+def test_the_check_measures_a_wrong_blend_as_solve_does(size, rewards):
+    """Perturbed blends: large residuals, the rows beyond NEAR_ONE and the verdict are solve()'s
+    (the task's own terminal rewards, and others, some -inf: the check's right-hand side)."""
     g = GridWorld.named("paper")
     m = g.to_lmdp()
     mt = MultitaskLMDP(presolve(m))
     r_T = m.rewards[m.T]
+    if rewards == "other":
+        r_T = np.random.default_rng(7).uniform(-3.0, 4.0, r_T.size)
+        r_T[::3] = -np.inf
     task = m.with_terminal_rewards(r_T)
     shift = float(np.max(r_T / m.temperature))
     u, a, z, V = mt._compose(np.exp(r_T / m.temperature - shift), shift, mt._valued(task, r_T))
@@ -84,7 +89,7 @@ def test_the_check_measures_a_wrong_blend_as_solve_does(size):
     bump = np.where(rng.random(u.size) < 0.3, rng.normal(0, size, u.size), 0.0)
     u = np.where(np.isfinite(u), u + bump, u)
     a = np.exp(u - mt._comp().s - shift)
-    res, beyond, lost = mt._check(task, u, a, shift, mt._valued(task, r_T))
+    res, beyond, lost = mt._check(r_T, u, a, shift, mt._valued(task, r_T))
     ref_res, ref_beyond, ref_lost = _residual(task, u, _valued_mask(task), 1.0)
     assert lost == ref_lost == 0
     np.testing.assert_allclose(res, ref_res, rtol=1e-9, atol=1e-13)

@@ -348,6 +348,9 @@ class LMDP:
     @cached_property
     def log_system(self) -> LogSystem:
         """The system of (3.1.20) over ``N`` in log form (see :class:`LogSystem`)."""
+        base = self.__dict__.get("_log_base")
+        if base is not None:  # a model of other terminal rewards (with_terminal_rewards): the same matrix
+            return LogSystem(base.indptr, base.indices, base.logdata, self.log_rhs(1.0))
         n = self.n_states
         P = self.P
         u = self.rewards / self.temperature
@@ -411,8 +414,7 @@ class LMDP:
         rewards[self.T] = r
         rewards.setflags(write=False)
         new.rewards = rewards
-        s = self.log_system
-        new.log_system = LogSystem(s.indptr, s.indices, s.logdata, new.log_rhs(1.0))
+        new._log_base = self.log_system  # the new system shares its matrix; its right-hand side on first use
         return new
 
     @cached_property

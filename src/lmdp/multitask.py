@@ -466,9 +466,12 @@ class MultitaskLMDP:
                 self._valued_masks[key] = mask
         return mask
 
-    def _check(self, task: LMDP, u: np.ndarray, a: np.ndarray, shift: float, valued: np.ndarray):
-        """``(residual, beyond, lost)`` of the blend ``u`` (:func:`lmdp._compose.residual`)."""
-        return _compose.residual(self._comp(), task.log_system.logb, shift, u, a, valued, ROUNDING, self._scratch())
+    def _check(self, r_T: np.ndarray, u: np.ndarray, a: np.ndarray, shift: float, valued: np.ndarray):
+        """``(residual, beyond, lost)`` of the blend ``u`` of the task ``r_T`` (:func:`lmdp._compose.residual`)."""
+        sc = self._scratch()
+        logb = sc.extra(self.model.n_states).logb  # -inf but at the rows with terminal edges
+        logb[self._terminal_rows()[0]] = self._terminal_logb(r_T[None, :])[:, 0]
+        return _compose.residual(self._comp(), logb, shift, u, a, valued, ROUNDING, sc)
 
     @property
     def log_Z_N(self) -> np.ndarray:
@@ -622,7 +625,7 @@ class MultitaskLMDP:
                     _overflow(m)
             else:
                 u, a, z, V = self._compose(w, shift, valued)
-            checked = self._check(task, u, a, shift, valued) if check else None
+            checked = self._check(r, u, a, shift, valued) if check else None
             missed = check and not checked[1] <= ACCEPT_RESIDUAL
             sol = _solution(task, z, V, checked, B.converged, t0)
         if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
@@ -824,8 +827,8 @@ class MultitaskLMDP:
         tau = m.temperature
         mask = c.every if valued is None else valued
         if valued is not None:
-            rows, edges, at = self._terminal_rows()
-            logB = segment_logsumexp(edges.logc[:, None] + (R / tau)[:, edges.cols].T, at, rows.size)
+            rows = self._terminal_rows()[0]
+            logB = self._terminal_logb(R)
         with np.errstate(over="ignore", under="ignore"):
             eshifts = np.exp(shifts)
         one = (_compose.whole(c),)  # a task's check in one pass, by its thread: the tasks are side by side already
@@ -853,6 +856,13 @@ class MultitaskLMDP:
         if valued is None:
             return None
         return tuple(np.array([d[k] for d in done]) for k in range(3))
+
+    def _terminal_logb(self, R: np.ndarray) -> np.ndarray:
+        """``log b_i = log sum_j q_i Lambda_ij exp(r_j / tau)`` over the terminal edges, at the rows
+        of :meth:`_terminal_rows` (a row each) for the tasks ``R`` (a column each): what the check
+        needs of the task's right-hand side, not the whole ``log_rhs``."""
+        rows, edges, at = self._terminal_rows()
+        return segment_logsumexp(edges.logc[:, None] + (R / self.model.temperature)[:, edges.cols].T, at, rows.size)
 
     def _terminal_rows(self):
         """``(rows, edges, at)``: the rows of N with terminal edges (sorted), the model's terminal
