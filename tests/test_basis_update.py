@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 import lmdp
 from lmdp.domains import GridChange, GridWorld
 from lmdp.model import LMDP
+from lmdp._presolve._update import MergedLogBasis
 from toy_models import random_model
 
 
@@ -19,13 +20,35 @@ def assert_same(up: lmdp.Basis, fresh: lmdp.Basis):
         assert up.Q_T is None
     else:
         np.testing.assert_allclose(up.Q_T, fresh.Q_T, rtol=0, atol=0)
-    assert type(up.log_Z_N) is type(fresh.log_Z_N)
+    assert isinstance(up.log_Z_N, type(fresh.log_Z_N))
+    if isinstance(fresh.log_Z_N, lmdp.basis.SparseLogBasis):
+        assert_same_entries(up.log_Z_N, fresh.log_Z_N)
     a, b = up.toarray(), fresh.toarray()
     np.testing.assert_array_equal(np.isneginf(a), np.isneginf(b))
     ok = np.isfinite(b)
     np.testing.assert_allclose(a[ok], b[ok], rtol=1e-8, atol=1e-8)
     assert up.entries == fresh.entries and up.converged
     assert up.strategy == fresh.strategy and fresh.recomputed is None
+
+
+def assert_same_entries(E, F) -> None:
+    """A basis of entries (merged on demand, or not) has the structure of ``F``, to the last bit in
+    its counts and structure, read by rows (before any merge) and then as its arrays."""
+    assert E.shape == F.shape and E.nnz == F.nnz and E.nbytes == F.nbytes
+    np.testing.assert_array_equal(E.column_counts(), np.bincount(F.indices, minlength=F.shape[1]))
+    rng = np.random.default_rng(0)
+    some = np.unique(rng.integers(0, F.shape[0], size=min(F.shape[0], 7))) if F.shape[0] else np.zeros(0, int)
+    for rows in (some, np.arange(F.shape[0])[::-1]):
+        got, want = E.row_entries(rows), F.row_entries(rows)
+        for x, y in zip(got, want):
+            assert np.array_equal(x, y)
+    if isinstance(E, MergedLogBasis):
+        assert not E.merged  # the reads above merged nothing
+    ptr, ind = E.indptr, E.indices  # the arrays: every row merged once
+    assert np.array_equal(ptr, F.indptr) and np.array_equal(ind, F.indices)
+    assert E.check() is None
+    if isinstance(E, MergedLogBasis):
+        assert E.merged and not E.indptr.flags.writeable and not E.data.flags.writeable
 
 
 ROOMS = "\n".join([

@@ -189,6 +189,31 @@ class SparseLogBasis:
             out[full] = ufunc.reduceat(values, self.indptr[full])
         return out
 
+    def row_entries(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The entries of some rows as a CSR of its own: ``(indptr, indices, data)``, row ``a``
+        of it row ``rows[a]`` of this basis.
+
+        Parameters
+        ----------
+        rows : ndarray of int
+            Rows (non-terminal states) of ``log Z_N``.
+        """
+        rows = np.asarray(rows, dtype=np.int64)
+        at, _ = self._entries_of(rows)
+        indptr = np.zeros(rows.size + 1, np.int64)
+        np.cumsum(self.indptr[rows + 1] - self.indptr[rows], out=indptr[1:])
+        return indptr, self.indices[at], self.data[at]
+
+    def column_counts(self) -> np.ndarray:
+        """The entries of every task (column), read-only; counted once and kept (a radius
+        presolve and an update know them without a pass over the entries)."""
+        counts = self.__dict__.get("_column_counts")
+        if counts is None:
+            counts = np.bincount(self.indices, minlength=self.shape[1]).astype(np.int64)
+            counts.setflags(write=False)
+            object.__setattr__(self, "_column_counts", counts)
+        return counts
+
     def _entries_of(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions of the entries of ``rows`` (in order) and, for each, its index in ``rows``."""
         counts = self.indptr[rows + 1] - self.indptr[rows]

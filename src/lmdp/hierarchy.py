@@ -437,7 +437,11 @@ class _Walker:
                     v[~term] = np.where(np.isfinite(mx), safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
                 else:  # only the stored entries of these rows: O(entries), not O(tasks)
                     out = np.empty(rows.size)
-                    _blend_rows(self.L.indptr, self.L.indices, self.L.data, self.logw, rows, out)
+                    if getattr(self.L, "merged", True):
+                        _blend_rows(self.L.indptr, self.L.indices, self.L.data, self.logw, rows, out)
+                    else:  # an updated basis not merged yet: these rows alone (MergedLogBasis)
+                        ptr, ind, val = self.L.row_entries(rows)
+                        _blend_rows(ptr, ind, val, self.logw, np.arange(rows.size), out)
                     v[~term] = out
             self._u[todo] = v
             self._seen.append(todo)
@@ -1567,11 +1571,10 @@ class LocalHierarchicalLMDP(_Hierarchy):
         logq = np.full(aug.T.size, -np.inf)
         logq[tpos[self.base.T]] = r_T / self.base.temperature
         E = self._presolved_basis().log_Z_N
-        rows = posN[self.sites]  # the sites' rows of the basis: subtasks by tasks
-        lens = E.indptr[rows + 1] - E.indptr[rows]
-        row = np.repeat(np.arange(K), lens)
-        at = np.repeat(E.indptr[rows] - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(lens.sum())
-        col, data = E.indices[at].astype(np.int64), E.data[at]
+        # the sites' rows of the basis, subtasks by tasks (after an update, only these rows merged)
+        ptr, col, data = E.row_entries(posN[self.sites])
+        row = np.repeat(np.arange(K), np.diff(ptr))
+        col = col.astype(np.int64)
         to_S = col_kind[col] >= 0
         A = sp.csr_matrix((data[to_S], (row[to_S], col_kind[col[to_S]])), shape=(K, K))
         A.sum_duplicates()

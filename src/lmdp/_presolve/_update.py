@@ -26,10 +26,11 @@ from numpy.typing import ArrayLike
 from .. import _kernels
 from .._changes import compare
 from .._logspace import inverse_index
+from ..basis import SparseLogBasis, _index_type
 from ..model import LMDP
 from .truncated import Truncated
 
-__all__ = ["updated_basis"]
+__all__ = ["MergedLogBasis", "updated_basis"]
 
 
 def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, workers: int | None = None,
@@ -40,7 +41,7 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
     caller already knows it (:meth:`lmdp.LocalHierarchicalLMDP.update` finds it from the cells
     that changed, :func:`lmdp._changes.compare` with ``rows=``); then ``states`` is not read.
     """
-    from ..basis import Basis, SparseLogBasis, presolve_with
+    from ..basis import Basis, presolve_with
 
     t0 = time.perf_counter()
     if not isinstance(model, LMDP):
@@ -150,8 +151,6 @@ def _unchecked(cls, **values):
 
 def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, strategy) -> np.ndarray:
     """Mask over the new tasks: those to solve again (new ones included)."""
-    from ..basis import SparseLogBasis
-
     old = basis.model
     K = src.size
     moved = src < 0
@@ -163,9 +162,8 @@ def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, 
     if rows.size:
         L = basis.log_Z_N
         if isinstance(L, SparseLogBasis):
-            at, _ = L._entries_of(rows)
             touched = np.zeros(L.shape[1], dtype=bool)
-            touched[L.indices[at]] = True
+            touched[L.row_entries(rows)[1]] = True
         else:
             touched = np.isfinite(L[rows]).any(axis=0)
         moved[src >= 0] |= touched[src[src >= 0]]
@@ -195,41 +193,143 @@ def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, 
 def _assemble_entries(L, sub, row_src: np.ndarray, src: np.ndarray, kept: np.ndarray, todo: np.ndarray,
                       shape: tuple[int, int]):
     """The entries of the updated truncated basis: the kept tasks' old entries, renumbered, and
-    the tasks solved again, row by row in one linear pass (:func:`_merge_rows`)."""
-    from ..basis import SparseLogBasis, _index_type
-
+    the tasks solved again, row by row (:func:`_merge_rows`). Where the runs of every row come
+    in order (always for the updates of this module) the merge is deferred: a
+    :class:`MergedLogBasis` reads the rows it is asked for from the old basis and the solves,
+    and writes the whole CSR only when something reads the arrays themselves."""
     col_of_old = np.full(L.shape[1], -1, dtype=np.int64)
     col_of_old[src[kept]] = kept
     if sub is None:
-        s_ptr, s_ind, s_val = np.zeros(shape[0] + 1, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        S = SparseLogBasis(np.zeros(shape[0] + 1, np.int64), np.zeros(0, np.int32), np.zeros(0), (shape[0], 0))
     else:
         S = sub.log_Z_N
         if not isinstance(S, SparseLogBasis):
             S = SparseLogBasis.from_dense(S)
-        s_ptr, s_ind, s_val = S.indptr, S.indices, S.data
     row_src = row_src.astype(np.int64)
     todo = todo.astype(np.int64)
     # the kept tasks keep their order and the solved ones come sorted: each row is a merge of
     # two sorted runs (else, never for the updates of this module, an insertion sort)
     in_order = bool(np.all(np.diff(kept) > 0) and np.all(np.diff(src[kept]) > 0) and np.all(np.diff(todo) > 0))
-    # at most the old entries of the rows kept and the new ones: written in one pass, then cut
-    # to size (the arrays that own their memory become the basis, without a copy)
-    have = row_src >= 0
-    bound = int((L.indptr[row_src[have] + 1] - L.indptr[row_src[have]]).sum()) + int(s_ptr[-1])
-    indptr = np.empty(shape[0] + 1, np.int64)
-    ind = np.empty(bound, _index_type(shape[1]))
-    val = np.empty(bound, np.float64)
-    w = _merge_rows(L.indptr, L.indices, L.data, row_src, col_of_old, s_ptr, s_ind, s_val, todo, indptr, ind, val,
-                    in_order)
-    if w < bound:  # some old entries dropped (tasks solved again or gone): shrink in place
-        ind = _shrunk(ind, w)
-        val = _shrunk(val, w)
-    out = object.__new__(SparseLogBasis)  # its structure holds by construction: no pass over it to check
-    for name, a in (("indptr", indptr), ("indices", ind), ("data", val)):
-        a.setflags(write=False)
-        object.__setattr__(out, name, a)
-    object.__setattr__(out, "shape", (int(shape[0]), int(shape[1])))
+    if isinstance(L, MergedLogBasis) and L._parts is not None:
+        L._materialize()  # an update of an update: its own merge first (one level of deferral)
+    out = MergedLogBasis._deferred(L, row_src, col_of_old, S, todo, (int(shape[0]), int(shape[1])))
+    if not in_order:
+        out._materialize(in_order=False)
     return out
+
+
+
+class MergedLogBasis(SparseLogBasis):
+    """The entries of an updated truncated basis, merged on demand: the kept tasks' entries are
+    the old basis' (``old``), renumbered, the tasks solved again those of their solves.
+
+    An update changes a few tasks of a basis of millions of entries, and renumbers the others
+    (a removed state shifts the rows after it, a removed task the columns): writing the whole
+    CSR again is a pass over every entry, the largest cost of an update after the solves. This
+    keeps what the merge needs: row ``i`` is old row ``row_src[i]``, each column ``c`` renamed
+    ``col_of_old[c]`` (dropped where -1; increasing over the kept columns), merged with row
+    ``i`` of ``solved`` (its column ``c`` renamed ``todo[c]``). :meth:`row_entries`, what the
+    hierarchy's layer above and its walks read, merges only the rows asked for
+    (:func:`_merge_rows`); the first read of ``indptr``, ``indices`` or ``data`` merges every row
+    once (the same kernel, the same values) and the basis is a plain :class:`SparseLogBasis`
+    from then on (the old basis and the solves are let go). ``nnz`` and the column counts are
+    known without a merge.
+    """
+
+    def __init__(self, *args, **kwargs):  # pragma: no cover - built by _deferred only
+        raise TypeError("MergedLogBasis is made by an update (lmdp.Basis.updated)")
+
+    @classmethod
+    def _deferred(cls, old: SparseLogBasis, row_src: np.ndarray, col_of_old: np.ndarray, solved: SparseLogBasis,
+                  todo: np.ndarray, shape: tuple[int, int]) -> MergedLogBasis:
+        """The merge of ``old`` and ``solved`` (see the class), its entry count and column counts
+        from ``old``'s column counts: a kept column loses the entries of the old rows removed."""
+        out = object.__new__(cls)
+        object.__setattr__(out, "shape", shape)
+        object.__setattr__(out, "_parts", (old, row_src, col_of_old, solved, todo))
+        gone = np.ones(old.shape[0], bool)  # old rows without a new row
+        gone[row_src[row_src >= 0]] = False
+        gone = np.flatnonzero(gone)
+        g_ptr, g_ind, _ = old.row_entries(gone)
+        lost = np.bincount(g_ind, minlength=old.shape[1]) if g_ind.size else np.zeros(old.shape[1], np.int64)
+        counts = np.zeros(shape[1], np.int64)
+        kept = np.flatnonzero(col_of_old >= 0)
+        counts[col_of_old[kept]] = old.column_counts()[kept] - lost[kept]
+        counts[todo] += solved.column_counts()
+        counts.setflags(write=False)
+        object.__setattr__(out, "_column_counts", counts)
+        object.__setattr__(out, "_nnz", int(counts.sum()))
+        return out
+
+    def __getattr__(self, name: str):
+        # only for attributes not yet set: the CSR arrays before the merge
+        if name in ("indptr", "indices", "data") and self.__dict__.get("_parts") is not None:
+            self._materialize()
+            return self.__dict__[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def __reduce__(self):
+        return SparseLogBasis, (self.indptr, self.indices, self.data, self.shape)
+
+    @property
+    def nnz(self) -> int:
+        return self._nnz
+
+    @property
+    def nbytes(self) -> int:
+        return int(8 * (self.shape[0] + 1) + (np.dtype(_index_type(self.shape[1])).itemsize + 8) * self._nnz)
+
+    @property
+    def merged(self) -> bool:
+        """Whether the CSR arrays have been written (by a read of ``indptr``, ``indices`` or ``data``)."""
+        return self.__dict__.get("_parts") is None
+
+    def row_entries(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """See :meth:`SparseLogBasis.row_entries`; before the merge, these rows merged alone.
+
+        Parameters
+        ----------
+        rows : ndarray of int
+            Rows (non-terminal states) of ``log Z_N``.
+        """
+        parts = self.__dict__.get("_parts")
+        if parts is None:
+            return super().row_entries(rows)
+        rows = np.asarray(rows, dtype=np.int64)
+        ptr, ind, val, w, _ = _merged(parts, rows, self.shape[1], True)
+        return ptr, ind[:w], val[:w]
+
+    def _materialize(self, in_order: bool = True) -> None:
+        """Merge every row into the CSR arrays (once) and let the old basis and the solves go."""
+        parts = self.__dict__.get("_parts")
+        if parts is None:
+            return
+        ptr, ind, val, w, bound = _merged(parts, np.arange(self.shape[0], dtype=np.int64), self.shape[1], in_order)
+        if w < bound:  # some old entries dropped (tasks solved again or gone): shrink in place
+            ind = _shrunk(ind, w)
+            val = _shrunk(val, w)
+        if w != self._nnz:  # pragma: no cover - the counts and the merge disagree: never expected
+            raise RuntimeError(f"MergedLogBasis: {w} entries merged, {self._nnz} counted")
+        for name, a in (("indptr", ptr), ("indices", ind), ("data", val)):
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        object.__setattr__(self, "_parts", None)
+
+
+def _merged(parts, rows: np.ndarray, n_tasks: int, in_order: bool):
+    """:func:`_merge_rows` of ``rows`` from a :class:`MergedLogBasis`'s parts: ``(indptr,
+    indices, data, entries, bound)``, the arrays at most ``bound`` long (``entries`` used)."""
+    old, row_src, col_of_old, S, todo = parts
+    src_rows = row_src[rows]
+    have = src_rows >= 0
+    o = src_rows[have]
+    bound = int((old.indptr[o + 1] - old.indptr[o]).sum()) + int((S.indptr[rows + 1] - S.indptr[rows]).sum())
+    indptr = np.empty(rows.size + 1, np.int64)
+    ind = np.empty(bound, _index_type(n_tasks))
+    val = np.empty(bound, np.float64)
+    w = _merge_rows(old.indptr, old.indices, old.data, row_src, col_of_old, S.indptr, S.indices, S.data, todo, rows,
+                    indptr, ind, val, in_order)
+    return indptr, ind, val, int(w), bound
 
 
 def _shrunk(a: np.ndarray, n: int) -> np.ndarray:
@@ -243,22 +343,30 @@ def _shrunk(a: np.ndarray, n: int) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, todo, indptr, ind, val, in_order):
-    """The CSR entries of the updated basis into ``ind``, ``val`` and ``indptr`` (returns the
-    entry count): new row ``i`` holds old row ``row_src[i]``'s entries of kept tasks (column
-    ``col_of_old[c]``, dropped where -1) and row ``i`` of the tasks solved again (column
-    ``todo[c]``), sorted by column: merged where both runs are in order (``in_order``), else
-    sorted by insertion."""
-    n = row_src.size
+def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, todo, rows, indptr, ind, val,
+                in_order):
+    """The CSR entries of rows ``rows`` of the updated basis into ``ind``, ``val`` and ``indptr``
+    (``indptr[a]`` where ``rows[a]`` starts; returns the entry count): new row ``i`` holds old
+    row ``row_src[i]``'s entries of kept tasks (column ``col_of_old[c]``, dropped where -1) and
+    row ``i`` of the tasks solved again (column ``todo[c]``), sorted by column: merged where
+    both runs are in order (``in_order``), else sorted by insertion."""
     w = 0
-    for i in range(n):
-        indptr[i] = w
+    for a in range(rows.size):
+        i = rows[a]
+        indptr[a] = w
         o = row_src[i]
         lo, hi = 0, 0
         if o >= 0:
             lo, hi = o_ptr[o], o_ptr[o + 1]
         t, t_end = s_ptr[i], s_ptr[i + 1]
         if in_order:
+            if t == t_end:  # no task solved again here: the old row renumbered, dropped columns skipped
+                for e in range(lo, hi):
+                    k = col_of_old[o_ind[e]]
+                    ind[w] = k
+                    val[w] = o_val[e]
+                    w += k >= 0
+                continue
             for e in range(lo, hi):
                 k = col_of_old[o_ind[e]]
                 if k < 0:
@@ -277,7 +385,7 @@ def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, t
                 w += 1
                 t += 1
             continue
-        a = w
+        b = w
         for e in range(lo, hi):
             k = col_of_old[o_ind[e]]
             if k >= 0:
@@ -288,14 +396,14 @@ def _merge_rows(o_ptr, o_ind, o_val, row_src, col_of_old, s_ptr, s_ind, s_val, t
             ind[w] = todo[s_ind[e]]
             val[w] = s_val[e]
             w += 1
-        for p in range(a + 1, w):  # insertion sort
+        for p in range(b + 1, w):  # insertion sort
             k, v = ind[p], val[p]
             q = p - 1
-            while q >= a and ind[q] > k:
+            while q >= b and ind[q] > k:
                 ind[q + 1] = ind[q]
                 val[q + 1] = val[q]
                 q -= 1
             ind[q + 1] = k
             val[q + 1] = v
-    indptr[n] = w
+    indptr[rows.size] = w
     return w

@@ -235,9 +235,9 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
 
     if workers > 1:
         with ThreadPoolExecutor(workers) as pool:
-            list(pool.map(count, range(workers)))
+            task_counts = list(pool.map(count, range(workers)))
     else:
-        count(0)
+        task_counts = [count(0)]
     indptr = np.zeros(n + 1, np.int64)
     for c in counts:
         indptr[1:] += c
@@ -302,5 +302,8 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
         # never expected: the counted regions are those solved
         raise RuntimeError("radius_basis: the counted regions differ from the solved ones")  # pragma: no cover
     del counts, scratch, tptr, tind
-    return (SparseLogBasis(indptr, out_ind, out_val, (n, K)), max(r[0] for r in results),
-            sum(r[1] for r in results))
+    log_Z = SparseLogBasis(indptr, out_ind, out_val, (n, K))
+    columns = np.concatenate(task_counts) if task_counts else np.zeros(0, np.int64)
+    columns.setflags(write=False)
+    object.__setattr__(log_Z, "_column_counts", columns)  # each task's region: its entries, counted above
+    return log_Z, max(r[0] for r in results), sum(r[1] for r in results)
