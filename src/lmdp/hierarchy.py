@@ -1574,16 +1574,16 @@ class LocalHierarchicalLMDP(_Hierarchy):
         # the sites' rows of the basis, subtasks by tasks (after an update, only these rows merged)
         ptr, col, data = E.row_entries(posN[self.sites])
         row = np.repeat(np.arange(K), np.diff(ptr))
-        col = col.astype(np.int64)
-        to_S = col_kind[col] >= 0
-        A = sp.csr_matrix((data[to_S], (row[to_S], col_kind[col[to_S]])), shape=(K, K))
-        A.sum_duplicates()
-        A.sort_indices()
+        kind = col_kind[col]
+        to_S = kind >= 0
+        # A = Z(sites, S) in CSR as it comes: the subtask states follow the base states, so their
+        # columns are the last K and increasing, and a row of the basis holds a task once
+        A_ptr = np.zeros(K + 1, np.int64)
+        np.cumsum(np.bincount(row[to_S], minlength=K), out=A_ptr[1:])
         bt = data[~to_S] + logq[col[~to_S]]
         logb = np.full(K, -np.inf)
         np.logaddexp.at(logb, row[~to_S], bt)
-        log_zS = solve_positive_system(A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data, logb,
-                                       tol=1e-12).log_x
+        log_zS = solve_positive_system(A_ptr, kind[to_S].astype(np.int64), data[to_S], logb, tol=1e-12).log_x
         log_zS.setflags(write=False)
         self._top_cache = (key, log_zS)
         return log_zS
