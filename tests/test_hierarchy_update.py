@@ -370,3 +370,61 @@ def test_the_states_of_the_s_cells_at_once():
         g = GridWorld.rooms(4, 3 + seed, rng=seed)
         assert np.array_equal(_s_states(g), _cell_states(g, g.subtasks))
     assert _s_states(GridWorld.from_text("X..$")).size == 0
+
+
+# ---------------------------------------------------------------------------- the merge of the basis deferred
+def test_the_layer_above_and_a_run_read_the_updated_basis_without_merging_it(rooms):
+    from lmdp._presolve._update import MergedLogBasis
+
+    g, h = rooms
+    closed = g.edit(block=[(14, 16)])
+    up, fresh = h.update(closed), fresh_of(closed, h)
+    E = up.basis.log_Z_N
+    assert isinstance(E, MergedLogBasis) and not E.merged
+    assert up.basis_entries == fresh.basis_entries == up.basis.entries
+    assert np.array_equal(up.subtask_values(), fresh.subtask_values())  # to the last bit, before any merge
+    a, b = up.run(rng=3), fresh.run(rng=3)
+    assert np.array_equal(a.trajectory, b.trajectory) and a.reached_goal
+    assert not E.merged  # the layer above and the walk read only their rows
+    assert_same_hierarchy(up, fresh)  # log_Z: the arrays, merged once
+    assert E.merged
+
+
+def test_an_unmerged_basis_pickles_as_its_entries(rooms):
+    import pickle
+
+    from lmdp.basis import SparseLogBasis
+
+    g, h = rooms
+    up = h.update(g.edit(block=[(14, 16)]))
+    E = up.basis.log_Z_N
+    F = pickle.loads(pickle.dumps(E))
+    assert type(F) is SparseLogBasis
+    assert np.array_equal(F.indptr, E.indptr) and np.array_equal(F.indices, E.indices)
+    assert np.array_equal(F.data, E.data)
+
+
+def test_the_layer_above_is_the_positive_system_of_the_sites_rows(rooms):
+    """``_top``'s CSR of ``Z(sites, S)``, built from the rows as they come, against the same system
+    assembled independently (dense, by the tasks' states) and solved by the same solver."""
+    import scipy.sparse as sp
+
+    from lmdp._positive import solve_positive_system
+
+    g, h = rooms
+    for hh in (h, h.update(g.edit(block=[(14, 16)], subtask=[(9, 7)]))):
+        aug, n0, K = hh.aug, hh.base.n_states, hh.sites.size
+        posN = np.full(aug.n_states, -1)
+        posN[aug.N] = np.arange(aug.N.size)
+        tpos = np.full(aug.n_states, -1)
+        tpos[aug.T] = np.arange(aug.T.size)
+        L = hh.basis.toarray()[posN[hh.sites]]  # dense rows of the sites, every task
+        A = L[:, tpos[n0 + np.arange(K)]]
+        r_T = hh.base.rewards[hh.base.T]
+        with np.errstate(divide="ignore"):
+            logb = np.logaddexp.reduce(L[:, tpos[hh.base.T]] + r_T / hh.base.temperature, axis=1)
+        M = sp.csr_matrix(np.isfinite(A).astype(float))  # the structure (a stored log z may be 0), then the logs
+        C = sp.csr_matrix((A[np.isfinite(A)], M.indices, M.indptr), shape=A.shape)
+        want = solve_positive_system(C.indptr.astype(np.int64), C.indices.astype(np.int64), C.data, logb,
+                                     tol=1e-12).log_x
+        assert np.array_equal(hh.subtask_values() / aug.temperature, want)
