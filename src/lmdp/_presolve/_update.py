@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -28,7 +29,8 @@ from .._changes import compare
 from .._logspace import inverse_index
 from ..basis import SparseLogBasis, _index_type
 from ..model import LMDP
-from .truncated import Truncated
+from ._common import select, task_sources
+from .truncated import Truncated, radius_basis
 
 __all__ = ["MergedLogBasis", "updated_basis"]
 
@@ -83,7 +85,15 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
         todo = np.arange(K)  # a margin truncation depends on every task at once
     else:
         todo = np.flatnonzero(_moved(basis, model, ch, src, Q_new, moved_Q, strategy))
-    if todo.size:
+    if todo.size and Q_new is None and isinstance(strategy, Truncated) and strategy.margin is None:
+        # the unit tasks of todo's terminals on their regions: what presolve_with(model, strategy,
+        # Q_T=those unit columns) solves (the same sources, hops and kernel, so the same numbers),
+        # without the checks of its inputs and of the basis it would wrap the result in
+        ptr, rows, logb = select(*task_sources(model), todo)
+        log_S, sweeps, missed = radius_basis(model.log_system, ptr, rows, logb, min(strategy.radius, model.N.size),
+                                             tol=tol, workers=workers, checked=False)
+        sub = _Solved(log_S, "stable", int(sweeps), int(missed))
+    elif todo.size:
         if Q_new is None:  # the unit tasks of todo's terminals, without the whole identity
             Q_sub = np.zeros((model.T.size, todo.size))
             Q_sub[todo, np.arange(todo.size)] = 1.0
@@ -129,6 +139,19 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
         # and the checks of the constructor are passes over every entry
         return _unchecked(Basis, **fields)
     return Basis(**fields)
+
+
+class _Solved(NamedTuple):
+    """The tasks solved again by :func:`radius_basis` directly: what the merge reads of a basis."""
+
+    log_Z_N: SparseLogBasis
+    method: str
+    sweeps: int
+    unconverged: int
+
+    def toarray(self) -> np.ndarray:
+        """The dense ``log Z_N`` of these tasks."""
+        return self.log_Z_N.toarray()
 
 
 def _unchecked(cls, **values):

@@ -192,7 +192,8 @@ def _radius_solve(indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_l
 
 
 def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndarray, max_hops: int | None, *,
-                 tol: float, workers: int | None = None, notify: Notify = None, max_sweeps: int = 100_000):
+                 tol: float, workers: int | None = None, notify: Notify = None, max_sweeps: int = 100_000,
+                 checked: bool = True):
     """The basis of a radius truncation straight into its CSR by state, 12 bytes an entry.
 
     The regions do not depend on the solution (every state within ``max_hops`` hops of a
@@ -202,6 +203,10 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
     each task's values into the rows at its own offsets (after the threads before it): no
     CSC structure, no transpose of it, rows sorted by task. The memory is the basis itself, the
     model, and per thread four arrays over the states.
+
+    ``checked=False`` (for :meth:`lmdp.Basis.updated`, which merges the result with a checked
+    basis) skips the :class:`~lmdp.basis.SparseLogBasis` constructor's passes over the entries:
+    the structure holds by construction and the values come from the solves.
 
     Returns
     -------
@@ -302,7 +307,14 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
         # never expected: the counted regions are those solved
         raise RuntimeError("radius_basis: the counted regions differ from the solved ones")  # pragma: no cover
     del counts, scratch, tptr, tind
-    log_Z = SparseLogBasis(indptr, out_ind, out_val, (n, K))
+    if checked:
+        log_Z = SparseLogBasis(indptr, out_ind, out_val, (n, K))
+    else:
+        log_Z = object.__new__(SparseLogBasis)
+        for name, a in (("indptr", indptr), ("indices", out_ind), ("data", out_val)):
+            a.setflags(write=False)
+            object.__setattr__(log_Z, name, a)
+        object.__setattr__(log_Z, "shape", (int(n), int(K)))
     columns = np.concatenate(task_counts) if task_counts else np.zeros(0, np.int64)
     columns.setflags(write=False)
     object.__setattr__(log_Z, "_column_counts", columns)  # each task's region: its entries, counted above
