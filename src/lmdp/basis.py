@@ -481,6 +481,13 @@ class Basis:
         regions, moves only the tasks near the change. A margin-truncated basis
         (``Truncated(margin=)``) depends on all tasks together and is presolved again.
 
+        A truncated basis of the identity's tasks (``Truncated(radius=)``) comes back with its
+        entries merged on demand (:class:`lmdp._presolve._update.MergedLogBasis`, a
+        :class:`SparseLogBasis`): its rows are read from this basis and the solves without
+        writing the whole CSR again (every kept entry renumbered), until something reads the
+        arrays ``indptr``, ``indices`` or ``data`` themselves; then every row is merged once.
+        Until then it keeps this basis' arrays alive (shared, not copied).
+
         Examples
         --------
         >>> import numpy as np, lmdp

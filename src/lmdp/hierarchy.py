@@ -1390,7 +1390,9 @@ class LocalHierarchicalLMDP(_Hierarchy):
         renumbered; only those rows are compared, and the log-domain system of the changed
         augmented layer is carried over from this one's. The result is the same, bit for bit,
         as building the changed model (a step reward of 0 or more has the model checked as
-        the constructor does). Given a model, it is compared with this one row by row. Where
+        the constructor does). Given a model, it is compared with this one row by row. The
+        updated basis is merged on demand (:meth:`lmdp.Basis.updated`): the layer above and
+        :meth:`run` read only the rows they need, :attr:`log_Z` writes the whole CSR once. Where
         ``radius`` is large against the distance between sites, many tasks see one cell: on
         ``GridWorld.rooms(30, 9)`` (radius 32) one closed door re-solves 32 of 1,741 tasks
         (``benchmarks/bench_dynamic.py --part rooms``).
