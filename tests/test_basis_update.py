@@ -281,3 +281,18 @@ def test_assembled_entries_are_the_dense_assembly(reorder):
     assert got.check() is None
     assert np.array_equal(got.toarray(), want)
     assert got.indptr.flags.owndata and got.indices.flags.owndata and got.data.flags.owndata
+
+
+def test_an_updated_truncated_basis_saves_and_loads_as_the_fresh_presolve(tmp_path):
+    grid = GridWorld.from_text(ROOMS)
+    basis = lmdp.presolve(grid.to_lmdp(), lmdp.Truncated(radius=3))
+    cells = np.array(grid.cells, copy=True)
+    cells[1, 1] = "#"
+    new = GridWorld(cells)
+    up = basis.updated(new.to_lmdp(), states=grid.state_map(new))
+    assert isinstance(up.log_Z_N, MergedLogBasis) and not up.log_Z_N.merged
+    path = lmdp.save(tmp_path / "up.npz", up)
+    back = lmdp.load(path)
+    fresh = lmdp.presolve(new.to_lmdp(), lmdp.Truncated(radius=3))
+    for name in ("indptr", "indices", "data"):
+        assert np.array_equal(getattr(back.log_Z_N, name), getattr(fresh.log_Z_N, name))

@@ -19,13 +19,20 @@ def assert_same_hierarchy(up: LocalHierarchicalLMDP, fresh: LocalHierarchicalLMD
     assert up.base.n_states == fresh.base.n_states
     assert np.array_equal(up.aug.terminal, fresh.aug.terminal)
     assert (up.aug.P != fresh.aug.P).nnz == 0
+    # first as the layer above and the runs read it (an updated basis not merged yet), then its arrays
+    V, W = up.subtask_values(), fresh.subtask_values()
+    assert np.array_equal(V, W)
+    E, F = up.basis.log_Z_N, fresh.basis.log_Z_N
+    assert E.nnz == F.nnz and np.array_equal(E.column_counts(), np.bincount(F.indices, minlength=F.shape[1]))
+    rows = np.arange(F.shape[0])
+    for x, y in zip(E.row_entries(rows), F.row_entries(rows)):
+        assert np.array_equal(x, y)
     A, B = up.log_Z, fresh.log_Z
     assert A.shape == B.shape
     assert np.array_equal(A.indptr, B.indptr) and np.array_equal(A.indices, B.indices)
     assert np.array_equal(A.data, B.data)  # the same solves: the same numbers, to the last bit
     assert up.basis.converged
-    V, W = up.subtask_values(), fresh.subtask_values()
-    assert np.array_equal(V, W)
+    assert np.array_equal(up.subtask_values(), V)
 
 
 def fresh_of(grid: GridWorld, h: LocalHierarchicalLMDP, **kw) -> LocalHierarchicalLMDP:
