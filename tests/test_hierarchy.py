@@ -512,6 +512,52 @@ def test_the_radius_basis_written_in_place_is_the_csc_one(rooms, radius, workers
     assert L.check() is None and b.converged
 
 
+@pytest.mark.parametrize("workers", [1, 2, 3])
+@pytest.mark.parametrize("rooms, radius", [(3, 4), (6, 30)])
+def test_the_radius_columns_of_a_few_tasks_are_the_csc_basis(rooms, radius, workers):
+    """radius_columns (the solves of an update, in one pass) against the CSC reference of the same
+    tasks, bit for bit, with its column counts."""
+    from lmdp._presolve._common import select, task_sources
+    from lmdp._presolve.truncated import radius_columns
+
+    g = GridWorld.rooms(rooms, 9, rng=rooms)
+    aug = LocalHierarchicalLMDP.from_grid(g, radius=radius).aug
+    K = aug.T.size
+    rng = np.random.default_rng(rooms + workers)
+    for todo in (np.arange(K), np.sort(rng.choice(K, size=min(K, 5), replace=False)), np.array([K - 1])):
+        Q = np.zeros((K, todo.size))
+        Q[todo, np.arange(todo.size)] = 1.0
+        ref = _csc_radius_basis(aug, radius, Q_T=Q)
+        L, sweeps, missed = radius_columns(aug.log_system, *select(*task_sources(aug), todo), radius, tol=1e-10,
+                                           workers=workers)
+        assert L.shape == ref.shape and missed == 0 and sweeps > 0
+        for name in ("indptr", "indices", "data"):
+            np.testing.assert_array_equal(getattr(L, name), getattr(ref, name))
+        np.testing.assert_array_equal(L.column_counts(), np.bincount(ref.indices, minlength=todo.size))
+        assert L.check() is None and not L.data.flags.writeable
+
+
+def test_the_radius_columns_refuse_a_rewarding_self_loop_and_bad_arguments():
+    from lmdp._presolve._common import task_sources
+    from lmdp._presolve.truncated import radius_columns
+    from lmdp.model import LMDP
+
+    from types import SimpleNamespace
+
+    # a state with q P_ii = 1.2 (a model the constructor refuses): its log system alone
+    loop = SimpleNamespace(indptr=np.array([0, 1]), indices=np.array([0]), logdata=np.log([1.2]), logb=np.zeros(1))
+    one = (np.array([0, 1]), np.array([0]), np.zeros(1))
+    for workers in (1, 2):
+        with pytest.raises(ValueError, match="unbounded"):
+            radius_columns(loop, *one, 3, tol=1e-10, workers=workers)
+    P = sp.csr_matrix(np.array([[0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.0, 0.0, 1.0]]))
+    m = LMDP(P, [-1.0, -1.0, 0.0], [False, False, True])
+    with pytest.raises(ValueError, match="tol"):
+        radius_columns(m.log_system, *task_sources(m), 3, tol=0.0)
+    with pytest.raises(ValueError, match="workers"):
+        radius_columns(m.log_system, *task_sources(m), 3, tol=1e-10, workers=0)
+
+
 def test_the_radius_basis_of_blended_tasks_and_its_progress():
     from lmdp.basis import Truncated, presolve
     from lmdp import Progress

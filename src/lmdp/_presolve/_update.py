@@ -30,7 +30,7 @@ from .._logspace import inverse_index
 from ..basis import SparseLogBasis, _index_type
 from ..model import LMDP
 from ._common import select, task_sources
-from .truncated import Truncated, radius_basis
+from .truncated import Truncated, radius_columns
 
 __all__ = ["MergedLogBasis", "updated_basis"]
 
@@ -88,10 +88,11 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
     if todo.size and Q_new is None and isinstance(strategy, Truncated) and strategy.margin is None:
         # the unit tasks of todo's terminals on their regions: what presolve_with(model, strategy,
         # Q_T=those unit columns) solves (the same sources, hops and kernel, so the same numbers),
-        # without the checks of its inputs and of the basis it would wrap the result in
+        # in one pass over the regions (radius_columns), without the checks of its inputs and of
+        # the basis it would wrap the result in
         ptr, rows, logb = select(*task_sources(model), todo)
-        log_S, sweeps, missed = radius_basis(model.log_system, ptr, rows, logb, min(strategy.radius, model.N.size),
-                                             tol=tol, workers=workers, checked=False)
+        log_S, sweeps, missed = radius_columns(model.log_system, ptr, rows, logb, min(strategy.radius, model.N.size),
+                                               tol=tol, workers=workers)
         sub = _Solved(log_S, "stable", int(sweeps), int(missed))
     elif todo.size:
         if Q_new is None:  # the unit tasks of todo's terminals, without the whole identity

@@ -150,31 +150,45 @@ def _ball_counts(tptr, tind, src_ptr, src_rows, src_logb, lo, hi, max_hops, row_
     return task_count
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _region_solve(k, indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_logb, max_hops, tol, max_sweeps,
+                  dist, loc, queue, trace):
+    """Task ``k`` solved on its region (:func:`_ball`), as :func:`lmdp._kernels.basis_block` does
+    without a floor: ``(m, u, sweeps, status)``, the region ``queue[:m]`` (``loc`` and ``dist`` set
+    there: the caller resets them), ``u`` its ``log x`` in that order, status 1 converged, 0 out
+    of sweeps, -1 unbounded (some ``q_i P_ii >= 1``)."""
+    m = _ball(k, tptr, tind, src_ptr, src_rows, src_logb, max_hops, dist, queue)
+    for a in range(m):
+        loc[queue[a]] = a
+    lbl = np.full(m, -np.inf)
+    for t in range(src_ptr[k], src_ptr[k + 1]):  # the support comes first in the region
+        if src_logb[t] == -np.inf:
+            continue
+        a = loc[src_rows[t]]
+        lbl[a] = src_logb[t] if lbl[a] == -np.inf else np.logaddexp(lbl[a], src_logb[t])
+    pptr, pind, plog, logdiag = _kernels._region_system(indptr, indices, logdata, queue, m, loc)
+    u = np.full(m, -np.inf)
+    if not _kernels.log_sweep(pptr, pind, plog, logdiag, lbl, u):
+        return m, u, 0, -1
+    total, status = _kernels.sweep_region(pptr, pind, plog, logdiag, lbl, u, tol, max_sweeps, 0, trace)
+    return m, u, total, status
+
+
 @njit(cache=True, nogil=True)
 def _radius_solve(indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_logb, lo, hi, max_hops, tol,
                   max_sweeps, dist, loc, queue, trace, fill, out_ind, out_val):
-    """Solve tasks ``lo .. hi - 1`` on their regions (:func:`_ball`), as
-    :func:`lmdp._kernels.basis_block` does without a floor, writing task ``k``'s ``log x`` at
-    state ``i`` to ``out_ind[fill[i]] = k``, ``out_val[fill[i]]`` (then ``fill[i] += 1``).
-    Returns ``(sweeps, unconverged, entries, status)``: status 1 if some ``q_i P_ii >= 1``."""
+    """Solve tasks ``lo .. hi - 1`` on their regions (:func:`_region_solve`), writing task ``k``'s
+    ``log x`` at state ``i`` to ``out_ind[fill[i]] = k``, ``out_val[fill[i]]`` (then
+    ``fill[i] += 1``). Returns ``(sweeps, unconverged, entries, status)``: status 1 if some
+    ``q_i P_ii >= 1``."""
     most = 0
     entries = 0
     unconverged = 0
     for k in range(lo, hi):
-        m = _ball(k, tptr, tind, src_ptr, src_rows, src_logb, max_hops, dist, queue)
-        for a in range(m):
-            loc[queue[a]] = a
-        lbl = np.full(m, -np.inf)
-        for t in range(src_ptr[k], src_ptr[k + 1]):  # the support comes first in the region
-            if src_logb[t] == -np.inf:
-                continue
-            a = loc[src_rows[t]]
-            lbl[a] = src_logb[t] if lbl[a] == -np.inf else np.logaddexp(lbl[a], src_logb[t])
-        pptr, pind, plog, logdiag = _kernels._region_system(indptr, indices, logdata, queue, m, loc)
-        u = np.full(m, -np.inf)
-        if not _kernels.log_sweep(pptr, pind, plog, logdiag, lbl, u):
+        m, u, total, status = _region_solve(k, indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_logb,
+                                            max_hops, tol, max_sweeps, dist, loc, queue, trace)
+        if status == -1:
             return most, unconverged, entries, 1
-        total, status = _kernels.sweep_region(pptr, pind, plog, logdiag, lbl, u, tol, max_sweeps, 0, trace)
         if status != 1:
             unconverged += 1
         if total > most:
@@ -191,9 +205,131 @@ def _radius_solve(indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_l
     return most, unconverged, entries, 0
 
 
+@njit(cache=True, nogil=True)
+def _radius_columns(indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_logb, lo, hi, max_hops, tol,
+                    max_sweeps, dist, loc, queue, trace, row_count):
+    """Tasks ``lo .. hi - 1`` solved on their regions (:func:`_region_solve`), task by task into
+    columns: ``(col_ptr, rows, vals, sweeps, unconverged, status)`` (CSC of these tasks, status 1
+    if some ``q_i P_ii >= 1``), 1 added to ``row_count`` at every state of every region."""
+    col_ptr = np.zeros(hi - lo + 1, np.int64)
+    rows = np.empty(4096, np.int64)
+    vals = np.empty(4096)
+    w = 0
+    most = 0
+    unconverged = 0
+    for k in range(lo, hi):
+        m, u, total, status = _region_solve(k, indptr, indices, logdata, tptr, tind, src_ptr, src_rows, src_logb,
+                                            max_hops, tol, max_sweeps, dist, loc, queue, trace)
+        if status == -1:
+            return col_ptr, rows, vals, most, unconverged, 1
+        if status != 1:
+            unconverged += 1
+        if total > most:
+            most = total
+        if w + m > rows.size:  # grown by doubling: the regions' sizes are known only once found
+            cap = max(2 * rows.size, w + m)
+            r2, v2 = np.empty(cap, np.int64), np.empty(cap)
+            r2[:w] = rows[:w]
+            v2[:w] = vals[:w]
+            rows, vals = r2, v2
+        for a in range(m):
+            i = queue[a]
+            rows[w] = i
+            vals[w] = u[a]
+            w += 1
+            row_count[i] += 1
+            loc[i] = -1
+            dist[i] = -1
+        col_ptr[k - lo + 1] = w
+    return col_ptr, rows[:w], vals[:w], most, unconverged, 0
+
+
+@njit(cache=True, nogil=True)
+def _columns_to_rows(col_ptr, rows, vals, lo, fill, out_ind, out_val):
+    """Task ``lo + c``'s entries (CSC column ``c``) into the rows at ``fill[i]`` (then ``fill[i] += 1``)."""
+    for c in range(col_ptr.size - 1):
+        for e in range(col_ptr[c], col_ptr[c + 1]):
+            i = rows[e]
+            p = fill[i]
+            fill[i] = p + 1
+            out_ind[p] = lo + c
+            out_val[p] = vals[e]
+
+
+def radius_columns(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndarray, max_hops: int | None, *,
+                   tol: float, workers: int | None = None, max_sweeps: int = 100_000):
+    """:func:`radius_basis` for a few tasks (those an update solves again): the same solves, the
+    same basis, in one pass over the regions instead of two.
+
+    :func:`radius_basis` first counts each row's entries (a breadth-first pass over every
+    region) so that the solves write straight into the rows: for a presolve, whose basis is
+    large, that bounds the memory. For a few tasks the counting pass costs more than the
+    entries it saves, so here each thread solves its range of tasks into columns of its own
+    and the columns are then written into the rows (by task, as :func:`radius_basis` orders
+    them). The kernel of each task is the same (:func:`_region_solve`), so are the values.
+
+    Returns
+    -------
+    log_Z : SparseLogBasis
+        Built without the constructor's passes over its entries (structure by construction).
+    sweeps : int
+        The largest sweep count of a task.
+    unconverged : int
+        Tasks that ran out of sweeps.
+    """
+    from ..basis import SparseLogBasis, _index_type
+
+    n = s.indptr.size - 1
+    K = src_ptr.size - 1
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    if workers is not None and (int(workers) != workers or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    hops = -1 if max_hops is None else min(int(max_hops), n)
+    itype = np.int32 if n < 2**31 - 1 else np.int64
+    tptr, tind = _kernels.transpose_as(s.indptr, s.indices, itype)
+    workers = max(1, min(default_workers() if workers is None else int(workers), K))
+    parts = np.linspace(0, K, workers + 1).astype(np.int64)
+    counts = [np.zeros(n, np.int64) for _ in range(workers)]
+
+    def solve(w: int):
+        dist, loc, queue = np.full(n, -1, itype), np.full(n, -1, itype), np.empty(n, itype)
+        out = _radius_columns(s.indptr, s.indices, s.logdata, tptr, tind, src_ptr, src_rows, src_logb,
+                              int(parts[w]), int(parts[w + 1]), hops, tol, max_sweeps, dist, loc, queue,
+                              np.empty(max_sweeps + 1), counts[w])
+        if out[5]:
+            raise ValueError("the value is unbounded: some state has q_i * P_ii >= 1 (a rewarding self-loop)")
+        return out
+
+    if workers > 1:
+        with ThreadPoolExecutor(workers) as pool:
+            results = list(pool.map(solve, range(workers)))
+    else:
+        results = [solve(0)]
+    row_count = counts[0]
+    for c in counts[1:]:
+        row_count += c
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(row_count, out=indptr[1:])
+    fill = indptr[:-1].copy()
+    E = int(indptr[-1])
+    out_ind = np.empty(E, _index_type(K))
+    out_val = np.empty(E, np.float64)
+    for w, (col_ptr, rows, vals, _, _, _) in enumerate(results):  # by task: each row sorted by task
+        _columns_to_rows(col_ptr, rows, vals, int(parts[w]), fill, out_ind, out_val)
+    log_Z = object.__new__(SparseLogBasis)
+    for name, a in (("indptr", indptr), ("indices", out_ind), ("data", out_val)):
+        a.setflags(write=False)
+        object.__setattr__(log_Z, name, a)
+    object.__setattr__(log_Z, "shape", (int(n), int(K)))
+    columns = np.concatenate([np.diff(r[0]) for r in results]) if results else np.zeros(0, np.int64)
+    columns.setflags(write=False)
+    object.__setattr__(log_Z, "_column_counts", columns)
+    return log_Z, max(int(r[3]) for r in results), sum(int(r[4]) for r in results)
+
+
 def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndarray, max_hops: int | None, *,
-                 tol: float, workers: int | None = None, notify: Notify = None, max_sweeps: int = 100_000,
-                 checked: bool = True):
+                 tol: float, workers: int | None = None, notify: Notify = None, max_sweeps: int = 100_000):
     """The basis of a radius truncation straight into its CSR by state, 12 bytes an entry.
 
     The regions do not depend on the solution (every state within ``max_hops`` hops of a
@@ -203,10 +339,6 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
     each task's values into the rows at its own offsets (after the threads before it): no
     CSC structure, no transpose of it, rows sorted by task. The memory is the basis itself, the
     model, and per thread four arrays over the states.
-
-    ``checked=False`` (for :meth:`lmdp.Basis.updated`, which merges the result with a checked
-    basis) skips the :class:`~lmdp.basis.SparseLogBasis` constructor's passes over the entries:
-    the structure holds by construction and the values come from the solves.
 
     Returns
     -------
@@ -307,14 +439,7 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
         # never expected: the counted regions are those solved
         raise RuntimeError("radius_basis: the counted regions differ from the solved ones")  # pragma: no cover
     del counts, scratch, tptr, tind
-    if checked:
-        log_Z = SparseLogBasis(indptr, out_ind, out_val, (n, K))
-    else:
-        log_Z = object.__new__(SparseLogBasis)
-        for name, a in (("indptr", indptr), ("indices", out_ind), ("data", out_val)):
-            a.setflags(write=False)
-            object.__setattr__(log_Z, name, a)
-        object.__setattr__(log_Z, "shape", (int(n), int(K)))
+    log_Z = SparseLogBasis(indptr, out_ind, out_val, (n, K))
     columns = np.concatenate(task_counts) if task_counts else np.zeros(0, np.int64)
     columns.setflags(write=False)
     object.__setattr__(log_Z, "_column_counts", columns)  # each task's region: its entries, counted above
