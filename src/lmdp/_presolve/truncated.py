@@ -256,6 +256,24 @@ def _columns_to_rows(col_ptr, rows, vals, lo, fill, out_ind, out_val):
             out_val[p] = vals[e]
 
 
+def _radius_setup(s, src_ptr: np.ndarray, max_hops: int | None, tol: float, workers: int | None):
+    """What :func:`radius_basis` and :func:`radius_columns` start from, their arguments checked:
+    ``(n, K, hops, itype, tptr, tind, parts)``: the states and tasks, the hop limit (-1: none),
+    the index type of the scratch, the transposed structure, and the tasks of each thread
+    (``parts[w]`` to ``parts[w + 1]``; at most one thread a task)."""
+    n = s.indptr.size - 1
+    K = src_ptr.size - 1
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    if workers is not None and (int(workers) != workers or workers < 1):
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    hops = -1 if max_hops is None else min(int(max_hops), n)
+    itype = np.int32 if n < 2**31 - 1 else np.int64
+    tptr, tind = _kernels.transpose_as(s.indptr, s.indices, itype)
+    workers = max(1, min(default_workers() if workers is None else int(workers), K))
+    return n, K, hops, itype, tptr, tind, np.linspace(0, K, workers + 1).astype(np.int64)
+
+
 def radius_columns(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndarray, max_hops: int | None, *,
                    tol: float, workers: int | None = None, max_sweeps: int = 100_000):
     """:func:`radius_basis` for a few tasks (those an update solves again): the same solves, the
@@ -279,17 +297,8 @@ def radius_columns(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.nd
     """
     from ..basis import SparseLogBasis, _index_type
 
-    n = s.indptr.size - 1
-    K = src_ptr.size - 1
-    if not (np.isfinite(tol) and tol > 0):
-        raise ValueError(f"tol must be a positive number, got {tol!r}")
-    if workers is not None and (int(workers) != workers or workers < 1):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    hops = -1 if max_hops is None else min(int(max_hops), n)
-    itype = np.int32 if n < 2**31 - 1 else np.int64
-    tptr, tind = _kernels.transpose_as(s.indptr, s.indices, itype)
-    workers = max(1, min(default_workers() if workers is None else int(workers), K))
-    parts = np.linspace(0, K, workers + 1).astype(np.int64)
+    n, K, hops, itype, tptr, tind, parts = _radius_setup(s, src_ptr, max_hops, tol, workers)
+    workers = parts.size - 1
     counts = [np.zeros(n, np.int64) for _ in range(workers)]
 
     def solve(w: int):
@@ -350,19 +359,10 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
     """
     from ..basis import SparseLogBasis, _index_type
 
-    n = s.indptr.size - 1
-    K = src_ptr.size - 1
-    if not (np.isfinite(tol) and tol > 0):
-        raise ValueError(f"tol must be a positive number, got {tol!r}")
-    if workers is not None and (int(workers) != workers or workers < 1):
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    hops = -1 if max_hops is None else min(int(max_hops), n)
-    itype = np.int32 if n < 2**31 - 1 else np.int64
-    tptr, tind = _kernels.transpose_as(s.indptr, s.indices, itype)
-    workers = max(1, min(default_workers() if workers is None else int(workers), K))
     # each thread its own contiguous range of tasks (neighbouring tasks, regions of like size),
     # its own scratch over the states and its own count of every row's entries
-    parts = np.linspace(0, K, workers + 1).astype(np.int64)
+    n, K, hops, itype, tptr, tind, parts = _radius_setup(s, src_ptr, max_hops, tol, workers)
+    workers = parts.size - 1
     scratch = [(np.full(n, -1, itype), np.empty(n, itype)) for _ in range(workers)]
     counts = [np.zeros(n, np.int64) for _ in range(workers)]
 
