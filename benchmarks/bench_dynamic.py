@@ -39,10 +39,12 @@ radius=h.radius)`` then ``presolve()`` (the radius kept, as the update keeps it)
 ``to_lmdp`` of a window around the changed cells only); and ``update(model)``,
 ``h.update(model, states=state_map)`` given the changed model (the map build apart, as in the
 grid part), each followed by ``subtask_values()``: the layer above composed for the map's goal.
-Medians of the process CPU time and of the wall-clock time; the tasks solved again, and the
-update against the fresh presolve: the same sites, the same basis entries (structure, worst
-``|Delta log z|``), the same values of the layer above, a run that reaches the goal. Target of
-issue 13: >= 50x faster than the full presolve.
+Medians of the process CPU time and of the wall-clock time; the tasks solved again; apart,
+the time of the one merge of the updated basis into a single CSR (``MergedLogBasis``: the
+layer above and the runs read only their rows, the first read of the arrays, e.g. ``log_Z``,
+writes them all); and the update against the fresh presolve: the same sites, the same basis
+entries (structure, worst ``|Delta log z|``), the same values of the layer above, a run that
+reaches the goal. Target of issue 13: >= 50x faster than the full presolve.
 """
 
 from __future__ import annotations
@@ -173,6 +175,14 @@ def rooms_part(n_rooms: int, repeat: int) -> None:
             wall[name].append(time.perf_counter() - w)
             out[name] = r
     fresh, up = out["fresh"], out["update"]
+    # the updated basis is merged on demand (MergedLogBasis): the timed rounds read only the rows
+    # of the layer above; the first read of its arrays (here log_Z) writes the whole CSR once
+    merges = []
+    for _ in range(repeat):
+        E = h.update(closed).basis.log_Z_N
+        t = time.process_time()
+        E.indptr
+        merges.append(time.process_time() - t)
     A, B = up.log_Z, fresh.log_Z
     same_structure = bool(A.shape == B.shape and np.array_equal(A.indptr, B.indptr)
                           and np.array_equal(A.indices, B.indices))
@@ -195,6 +205,8 @@ def rooms_part(n_rooms: int, repeat: int) -> None:
           f"{up.basis.n_tasks / max(up.recomputed, 1):.0f}x); sites {len(up.sites):,} (the door's gone), same as fresh: "
           f"{same_sites}; basis entries same structure: {same_structure}, worst |d log z| {err:.1e}; layer above worst "
           f"|d V_S| {v_err:.1e}; run reaches the goal: {reached}")
+    print(f"the updated basis merged into one CSR at the first read of its arrays (not in the times above): "
+          f"{np.median(merges) * 1e3:.1f} ms CPU, median of {repeat}")
     print(f"target >= 50x (update from the grid against the fresh presolve, CPU): {speed:.1f}x "
           f"{'met' if speed >= 50 and ok else 'NOT met'}; peak RSS {peak_rss_mib():.0f} MiB")
 
