@@ -985,6 +985,7 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
     constructor's passes over its entries (:meth:`LMDP._trusted`, which still checks the reward
     scale and that the system is nonsingular).
     """
+    from ._changes import _invert
     from .domains import GridWorld
     from .domains.maps import GOAL, OBSTACLE
 
@@ -993,9 +994,7 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
     codes0 = old_grid._map.cells.view("<u4")
     codes1 = new_grid._map.cells.view("<u4")
     n = new_grid.n_states
-    old_of_new = np.full(n, -1, np.int64)
-    kept = np.flatnonzero(new_of_old >= 0)
-    old_of_new[new_of_old[kept]] = kept
+    old_of_new, _ = _invert(np.ascontiguousarray(new_of_old, dtype=np.int64), n)  # a grid's state map: one to one
     diff = np.argwhere(codes0 != codes1)
     P0 = old_base.P
     rep_at = np.full(n, -1, np.int64)
@@ -1043,12 +1042,14 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
         rows = np.zeros(0, np.int64)
         r_ptr, r_ind, r_val = np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0)
         r_rew, r_term = np.zeros(0), np.zeros(0, bool)
-    same = rep_at < 0
-    if np.any(old_of_new[same] < 0):  # a new state whose row was not built: never for a grid
-        return None  # pragma: no cover
+    # each new state's row length, reward and terminal flag: the built row's where built, else
+    # the old state's (one compiled pass)
     lens = np.empty(n, np.int64)
-    lens[same] = np.diff(P0.indptr)[old_of_new[same]]
-    lens[~same] = np.diff(r_ptr)
+    rewards = np.empty(n)
+    terminal = np.empty(n, bool)
+    if not _patch_layout(P0.indptr, old_base.rewards, old_base.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
+                         lens, rewards, terminal):
+        return None  # pragma: no cover - a new state whose row was not built: never for a grid
     nnz = int(lens.sum())
     # the index type scipy gives to_lmdp's matrix (int32 where it fits), so that it takes these
     # arrays as they are, without a scan of their contents and a copy
@@ -1061,13 +1062,28 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
                        ind, val):
         return None  # pragma: no cover - a kept row stepping into a removed state: never for a grid
     P = sp.csr_matrix((val, ind, indptr), shape=(n, n))  # as to_lmdp builds it (the same index types)
-    rewards = np.empty(n)
-    rewards[same] = old_base.rewards[old_of_new[same]]
-    rewards[rows] = r_rew
-    terminal = np.empty(n, bool)
-    terminal[same] = old_base.terminal[old_of_new[same]]
-    terminal[rows] = r_term
     return LMDP._trusted(P, rewards, terminal, temperature=old_base.temperature), rows
+
+
+@njit(cache=True, nogil=True)
+def _patch_layout(o_ptr, o_rew, o_term, old_of_new, rep_at, r_ptr, r_rew, r_term, lens, rewards, terminal):
+    """Row length, reward and terminal flag of every new state of :func:`_patched_grid_model`:
+    of the built row ``rep_at[s]`` where built, else of old state ``old_of_new[s]``; False if a
+    state has neither."""
+    for s in range(lens.size):
+        k = rep_at[s]
+        if k >= 0:
+            lens[s] = r_ptr[k + 1] - r_ptr[k]
+            rewards[s] = r_rew[k]
+            terminal[s] = r_term[k]
+            continue
+        o = old_of_new[s]
+        if o < 0:
+            return False
+        lens[s] = o_ptr[o + 1] - o_ptr[o]
+        rewards[s] = o_rew[o]
+        terminal[s] = o_term[o]
+    return True
 
 
 @njit(cache=True, nogil=True)
