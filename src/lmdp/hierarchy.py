@@ -437,7 +437,11 @@ class _Walker:
                     v[~term] = np.where(np.isfinite(mx), safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
                 else:  # only the stored entries of these rows: O(entries), not O(tasks)
                     out = np.empty(rows.size)
-                    _blend_rows(self.L.indptr, self.L.indices, self.L.data, self.logw, rows, out)
+                    if getattr(self.L, "merged", True):
+                        _blend_rows(self.L.indptr, self.L.indices, self.L.data, self.logw, rows, out)
+                    else:  # an updated basis not merged yet: these rows alone (MergedLogBasis)
+                        ptr, ind, val = self.L.row_entries(rows)
+                        _blend_rows(ptr, ind, val, self.logw, np.arange(rows.size), out)
                     v[~term] = out
             self._u[todo] = v
             self._seen.append(todo)
@@ -981,6 +985,7 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
     constructor's passes over its entries (:meth:`LMDP._trusted`, which still checks the reward
     scale and that the system is nonsingular).
     """
+    from ._changes import _invert
     from .domains import GridWorld
     from .domains.maps import GOAL, OBSTACLE
 
@@ -989,9 +994,7 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
     codes0 = old_grid._map.cells.view("<u4")
     codes1 = new_grid._map.cells.view("<u4")
     n = new_grid.n_states
-    old_of_new = np.full(n, -1, np.int64)
-    kept = np.flatnonzero(new_of_old >= 0)
-    old_of_new[new_of_old[kept]] = kept
+    old_of_new, _ = _invert(np.ascontiguousarray(new_of_old, dtype=np.int64), n)  # a grid's state map: one to one
     diff = np.argwhere(codes0 != codes1)
     P0 = old_base.P
     rep_at = np.full(n, -1, np.int64)
@@ -1039,12 +1042,14 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
         rows = np.zeros(0, np.int64)
         r_ptr, r_ind, r_val = np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0)
         r_rew, r_term = np.zeros(0), np.zeros(0, bool)
-    same = rep_at < 0
-    if np.any(old_of_new[same] < 0):  # a new state whose row was not built: never for a grid
-        return None  # pragma: no cover
+    # each new state's row length, reward and terminal flag: the built row's where built, else
+    # the old state's (one compiled pass)
     lens = np.empty(n, np.int64)
-    lens[same] = np.diff(P0.indptr)[old_of_new[same]]
-    lens[~same] = np.diff(r_ptr)
+    rewards = np.empty(n)
+    terminal = np.empty(n, bool)
+    if not _patch_layout(P0.indptr, old_base.rewards, old_base.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
+                         lens, rewards, terminal):
+        return None  # pragma: no cover - a new state whose row was not built: never for a grid
     nnz = int(lens.sum())
     # the index type scipy gives to_lmdp's matrix (int32 where it fits), so that it takes these
     # arrays as they are, without a scan of their contents and a copy
@@ -1057,13 +1062,28 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
                        ind, val):
         return None  # pragma: no cover - a kept row stepping into a removed state: never for a grid
     P = sp.csr_matrix((val, ind, indptr), shape=(n, n))  # as to_lmdp builds it (the same index types)
-    rewards = np.empty(n)
-    rewards[same] = old_base.rewards[old_of_new[same]]
-    rewards[rows] = r_rew
-    terminal = np.empty(n, bool)
-    terminal[same] = old_base.terminal[old_of_new[same]]
-    terminal[rows] = r_term
     return LMDP._trusted(P, rewards, terminal, temperature=old_base.temperature), rows
+
+
+@njit(cache=True, nogil=True)
+def _patch_layout(o_ptr, o_rew, o_term, old_of_new, rep_at, r_ptr, r_rew, r_term, lens, rewards, terminal):
+    """Row length, reward and terminal flag of every new state of :func:`_patched_grid_model`:
+    of the built row ``rep_at[s]`` where built, else of old state ``old_of_new[s]``; False if a
+    state has neither."""
+    for s in range(lens.size):
+        k = rep_at[s]
+        if k >= 0:
+            lens[s] = r_ptr[k + 1] - r_ptr[k]
+            rewards[s] = r_rew[k]
+            terminal[s] = r_term[k]
+            continue
+        o = old_of_new[s]
+        if o < 0:
+            return False
+        lens[s] = o_ptr[o + 1] - o_ptr[o]
+        rewards[s] = o_rew[o]
+        terminal[s] = o_term[o]
+    return True
 
 
 @njit(cache=True, nogil=True)
@@ -1386,7 +1406,9 @@ class LocalHierarchicalLMDP(_Hierarchy):
         renumbered; only those rows are compared, and the log-domain system of the changed
         augmented layer is carried over from this one's. The result is the same, bit for bit,
         as building the changed model (a step reward of 0 or more has the model checked as
-        the constructor does). Given a model, it is compared with this one row by row. Where
+        the constructor does). Given a model, it is compared with this one row by row. The
+        updated basis is merged on demand (:meth:`lmdp.Basis.updated`): the layer above and
+        :meth:`run` read only the rows they need, :attr:`log_Z` writes the whole CSR once. Where
         ``radius`` is large against the distance between sites, many tasks see one cell: on
         ``GridWorld.rooms(30, 9)`` (radius 32) one closed door re-solves 32 of 1,741 tasks
         (``benchmarks/bench_dynamic.py --part rooms``).
@@ -1567,20 +1589,19 @@ class LocalHierarchicalLMDP(_Hierarchy):
         logq = np.full(aug.T.size, -np.inf)
         logq[tpos[self.base.T]] = r_T / self.base.temperature
         E = self._presolved_basis().log_Z_N
-        rows = posN[self.sites]  # the sites' rows of the basis: subtasks by tasks
-        lens = E.indptr[rows + 1] - E.indptr[rows]
-        row = np.repeat(np.arange(K), lens)
-        at = np.repeat(E.indptr[rows] - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(lens.sum())
-        col, data = E.indices[at].astype(np.int64), E.data[at]
-        to_S = col_kind[col] >= 0
-        A = sp.csr_matrix((data[to_S], (row[to_S], col_kind[col[to_S]])), shape=(K, K))
-        A.sum_duplicates()
-        A.sort_indices()
+        # the sites' rows of the basis, subtasks by tasks (after an update, only these rows merged)
+        ptr, col, data = E.row_entries(posN[self.sites])
+        row = np.repeat(np.arange(K), np.diff(ptr))
+        kind = col_kind[col]
+        to_S = kind >= 0
+        # A = Z(sites, S) in CSR as it comes: the subtask states follow the base states, so their
+        # columns are the last K and increasing, and a row of the basis holds a task once
+        A_ptr = np.zeros(K + 1, np.int64)
+        np.cumsum(np.bincount(row[to_S], minlength=K), out=A_ptr[1:])
         bt = data[~to_S] + logq[col[~to_S]]
         logb = np.full(K, -np.inf)
         np.logaddexp.at(logb, row[~to_S], bt)
-        log_zS = solve_positive_system(A.indptr.astype(np.int64), A.indices.astype(np.int64), A.data, logb,
-                                       tol=1e-12).log_x
+        log_zS = solve_positive_system(A_ptr, kind[to_S].astype(np.int64), data[to_S], logb, tol=1e-12).log_x
         log_zS.setflags(write=False)
         self._top_cache = (key, log_zS)
         return log_zS
