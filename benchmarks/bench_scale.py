@@ -5,7 +5,10 @@ For each size (an open ``side x side`` grid, goal in a corner): ``to_lmdp`` seco
 is built) and the same in SpMVs of ``P`` (the median of 5 ``P @ x`` after each build, in the same
 process; also as a ratio of thread CPU times, which a busy machine disturbs less),
 ``lmdp.solve`` seconds (median of ``--repeat``; the ratio of the sizes is printed in process CPU
-time too), sweeps, method, whether V is finite everywhere and the process's peak RSS (the builds
+time too) and the part of them spent building the sweep order the solve keeps with the model
+(``order s``: :attr:`lmdp.LMDP.valued_order`, :attr:`~lmdp.LMDP.ordered_system`,
+:attr:`~lmdp.LMDP.sweep_blocks`, the log right-hand side; ``rest s``: the sweeps, the residual
+check and the :class:`lmdp.Solution`), sweeps, method, whether V is finite everywhere and the process's peak RSS (the builds
 hold one model at a time, so they do not raise it). Then the ratio of the largest size's solve
 to the smallest's, against the ratio of their states.
 
@@ -48,17 +51,20 @@ def child(side: int, repeat: int, builds: int) -> None:
             model.P @ x
             spmv.append(time.perf_counter() - t)
             spmv_cpu.append(time.thread_time() - c)
-    times, cpu, sol = [], [], None
+    times, cpu, setup, sol = [], [], [], None
     for _ in range(repeat):
         m = grid.to_lmdp() if sol is not None else model  # a fresh model each time: nothing cached
         t, c = time.perf_counter(), time.process_time()
+        # what the solve builds before its first sweep, timed apart (the solve then finds it kept)
+        m.log_rhs(1.0), m.valued_order, m.ordered_system, m.sweep_blocks
+        setup.append(time.perf_counter() - t)
         sol = lmdp.solve(m)
         times.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
     print(json.dumps({"states": model.n_states, "build": statistics.median(build), "builds": build,
                       "spmv": statistics.median(spmv),
                       "cpu_ratio": statistics.median(build_cpu) / statistics.median(spmv_cpu),
-                      "solve": statistics.median(times), "solve_cpu": statistics.median(cpu), "sweeps": sol.n_iter, "method": sol.method,
+                      "solve": statistics.median(times), "setup": statistics.median(setup), "solve_cpu": statistics.median(cpu), "sweeps": sol.n_iter, "method": sol.method,
                       "converged": bool(sol.converged), "finite": bool(np.all(np.isfinite(sol.V))),
                       "peak_mib": peak_rss_mib()}))
 
@@ -76,12 +82,12 @@ def main() -> None:
     rows = [run_child(__file__, "--child", side, "--repeat", str(a.repeat), "--builds", str(a.builds))
             for side in a.sides.split(",")]
     print(f"# open grids, goal in a corner; each size in a fresh process; load average {os.getloadavg()[0]:.2f}")
-    print(f"{'states':>12}{'to_lmdp s':>11}{'= SpMVs':>9}{'1st s':>7}{'solve s':>9}{'cpu s':>7}{'sweeps':>8}  {'method':<10}"
-          f"{'V finite':>9}{'peak MiB':>10}")
+    print(f"{'states':>12}{'to_lmdp s':>11}{'= SpMVs':>9}{'1st s':>7}{'solve s':>9}{'order s':>9}{'rest s':>8}{'cpu s':>7}"
+          f"{'sweeps':>8}  {'method':<10}{'V finite':>9}{'peak MiB':>10}")
     for r in rows:
         print(f"{r['states']:>12,}{r['build']:>11.2f}{r['build'] / r['spmv']:>9.0f}{r['builds'][0]:>7.2f}"
-              f"{r['solve']:>9.2f}{r['solve_cpu']:>7.2f}{r['sweeps']:>8}  {r['method']:<10}{str(r['finite'] and r['converged']):>9}"
-              f"{r['peak_mib']:>10.0f}")
+              f"{r['solve']:>9.2f}{r['setup']:>9.2f}{r['solve'] - r['setup']:>8.2f}{r['solve_cpu']:>7.2f}{r['sweeps']:>8}  "
+              f"{r['method']:<10}{str(r['finite'] and r['converged']):>9}{r['peak_mib']:>10.0f}")
     if len(rows) >= 2:
         lo, hi = rows[0], rows[-1]
         ratio = hi["solve"] / lo["solve"]
@@ -89,6 +95,10 @@ def main() -> None:
               f"{hi['states'] / lo['states']:.1f}x the states (process CPU time, all threads: "
               f"{hi['solve_cpu'] / lo['solve_cpu']:.1f}x); target <= 12x: {'OK' if ratio <= 12 else 'MISSED'}; "
               f"peak RSS {hi['peak_mib']:.0f} MiB, target <= 3072: {'OK' if hi['peak_mib'] <= 3072 else 'MISSED'}")
+        print(f"  of which the sweep order (valued_order, ordered_system, sweep_blocks, log_rhs) "
+              f"{hi['setup'] / lo['setup']:.1f}x, the rest (sweeps, residual, Solution) "
+              f"{(hi['solve'] - hi['setup']) / (lo['solve'] - lo['setup']):.1f}x for "
+              f"{hi['sweeps'] / lo['sweeps']:.2f}x the sweeps")
     spmvs = rows[0]["build"] / rows[0]["spmv"]
     print(f"to_lmdp of {rows[0]['states']:,} states: {spmvs:.0f} SpMVs of P (median of {a.builds} builds; the "
           f"first, on fresh memory: {rows[0]['builds'][0] / rows[0]['spmv']:.0f}; in thread CPU time: "
