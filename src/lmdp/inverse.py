@@ -327,7 +327,7 @@ def _integers(a, what: str) -> np.ndarray:
     if np.issubdtype(arr.dtype, np.floating):
         if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
             raise TypeError(f"{what} must hold integer state indices, got non-integral numbers")
-    return arr.astype(np.int64)
+    return arr.astype(np.int64, copy=False)
 
 
 def _pairs(transitions, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -340,7 +340,10 @@ def _pairs(transitions, n: int) -> tuple[np.ndarray, np.ndarray]:
         if arr.shape[1] < 2:
             raise ValueError(f"transitions must have shape (m, 2) (pairs) or (k, L) with L >= 2 (trajectories), got "
                              f"{arr.shape}")
-        src, dst = arr[:, :-1].ravel(), arr[:, 1:].ravel()
+        if arr.shape[1] == 2:  # pairs (views: the counting reads them in place)
+            src, dst = arr[:, 0], arr[:, 1]
+        else:
+            src, dst = arr[:, :-1].ravel(), arr[:, 1:].ravel()
     else:
         try:
             trajs = list(transitions)
@@ -358,32 +361,66 @@ def _pairs(transitions, n: int) -> tuple[np.ndarray, np.ndarray]:
         dst = np.concatenate(dst_parts) if dst_parts else np.zeros(0, np.int64)
     if src.size == 0:
         raise ValueError("no transitions observed: give at least one (s, s') pair (a trajectory of two states)")
+    return src, dst
+
+
+def _check_range(src: np.ndarray, dst: np.ndarray, n: int) -> None:
+    """A ValueError naming the first observed transition with a state out of range (sources first)."""
     for what, a in (("source", src), ("successor", dst)):
         bad = np.flatnonzero((a < 0) | (a >= n))
         if bad.size:
             raise ValueError(f"{bad.size} observed transitions have a {what} state out of range (states are "
                              f"numbered 0 to {n - 1}), first: transition {int(bad[0])} = "
                              f"({int(src[bad[0]])}, {int(dst[bad[0]])})")
-    return src, dst
+
+
+@njit(cache=True, nogil=True)
+def _count_pairs(indptr, indices, src, dst):
+    """Counts of the pairs ``(src[i], dst[i])`` aligned with a CSR structure with sorted indices, in one pass
+    (a linear scan of short rows, a binary search of long ones); ``(counts, ok)``, ``ok`` False where a state
+    is out of range or a pair is not stored (then the counts are incomplete: the caller reports)."""
+    n = indptr.size - 1
+    c = np.zeros(indices.size)
+    for i in range(src.size):
+        s = src[i]
+        d = dst[i]
+        if s < 0 or s >= n or d < 0 or d >= n:
+            return c, False
+        lo = indptr[s]
+        hi = indptr[s + 1]
+        if hi - lo <= 16:
+            while lo < hi and indices[lo] < d:
+                lo += 1
+        else:
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if indices[mid] < d:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            hi = indptr[s + 1]
+        if lo == hi or indices[lo] != d:
+            return c, False
+        c[lo] += 1.0
+    return c, True
 
 
 def _counts(P: sp.csr_matrix, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Counts aligned with ``P.data``; a ValueError naming the pairs with ``p(s'|s) = 0``."""
+    """Counts aligned with ``P.data``; a ValueError naming the first transition with a state out of range, or
+    the pairs with ``p(s'|s) = 0`` (the first five)."""
+    c, ok = _count_pairs(P.indptr, P.indices, src, dst)
+    if ok:
+        return c
     n = P.shape[0]
+    _check_range(src, dst, n)
     key = src * np.int64(n) + dst
-    keys, cnt = np.unique(key, return_counts=True)
+    keys = np.unique(key)
     keyP = np.repeat(np.arange(n, dtype=np.int64), np.diff(P.indptr)) * np.int64(n) + P.indices
-    pos = np.searchsorted(keyP, keys)
-    posc = np.minimum(pos, keyP.size - 1)
-    found = keyP[posc] == keys
-    if not found.all():
-        bad = keys[~found]
-        pairs = ", ".join(f"({int(k // n)}, {int(k % n)})" for k in bad[:5])
-        raise ValueError(f"{bad.size} observed pairs (s, s') have passive probability p(s'|s) = 0, which no LMDP "
-                         f"policy can take (3.1.13), first: {pairs}; check the state numbering against P")
-    c = np.zeros(P.nnz)
-    c[posc] = cnt
-    return c
+    posc = np.minimum(np.searchsorted(keyP, keys), keyP.size - 1)
+    bad = keys[keyP[posc] != keys]
+    pairs = ", ".join(f"({int(k // n)}, {int(k % n)})" for k in bad[:5])
+    raise ValueError(f"{bad.size} observed pairs (s, s') have passive probability p(s'|s) = 0, which no LMDP "
+                     f"policy can take (3.1.13), first: {pairs}; check the state numbering against P")
 
 
 def _counts_from_matrix(P: sp.csr_matrix, C) -> np.ndarray:
