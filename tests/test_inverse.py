@@ -362,7 +362,7 @@ def test_newton_refactorises_where_conjugate_gradients_stall(monkeypatch):
 
     model = lmdp.GridWorld.random(12, 12, rng=3, temperature=3.0).to_lmdp()
     X = sample_pairs(lmdp.solve(model).policy, model.N, 20_000, rng=5)
-    default = infer_rewards(model, X)
+    default = infer_rewards(model, X, tol=1e-9)  # the gradient rule: both to the same tight tolerance
     calls = []
     factor = inv._NewtonSystem._factor
 
@@ -372,7 +372,8 @@ def test_newton_refactorises_where_conjugate_gradients_stall(monkeypatch):
 
     monkeypatch.setattr(inv._NewtonSystem, "_factor", counted)
     monkeypatch.setattr(inv, "_CG_MAX_ITER", 1)
-    forced = infer_rewards(model, X)
+    monkeypatch.setattr(inv, "_CG_REUSE_ITER", 1)
+    forced = infer_rewards(model, X, tol=1e-9)
     assert default.converged and forced.converged
     assert calls[0] and len(calls) > 1 and not any(calls[1:])  # one fresh ordering, then the kept one
     ok = np.isfinite(default.V)

@@ -104,6 +104,11 @@ DEFAULT_REGULARIZATION = 0.1
 #: The Newton system is shifted by this times its largest diagonal entry (the constant directions).
 _SHIFT = 1e-12
 _DEFAULT_MAX_ITER = {"newton": 200, "lbfgs": 20_000}
+#: The default ``tol`` of ``method="lbfgs"`` (the largest gradient entry per observed transition).
+_LBFGS_TOL = 1e-9
+#: The statistical stopping rule of Newton's method (``tol=None``): the Newton decrement ``g' H^-1 g``
+#: at most this times the number of identified states (module notes, "Stopping rule").
+_DECREMENT = 1e-4
 
 
 @dataclass(frozen=True)
@@ -439,16 +444,53 @@ def _counts_from_matrix(P: sp.csr_matrix, C) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- the objective
-def _row_softmax(x: np.ndarray, indptr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(lse, pi)``: per row ``log sum exp(x)`` and ``exp(x - lse)`` (rows non-empty)."""
-    starts = indptr[:-1]
-    lens = np.diff(indptr)
-    mx = np.maximum.reduceat(x, starts)
-    shifted = x - np.repeat(mx, lens)
-    e = np.exp(shifted)
-    s = np.add.reduceat(e, starts)
-    lse = mx + np.log(s)
-    return lse, e / np.repeat(s, lens)
+@njit(cache=True, nogil=True)
+def _row_softmax(indptr, indices, logp, v):
+    """``(lse, pi)``: per row ``log sum_k p(k|s) exp(v(k))`` and the policy ``p(k|s) exp(v(k) - lse(s))`` (3.1.13),
+    aligned with the CSR arrays (rows non-empty)."""
+    n = indptr.size - 1
+    lse = np.empty(n)
+    pi = np.empty(indices.size)
+    for s in range(n):
+        lo, hi = indptr[s], indptr[s + 1]
+        mx = -np.inf
+        for k in range(lo, hi):
+            x = logp[k] + v[indices[k]]
+            pi[k] = x
+            if x > mx:
+                mx = x
+        tot = 0.0
+        for k in range(lo, hi):
+            e = np.exp(pi[k] - mx)
+            pi[k] = e
+            tot += e
+        for k in range(lo, hi):
+            pi[k] /= tot
+        lse[s] = mx + np.log(tot)
+    return lse, pi
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sort_row(idx, lo, hi, data, with_data):
+    """Sort ``idx[lo:hi]`` (and ``data[lo:hi]`` alongside when ``with_data``): insertion sort for a short row."""
+    if hi - lo > 32:
+        order = np.argsort(idx[lo:hi])
+        idx[lo:hi] = idx[lo:hi][order]
+        if with_data:
+            data[lo:hi] = data[lo:hi][order]
+        return
+    for a in range(lo + 1, hi):
+        key = idx[a]
+        val = data[a] if with_data else 0.0
+        b = a - 1
+        while b >= lo and idx[b] > key:
+            idx[b + 1] = idx[b]
+            if with_data:
+                data[b + 1] = data[b]
+            b -= 1
+        idx[b + 1] = key
+        if with_data:
+            data[b + 1] = val
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -485,7 +527,7 @@ def _hessian_structure(pptr, pind, tptr, tind, observed):
                     for e in range(pptr[src], pptr[src + 1]):
                         cnt = _visit(pind[e], i, mark, indices, cnt, fill)
             if fill:
-                indices[indptr[i]:cnt].sort()
+                _sort_row(indices, indptr[i], cnt, indices, False)
             else:
                 indptr[i + 1] = indptr[i] + cnt
     return indptr, indices
@@ -522,6 +564,31 @@ def _hessian_data(indptr, indices, base, pptr, pind, tptr, tind, nd, pi):
     return out
 
 
+@njit(cache=True, nogil=True)
+def _penalty_on_pattern(indptr, indices, pptr, pind, pdata, tptr, tind, lam):
+    """``lam L`` (:func:`_laplacian`: ``diag(1 + colsum P) - P - P^T``) on the Hessian's pattern, and the positions
+    of its diagonal."""
+    n = indptr.size - 1
+    base = np.zeros(indices.size)
+    diag = np.empty(n, np.int64)
+    where = np.empty(n, np.int64)
+    for i in range(n):
+        for k in range(indptr[i], indptr[i + 1]):
+            where[indices[k]] = k
+        diag[i] = where[i]
+        base[where[i]] += lam
+        for k in range(pptr[i], pptr[i + 1]):
+            base[where[pind[k]]] -= lam * pdata[k]
+        for k in range(tptr[i], tptr[i + 1]):
+            src = tind[k]
+            e = pptr[src]
+            while pind[e] != i:
+                e += 1
+            base[where[i]] += lam * pdata[e]  # the column sum
+            base[where[src]] -= lam * pdata[e]
+    return base, diag
+
+
 @dataclass
 class _Problem:
     """The penalised log-likelihood over ``v = V / T``: ``f(v) = a.v - n.log(P e^v) - (lam/2) v'Lv``."""
@@ -539,7 +606,7 @@ class _Problem:
 
     def value(self, v: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """``(f, lse, pi)``."""
-        lse, pi = _row_softmax(self.logp + v[self.P.indices], self.P.indptr)
+        lse, pi = _row_softmax(self.P.indptr, self.P.indices, self.logp, v)
         Lv = self.L @ v
         f = float(self.a @ v - self.nd @ lse - 0.5 * self.lam * (v @ Lv))
         return f, lse, pi
@@ -574,11 +641,7 @@ class _Problem:
         n = P.shape[0]
         tptr, tind = transpose_structure(P.indptr, P.indices)
         indptr, indices = _hessian_structure(P.indptr, P.indices, tptr, tind, self.nd > 0)
-        keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr)) * n + indices  # sorted: row-major order
-        L = self.L.tocoo()
-        base = np.zeros(indices.size)
-        base[np.searchsorted(keys, L.row.astype(np.int64) * n + L.col)] = self.lam * L.data  # L has no duplicates
-        diag = np.searchsorted(keys, np.arange(n, dtype=np.int64) * (n + 1))
+        base, diag = _penalty_on_pattern(indptr, indices, P.indptr, P.indices, P.data, tptr, tind, self.lam)
         return indptr, indices, diag, base, tptr, tind
 
     def _project(self, g: np.ndarray) -> np.ndarray:
@@ -599,8 +662,204 @@ def _laplacian(P: sp.csr_matrix) -> sp.csr_matrix:
 #: Hessian is factorised afresh (one SuperLU factorisation costs about 50 solves with its factors on the
 #: 100 x 100 grid of ``benchmarks/bench_inverse.py``).
 _CG_MAX_ITER = 40
+#: ... and with the kept preconditioner (built for an earlier system) at most this many, before one is built
+#: for the current system.
+_CG_REUSE_ITER = 8
 #: Pseudo-observations per source, spread by the passive dynamics, in the smoothed frequencies of :func:`_start`.
 _START_PRIOR = 0.5
+#: The relative residual to which the start's least-squares system is solved.
+_START_RTOL = 1e-2
+#: The largest forcing term (relative residual) of an inexact Newton step.
+_FORCING = 0.5
+#: A Newton step whose predicted gain is below this times ``|f|`` (rounding) is accepted where it reduces the gradient.
+_ROUNDING = 1e-13
+
+
+@njit(cache=True, nogil=True)
+def _ic0(indptr, indices, data):
+    """Incomplete Cholesky without fill, as ``L U`` (``U = D L^T``, IKJ order) on a symmetric CSR pattern with sorted
+    indices and a stored diagonal: ``(lu, diagonal positions)``. A pivot that is not positive (which an M-matrix,
+    such as the Newton system, does not produce) is replaced by the matrix's own diagonal entry."""
+    n = indptr.size - 1
+    lu = data.copy()
+    dg = np.empty(n, np.int64)
+    for i in range(n):
+        for k in range(indptr[i], indptr[i + 1]):
+            if indices[k] == i:
+                dg[i] = k
+    pos = np.full(n, -1, np.int64)
+    for i in range(n):
+        lo, hi = indptr[i], indptr[i + 1]
+        for k in range(lo, hi):
+            pos[indices[k]] = k
+        for kk in range(lo, dg[i]):
+            k = indices[kk]
+            lik = lu[kk] / lu[dg[k]]
+            lu[kk] = lik
+            for jj in range(dg[k] + 1, indptr[k + 1]):
+                pj = pos[indices[jj]]
+                if pj >= 0:
+                    lu[pj] -= lik * lu[jj]
+        if not lu[dg[i]] > 0.0:
+            lu[dg[i]] = data[dg[i]]
+        for k in range(lo, hi):
+            pos[indices[k]] = -1
+    return lu, dg
+
+
+@njit(cache=True, nogil=True)
+def _ic0_solve(indptr, indices, lu, dg, r, z):
+    """``z = (L U)^-1 r`` with the factors of :func:`_ic0`."""
+    n = indptr.size - 1
+    for i in range(n):
+        s = r[i]
+        for k in range(indptr[i], dg[i]):
+            s -= lu[k] * z[indices[k]]
+        z[i] = s
+    for i in range(n - 1, -1, -1):
+        s = z[i]
+        for k in range(dg[i] + 1, indptr[i + 1]):
+            s -= lu[k] * z[indices[k]]
+        z[i] = s / lu[dg[i]]
+
+
+@njit(cache=True, nogil=True)
+def _aggregate(indptr, indices, data, theta, max_size):
+    """Aggregates of the graph of a symmetric matrix with non-positive off-diagonal entries: ``(labels, count)``.
+
+    A state none of whose strong neighbours (``-a_ij >= theta sqrt(a_ii a_jj)``) is taken yet seeds an
+    aggregate with its untaken strong neighbours (at most ``max_size`` states); each state left joins the
+    aggregate of its strongest neighbour, or is an aggregate of its own.
+    """
+    n = indptr.size - 1
+    agg = np.full(n, -1, np.int64)
+    d = np.ones(n)
+    for i in range(n):
+        for k in range(indptr[i], indptr[i + 1]):
+            if indices[k] == i and data[k] > 0.0:
+                d[i] = data[k]
+    nc = 0
+    for i in range(n):
+        if agg[i] >= 0:
+            continue
+        free = True
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            if j != i and agg[j] >= 0 and -data[k] >= theta * np.sqrt(d[i] * d[j]):
+                free = False
+                break
+        if not free:
+            continue
+        agg[i] = nc
+        size = 1
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            if size < max_size and j != i and agg[j] < 0 and -data[k] >= theta * np.sqrt(d[i] * d[j]):
+                agg[j] = nc
+                size += 1
+        nc += 1
+    for i in range(n):
+        if agg[i] >= 0:
+            continue
+        best, label = 0.0, -1
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            if j != i and agg[j] >= 0 and -data[k] > best:
+                best, label = -data[k], agg[j]
+        if label < 0:
+            label = nc
+            nc += 1
+        agg[i] = label
+    return agg, nc
+
+
+@njit(cache=True, nogil=True)
+def _galerkin(indptr, indices, data, agg, nc, shift):
+    """The aggregated matrix ``R A R^T`` (``R[I, i] = 1`` where state ``i`` is in aggregate ``I``), its diagonal
+    times ``1 + shift``, as CSR arrays with sorted indices."""
+    n = indptr.size - 1
+    start = np.zeros(nc + 1, np.int64)
+    for i in range(n):
+        start[agg[i] + 1] += 1
+    for a in range(nc):
+        start[a + 1] += start[a]
+    members = np.empty(n, np.int64)
+    fill = start[:-1].copy()
+    for i in range(n):
+        members[fill[agg[i]]] = i
+        fill[agg[i]] += 1
+    where = np.full(nc, -1, np.int64)
+    cptr = np.zeros(nc + 1, np.int64)
+    cind = np.empty(indices.size, np.int64)
+    cdat = np.empty(indices.size)
+    cnt = 0
+    for a in range(nc):
+        row0 = cnt
+        for q in range(start[a], start[a + 1]):
+            i = members[q]
+            for k in range(indptr[i], indptr[i + 1]):
+                b = agg[indices[k]]
+                if where[b] < row0:
+                    where[b] = cnt
+                    cind[cnt] = b
+                    cdat[cnt] = data[k]
+                    cnt += 1
+                else:
+                    cdat[where[b]] += data[k]
+        cdat[where[a]] *= 1.0 + shift
+        _sort_row(cind, row0, cnt, cdat, True)
+        cptr[a + 1] = cnt
+    return cptr, cind[:cnt], cdat[:cnt]
+
+
+@njit(cache=True, nogil=True)
+def _coarse_add(agg, y, z):
+    """``z += R^T y``."""
+    for i in range(agg.size):
+        z[i] += y[agg[i]]
+
+
+#: The two-level preconditioner of the Newton systems (:class:`_TwoLevel`): strength threshold and largest
+#: aggregate (on the 100 x 100 grid of ``benchmarks/bench_inverse.py``: about 1400 aggregates of 9000 states,
+#: 5 preconditioned CG iterations per decade of residual against 30 to 45 with the incomplete Cholesky alone).
+_AGG_THETA = 0.05
+_AGG_SIZE = 9
+#: The coarse matrix's diagonal is scaled by ``1 + _COARSE_SHIFT``: the objective is flat along each
+#: component's constant, which the projected residuals do not carry (only a preconditioner changes).
+_COARSE_SHIFT = 1e-8
+
+
+class _TwoLevel:
+    """A two-level preconditioner of a symmetric positive definite M-matrix ``A`` (the Newton system).
+
+    The smoother is the incomplete Cholesky factorisation of ``A`` without fill (:func:`_ic0`); the
+    coarse space is piecewise constant on aggregates of strongly coupled states (:func:`_aggregate`),
+    where ``R A R^T`` is factorised (SuperLU): the smooth, slowly converging error of the potential
+    ``v`` over the whole graph is what the incomplete factorisation leaves and the aggregates carry.
+    Applied as the symmetric multiplicative two-level cycle (smooth, coarse correction, smooth), it
+    is symmetric positive definite, a preconditioner for conjugate gradients.
+    """
+
+    def __init__(self, A: sp.csr_matrix):
+        import scipy.sparse.linalg as spla
+
+        self.A = A
+        self.lu, self.dg = _ic0(A.indptr, A.indices, A.data)
+        self.agg, nc = _aggregate(A.indptr, A.indices, A.data, _AGG_THETA, _AGG_SIZE)
+        # the diagonal scaled by 1 + _COARSE_SHIFT: definite along each component's constant
+        cptr, cind, cdat = _galerkin(A.indptr, A.indices, A.data, self.agg, nc, _COARSE_SHIFT)
+        Ac = sp.csc_matrix((cdat, cind, cptr), shape=(nc, nc))  # symmetric: the CSR arrays are the CSC ones
+        self.coarse = spla.splu(Ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}).solve
+        self.n_coarse = nc
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        A, agg = self.A, self.agg
+        z = np.empty_like(r)
+        _ic0_solve(A.indptr, A.indices, self.lu, self.dg, r, z)
+        _coarse_add(agg, self.coarse(np.bincount(agg, weights=r - A @ z, minlength=self.n_coarse)), z)
+        t = np.empty_like(r)
+        _ic0_solve(A.indptr, A.indices, self.lu, self.dg, r - A @ z, t)
+        return z + t
 
 
 class _NewtonSystem:
@@ -621,6 +880,8 @@ class _NewtonSystem:
         self.lu = None
         self.n_factor = 0
         self.n_cg = 0
+        self.pre: _TwoLevel | None = None  #: the latest two-level preconditioner
+        self.n_pre = 0
 
     def _factor(self, A: sp.csc_matrix) -> None:
         import scipy.sparse.linalg as spla
@@ -646,7 +907,7 @@ class _NewtonSystem:
     def direction(self, A: sp.csc_matrix, g: np.ndarray, rtol: float) -> np.ndarray:
         """An approximate solution of ``A d = g`` (``A`` symmetric positive definite): residual at most ``rtol |g|``
         (``rtol = 0``: factorise ``A``, solve exactly, and keep its factors)."""
-        if self.lu is None or rtol <= 0:
+        if rtol <= 0:
             self._factor(A)
             return self.solve(g)
         d, ok = self._pcg(A, g, rtol)
@@ -656,16 +917,24 @@ class _NewtonSystem:
         return self.solve(g)
 
     def _pcg(self, A: sp.csc_matrix, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
-        """Conjugate gradients on ``A x = b`` (scipy's ``cg``) preconditioned by the kept factors, at
-        most ``_CG_MAX_ITER`` iterations; ``(x, converged)``."""
+        """Conjugate gradients on ``A x = b`` (scipy's ``cg``) preconditioned by the two-level cycle of ``A``
+        (:class:`_TwoLevel`), at most ``_CG_MAX_ITER`` iterations; ``(x, converged)``."""
         import scipy.sparse.linalg as spla
 
         def counted(_):
             self.n_cg += 1
 
-        M = spla.LinearOperator(A.shape, matvec=self.solve, dtype=np.float64)
-        x, info = spla.cg(A, b, rtol=rtol, atol=0.0, maxiter=_CG_MAX_ITER, M=M, callback=counted)
-        return x, info == 0
+        for fresh in (False, True):
+            if self.pre is None or fresh:
+                self.pre = _TwoLevel(A)
+                self.n_pre += 1
+            M = spla.LinearOperator(A.shape, matvec=self.pre, dtype=np.float64)
+            x, info = spla.cg(A, b, rtol=rtol, atol=0.0, maxiter=_CG_REUSE_ITER if not fresh else _CG_MAX_ITER,
+                              M=M, callback=counted)
+            if info == 0:
+                return x, True
+        return x, False
+
 
 def _start(prob: _Problem, system: _NewtonSystem) -> np.ndarray:
     """The start of Newton's method: the Newton step from the smoothed empirical policy (factorises its Hessian).
@@ -689,13 +958,19 @@ def _start(prob: _Problem, system: _NewtonSystem) -> np.ndarray:
     y = np.log(q) - prob.logp  # log(q / p), finite: q > 0 wherever p > 0
     ybar = np.bincount(rows, weights=q * y, minlength=n)  # the weighted mean per source (eliminates log Z)
     b = prob._project(np.bincount(P.indices, weights=src * q * (y - ybar[rows]), minlength=n))
-    v = prob._project(system.direction(prob.hessian(q, shifted=True), b, 0.0))
+    v = prob._project(system.direction(prob.hessian(q, shifted=True), b, _START_RTOL))
     zero = np.zeros(n)
     return v if prob.value(v)[0] >= prob.value(zero)[0] else zero
 
 
-def _newton(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int]:
-    """Inexact Newton with a backtracking (Armijo) line search, from :func:`_start`; ``(v, steps)``."""
+def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, max_iter: int,
+            trace: list) -> tuple[np.ndarray, int, bool]:
+    """Inexact Newton with a backtracking (Armijo) line search, from :func:`_start`; ``(v, steps, converged)``.
+
+    Two stopping rules: ``tol_abs``, the largest gradient entry; or ``decrement`` (the statistical rule of
+    :func:`infer_rewards`), the Newton decrement ``lambda^2 = g' H^-1 g`` of the latest direction, which
+    is then taken (so that the value returned is one Newton step past the test).
+    """
     system = _NewtonSystem(prob.P.shape[0])
     v = _start(prob, system)
     f, _, pi = prob.value(v)
@@ -705,15 +980,21 @@ def _newton(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tu
     while True:
         gn = float(np.max(np.abs(g)))
         trace.append(gn)
-        if gn <= tol_abs or k >= max_iter:
-            return v, k
+        if tol_abs is not None and gn <= tol_abs:
+            return v, k, True
+        if k >= max_iter:
+            return v, k, False
         if g0 is None:
             g0 = gn
         # forcing term of the inexact step: superlinear (|g| / |g_start|), and no finer than the tolerance needs
-        # (a residual of 2-norm tol_abs / 10 leaves the linear model's gradient within the tolerance, entrywise)
-        rtol = max(min(0.5, gn / g0), 0.1 * tol_abs / float(np.linalg.norm(g)))
+        # (a residual of 2-norm tol_abs / 10 leaves the linear model's gradient within the tolerance, entrywise);
+        # under the decrement rule at most 0.1 once the test may pass (CG's g'd approaches lambda^2 from below)
+        rtol = min(_FORCING, gn / g0)
+        if tol_abs is not None:
+            rtol = max(rtol, 0.1 * tol_abs / float(np.linalg.norm(g)))
         d = prob._project(system.direction(prob.hessian(pi, shifted=True), g, rtol))
         slope = float(g @ d)
+        done = decrement is not None and rtol <= 0.1 and 0 < slope <= decrement
         if not slope > 0:  # no ascent (rounding at the optimum): take the gradient instead
             d, slope = g, float(g @ g)
         t = 1.0
@@ -722,16 +1003,22 @@ def _newton(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tu
             f_new, _, pi_new = prob.value(v_new)
             if f_new >= f + 1e-4 * t * slope or t < 1e-12:
                 break
+            if t == 1.0 and slope <= _ROUNDING * abs(f):  # the full step's gain is below f's rounding: judged
+                if np.max(np.abs(prob.gradient(v_new, pi_new))) < gn:  # by the gradient instead
+                    break
             t *= 0.5
         k += 1
         if not f_new >= f and t < 1e-12:  # stalled at rounding
             trace.append(gn)
-            return v, k
+            return v, k, decrement is not None and slope <= decrement
         v, f, pi = v_new, f_new, pi_new
         g = prob.gradient(v, pi)
+        if done:
+            trace.append(float(np.max(np.abs(g))))
+            return v, k, True
 
 
-def _lbfgs(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int]:
+def _lbfgs(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int, bool]:
     from scipy.optimize import minimize
 
     v = np.zeros(prob.P.shape[0])
@@ -747,14 +1034,16 @@ def _lbfgs(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tup
 
     res = minimize(fun, v, jac=True, method="L-BFGS-B", callback=cb,
                    options={"maxiter": max_iter, "gtol": 1.0, "ftol": 1e-15, "maxcor": 20, "maxls": 50})
-    return res.x, int(res.nit)
+    v = res.x
+    _, _, pi = prob.value(v)
+    return v, int(res.nit), bool(np.max(np.abs(prob.gradient(v, pi))) <= tol_abs)
 
 
 # ---------------------------------------------------------------------------- the entry point
 def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Sequence[ArrayLike] | sp.spmatrix, *,
                   terminal: ArrayLike | None = None, temperature: float | None = None, form: str = "first-exit",
                   regularization: float = DEFAULT_REGULARIZATION, average_reward: float = 0.0,
-                  method: str = "newton", tol: float = 1e-9, max_iter: int | None = None) -> InverseResult:
+                  method: str = "newton", tol: float | None = None, max_iter: int | None = None) -> InverseResult:
     """The maximum-likelihood value and rewards behind observed optimal behaviour (OptV, Dvijotham & Todorov 2010).
 
     Parameters
@@ -786,9 +1075,12 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
         cannot identify it). Default 0.
     method : {"newton", "lbfgs"}
         Newton's method with the sparse Hessian (default), or scipy's L-BFGS-B.
-    tol : float
+    tol : float, optional
         Stop when the largest entry of the gradient of the penalised log-likelihood, divided
-        by the number of observed transitions, is at most ``tol``.
+        by the number of observed transitions, is at most ``tol`` (a tight solve: ``1e-12``).
+        Default (None): with ``method="newton"``, the statistical rule of the notes below
+        (the optimisation error at most about 1% of the sampling error); with ``"lbfgs"``,
+        ``tol = 1e-9``.
     max_iter : int, optional
         Most iterations (default 200 Newton steps, 20,000 L-BFGS iterations).
 
@@ -829,7 +1121,7 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
 
     >>> import numpy as np, lmdp
     >>> P = np.array([[0.5, 0.5], [0.0, 1.0]])
-    >>> res = lmdp.infer_rewards(P, [[0, 1], [0, 1], [0, 1], [0, 0]], regularization=1e-9)
+    >>> res = lmdp.infer_rewards(P, [[0, 1], [0, 1], [0, 1], [0, 0]], regularization=1e-9, tol=1e-12)
     >>> res.converged, bool(np.isclose(res.V[0] - res.V[1], -np.log(3), atol=1e-6))
     (True, True)
     >>> bool(np.allclose(lmdp.solve(res.to_lmdp()).V, res.V))
@@ -839,8 +1131,11 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
     if method not in INVERSE_METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(INVERSE_METHODS)}")
     if isinstance(tol, str):
-        raise TypeError(f"tol must be a positive number, got {tol!r} (str)")
-    tol = check_tol("tol", tol)
+        raise TypeError(f"tol must be a positive number or None, got {tol!r} (str)")
+    if tol is not None:
+        tol = check_tol("tol", tol)
+    elif method == "lbfgs":
+        tol = _LBFGS_TOL
     lam = check_number("regularization", regularization, 0.0, np.inf, lo_open=True, kind="a positive number",
                        rule="a positive finite number")
     if not np.isfinite(lam):
@@ -867,8 +1162,14 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
     n_comp, labels = connected_components(M, directed=True, connection="weak")
     prob = _Problem(M, logp, rows, c, a, nd, lam, _laplacian(M), labels, int(n_comp))
     trace: list = []
-    solver = _newton if method == "newton" else _lbfgs
-    v, k = solver(prob, tol_abs=tol * m_total, max_iter=iters, trace=trace)
+    ident = np.zeros(n, dtype=bool)  # the possible successors of the observed sources: the states in l(v)
+    ident[M.indices[nd[rows] > 0]] = True
+    tol_abs = None if tol is None else tol * m_total
+    if method == "newton":
+        decrement = _DECREMENT * max(int(ident.sum()), 1) if tol is None else None
+        v, k, ok = _newton(prob, tol_abs=tol_abs, decrement=decrement, max_iter=iters, trace=trace)
+    else:
+        v, k, ok = _lbfgs(prob, tol_abs=tol_abs, max_iter=iters, trace=trace)
     # the constant of each component: max V = 0
     if n_comp == 1:
         v = v - v.max()
@@ -892,8 +1193,6 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
         r[stuck] = -np.inf
     for arr in (V, r):
         arr.setflags(write=False)
-    ident = np.zeros(n, dtype=bool)
-    ident[M.indices[nd[rows] > 0]] = True
     observed = (nd > 0) | (a > 0)
     dep, arr_ = nd.astype(np.int64), a.astype(np.int64)
     dep.setflags(write=False)
@@ -905,5 +1204,6 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
     tr.setflags(write=False)
     return InverseResult(P=M, terminal=term, temperature=tau, form=form, V=V, rewards=r,
                          average_reward=c_avg if form == "average" else None, log_likelihood=loglik,
-                         penalty=penalty, regularization=lam, n_iter=k, converged=bool(gn <= tol * m_total),
+                         penalty=penalty, regularization=lam, n_iter=k,
+                         converged=ok if tol is None else bool(gn <= tol_abs),
                          method=method, seconds=time.perf_counter() - t0, gradient_norm=gn, trace=tr, counts=counts)
