@@ -299,21 +299,6 @@ def _passive(P, terminal, temperature, form):
     return M, term, tau
 
 
-def _reaches(P: sp.csr_matrix, terminal: np.ndarray) -> np.ndarray:
-    """Mask of the states with a path (under ``P``) to a terminal state."""
-    from scipy.sparse.csgraph import breadth_first_order
-
-    n = P.shape[0]
-    T = np.flatnonzero(terminal)
-    # the reversed graph, plus a root (state n) with an edge to every terminal state
-    G = sp.csr_matrix((np.ones(P.nnz + T.size), (np.concatenate([P.indices, np.full(T.size, n)]),
-                                                 np.concatenate([np.repeat(np.arange(n), np.diff(P.indptr)), T]))),
-                      shape=(n + 1, n + 1))
-    out = np.zeros(n + 1, dtype=bool)
-    out[breadth_first_order(G, n, directed=True, return_predecessors=False)] = True
-    return out[:n]
-
-
 def _absorbing(P: sp.csr_matrix) -> np.ndarray:
     """Mask of the rows whose only entry is the diagonal."""
     n = P.shape[0]
@@ -1188,7 +1173,13 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
         r = r + c_avg
     else:
         r[term] = V[term]
-        stuck = ~_reaches(M, term)  # no first-exit value: V = -inf, never entered (3.1.13 keeps p there)
+        if isinstance(P, LMDP):
+            reach = P.reaches_terminal
+        else:
+            from ._kernels import reverse_reach
+
+            reach = reverse_reach(M.indptr, M.indices, term.copy(), np.ones(n, dtype=np.bool_))
+        stuck = ~reach  # no first-exit value: V = -inf, never entered (3.1.13 keeps p there)
         V[stuck] = -np.inf
         r[stuck] = -np.inf
     for arr in (V, r):
