@@ -627,6 +627,8 @@ class _Problem:
         tptr, tind = transpose_structure(P.indptr, P.indices)
         indptr, indices = _hessian_structure(P.indptr, P.indices, tptr, tind, self.nd > 0)
         base, diag = _penalty_on_pattern(indptr, indices, P.indptr, P.indices, P.data, tptr, tind, self.lam)
+        if indices.size < np.iinfo(np.int32).max:  # scipy's own index type: no conversion per Hessian
+            indptr, indices = indptr.astype(np.int32), indices.astype(np.int32)
         return indptr, indices, diag, base, tptr, tind
 
     def _project(self, g: np.ndarray) -> np.ndarray:
@@ -798,10 +800,42 @@ def _galerkin(indptr, indices, data, agg, nc, shift):
 
 
 @njit(cache=True, nogil=True)
-def _coarse_add(agg, y, z):
-    """``z += R^T y``."""
-    for i in range(agg.size):
+def _residual(indptr, indices, data, r, z, out):
+    """``out = r - A z`` (``A`` in CSR arrays)."""
+    for i in range(indptr.size - 1):
+        acc = r[i]
+        for k in range(indptr[i], indptr[i + 1]):
+            acc -= data[k] * z[indices[k]]
+        out[i] = acc
+
+
+@njit(cache=True, nogil=True)
+def _smooth_restrict(indptr, indices, data, lu, dg, agg, nc, r):
+    """The first half of the two-level cycle: ``z = M^-1 r`` (incomplete Cholesky) and ``R (r - A z)``."""
+    n = r.size
+    z = np.empty(n)
+    _ic0_solve(indptr, indices, lu, dg, r, z)
+    t = np.empty(n)
+    _residual(indptr, indices, data, r, z, t)
+    rc = np.zeros(nc)
+    for i in range(n):
+        rc[agg[i]] += t[i]
+    return z, rc
+
+
+@njit(cache=True, nogil=True)
+def _correct_smooth(indptr, indices, data, lu, dg, agg, y, r, z):
+    """The second half: ``z += R^T y`` (the coarse correction), then ``z += M^-1 (r - A z)``."""
+    n = r.size
+    for i in range(n):
         z[i] += y[agg[i]]
+    t = np.empty(n)
+    _residual(indptr, indices, data, r, z, t)
+    w = np.empty(n)
+    _ic0_solve(indptr, indices, lu, dg, t, w)
+    for i in range(n):
+        z[i] += w[i]
+    return z
 
 
 #: The two-level preconditioner of the Newton systems (:class:`_TwoLevel`): strength threshold and largest
@@ -838,13 +872,9 @@ class _TwoLevel:
         self.n_coarse = nc
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
-        A, agg = self.A, self.agg
-        z = np.empty_like(r)
-        _ic0_solve(A.indptr, A.indices, self.lu, self.dg, r, z)
-        _coarse_add(agg, self.coarse(np.bincount(agg, weights=r - A @ z, minlength=self.n_coarse)), z)
-        t = np.empty_like(r)
-        _ic0_solve(A.indptr, A.indices, self.lu, self.dg, r - A @ z, t)
-        return z + t
+        A = self.A
+        z, rc = _smooth_restrict(A.indptr, A.indices, A.data, self.lu, self.dg, self.agg, self.n_coarse, r)
+        return _correct_smooth(A.indptr, A.indices, A.data, self.lu, self.dg, self.agg, self.coarse(rc), r, z)
 
 
 class _NewtonSystem:
