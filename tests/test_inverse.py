@@ -382,8 +382,8 @@ def test_newton_refactorises_where_conjugate_gradients_stall(monkeypatch):
 
 
 def test_newton_system_solves_against_dense():
-    """_NewtonSystem: the first factorisation, a refactorisation with the kept ordering, and a CG solve
-    preconditioned by old factors, each against numpy's dense solve."""
+    """_NewtonSystem: the first factorisation, a CG solve preconditioned by the two-level cycle (no
+    factorisation of A), and a refactorisation with the kept ordering, each against numpy's dense solve."""
     from lmdp.inverse import _NewtonSystem
 
     rng = np.random.default_rng(7)
@@ -395,8 +395,8 @@ def test_newton_system_solves_against_dense():
     b = rng.normal(size=n)
     system = _NewtonSystem(n)
     np.testing.assert_allclose(system.direction(A1, b, 0.0), np.linalg.solve(A1.toarray(), b), rtol=1e-9, atol=1e-9)
-    x = system.direction(A2, b, 1e-10)  # CG, preconditioned by the factors of A1
-    assert system.n_factor == 1 and system.n_cg > 0
+    x = system.direction(A2, b, 1e-10)  # CG, preconditioned by the two-level cycle of A2
+    assert system.n_factor == 1 and system.n_cg > 0 and system.n_pre == 1
     np.testing.assert_allclose(x, np.linalg.solve(A2.toarray(), b), rtol=1e-7, atol=1e-7)
     np.testing.assert_allclose(system.direction(A2, b, 0.0), np.linalg.solve(A2.toarray(), b), rtol=1e-9, atol=1e-9)
     assert system.n_factor == 2  # the kept ordering
@@ -429,3 +429,148 @@ def test_hessian_against_its_dense_formula_with_unobserved_sources():
     shifted = prob.hessian(pi, shifted=True).toarray()
     np.testing.assert_allclose(shifted - H.toarray(), np.eye(n) * 1e-12 * max(1.0, dense.diagonal().max()),
                                rtol=1e-3, atol=1e-18)
+
+
+# ---------------------------------------------------------------------------- the statistical stopping rule
+@pytest.mark.parametrize("grid", [lmdp.GridWorld.random(12, 12, rng=3, temperature=3.0), lmdp.GridWorld.named("paper"),
+                                  lmdp.GridWorld.random(20, 20, rng=7)], ids=["random12", "paper", "random20"])
+@pytest.mark.parametrize("m", [2000, 200_000])
+def test_statistical_rule_is_far_inside_the_sampling_error(grid, m):
+    """The default rule (tol=None: Newton decrement at most 1e-4 per identified state, then that step) against a
+    tight solve (tol=1e-12) of the same data: the penalised objective within the rule's bound, the value within
+    1% of its sampling error (the tight estimate's error against the truth), the policy KL to the truth the same
+    to 0.1%."""
+    model = grid.to_lmdp()
+    sol = lmdp.solve(model)
+    X = sample_pairs(sol.policy, model.N, m, rng=1)
+    fast = infer_rewards(model, X)
+    tight = infer_rewards(model, X, tol=1e-12)
+    assert fast.converged and tight.converged
+    gap = (tight.log_likelihood - tight.penalty) - (fast.log_likelihood - fast.penalty)
+    assert -1e-9 * abs(tight.log_likelihood) <= gap <= 0.5e-4 * fast.counts.n_identified
+    w = arrival_weights(model, sol.policy)
+    ok = np.isfinite(sol.log_z) & (w > 0)
+    ww = w[ok] / w[ok].sum()
+    d = fast.log_z[ok] - tight.log_z[ok]
+    d -= ww @ d
+    assert np.sqrt(ww @ d**2) <= 0.01 * value_error(tight, sol.log_z, w)
+    weights = np.zeros(model.n_states)
+    weights[model.N] = 1.0
+    kl_fast, kl_tight = policy_kl(sol.policy, fast.policy, weights), policy_kl(sol.policy, tight.policy, weights)
+    assert abs(kl_fast / kl_tight - 1) < 1e-3
+
+
+# ---------------------------------------------------------------------------- the compiled pieces, independently
+def _m_matrix(n: int, rng, density: float = 0.15) -> sp.csr_matrix:
+    """A random symmetric weighted graph Laplacian plus a small positive diagonal (an M-matrix), sorted CSR."""
+    G = sp.random(n, n, density=density, random_state=int(rng.integers(1 << 30)))
+    G = (G + G.T).tocsr()
+    G.setdiag(0.0)
+    G.eliminate_zeros()
+    A = (sp.diags(np.asarray(G.sum(axis=1)).ravel() + 1e-3 * rng.random(n)) - G).tocsr()
+    A.sort_indices()
+    return A
+
+
+def test_incomplete_cholesky_is_exact_without_fill_and_matches_on_its_pattern():
+    from lmdp.inverse import _ic0, _ic0_solve
+
+    rng = np.random.default_rng(3)
+    n = 30  # a tridiagonal matrix: no fill, so the incomplete factorisation is the exact one
+    off = -rng.random(n - 1)
+    T = sp.diags([off, np.r_[-off, 0] + np.r_[0, -off] + 0.1, off], [-1, 0, 1], format="csr")
+    T.sort_indices()
+    lu, dg = _ic0(T.indptr, T.indices, T.data)
+    b = rng.normal(size=n)
+    z = np.empty(n)
+    _ic0_solve(T.indptr, T.indices, lu, dg, b, z)
+    np.testing.assert_allclose(z, np.linalg.solve(T.toarray(), b), rtol=1e-10, atol=1e-12)
+    A = _m_matrix(40, rng)  # with fill dropped: L U equals A on A's pattern
+    lu, dg = _ic0(A.indptr, A.indices, A.data)
+    F = sp.csr_matrix((lu, A.indices, A.indptr), shape=A.shape).toarray()
+    L = np.tril(F, -1) + np.eye(40)
+    U = np.triu(F)
+    prod = L @ U
+    mask = A.toarray() != 0
+    np.testing.assert_allclose(prod[mask], A.toarray()[mask], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(U, np.diag(np.diag(U)) @ L.T, rtol=1e-10, atol=1e-12)  # symmetric: U = D L^T
+
+
+def test_aggregates_and_their_galerkin_matrix():
+    from lmdp.inverse import _aggregate, _galerkin
+
+    rng = np.random.default_rng(5)
+    A = _m_matrix(60, rng)
+    agg, nc = _aggregate(A.indptr, A.indices, A.data, 0.05, 9)
+    assert agg.min() == 0 and agg.max() == nc - 1 and np.unique(agg).size == nc < 60
+    R = sp.csr_matrix((np.ones(60), (agg, np.arange(60))), shape=(nc, 60))
+    cptr, cind, cdat = _galerkin(A.indptr, A.indices, A.data, agg, nc, 0.5)
+    C = sp.csr_matrix((cdat, cind, cptr), shape=(nc, nc))
+    assert C.has_sorted_indices
+    expected = (R @ A @ R.T).toarray()
+    expected[np.diag_indices(nc)] *= 1.5
+    np.testing.assert_allclose(C.toarray(), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_two_level_cycle_is_symmetric_positive_definite():
+    """The preconditioner as a dense matrix (applied to the unit vectors): symmetric, positive definite, and a
+    better approximation of A^-1 than the incomplete Cholesky alone (a smaller condition number of M A)."""
+    from lmdp.inverse import _ic0, _ic0_solve, _TwoLevel
+
+    rng = np.random.default_rng(9)
+    A = _m_matrix(80, rng, density=0.06)
+    pre = _TwoLevel(A)
+    Minv = np.column_stack([pre(e) for e in np.eye(80)])
+    np.testing.assert_allclose(Minv, Minv.T, rtol=1e-9, atol=1e-12)
+    assert np.linalg.eigvalsh(0.5 * (Minv + Minv.T)).min() > 0
+    lu, dg = _ic0(A.indptr, A.indices, A.data)
+    Icinv = np.empty((80, 80))
+    for j, e in enumerate(np.eye(80)):
+        _ic0_solve(A.indptr, A.indices, lu, dg, e, Icinv[:, j])
+
+    def cond(B):
+        ev = np.sort(np.abs(np.linalg.eigvals(B @ A.toarray())))
+        return ev[-1] / ev[0]
+
+    assert cond(Minv) < cond(Icinv)
+
+
+@pytest.mark.parametrize("dense", [False, True], ids=["short rows", "long rows"])
+def test_pair_counting_against_unique(dense):
+    from lmdp.inverse import _count_pairs
+
+    rng = np.random.default_rng(2)
+    n = 50
+    W = rng.random((n, n)) * (rng.random((n, n)) < (0.9 if dense else 0.08))
+    W[np.arange(n), np.arange(n)] += 0.1
+    P = sp.csr_matrix(W / W.sum(axis=1, keepdims=True))
+    P.sort_indices()
+    rows = np.repeat(np.arange(n), np.diff(P.indptr))
+    pick = rng.integers(0, P.nnz, 5000)
+    src, dst = rows[pick], P.indices[pick]
+    c, ok = _count_pairs(P.indptr, P.indices, src, dst)
+    assert ok
+    np.testing.assert_array_equal(c, np.bincount(pick, minlength=P.nnz))
+    absent = np.flatnonzero(W[0] == 0)
+    if absent.size:
+        assert not _count_pairs(P.indptr, P.indices, np.r_[src, 0], np.r_[dst, absent[0]])[1]
+    assert not _count_pairs(P.indptr, P.indices, np.r_[src, n], np.r_[dst, 0])[1]
+    assert not _count_pairs(P.indptr, P.indices, np.r_[src, 0], np.r_[dst, -1])[1]
+
+
+def test_row_softmax_against_numpy():
+    from lmdp.inverse import _row_softmax
+
+    rng = np.random.default_rng(1)
+    P, _ = _random_first_exit(20, rng)
+    logp = np.log(P.data)
+    v = rng.normal(size=20) * 30
+    lse, pi = _row_softmax(P.indptr, P.indices, logp, v)
+    D = P.toarray()
+    with np.errstate(divide="ignore"):
+        X = np.log(D) + v[None, :]
+    ref_lse = np.log(np.sum(np.exp(X - X.max(axis=1, keepdims=True)), axis=1)) + X.max(axis=1)
+    np.testing.assert_allclose(lse, ref_lse, rtol=1e-12)
+    ref_pi = np.exp(X - ref_lse[:, None])
+    np.testing.assert_allclose(sp.csr_matrix((pi, P.indices, P.indptr), shape=P.shape).toarray(), ref_pi,
+                               rtol=1e-10, atol=1e-300)
