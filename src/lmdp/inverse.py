@@ -60,14 +60,34 @@ The methods (``method=``): ``"newton"`` (default), an inexact Newton method with
 Hessian and a backtracking (Armijo) line search. It starts from the Newton step taken as if the
 policy were the observed frequencies (smoothed towards ``P`` by half an observation per
 source): a weighted least-squares fit of the value to the empirical log-ratios
-``log(c(s, s') / (n(s) p(s'|s)))``, one sparse factorisation of that Hessian (SuperLU in
-symmetric mode, minimum-degree ordering); those factors, close to the Hessian at the maximum,
-then precondition conjugate gradients for every later step (solved to a relative residual
-``|g| / |g_start|``, superlinear), and a step whose CG stalls is factorised afresh (the
-ordering kept). On the 100 x 100 grid of ``benchmarks/bench_inverse.py`` this is one
-factorisation and about 25 solves with its factors, against six factorisations for exact
-Newton from ``v = 0``: 2.5x less CPU time for the same maximum. ``"lbfgs"``, scipy's L-BFGS-B
-with the analytic gradient (no factorisation: less memory per step, more steps).
+``log(c(s, s') / (n(s) p(s'|s)))``, solved to a relative residual of ``1e-2``. Every system
+(the start's, each Newton step's, solved to the relative residual ``|g| / |g_start|``,
+superlinear) is solved by conjugate gradients preconditioned with a two-level cycle, no
+factorisation of the Hessian: an incomplete Cholesky factorisation without fill smooths, and a
+coarse correction on aggregates of strongly coupled states (the Hessian summed over each
+aggregate, factorised by SuperLU) removes the smooth error of the potential ``v`` across the
+graph that the incomplete factorisation leaves (on the 100 x 100 grid of
+``benchmarks/bench_inverse.py``: about 1400 aggregates of 9000 states, and 5 CG iterations per
+decade of residual against 30 to 45 with the incomplete factorisation alone). The cycle is kept
+for later steps while CG converges within 8 iterations with it, and a system on which CG stalls
+is factorised and solved directly. ``"lbfgs"``, scipy's L-BFGS-B with the analytic gradient.
+
+Stopping rule
+-------------
+With ``tol=None`` (default), Newton's method stops on the Newton decrement of its latest
+direction ``d = H^-1 g``, ``lambda^2 = g . d`` (``g`` the gradient of the penalised
+log-likelihood, ``H`` minus its Hessian: the observed Fisher information, plus the penalty):
+once ``lambda^2 <= 1e-4 d_id``, ``d_id`` the number of identified states, that step is taken
+and the iteration ends. ``lambda`` is the distance to the maximum in the metric of ``H``
+(``lambda^2 / 2`` the objective still to gain), and the sampling error of the
+maximum-likelihood ``v`` in that metric is about ``sqrt(d_id)`` (its square about a chi-square
+with ``d_id`` degrees of freedom): the test bounds the optimisation error by 1% of the sampling
+error before the last step, which (Newton's, quadratic) shrinks it further. Measured against a
+tight solve: ``1e-7`` to ``6e-4`` of the sampling error on small grids
+(``tests/test_inverse.py``), and on the 100 x 100 grid at 10^5 transitions a largest
+``|V - V_tight|`` of 0.004 nats (value error against the truth: 2 nats) and the same policy
+KL to four digits. A number ``tol`` stops on the gradient instead, for a tight solve
+(``tol=1e-12``).
 
 References
 ----------
@@ -177,7 +197,8 @@ class InverseResult:
     n_iter : int
         Newton steps, or L-BFGS iterations.
     converged : bool
-        Whether the largest gradient entry, per observed transition, is at most ``tol``.
+        Whether the stopping rule held: the statistical rule (``tol=None``, module notes) or the
+        largest gradient entry, per observed transition, at most ``tol``.
     method : str
         ``"newton"`` or ``"lbfgs"``.
     seconds : float
@@ -645,9 +666,9 @@ def _laplacian(P: sp.csr_matrix) -> sp.csr_matrix:
     return (sp.diags(1.0 + colsum) - P - P.T).tocsr()
 
 
-#: Inexact Newton (module notes): a preconditioned CG step may take at most this many iterations before the
-#: Hessian is factorised afresh (one SuperLU factorisation costs about 50 solves with its factors on the
-#: 100 x 100 grid of ``benchmarks/bench_inverse.py``).
+#: Inexact Newton (module notes): CG with a fresh two-level cycle may take at most this many iterations before
+#: the Newton system is factorised and solved directly (5 iterations per decade of residual on the 100 x 100
+#: grid of ``benchmarks/bench_inverse.py``).
 _CG_MAX_ITER = 40
 #: ... and with the kept preconditioner (built for an earlier system) at most this many, before one is built
 #: for the current system.
@@ -878,15 +899,15 @@ class _TwoLevel:
 
 
 class _NewtonSystem:
-    """The Newton systems ``(H + shift I) d = g`` of successive steps, solved with few factorisations.
+    """The Newton systems ``(H + shift I) d = g`` of successive steps, solved by preconditioned CG.
 
-    The first system is factorised (SuperLU in symmetric mode: diagonal pivots, a minimum-degree
-    ordering of ``H + H^T``); the ordering is kept for every later factorisation (the sparsity
-    pattern of ``H`` is that of ``P^T P`` at every step), and a later system is solved by the
-    conjugate-gradient method preconditioned with the latest factors (``H`` changes little
-    between steps near the optimum), to the relative residual ``rtol`` the caller asks for. Where
-    that takes more than ``_CG_MAX_ITER`` iterations, the system is factorised afresh and solved
-    directly, and the new factors precondition the steps after it.
+    Each system is solved by conjugate gradients to the relative residual ``rtol`` the caller asks
+    for, preconditioned by the two-level cycle (:class:`_TwoLevel`) of an earlier system while CG
+    converges within ``_CG_REUSE_ITER`` iterations with it (``H`` changes little between steps
+    near the optimum), else by a cycle built for the current one (``_CG_MAX_ITER`` iterations).
+    Where CG stalls even so, or ``rtol = 0``, the system is factorised (SuperLU in symmetric mode:
+    diagonal pivots, a minimum-degree ordering of ``H + H^T``, kept for every later factorisation:
+    the sparsity pattern of ``H`` is that of ``P^T P`` at every step) and solved directly.
     """
 
     def __init__(self, n: int):
@@ -952,7 +973,7 @@ class _NewtonSystem:
 
 
 def _start(prob: _Problem, system: _NewtonSystem) -> np.ndarray:
-    """The start of Newton's method: the Newton step from the smoothed empirical policy (factorises its Hessian).
+    """The start of Newton's method: the Newton step from the smoothed empirical policy (CG to ``_START_RTOL``).
 
     Where the data are plentiful the maximum-likelihood policy is close to the observed
     frequencies, smoothed here towards the passive dynamics by ``_START_PRIOR`` pseudo-observations
@@ -961,8 +982,8 @@ def _start(prob: _Problem, system: _NewtonSystem) -> np.ndarray:
     ``v(s') - log Z(s)`` to ``log(q(s'|s) / p(s'|s))`` (weights ``n(s) q(s'|s)``); with the
     normaliser ``log Z(s)`` eliminated and the penalty added, its normal equations are
     ``(H(q) + shift I) v = b``, ``H`` being :meth:`_Problem.hessian` at ``q`` and ``b`` the weighted
-    residual arrivals below. The factors of ``H(q)``, close to the Hessian at the maximum, then
-    precondition every later Newton step (:class:`_NewtonSystem`). Where this start is worse than
+    residual arrivals below, solved by :class:`_NewtonSystem` (whose two-level cycle of ``H(q)``, close
+    to the Hessian at the maximum, then serves the first Newton steps). Where this start is worse than
     ``v = 0`` (little data), ``v = 0`` is returned instead; either way the iteration after it is
     the same globally convergent Newton method, and only its cost depends on the start.
     """
@@ -1122,7 +1143,9 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
     weakly connected component of ``P`` and returned with ``max V = 0`` on each. First-exit
     rewards of non-terminal states do not depend on that constant; terminal rewards do (they
     are identified up to one common constant); states the data do not reach get the
-    penalty's harmonic interpolation of their neighbours.
+    penalty's harmonic interpolation of their neighbours. The default stopping rule leaves an
+    optimisation error of at most 1% of the sampling error of ``V`` in the metric of the Fisher
+    information (module notes, "Stopping rule"); pass ``tol=1e-12`` for the maximum to rounding.
 
     References
     ----------
