@@ -8,8 +8,11 @@ from start states drawn uniformly over the non-terminal states that reach the go
 The two estimators see the same trajectories:
 
 - **OptV** (Dvijotham & Todorov 2010): ``lmdp.infer_rewards(model, pairs)``, one concave
-  maximisation over ``V`` (Newton, sparse Hessian), counting of the pairs included. Median of
-  ``--repeat`` runs.
+  maximisation over ``V`` (inexact Newton, sparse Hessian, each system solved by conjugate
+  gradients with a two-level preconditioner, stopped by the statistical rule of
+  ``lmdp.inverse``: optimisation error at most 1% of the sampling error), counting of the pairs
+  included. Median of ``--repeat`` runs; the printout also gives the largest ``|V - V_tight|``
+  against a tight solve (``tol=1e-12``, not timed), which is what the rule leaves.
 - **Maximum-entropy IRL** (Ziebart et al. 2008) on the equivalent MDP: one deterministic action
   per passive successor, the passive probability its prior (so the MaxEnt trajectory
   distribution is exactly the LMDP's optimal policy, ``pi(s'|s) ~ p(s'|s) exp(v(s'))``),
@@ -296,10 +299,16 @@ def main() -> None:
         # forward check: the recovered rewards, solved with lmdp.solve, give the same policy
         fwd = lmdp.solve(res.to_lmdp())
         fwd_kl = policy_kl(pi, fwd.policy.data, w)
+        tight = lmdp.infer_rewards(model, pairs, tol=1e-12)  # the maximum to rounding, for the rule's error
+        ok = np.isfinite(tight.V)
+        rule_err = float(np.max(np.abs(res.V[ok] - tight.V[ok])))
+        tight_kl = policy_kl(pi, tight.policy.data, w)
         print(f"\nm = {m_real:,} transitions ({starts.size:,} trajectories), {res.counts.n_sources:,} states visited")
         print(f"  OptV (lmdp.infer_rewards): {optv_t:8.3f} s (median of {args.repeat}), {res.n_iter} Newton steps, "
               f"converged={res.converged}; V error {optv_err:.4f} nats, policy KL {optv_kl:.3e} "
               f"(forward lmdp.solve of its rewards: KL {fwd_kl:.3e}); peak traced {optv_peak:.1f} MiB")
+        print(f"    against a tight solve (tol=1e-12, {tight.n_iter} steps): max |V - V_tight| {rule_err:.1e} nats, "
+              f"policy KL {tight_kl:.3e}")
         # MaxEnt IRL
         me = MaxEntIRL(model, pairs, starts)
         monitor = lambda log_z: policy_kl(pi, me.policy_data(log_z), w) <= optv_kl  # noqa: E731

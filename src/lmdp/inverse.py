@@ -69,7 +69,7 @@ aggregate, factorised by SuperLU) removes the smooth error of the potential ``v`
 graph that the incomplete factorisation leaves (on the 100 x 100 grid of
 ``benchmarks/bench_inverse.py``: about 1400 aggregates of 9000 states, and 5 CG iterations per
 decade of residual against 30 to 45 with the incomplete factorisation alone). The cycle is kept
-for later steps while CG converges within 8 iterations with it, and a system on which CG stalls
+for later steps while CG converges within 12 iterations with it, and a system on which CG stalls
 is factorised and solved directly. ``"lbfgs"``, scipy's L-BFGS-B with the analytic gradient.
 
 Stopping rule
@@ -672,7 +672,7 @@ def _laplacian(P: sp.csr_matrix) -> sp.csr_matrix:
 _CG_MAX_ITER = 40
 #: ... and with the kept preconditioner (built for an earlier system) at most this many, before one is built
 #: for the current system.
-_CG_REUSE_ITER = 8
+_CG_REUSE_ITER = 12
 #: Pseudo-observations per source, spread by the passive dynamics, in the smoothed frequencies of :func:`_start`.
 _START_PRIOR = 0.5
 #: The relative residual to which the start's least-squares system is solved.
