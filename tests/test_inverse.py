@@ -429,6 +429,10 @@ def test_hessian_against_its_dense_formula_with_unobserved_sources():
     shifted = prob.hessian(pi, shifted=True).toarray()
     np.testing.assert_allclose(shifted - H.toarray(), np.eye(n) * 1e-12 * max(1.0, dense.diagonal().max()),
                                rtol=1e-3, atol=1e-18)
+    # the matrix-free product (CG's, no assembly) is the shifted matrix's
+    times = prob.hessian_times(pi)
+    for x in (rng.normal(size=n), np.ones(n)):
+        np.testing.assert_allclose(times(x), shifted @ x, rtol=1e-12, atol=1e-12 * np.abs(shifted).max())
 
 
 # ---------------------------------------------------------------------------- the statistical stopping rule

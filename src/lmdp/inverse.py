@@ -595,6 +595,46 @@ def _penalty_on_pattern(indptr, indices, pptr, pind, pdata, tptr, tind, lam):
     return base, diag
 
 
+@njit(cache=True, nogil=True)
+def _hessian_times(pptr, pind, pdata, nd, pi, colsum1, lam, shift, x):
+    """``(diag(Pi^T n) - Pi^T diag(n) Pi + lam L + shift I) x``, row by row of ``P`` (``L`` as in
+    :func:`_laplacian`, ``colsum1 = 1 + sum_s p(k|s)``)."""
+    n = pptr.size - 1
+    out = np.empty(n)
+    for j in range(n):
+        out[j] = (lam * colsum1[j] + shift) * x[j]
+    for s in range(n):
+        lo, hi = pptr[s], pptr[s + 1]
+        ns = nd[s]
+        mean = 0.0
+        if ns > 0.0:
+            for k in range(lo, hi):
+                mean += pi[k] * x[pind[k]]
+        xs = x[s]
+        for k in range(lo, hi):
+            j = pind[k]
+            lp = lam * pdata[k]
+            out[s] -= lp * x[j]
+            out[j] -= lp * xs
+            if ns > 0.0:
+                out[j] += ns * pi[k] * (x[j] - mean)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _hessian_diag_max(pptr, pind, pdata, nd, pi, colsum1, lam):
+    """The largest diagonal entry of ``diag(Pi^T n) - Pi^T diag(n) Pi + lam L``."""
+    n = pptr.size - 1
+    dg = lam * colsum1.copy()
+    for s in range(n):
+        for k in range(pptr[s], pptr[s + 1]):
+            j = pind[k]
+            if j == s:
+                dg[j] -= 2.0 * lam * pdata[k]
+            dg[j] += nd[s] * pi[k] * (1.0 - pi[k])
+    return dg.max()
+
+
 @dataclass
 class _Problem:
     """The penalised log-likelihood over ``v = V / T``: ``f(v) = a.v - n.log(P e^v) - (lam/2) v'Lv``."""
@@ -632,6 +672,23 @@ class _Problem:
             data[diag] += _SHIFT * max(1.0, float(data[diag].max()))
         n = self.P.shape[0]
         return sp.csc_matrix((data, indices, indptr), shape=(n, n))
+
+    def hessian_times(self, pi: np.ndarray):
+        """The product with :meth:`hessian` ``(pi, shifted=True)``, computed from ``pi`` and ``P`` without
+        assembling it (``O(nnz(P))`` a product)."""
+        P, nd, lam = self.P, self.nd, self.lam
+        colsum1 = self._colsum1
+        shift = _SHIFT * max(1.0, _hessian_diag_max(P.indptr, P.indices, P.data, nd, pi, colsum1, lam))
+
+        def times(x):
+            return _hessian_times(P.indptr, P.indices, P.data, nd, pi, colsum1, lam, shift, np.ravel(x))
+
+        return times
+
+    @cached_property
+    def _colsum1(self) -> np.ndarray:
+        """``1 + sum_s p(k|s)``: the diagonal of the Laplacian before its self-loops."""
+        return 1.0 + np.bincount(self.P.indices, weights=self.P.data, minlength=self.P.shape[0])
 
     @cached_property
     def _pattern(self) -> tuple[np.ndarray, ...]:
@@ -940,33 +997,45 @@ class _NewtonSystem:
             self.solve = solve
         self.n_factor += 1
 
-    def direction(self, A: sp.csc_matrix, g: np.ndarray, rtol: float) -> np.ndarray:
+    def direction(self, A, g: np.ndarray, rtol: float, matvec=None) -> np.ndarray:
         """An approximate solution of ``A d = g`` (``A`` symmetric positive definite): residual at most ``rtol |g|``
-        (``rtol = 0``: factorise ``A``, solve exactly, and keep its factors)."""
+        (``rtol = 0``: factorise ``A``, solve exactly, and keep its factors).
+
+        ``A`` is the sparse matrix, or a function that assembles it, called only where a cycle is
+        built or a factorisation made; ``matvec`` (optional) computes ``A x`` without it."""
+        cache = {}
+
+        def matrix():
+            if "A" not in cache:
+                cache["A"] = A if sp.issparse(A) else A()
+            return cache["A"]
+
         if rtol <= 0:
-            self._factor(A)
+            self._factor(matrix())
             return self.solve(g)
-        d, ok = self._pcg(A, g, rtol)
+        d, ok = self._pcg(matrix, matvec, g, rtol)
         if ok:
             return d
-        self._factor(A)
+        self._factor(matrix())
         return self.solve(g)
 
-    def _pcg(self, A: sp.csc_matrix, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
-        """Conjugate gradients on ``A x = b`` (scipy's ``cg``) preconditioned by the two-level cycle of ``A``
-        (:class:`_TwoLevel`), at most ``_CG_MAX_ITER`` iterations; ``(x, converged)``."""
+    def _pcg(self, matrix, matvec, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
+        """Conjugate gradients on ``A x = b`` (scipy's ``cg``) preconditioned by the kept two-level cycle, and
+        failing that by one built for ``A = matrix()`` (:class:`_TwoLevel`); ``(x, converged)``."""
         import scipy.sparse.linalg as spla
 
         def counted(_):
             self.n_cg += 1
 
+        n = b.size
+        op = spla.LinearOperator((n, n), matvec=matvec, dtype=np.float64) if matvec is not None else None
         for fresh in (False, True):
             if self.pre is None or fresh:
-                self.pre = _TwoLevel(A)
+                self.pre = _TwoLevel(matrix())
                 self.n_pre += 1
-            M = spla.LinearOperator(A.shape, matvec=self.pre, dtype=np.float64)
-            x, info = spla.cg(A, b, rtol=rtol, atol=0.0, maxiter=_CG_REUSE_ITER if not fresh else _CG_MAX_ITER,
-                              M=M, callback=counted)
+            M = spla.LinearOperator((n, n), matvec=self.pre, dtype=np.float64)
+            x, info = spla.cg(op if op is not None else matrix(), b, rtol=rtol, atol=0.0,
+                              maxiter=_CG_REUSE_ITER if not fresh else _CG_MAX_ITER, M=M, callback=counted)
             if info == 0:
                 return x, True
         return x, False
@@ -1028,7 +1097,8 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
         rtol = min(_FORCING, gn / g0)
         if tol_abs is not None:
             rtol = max(rtol, 0.1 * tol_abs / float(np.linalg.norm(g)))
-        d = prob._project(system.direction(prob.hessian(pi, shifted=True), g, rtol))
+        d = prob._project(system.direction(lambda pi=pi: prob.hessian(pi, shifted=True), g, rtol,
+                                           matvec=prob.hessian_times(pi)))
         slope = float(g @ d)
         done = decrement is not None and rtol <= 0.1 and 0 < slope <= decrement
         if not slope > 0:  # no ascent (rounding at the optimum): take the gradient instead
