@@ -1041,8 +1041,9 @@ class _NewtonSystem:
         return x, False
 
 
-def _start(prob: _Problem, system: _NewtonSystem) -> np.ndarray:
-    """The start of Newton's method: the Newton step from the smoothed empirical policy (CG to ``_START_RTOL``).
+def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np.ndarray]:
+    """The start of Newton's method, ``(v, f(v), policy at v)``: the Newton step from the smoothed empirical
+    policy (CG to ``_START_RTOL``).
 
     Where the data are plentiful the maximum-likelihood policy is close to the observed
     frequencies, smoothed here towards the passive dynamics by ``_START_PRIOR`` pseudo-observations
@@ -1065,7 +1066,9 @@ def _start(prob: _Problem, system: _NewtonSystem) -> np.ndarray:
     b = prob._project(np.bincount(P.indices, weights=src * q * (y - ybar[rows]), minlength=n))
     v = prob._project(system.direction(prob.hessian(q, shifted=True), b, _START_RTOL))
     zero = np.zeros(n)
-    return v if prob.value(v)[0] >= prob.value(zero)[0] else zero
+    f, _, pi = prob.value(v)
+    f0, _, pi0 = prob.value(zero)
+    return (v, f, pi) if f >= f0 else (zero, f0, pi0)
 
 
 def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, max_iter: int,
@@ -1077,8 +1080,7 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
     is then taken (so that the value returned is one Newton step past the test).
     """
     system = _NewtonSystem(prob.P.shape[0])
-    v = _start(prob, system)
-    f, _, pi = prob.value(v)
+    v, f, pi = _start(prob, system)
     g = prob.gradient(v, pi)
     g0 = None
     k = 0
