@@ -84,9 +84,9 @@ maximum-likelihood ``v`` in that metric is about ``sqrt(d_id)`` (its square abou
 with ``d_id`` degrees of freedom): the test bounds the optimisation error by 1% of the sampling
 error before the last step, which (Newton's, quadratic) shrinks it further. Measured against a
 tight solve: ``1e-7`` to ``6e-4`` of the sampling error on small grids
-(``tests/test_inverse.py``), and on the 100 x 100 grid at 10^5 transitions a largest
-``|V - V_tight|`` of 0.004 nats (value error against the truth: 2 nats) and the same policy
-KL to four digits. A number ``tol`` stops on the gradient instead, for a tight solve
+(``tests/test_inverse.py``), and on the 100 x 100 grid at 10^5 and 10^6 transitions a
+largest ``|V - V_tight|`` of 0.007 and 0.006 nats (value errors against the truth: 2.0 and 0.44
+nats) and the same policy KL to four digits, in 5 and 4 Newton steps against 7 and 6. A number ``tol`` stops on the gradient instead, for a tight solve
 (``tol=1e-12``).
 
 References
