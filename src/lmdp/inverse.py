@@ -86,8 +86,8 @@ error before the last step, which (Newton's, quadratic) shrinks it further. Meas
 tight solve: ``1e-7`` to ``6e-4`` of the sampling error on small grids
 (``tests/test_inverse.py``), and on the 100 x 100 grid at 10^5 and 10^6 transitions a
 largest ``|V - V_tight|`` of 0.007 and 0.006 nats (value errors against the truth: 2.0 and 0.44
-nats) and the same policy KL to four digits, in 5 and 4 Newton steps against 7 and 6. A number ``tol`` stops on the gradient instead, for a tight solve
-(``tol=1e-12``).
+nats) and the same policy KL to four digits, in 5 and 4 Newton steps against 7 and 6. A
+number ``tol`` stops on the gradient instead, for a tight solve (``tol=1e-12``).
 
 References
 ----------
