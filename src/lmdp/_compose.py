@@ -301,8 +301,8 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
     """From the scaled blend ``a = Zr w`` on the rows ``[lo, hi)``: ``u = s + shift + log a`` and the
     Solution's ``z`` and ``V`` at their states (``z = a exp(s) exp(shift)``, ``V = tau u``), one
     vectorised pass over each run of consecutive non-terminal states (``runs``, those of these
-    rows: rows ``[r0, r1)`` are the states ``k0, k0 + 1, ...``). Rows off ``valued`` get ``u =
-    -inf``, ``a = 0`` (all True: no mask).
+    rows: rows ``[r0, r1)`` are the states ``k0, k0 + 1, ...``; they cover ``[lo, hi)``). Rows
+    off ``valued`` get ``u = -inf``, ``a = 0`` (all True: no mask).
 
     Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
@@ -310,44 +310,43 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
     ``V`` alone (a task of a batch), ``odd`` the rows whose ``V`` overflows.
     """
     redo = 0
-    ar, sr, vr, ur = a[lo:hi], s[lo:hi], valued[lo:hi], u[lo:hi]  # slices: the loops vectorise
-    for i in range(ar.size):
-        x = ar[i]
-        ui = sr[i] + shift + _log(x)
-        off = not vr[i]
-        ok = x > TINY and x < np.inf
-        redo += not off and not ok
-        ar[i] = 0.0 if off else x
-        ur[i] = _NEG_INF if off else (ui if ok else np.nan)
-    return redo, int(_outputs(a, u, es, eshift, tau, runs, z, V))
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
-def _outputs(a, u, es, eshift, tau, runs, z, V):
-    """:func:`finish`'s ``z`` and ``V`` by runs; the count of odd rows (in floating point, exact
-    below 2^53: a vectorised reduction)."""
-    odd = 0.0
-    if z.size == 0:
-        for r in range(runs.shape[0]):
-            r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
-            ur, Vo = u[r0:r1], V[k0:k0 + r1 - r0]
-            for j in range(r1 - r0):
-                vi = ur[j] * tau
-                odd += 1.0 if (ur[j] > _NEG_INF) & (np.abs(vi) == np.inf) else 0.0
-                Vo[j] = vi
-        return odd
+    odd = 0
     for r in range(runs.shape[0]):
         r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
-        ar, ur, er = a[r0:r1], u[r0:r1], es[r0:r1]
-        zo, Vo = z[k0:k0 + r1 - r0], V[k0:k0 + r1 - r0]
-        for j in range(r1 - r0):
-            zi = ar[j] * (er[j] * eshift)  # 0 off valued
-            vi = ur[j] * tau  # -inf off valued; NaN where the caller recomputes
-            bad = (ur[j] > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
-            odd += 1.0 if bad else 0.0
+        n = r1 - r0
+        ar, sr, vr, ur, er = a[r0:r1], s[r0:r1], valued[r0:r1], u[r0:r1], es[r0:r1]  # slices: the loops vectorise
+        Vo = V[k0:k0 + n]
+        if z.size == 0:
+            for j in range(n):  # no branches (bitwise & and |, selects)
+                x = ar[j]
+                ui = sr[j] + shift + _log(x)
+                off = not vr[j]
+                ok = (x > TINY) & (x < np.inf)
+                redo += vr[j] & (not ok)
+                ar[j] = 0.0 if off else x
+                ui = _NEG_INF if off else (ui if ok else np.nan)  # NaN where the caller recomputes
+                ur[j] = ui
+                vi = ui * tau
+                odd += (ui > _NEG_INF) & (np.abs(vi) == np.inf)
+                Vo[j] = vi
+            continue
+        zo = z[k0:k0 + n]
+        for j in range(n):
+            x = ar[j]
+            ui = sr[j] + shift + _log(x)
+            off = not vr[j]
+            ok = (x > TINY) & (x < np.inf)
+            redo += vr[j] & (not ok)
+            x = 0.0 if off else x
+            ar[j] = x
+            ui = _NEG_INF if off else (ui if ok else np.nan)
+            ur[j] = ui
+            zi = x * (er[j] * eshift)  # 0 off valued
+            vi = ui * tau  # -inf off valued
+            odd += (ui > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
             zo[j] = zi
             Vo[j] = vi
-    return odd
+    return redo, odd
 
 
 # fdlibm's __ieee754_log (error below 1 ulp) without its special cases, so that it vectorises:
@@ -404,6 +403,22 @@ def _exact_row(i, indptr, indices, logdata, logb_i, u):
     return _NEG_INF if mx == _NEG_INF else mx + np.log(acc)
 
 
+@njit(cache=True, nogil=True, fastmath={"contract"})
+def _five(Cd, at, a_pad, out, lo, hi):
+    """``out = sum_d Cd[d, lo:hi] * a_pad[at[d]:at[d] + hi - lo]`` over five diagonals in one pass, the
+    terms added in the order ``d = 0, 1, ..., 4`` (as :func:`sum_dia`'s loop by diagonal: the same bits)."""
+    n = hi - lo
+    c0, c1, c2, c3, c4 = Cd[0, lo:hi], Cd[1, lo:hi], Cd[2, lo:hi], Cd[3, lo:hi], Cd[4, lo:hi]
+    x0, x1, x2 = a_pad[at[0]:at[0] + n], a_pad[at[1]:at[1] + n], a_pad[at[2]:at[2] + n]
+    x3, x4 = a_pad[at[3]:at[3] + n], a_pad[at[4]:at[4] + n]
+    for i in range(n):
+        t = c0[i] * x0[i]
+        t = t + c1[i] * x1[i]
+        t = t + c2[i] * x2[i]
+        t = t + c3[i] * x3[i]
+        out[i] = t + c4[i] * x4[i]
+
+
 @njit(cache=True, nogil=True, fastmath=_FM)
 def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C, a_pad, tot, lo,
             hi, base=0):
@@ -416,12 +431,15 @@ def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg
     if hi <= lo:
         return
     out = tot[lo - base:hi - base]  # slices: the loops vectorise
-    out[:] = 0.0
-    for d in range(offsets.size):
-        o = offsets[d] + pad + lo
-        c, x = Cd[d, lo:hi], a_pad[o:o + hi - lo]
-        for i in range(out.size):
-            out[i] += c[i] * x[i]
+    if offsets.size == 5:  # a grid's: one pass, the five products summed in the order of the loop below
+        _five(Cd, offsets + (pad + lo), a_pad, out, lo, hi)
+    else:
+        out[:] = 0.0
+        for d in range(offsets.size):
+            o = offsets[d] + pad + lo
+            c, x = Cd[d, lo:hi], a_pad[o:o + hi - lo]
+            for i in range(out.size):
+                out[i] += c[i] * x[i]
     for blk in range(lo // CHECK_BLOCK, (hi - 1) // CHECK_BLOCK + 1):
         for g in range(sg_ptr[blk], sg_ptr[blk + 1]):
             r0, r1 = max(sg_row[g], lo), min(sg_row[g] + sg_len[g], hi)
@@ -444,20 +462,24 @@ def ratios(a, tot, valued, plain, odd, lo, hi, base=0):
     + n]``. Row ``i``'s sum is ``tot[i - base]``."""
     ar, vr, pr = a[lo:hi], valued[lo:hi], plain[lo:hi]
     tr, flag = tot[lo - base:hi - base], odd[lo - base:hi - base]  # first a 0/1 flag per row
-    low, high = 1.0, 1.0
-    for i in range(ar.size):
+    low = high = _bits(1.0)  # the extremes by their bits: positive doubles order as their bits, and an
+    count = 0                # integer min/max reduction vectorises (a float one does not in numba)
+    for i in range(ar.size):  # no branches (bitwise & and |, selects): the loop vectorises
         ai, t = ar[i], tr[i]
-        fine = vr[i] and pr[i] and ai > FAST_FLOOR
-        ratio = ai / t if fine else 1.0
+        fine = vr[i] & pr[i] & (ai > FAST_FLOOR)
+        ratio = _bits(ai / t if fine else 1.0)  # positive (or +inf where t is 0): never NaN
         low = min(low, ratio)
         high = max(high, ratio)
-        flag[i] = vr[i] and (not fine or abs(ai - t) > NEAR_ONE * t)
+        f = vr[i] & ((not fine) | (abs(ai - t) > NEAR_ONE * t))
+        flag[i] = f
+        count += f
     n = 0
-    for i in range(flag.size):
-        if flag[i]:
-            flag[n] = lo + i  # n <= i: never overwrites a flag still to be read
-            n += 1
-    return n, low, high
+    if count:
+        for i in range(flag.size):
+            if flag[i]:
+                flag[n] = lo + i  # n <= i: never overwrites a flag still to be read
+                n += 1
+    return n, _double(low), _double(high)
 
 
 #: Rows per block of :func:`dia_ratios`: its sums and ratios stay in the core's cache between the two.
