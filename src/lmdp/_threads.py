@@ -32,12 +32,19 @@ _lock = threading.Lock()
 _local = threading.local()  # .limit: the threads each() may use in this thread (see limited())
 
 
+_cores: int | None = None
+
+
 def cores() -> int:
-    """The CPUs this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
+    """The CPUs this process may run on (read once: the pool of :func:`each` is sized by it, and a
+    system call per pass cost microseconds of a composition's hundreds)."""
+    global _cores
+    if _cores is None:
+        try:
+            _cores = max(1, len(os.sched_getaffinity(0)))
+        except AttributeError:  # pragma: no cover - not Linux
+            _cores = max(1, os.cpu_count() or 1)
+    return _cores
 
 
 def row_parts(m: int, *, min_rows: int = MIN_PART_ROWS) -> np.ndarray:
@@ -68,9 +75,10 @@ def each(fn: Callable[[_P], _T], parts: Sequence[_P], workers: int | None = None
     caller's buffers are never written after it.
     """
     n = len(parts)
+    c = cores()
     if workers is None:
-        workers = getattr(_local, "limit", None) or cores()
-    w = max(1, min(int(workers), cores()))
+        workers = getattr(_local, "limit", None) or c
+    w = max(1, min(int(workers), c))
     if n == 1 or w == 1:
         return [fn(p) for p in parts]
     out: list = [None] * n

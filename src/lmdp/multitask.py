@@ -32,6 +32,7 @@ from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks,
 from . import _compose
 from ._threads import each
 from .model import LMDP
+from ._kernels import sorted_segment_logsumexp
 from ._logspace import inverse_index, segment_logsumexp
 from ._validate import check_count
 from .solve import ACCEPT_RESIDUAL, ROUNDING, Solution, solve
@@ -470,7 +471,15 @@ class MultitaskLMDP:
         """``(residual, beyond, lost)`` of the blend ``u`` of the task ``r_T`` (:func:`lmdp._compose.residual`)."""
         sc = self._scratch()
         logb = sc.extra(self.model.n_states).logb  # -inf but at the rows with terminal edges
-        logb[self._terminal_rows()[0]] = self._terminal_logb(r_T[None, :])[:, 0]
+        rows, edges, at, by_row = self._terminal_rows()
+        if rows.size:  # one task: its terms as one array, the edges by row (one compiled pass)
+            values = edges.logc + (r_T / self.model.temperature)[edges.cols]
+            if by_row:
+                out = np.empty(rows.size)
+                sorted_segment_logsumexp(values, at, out)
+                logb[rows] = out
+            else:
+                logb[rows] = segment_logsumexp(values, at, rows.size)
         return _compose.residual(self._comp(), logb, shift, u, a, valued, ROUNDING, sc)
 
     @property
@@ -861,16 +870,17 @@ class MultitaskLMDP:
         """``log b_i = log sum_j q_i Lambda_ij exp(r_j / tau)`` over the terminal edges, at the rows
         of :meth:`_terminal_rows` (a row each) for the tasks ``R`` (a column each): what the check
         needs of the task's right-hand side, not the whole ``log_rhs``."""
-        rows, edges, at = self._terminal_rows()
+        rows, edges, at, _ = self._terminal_rows()
         return segment_logsumexp(edges.logc[:, None] + (R / self.model.temperature)[:, edges.cols].T, at, rows.size)
 
     def _terminal_rows(self):
-        """``(rows, edges, at)``: the rows of N with terminal edges (sorted), the model's terminal
-        edges and each edge's row's position in ``rows``."""
+        """``(rows, edges, at, by_row)``: the rows of N with terminal edges (sorted), the model's
+        terminal edges, each edge's row's position in ``rows`` and whether the edges are by row."""
         if self._brow is None:
             e = self.model.terminal_edges
             rows = np.unique(e.rows)
-            self._brow = (rows, e, np.searchsorted(rows, e.rows))
+            at = np.searchsorted(rows, e.rows)
+            self._brow = (rows, e, at, bool(np.all(at[1:] >= at[:-1])))
         return self._brow
 
     def _check_rewards(self, r_T: ArrayLike) -> np.ndarray:
