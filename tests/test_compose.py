@@ -389,3 +389,37 @@ def test_the_parts_of_a_pass_give_the_same_tasks(case):
     for r, sol in zip(R[:2], ref):  # the check is solve()'s residual
         res, conv, lost = solve_residual(m.with_terminal_rewards(r), sol.V)
         assert abs(sol.residual - res) <= 1e-12 and sol.converged == conv
+
+
+@pytest.mark.parametrize("k", [1, 2, 5, 40])
+def test_the_check_inside_the_blend_pass_is_the_check_after_it(k):
+    """The rows a part checks in its own pass (``Part.inner``: every column inside the part) and the
+    rows left between the parts give the residual of a check made after the whole blend, bit for
+    bit; with parts too short to have such rows (k = 40) every row is checked after the pass."""
+    m = goals_model(50, 6, seed=2)
+    mt = MultitaskLMDP(presolve(m, Truncated(margin=50)))
+    mt._composer = c = _compose.cut(mt._comp(), k)
+    first, last = c.span
+    for p in c.parts:  # the inner rows read only the part's own rows; the middle row is in them where it can be
+        i0, i1 = p.inner
+        assert p.lo <= i0 <= i1 <= p.hi
+        assert np.all(first[i0:i1] >= p.lo) and np.all(last[i0:i1] < p.hi)
+        mid = p.lo + (p.hi - p.lo) // 2
+        assert (i0 <= mid < i1) == bool(first[mid] >= p.lo and last[mid] < p.hi)
+    assert (k == 40) == all(p.inner[0] == p.inner[1] for p in c.parts)
+    rng = np.random.default_rng(4)
+    for trial in range(4):
+        r_T = rng.uniform(-5, 10, m.T.size)
+        if trial == 3:
+            r_T[:2] = -np.inf
+        task = m.with_terminal_rewards(r_T)
+        shift = float(np.max(r_T / m.temperature))
+        valued = mt._valued(task, r_T)
+        w = np.exp(r_T / m.temperature - shift)
+        u, a, z, V, checked = mt._composed(w, shift, valued, mt._logb(r_T))
+        after = mt._check(r_T, u.copy(), a.copy(), shift, valued)
+        assert checked == after and (checked[1] <= 1e-6 or trial == 3)  # trial 3: rows the truncation loses
+        if trial < 3:  # the check is solve()'s residual
+            sol = mt.solve_task(r_T)
+            res, conv, _ = solve_residual(task, sol.V)
+            assert sol.method == "multitask" and abs(sol.residual - res) <= 1e-12 and sol.converged == conv

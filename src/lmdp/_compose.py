@@ -71,6 +71,7 @@ class Composer:
     runs_by_task: tuple | None  # a truncated basis by task and runs of consecutive rows (blend_runs), or None
     dia: tuple | None  # (offsets, Cd, pad): the system by diagonals, where it has few (grids), else None
     parts: tuple = ()  # the row ranges the passes are cut into, one per core (:class:`Part`)
+    span: tuple | None = None  # (first, last): the smallest and largest column of each row of the log system
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,7 @@ class Part:
     runs: np.ndarray
     by_task: tuple | None
     ex: tuple  # (ex_rows, ex_cols, ex_C) of these rows (empty without a diagonal layout)
+    inner: tuple = (0, 0)  # rows [lo', hi') whose check reads only these rows' values (empty: not known)
 
 
 def row_scaling(L) -> tuple[np.ndarray, object]:
@@ -117,20 +119,32 @@ def composer(model, L) -> Composer:
     runs = np.ascontiguousarray(runs, dtype=np.int64)
     by_task = None if isinstance(Zr, np.ndarray) else _runs_by_task(Zr)
     dia = _diagonals(sysm.indptr, sysm.indices, C)
-    parts = tuple(_part(int(lo), int(hi), runs, by_task, dia) for lo, hi in pairwise(row_parts(N.size)))
+    span = _span(sysm.indptr, sysm.indices)
+    parts = tuple(_part(int(lo), int(hi), runs, by_task, dia, span) for lo, hi in pairwise(row_parts(N.size)))
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast, runs,
-                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts)
+                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span)
+
+
+def _span(indptr: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(first, last)``: the smallest and the largest column of each row (the row itself where it has none)."""
+    m = indptr.size - 1
+    first, last = np.arange(m), np.arange(m)
+    has = np.flatnonzero(np.diff(indptr) > 0)
+    if has.size:
+        first[has] = np.minimum.reduceat(indices, indptr[has])
+        last[has] = np.maximum.reduceat(indices, indptr[has])
+    return first, last
 
 
 def whole(c: Composer) -> Part:
     """All the rows of ``c``'s passes as one :class:`Part`."""
-    return _part(0, c.s.size, c.runs, c.runs_by_task, c.dia)
+    return _part(0, c.s.size, c.runs, c.runs_by_task, c.dia, c.span)
 
 
 def cut(c: Composer, k: int) -> Composer:
     """The composer ``c`` with its passes cut into ``k`` parts (whatever the machine's cores)."""
     edges = np.linspace(0, c.s.size, k + 1).astype(np.int64)
-    parts = tuple(_part(int(lo), int(hi), c.runs, c.runs_by_task, c.dia) for lo, hi in pairwise(edges))
+    parts = tuple(_part(int(lo), int(hi), c.runs, c.runs_by_task, c.dia, c.span) for lo, hi in pairwise(edges))
     return replace(c, parts=parts)
 
 
@@ -142,8 +156,8 @@ def _cut_runs(row0: np.ndarray, length: np.ndarray, lo: int, hi: int) -> tuple[n
     return kept, a[kept], (b - a)[kept]
 
 
-def _part(lo: int, hi: int, runs: np.ndarray, by_task, dia) -> Part:
-    """The :class:`Part` of rows ``[lo, hi)``."""
+def _part(lo: int, hi: int, runs: np.ndarray, by_task, dia, span=None) -> Part:
+    """The :class:`Part` of rows ``[lo, hi)`` (``span``: :func:`_span` of the log system, for its ``inner`` rows)."""
     kept, r0, n = _cut_runs(runs[:, 0], runs[:, 1] - runs[:, 0], lo, hi)
     my_runs = np.ascontiguousarray(np.stack([r0, r0 + n, runs[kept, 2] + (r0 - runs[kept, 0])], axis=1)
                                    if kept.size else np.zeros((0, 3), np.int64), dtype=np.int64)
@@ -161,7 +175,20 @@ def _part(lo: int, hi: int, runs: np.ndarray, by_task, dia) -> Part:
         rows = dia[3]
         sel = slice(int(np.searchsorted(rows, lo)), int(np.searchsorted(rows, hi)))  # the entries are by row
         ex = (rows[sel], dia[4][sel], dia[5][sel])
-    return Part(lo, hi, my_runs, mine, ex)
+    return Part(lo, hi, my_runs, mine, ex, (lo, lo) if span is None else _inner(lo, hi, *span))
+
+
+def _inner(lo: int, hi: int, first: np.ndarray, last: np.ndarray) -> tuple[int, int]:
+    """The rows ``[lo', hi')`` around the middle of ``[lo, hi)`` whose rows of the system have every
+    column in ``[lo, hi)`` (their check needs no other part's values; empty where the middle row's
+    does not)."""
+    inside = (first[lo:hi] >= lo) & (last[lo:hi] < hi)
+    mid = (hi - lo) // 2
+    if hi <= lo or not inside[mid]:
+        return lo, lo
+    out_head, out_tail = np.flatnonzero(~inside[:mid]), np.flatnonzero(~inside[mid:])
+    return (lo + (int(out_head[-1]) + 1 if out_head.size else 0),
+            lo + mid + (int(out_tail[0]) if out_tail.size else hi - lo - mid))
 
 
 #: A truncated basis is blended by runs (:func:`blend_runs`) when its runs are at least this long on average.
@@ -588,6 +615,40 @@ def scratch_for(c: Composer, held: Scratch | None) -> Scratch:
     return held
 
 
+def check_rows(c: Composer, sc: Scratch, valued: np.ndarray, lo: int, hi: int) -> tuple[int, float, float]:
+    """The check's sparse product and ratios on the rows ``[lo, hi)`` (:func:`dia_ratios`, or
+    :func:`blend_sparse` and :func:`ratios` by rows): ``(n, low, high)``, the rows left for
+    :func:`odd_rows` in ``sc.rows[lo:lo + n]`` (their sums in ``sc.tot``). Reads ``sc.a`` at
+    the columns of these rows."""
+    if hi <= lo:
+        return 0, 1.0, 1.0
+    if c.dia is not None:
+        rows = c.dia[3]
+        e0, e1 = np.searchsorted(rows, lo), np.searchsorted(rows, hi)  # the other entries are by row
+        return dia_ratios(*c.dia[:3], rows[e0:e1], c.dia[4][e0:e1], c.dia[5][e0:e1], *c.dia[6:], sc.a_pad, sc.a,
+                          sc.tot, valued, c.plain, sc.rows, lo, hi)
+    blend_sparse(c.indptr, c.indices, c.C, sc.a, sc.tot, lo, hi)
+    return ratios(sc.a, sc.tot, valued, c.plain, sc.rows, lo, hi)
+
+
+def conclude(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, rounding: float, sc: Scratch,
+             done: list) -> tuple[float, float, int]:
+    """:func:`residual`'s result from the checks of row ranges, ``done`` a list of ``(lo, n, low,
+    high)`` (:func:`check_rows` of rows from ``lo``, together every valued row once): their
+    extremes, and :func:`odd_rows` over the rows they left."""
+    lo, hi = min(d[2] for d in done), max(d[3] for d in done)
+    odd = [sc.rows[d[0]:d[0] + d[1]] for d in done if d[1]]
+    worst = beyond = 0.0
+    if odd:
+        lo2, hi2, worst, beyond, lost = odd_rows(np.concatenate(odd), c.indptr, c.indices, c.logdata, c.rowfast, logb,
+                                                  c.s, shift, u, sc.a, sc.tot, rounding)
+        if lost:
+            return np.inf, np.inf, int(lost)
+        lo, hi = min(lo, lo2), max(hi, hi2)
+    with np.errstate(divide="ignore"):
+        return max(worst, float(np.log(hi)), -float(np.log(lo))), float(beyond), 0
+
+
 def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, valued: np.ndarray,
              rounding: float, scratch: Scratch | None = None, parts: tuple | None = None) -> tuple[float, float, int]:
     """``(residual, beyond, lost)`` of a blend, as :func:`lmdp.solve._residual` defines them.
@@ -597,33 +658,14 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
     rounding |u_i|`` over the rows off by more than ``NEAR_ONE`` (0 if none): every other row is
     below ``ACCEPT_RESIDUAL`` anyway. Three passes: the sparse product (by diagonals where the
     system has few, :class:`Composer`) and the ratios of the plain rows (vectorised), both by
-    :class:`Part` on the machine's cores (by diagonals: block by block, :func:`dia_ratios`),
-    then the few rows left (:func:`odd_rows`). The
+    :class:`Part` on the machine's cores (:func:`check_rows`; by diagonals: block by block,
+    :func:`dia_ratios`), then the few rows left (:func:`odd_rows`, :func:`conclude`). The
     temporaries are ``scratch``'s (new ones without it). ``parts``: other :class:`Part` than
     ``c.parts`` (:func:`whole`: one pass, for a thread that checks one task of many).
     """
     sc = scratch_for(c, scratch)
     if a is not sc.a:
         sc.a[:] = a
-        a = sc.a
-    tot, rows = sc.tot, sc.rows
-
-    def part(p: Part) -> tuple[int, float, float]:
-        if c.dia is not None:
-            return dia_ratios(*c.dia[:3], *p.ex, *c.dia[6:], sc.a_pad, a, tot, valued, c.plain, rows, p.lo, p.hi)
-        blend_sparse(c.indptr, c.indices, c.C, a, tot, p.lo, p.hi)
-        return ratios(a, tot, valued, c.plain, rows, p.lo, p.hi)
-
     parts = c.parts if parts is None else parts
-    done = each(part, parts)
-    lo, hi = min(d[1] for d in done), max(d[2] for d in done)
-    odd = [rows[p.lo:p.lo + d[0]] for p, d in zip(parts, done) if d[0]]
-    worst = beyond = 0.0
-    if odd:
-        lo2, hi2, worst, beyond, lost = odd_rows(np.concatenate(odd), c.indptr, c.indices, c.logdata, c.rowfast, logb,
-                                                  c.s, shift, u, a, tot, rounding)
-        if lost:
-            return np.inf, np.inf, int(lost)
-        lo, hi = min(lo, lo2), max(hi, hi2)
-    with np.errstate(divide="ignore"):
-        return max(worst, float(np.log(hi)), -float(np.log(lo))), float(beyond), 0
+    done = each(lambda p: (p.lo, *check_rows(c, sc, valued, p.lo, p.hi)), parts)
+    return conclude(c, logb, shift, u, rounding, sc, done)

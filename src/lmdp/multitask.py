@@ -359,6 +359,18 @@ class MultitaskLMDP:
         over every state filled at N (``V = temperature u``). With ``valued``, ``u = -inf`` and
         ``a = 0`` off it. ``u`` and ``a`` are this thread's scratch arrays (the next call
         overwrites them); ``z`` and ``V`` are new."""
+        return self._composed(w, shift, valued, None)[:4]
+
+    def _composed(self, w: np.ndarray, shift: float, valued: np.ndarray | None, logb: np.ndarray | None):
+        """:meth:`_compose`'s ``(u, a, z, V)`` and ``checked``.
+
+        With ``logb`` (the task's, as :meth:`_check` sets it; ``valued`` given too), ``checked`` is
+        the residual check's ``(residual, beyond, lost)``, the same as :meth:`_check` afterwards:
+        each thread checks the rows of its part whose check reads only that part's values
+        (:attr:`lmdp._compose.Part.inner`) in the same pass, this thread the rows left between
+        the parts after it; where a row needed the exact path (``redo``, ``odd``) the whole check
+        is made again afterwards. Without ``logb``, ``checked`` is None.
+        """
         c = self._comp()
         m = self.model
         sc = self._scratch()
@@ -369,18 +381,31 @@ class MultitaskLMDP:
             eshift = float(np.exp(shift))
         mask = c.every if valued is None else valued
 
-        def part(p: _compose.Part) -> tuple[int, int]:  # the blend and its logarithm, rows [lo, hi)
+        def part(p: _compose.Part) -> tuple:  # the blend and its logarithm, rows [lo, hi); their check inside
             if isinstance(c.Zr, np.ndarray):
                 _compose.blend_dense(c.Zr, w, a, p.lo, p.hi)
             elif p.by_task is not None:
                 _compose.blend_runs(*p.by_task, w, a, p.lo, p.hi)
             else:
                 _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a, p.lo, p.hi)
-            return _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
+            out = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
+            if logb is None:
+                return out
+            i0, i1 = p.inner
+            return out + ((i0, *_compose.check_rows(c, sc, valued, i0, i1)),)
 
         done = each(part, c.parts)
-        self._finished(w, shift, u, a, z, V, sum(d[0] for d in done), sum(d[1] for d in done))
-        return u, a, z, V
+        redo, odd = sum(d[0] for d in done), sum(d[1] for d in done)
+        self._finished(w, shift, u, a, z, V, redo, odd)
+        checked = None
+        if logb is not None:
+            if redo or odd:  # rows filled in after the pass: their check again, whole
+                checked = _compose.residual(c, logb, shift, u, a, valued, ROUNDING, sc)
+            else:
+                ranges = [r for p in c.parts for r in ((p.lo, p.inner[0]), (p.inner[1], p.hi)) if r[1] > r[0]]
+                rest = [(lo, *_compose.check_rows(c, sc, valued, lo, hi)) for lo, hi in ranges]
+                checked = _compose.conclude(c, logb, shift, u, ROUNDING, sc, [d[2] for d in done] + rest)
+        return u, a, z, V, checked
 
     def _finished(self, w: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, z: np.ndarray, V: np.ndarray,
                   redo: int, odd: int) -> None:
@@ -469,8 +494,12 @@ class MultitaskLMDP:
 
     def _check(self, r_T: np.ndarray, u: np.ndarray, a: np.ndarray, shift: float, valued: np.ndarray):
         """``(residual, beyond, lost)`` of the blend ``u`` of the task ``r_T`` (:func:`lmdp._compose.residual`)."""
-        sc = self._scratch()
-        logb = sc.extra(self.model.n_states).logb  # -inf but at the rows with terminal edges
+        return _compose.residual(self._comp(), self._logb(r_T), shift, u, a, valued, ROUNDING, self._scratch())
+
+    def _logb(self, r_T: np.ndarray) -> np.ndarray:
+        """The check's ``log b`` of the task ``r_T``: this thread's array, ``-inf`` but at the rows
+        with terminal edges."""
+        logb = self._scratch().extra(self.model.n_states).logb
         rows, edges, at, by_row = self._terminal_rows()
         if rows.size:  # one task: its terms as one array, the edges by row (one compiled pass)
             values = edges.logc + (r_T / self.model.temperature)[edges.cols]
@@ -480,7 +509,7 @@ class MultitaskLMDP:
                 logb[rows] = out
             else:
                 logb[rows] = segment_logsumexp(values, at, rows.size)
-        return _compose.residual(self._comp(), logb, shift, u, a, valued, ROUNDING, sc)
+        return logb
 
     @property
     def log_Z_N(self) -> np.ndarray:
@@ -632,9 +661,9 @@ class MultitaskLMDP:
                 self._fill(np.arange(u.size), u, a, z, V, shift)
                 if np.any(np.isfinite(u) & ~np.isfinite(V[m.N])):
                     _overflow(m)
+                checked = self._check(r, u, a, shift, valued) if check else None
             else:
-                u, a, z, V = self._compose(w, shift, valued)
-            checked = self._check(r, u, a, shift, valued) if check else None
+                u, a, z, V, checked = self._composed(w, shift, valued, self._logb(r) if check else None)
             missed = check and not checked[1] <= ACCEPT_RESIDUAL
             sol = _solution(task, z, V, checked, B.converged, t0)
         if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
