@@ -401,12 +401,14 @@ def test_the_check_inside_the_blend_pass_is_the_check_after_it(k):
     mt._composer = c = _compose.cut(mt._comp(), k)
     first, last = c.span
     for p in c.parts:  # the inner rows read only the part's own rows; the middle row is in them where it can be
-        i0, i1 = p.inner
+        i0, i1 = p.inner[0]
         assert p.lo <= i0 <= i1 <= p.hi
         assert np.all(first[i0:i1] >= p.lo) and np.all(last[i0:i1] < p.hi)
         mid = p.lo + (p.hi - p.lo) // 2
         assert (i0 <= mid < i1) == bool(first[mid] >= p.lo and last[mid] < p.hi)
-    assert (k == 40) == all(p.inner[0] == p.inner[1] for p in c.parts)
+    assert (k == 40) == all(p.inner[0, 0] == p.inner[0, 1] for p in c.parts)
+    rows = np.concatenate([np.arange(*r) for r in np.concatenate([c.between] + [p.inner for p in c.parts])])
+    assert np.array_equal(np.sort(rows), np.arange(m.N.size))  # every row checked once
     rng = np.random.default_rng(4)
     for trial in range(4):
         r_T = rng.uniform(-5, 10, m.T.size)

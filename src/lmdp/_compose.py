@@ -72,20 +72,21 @@ class Composer:
     dia: tuple | None  # (offsets, Cd, pad): the system by diagonals, where it has few (grids), else None
     parts: tuple = ()  # the row ranges the passes are cut into, one per core (:class:`Part`)
     span: tuple | None = None  # (first, last): the smallest and largest column of each row of the log system
+    between: np.ndarray | None = None  # (k, 2): the row ranges of the parts outside their inner rows
 
 
 @dataclass(frozen=True)
 class Part:
     """Rows ``[lo, hi)`` of a :class:`Composer`'s passes, run by one thread (:mod:`lmdp._threads`):
-    its ``runs`` of consecutive states, its share of ``runs_by_task`` and of the diagonal layout's
-    other entries, all cut at ``lo`` and ``hi``."""
+    its ``runs`` of consecutive states and its share of ``runs_by_task``, cut at ``lo`` and
+    ``hi``, and its ``inner`` rows, whose check reads only this part's values (checked in the
+    blend's own pass; the check of the others needs the neighbouring parts' values)."""
 
     lo: int
     hi: int
     runs: np.ndarray
     by_task: tuple | None
-    ex: tuple  # (ex_rows, ex_cols, ex_C) of these rows (empty without a diagonal layout)
-    inner: tuple = (0, 0)  # rows [lo', hi') whose check reads only these rows' values (empty: not known)
+    inner: np.ndarray  # [[lo', hi')] (int64, shape (1, 2); lo' = hi' where no row is inner)
 
 
 def row_scaling(L) -> tuple[np.ndarray, object]:
@@ -120,9 +121,15 @@ def composer(model, L) -> Composer:
     by_task = None if isinstance(Zr, np.ndarray) else _runs_by_task(Zr)
     dia = _diagonals(sysm.indptr, sysm.indices, C)
     span = _span(sysm.indptr, sysm.indices)
-    parts = tuple(_part(int(lo), int(hi), runs, by_task, dia, span) for lo, hi in pairwise(row_parts(N.size)))
+    parts = tuple(_part(int(lo), int(hi), runs, by_task, span) for lo, hi in pairwise(row_parts(N.size)))
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast, runs,
-                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span)
+                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span, _between(parts))
+
+
+def _between(parts: tuple) -> np.ndarray:
+    """The rows of ``parts`` outside their inner rows, as ranges ``(k, 2)`` (by row)."""
+    r = [(lo, hi) for p in parts for lo, hi in ((p.lo, int(p.inner[0, 0])), (int(p.inner[0, 1]), p.hi)) if hi > lo]
+    return np.array(r, dtype=np.int64).reshape(-1, 2)
 
 
 def _span(indptr: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -138,14 +145,14 @@ def _span(indptr: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def whole(c: Composer) -> Part:
     """All the rows of ``c``'s passes as one :class:`Part`."""
-    return _part(0, c.s.size, c.runs, c.runs_by_task, c.dia, c.span)
+    return _part(0, c.s.size, c.runs, c.runs_by_task, c.span)
 
 
 def cut(c: Composer, k: int) -> Composer:
     """The composer ``c`` with its passes cut into ``k`` parts (whatever the machine's cores)."""
     edges = np.linspace(0, c.s.size, k + 1).astype(np.int64)
-    parts = tuple(_part(int(lo), int(hi), c.runs, c.runs_by_task, c.dia, c.span) for lo, hi in pairwise(edges))
-    return replace(c, parts=parts)
+    parts = tuple(_part(int(lo), int(hi), c.runs, c.runs_by_task, c.span) for lo, hi in pairwise(edges))
+    return replace(c, parts=parts, between=_between(parts))
 
 
 def _cut_runs(row0: np.ndarray, length: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -156,7 +163,7 @@ def _cut_runs(row0: np.ndarray, length: np.ndarray, lo: int, hi: int) -> tuple[n
     return kept, a[kept], (b - a)[kept]
 
 
-def _part(lo: int, hi: int, runs: np.ndarray, by_task, dia, span=None) -> Part:
+def _part(lo: int, hi: int, runs: np.ndarray, by_task, span=None) -> Part:
     """The :class:`Part` of rows ``[lo, hi)`` (``span``: :func:`_span` of the log system, for its ``inner`` rows)."""
     kept, r0, n = _cut_runs(runs[:, 0], runs[:, 1] - runs[:, 0], lo, hi)
     my_runs = np.ascontiguousarray(np.stack([r0, r0 + n, runs[kept, 2] + (r0 - runs[kept, 0])], axis=1)
@@ -169,13 +176,8 @@ def _part(lo: int, hi: int, runs: np.ndarray, by_task, dia, span=None) -> Part:
         ptr = np.zeros(task_ptr.size, dtype=np.int64)
         np.cumsum(np.bincount(task, minlength=task_ptr.size - 1), out=ptr[1:])
         mine = (ptr, a.astype(np.int64), (start[kept] + (a - row0[kept])).astype(np.int64), n.astype(np.int64), data)
-    if dia is None:
-        ex = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
-    else:
-        rows = dia[3]
-        sel = slice(int(np.searchsorted(rows, lo)), int(np.searchsorted(rows, hi)))  # the entries are by row
-        ex = (rows[sel], dia[4][sel], dia[5][sel])
-    return Part(lo, hi, my_runs, mine, ex, (lo, lo) if span is None else _inner(lo, hi, *span))
+    inner = (lo, lo) if span is None else _inner(lo, hi, *span)
+    return Part(lo, hi, my_runs, mine, np.array([inner], dtype=np.int64))
 
 
 def _inner(lo: int, hi: int, first: np.ndarray, last: np.ndarray) -> tuple[int, int]:
@@ -615,20 +617,32 @@ def scratch_for(c: Composer, held: Scratch | None) -> Scratch:
     return held
 
 
-def check_rows(c: Composer, sc: Scratch, valued: np.ndarray, lo: int, hi: int) -> tuple[int, float, float]:
-    """The check's sparse product and ratios on the rows ``[lo, hi)`` (:func:`dia_ratios`, or
-    :func:`blend_sparse` and :func:`ratios` by rows): ``(n, low, high)``, the rows left for
-    :func:`odd_rows` in ``sc.rows[lo:lo + n]`` (their sums in ``sc.tot``). Reads ``sc.a`` at
-    the columns of these rows."""
-    if hi <= lo:
-        return 0, 1.0, 1.0
+def check_rows(c: Composer, sc: Scratch, valued: np.ndarray, ranges: np.ndarray) -> list:
+    """The check's sparse product and ratios on the row ranges ``ranges`` (``(k, 2)``, disjoint;
+    :func:`dia_ranges`, or :func:`blend_sparse` and :func:`ratios` by rows): ``(lo, n, low, high)``
+    for each, the rows left for :func:`odd_rows` in ``sc.rows[lo:lo + n]`` (their sums in
+    ``sc.tot``). Reads ``sc.a`` at the columns of these rows."""
+    out = np.empty((ranges.shape[0], 3))
     if c.dia is not None:
-        rows = c.dia[3]
-        e0, e1 = np.searchsorted(rows, lo), np.searchsorted(rows, hi)  # the other entries are by row
-        return dia_ratios(*c.dia[:3], rows[e0:e1], c.dia[4][e0:e1], c.dia[5][e0:e1], *c.dia[6:], sc.a_pad, sc.a,
-                          sc.tot, valued, c.plain, sc.rows, lo, hi)
-    blend_sparse(c.indptr, c.indices, c.C, sc.a, sc.tot, lo, hi)
-    return ratios(sc.a, sc.tot, valued, c.plain, sc.rows, lo, hi)
+        dia_ranges(*c.dia, sc.a_pad, sc.a, sc.tot, valued, c.plain, sc.rows, ranges, out)
+    else:
+        for r, (lo, hi) in enumerate(ranges):
+            blend_sparse(c.indptr, c.indices, c.C, sc.a, sc.tot, lo, hi)
+            out[r] = ratios(sc.a, sc.tot, valued, c.plain, sc.rows, lo, hi)
+    return [(int(lo), int(n), low, high) for (lo, _), (n, low, high) in zip(ranges, out)]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def dia_ranges(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C, a_pad, a, tot,
+               valued, plain, odd, ranges, out):
+    """:func:`dia_ratios` on each row range ``ranges[r] = (lo, hi)`` (its share of the other
+    entries ``ex_*``, all of them by row, found here), its ``(n, low, high)`` in ``out[r]``."""
+    for r in range(ranges.shape[0]):
+        lo, hi = ranges[r, 0], ranges[r, 1]
+        e0, e1 = np.searchsorted(ex_rows, lo), np.searchsorted(ex_rows, hi)
+        n, low, high = dia_ratios(offsets, Cd, pad, ex_rows[e0:e1], ex_cols[e0:e1], ex_C[e0:e1], sg_ptr, sg_row, sg_len,
+                                  sg_col, sg_start, sg_C, a_pad, a, tot, valued, plain, odd, lo, hi)
+        out[r, 0], out[r, 1], out[r, 2] = n, low, high
 
 
 def conclude(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, rounding: float, sc: Scratch,
@@ -667,5 +681,5 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
     if a is not sc.a:
         sc.a[:] = a
     parts = c.parts if parts is None else parts
-    done = each(lambda p: (p.lo, *check_rows(c, sc, valued, p.lo, p.hi)), parts)
+    done = each(lambda p: check_rows(c, sc, valued, np.array([[p.lo, p.hi]], dtype=np.int64))[0], parts)
     return conclude(c, logb, shift, u, rounding, sc, done)

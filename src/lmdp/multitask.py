@@ -391,8 +391,7 @@ class MultitaskLMDP:
             out = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
             if logb is None:
                 return out
-            i0, i1 = p.inner
-            return out + ((i0, *_compose.check_rows(c, sc, valued, i0, i1)),)
+            return out + (_compose.check_rows(c, sc, valued, p.inner)[0],)
 
         done = each(part, c.parts)
         redo, odd = sum(d[0] for d in done), sum(d[1] for d in done)
@@ -402,8 +401,7 @@ class MultitaskLMDP:
             if redo or odd:  # rows filled in after the pass: their check again, whole
                 checked = _compose.residual(c, logb, shift, u, a, valued, ROUNDING, sc)
             else:
-                ranges = [r for p in c.parts for r in ((p.lo, p.inner[0]), (p.inner[1], p.hi)) if r[1] > r[0]]
-                rest = [(lo, *_compose.check_rows(c, sc, valued, lo, hi)) for lo, hi in ranges]
+                rest = _compose.check_rows(c, sc, valued, c.between)
                 checked = _compose.conclude(c, logb, shift, u, ROUNDING, sc, [d[2] for d in done] + rest)
         return u, a, z, V, checked
 
