@@ -425,3 +425,65 @@ def test_the_check_inside_the_blend_pass_is_the_check_after_it(k):
             sol = mt.solve_task(r_T)
             res, conv, _ = solve_residual(task, sol.V)
             assert sol.method == "multitask" and abs(sol.residual - res) <= 1e-12 and sol.converged == conv
+
+
+@pytest.mark.parametrize("which", ["open", "goals", "walled"])
+def test_the_grid_layout_is_the_bellman_right_hand_side(which):
+    """``pc_i sum_d z_{N_i + offsets[d]}`` over the mask's bits is ``(Q Lambda z)_i`` of the
+    model's matrix (terminal columns included) for any ``z``: checked against ``P`` itself. A
+    map with walls numbers its free cells only, so its rows' offsets vary (15 on the walled
+    map, more than a mask byte holds): no layout there."""
+    open_map = "\n".join(["$......", ".......", "...$...", ".......", "......$"])
+    m = {"open": lambda: GridWorld.from_text(open_map).to_lmdp(), "goals": lambda: goals_model(30, 5, seed=1),
+         "walled": walled_model}[which]()
+    c = MultitaskLMDP(presolve(m))._comp()
+    if which == "walled":
+        assert c.grid is None
+        return
+    assert c.grid is not None
+    offsets, mask, pc = c.grid
+    z = np.random.default_rng(0).uniform(0.1, 2.0, m.n_states)
+    q = np.exp(m.rewards / m.temperature)
+    ref = (q[:, None] * m.P.toarray() @ z)[m.N]  # Q Lambda z (uniform passive dynamics: Lambda = P)
+    got = np.array([pc[i] * sum(z[m.N[i] + o] for d, o in enumerate(offsets) if mask[i] >> d & 1)
+                    for i in range(m.N.size)])
+    np.testing.assert_allclose(got, ref, rtol=1e-14)
+    assert MultitaskLMDP(presolve(random_model(0, 12, 3, terminal_rewards=True)))._comp().grid is None
+
+
+@pytest.mark.parametrize("k", [1, 3, 7])
+def test_the_check_in_z_is_the_scaled_check(k):
+    """The check read from ``z`` over every state (grid layout) gives the scaled check's residual to
+    the rounding of ``log z``, solve()'s verdict, and the same rows beyond ``NEAR_ONE`` on a
+    perturbed blend; the same whatever the parts."""
+    m = goals_model(50, 6, seed=2)
+    mt = MultitaskLMDP(presolve(m, Truncated(margin=50)))
+    mt._composer = c = _compose.cut(mt._comp(), k)
+    assert c.grid is not None
+    rng = np.random.default_rng(8)
+    for trial in range(3):
+        r_T = rng.uniform(-5, 10, m.T.size)
+        task = m.with_terminal_rewards(r_T)
+        shift = float(np.max(r_T / m.temperature))
+        valued = mt._valued(task, r_T)
+        w = np.exp(r_T / m.temperature - shift)
+        z_T = np.exp(r_T / m.temperature)
+        u, a, z, V, in_z = mt._composed(w, shift, valued, mt._logb(r_T), z_T)
+        scaled = mt._check(r_T, u.copy(), a.copy(), shift, valued)
+        tol = 8 * ROUNDING * float(np.max(np.abs(u[valued])))  # the rounding of log z
+        assert abs(in_z[0] - scaled[0]) <= tol and in_z[2] == scaled[2] == 0
+        res, conv, _ = solve_residual(task, V)
+        assert abs(in_z[0] - res) <= 1e-12 and (in_z[1] <= 1e-6) == conv
+    sol = mt.solve_task(r_T)  # a wrong blend: rows beyond NEAR_ONE, found in z as in the scaled check
+    bad = np.array(sol.V)
+    bad[m.N[::7]] += 1e-4
+    u_bad = bad[m.N] / m.temperature
+    with np.errstate(under="ignore"):
+        a_bad = np.exp(u_bad - c.s - shift)
+    z_bad = np.exp(bad / m.temperature)
+    sc = mt._scratch()
+    sc.a[:] = a_bad
+    got = _compose.conclude(c, mt._logb(r_T), shift, u_bad, ROUNDING, sc,
+                            _compose.check_rows(c, sc, valued, np.array([[0, m.N.size]]), z_bad), False)
+    ref = mt._check(r_T, u_bad, a_bad, shift, valued)
+    assert abs(got[0] - ref[0]) <= 1e-12 * ref[0] + 1e-13 and got[0] > 1e-5 and (got[1] > 1e-6) == (ref[1] > 1e-6)

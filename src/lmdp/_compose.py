@@ -73,6 +73,7 @@ class Composer:
     parts: tuple = ()  # the row ranges the passes are cut into, one per core (:class:`Part`)
     span: tuple | None = None  # (first, last): the smallest and largest column of each row of the log system
     between: np.ndarray | None = None  # (k, 2): the row ranges of the parts outside their inner rows
+    grid: tuple | None = None  # (offsets, mask, pc): the check in z over every state (:func:`_grid_layout`), or None
 
 
 @dataclass(frozen=True)
@@ -123,7 +124,40 @@ def composer(model, L) -> Composer:
     span = _span(sysm.indptr, sysm.indices)
     parts = tuple(_part(int(lo), int(hi), runs, by_task, span) for lo, hi in pairwise(row_parts(N.size)))
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast, runs,
-                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span, _between(parts))
+                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span, _between(parts),
+                    _grid_layout(model, sysm))
+
+
+#: The check in z over every state (:func:`grid_ratios`) where a row's entries lie at most at this
+#: many offsets from its state (a mask bit each).
+MAX_GRID_OFFSETS = 8
+
+
+def _grid_layout(model, sysm):
+    """``(offsets, mask, pc)`` where every row ``i`` of the task's system has one coefficient for all its
+    entries, those into N and the terminal edges (``q_i Lambda_ij = pc_i`` for every ``j``: a grid's
+    uniform passive dynamics), and its entries lie at a few offsets from its state in the full state
+    numbering (``j = N_i + offsets[d]`` where bit ``d`` of ``mask[i]`` is set); None otherwise.
+
+    Then ``(Q Lambda z)_i = pc_i sum_d z_{N_i + offsets[d]}`` over every state, terminal ones
+    included (their ``z_T`` is the task's right-hand side, eq. 3.1.21): the check reads the
+    blend's ``z`` itself, one coefficient and a mask byte per row, not a coefficient per entry."""
+    N, m = model.N, sysm.indptr.size - 1
+    e = model.terminal_edges
+    rows = np.concatenate([np.repeat(np.arange(m), np.diff(sysm.indptr)), e.rows])
+    if rows.size == 0:
+        return None
+    logc = np.concatenate([sysm.logdata, e.logc])
+    off = np.concatenate([N[sysm.indices], model.T[e.cols]]) - N[rows]
+    lp = np.full(m, -np.inf)
+    np.maximum.at(lp, rows, logc)
+    offsets = np.unique(off)
+    if offsets.size > MAX_GRID_OFFSETS or not np.array_equal(logc, lp[rows]):
+        return None
+    mask = np.zeros(m, dtype=np.uint8)
+    np.bitwise_or.at(mask, rows, (1 << np.searchsorted(offsets, off)).astype(np.uint8))
+    with np.errstate(under="ignore"):
+        return offsets.astype(np.int64), mask, np.exp(lp)
 
 
 def _between(parts: tuple) -> np.ndarray:
@@ -617,19 +651,97 @@ def scratch_for(c: Composer, held: Scratch | None) -> Scratch:
     return held
 
 
-def check_rows(c: Composer, sc: Scratch, valued: np.ndarray, ranges: np.ndarray) -> list:
+def check_rows(c: Composer, sc: Scratch, valued: np.ndarray, ranges: np.ndarray, z: np.ndarray | None = None) -> list:
     """The check's sparse product and ratios on the row ranges ``ranges`` (``(k, 2)``, disjoint;
     :func:`dia_ranges`, or :func:`blend_sparse` and :func:`ratios` by rows): ``(lo, n, low, high)``
     for each, the rows left for :func:`odd_rows` in ``sc.rows[lo:lo + n]`` (their sums in
-    ``sc.tot``). Reads ``sc.a`` at the columns of these rows."""
+    ``sc.tot``). Reads ``sc.a`` at the columns of these rows. With ``z`` (the blend's over every
+    state, terminal ones included, every valued one a normal number; ``c.grid`` not None): the
+    check in ``z`` itself (:func:`grid_ratios`), the sums of the rows left not computed
+    (:func:`conclude` with ``sums=False``)."""
     out = np.empty((ranges.shape[0], 3))
-    if c.dia is not None:
+    if z is not None:
+        grid_ratios(c.runs, *c.grid, z, valued, sc.rows, ranges, out)
+    elif c.dia is not None:
         dia_ranges(*c.dia, sc.a_pad, sc.a, sc.tot, valued, c.plain, sc.rows, ranges, out)
     else:
         for r, (lo, hi) in enumerate(ranges):
             blend_sparse(c.indptr, c.indices, c.C, sc.a, sc.tot, lo, hi)
             out[r] = ratios(sc.a, sc.tot, valued, c.plain, sc.rows, lo, hi)
     return [(int(lo), int(n), low, high) for (lo, _), (n, low, high) in zip(ranges, out)]
+
+
+@njit(cache=True, nogil=True, fastmath=_FM)
+def csr_rows(rows, indptr, indices, C, a, tot):
+    """``tot_i = sum_j C_ij a_j`` (:func:`blend_sparse`'s sum) for the listed rows only."""
+    for i in rows:
+        x = 0.0
+        for t in range(indptr[i], indptr[i + 1]):
+            x += C[t] * a[indices[t]]
+        tot[i] = x
+
+
+#: Rows per block of :func:`grid_ratios` (its sums stay in the core's first cache).
+GRID_BLOCK = 1024
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def grid_ratios(runs, offsets, mask, pc, z, valued, odd, ranges, out):
+    """The check in ``z`` over every state (:func:`_grid_layout`): on each row range ``ranges[r] =
+    (lo, hi)``, ``ratio_i = z_i / (pc_i sum_d z_{N_i + offsets[d]})`` (the sum over the bits of
+    ``mask[i]``, in the order of ``d``) for the valued rows where both are normal numbers, its
+    extremes ``(n, low, high)`` in ``out[r]``; the valued rows that need more (the others, and
+    those off by more than ``NEAR_ONE``) listed in ``odd[lo:lo + n]``. ``runs``: the rows' states
+    (:class:`Composer`), ``z`` the whole state space's (terminal states: the task's ``z_T``).
+    Vectorised by blocks of :data:`GRID_BLOCK` rows of a run (masked sums, then the ratios)."""
+    S = z.size
+    lo_off, hi_off = offsets[0], offsets[-1]
+    t = np.empty(GRID_BLOCK)
+    for r in range(ranges.shape[0]):
+        lo, hi = ranges[r, 0], ranges[r, 1]
+        n = 0
+        low = high = _bits(1.0)
+        if hi > lo:
+            q0 = np.searchsorted(runs[:, 1], lo, side="right")  # the first run that ends after lo
+            for q in range(q0, runs.shape[0]):
+                r0, r1, k0 = max(runs[q, 0], lo), min(runs[q, 1], hi), runs[q, 2] + max(lo - runs[q, 0], 0)
+                if r1 <= r0:
+                    break
+                for b0 in range(r0, r1, GRID_BLOCK):
+                    b1 = min(b0 + GRID_BLOCK, r1)
+                    k = k0 + (b0 - r0)
+                    w = b1 - b0
+                    tb, mb, pb, vb, zb = t[:w], mask[b0:b1], pc[b0:b1], valued[b0:b1], z[k:k + w]
+                    tb[:] = 0.0
+                    if k + lo_off >= 0 and k + w - 1 + hi_off < S:
+                        for d in range(offsets.size):
+                            bit = np.uint8(1 << d)
+                            zd = z[k + offsets[d]:k + offsets[d] + w]
+                            for j in range(w):
+                                tb[j] += zd[j] if mb[j] & bit else 0.0
+                    else:  # a block at the ends of the state numbering: reads checked one by one
+                        for d in range(offsets.size):
+                            bit = np.uint8(1 << d)
+                            for j in range(w):
+                                kk = k + j + offsets[d]
+                                if mb[j] & bit and 0 <= kk < S:
+                                    tb[j] += z[kk]
+                    count = 0
+                    for j in range(w):  # no branches: the loop vectorises
+                        zi, g = zb[j], pb[j] * tb[j]
+                        fine = vb[j] & (zi > 1e-300) & (zi < 1e300) & (g > 1e-300) & (g < 1e300)
+                        ratio = _bits(zi / g if fine else 1.0)
+                        low = min(low, ratio)
+                        high = max(high, ratio)
+                        f = vb[j] & ((not fine) | (abs(zi - g) > NEAR_ONE * g))
+                        tb[j] = f
+                        count += f
+                    if count:
+                        for j in range(w):
+                            if tb[j] != 0.0:
+                                odd[lo + n] = b0 + j
+                                n += 1
+        out[r, 0], out[r, 1], out[r, 2] = n, _double(low), _double(high)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -646,15 +758,19 @@ def dia_ranges(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len,
 
 
 def conclude(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, rounding: float, sc: Scratch,
-             done: list) -> tuple[float, float, int]:
+             done: list, sums: bool = True) -> tuple[float, float, int]:
     """:func:`residual`'s result from the checks of row ranges, ``done`` a list of ``(lo, n, low,
     high)`` (:func:`check_rows` of rows from ``lo``, together every valued row once): their
-    extremes, and :func:`odd_rows` over the rows they left."""
+    extremes, and :func:`odd_rows` over the rows they left (their scaled sums computed here
+    first where the checks did not, ``sums=False``)."""
     lo, hi = min(d[2] for d in done), max(d[3] for d in done)
     odd = [sc.rows[d[0]:d[0] + d[1]] for d in done if d[1]]
     worst = beyond = 0.0
     if odd:
-        lo2, hi2, worst, beyond, lost = odd_rows(np.concatenate(odd), c.indptr, c.indices, c.logdata, c.rowfast, logb,
+        rows = np.concatenate(odd)
+        if not sums:
+            csr_rows(rows, c.indptr, c.indices, c.C, sc.a, sc.tot)
+        lo2, hi2, worst, beyond, lost = odd_rows(rows, c.indptr, c.indices, c.logdata, c.rowfast, logb,
                                                   c.s, shift, u, sc.a, sc.tot, rounding)
         if lost:
             return np.inf, np.inf, int(lost)

@@ -361,7 +361,8 @@ class MultitaskLMDP:
         overwrites them); ``z`` and ``V`` are new."""
         return self._composed(w, shift, valued, None)[:4]
 
-    def _composed(self, w: np.ndarray, shift: float, valued: np.ndarray | None, logb: np.ndarray | None):
+    def _composed(self, w: np.ndarray, shift: float, valued: np.ndarray | None, logb: np.ndarray | None,
+                  z_T: np.ndarray | None = None):
         """:meth:`_compose`'s ``(u, a, z, V)`` and ``checked``.
 
         With ``logb`` (the task's, as :meth:`_check` sets it; ``valued`` given too), ``checked`` is
@@ -369,7 +370,10 @@ class MultitaskLMDP:
         each thread checks the rows of its part whose check reads only that part's values
         (:attr:`lmdp._compose.Part.inner`) in the same pass, this thread the rows left between
         the parts after it; where a row needed the exact path (``redo``, ``odd``) the whole check
-        is made again afterwards. Without ``logb``, ``checked`` is None.
+        is made again afterwards. Without ``logb``, ``checked`` is None. With ``z_T`` too (the task's
+        ``exp(r_T / temperature)``, written into ``z`` first) and a grid layout
+        (:func:`lmdp._compose._grid_layout`), the check reads ``z`` itself
+        (:func:`lmdp._compose.grid_ratios`).
         """
         c = self._comp()
         m = self.model
@@ -380,6 +384,10 @@ class MultitaskLMDP:
         with np.errstate(over="ignore", under="ignore"):
             eshift = float(np.exp(shift))
         mask = c.every if valued is None else valued
+        zs = None
+        if logb is not None and z_T is not None and c.grid is not None:
+            z[m.T] = z_T
+            zs = z
 
         def part(p: _compose.Part) -> tuple:  # the blend and its logarithm, rows [lo, hi); their check inside
             if isinstance(c.Zr, np.ndarray):
@@ -391,7 +399,7 @@ class MultitaskLMDP:
             out = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
             if logb is None:
                 return out
-            return out + (_compose.check_rows(c, sc, valued, p.inner)[0],)
+            return out + (_compose.check_rows(c, sc, valued, p.inner, zs)[0],)
 
         done = each(part, c.parts)
         redo, odd = sum(d[0] for d in done), sum(d[1] for d in done)
@@ -401,8 +409,8 @@ class MultitaskLMDP:
             if redo or odd:  # rows filled in after the pass: their check again, whole
                 checked = _compose.residual(c, logb, shift, u, a, valued, ROUNDING, sc)
             else:
-                rest = _compose.check_rows(c, sc, valued, c.between)
-                checked = _compose.conclude(c, logb, shift, u, ROUNDING, sc, [d[2] for d in done] + rest)
+                rest = _compose.check_rows(c, sc, valued, c.between, zs)
+                checked = _compose.conclude(c, logb, shift, u, ROUNDING, sc, [d[2] for d in done] + rest, zs is None)
         return u, a, z, V, checked
 
     def _finished(self, w: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, z: np.ndarray, V: np.ndarray,
@@ -661,7 +669,11 @@ class MultitaskLMDP:
                     _overflow(m)
                 checked = self._check(r, u, a, shift, valued) if check else None
             else:
-                u, a, z, V, checked = self._composed(w, shift, valued, self._logb(r) if check else None)
+                z_T = None
+                if check:
+                    with np.errstate(under="ignore", over="ignore"):
+                        z_T = np.exp(r / m.temperature)  # as _solution writes it
+                u, a, z, V, checked = self._composed(w, shift, valued, self._logb(r) if check else None, z_T)
             missed = check and not checked[1] <= ACCEPT_RESIDUAL
             sol = _solution(task, z, V, checked, B.converged, t0)
         if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
