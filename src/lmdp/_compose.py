@@ -668,7 +668,7 @@ def check_rows(c: Composer, sc: Scratch, valued: np.ndarray, ranges: np.ndarray,
         for r, (lo, hi) in enumerate(ranges):
             blend_sparse(c.indptr, c.indices, c.C, sc.a, sc.tot, lo, hi)
             out[r] = ratios(sc.a, sc.tot, valued, c.plain, sc.rows, lo, hi)
-    return [(int(lo), int(n), low, high) for (lo, _), (n, low, high) in zip(ranges, out)]
+    return [(lo, int(n), low, high) for (lo, _), (n, low, high) in zip(ranges.tolist(), out.tolist())]
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
