@@ -451,7 +451,7 @@ def test_the_grid_layout_is_the_bellman_right_hand_side(which):
     assert MultitaskLMDP(presolve(random_model(0, 12, 3, terminal_rewards=True)))._comp().grid is None
 
 
-@pytest.mark.parametrize("k", [1, 3, 7])
+@pytest.mark.parametrize("k", [1, 3, 7, 40])
 def test_the_check_in_z_is_the_scaled_check(k):
     """The check read from ``z`` over every state (grid layout) gives the scaled check's residual to
     the rounding of ``log z``, solve()'s verdict, and the same rows beyond ``NEAR_ONE`` on a
@@ -469,6 +469,9 @@ def test_the_check_in_z_is_the_scaled_check(k):
         w = np.exp(r_T / m.temperature - shift)
         z_T = np.exp(r_T / m.temperature)
         u, a, z, V, in_z = mt._composed(w, shift, valued, mt._logb(r_T), z_T)
+        sc = mt._scratch()  # the check in the blend's pass (finish_check) is one check after it, bit for bit
+        whole = _compose.check_rows(c, sc, valued, np.array([[0, m.N.size]]), z)
+        assert _compose.conclude(c, mt._logb(r_T), shift, u, ROUNDING, sc, whole, False) == in_z
         scaled = mt._check(r_T, u.copy(), a.copy(), shift, valued)
         tol = 8 * ROUNDING * float(np.max(np.abs(u[valued])))  # the rounding of log z
         assert abs(in_z[0] - scaled[0]) <= tol and in_z[2] == scaled[2] == 0

@@ -72,6 +72,7 @@ class Composer:
     dia: tuple | None  # (offsets, Cd, pad): the system by diagonals, where it has few (grids), else None
     parts: tuple = ()  # the row ranges the passes are cut into, one per core (:class:`Part`)
     span: tuple | None = None  # (first, last): the smallest and largest column of each row of the log system
+    reach: int = 0  # the most rows between a row and a column of it (span's)
     between: np.ndarray | None = None  # (k, 2): the row ranges of the parts outside their inner rows
     grid: tuple | None = None  # (offsets, mask, pc): the check in z over every state (:func:`_grid_layout`), or None
 
@@ -124,8 +125,9 @@ def composer(model, L) -> Composer:
     span = _span(sysm.indptr, sysm.indices)
     parts = tuple(_part(int(lo), int(hi), runs, by_task, span) for lo, hi in pairwise(row_parts(N.size)))
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast, runs,
-                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span, _between(parts),
-                    _grid_layout(model, sysm))
+                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span,
+                    int(np.max(np.maximum(np.arange(N.size) - span[0], span[1] - np.arange(N.size)), initial=0)),
+                    _between(parts), _grid_layout(model, sysm))
 
 
 #: The check in z over every state (:func:`grid_ratios`) where a row's entries lie at most at this
@@ -363,9 +365,9 @@ def blend_runs(task_ptr, row0, start, length, data, w, acc, lo, hi):
 def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
     """From the scaled blend ``a = Zr w`` on the rows ``[lo, hi)``: ``u = s + shift + log a`` and the
     Solution's ``z`` and ``V`` at their states (``z = a exp(s) exp(shift)``, ``V = tau u``), one
-    vectorised pass over each run of consecutive non-terminal states (``runs``, those of these
-    rows: rows ``[r0, r1)`` are the states ``k0, k0 + 1, ...``; they cover ``[lo, hi)``). Rows
-    off ``valued`` get ``u = -inf``, ``a = 0`` (all True: no mask).
+    vectorised pass over each run of consecutive non-terminal states (``runs``, rows ``[r0, r1)``
+    being the states ``k0, k0 + 1, ...``, cut here to ``[lo, hi)``; they cover it). Rows off
+    ``valued`` get ``u = -inf``, ``a = 0`` (all True: no mask).
 
     Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
@@ -375,7 +377,10 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
     redo = 0
     odd = 0
     for r in range(runs.shape[0]):
-        r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
+        r0, r1 = max(runs[r, 0], lo), min(runs[r, 1], hi)  # the run's rows in [lo, hi)
+        if r1 <= r0:
+            continue
+        k0 = runs[r, 2] + (r0 - runs[r, 0])
         n = r1 - r0
         ar, sr, vr, ur, er = a[r0:r1], s[r0:r1], valued[r0:r1], u[r0:r1], es[r0:r1]  # slices: the loops vectorise
         Vo = V[k0:k0 + n]
@@ -683,6 +688,37 @@ def csr_rows(rows, indptr, indices, C, a, tot):
 
 #: Rows per block of :func:`grid_ratios` (its sums stay in the core's first cache).
 GRID_BLOCK = 1024
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, odd):
+    """:func:`finish` on the rows ``[lo, hi)`` and :func:`grid_ratios` on their inner rows ``inner =
+    [[i0, i1)]`` in one pass, block by block: the check of a row follows as soon as every row it
+    reads (within ``reach`` rows of it) is finished, so its ``z`` is still in the core's cache.
+    Returns ``finish``'s ``(redo, odd)`` and the check's ``(n, low, high)``, the rows it left in
+    ``odd[i0:i0 + n]`` (as one :func:`grid_ratios` call on the inner rows would)."""
+    redo = nodd = n = 0
+    low = high = 1.0
+    i0, i1 = inner[0, 0], inner[0, 1]
+    rng, res = np.empty((1, 2), np.int64), np.empty((1, 3))
+    done = i0  # the inner rows checked so far: [i0, done)
+    step = max(GRID_BLOCK, reach)
+    for b0 in range(lo, hi, step):
+        b1 = min(b0 + step, hi)
+        r, o = finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, b0, b1)
+        redo += r
+        nodd += o
+        upto = i1 if b1 == hi else min(i1, b1 - reach)  # rows whose reads are all finished
+        if upto > done:
+            rng[0, 0], rng[0, 1] = done, upto
+            grid_ratios(runs, offsets, mask, pc, z, valued, odd, rng, res)
+            k = int(res[0, 0])
+            for t in range(k):  # after the earlier blocks' rows (k rows from done: never overwritten)
+                odd[i0 + n + t] = odd[done + t]
+            n += k
+            low, high = min(low, res[0, 1]), max(high, res[0, 2])
+            done = upto
+    return redo, nodd, n, low, high
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})

@@ -396,6 +396,11 @@ class MultitaskLMDP:
                 _compose.blend_runs(*p.by_task, w, a, p.lo, p.hi)
             else:
                 _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a, p.lo, p.hi)
+            if zs is not None:  # finished and checked in one compiled pass
+                redo, odd, n, lo_r, hi_r = _compose.finish_check(a, c.s, c.es, shift, eshift, m.temperature, mask,
+                                                                 p.runs, u, z, V, p.lo, p.hi, p.inner, c.reach,
+                                                                 *c.grid, sc.rows)
+                return redo, odd, (int(p.inner[0, 0]), n, lo_r, hi_r)
             out = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
             if logb is None:
                 return out
