@@ -690,6 +690,22 @@ def csr_rows(rows, indptr, indices, C, a, tot):
 GRID_BLOCK = 1024
 
 
+@njit(cache=True, nogil=True)
+def _five_masked(z, at, w, mb, tb):
+    """``tb[j] = sum_d z[at[d] + j]`` over the bits ``d`` of ``mb[j]`` set, five offsets, added in the
+    order of ``d`` from 0 as :func:`grid_ratios`' masked sums by offset are (the same bits), in one
+    pass (selects: vectorised)."""
+    z0, z1, z2 = z[at[0]:at[0] + w], z[at[1]:at[1] + w], z[at[2]:at[2] + w]
+    z3, z4 = z[at[3]:at[3] + w], z[at[4]:at[4] + w]
+    for j in range(w):
+        m = mb[j]
+        x = z0[j] if m & 1 else 0.0
+        x = x + (z1[j] if m & 2 else 0.0)
+        x = x + (z2[j] if m & 4 else 0.0)
+        x = x + (z3[j] if m & 8 else 0.0)
+        tb[j] = x + (z4[j] if m & 16 else 0.0)
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, odd):
     """:func:`finish` on the rows ``[lo, hi)`` and :func:`grid_ratios` on their inner rows ``inner =
@@ -748,14 +764,18 @@ def grid_ratios(runs, offsets, mask, pc, z, valued, odd, ranges, out):
                     k = k0 + (b0 - r0)
                     w = b1 - b0
                     tb, mb, pb, vb, zb = t[:w], mask[b0:b1], pc[b0:b1], valued[b0:b1], z[k:k + w]
-                    tb[:] = 0.0
-                    if k + lo_off >= 0 and k + w - 1 + hi_off < S:
+                    inside = k + lo_off >= 0 and k + w - 1 + hi_off < S
+                    if inside and offsets.size == 5:  # a grid's: the five masked terms in one pass
+                        _five_masked(z, k + offsets, w, mb, tb)
+                    elif inside:
+                        tb[:] = 0.0
                         for d in range(offsets.size):
                             bit = np.uint8(1 << d)
                             zd = z[k + offsets[d]:k + offsets[d] + w]
                             for j in range(w):
                                 tb[j] += zd[j] if mb[j] & bit else 0.0
                     else:  # a block at the ends of the state numbering: reads checked one by one
+                        tb[:] = 0.0
                         for d in range(offsets.size):
                             bit = np.uint8(1 << d)
                             for j in range(w):
