@@ -301,3 +301,28 @@ def test_a_multitask_lmdp_composes_its_basis_and_never_changes_it():
         MultitaskLMDP("model")
     blend_only = MultitaskLMDP(m, basis=np.eye(m.T.size)[:, :2])  # no basis: blends, no tasks solved
     assert blend_only.basis is None and blend_only.info is None and blend_only.blend(np.array([1.0, 2, 0]))[1] == 0
+
+
+def test_a_task_model_writes_its_rewards_at_first_use():
+    """with_terminal_rewards leaves the new rewards array to its first read (a composed task never
+    reads it): the same array as written eagerly, read-only, not changed by the caller's array
+    afterwards, kept through a pickle; other missing attributes are still AttributeErrors."""
+    import pickle
+
+    m = GridWorld.named("paper").to_lmdp()
+    r = np.random.default_rng(0).uniform(-3, 3, m.T.size)
+    task = m.with_terminal_rewards(r)
+    expected = m.rewards.copy()
+    expected[m.T] = r
+    r[:] = 0.0  # the caller's array changes: the task does not
+    again = pickle.loads(pickle.dumps(task))
+    assert "rewards" not in task.__dict__
+    np.testing.assert_array_equal(task.rewards, expected)
+    assert not task.rewards.flags.writeable and task.rewards is task.rewards
+    np.testing.assert_array_equal(again.rewards, expected)
+    with pytest.raises(AttributeError, match="no_such"):
+        task.no_such  # noqa: B018
+    mt = MultitaskLMDP(presolve(m))
+    sol = mt.solve_task(expected[m.T])
+    np.testing.assert_allclose(sol.V, solve(m.with_terminal_rewards(expected[m.T])).V, rtol=1e-9)
+    np.testing.assert_array_equal(sol.V[m.T], expected[m.T])

@@ -398,9 +398,10 @@ class LMDP:
         """The same model with other terminal rewards (a new task of section 4.1), without re-validation.
 
         Terminal rewards cannot make a valid model invalid, so ``P``, the blocks and the
-        non-terminal system are shared; only ``q_T`` and what depends on it change.
+        non-terminal system are shared; only ``q_T`` and what depends on it change. The new
+        ``rewards`` array is written on first use (a composed task's solution never reads it).
         """
-        r = np.asarray(r_T, dtype=np.float64)
+        r = np.array(r_T, dtype=np.float64)  # a copy: the caller's array may change afterwards
         if r.shape != (self.T.size,):
             raise ValueError(f"r_T must have shape ({self.T.size},), got {r.shape}")
         if np.any(np.isnan(r)) or np.any(r == np.inf):
@@ -410,12 +411,21 @@ class LMDP:
                 "log_Lambda_data", "_blocks", "reaches_terminal", "_terminal_edges"}
         self.terminal_edges  # noqa: B018 - share the computed edges
         new.__dict__.update({k: v for k, v in self.__dict__.items() if k in keep})
-        rewards = self.rewards.copy()
-        rewards[self.T] = r
-        rewards.setflags(write=False)
-        new.rewards = rewards
+        new._lazy_rewards = (self.rewards, self.T, r)
         new._log_base = self.log_system  # the new system shares its matrix; its right-hand side on first use
         return new
+
+    def __getattr__(self, name: str):
+        """``rewards`` of a model made by :meth:`with_terminal_rewards`, written at its first use."""
+        lazy = self.__dict__.get("_lazy_rewards") if name == "rewards" else None
+        if lazy is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        base, T, r = lazy
+        rewards = base.copy()
+        rewards[T] = r
+        rewards.setflags(write=False)
+        self.__dict__["rewards"] = rewards
+        return rewards
 
     @cached_property
     def valued_order(self) -> np.ndarray:

@@ -680,7 +680,7 @@ class MultitaskLMDP:
                         z_T = np.exp(r / m.temperature)  # as _solution writes it
                 u, a, z, V, checked = self._composed(w, shift, valued, self._logb(r) if check else None, z_T)
             missed = check and not checked[1] <= ACCEPT_RESIDUAL
-            sol = _solution(task, z, V, checked, B.converged, t0)
+            sol = _solution(task, r, z, V, checked, B.converged, t0)
         if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
             warnings.warn(
                 f"the truncated basis ({B.description}) misses this task (blend residual {sol.residual:.3g}): "
@@ -973,12 +973,13 @@ def _overflow(model: LMDP):
                      "use a smaller temperature")
 
 
-def _solution(task: LMDP, z: np.ndarray, V: np.ndarray, checked, basis_converged: bool, t0: float) -> Solution:
+def _solution(task: LMDP, r_T: np.ndarray, z: np.ndarray, V: np.ndarray, checked, basis_converged: bool,
+              t0: float) -> Solution:
     """The Solution ``Solution.from_log_z`` makes of a blend, from its ``z`` and ``V`` at N (filled
-    in here at T: ``V_T = r_T`` exactly) and the check's ``(residual, beyond, lost)`` (or None);
-    ``converged`` also says that the basis did, ``seconds`` count from ``t0``."""
+    in here at T, the task's terminal rewards ``r_T``: ``V_T = r_T`` exactly) and the check's
+    ``(residual, beyond, lost)`` (or None); ``converged`` also says that the basis did,
+    ``seconds`` count from ``t0``."""
     T = task.T
-    r_T = task.rewards[T]
     with np.errstate(under="ignore", over="ignore"):
         z[T] = np.exp(r_T / task.temperature)
     V[T] = r_T
