@@ -26,6 +26,7 @@ tasks, each task then finished and checked by the same kernels.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from itertools import pairwise
 
@@ -813,12 +814,13 @@ def dia_ranges(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len,
         out[r, 0], out[r, 1], out[r, 2] = n, low, high
 
 
-def conclude(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, rounding: float, sc: Scratch,
-             done: list, sums: bool = True) -> tuple[float, float, int]:
+def conclude(c: Composer, logb: np.ndarray | Callable[[], np.ndarray], shift: float, u: np.ndarray, rounding: float,
+             sc: Scratch, done: list, sums: bool = True) -> tuple[float, float, int]:
     """:func:`residual`'s result from the checks of row ranges, ``done`` a list of ``(lo, n, low,
     high)`` (:func:`check_rows` of rows from ``lo``, together every valued row once): their
     extremes, and :func:`odd_rows` over the rows they left (their scaled sums computed here
-    first where the checks did not, ``sums=False``)."""
+    first where the checks did not, ``sums=False``). ``logb`` may be a function that returns
+    it: called only where rows are left."""
     lo, hi = min(d[2] for d in done), max(d[3] for d in done)
     odd = [sc.rows[d[0]:d[0] + d[1]] for d in done if d[1]]
     worst = beyond = 0.0
@@ -826,6 +828,8 @@ def conclude(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, roundin
         rows = np.concatenate(odd)
         if not sums:
             csr_rows(rows, c.indptr, c.indices, c.C, sc.a, sc.tot)
+        if callable(logb):
+            logb = logb()
         lo2, hi2, worst, beyond, lost = odd_rows(rows, c.indptr, c.indices, c.logdata, c.rowfast, logb,
                                                   c.s, shift, u, sc.a, sc.tot, rounding)
         if lost:

@@ -17,7 +17,7 @@ import mmap
 import threading
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any, Optional, Tuple
 
@@ -361,11 +361,12 @@ class MultitaskLMDP:
         overwrites them); ``z`` and ``V`` are new."""
         return self._composed(w, shift, valued, None)[:4]
 
-    def _composed(self, w: np.ndarray, shift: float, valued: np.ndarray | None, logb: np.ndarray | None,
-                  z_T: np.ndarray | None = None):
+    def _composed(self, w: np.ndarray, shift: float, valued: np.ndarray | None,
+                  logb: np.ndarray | Callable[[], np.ndarray] | None, z_T: np.ndarray | None = None):
         """:meth:`_compose`'s ``(u, a, z, V)`` and ``checked``.
 
-        With ``logb`` (the task's, as :meth:`_check` sets it; ``valued`` given too), ``checked`` is
+        With ``logb`` (the task's, as :meth:`_check` sets it, or a function that returns it, called
+        only where rows need it; ``valued`` given too), ``checked`` is
         the residual check's ``(residual, beyond, lost)``, the same as :meth:`_check` afterwards:
         each thread checks the rows of its part whose check reads only that part's values
         (:attr:`lmdp._compose.Part.inner`) in the same pass, this thread the rows left between
@@ -412,7 +413,7 @@ class MultitaskLMDP:
         checked = None
         if logb is not None:
             if redo or odd:  # rows filled in after the pass: their check again, whole
-                checked = _compose.residual(c, logb, shift, u, a, valued, ROUNDING, sc)
+                checked = _compose.residual(c, logb() if callable(logb) else logb, shift, u, a, valued, ROUNDING, sc)
             else:
                 rest = _compose.check_rows(c, sc, valued, c.between, zs)
                 checked = _compose.conclude(c, logb, shift, u, ROUNDING, sc, [d[2] for d in done] + rest, zs is None)
@@ -678,7 +679,8 @@ class MultitaskLMDP:
                 if check:
                     with np.errstate(under="ignore", over="ignore"):
                         z_T = np.exp(r / m.temperature)  # as _solution writes it
-                u, a, z, V, checked = self._composed(w, shift, valued, self._logb(r) if check else None, z_T)
+                logb = (lambda: self._logb(r)) if check else None  # read only for rows the check leaves
+                u, a, z, V, checked = self._composed(w, shift, valued, logb, z_T)
             missed = check and not checked[1] <= ACCEPT_RESIDUAL
             sol = _solution(task, r, z, V, checked, B.converged, t0)
         if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
