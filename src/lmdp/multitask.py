@@ -486,6 +486,11 @@ class MultitaskLMDP:
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._local = threading.local()
+        c = self.__dict__.get("_composer")
+        if c is not None and getattr(c, "between", None) is None:  # pickled by an older version: built again
+            self._composer = None
+        if self.__dict__.get("_brow") is not None and len(self._brow) != 4:
+            self._brow = None
 
     def _valued(self, task: LMDP, r: np.ndarray) -> np.ndarray:
         """The states with a finite value in ``task`` (``solve``'s: a path to a rewarding terminal).
