@@ -26,6 +26,7 @@ tasks, each task then finished and checked by the same kernels.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from itertools import pairwise
 
@@ -71,19 +72,24 @@ class Composer:
     runs_by_task: tuple | None  # a truncated basis by task and runs of consecutive rows (blend_runs), or None
     dia: tuple | None  # (offsets, Cd, pad): the system by diagonals, where it has few (grids), else None
     parts: tuple = ()  # the row ranges the passes are cut into, one per core (:class:`Part`)
+    span: tuple | None = None  # (first, last): the smallest and largest column of each row of the log system
+    reach: int = 0  # the most rows between a row and a column of it (span's)
+    between: np.ndarray | None = None  # (k, 2): the row ranges of the parts outside their inner rows
+    grid: tuple | None = None  # (offsets, mask, pc): the check in z over every state (:func:`_grid_layout`), or None
 
 
 @dataclass(frozen=True)
 class Part:
     """Rows ``[lo, hi)`` of a :class:`Composer`'s passes, run by one thread (:mod:`lmdp._threads`):
-    its ``runs`` of consecutive states, its share of ``runs_by_task`` and of the diagonal layout's
-    other entries, all cut at ``lo`` and ``hi``."""
+    its ``runs`` of consecutive states and its share of ``runs_by_task``, cut at ``lo`` and
+    ``hi``, and its ``inner`` rows, whose check reads only this part's values (checked in the
+    blend's own pass; the check of the others needs the neighbouring parts' values)."""
 
     lo: int
     hi: int
     runs: np.ndarray
     by_task: tuple | None
-    ex: tuple  # (ex_rows, ex_cols, ex_C) of these rows (empty without a diagonal layout)
+    inner: np.ndarray  # [[lo', hi')] (int64, shape (1, 2); lo' = hi' where no row is inner)
 
 
 def row_scaling(L) -> tuple[np.ndarray, object]:
@@ -117,21 +123,73 @@ def composer(model, L) -> Composer:
     runs = np.ascontiguousarray(runs, dtype=np.int64)
     by_task = None if isinstance(Zr, np.ndarray) else _runs_by_task(Zr)
     dia = _diagonals(sysm.indptr, sysm.indices, C)
-    parts = tuple(_part(int(lo), int(hi), runs, by_task, dia) for lo, hi in pairwise(row_parts(N.size)))
+    span = _span(sysm.indptr, sysm.indices)
+    parts = tuple(_part(int(lo), int(hi), runs, by_task, span) for lo, hi in pairwise(row_parts(N.size)))
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast, runs,
-                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts)
+                    np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span,
+                    int(np.max(np.maximum(np.arange(N.size) - span[0], span[1] - np.arange(N.size)), initial=0)),
+                    _between(parts), _grid_layout(model, sysm))
+
+
+#: The check in z over every state (:func:`grid_ratios`) where a row's entries lie at most at this
+#: many offsets from its state (a mask bit each).
+MAX_GRID_OFFSETS = 8
+
+
+def _grid_layout(model, sysm):
+    """``(offsets, mask, pc)`` where every row ``i`` of the task's system has one coefficient for all its
+    entries, those into N and the terminal edges (``q_i Lambda_ij = pc_i`` for every ``j``: a grid's
+    uniform passive dynamics), and its entries lie at a few offsets from its state in the full state
+    numbering (``j = N_i + offsets[d]`` where bit ``d`` of ``mask[i]`` is set); None otherwise.
+
+    Then ``(Q Lambda z)_i = pc_i sum_d z_{N_i + offsets[d]}`` over every state, terminal ones
+    included (their ``z_T`` is the task's right-hand side, eq. 3.1.21): the check reads the
+    blend's ``z`` itself, one coefficient and a mask byte per row, not a coefficient per entry."""
+    N, m = model.N, sysm.indptr.size - 1
+    e = model.terminal_edges
+    rows = np.concatenate([np.repeat(np.arange(m), np.diff(sysm.indptr)), e.rows])
+    if rows.size == 0:
+        return None
+    logc = np.concatenate([sysm.logdata, e.logc])
+    off = np.concatenate([N[sysm.indices], model.T[e.cols]]) - N[rows]
+    lp = np.full(m, -np.inf)
+    np.maximum.at(lp, rows, logc)
+    offsets = np.unique(off)
+    if offsets.size > MAX_GRID_OFFSETS or not np.array_equal(logc, lp[rows]):
+        return None
+    mask = np.zeros(m, dtype=np.uint8)
+    np.bitwise_or.at(mask, rows, (1 << np.searchsorted(offsets, off)).astype(np.uint8))
+    with np.errstate(under="ignore"):
+        return offsets.astype(np.int64), mask, np.exp(lp)
+
+
+def _between(parts: tuple) -> np.ndarray:
+    """The rows of ``parts`` outside their inner rows, as ranges ``(k, 2)`` (by row)."""
+    r = [(lo, hi) for p in parts for lo, hi in ((p.lo, int(p.inner[0, 0])), (int(p.inner[0, 1]), p.hi)) if hi > lo]
+    return np.array(r, dtype=np.int64).reshape(-1, 2)
+
+
+def _span(indptr: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(first, last)``: the smallest and the largest column of each row (the row itself where it has none)."""
+    m = indptr.size - 1
+    first, last = np.arange(m), np.arange(m)
+    has = np.flatnonzero(np.diff(indptr) > 0)
+    if has.size:
+        first[has] = np.minimum.reduceat(indices, indptr[has])
+        last[has] = np.maximum.reduceat(indices, indptr[has])
+    return first, last
 
 
 def whole(c: Composer) -> Part:
     """All the rows of ``c``'s passes as one :class:`Part`."""
-    return _part(0, c.s.size, c.runs, c.runs_by_task, c.dia)
+    return _part(0, c.s.size, c.runs, c.runs_by_task, c.span)
 
 
 def cut(c: Composer, k: int) -> Composer:
     """The composer ``c`` with its passes cut into ``k`` parts (whatever the machine's cores)."""
     edges = np.linspace(0, c.s.size, k + 1).astype(np.int64)
-    parts = tuple(_part(int(lo), int(hi), c.runs, c.runs_by_task, c.dia) for lo, hi in pairwise(edges))
-    return replace(c, parts=parts)
+    parts = tuple(_part(int(lo), int(hi), c.runs, c.runs_by_task, c.span) for lo, hi in pairwise(edges))
+    return replace(c, parts=parts, between=_between(parts))
 
 
 def _cut_runs(row0: np.ndarray, length: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -142,8 +200,8 @@ def _cut_runs(row0: np.ndarray, length: np.ndarray, lo: int, hi: int) -> tuple[n
     return kept, a[kept], (b - a)[kept]
 
 
-def _part(lo: int, hi: int, runs: np.ndarray, by_task, dia) -> Part:
-    """The :class:`Part` of rows ``[lo, hi)``."""
+def _part(lo: int, hi: int, runs: np.ndarray, by_task, span=None) -> Part:
+    """The :class:`Part` of rows ``[lo, hi)`` (``span``: :func:`_span` of the log system, for its ``inner`` rows)."""
     kept, r0, n = _cut_runs(runs[:, 0], runs[:, 1] - runs[:, 0], lo, hi)
     my_runs = np.ascontiguousarray(np.stack([r0, r0 + n, runs[kept, 2] + (r0 - runs[kept, 0])], axis=1)
                                    if kept.size else np.zeros((0, 3), np.int64), dtype=np.int64)
@@ -155,13 +213,21 @@ def _part(lo: int, hi: int, runs: np.ndarray, by_task, dia) -> Part:
         ptr = np.zeros(task_ptr.size, dtype=np.int64)
         np.cumsum(np.bincount(task, minlength=task_ptr.size - 1), out=ptr[1:])
         mine = (ptr, a.astype(np.int64), (start[kept] + (a - row0[kept])).astype(np.int64), n.astype(np.int64), data)
-    if dia is None:
-        ex = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
-    else:
-        rows = dia[3]
-        sel = slice(int(np.searchsorted(rows, lo)), int(np.searchsorted(rows, hi)))  # the entries are by row
-        ex = (rows[sel], dia[4][sel], dia[5][sel])
-    return Part(lo, hi, my_runs, mine, ex)
+    inner = (lo, lo) if span is None else _inner(lo, hi, *span)
+    return Part(lo, hi, my_runs, mine, np.array([inner], dtype=np.int64))
+
+
+def _inner(lo: int, hi: int, first: np.ndarray, last: np.ndarray) -> tuple[int, int]:
+    """The rows ``[lo', hi')`` around the middle of ``[lo, hi)`` whose rows of the system have every
+    column in ``[lo, hi)`` (their check needs no other part's values; empty where the middle row's
+    does not)."""
+    inside = (first[lo:hi] >= lo) & (last[lo:hi] < hi)
+    mid = (hi - lo) // 2
+    if hi <= lo or not inside[mid]:
+        return lo, lo
+    out_head, out_tail = np.flatnonzero(~inside[:mid]), np.flatnonzero(~inside[mid:])
+    return (lo + (int(out_head[-1]) + 1 if out_head.size else 0),
+            lo + mid + (int(out_tail[0]) if out_tail.size else hi - lo - mid))
 
 
 #: A truncated basis is blended by runs (:func:`blend_runs`) when its runs are at least this long on average.
@@ -300,9 +366,9 @@ def blend_runs(task_ptr, row0, start, length, data, w, acc, lo, hi):
 def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
     """From the scaled blend ``a = Zr w`` on the rows ``[lo, hi)``: ``u = s + shift + log a`` and the
     Solution's ``z`` and ``V`` at their states (``z = a exp(s) exp(shift)``, ``V = tau u``), one
-    vectorised pass over each run of consecutive non-terminal states (``runs``, those of these
-    rows: rows ``[r0, r1)`` are the states ``k0, k0 + 1, ...``). Rows off ``valued`` get ``u =
-    -inf``, ``a = 0`` (all True: no mask).
+    vectorised pass over each run of consecutive non-terminal states (``runs``, rows ``[r0, r1)``
+    being the states ``k0, k0 + 1, ...``, cut here to ``[lo, hi)``; they cover it). Rows off
+    ``valued`` get ``u = -inf``, ``a = 0`` (all True: no mask).
 
     Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
@@ -310,44 +376,46 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
     ``V`` alone (a task of a batch), ``odd`` the rows whose ``V`` overflows.
     """
     redo = 0
-    ar, sr, vr, ur = a[lo:hi], s[lo:hi], valued[lo:hi], u[lo:hi]  # slices: the loops vectorise
-    for i in range(ar.size):
-        x = ar[i]
-        ui = sr[i] + shift + _log(x)
-        off = not vr[i]
-        ok = x > TINY and x < np.inf
-        redo += not off and not ok
-        ar[i] = 0.0 if off else x
-        ur[i] = _NEG_INF if off else (ui if ok else np.nan)
-    return redo, int(_outputs(a, u, es, eshift, tau, runs, z, V))
-
-
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc"})
-def _outputs(a, u, es, eshift, tau, runs, z, V):
-    """:func:`finish`'s ``z`` and ``V`` by runs; the count of odd rows (in floating point, exact
-    below 2^53: a vectorised reduction)."""
-    odd = 0.0
-    if z.size == 0:
-        for r in range(runs.shape[0]):
-            r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
-            ur, Vo = u[r0:r1], V[k0:k0 + r1 - r0]
-            for j in range(r1 - r0):
-                vi = ur[j] * tau
-                odd += 1.0 if (ur[j] > _NEG_INF) & (np.abs(vi) == np.inf) else 0.0
-                Vo[j] = vi
-        return odd
+    odd = 0
     for r in range(runs.shape[0]):
-        r0, r1, k0 = runs[r, 0], runs[r, 1], runs[r, 2]
-        ar, ur, er = a[r0:r1], u[r0:r1], es[r0:r1]
-        zo, Vo = z[k0:k0 + r1 - r0], V[k0:k0 + r1 - r0]
-        for j in range(r1 - r0):
-            zi = ar[j] * (er[j] * eshift)  # 0 off valued
-            vi = ur[j] * tau  # -inf off valued; NaN where the caller recomputes
-            bad = (ur[j] > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
-            odd += 1.0 if bad else 0.0
+        r0, r1 = max(runs[r, 0], lo), min(runs[r, 1], hi)  # the run's rows in [lo, hi)
+        if r1 <= r0:
+            continue
+        k0 = runs[r, 2] + (r0 - runs[r, 0])
+        n = r1 - r0
+        ar, sr, vr, ur, er = a[r0:r1], s[r0:r1], valued[r0:r1], u[r0:r1], es[r0:r1]  # slices: the loops vectorise
+        Vo = V[k0:k0 + n]
+        if z.size == 0:
+            for j in range(n):  # no branches (bitwise & and |, selects)
+                x = ar[j]
+                ui = sr[j] + shift + _log(x)
+                off = not vr[j]
+                ok = (x > TINY) & (x < np.inf)
+                redo += vr[j] & (not ok)
+                ar[j] = 0.0 if off else x
+                ui = _NEG_INF if off else (ui if ok else np.nan)  # NaN where the caller recomputes
+                ur[j] = ui
+                vi = ui * tau
+                odd += (ui > _NEG_INF) & (np.abs(vi) == np.inf)
+                Vo[j] = vi
+            continue
+        zo = z[k0:k0 + n]
+        for j in range(n):
+            x = ar[j]
+            ui = sr[j] + shift + _log(x)
+            off = not vr[j]
+            ok = (x > TINY) & (x < np.inf)
+            redo += vr[j] & (not ok)
+            x = 0.0 if off else x
+            ar[j] = x
+            ui = _NEG_INF if off else (ui if ok else np.nan)
+            ur[j] = ui
+            zi = x * (er[j] * eshift)  # 0 off valued
+            vi = ui * tau  # -inf off valued
+            odd += (ui > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
             zo[j] = zi
             Vo[j] = vi
-    return odd
+    return redo, odd
 
 
 # fdlibm's __ieee754_log (error below 1 ulp) without its special cases, so that it vectorises:
@@ -404,6 +472,22 @@ def _exact_row(i, indptr, indices, logdata, logb_i, u):
     return _NEG_INF if mx == _NEG_INF else mx + np.log(acc)
 
 
+@njit(cache=True, nogil=True, fastmath={"contract"})
+def _five(Cd, at, a_pad, out, lo, hi):
+    """``out = sum_d Cd[d, lo:hi] * a_pad[at[d]:at[d] + hi - lo]`` over five diagonals in one pass, the
+    terms added in the order ``d = 0, 1, ..., 4`` (as :func:`sum_dia`'s loop by diagonal: the same bits)."""
+    n = hi - lo
+    c0, c1, c2, c3, c4 = Cd[0, lo:hi], Cd[1, lo:hi], Cd[2, lo:hi], Cd[3, lo:hi], Cd[4, lo:hi]
+    x0, x1, x2 = a_pad[at[0]:at[0] + n], a_pad[at[1]:at[1] + n], a_pad[at[2]:at[2] + n]
+    x3, x4 = a_pad[at[3]:at[3] + n], a_pad[at[4]:at[4] + n]
+    for i in range(n):
+        t = c0[i] * x0[i]
+        t = t + c1[i] * x1[i]
+        t = t + c2[i] * x2[i]
+        t = t + c3[i] * x3[i]
+        out[i] = t + c4[i] * x4[i]
+
+
 @njit(cache=True, nogil=True, fastmath=_FM)
 def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C, a_pad, tot, lo,
             hi, base=0):
@@ -416,12 +500,15 @@ def sum_dia(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg
     if hi <= lo:
         return
     out = tot[lo - base:hi - base]  # slices: the loops vectorise
-    out[:] = 0.0
-    for d in range(offsets.size):
-        o = offsets[d] + pad + lo
-        c, x = Cd[d, lo:hi], a_pad[o:o + hi - lo]
-        for i in range(out.size):
-            out[i] += c[i] * x[i]
+    if offsets.size == 5:  # a grid's: one pass, the five products summed in the order of the loop below
+        _five(Cd, offsets + (pad + lo), a_pad, out, lo, hi)
+    else:
+        out[:] = 0.0
+        for d in range(offsets.size):
+            o = offsets[d] + pad + lo
+            c, x = Cd[d, lo:hi], a_pad[o:o + hi - lo]
+            for i in range(out.size):
+                out[i] += c[i] * x[i]
     for blk in range(lo // CHECK_BLOCK, (hi - 1) // CHECK_BLOCK + 1):
         for g in range(sg_ptr[blk], sg_ptr[blk + 1]):
             r0, r1 = max(sg_row[g], lo), min(sg_row[g] + sg_len[g], hi)
@@ -444,20 +531,24 @@ def ratios(a, tot, valued, plain, odd, lo, hi, base=0):
     + n]``. Row ``i``'s sum is ``tot[i - base]``."""
     ar, vr, pr = a[lo:hi], valued[lo:hi], plain[lo:hi]
     tr, flag = tot[lo - base:hi - base], odd[lo - base:hi - base]  # first a 0/1 flag per row
-    low, high = 1.0, 1.0
-    for i in range(ar.size):
+    low = high = _bits(1.0)  # the extremes by their bits: positive doubles order as their bits, and an
+    count = 0                # integer min/max reduction vectorises (a float one does not in numba)
+    for i in range(ar.size):  # no branches (bitwise & and |, selects): the loop vectorises
         ai, t = ar[i], tr[i]
-        fine = vr[i] and pr[i] and ai > FAST_FLOOR
-        ratio = ai / t if fine else 1.0
+        fine = vr[i] & pr[i] & (ai > FAST_FLOOR)
+        ratio = _bits(ai / t if fine else 1.0)  # positive (or +inf where t is 0): never NaN
         low = min(low, ratio)
         high = max(high, ratio)
-        flag[i] = vr[i] and (not fine or abs(ai - t) > NEAR_ONE * t)
+        f = vr[i] & ((not fine) | (abs(ai - t) > NEAR_ONE * t))
+        flag[i] = f
+        count += f
     n = 0
-    for i in range(flag.size):
-        if flag[i]:
-            flag[n] = lo + i  # n <= i: never overwrites a flag still to be read
-            n += 1
-    return n, low, high
+    if count:
+        for i in range(flag.size):
+            if flag[i]:
+                flag[n] = lo + i  # n <= i: never overwrites a flag still to be read
+                n += 1
+    return n, _double(low), _double(high)
 
 
 #: Rows per block of :func:`dia_ratios`: its sums and ratios stay in the core's cache between the two.
@@ -566,6 +657,188 @@ def scratch_for(c: Composer, held: Scratch | None) -> Scratch:
     return held
 
 
+def check_rows(c: Composer, sc: Scratch, valued: np.ndarray, ranges: np.ndarray, z: np.ndarray | None = None) -> list:
+    """The check's sparse product and ratios on the row ranges ``ranges`` (``(k, 2)``, disjoint;
+    :func:`dia_ranges`, or :func:`blend_sparse` and :func:`ratios` by rows): ``(lo, n, low, high)``
+    for each, the rows left for :func:`odd_rows` in ``sc.rows[lo:lo + n]`` (their sums in
+    ``sc.tot``). Reads ``sc.a`` at the columns of these rows. With ``z`` (the blend's over every
+    state, terminal ones included, every valued one a normal number; ``c.grid`` not None): the
+    check in ``z`` itself (:func:`grid_ratios`), the sums of the rows left not computed
+    (:func:`conclude` with ``sums=False``)."""
+    out = np.empty((ranges.shape[0], 3))
+    if z is not None:
+        grid_ratios(c.runs, *c.grid, z, valued, sc.rows, ranges, out)
+    elif c.dia is not None:
+        dia_ranges(*c.dia, sc.a_pad, sc.a, sc.tot, valued, c.plain, sc.rows, ranges, out)
+    else:
+        for r, (lo, hi) in enumerate(ranges):
+            blend_sparse(c.indptr, c.indices, c.C, sc.a, sc.tot, lo, hi)
+            out[r] = ratios(sc.a, sc.tot, valued, c.plain, sc.rows, lo, hi)
+    return [(lo, int(n), low, high) for (lo, _), (n, low, high) in zip(ranges.tolist(), out.tolist())]
+
+
+@njit(cache=True, nogil=True, fastmath=_FM)
+def csr_rows(rows, indptr, indices, C, a, tot):
+    """``tot_i = sum_j C_ij a_j`` (:func:`blend_sparse`'s sum) for the listed rows only."""
+    for i in rows:
+        x = 0.0
+        for t in range(indptr[i], indptr[i + 1]):
+            x += C[t] * a[indices[t]]
+        tot[i] = x
+
+
+#: Rows per block of :func:`grid_ratios` (its sums stay in the core's first cache).
+GRID_BLOCK = 1024
+
+
+@njit(cache=True, nogil=True)
+def _five_masked(z, at, w, mb, tb):
+    """``tb[j] = sum_d z[at[d] + j]`` over the bits ``d`` of ``mb[j]`` set, five offsets, added in the
+    order of ``d`` from 0 as :func:`grid_ratios`' masked sums by offset are (the same bits), in one
+    pass (selects: vectorised)."""
+    z0, z1, z2 = z[at[0]:at[0] + w], z[at[1]:at[1] + w], z[at[2]:at[2] + w]
+    z3, z4 = z[at[3]:at[3] + w], z[at[4]:at[4] + w]
+    for j in range(w):
+        m = mb[j]
+        x = z0[j] if m & 1 else 0.0
+        x = x + (z1[j] if m & 2 else 0.0)
+        x = x + (z2[j] if m & 4 else 0.0)
+        x = x + (z3[j] if m & 8 else 0.0)
+        tb[j] = x + (z4[j] if m & 16 else 0.0)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, odd):
+    """:func:`finish` on the rows ``[lo, hi)`` and :func:`grid_ratios` on their inner rows ``inner =
+    [[i0, i1)]`` in one pass, block by block: the check of a row follows as soon as every row it
+    reads (within ``reach`` rows of it) is finished, so its ``z`` is still in the core's cache.
+    Returns ``finish``'s ``(redo, odd)`` and the check's ``(n, low, high)``, the rows it left in
+    ``odd[i0:i0 + n]`` (as one :func:`grid_ratios` call on the inner rows would)."""
+    redo = nodd = n = 0
+    low = high = 1.0
+    i0, i1 = inner[0, 0], inner[0, 1]
+    rng, res = np.empty((1, 2), np.int64), np.empty((1, 3))
+    done = i0  # the inner rows checked so far: [i0, done)
+    step = max(GRID_BLOCK, reach)
+    for b0 in range(lo, hi, step):
+        b1 = min(b0 + step, hi)
+        r, o = finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, b0, b1)
+        redo += r
+        nodd += o
+        upto = i1 if b1 == hi else min(i1, b1 - reach)  # rows whose reads are all finished
+        if upto > done:
+            rng[0, 0], rng[0, 1] = done, upto
+            grid_ratios(runs, offsets, mask, pc, z, valued, odd, rng, res)
+            k = int(res[0, 0])
+            for t in range(k):  # after the earlier blocks' rows (k rows from done: never overwritten)
+                odd[i0 + n + t] = odd[done + t]
+            n += k
+            low, high = min(low, res[0, 1]), max(high, res[0, 2])
+            done = upto
+    return redo, nodd, n, low, high
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def grid_ratios(runs, offsets, mask, pc, z, valued, odd, ranges, out):
+    """The check in ``z`` over every state (:func:`_grid_layout`): on each row range ``ranges[r] =
+    (lo, hi)``, ``ratio_i = z_i / (pc_i sum_d z_{N_i + offsets[d]})`` (the sum over the bits of
+    ``mask[i]``, in the order of ``d``) for the valued rows where both are normal numbers, its
+    extremes ``(n, low, high)`` in ``out[r]``; the valued rows that need more (the others, and
+    those off by more than ``NEAR_ONE``) listed in ``odd[lo:lo + n]``. ``runs``: the rows' states
+    (:class:`Composer`), ``z`` the whole state space's (terminal states: the task's ``z_T``).
+    Vectorised by blocks of :data:`GRID_BLOCK` rows of a run (masked sums, then the ratios)."""
+    S = z.size
+    lo_off, hi_off = offsets[0], offsets[-1]
+    t = np.empty(GRID_BLOCK)
+    for r in range(ranges.shape[0]):
+        lo, hi = ranges[r, 0], ranges[r, 1]
+        n = 0
+        low = high = _bits(1.0)
+        if hi > lo:
+            q0 = np.searchsorted(runs[:, 1], lo, side="right")  # the first run that ends after lo
+            for q in range(q0, runs.shape[0]):
+                r0, r1, k0 = max(runs[q, 0], lo), min(runs[q, 1], hi), runs[q, 2] + max(lo - runs[q, 0], 0)
+                if r1 <= r0:
+                    break
+                for b0 in range(r0, r1, GRID_BLOCK):
+                    b1 = min(b0 + GRID_BLOCK, r1)
+                    k = k0 + (b0 - r0)
+                    w = b1 - b0
+                    tb, mb, pb, vb, zb = t[:w], mask[b0:b1], pc[b0:b1], valued[b0:b1], z[k:k + w]
+                    inside = k + lo_off >= 0 and k + w - 1 + hi_off < S
+                    if inside and offsets.size == 5:  # a grid's: the five masked terms in one pass
+                        _five_masked(z, k + offsets, w, mb, tb)
+                    elif inside:
+                        tb[:] = 0.0
+                        for d in range(offsets.size):
+                            bit = np.uint8(1 << d)
+                            zd = z[k + offsets[d]:k + offsets[d] + w]
+                            for j in range(w):
+                                tb[j] += zd[j] if mb[j] & bit else 0.0
+                    else:  # a block at the ends of the state numbering: reads checked one by one
+                        tb[:] = 0.0
+                        for d in range(offsets.size):
+                            bit = np.uint8(1 << d)
+                            for j in range(w):
+                                kk = k + j + offsets[d]
+                                if mb[j] & bit and 0 <= kk < S:
+                                    tb[j] += z[kk]
+                    count = 0
+                    for j in range(w):  # no branches: the loop vectorises
+                        zi, g = zb[j], pb[j] * tb[j]
+                        fine = vb[j] & (zi > 1e-300) & (zi < 1e300) & (g > 1e-300) & (g < 1e300)
+                        ratio = _bits(zi / g if fine else 1.0)
+                        low = min(low, ratio)
+                        high = max(high, ratio)
+                        f = vb[j] & ((not fine) | (abs(zi - g) > NEAR_ONE * g))
+                        tb[j] = f
+                        count += f
+                    if count:
+                        for j in range(w):
+                            if tb[j] != 0.0:
+                                odd[lo + n] = b0 + j
+                                n += 1
+        out[r, 0], out[r, 1], out[r, 2] = n, _double(low), _double(high)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def dia_ranges(offsets, Cd, pad, ex_rows, ex_cols, ex_C, sg_ptr, sg_row, sg_len, sg_col, sg_start, sg_C, a_pad, a, tot,
+               valued, plain, odd, ranges, out):
+    """:func:`dia_ratios` on each row range ``ranges[r] = (lo, hi)`` (its share of the other
+    entries ``ex_*``, all of them by row, found here), its ``(n, low, high)`` in ``out[r]``."""
+    for r in range(ranges.shape[0]):
+        lo, hi = ranges[r, 0], ranges[r, 1]
+        e0, e1 = np.searchsorted(ex_rows, lo), np.searchsorted(ex_rows, hi)
+        n, low, high = dia_ratios(offsets, Cd, pad, ex_rows[e0:e1], ex_cols[e0:e1], ex_C[e0:e1], sg_ptr, sg_row, sg_len,
+                                  sg_col, sg_start, sg_C, a_pad, a, tot, valued, plain, odd, lo, hi)
+        out[r, 0], out[r, 1], out[r, 2] = n, low, high
+
+
+def conclude(c: Composer, logb: np.ndarray | Callable[[], np.ndarray], shift: float, u: np.ndarray, rounding: float,
+             sc: Scratch, done: list, sums: bool = True) -> tuple[float, float, int]:
+    """:func:`residual`'s result from the checks of row ranges, ``done`` a list of ``(lo, n, low,
+    high)`` (:func:`check_rows` of rows from ``lo``, together every valued row once): their
+    extremes, and :func:`odd_rows` over the rows they left (their scaled sums computed here
+    first where the checks did not, ``sums=False``). ``logb`` may be a function that returns
+    it: called only where rows are left."""
+    lo, hi = min(d[2] for d in done), max(d[3] for d in done)
+    odd = [sc.rows[d[0]:d[0] + d[1]] for d in done if d[1]]
+    worst = beyond = 0.0
+    if odd:
+        rows = np.concatenate(odd)
+        if not sums:
+            csr_rows(rows, c.indptr, c.indices, c.C, sc.a, sc.tot)
+        if callable(logb):
+            logb = logb()
+        lo2, hi2, worst, beyond, lost = odd_rows(rows, c.indptr, c.indices, c.logdata, c.rowfast, logb,
+                                                  c.s, shift, u, sc.a, sc.tot, rounding)
+        if lost:
+            return np.inf, np.inf, int(lost)
+        lo, hi = min(lo, lo2), max(hi, hi2)
+    with np.errstate(divide="ignore"):
+        return max(worst, float(np.log(hi)), -float(np.log(lo))), float(beyond), 0
+
+
 def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, valued: np.ndarray,
              rounding: float, scratch: Scratch | None = None, parts: tuple | None = None) -> tuple[float, float, int]:
     """``(residual, beyond, lost)`` of a blend, as :func:`lmdp.solve._residual` defines them.
@@ -575,33 +848,14 @@ def residual(c: Composer, logb: np.ndarray, shift: float, u: np.ndarray, a: np.n
     rounding |u_i|`` over the rows off by more than ``NEAR_ONE`` (0 if none): every other row is
     below ``ACCEPT_RESIDUAL`` anyway. Three passes: the sparse product (by diagonals where the
     system has few, :class:`Composer`) and the ratios of the plain rows (vectorised), both by
-    :class:`Part` on the machine's cores (by diagonals: block by block, :func:`dia_ratios`),
-    then the few rows left (:func:`odd_rows`). The
+    :class:`Part` on the machine's cores (:func:`check_rows`; by diagonals: block by block,
+    :func:`dia_ratios`), then the few rows left (:func:`odd_rows`, :func:`conclude`). The
     temporaries are ``scratch``'s (new ones without it). ``parts``: other :class:`Part` than
     ``c.parts`` (:func:`whole`: one pass, for a thread that checks one task of many).
     """
     sc = scratch_for(c, scratch)
     if a is not sc.a:
         sc.a[:] = a
-        a = sc.a
-    tot, rows = sc.tot, sc.rows
-
-    def part(p: Part) -> tuple[int, float, float]:
-        if c.dia is not None:
-            return dia_ratios(*c.dia[:3], *p.ex, *c.dia[6:], sc.a_pad, a, tot, valued, c.plain, rows, p.lo, p.hi)
-        blend_sparse(c.indptr, c.indices, c.C, a, tot, p.lo, p.hi)
-        return ratios(a, tot, valued, c.plain, rows, p.lo, p.hi)
-
     parts = c.parts if parts is None else parts
-    done = each(part, parts)
-    lo, hi = min(d[1] for d in done), max(d[2] for d in done)
-    odd = [rows[p.lo:p.lo + d[0]] for p, d in zip(parts, done) if d[0]]
-    worst = beyond = 0.0
-    if odd:
-        lo2, hi2, worst, beyond, lost = odd_rows(np.concatenate(odd), c.indptr, c.indices, c.logdata, c.rowfast, logb,
-                                                  c.s, shift, u, a, tot, rounding)
-        if lost:
-            return np.inf, np.inf, int(lost)
-        lo, hi = min(lo, lo2), max(hi, hi2)
-    with np.errstate(divide="ignore"):
-        return max(worst, float(np.log(hi)), -float(np.log(lo))), float(beyond), 0
+    done = each(lambda p: check_rows(c, sc, valued, np.array([[p.lo, p.hi]], dtype=np.int64))[0], parts)
+    return conclude(c, logb, shift, u, rounding, sc, done)

@@ -17,7 +17,7 @@ import mmap
 import threading
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any, Optional, Tuple
 
@@ -32,6 +32,7 @@ from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks,
 from . import _compose
 from ._threads import each
 from .model import LMDP
+from ._kernels import sorted_segment_logsumexp
 from ._logspace import inverse_index, segment_logsumexp
 from ._validate import check_count
 from .solve import ACCEPT_RESIDUAL, ROUNDING, Solution, solve
@@ -358,6 +359,23 @@ class MultitaskLMDP:
         over every state filled at N (``V = temperature u``). With ``valued``, ``u = -inf`` and
         ``a = 0`` off it. ``u`` and ``a`` are this thread's scratch arrays (the next call
         overwrites them); ``z`` and ``V`` are new."""
+        return self._composed(w, shift, valued, None)[:4]
+
+    def _composed(self, w: np.ndarray, shift: float, valued: np.ndarray | None,
+                  logb: np.ndarray | Callable[[], np.ndarray] | None, z_T: np.ndarray | None = None):
+        """:meth:`_compose`'s ``(u, a, z, V)`` and ``checked``.
+
+        With ``logb`` (the task's, as :meth:`_check` sets it, or a function that returns it, called
+        only where rows need it; ``valued`` given too), ``checked`` is
+        the residual check's ``(residual, beyond, lost)``, the same as :meth:`_check` afterwards:
+        each thread checks the rows of its part whose check reads only that part's values
+        (:attr:`lmdp._compose.Part.inner`) in the same pass, this thread the rows left between
+        the parts after it; where a row needed the exact path (``redo``, ``odd``) the whole check
+        is made again afterwards. Without ``logb``, ``checked`` is None. With ``z_T`` too (the task's
+        ``exp(r_T / temperature)``, written into ``z`` first) and a grid layout
+        (:func:`lmdp._compose._grid_layout`), the check reads ``z`` itself
+        (:func:`lmdp._compose.grid_ratios`).
+        """
         c = self._comp()
         m = self.model
         sc = self._scratch()
@@ -367,19 +385,39 @@ class MultitaskLMDP:
         with np.errstate(over="ignore", under="ignore"):
             eshift = float(np.exp(shift))
         mask = c.every if valued is None else valued
+        zs = None
+        if logb is not None and z_T is not None and c.grid is not None:
+            z[m.T] = z_T
+            zs = z
 
-        def part(p: _compose.Part) -> tuple[int, int]:  # the blend and its logarithm, rows [lo, hi)
+        def part(p: _compose.Part) -> tuple:  # the blend and its logarithm, rows [lo, hi); their check inside
             if isinstance(c.Zr, np.ndarray):
                 _compose.blend_dense(c.Zr, w, a, p.lo, p.hi)
             elif p.by_task is not None:
                 _compose.blend_runs(*p.by_task, w, a, p.lo, p.hi)
             else:
                 _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a, p.lo, p.hi)
-            return _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
+            if zs is not None:  # finished and checked in one compiled pass
+                redo, odd, n, lo_r, hi_r = _compose.finish_check(a, c.s, c.es, shift, eshift, m.temperature, mask,
+                                                                 p.runs, u, z, V, p.lo, p.hi, p.inner, c.reach,
+                                                                 *c.grid, sc.rows)
+                return redo, odd, (int(p.inner[0, 0]), n, lo_r, hi_r)
+            out = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
+            if logb is None:
+                return out
+            return out + (_compose.check_rows(c, sc, valued, p.inner, zs)[0],)
 
         done = each(part, c.parts)
-        self._finished(w, shift, u, a, z, V, sum(d[0] for d in done), sum(d[1] for d in done))
-        return u, a, z, V
+        redo, odd = sum(d[0] for d in done), sum(d[1] for d in done)
+        self._finished(w, shift, u, a, z, V, redo, odd)
+        checked = None
+        if logb is not None:
+            if redo or odd:  # rows filled in after the pass: their check again, whole
+                checked = _compose.residual(c, logb() if callable(logb) else logb, shift, u, a, valued, ROUNDING, sc)
+            else:
+                rest = _compose.check_rows(c, sc, valued, c.between, zs)
+                checked = _compose.conclude(c, logb, shift, u, ROUNDING, sc, [d[2] for d in done] + rest, zs is None)
+        return u, a, z, V, checked
 
     def _finished(self, w: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, z: np.ndarray, V: np.ndarray,
                   redo: int, odd: int) -> None:
@@ -448,6 +486,11 @@ class MultitaskLMDP:
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._local = threading.local()
+        c = self.__dict__.get("_composer")
+        if c is not None and getattr(c, "between", None) is None:  # pickled by an older version: built again
+            self._composer = None
+        if self.__dict__.get("_brow") is not None and len(self._brow) != 4:
+            self._brow = None
 
     def _valued(self, task: LMDP, r: np.ndarray) -> np.ndarray:
         """The states with a finite value in ``task`` (``solve``'s: a path to a rewarding terminal).
@@ -468,10 +511,22 @@ class MultitaskLMDP:
 
     def _check(self, r_T: np.ndarray, u: np.ndarray, a: np.ndarray, shift: float, valued: np.ndarray):
         """``(residual, beyond, lost)`` of the blend ``u`` of the task ``r_T`` (:func:`lmdp._compose.residual`)."""
-        sc = self._scratch()
-        logb = sc.extra(self.model.n_states).logb  # -inf but at the rows with terminal edges
-        logb[self._terminal_rows()[0]] = self._terminal_logb(r_T[None, :])[:, 0]
-        return _compose.residual(self._comp(), logb, shift, u, a, valued, ROUNDING, sc)
+        return _compose.residual(self._comp(), self._logb(r_T), shift, u, a, valued, ROUNDING, self._scratch())
+
+    def _logb(self, r_T: np.ndarray) -> np.ndarray:
+        """The check's ``log b`` of the task ``r_T``: this thread's array, ``-inf`` but at the rows
+        with terminal edges."""
+        logb = self._scratch().extra(self.model.n_states).logb
+        rows, edges, at, by_row = self._terminal_rows()
+        if rows.size:  # one task: its terms as one array, the edges by row (one compiled pass)
+            values = edges.logc + (r_T / self.model.temperature)[edges.cols]
+            if by_row:
+                out = np.empty(rows.size)
+                sorted_segment_logsumexp(values, at, out)
+                logb[rows] = out
+            else:
+                logb[rows] = segment_logsumexp(values, at, rows.size)
+        return logb
 
     @property
     def log_Z_N(self) -> np.ndarray:
@@ -623,11 +678,16 @@ class MultitaskLMDP:
                 self._fill(np.arange(u.size), u, a, z, V, shift)
                 if np.any(np.isfinite(u) & ~np.isfinite(V[m.N])):
                     _overflow(m)
+                checked = self._check(r, u, a, shift, valued) if check else None
             else:
-                u, a, z, V = self._compose(w, shift, valued)
-            checked = self._check(r, u, a, shift, valued) if check else None
+                z_T = None
+                if check:
+                    with np.errstate(under="ignore", over="ignore"):
+                        z_T = np.exp(r / m.temperature)  # as _solution writes it
+                logb = (lambda: self._logb(r)) if check else None  # read only for rows the check leaves
+                u, a, z, V, checked = self._composed(w, shift, valued, logb, z_T)
             missed = check and not checked[1] <= ACCEPT_RESIDUAL
-            sol = _solution(task, z, V, checked, B.converged, t0)
+            sol = _solution(task, r, z, V, checked, B.converged, t0)
         if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
             warnings.warn(
                 f"the truncated basis ({B.description}) misses this task (blend residual {sol.residual:.3g}): "
@@ -861,16 +921,17 @@ class MultitaskLMDP:
         """``log b_i = log sum_j q_i Lambda_ij exp(r_j / tau)`` over the terminal edges, at the rows
         of :meth:`_terminal_rows` (a row each) for the tasks ``R`` (a column each): what the check
         needs of the task's right-hand side, not the whole ``log_rhs``."""
-        rows, edges, at = self._terminal_rows()
+        rows, edges, at, _ = self._terminal_rows()
         return segment_logsumexp(edges.logc[:, None] + (R / self.model.temperature)[:, edges.cols].T, at, rows.size)
 
     def _terminal_rows(self):
-        """``(rows, edges, at)``: the rows of N with terminal edges (sorted), the model's terminal
-        edges and each edge's row's position in ``rows``."""
+        """``(rows, edges, at, by_row)``: the rows of N with terminal edges (sorted), the model's
+        terminal edges, each edge's row's position in ``rows`` and whether the edges are by row."""
         if self._brow is None:
             e = self.model.terminal_edges
             rows = np.unique(e.rows)
-            self._brow = (rows, e, np.searchsorted(rows, e.rows))
+            at = np.searchsorted(rows, e.rows)
+            self._brow = (rows, e, at, bool(np.all(at[1:] >= at[:-1])))
         return self._brow
 
     def _check_rewards(self, r_T: ArrayLike) -> np.ndarray:
@@ -919,12 +980,13 @@ def _overflow(model: LMDP):
                      "use a smaller temperature")
 
 
-def _solution(task: LMDP, z: np.ndarray, V: np.ndarray, checked, basis_converged: bool, t0: float) -> Solution:
+def _solution(task: LMDP, r_T: np.ndarray, z: np.ndarray, V: np.ndarray, checked, basis_converged: bool,
+              t0: float) -> Solution:
     """The Solution ``Solution.from_log_z`` makes of a blend, from its ``z`` and ``V`` at N (filled
-    in here at T: ``V_T = r_T`` exactly) and the check's ``(residual, beyond, lost)`` (or None);
-    ``converged`` also says that the basis did, ``seconds`` count from ``t0``."""
+    in here at T, the task's terminal rewards ``r_T``: ``V_T = r_T`` exactly) and the check's
+    ``(residual, beyond, lost)`` (or None); ``converged`` also says that the basis did,
+    ``seconds`` count from ``t0``."""
     T = task.T
-    r_T = task.rewards[T]
     with np.errstate(under="ignore", over="ignore"):
         z[T] = np.exp(r_T / task.temperature)
     V[T] = r_T
