@@ -415,16 +415,18 @@ class LMDP:
         new._log_base = self.log_system  # the new system shares its matrix; its right-hand side on first use
         return new
 
-    def __getattr__(self, name: str):
-        """``rewards`` of a model made by :meth:`with_terminal_rewards`, written at its first use."""
-        lazy = self.__dict__.get("_lazy_rewards") if name == "rewards" else None
+    @cached_property
+    def rewards(self) -> np.ndarray:
+        """State rewards ``r(s)`` (read-only). Set by the constructor; a model made by
+        :meth:`with_terminal_rewards` writes its array here at the first read (a composed
+        task's solution never reads it)."""
+        lazy = self.__dict__.get("_lazy_rewards")
         if lazy is None:
-            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+            raise AttributeError("this LMDP has no rewards (made without its constructor)")
         base, T, r = lazy
         rewards = base.copy()
         rewards[T] = r
         rewards.setflags(write=False)
-        self.__dict__["rewards"] = rewards
         return rewards
 
     @cached_property
