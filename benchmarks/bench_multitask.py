@@ -9,7 +9,8 @@
 - HLMDP (Algorithm 3) success over 100 runs on `paper` and on a rooms map.
 
 Timings are medians of interleaved repeats (the floor, the compositions and the flat solve take
-turns, so that a busy machine slows them alike); every ratio compares figures of this run.
+turns, so that a busy machine slows them alike; the batches five times); every ratio compares
+figures of this run.
 
 Run: ``.venv/bin/python benchmarks/bench_multitask.py [--size 316] [--tasks 100] [--batch 1000]``
 """
@@ -104,7 +105,7 @@ def main() -> None:
     buf = np.empty((a.batch, model.n_states))
     mt.solve_tasks(R[:8])
     one, many, into = [], [], []
-    for _ in range(3):  # interleaved: a batch, one task at a time, a batch into a reused buffer
+    for _ in range(5):  # interleaved: a batch, one task at a time, a batch into a reused buffer
         t0 = time.perf_counter()
         batch = mt.solve_tasks(R)
         many.append(time.perf_counter() - t0)
@@ -129,7 +130,8 @@ def main() -> None:
           f"({t_one_task / per_into:.1f}x), of which the product W^T Zr^T alone {1e3 * t_prod / a.batch:.2f} ms; "
           f"{int(batch.converged.sum())} of {a.batch} converged, max residual "
           f"{np.max(batch.residual):.1e}; V against solve_task max relative {worst:.1e}, against a flat solve "
-          f"{max_rel(chk.V, flat0.V):.1e}")
+          f"{max_rel(chk.V, flat0.V):.1e}; the batches with a new result, in turn: "
+          f"{', '.join(f'{x:.2f}' for x in many)} s (the first times this process maps that much memory are slower)")
     print(f"targets: check <= 30% of the composition -> {check_cost:.0%} {ok(check_cost <= 0.3)}; composition "
           f"(with check) <= 1.5x the floor -> {t['check'] / t['floor']:.2f}x {ok(t['check'] <= 1.5 * t['floor'])}; "
           f"margin-50 composition (with check) >= 50x the flat solve -> {t['flat'] / t['margin']:.1f}x "
