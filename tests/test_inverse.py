@@ -578,3 +578,12 @@ def test_row_softmax_against_numpy():
     ref_pi = np.exp(X - ref_lse[:, None])
     np.testing.assert_allclose(sp.csr_matrix((pi, P.indices, P.indptr), shape=P.shape).toarray(), ref_pi,
                                rtol=1e-10, atol=1e-300)
+
+
+@pytest.mark.parametrize("tol", [None, 1e-9])
+def test_data_that_fit_the_passive_dynamics_exactly_stop_at_once(tol):
+    """Observed frequencies equal to P: the gradient is exactly 0 at the start, under either rule."""
+    P = np.array([[0.5, 0.5], [0.0, 1.0]])
+    res = infer_rewards(P, [[0, 0], [0, 1]], tol=tol)
+    assert res.converged and res.n_iter == 0
+    np.testing.assert_array_equal(res.V, [0.0, 0.0])

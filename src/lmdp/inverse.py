@@ -1087,7 +1087,7 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
     while True:
         gn = float(np.max(np.abs(g)))
         trace.append(gn)
-        if tol_abs is not None and gn <= tol_abs:
+        if gn == 0.0 or (tol_abs is not None and gn <= tol_abs):  # exactly at the maximum: nothing to do
             return v, k, True
         if k >= max_iter:
             return v, k, False
@@ -1102,6 +1102,7 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
         d = prob._project(system.direction(lambda pi=pi: prob.hessian(pi, shifted=True), g, rtol,
                                            matvec=prob.hessian_times(pi)))
         slope = float(g @ d)
+        newton_slope = slope if slope > 0 else None  # the decrement lambda^2 (before any gradient fallback)
         done = decrement is not None and rtol <= 0.1 and 0 < slope <= decrement
         if not slope > 0:  # no ascent (rounding at the optimum): take the gradient instead
             d, slope = g, float(g @ g)
@@ -1116,9 +1117,9 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
                     break
             t *= 0.5
         k += 1
-        if not f_new >= f and t < 1e-12:  # stalled at rounding
+        if not f_new >= f and t < 1e-12:  # stalled at rounding: converged if the Newton decrement passed
             trace.append(gn)
-            return v, k, decrement is not None and slope <= decrement
+            return v, k, decrement is not None and newton_slope is not None and newton_slope <= decrement
         v, f, pi = v_new, f_new, pi_new
         g = prob.gradient(v, pi)
         if done:
