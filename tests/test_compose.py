@@ -391,22 +391,30 @@ def test_the_parts_of_a_pass_give_the_same_tasks(case):
         assert abs(sol.residual - res) <= 1e-12 and sol.converged == conv
 
 
+@pytest.mark.parametrize("which", ["goals", "walled"])
 @pytest.mark.parametrize("k", [1, 2, 5, 40])
-def test_the_check_inside_the_blend_pass_is_the_check_after_it(k):
+def test_the_check_inside_the_blend_pass_is_the_check_after_it(k, which):
     """The rows a part checks in its own pass (``Part.inner``: every column inside the part) and the
     rows left between the parts give the residual of a check made after the whole blend, bit for
-    bit; with parts too short to have such rows (k = 40) every row is checked after the pass."""
-    m = goals_model(50, 6, seed=2)
+    bit; with parts too short to have such rows (k = 40) every row is checked after the pass. Where
+    the check goes by main diagonals, an inner row reads no other part's values on any of them
+    (zero coefficients included: another thread may be writing those values)."""
+    m = goals_model(50, 6, seed=2) if which == "goals" else walled_model()
     mt = MultitaskLMDP(presolve(m, Truncated(margin=50)))
     mt._composer = c = _compose.cut(mt._comp(), k)
     first, last = c.span
+    n = m.N.size
     for p in c.parts:  # the inner rows read only the part's own rows; the middle row is in them where it can be
         i0, i1 = p.inner[0]
         assert p.lo <= i0 <= i1 <= p.hi
         assert np.all(first[i0:i1] >= p.lo) and np.all(last[i0:i1] < p.hi)
         mid = p.lo + (p.hi - p.lo) // 2
         assert (i0 <= mid < i1) == bool(first[mid] >= p.lo and last[mid] < p.hi)
-    assert (k == 40) == all(p.inner[0, 0] == p.inner[0, 1] for p in c.parts)
+        if c.dia is not None:
+            read = np.arange(i0, i1)[:, None] + c.dia[0][None, :]
+            assert np.all(((read >= p.lo) & (read < p.hi)) | (read < 0) | (read >= n))
+    if which == "goals":
+        assert (k == 40) == all(p.inner[0, 0] == p.inner[0, 1] for p in c.parts)
     rows = np.concatenate([np.arange(*r) for r in np.concatenate([c.between] + [p.inner for p in c.parts])])
     assert np.array_equal(np.sort(rows), np.arange(m.N.size))  # every row checked once
     rng = np.random.default_rng(4)

@@ -123,7 +123,7 @@ def composer(model, L) -> Composer:
     runs = np.ascontiguousarray(runs, dtype=np.int64)
     by_task = None if isinstance(Zr, np.ndarray) else _runs_by_task(Zr)
     dia = _diagonals(sysm.indptr, sysm.indices, C)
-    span = _span(sysm.indptr, sysm.indices)
+    span = _span(sysm.indptr, sysm.indices, None if dia is None else dia[0])
     parts = tuple(_part(int(lo), int(hi), runs, by_task, span) for lo, hi in pairwise(row_parts(N.size)))
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast, runs,
                     np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span,
@@ -169,14 +169,20 @@ def _between(parts: tuple) -> np.ndarray:
     return np.array(r, dtype=np.int64).reshape(-1, 2)
 
 
-def _span(indptr: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(first, last)``: the smallest and the largest column of each row (the row itself where it has none)."""
+def _span(indptr: np.ndarray, indices: np.ndarray, offsets: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(first, last)``: the smallest and the largest column of each row (the row itself where it has none)
+    that the check reads; with the ``offsets`` of a system stored by its main diagonals, every row's
+    column on each of them too (the diagonal kernels read it, zero coefficient or not), within ``[0, m)``."""
     m = indptr.size - 1
     first, last = np.arange(m), np.arange(m)
     has = np.flatnonzero(np.diff(indptr) > 0)
     if has.size:
         first[has] = np.minimum.reduceat(indices, indptr[has])
         last[has] = np.maximum.reduceat(indices, indptr[has])
+    if offsets is not None and offsets.size and m:
+        rows = np.arange(m)
+        np.minimum(first, np.clip(rows + int(offsets.min()), 0, m - 1), out=first)
+        np.maximum(last, np.clip(rows + int(offsets.max()), 0, m - 1), out=last)
     return first, last
 
 

@@ -501,7 +501,9 @@ class LMDP:
 
     def _log_rhs(self, gamma: float) -> np.ndarray:
         e = self.terminal_edges
-        vals = e.logc + gamma * (self.rewards[self.T] / self.temperature)[e.cols]
+        lazy = self.__dict__.get("_lazy_rewards") if "rewards" not in self.__dict__ else None
+        r_T = self.rewards[self.T] if lazy is None else lazy[2]  # a task's own r_T: its rewards not written
+        vals = e.logc + gamma * (r_T / self.temperature)[e.cols]
         return segment_logsumexp(vals, e.rows, self.N.size)
 
     def system_matrix(self) -> sp.csr_matrix:
