@@ -542,7 +542,7 @@ def ratios(a, tot, valued, plain, odd, lo, hi, base=0):
     for i in range(ar.size):  # no branches (bitwise & and |, selects): the loop vectorises
         ai, t = ar[i], tr[i]
         fine = vr[i] & pr[i] & (ai > FAST_FLOOR)
-        ratio = _bits(ai / t if fine else 1.0)  # positive (or +inf where t is 0): never NaN
+        ratio = _bits(ai / t if fine else 1.0)  # a >= 0 by now (signed rows refilled): t >= 0, ratio > 0 or +inf
         low = min(low, ratio)
         high = max(high, ratio)
         f = vr[i] & ((not fine) | (abs(ai - t) > NEAR_ONE * t))

@@ -999,7 +999,7 @@ class _NewtonSystem:
 
     def direction(self, A, g: np.ndarray, rtol: float, matvec=None) -> np.ndarray:
         """An approximate solution of ``A d = g`` (``A`` symmetric positive definite): residual at most ``rtol |g|``
-        (``rtol = 0``: factorise ``A``, solve exactly, and keep its factors).
+        (``rtol = 0``: factorise ``A`` and solve exactly; the factors are kept for the next direct solve).
 
         ``A`` is the sparse matrix, or a function that assembles it, called only where a cycle is
         built or a factorisation made; ``matvec`` (optional) computes ``A x`` without it."""
