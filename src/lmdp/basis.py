@@ -204,14 +204,33 @@ class SparseLogBasis:
         np.cumsum(self.indptr[rows + 1] - self.indptr[rows], out=indptr[1:])
         return indptr, self.indices[at], self.data[at]
 
+    @classmethod
+    def _trusted(cls, indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, shape: tuple,
+                 column_counts: np.ndarray | None = None) -> SparseLogBasis:
+        """A basis from arrays that are right by construction (a radius presolve's: int64
+        ``indptr``, int32/int64 ``indices``, float64 ``data``), made read-only, without the
+        constructor's passes over the entries; ``column_counts`` kept where they are known."""
+        out = object.__new__(cls)
+        for name, a in (("indptr", indptr), ("indices", indices), ("data", data)):
+            a.setflags(write=False)
+            object.__setattr__(out, name, a)
+        object.__setattr__(out, "shape", (int(shape[0]), int(shape[1])))
+        if column_counts is not None:
+            out._keep_column_counts(column_counts)
+        return out
+
+    def _keep_column_counts(self, counts: np.ndarray) -> None:
+        """Keep ``counts`` (each task's entries, known to the caller) as :meth:`column_counts`."""
+        counts.setflags(write=False)
+        object.__setattr__(self, "_column_counts", counts)
+
     def column_counts(self) -> np.ndarray:
         """The entries of every task (column), read-only; counted once and kept (a radius
         presolve and an update know them without a pass over the entries)."""
         counts = self.__dict__.get("_column_counts")
         if counts is None:
             counts = np.bincount(self.indices, minlength=self.shape[1]).astype(np.int64)
-            counts.setflags(write=False)
-            object.__setattr__(self, "_column_counts", counts)
+            self._keep_column_counts(counts)
         return counts
 
     def _entries_of(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

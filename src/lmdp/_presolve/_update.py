@@ -280,8 +280,7 @@ class MergedLogBasis(SparseLogBasis):
         kept = np.flatnonzero(col_of_old >= 0)
         counts[col_of_old[kept]] = old.column_counts()[kept] - lost[kept]
         counts[todo] += solved.column_counts()
-        counts.setflags(write=False)
-        object.__setattr__(out, "_column_counts", counts)
+        out._keep_column_counts(counts)
         object.__setattr__(out, "_nnz", int(counts.sum()))
         return out
 

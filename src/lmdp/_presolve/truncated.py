@@ -326,14 +326,8 @@ def radius_columns(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.nd
     out_val = np.empty(E, np.float64)
     for w, (col_ptr, rows, vals, _, _, _) in enumerate(results):  # by task: each row sorted by task
         _columns_to_rows(col_ptr, rows, vals, int(parts[w]), fill, out_ind, out_val)
-    log_Z = object.__new__(SparseLogBasis)
-    for name, a in (("indptr", indptr), ("indices", out_ind), ("data", out_val)):
-        a.setflags(write=False)
-        object.__setattr__(log_Z, name, a)
-    object.__setattr__(log_Z, "shape", (int(n), int(K)))
     columns = np.concatenate([np.diff(r[0]) for r in results]) if results else np.zeros(0, np.int64)
-    columns.setflags(write=False)
-    object.__setattr__(log_Z, "_column_counts", columns)
+    log_Z = SparseLogBasis._trusted(indptr, out_ind, out_val, (n, K), columns)
     return log_Z, max(int(r[3]) for r in results), sum(int(r[4]) for r in results)
 
 
@@ -440,7 +434,5 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
         raise RuntimeError("radius_basis: the counted regions differ from the solved ones")  # pragma: no cover
     del counts, scratch, tptr, tind
     log_Z = SparseLogBasis(indptr, out_ind, out_val, (n, K))
-    columns = np.concatenate(task_counts) if task_counts else np.zeros(0, np.int64)
-    columns.setflags(write=False)
-    object.__setattr__(log_Z, "_column_counts", columns)  # each task's region: its entries, counted above
+    log_Z._keep_column_counts(np.concatenate(task_counts) if task_counts else np.zeros(0, np.int64))  # counted above
     return log_Z, max(r[0] for r in results), sum(r[1] for r in results)
