@@ -333,9 +333,11 @@ def test_the_grid_update_does_not_build_the_changed_model(rooms, monkeypatch):
     up = h.update(closed)
     monkeypatch.undo()
     assert all(shape != g.shape for shape in built)  # only windows of the map were built
-    assert "log_system" in up.aug.__dict__  # carried over, not computed again
+    # neither model is written by the update (their P and the log system come at the first read)
+    assert not {"P", "log_system"} & set(up.aug.__dict__) and "P" not in up.base.__dict__
     assert_same_model(up.base, closed.to_lmdp())
-    assert_same_log_system(up.aug)
+    assert_same_log_system(up.aug)  # carried over from the old model's, at the first read
+    assert "_patch" not in up.aug.__dict__ and "_patch" not in up.base.__dict__  # the old models let go
     assert_same_hierarchy(up, fresh_of(closed, h))
 
 

@@ -29,7 +29,8 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Optional
+from functools import cached_property
+from typing import TYPE_CHECKING, NamedTuple, Optional
 
 import numpy as np
 import scipy.sparse as sp
@@ -39,6 +40,7 @@ from numpy.typing import ArrayLike
 
 from . import _kernels
 from ._callbacks import notifier
+from ._changes import Change, _changed_states, _invert
 from ._positive import solve_positive_system, support_order
 from ._validate import check_count, check_state, resolve_rng
 from .basis import Basis, Exact, OnDask, Truncated, presolve_with
@@ -74,11 +76,13 @@ def augment(model: LMDP, sites: ArrayLike, *, exit_probability: float = 0.1) -> 
     return _augment(model, sites, exit_probability)
 
 
-def _augment(model: LMDP, sites: ArrayLike, exit_probability: float, _trusted: bool = False) -> LMDP:
+def _augment(model: LMDP, sites: ArrayLike, exit_probability: float, _trusted: bool = False,
+             _check_only: bool = False) -> LMDP | None:
     """:func:`augment`; with ``_trusted``, the augmented model (of a model without transition
     rewards) skips the constructor's passes over its entries (:meth:`LMDP._trusted`): the site
     rows scaled by ``1 - exit_probability`` and the exit columns appended keep ``P`` canonical
-    and its rows summing to one, and the subtask states are absorbing."""
+    and its rows summing to one, and the subtask states are absorbing. With ``_check_only``,
+    only the checks of the sites and of ``exit_probability`` (their errors), and None."""
     sites = np.asarray(sites, dtype=np.int64)
     n, K = model.n_states, sites.size
     if K == 0:
@@ -89,6 +93,8 @@ def _augment(model: LMDP, sites: ArrayLike, exit_probability: float, _trusted: b
         raise ValueError(f"subtask sites must be non-terminal, got terminal states {sites[model.terminal[sites]][:5].tolist()}")
     if not 0.0 < exit_probability < 1.0:
         raise ValueError(f"exit_probability must be in (0, 1), got {exit_probability}")
+    if _check_only:
+        return None
     P = model.P
     site_of = np.full(n, -1, np.int64)
     site_of[sites] = np.arange(K)
@@ -972,9 +978,36 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
                         new_of_old: np.ndarray) -> tuple[LMDP, np.ndarray] | None:
     """``new_grid.to_lmdp()`` made from ``old_base = old_grid.to_lmdp()`` where the grids differ in
     a few cells: ``(model, rows)``, ``rows`` the new states whose rows were built again; None
-    where this does not apply (another shape or parameters, changed cells whose window is more
-    than an eighth of the map and 1,024 cells, a window that is not a valid grid), and the
-    caller builds the model.
+    where this does not apply (:func:`_grid_patch`), and the caller builds the model. The
+    model's ``P`` is written at its first read (:class:`_PatchedLMDP`)."""
+    patch = _grid_patch(old_grid, old_base, new_grid, new_of_old)
+    return None if patch is None else (_PatchedLMDP._make(old_base, patch), patch.rows)
+
+
+class _RowPatch(NamedTuple):
+    """A model made from an old one's rows: new state ``s``'s row of ``P`` is the row given
+    ``rep_at[s]`` (CSR ``r_ptr``, ``r_ind``, ``r_val``, columns in the new numbering) of the new
+    states ``rows`` (sorted), else old state ``old_of_new[s]``'s row, its columns through
+    ``new_of_old`` (a monotone map over the kept states, so the rows stay sorted). ``indptr``
+    (of the index type of the model's ``P``), ``rewards`` and ``terminal`` are the new model's."""
+
+    old_of_new: np.ndarray
+    new_of_old: np.ndarray
+    rep_at: np.ndarray
+    rows: np.ndarray
+    r_ptr: np.ndarray
+    r_ind: np.ndarray
+    r_val: np.ndarray
+    indptr: np.ndarray
+    rewards: np.ndarray
+    terminal: np.ndarray
+
+
+def _grid_patch(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld, new_of_old: np.ndarray) -> _RowPatch | None:
+    """The :class:`_RowPatch` of ``new_grid.to_lmdp()`` from ``old_base = old_grid.to_lmdp()``
+    where the grids differ in a few cells; None where this does not apply (another shape or
+    parameters, changed cells whose window is more than an eighth of the map and 1,024 cells,
+    a window that is not a valid grid).
 
     A row of ``to_lmdp`` depends on its cell and its four neighbours only, a reward and a
     terminal flag on the cell alone. So the states within one step of a changed cell take their
@@ -1056,13 +1089,153 @@ def _patched_grid_model(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld
     itype = np.int32 if max(n, nnz) < 2**31 - 1 else np.int64
     indptr = np.zeros(n + 1, itype)
     np.cumsum(lens, out=indptr[1:])
-    ind = np.empty(nnz, itype)
-    val = np.empty(nnz, np.float64)
-    if not _patch_rows(P0.indptr, P0.indices, P0.data, old_of_new, new_of_old, rep_at, r_ptr, r_ind, r_val, indptr,
-                       ind, val):
-        return None  # pragma: no cover - a kept row stepping into a removed state: never for a grid
-    P = sp.csr_matrix((val, ind, indptr), shape=(n, n))  # as to_lmdp builds it (the same index types)
-    return LMDP._trusted(P, rewards, terminal, temperature=old_base.temperature), rows
+    return _RowPatch(old_of_new, np.ascontiguousarray(new_of_old, dtype=np.int64), rep_at, rows, r_ptr, r_ind, r_val,
+                     indptr, rewards, terminal)
+
+
+class _PatchedLMDP(LMDP):
+    """An LMDP made from another one's rows (a :class:`_RowPatch`), whose ``P`` is written at its
+    first read: a change of a few cells of a grid renumbers every state after a removed one,
+    and writing ``P`` again is a pass over every entry, which an update of the local hierarchy
+    does not need (its solves read the changed system through a
+    :class:`lmdp._presolve._local.PatchedSystem`, on their regions only).
+
+    Everything but ``P`` (and what is computed from it) is set at once: ``rewards``,
+    ``terminal``, ``N``, ``T``, the temperature, and the constructor's checks of
+    :meth:`LMDP._trusted` (the reward scale; nonsingularity, from the row lengths where the
+    rewards decide it, else on ``P``, written then). ``P`` is the one
+    :func:`_patch_rows` writes (the same arrays as the model built whole); with ``carry``, the
+    log system is then carried over from the old model's (:func:`_carry_log_system`, the same
+    numbers) instead of computed from ``P``. The old model is kept until ``P`` (and, with
+    ``carry``, the log system) are written. A pickle holds the written model.
+    """
+
+    def __init__(self, *args, **kwargs):  # pragma: no cover - made by _make only
+        raise TypeError("_PatchedLMDP is made by LocalHierarchicalLMDP.update")
+
+    @classmethod
+    def _make(cls, old: LMDP, patch: _RowPatch, *, carry: bool = False) -> _PatchedLMDP:
+        """The model of ``patch`` from ``old``'s rows (``carry``: see the class)."""
+        self = object.__new__(cls)
+        self.n_states = int(patch.indptr.size - 1)
+        self.temperature = old.temperature
+        patch.rewards.setflags(write=False)
+        patch.terminal.setflags(write=False)
+        self.rewards, self.terminal = patch.rewards, patch.terminal
+        self._check_scale()
+        self.N = np.flatnonzero(~patch.terminal)
+        self.T = np.flatnonzero(patch.terminal)
+        self.transition_rewards = None
+        self.__dict__["_patch"] = (old, patch, bool(carry))
+        self._check_nonsingular()
+        return self
+
+    @cached_property
+    def P(self) -> sp.csr_matrix:
+        """Passive dynamics (see :class:`LMDP`), written from the old model's rows at the first read."""
+        old, p, carry = self.__dict__["_patch"]
+        P0 = old.P
+        ind = np.empty(int(p.indptr[-1]), p.indptr.dtype)
+        val = np.empty(ind.size, np.float64)
+        if not _patch_rows(P0.indptr, P0.indices, P0.data, p.old_of_new, p.new_of_old, p.rep_at, p.r_ptr, p.r_ind,
+                           p.r_val, p.indptr, ind, val):
+            raise RuntimeError("a kept row steps into a removed state")  # pragma: no cover - never for a patch
+        n = self.n_states
+        P = sp.csr_matrix((val, ind, p.indptr), shape=(n, n))  # the index types of the model built whole
+        if not carry:
+            del self.__dict__["_patch"]  # the old model let go
+        return P
+
+    @cached_property
+    def log_system(self) -> LogSystem:
+        """See :attr:`LMDP.log_system`; carried over from the old model's where made with ``carry``."""
+        patch = self.__dict__.get("_patch")
+        if patch is None or not patch[2]:
+            return LMDP.log_system.func(self)
+        old, p, _ = patch
+        redo = np.zeros(self.n_states, bool)
+        redo[p.rows] = True
+        _carry_log_system(old, self, p.old_of_new, redo)
+        del self.__dict__["_patch"]
+        return self.__dict__["log_system"]
+
+    def _rows_contract(self) -> bool:
+        """:meth:`LMDP._rows_contract` from the patch's row lengths (``P`` not written)."""
+        if "P" in self.__dict__:
+            return super()._rows_contract()
+        r_max = float(np.max(self.rewards, where=~self.terminal, initial=-np.inf))
+        longest = int(np.max(np.diff(self.__dict__["_patch"][1].indptr), initial=1))
+        tol = max(1e-9, 8.0 * longest * float(np.finfo(np.float64).eps))
+        return bool(r_max / self.temperature <= np.log1p(-1e-9) - np.log1p(2.0 * tol))
+
+    def __reduce__(self):
+        self.P  # noqa: B018 - written first
+        return _plain_lmdp, ({k: v for k, v in self.__dict__.items() if k != "_patch"},)
+
+
+def _plain_lmdp(state: dict) -> LMDP:
+    """An :class:`LMDP` of these attributes (a :class:`_PatchedLMDP` unpickled)."""
+    m = object.__new__(LMDP)
+    m.__dict__.update(state)
+    return m
+
+
+def _aug_patch(old_base: LMDP, old_aug: LMDP, old_sites: np.ndarray, base: LMDP, bp: _RowPatch, sites: np.ndarray,
+               aug_states: np.ndarray, exit_probability: float) -> _RowPatch | None:
+    """The :class:`_RowPatch` of ``_augment(base, sites, exit_probability)`` from ``old_aug``, the
+    augmented model of ``old_base`` with subtasks at ``old_sites``, where ``bp`` makes ``base``
+    from ``old_base`` and ``aug_states`` maps the old augmented states to the new ones; None
+    where that map is not monotone (subtasks reordered: the caller builds the model).
+
+    The rows given: the base rows built again, the rows of the augmented model that differ
+    otherwise (a state that gained or lost a site, or whose site is another subtask's: its
+    exit), and the new subtask states (absorbing), written as :func:`_augment_rows` writes
+    them (the same products, so the same numbers)."""
+    kept = aug_states[aug_states >= 0]
+    if np.any(kept[1:] <= kept[:-1]):
+        return None
+    n0, n1, K1 = old_base.n_states, base.n_states, sites.size
+    n = n1 + K1
+    old_of_new, _ = _invert(aug_states, n)
+    site_new = np.full(n1, -1, np.int64)
+    site_new[sites] = np.arange(K1)
+    site_old = np.full(n0, -1, np.int64)
+    site_old[old_sites] = np.arange(old_sites.size)
+    to = bp.new_of_old[old_sites]
+    cand = np.union1d(sites, to[to >= 0])  # the states that are a site before or after
+    o = bp.old_of_new[cand]
+    k_old = np.where(o >= 0, site_old[np.maximum(o, 0)], -1)
+    k_new = site_new[cand]
+    same = (k_old < 0) & (k_new < 0)
+    both = (k_old >= 0) & (k_new >= 0)
+    same[both] = aug_states[n0 + k_old[both]] == n1 + k_new[both]
+    new_sub = n1 + np.flatnonzero(old_of_new[n1:] < 0)
+    rows = np.union1d(np.union1d(bp.rows, cand[~same]), new_sub)
+    # the old base's rows are read only for a state whose site changed but not its base row
+    # (else the old base, maybe itself a patch, is not written)
+    P0 = old_base.P if np.setdiff1d(cand[~same], bp.rows).size else sp.csr_matrix((n0, n0))
+    r_ptr, r_ind, r_val, ok = _aug_rows(rows, n1, bp.rep_at, bp.r_ptr, bp.r_ind, bp.r_val, P0.indptr, P0.indices,
+                                        P0.data, bp.old_of_new, bp.new_of_old, site_new, float(exit_probability))
+    if not ok:
+        return None  # pragma: no cover - a base row neither built nor kept, or a kept one into a removed state
+    base_row = rows < n1
+    r_rew = np.zeros(rows.size)
+    r_rew[base_row] = base.rewards[rows[base_row]]
+    r_term = np.ones(rows.size, bool)
+    r_term[base_row] = base.terminal[rows[base_row]]
+    rep_at = np.full(n, -1, np.int64)
+    rep_at[rows] = np.arange(rows.size)
+    lens = np.empty(n, np.int64)
+    rewards = np.empty(n)
+    terminal = np.empty(n, bool)
+    if not _patch_layout(old_aug.P.indptr, old_aug.rewards, old_aug.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
+                         lens, rewards, terminal):
+        return None  # pragma: no cover - a new state without a row: never for a patch
+    nnz = int(lens.sum())
+    itype = np.int32 if n < 2**31 and nnz < 2**31 else np.int64  # as _augment
+    indptr = np.zeros(n + 1, itype)
+    np.cumsum(lens, out=indptr[1:])
+    return _RowPatch(old_of_new, aug_states, rep_at, rows, r_ptr, r_ind, r_val, indptr, rewards, terminal)
 
 
 @njit(cache=True, nogil=True)
@@ -1109,6 +1282,81 @@ def _patch_rows(o_ptr, o_ind, o_val, old_of_new, new_of_old, rep_at, r_ptr, r_in
             val[w] = o_val[e]
             w += 1
     return True
+
+
+def _patch_change(old: LMDP, new: LMDP, p: _RowPatch) -> Change:
+    """The :class:`lmdp._changes.Change` from ``old`` to ``new``, ``new`` made by ``p`` from
+    ``old``'s rows: only the rows given are compared (:func:`lmdp._changes._changed_states`, as
+    :func:`lmdp._changes.compare` with ``rows=``), against the old rows, without ``new.P``."""
+    n = new.n_states
+    # a CSR over the new states whose rows ``p.rows`` are the rows given (the others empty and
+    # never read): rows given one after the other are contiguous in r_ptr, so no two agree
+    nptr = np.zeros(n + 1, np.int64)
+    nptr[p.rows + 1] = p.r_ptr[1:]
+    nptr[p.rows] = p.r_ptr[:-1]
+    P0 = old.P
+    changed_new = _changed_states(P0.indptr, P0.indices, P0.data, nptr, p.r_ind, p.r_val, old.rewards, new.rewards,
+                                  old.terminal, new.terminal, p.new_of_old, p.old_of_new, False, p.rows)
+    changed_new |= p.old_of_new < 0
+    kept = p.new_of_old >= 0
+    changed_old = ~kept
+    changed_old[kept] = changed_new[p.new_of_old[kept]]
+    return Change(p.new_of_old, p.old_of_new, changed_old, changed_new)
+
+
+@njit(cache=True, nogil=True)
+def _aug_rows(rows, n1, rep_at, b_ptr, b_ind, b_val, o_ptr, o_ind, o_val, old_of_new, new_of_old, site_of, p_exit):
+    """The rows ``rows`` of the augmented model of a patched base (:func:`_aug_patch`), as
+    :func:`_augment_rows` writes them: a base row (built again ``rep_at[s]``, else the old base
+    row ``old_of_new[s]`` renumbered), times ``1 - p_exit`` at a site with its exit column
+    ``n1 + site_of[s]`` appended; a subtask state (``s >= n1``) absorbing. ``(ptr, ind, val,
+    ok)``, ``ok`` False where a row is neither built nor kept or steps into a removed state."""
+    m = rows.size
+    ptr = np.zeros(m + 1, np.int64)
+    for a in range(m):
+        s = rows[a]
+        c = 1
+        if s < n1:
+            k = rep_at[s]
+            if k >= 0:
+                c = b_ptr[k + 1] - b_ptr[k]
+            else:
+                o = old_of_new[s]
+                if o < 0:
+                    return ptr, np.empty(0, np.int64), np.empty(0), False
+                c = o_ptr[o + 1] - o_ptr[o]
+            c += site_of[s] >= 0
+        ptr[a + 1] = ptr[a] + c
+    ind = np.empty(ptr[m], np.int64)
+    val = np.empty(ptr[m])
+    for a in range(m):
+        s = rows[a]
+        w = ptr[a]
+        if s >= n1:
+            ind[w] = s
+            val[w] = 1.0
+            continue
+        k = site_of[s]
+        scale = 1.0 - p_exit if k >= 0 else 1.0
+        kk = rep_at[s]
+        if kk >= 0:
+            for e in range(b_ptr[kk], b_ptr[kk + 1]):
+                ind[w] = b_ind[e]
+                val[w] = scale * b_val[e]
+                w += 1
+        else:
+            o = old_of_new[s]
+            for e in range(o_ptr[o], o_ptr[o + 1]):
+                j = new_of_old[o_ind[e]]
+                if j < 0:
+                    return ptr, ind, val, False
+                ind[w] = j
+                val[w] = scale * o_val[e]
+                w += 1
+        if k >= 0:
+            ind[w] = n1 + k
+            val[w] = p_exit
+    return ptr, ind, val, True
 
 
 def _carry_log_system(old: LMDP, new: LMDP, old_of_new: np.ndarray, redo: np.ndarray) -> None:
@@ -1433,13 +1681,14 @@ class LocalHierarchicalLMDP(_Hierarchy):
         t0 = time.perf_counter()
         basis = self._presolved_basis()
         old_base = self.base
-        patched = None  # (base, the states whose rows were built again) when made from this model's rows
+        patch = None  # the _RowPatch of the base when made from this model's rows
         if isinstance(change, GridWorld):
             if states is None and self.grid is not None:
                 states = self.grid.state_map(change)
                 if self._grid_model:
-                    patched = _patched_grid_model(self.grid, old_base, change, states)
-            grid, base = change, (change.to_lmdp() if patched is None else patched[0])
+                    patch = _grid_patch(self.grid, old_base, change, states)
+            grid = change
+            base = change.to_lmdp() if patch is None else _PatchedLMDP._make(old_base, patch)
         elif isinstance(change, LMDP):
             grid, base = None, change
         else:
@@ -1448,9 +1697,6 @@ class LocalHierarchicalLMDP(_Hierarchy):
         new_of_old = check_states(states, old_base.n_states, base.n_states)
         sites = self._updated_sites(grid, base, new_of_old, subtasks)
         new = object.__new__(LocalHierarchicalLMDP)
-        aug = None if patched is None else _augment(base, sites, self.exit_probability, _trusted=True)
-        new._setup(base, sites, self.radius, self.exit_probability, grid, aug)
-        new._grid_model = grid is not None  # its base is to_lmdp of the grid (built, or made from rows bit for bit)
         # the augmented states: base states as new_of_old, subtask k to its new subtask (or -1)
         site_pos = np.full(base.n_states, -1, np.int64)
         site_pos[sites] = np.arange(sites.size)
@@ -1458,12 +1704,31 @@ class LocalHierarchicalLMDP(_Hierarchy):
         sub = np.where(to >= 0, site_pos[np.maximum(to, 0)], -1)
         n1 = base.n_states
         aug_states = np.concatenate([new_of_old, np.where(sub >= 0, n1 + sub, -1)])
-        if patched is None:
+        ap = None
+        if patch is not None:
+            _augment(base, sites, self.exit_probability, _check_only=True)  # its errors for bad sites
+            ap = _aug_patch(old_base, self.aug, self.sites, base, patch, sites, aug_states, self.exit_probability)
+        aug = None
+        if ap is not None:
+            aug = _PatchedLMDP._make(self.aug, ap, carry=True)
+        elif patch is not None:
+            aug = _augment(base, sites, self.exit_probability, _trusted=True)
+        new._setup(base, sites, self.radius, self.exit_probability, grid, aug)
+        new._grid_model = grid is not None  # its base is to_lmdp of the grid (built, or made from rows bit for bit)
+        if ap is not None:
+            # only the rows given can differ; the solves read the changed system through them
+            from ._presolve._local import PatchedSystem
+
+            ch = _patch_change(self.aug, new.aug, ap)
+            local = PatchedSystem(self.aug, new.aug, ap.new_of_old, ap.old_of_new, ap.rows, ap.r_ptr, ap.r_ind,
+                                  ap.r_val)
+            new.basis = updated_basis(basis, new.aug, workers=workers, change=ch, local=local)
+        elif patch is None:
             new.basis = basis.updated(new.aug, states=aug_states, workers=workers)
         else:
-            # only these augmented rows can differ: the base rows built again, the sites old and
-            # new (their exits), the subtask states; the others are this model's rows renumbered
-            rows = np.unique(np.concatenate([patched[1], sites, to[to >= 0], np.arange(n1, n1 + sites.size)]))
+            # subtasks reordered: the augmented model built, its rows that can differ compared: the
+            # base rows built again, the sites old and new (their exits), the subtask states
+            rows = np.unique(np.concatenate([patch.rows, sites, to[to >= 0], np.arange(n1, n1 + sites.size)]))
             ch = compare(self.aug, new.aug, aug_states, rows=rows)
             redo = np.zeros(new.aug.n_states, bool)
             redo[rows] = True

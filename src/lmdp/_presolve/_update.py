@@ -36,12 +36,16 @@ __all__ = ["MergedLogBasis", "updated_basis"]
 
 
 def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, workers: int | None = None,
-                  change=None):
+                  change=None, local=None):
     """See :meth:`lmdp.Basis.updated`.
 
     ``change``: the :class:`lmdp._changes.Change` from ``basis.model`` to ``model`` when the
     caller already knows it (:meth:`lmdp.LocalHierarchicalLMDP.update` finds it from the cells
-    that changed, :func:`lmdp._changes.compare` with ``rows=``); then ``states`` is not read.
+    that changed); then ``states`` is not read. ``local``: a
+    :class:`lmdp._presolve._local.PatchedSystem` of ``model`` (the caller made ``model`` from
+    ``basis.model``'s rows): the test of which tasks the change reaches and the solves of a
+    radius truncation read the changed system through it, on the regions only, and never
+    ``model.log_system`` (the same regions, systems and sweeps: the same numbers).
     """
     from ..basis import Basis, presolve_with
 
@@ -84,8 +88,11 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
     if isinstance(strategy, Truncated) and strategy.margin is not None:
         todo = np.arange(K)  # a margin truncation depends on every task at once
     else:
-        todo = np.flatnonzero(_moved(basis, model, ch, src, Q_new, moved_Q, strategy))
-    if todo.size and Q_new is None and isinstance(strategy, Truncated) and strategy.margin is None:
+        todo = np.flatnonzero(_moved(basis, model, ch, src, Q_new, moved_Q, strategy, local))
+    if todo.size and Q_new is None and isinstance(strategy, Truncated) and strategy.margin is None and local is not None:
+        log_S, sweeps, missed = local.solve(todo, min(strategy.radius, model.N.size), tol=tol, workers=workers)
+        sub = _Solved(log_S, "stable", int(sweeps), int(missed))
+    elif todo.size and Q_new is None and isinstance(strategy, Truncated) and strategy.margin is None:
         # the unit tasks of todo's terminals on their regions: what presolve_with(model, strategy,
         # Q_T=those unit columns) solves (the same sources, hops and kernel, so the same numbers),
         # in one pass over the regions (radius_columns), without the checks of its inputs and of
@@ -173,8 +180,9 @@ def _unchecked(cls, **values):
     return obj
 
 
-def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, strategy) -> np.ndarray:
-    """Mask over the new tasks: those to solve again (new ones included)."""
+def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, strategy, local=None) -> np.ndarray:
+    """Mask over the new tasks: those to solve again (new ones included); ``local`` as
+    :func:`updated_basis`."""
     old = basis.model
     K = src.size
     moved = src < 0
@@ -195,18 +203,21 @@ def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, 
     new_pos = inverse_index(model.N, model.n_states)
     C = new_pos[np.flatnonzero(ch.changed_new & ~model.terminal)]
     if C.size:
-        s = model.log_system
-        start = np.zeros(model.N.size, dtype=np.bool_)
-        start[C] = True
         hops = -1
         if isinstance(strategy, Truncated) and strategy.radius is not None:
             hops = min(int(strategy.radius), model.N.size)
-        # along the forward edges i -> j: the structure itself passed as the "transpose"
-        _, dist = _kernels.reverse_bfs_t(s.indptr, s.indices, start, np.ones(model.N.size, np.bool_), hops)
-        e = model.terminal_edges
-        live = (e.logc > -np.inf) & (dist[e.rows] >= 0)
-        hit_T = np.zeros(model.T.size, dtype=bool)
-        hit_T[e.cols[live]] = True
+        if local is not None:
+            hit_T = local.reached_terminals(C, hops)
+        else:
+            s = model.log_system
+            start = np.zeros(model.N.size, dtype=np.bool_)
+            start[C] = True
+            # along the forward edges i -> j: the structure itself passed as the "transpose"
+            _, dist = _kernels.reverse_bfs_t(s.indptr, s.indices, start, np.ones(model.N.size, np.bool_), hops)
+            e = model.terminal_edges
+            live = (e.logc > -np.inf) & (dist[e.rows] >= 0)
+            hit_T = np.zeros(model.T.size, dtype=bool)
+            hit_T[e.cols[live]] = True
         if Q_new is None:
             moved |= hit_T
         else:

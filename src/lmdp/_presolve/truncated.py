@@ -103,8 +103,11 @@ class Truncated:
                notify: Notify) -> Raw:
         ptr, rows, logb, hops, floor, missed = self._inputs(model, Q_T, tol)
         if floor is None:  # radius only: the regions are known in advance, the rows written in place
+            from ._local import log_transpose
+
+            # the transpose is kept with the model: an update reads the old predecessors from it
             log_Z, sweeps, unconverged = radius_basis(model.log_system, ptr, rows, logb, hops, tol=tol,
-                                                      workers=workers, notify=notify)
+                                                      workers=workers, notify=notify, transpose=log_transpose(model))
             return Raw(log_Z, self, "stable", sweeps, unconverged, int(log_Z.data.size))
         res = solve_basis(model.log_system, ptr, rows, logb, tol=tol, max_hops=hops, floor=floor, dense=False,
                           workers=workers, callback=notify)
@@ -256,10 +259,11 @@ def _columns_to_rows(col_ptr, rows, vals, lo, fill, out_ind, out_val):
             out_val[p] = vals[e]
 
 
-def _radius_setup(s, src_ptr: np.ndarray, max_hops: int | None, tol: float, workers: int | None):
+def _radius_setup(s, src_ptr: np.ndarray, max_hops: int | None, tol: float, workers: int | None, transpose=None):
     """What :func:`radius_basis` and :func:`radius_columns` start from, their arguments checked:
     ``(n, K, hops, itype, tptr, tind, parts)``: the states and tasks, the hop limit (-1: none),
-    the index type of the scratch, the transposed structure, and the tasks of each thread
+    the index type of the scratch, the transposed structure (``transpose`` where the caller has
+    it, :func:`lmdp._presolve._local.log_transpose`), and the tasks of each thread
     (``parts[w]`` to ``parts[w + 1]``; at most one thread a task)."""
     n = s.indptr.size - 1
     K = src_ptr.size - 1
@@ -269,7 +273,7 @@ def _radius_setup(s, src_ptr: np.ndarray, max_hops: int | None, tol: float, work
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     hops = -1 if max_hops is None else min(int(max_hops), n)
     itype = np.int32 if n < 2**31 - 1 else np.int64
-    tptr, tind = _kernels.transpose_as(s.indptr, s.indices, itype)
+    tptr, tind = _kernels.transpose_as(s.indptr, s.indices, itype) if transpose is None else transpose
     workers = max(1, min(default_workers() if workers is None else int(workers), K))
     return n, K, hops, itype, tptr, tind, np.linspace(0, K, workers + 1).astype(np.int64)
 
@@ -332,7 +336,8 @@ def radius_columns(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.nd
 
 
 def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndarray, max_hops: int | None, *,
-                 tol: float, workers: int | None = None, notify: Notify = None, max_sweeps: int = 100_000):
+                 tol: float, workers: int | None = None, notify: Notify = None, max_sweeps: int = 100_000,
+                 transpose=None):
     """The basis of a radius truncation straight into its CSR by state, 12 bytes an entry.
 
     The regions do not depend on the solution (every state within ``max_hops`` hops of a
@@ -355,7 +360,7 @@ def radius_basis(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.ndar
 
     # each thread its own contiguous range of tasks (neighbouring tasks, regions of like size),
     # its own scratch over the states and its own count of every row's entries
-    n, K, hops, itype, tptr, tind, parts = _radius_setup(s, src_ptr, max_hops, tol, workers)
+    n, K, hops, itype, tptr, tind, parts = _radius_setup(s, src_ptr, max_hops, tol, workers, transpose)
     workers = parts.size - 1
     scratch = [(np.full(n, -1, itype), np.empty(n, itype)) for _ in range(workers)]
     counts = [np.zeros(n, np.int64) for _ in range(workers)]
