@@ -437,3 +437,83 @@ def test_the_layer_above_is_the_positive_system_of_the_sites_rows(rooms):
         want = solve_positive_system(C.indptr.astype(np.int64), C.indices.astype(np.int64), C.data, logb,
                                      tol=1e-12).log_x
         assert np.array_equal(hh.subtask_values() / aug.temperature, want)
+
+
+# ---------------------------------------------------------------------------- the changed system read through the patch
+def _spied_update(h: LocalHierarchicalLMDP, new: GridWorld, monkeypatch):
+    """``h.update(new)`` and the PatchedSystem it made (None if it made none)."""
+    from lmdp._presolve import _local
+
+    made = []
+    real = _local.PatchedSystem.__init__
+
+    def spy(self, *args, **kwargs):
+        real(self, *args, **kwargs)
+        made.append(self)
+
+    monkeypatch.setattr(_local.PatchedSystem, "__init__", spy)
+    up = h.update(new)
+    monkeypatch.undo()
+    return up, (made[0] if made else None)
+
+
+@given(n=st.integers(2, 3), size=st.integers(3, 5), seed=st.integers(0, 2**16), data=st.data(),
+       hops=st.integers(-1, 14))
+@settings(max_examples=40, deadline=None)
+def test_the_patched_system_is_the_changed_system(n, size, seed, data, hops):
+    """PatchedSystem (the changed augmented system read from the old one and the rows built again)
+    against the log system of the changed model built whole: its rows, the tasks' sources, the
+    terminals reached from some states, and tasks solved on their regions (radius_columns on the
+    whole system), all to the last bit."""
+    import pytest as _pytest
+
+    from lmdp import _kernels
+    from lmdp._presolve._common import select, task_sources
+    from lmdp._presolve._local import _compact
+    from lmdp._presolve.truncated import radius_columns
+
+    g = GridWorld.rooms(n, size, rng=seed)
+    h = LocalHierarchicalLMDP.from_grid(g).presolve()
+    new = _any_edit(data, g)
+    try:
+        new.to_lmdp()
+        fresh_of(new, h)
+    except ValueError:
+        return
+    with _pytest.MonkeyPatch.context() as mp:
+        up, ps = _spied_update(h, new, mp)
+    assert ps is not None  # a grid edit: the changed models made from the old rows
+    A = up.aug
+    F = _LMDP(A.P, A.rewards, A.terminal, temperature=A.temperature)  # built whole, checked
+    s = F.log_system
+    nN = F.N.size
+    # every row, in order (the union of all states)
+    ball = np.arange(nN, dtype=np.int64)
+    ptr, ind, logd, ok = _compact(ball, ball.copy(), ps.o_ptr, ps.o_ind, ps.o_log, ps.nN_of_oN, ps.oN_of_nN, ps.rd_at,
+                                  ps.r_ptr, ps.r_ind, ps.r_log)
+    assert ok and np.array_equal(ptr, s.indptr) and np.array_equal(ind, s.indices) and np.array_equal(logd, s.logdata)
+    # the sources of every task, and of some in another order
+    want = task_sources(F)
+    got = ps.sources(np.arange(F.T.size))
+    for x, y in zip(got, want):
+        assert np.array_equal(x, y)
+    tasks = np.asarray(data.draw(st.lists(st.integers(0, F.T.size - 1), min_size=1, max_size=5, unique=True)))
+    for x, y in zip(ps.sources(tasks), select(*want, tasks)):
+        assert np.array_equal(x, y)
+    # the terminals reached within hops of some states
+    start = np.asarray(data.draw(st.lists(st.integers(0, nN - 1), min_size=1, max_size=4, unique=True)), np.int64)
+    mask = np.zeros(nN, np.bool_)
+    mask[start] = True
+    _, dist = _kernels.reverse_bfs_t(s.indptr, s.indices, mask, np.ones(nN, np.bool_), hops)
+    e = F.terminal_edges
+    hit = np.zeros(F.T.size, bool)
+    hit[e.cols[(e.logc > -np.inf) & (dist[e.rows] >= 0)]] = True
+    assert np.array_equal(ps.reached_terminals(start, hops), hit)
+    # tasks solved on their regions: the union's system, the same numbers as the whole system's
+    r = max(hops, 1)
+    L, sw, un = ps.solve(tasks, r, tol=1e-11, workers=1)
+    M, sw2, un2 = radius_columns(s, *select(*want, tasks), r, tol=1e-11, workers=2)
+    assert (sw, un) == (sw2, un2)
+    for x, y in zip((L.indptr, L.indices, L.data), (M.indptr, M.indices, M.data)):
+        assert np.array_equal(x, y)
+    assert np.array_equal(L.column_counts(), M.column_counts())
