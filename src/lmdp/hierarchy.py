@@ -1018,7 +1018,6 @@ def _grid_patch(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld, new_of
     constructor's passes over its entries (:meth:`LMDP._trusted`, which still checks the reward
     scale and that the system is nonsingular).
     """
-    from ._changes import _invert
     from .domains import GridWorld
     from .domains.maps import GOAL, OBSTACLE
 
@@ -1028,7 +1027,7 @@ def _grid_patch(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld, new_of
     codes1 = new_grid._map.cells.view("<u4")
     n = new_grid.n_states
     old_of_new, _ = _invert(np.ascontiguousarray(new_of_old, dtype=np.int64), n)  # a grid's state map: one to one
-    diff = np.argwhere(codes0 != codes1)
+    diff = np.stack(np.divmod(np.flatnonzero(codes0.ravel() != codes1.ravel()), codes1.shape[1]), axis=1)
     P0 = old_base.P
     rep_at = np.full(n, -1, np.int64)
     if diff.size:
@@ -1847,15 +1846,15 @@ class LocalHierarchicalLMDP(_Hierarchy):
         key = np.asarray(r_T, np.float64).tobytes()
         if self._top_cache is not None and self._top_cache[0] == key:
             return self._top_cache[1]
-        aug, n0, K = self.aug, self.base.n_states, self.sites.size
-        tpos, posN = self._positions()
+        aug, K = self.aug, self.sites.size
+        nT = aug.T.size - K  # the base terminals come first in T, then the K subtask states
         col_kind = np.full(aug.T.size, -1)  # task column -> subtask index, or -1 for a base terminal
-        col_kind[tpos[n0:]] = np.arange(K)
+        col_kind[nT:] = np.arange(K)
         logq = np.full(aug.T.size, -np.inf)
-        logq[tpos[self.base.T]] = r_T / self.base.temperature
+        logq[:nT] = r_T / self.base.temperature
         E = self._presolved_basis().log_Z_N
         # the sites' rows of the basis, subtasks by tasks (after an update, only these rows merged)
-        ptr, col, data = E.row_entries(posN[self.sites])
+        ptr, col, data = E.row_entries(np.searchsorted(aug.N, self.sites))
         row = np.repeat(np.arange(K), np.diff(ptr))
         kind = col_kind[col]
         to_S = kind >= 0

@@ -25,7 +25,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .._logspace import inverse_index
 from ..model import LMDP, LogSystem
 from .truncated import radius_columns
 
@@ -76,17 +75,9 @@ class PatchedSystem:
         np.cumsum(np.bincount(e.rows, minlength=old.N.size), out=self.ot_ptr[1:])
         self.ot_col, self.ot_logc = e.cols, e.logc
         self.n_N, self.n_T = new.N.size, new.T.size
-        posN, tpos = inverse_index(new.N, new.n_states), inverse_index(new.T, new.n_states)
-        to = new_of_old[old.N]
-        ok = to >= 0
-        ok[ok] = ~new.terminal[to[ok]]
-        self.nN_of_oN = np.where(ok, posN[np.maximum(to, 0)], -1)
-        self.oN_of_nN = np.full(self.n_N, -1, np.int64)
-        self.oN_of_nN[self.nN_of_oN[ok]] = np.flatnonzero(ok)
-        to = new_of_old[old.T]
-        ok = to >= 0
-        ok[ok] = new.terminal[to[ok]]
-        self.nT_of_oT = np.where(ok, tpos[np.maximum(to, 0)], -1)
+        maps = _state_maps(np.ascontiguousarray(new_of_old, dtype=np.int64), old.terminal, new.terminal, old.N.size,
+                           old.T.size, self.n_N, self.n_T)
+        self.nN_of_oN, self.oN_of_nN, self.nT_of_oT, self.oT_of_nT = maps
         # the rows given, as rows of the log system: log(q_i P_ij) as LMDP.log_system writes them
         # (the same numpy operations on the same numbers), split into the part over N (finite
         # entries) and the edges into T (every one, as terminal_edges keeps them)
@@ -94,7 +85,7 @@ class PatchedSystem:
         nt = ~new.terminal[rows]
         lens = np.diff(r_ptr)
         rd_rows = rows[nt]
-        self.rd = posN[rd_rows]  # new N positions of the rows given (sorted: rows and posN increase)
+        self.rd = np.searchsorted(new.N, rd_rows)  # their positions in N (sorted, as rows)
         self.rd_at = np.full(self.n_N, -1, np.int64)
         self.rd_at[self.rd] = np.arange(self.rd.size)
         sel = np.repeat(nt, lens)
@@ -107,14 +98,13 @@ class PatchedSystem:
         keep = ~to_T & (c > -np.inf)
         self.r_ptr = np.zeros(self.rd.size + 1, np.int64)
         np.cumsum(np.bincount(owner[keep], minlength=self.rd.size), out=self.r_ptr[1:])
-        self.r_ind, self.r_log = posN[cols[keep]], c[keep]
+        self.r_ind, self.r_log = np.searchsorted(new.N, cols[keep]), c[keep]
         self.rt_ptr = np.zeros(self.rd.size + 1, np.int64)
         np.cumsum(np.bincount(owner[to_T], minlength=self.rd.size), out=self.rt_ptr[1:])
-        self.rt_row, self.rt_col, self.rt_logc = owner[to_T], tpos[cols[to_T]], c[to_T]
+        self.rt_row, self.rt_col, self.rt_logc = owner[to_T], np.searchsorted(new.T, cols[to_T]), c[to_T]
         # the predecessors through the rows given: their entries over N by column
         order = np.argsort(self.r_ind, kind="stable")  # by column, rows increasing within one
-        self.rp_ptr = np.zeros(self.n_N + 1, np.int64)
-        np.cumsum(np.bincount(self.r_ind, minlength=self.n_N), out=self.rp_ptr[1:])
+        self.rp_col = self.r_ind[order]
         self.rp_row = self.rd[np.repeat(np.arange(self.rd.size), np.diff(self.r_ptr))[order]]
         # the old tasks' sources (task_sources of old): CSR by old terminal
         live = e.logc > -np.inf
@@ -123,9 +113,6 @@ class PatchedSystem:
         self.os_ptr = np.zeros(old.T.size + 1, np.int64)
         np.cumsum(np.bincount(o_cols, minlength=old.T.size), out=self.os_ptr[1:])
         self.os_rows, self.os_logc = e.rows[live][srt], e.logc[live][srt]
-        self.oT_of_nT = np.full(self.n_T, -1, np.int64)
-        kT = self.nT_of_oT >= 0
-        self.oT_of_nT[self.nT_of_oT[kT]] = np.flatnonzero(kT)
 
     # ------------------------------------------------------------------ what an update asks
     def reached_terminals(self, start: np.ndarray, hops: int) -> np.ndarray:
@@ -173,7 +160,7 @@ class PatchedSystem:
         ptr, rows, logb = self.sources(tasks)
         live = rows[logb > -np.inf]
         ball = np.sort(_reverse_ball(live, int(hops), self.n_N, self.o_tptr, self.o_tind, self.nN_of_oN,
-                                     self.oN_of_nN, self.rd_at, self.rp_ptr, self.rp_row))
+                                     self.oN_of_nN, self.rd_at, self.rp_col, self.rp_row))
         loc = np.full(self.n_N, -1, np.int64)
         loc[ball] = np.arange(ball.size)
         indptr, indices, logdata, ok = _compact(ball, loc, self.o_ptr, self.o_ind, self.o_log, self.nN_of_oN,
@@ -195,6 +182,40 @@ _INCOMPLETE = ("PatchedSystem: a kept row steps into a state removed or made ter
 
 
 # ---------------------------------------------------------------------------- compiled loops
+@njit(cache=True, nogil=True)
+def _state_maps(new_of_old, o_term, n_term, o_nN, o_nT, n_nN, n_nT):
+    """The maps between the old and the new positions in N and in T, in one pass over the
+    states: ``(nN_of_oN, oN_of_nN, nT_of_oT, oT_of_nT)`` (-1: none; a state that changed
+    between N and T has none)."""
+    posN = np.empty(n_term.size, np.int64)  # each new state's position in its own set
+    a = b = 0
+    for s in range(n_term.size):
+        if n_term[s]:
+            posN[s] = b
+            b += 1
+        else:
+            posN[s] = a
+            a += 1
+    nN_of_oN = np.full(o_nN, -1, np.int64)
+    oN_of_nN = np.full(n_nN, -1, np.int64)
+    nT_of_oT = np.full(o_nT, -1, np.int64)
+    oT_of_nT = np.full(n_nT, -1, np.int64)
+    a = b = 0
+    for o in range(o_term.size):
+        s = new_of_old[o]
+        if o_term[o]:
+            if s >= 0 and n_term[s]:
+                nT_of_oT[b] = posN[s]
+                oT_of_nT[posN[s]] = b
+            b += 1
+        else:
+            if s >= 0 and not n_term[s]:
+                nN_of_oN[a] = posN[s]
+                oN_of_nN[posN[s]] = a
+            a += 1
+    return nN_of_oN, oN_of_nN, nT_of_oT, oT_of_nT
+
+
 @njit(cache=True, nogil=True)
 def _forward_hits(start, hops, o_ptr, o_ind, nN_of_oN, oN_of_nN, rd_at, r_ptr, r_ind, ot_ptr, ot_col, ot_logc,
                   nT_of_oT, rt_ptr, rt_col, rt_logc, n_T):
@@ -250,10 +271,10 @@ def _forward_hits(start, hops, o_ptr, o_ind, nN_of_oN, oN_of_nN, rd_at, r_ptr, r
 
 
 @njit(cache=True, nogil=True)
-def _reverse_ball(sources, hops, n, o_tptr, o_tind, nN_of_oN, oN_of_nN, rd_at, rp_ptr, rp_row):
+def _reverse_ball(sources, hops, n, o_tptr, o_tind, nN_of_oN, oN_of_nN, rd_at, rp_col, rp_row):
     """The states within ``hops`` hops (-1: any) of ``sources`` along the reversed edges of the
     patched system: the predecessors of a state are the old ones renumbered whose rows were
-    kept, and the rows given that step into it."""
+    kept, and the rows given that step into it (``rp_row[e]`` into ``rp_col[e]``, sorted by it)."""
     dist = np.full(n, -1, np.int64)
     queue = np.empty(n, np.int64)
     tail = 0
@@ -276,7 +297,7 @@ def _reverse_ball(sources, hops, n, o_tptr, o_tind, nN_of_oN, oN_of_nN, rd_at, r
                     dist[p] = dist[i] + 1
                     queue[tail] = p
                     tail += 1
-        for e in range(rp_ptr[i], rp_ptr[i + 1]):
+        for e in range(np.searchsorted(rp_col, i), np.searchsorted(rp_col, i, side="right")):
             p = rp_row[e]
             if dist[p] < 0:
                 dist[p] = dist[i] + 1

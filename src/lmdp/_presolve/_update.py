@@ -62,12 +62,16 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
     strategy = basis.strategy
 
     # ---- the tasks of the changed model: old columns (src >= 0) and new ones (src = -1)
-    t_new_of_old = ch.new_of_old[old.T]
-    alive = t_new_of_old >= 0
-    alive[alive] &= model.terminal[t_new_of_old[alive]]
-    tpos = inverse_index(model.T, model.n_states)
-    old_row_of_new_T = np.full(model.T.size, -1, dtype=np.int64)
-    old_row_of_new_T[tpos[t_new_of_old[alive]]] = np.flatnonzero(alive)
+    if local is not None:  # its maps between the old and the new positions in T and N
+        alive = local.nT_of_oT >= 0
+        old_row_of_new_T = local.oT_of_nT.copy()
+    else:
+        t_new_of_old = ch.new_of_old[old.T]
+        alive = t_new_of_old >= 0
+        alive[alive] &= model.terminal[t_new_of_old[alive]]
+        tpos = inverse_index(model.T, model.n_states)
+        old_row_of_new_T = np.full(model.T.size, -1, dtype=np.int64)
+        old_row_of_new_T[tpos[t_new_of_old[alive]]] = np.flatnonzero(alive)
     moved_Q = np.zeros(0, dtype=bool)
     if basis.Q_T is None:
         src = old_row_of_new_T.copy()  # identity: task j is terminal T[j]
@@ -114,9 +118,12 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
         sub = None
 
     # ---- assemble log Z_N over the new N and the new tasks
-    old_pos = inverse_index(old.N, old.n_states)
-    from_old = ch.old_of_new[model.N]
-    row_src = np.where(from_old >= 0, old_pos[np.maximum(from_old, 0)], -1)  # old row of each new row, or -1
+    if local is not None:
+        row_src = local.oN_of_nN  # old row of each new row, or -1
+    else:
+        old_pos = inverse_index(old.N, old.n_states)
+        from_old = ch.old_of_new[model.N]
+        row_src = np.where(from_old >= 0, old_pos[np.maximum(from_old, 0)], -1)  # old row of each new row, or -1
     kept = np.setdiff1d(np.flatnonzero(src >= 0), todo)
     L = basis.log_Z_N
     if isinstance(L, SparseLogBasis):
@@ -189,8 +196,7 @@ def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, 
     if moved_Q.size:
         moved[: moved_Q.size] |= moved_Q
     # (a) the old support meets a changed old state
-    old_pos = inverse_index(old.N, old.n_states)
-    rows = old_pos[np.flatnonzero(ch.changed_old & ~old.terminal)]
+    rows = np.searchsorted(old.N, np.flatnonzero(ch.changed_old & ~old.terminal))  # their positions in N
     if rows.size:
         L = basis.log_Z_N
         if isinstance(L, SparseLogBasis):
@@ -200,8 +206,7 @@ def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, 
             touched = np.isfinite(L[rows]).any(axis=0)
         moved[src >= 0] |= touched[src[src >= 0]]
     # (b) a changed new state reaches a task's sources in the new system (within the radius)
-    new_pos = inverse_index(model.N, model.n_states)
-    C = new_pos[np.flatnonzero(ch.changed_new & ~model.terminal)]
+    C = np.searchsorted(model.N, np.flatnonzero(ch.changed_new & ~model.terminal))
     if C.size:
         hops = -1
         if isinstance(strategy, Truncated) and strategy.radius is not None:
