@@ -155,6 +155,21 @@ def test_explicit_subtask_cells_on_a_grid(rooms):
     assert_same_hierarchy(up, fresh_of(new, h, subtasks=cells))
 
 
+def test_reordered_subtasks_build_the_augmented_model(rooms):
+    """Subtasks in another order: the augmented states' map is not monotone, so the changed
+    augmented model is built (the base still made from the old rows) and compared row by row."""
+    from lmdp.hierarchy import _PatchedLMDP
+
+    g, h = rooms
+    new = g.edit(block=[(14, 16)])
+    cells = g.subtasks[::-1][:5]
+    up = h.update(new, subtasks=cells)
+    assert type(up.aug) is _LMDP and isinstance(up.base, _PatchedLMDP)
+    assert_same_hierarchy(up, fresh_of(new, h, subtasks=cells))
+    same = h.update(new)  # the default sites keep their order: both models made from the old rows
+    assert isinstance(same.aug, _PatchedLMDP) and isinstance(same.base, _PatchedLMDP)
+
+
 def test_a_goal_on_a_site_drops_the_site():
     g = GridWorld.from_text("X.......\n........\n........\n.......$")
     h = LocalHierarchicalLMDP.from_grid(g).presolve()

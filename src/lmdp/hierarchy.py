@@ -1190,31 +1190,18 @@ def _aug_patch(old_base: LMDP, old_aug: LMDP, old_sites: np.ndarray, base: LMDP,
     otherwise (a state that gained or lost a site, or whose site is another subtask's: its
     exit), and the new subtask states (absorbing), written as :func:`_augment_rows` writes
     them (the same products, so the same numbers)."""
-    kept = aug_states[aug_states >= 0]
-    if np.any(kept[1:] <= kept[:-1]):
-        return None
     n0, n1, K1 = old_base.n_states, base.n_states, sites.size
     n = n1 + K1
     old_of_new, _ = _invert(aug_states, n)
-    site_new = np.full(n1, -1, np.int64)
-    site_new[sites] = np.arange(K1)
-    site_old = np.full(n0, -1, np.int64)
-    site_old[old_sites] = np.arange(old_sites.size)
-    to = bp.new_of_old[old_sites]
-    cand = np.union1d(sites, to[to >= 0])  # the states that are a site before or after
-    o = bp.old_of_new[cand]
-    k_old = np.where(o >= 0, site_old[np.maximum(o, 0)], -1)
-    k_new = site_new[cand]
-    same = (k_old < 0) & (k_new < 0)
-    both = (k_old >= 0) & (k_new >= 0)
-    same[both] = aug_states[n0 + k_old[both]] == n1 + k_new[both]
-    new_sub = n1 + np.flatnonzero(old_of_new[n1:] < 0)
-    rows = np.union1d(np.union1d(bp.rows, cand[~same]), new_sub)
+    changed, ok = _site_changes(old_sites, sites, bp.new_of_old, aug_states, old_of_new, n0, n1)
+    if not ok:
+        return None
+    rows = np.unique(np.concatenate([bp.rows, changed]))
     # the old base's rows are read only for a state whose site changed but not its base row
     # (else the old base, maybe itself a patch, is not written)
-    P0 = old_base.P if np.setdiff1d(cand[~same], bp.rows).size else sp.csr_matrix((n0, n0))
+    P0 = old_base.P if np.setdiff1d(changed[changed < n1], bp.rows).size else sp.csr_matrix((n0, n0))
     r_ptr, r_ind, r_val, ok = _aug_rows(rows, n1, bp.rep_at, bp.r_ptr, bp.r_ind, bp.r_val, P0.indptr, P0.indices,
-                                        P0.data, bp.old_of_new, bp.new_of_old, site_new, float(exit_probability))
+                                        P0.data, bp.old_of_new, bp.new_of_old, sites, float(exit_probability))
     if not ok:
         return None  # pragma: no cover - a base row neither built nor kept, or a kept one into a removed state
     base_row = rows < n1
@@ -1304,12 +1291,49 @@ def _patch_change(old: LMDP, new: LMDP, p: _RowPatch) -> Change:
 
 
 @njit(cache=True, nogil=True)
-def _aug_rows(rows, n1, rep_at, b_ptr, b_ind, b_val, o_ptr, o_ind, o_val, old_of_new, new_of_old, site_of, p_exit):
+def _site_changes(old_sites, sites, new_of_old, aug_states, old_of_new, n0, n1):
+    """The states of :func:`_aug_patch` whose augmented row differs beyond their base row, and
+    whether ``aug_states`` is monotone over the kept states: ``(states, ok)``. A kept old site
+    whose subtask does not map to the subtask of its new state (none, or another), a new site
+    whose subtask does not come from its state's old subtask (a new state included), and each
+    new subtask state without an old one (absorbing)."""
+    last = -1
+    for a in range(aug_states.size):
+        s = aug_states[a]
+        if s >= 0:
+            if s <= last:
+                return np.empty(0, np.int64), False
+            last = s
+    out = np.empty(old_sites.size + 2 * sites.size, np.int64)
+    m = 0
+    for k in range(old_sites.size):
+        s = new_of_old[old_sites[k]]
+        if s >= 0:
+            t = aug_states[n0 + k]
+            if t < 0 or sites[t - n1] != s:
+                out[m] = s
+                m += 1
+    for k in range(sites.size):
+        a = old_of_new[n1 + k]
+        if a < 0:
+            out[m] = n1 + k  # a new subtask state
+            m += 1
+        if a < 0 or new_of_old[old_sites[a - n0]] != sites[k]:
+            out[m] = sites[k]
+            m += 1
+    return out[:m].copy(), True
+
+
+@njit(cache=True, nogil=True)
+def _aug_rows(rows, n1, rep_at, b_ptr, b_ind, b_val, o_ptr, o_ind, o_val, old_of_new, new_of_old, sites, p_exit):
     """The rows ``rows`` of the augmented model of a patched base (:func:`_aug_patch`), as
     :func:`_augment_rows` writes them: a base row (built again ``rep_at[s]``, else the old base
-    row ``old_of_new[s]`` renumbered), times ``1 - p_exit`` at a site with its exit column
-    ``n1 + site_of[s]`` appended; a subtask state (``s >= n1``) absorbing. ``(ptr, ind, val,
+    row ``old_of_new[s]`` renumbered), times ``1 - p_exit`` at a site ``sites[k]`` with its exit
+    column ``n1 + k`` appended; a subtask state (``s >= n1``) absorbing. ``(ptr, ind, val,
     ok)``, ``ok`` False where a row is neither built nor kept or steps into a removed state."""
+    site_of = np.full(n1, -1, np.int64)
+    for k in range(sites.size):
+        site_of[sites[k]] = k
     m = rows.size
     ptr = np.zeros(m + 1, np.int64)
     for a in range(m):
