@@ -1456,6 +1456,41 @@ def _carry_log_rows(ptr, ind, o_ptr, o_lld, old_of_new, redo, r_lld, u, terminal
     return w, t
 
 
+@njit(cache=True, nogil=True)
+def _split_site_rows(ptr, col, data, nT):
+    """The sites' rows of the local basis (CSR ``ptr``, ``col``, ``data``; the task columns of
+    the base terminals first, ``nT`` of them, then the subtasks') split, in one pass, into
+    ``A = Z(sites, S)`` (CSR ``(A_ptr, A_ind, A_data)``, columns the subtasks) and the entries
+    of the base terminals ``(rows, columns, log z)``."""
+    K = ptr.size - 1
+    A_ptr = np.zeros(K + 1, np.int64)
+    nb = 0
+    for i in range(K):
+        c = 0
+        for e in range(ptr[i], ptr[i + 1]):
+            c += col[e] >= nT
+        A_ptr[i + 1] = A_ptr[i] + c
+        nb += ptr[i + 1] - ptr[i] - c
+    A_ind = np.empty(A_ptr[K], np.int64)
+    A_data = np.empty(A_ptr[K])
+    b_row = np.empty(nb, np.int64)
+    b_col = np.empty(nb, np.int64)
+    b_data = np.empty(nb)
+    w = t = 0
+    for i in range(K):
+        for e in range(ptr[i], ptr[i + 1]):
+            if col[e] >= nT:
+                A_ind[w] = col[e] - nT
+                A_data[w] = data[e]
+                w += 1
+            else:
+                b_row[t] = i
+                b_col[t] = col[e]
+                b_data[t] = data[e]
+                t += 1
+    return A_ptr, A_ind, A_data, b_row, b_col, b_data
+
+
 def _s_states(grid: GridWorld) -> np.ndarray:
     """The states of ``grid.subtasks`` (its ``S`` cells, in row-major order as that list), from
     the map's codes at once rather than cell by cell."""
@@ -1872,24 +1907,16 @@ class LocalHierarchicalLMDP(_Hierarchy):
             return self._top_cache[1]
         aug, K = self.aug, self.sites.size
         nT = aug.T.size - K  # the base terminals come first in T, then the K subtask states
-        col_kind = np.full(aug.T.size, -1)  # task column -> subtask index, or -1 for a base terminal
-        col_kind[nT:] = np.arange(K)
-        logq = np.full(aug.T.size, -np.inf)
-        logq[:nT] = r_T / self.base.temperature
+        logq = r_T / self.base.temperature
         E = self._presolved_basis().log_Z_N
         # the sites' rows of the basis, subtasks by tasks (after an update, only these rows merged)
         ptr, col, data = E.row_entries(np.searchsorted(aug.N, self.sites))
-        row = np.repeat(np.arange(K), np.diff(ptr))
-        kind = col_kind[col]
-        to_S = kind >= 0
         # A = Z(sites, S) in CSR as it comes: the subtask states follow the base states, so their
         # columns are the last K and increasing, and a row of the basis holds a task once
-        A_ptr = np.zeros(K + 1, np.int64)
-        np.cumsum(np.bincount(row[to_S], minlength=K), out=A_ptr[1:])
-        bt = data[~to_S] + logq[col[~to_S]]
+        A_ptr, A_ind, A_data, b_row, b_col, b_data = _split_site_rows(ptr, col, data, nT)
         logb = np.full(K, -np.inf)
-        np.logaddexp.at(logb, row[~to_S], bt)
-        log_zS = solve_positive_system(A_ptr, kind[to_S].astype(np.int64), data[to_S], logb, tol=1e-12).log_x
+        np.logaddexp.at(logb, b_row, b_data + logq[b_col])
+        log_zS = solve_positive_system(A_ptr, A_ind, A_data, logb, tol=1e-12).log_x
         log_zS.setflags(write=False)
         self._top_cache = (key, log_zS)
         return log_zS
