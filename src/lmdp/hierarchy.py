@@ -1704,17 +1704,23 @@ class LocalHierarchicalLMDP(_Hierarchy):
         The ``radius`` is kept: :meth:`from_grid` on the changed grid may choose another (a
         closed door can lengthen the way to the nearest site), so compare with
         ``from_grid(change, radius=self.radius)``. The cost is that of the tasks solved again,
-        about ``recomputed / n_tasks`` of a presolve, plus a few compiled passes over the model
-        and the basis. Given a grid (with ``states`` left to its default), the changed model
-        is not built and checked whole: the rows of the states within one step of a changed
-        cell come from ``to_lmdp`` of a small window of the changed grid around those cells
-        (the same computation, so the same numbers), every other row is this model's,
-        renumbered; only those rows are compared, and the log-domain system of the changed
-        augmented layer is carried over from this one's. The result is the same, bit for bit,
-        as building the changed model (a step reward of 0 or more has the model checked as
-        the constructor does). Given a model, it is compared with this one row by row. The
-        updated basis is merged on demand (:meth:`lmdp.Basis.updated`): the layer above and
-        :meth:`run` read only the rows they need, :attr:`log_Z` writes the whole CSR once. Where
+        about ``recomputed / n_tasks`` of a presolve, plus a few passes over per-state arrays.
+        Given a grid (with ``states`` left to its default), the changed model is neither built
+        nor written whole: the rows of the states within one step of a changed cell come from
+        ``to_lmdp`` of a small window of the changed grid around those cells (the same
+        computation, so the same numbers), every other row is this model's, renumbered. The
+        changed base and augmented models keep only those rows; their ``P`` (and the augmented
+        layer's log-domain system, carried over from this one's) are written at the first read,
+        e.g. by :meth:`run` (:class:`_PatchedLMDP`). The rows given are compared with the old
+        ones, and the tasks are solved again on the union of their regions alone, read from
+        this layer's system and the rows given
+        (:class:`lmdp._presolve._local.PatchedSystem`; the same regions, systems and sweeps as
+        on the whole changed system). The result is the same, bit for bit, as building the
+        changed model (a step reward of 0 or more has the model checked as the constructor
+        does; subtasks given in another order have the augmented model built). Given a model,
+        it is compared with this one row by row. The updated basis is merged on demand
+        (:meth:`lmdp.Basis.updated`): the layer above and :meth:`run` read only the rows they
+        need, :attr:`log_Z` writes the whole CSR once. Where
         ``radius`` is large against the distance between sites, many tasks see one cell: on
         ``GridWorld.rooms(30, 9)`` (radius 32) one closed door re-solves 32 of 1,741 tasks
         (``benchmarks/bench_dynamic.py --part rooms``).

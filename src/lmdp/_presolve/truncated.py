@@ -44,7 +44,10 @@ class Truncated:
     With ``radius`` alone the regions are known before any solve, so the basis is written
     straight into its rows (:func:`radius_basis`): its peak memory is the basis (12 bytes an
     entry) and the model, not the basis two or three times over; 10^7 states of a rooms map
-    (2.2 x 10^8 entries) fit in under 8 GB.
+    (2.2 x 10^8 entries) fit in under 8 GB. The regions' search reads the transposed structure
+    of the model's log system (4 bytes an entry and 8 a state, a third of the system), which
+    is kept with the model afterwards: an update of the basis
+    (:meth:`lmdp.LocalHierarchicalLMDP.update`) reads the old states' predecessors from it.
 
     With ``margin``, task ``k``'s region grows from its terminal and a state joins it when a
     lower bound of ``z_k`` there is at least ``exp(-margin) z_all`` (first the bound of one
