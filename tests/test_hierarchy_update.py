@@ -532,3 +532,21 @@ def test_the_patched_system_is_the_changed_system(n, size, seed, data, hops):
     for x, y in zip((L.indptr, L.indices, L.data), (M.indptr, M.indices, M.data)):
         assert np.array_equal(x, y)
     assert np.array_equal(L.column_counts(), M.column_counts())
+
+
+def test_an_updated_hierarchy_pickles_and_runs_as_the_fresh_one(rooms):
+    import pickle
+
+    from lmdp.hierarchy import _PatchedLMDP
+
+    g, h = rooms
+    closed = g.edit(block=[(14, 16)])
+    up = h.update(closed)
+    assert isinstance(up.aug, _PatchedLMDP) and "P" not in up.aug.__dict__
+    back = pickle.loads(pickle.dumps(up))
+    assert type(back.aug) is _LMDP and type(back.base) is _LMDP  # the models written, as plain LMDPs
+    fresh = fresh_of(closed, h)
+    assert_same_model(back.base, fresh.base)
+    a, b = back.run(rng=5), fresh.run(rng=5)
+    assert np.array_equal(a.trajectory, b.trajectory) and a.reached_goal
+    assert_same_hierarchy(back, fresh)
