@@ -36,7 +36,9 @@ The previous hierarchy is ``from_grid(grid).presolve()``; each of ``--repeat`` r
 alternation: ``fresh``, the full presolve of the changed map, ``from_grid(closed,
 radius=h.radius)`` then ``presolve()`` (the radius kept, as the update keeps it); ``update``,
 ``h.update(closed)`` from the grid (the changed model made from the previous one's rows, with
-``to_lmdp`` of a window around the changed cells only); and ``update(model)``,
+``to_lmdp`` of a window around the changed cells only, its arrays written only when read: the
+tasks are solved on the union of their regions, read from the previous system and the rows
+built again); and ``update(model)``,
 ``h.update(model, states=state_map)`` given the changed model (the map build apart, as in the
 grid part), each followed by ``subtask_values()``: the layer above composed for the map's goal.
 Medians of the process CPU time and of the wall-clock time; the tasks solved again; apart,
