@@ -93,10 +93,11 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
         todo = np.arange(K)  # a margin truncation depends on every task at once
     else:
         todo = np.flatnonzero(_moved(basis, model, ch, src, Q_new, moved_Q, strategy, local))
-    if todo.size and Q_new is None and isinstance(strategy, Truncated) and strategy.margin is None and local is not None:
+    unit_radius = bool(todo.size) and Q_new is None and isinstance(strategy, Truncated) and strategy.margin is None
+    if unit_radius and local is not None:  # the same solves, on the union of the regions read through local
         log_S, sweeps, missed = local.solve(todo, min(strategy.radius, model.N.size), tol=tol, workers=workers)
         sub = _Solved(log_S, "stable", int(sweeps), int(missed))
-    elif todo.size and Q_new is None and isinstance(strategy, Truncated) and strategy.margin is None:
+    elif unit_radius:
         # the unit tasks of todo's terminals on their regions: what presolve_with(model, strategy,
         # Q_T=those unit columns) solves (the same sources, hops and kernel, so the same numbers),
         # in one pass over the regions (radius_columns), without the checks of its inputs and of
