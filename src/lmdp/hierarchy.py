@@ -1758,7 +1758,8 @@ class LocalHierarchicalLMDP(_Hierarchy):
         else:
             raise TypeError(f"change must be a GridWorld or an LMDP, got {type(change).__name__}")
 
-        new_of_old = check_states(states, old_base.n_states, base.n_states)
+        # the grid's own state map needs no check (a patch is made only from it)
+        new_of_old = check_states(states, old_base.n_states, base.n_states) if patch is None else patch.new_of_old
         sites = self._updated_sites(grid, base, new_of_old, subtasks)
         new = object.__new__(LocalHierarchicalLMDP)
         # the augmented states: base states as new_of_old, subtask k to its new subtask (or -1)
