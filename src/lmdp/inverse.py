@@ -596,28 +596,41 @@ def _penalty_on_pattern(indptr, indices, pptr, pind, pdata, tptr, tind, lam):
 
 
 @njit(cache=True, nogil=True)
-def _hessian_times(pptr, pind, pdata, nd, pi, colsum1, lam, shift, x):
-    """``(diag(Pi^T n) - Pi^T diag(n) Pi + lam L + shift I) x``, row by row of ``P`` (``L`` as in
+def _hessian_times_into(pptr, pind, pdata, nd, pi, colsum1, lam, shift, x, out):
+    """``out = (diag(Pi^T n) - Pi^T diag(n) Pi + lam L + shift I) x``, row by row of ``P`` (``L`` as in
     :func:`_laplacian`, ``colsum1 = 1 + sum_s p(k|s)``)."""
     n = pptr.size - 1
-    out = np.empty(n)
     for j in range(n):
         out[j] = (lam * colsum1[j] + shift) * x[j]
     for s in range(n):
         lo, hi = pptr[s], pptr[s + 1]
         ns = nd[s]
-        mean = 0.0
+        xs = x[s]
+        acc = 0.0  # the penalty's -lam sum_k p(k|s) x_k of row s
         if ns > 0.0:
+            mean = 0.0
             for k in range(lo, hi):
                 mean += pi[k] * x[pind[k]]
-        xs = x[s]
-        for k in range(lo, hi):
-            j = pind[k]
-            lp = lam * pdata[k]
-            out[s] -= lp * x[j]
-            out[j] -= lp * xs
-            if ns > 0.0:
-                out[j] += ns * pi[k] * (x[j] - mean)
+            for k in range(lo, hi):
+                j = pind[k]
+                lp = lam * pdata[k]
+                xj = x[j]
+                acc += lp * xj
+                out[j] += ns * pi[k] * (xj - mean) - lp * xs
+        else:
+            for k in range(lo, hi):
+                j = pind[k]
+                lp = lam * pdata[k]
+                acc += lp * x[j]
+                out[j] -= lp * xs
+        out[s] -= acc
+
+
+@njit(cache=True, nogil=True)
+def _hessian_times(pptr, pind, pdata, nd, pi, colsum1, lam, shift, x):
+    """:func:`_hessian_times_into` into a new array."""
+    out = np.empty(pptr.size - 1)
+    _hessian_times_into(pptr, pind, pdata, nd, pi, colsum1, lam, shift, x, out)
     return out
 
 
@@ -673,15 +686,21 @@ class _Problem:
         n = self.P.shape[0]
         return sp.csc_matrix((data, indices, indptr), shape=(n, n))
 
-    def hessian_times(self, pi: np.ndarray):
-        """The product with :meth:`hessian` ``(pi, shifted=True)``, computed from ``pi`` and ``P`` without
-        assembling it (``O(nnz(P))`` a product)."""
+    def hessian_op(self, pi: np.ndarray) -> tuple:
+        """The arguments of :func:`_hessian_times_into` for the product with :meth:`hessian` ``(pi, shifted=True)``,
+        computed from ``pi`` and ``P`` without assembling it (``O(nnz(P))`` a product)."""
         P, nd, lam = self.P, self.nd, self.lam
         colsum1 = self._colsum1
         shift = _SHIFT * max(1.0, _hessian_diag_max(P.indptr, P.indices, P.data, nd, pi, colsum1, lam))
+        return (P.indptr, P.indices, P.data, nd, pi, colsum1, float(lam), float(shift))
+
+    def hessian_times(self, pi: np.ndarray):
+        """The product with :meth:`hessian` ``(pi, shifted=True)``, computed from ``pi`` and ``P`` without
+        assembling it (``O(nnz(P))`` a product)."""
+        op = self.hessian_op(pi)
 
         def times(x):
-            return _hessian_times(P.indptr, P.indices, P.data, nd, pi, colsum1, lam, shift, np.ravel(x))
+            return _hessian_times(*op, np.ascontiguousarray(np.ravel(x), dtype=np.float64))
 
         return times
 
@@ -888,32 +907,102 @@ def _residual(indptr, indices, data, r, z, out):
 
 
 @njit(cache=True, nogil=True)
-def _smooth_restrict(indptr, indices, data, lu, dg, agg, nc, r):
-    """The first half of the two-level cycle: ``z = M^-1 r`` (incomplete Cholesky) and ``R (r - A z)``."""
-    n = r.size
-    z = np.empty(n)
-    _ic0_solve(indptr, indices, lu, dg, r, z)
-    t = np.empty(n)
-    _residual(indptr, indices, data, r, z, t)
-    rc = np.zeros(nc)
+def _coarse_solve(pre, b, y, out):
+    """``out = A_c^-1 b`` from SuperLU's factors of the coarse matrix, ``Pr A_c Pc = L U`` (CSC, each split into its
+    diagonal and the rest: see :class:`_TwoLevel`); ``y`` is work space."""
+    lptr, lind, ldat, ldg, uptr, uind, udat, udg, perm_r, perm_c = pre[6:16]
+    n = b.size
     for i in range(n):
-        rc[agg[i]] += t[i]
-    return z, rc
+        y[perm_r[i]] = b[i]
+    for j in range(n):  # L y' = y, column by column
+        yj = y[j] / ldg[j]
+        y[j] = yj
+        for k in range(lptr[j], lptr[j + 1]):
+            y[lind[k]] -= ldat[k] * yj
+    for j in range(n - 1, -1, -1):  # U y'' = y'
+        yj = y[j] / udg[j]
+        y[j] = yj
+        for k in range(uptr[j], uptr[j + 1]):
+            y[uind[k]] -= udat[k] * yj
+    for i in range(n):
+        out[i] = y[perm_c[i]]
 
 
 @njit(cache=True, nogil=True)
-def _correct_smooth(indptr, indices, data, lu, dg, agg, y, r, z):
-    """The second half: ``z += R^T y`` (the coarse correction), then ``z += M^-1 (r - A z)``."""
+def _cycle(pre, r, z, t, w, rc, yc, wc):
+    """``z = B r``, the symmetric two-level cycle of :class:`_TwoLevel` (``pre``, its arrays): ``z = M^-1 r`` (incomplete
+    Cholesky), ``z += R^T A_c^-1 R (r - A z)`` (the coarse correction), ``z += M^-1 (r - A z)``; ``t``, ``w`` (fine) and
+    ``rc``, ``yc``, ``wc`` (coarse) are work space."""
+    indptr, indices, data, lu, dg, agg = pre[0:6]
     n = r.size
-    for i in range(n):
-        z[i] += y[agg[i]]
-    t = np.empty(n)
+    _ic0_solve(indptr, indices, lu, dg, r, z)
     _residual(indptr, indices, data, r, z, t)
-    w = np.empty(n)
+    rc[:] = 0.0
+    for i in range(n):
+        rc[agg[i]] += t[i]
+    _coarse_solve(pre, rc, wc, yc)
+    for i in range(n):
+        z[i] += yc[agg[i]]
+    _residual(indptr, indices, data, r, z, t)
     _ic0_solve(indptr, indices, lu, dg, t, w)
     for i in range(n):
         z[i] += w[i]
-    return z
+
+
+@njit(cache=True, nogil=True)
+def _pcg(free, op, csr, pre, b, rtol, max_iter):
+    """Conjugate gradients on ``A x = b`` preconditioned by the two-level cycle ``pre`` (:func:`_cycle`), from ``x = 0``
+    until ``|b - A x| <= rtol |b|`` (the recursive residual): ``(x, iterations, converged)``.
+
+    ``A x`` is the matrix-free Newton product (:func:`_hessian_times_into` with the arguments ``op``) where ``free``,
+    else the product with the CSR arrays ``csr``. Not converged after ``max_iter`` iterations, or where ``p' A p``
+    is not positive (rounding in a system that is not definite).
+    """
+    n = b.size
+    nc = pre[6].size - 1
+    x = np.zeros(n)
+    r = b.copy()
+    z = np.empty(n)
+    q = np.empty(n)
+    t = np.empty(n)
+    w = np.empty(n)
+    rc = np.empty(nc)
+    yc = np.empty(nc)
+    wc = np.empty(nc)
+    tol = rtol * np.sqrt(b @ b)
+    if np.sqrt(r @ r) <= tol:
+        return x, 0, True
+    _cycle(pre, r, z, t, w, rc, yc, wc)
+    p = z.copy()
+    rz = r @ z
+    for it in range(1, max_iter + 1):
+        if free:
+            _hessian_times_into(op[0], op[1], op[2], op[3], op[4], op[5], op[6], op[7], p, q)
+        else:
+            indptr, indices, data = csr
+            for i in range(n):
+                acc = 0.0
+                for k in range(indptr[i], indptr[i + 1]):
+                    acc += data[k] * p[indices[k]]
+                q[i] = acc
+        pq = p @ q
+        if not pq > 0.0:
+            return x, it, False
+        alpha = rz / pq
+        rr = 0.0
+        for i in range(n):
+            x[i] += alpha * p[i]
+            r[i] -= alpha * q[i]
+            rr += r[i] * r[i]
+        if np.sqrt(rr) <= tol:
+            return x, it, True
+        _cycle(pre, r, z, t, w, rc, yc, wc)
+        rz_new = r @ z
+        beta = rz_new / rz
+        rz = rz_new
+        for i in range(n):
+            p[i] = z[i] + beta * p[i]
+    return x, max_iter, False
 
 
 #: The two-level preconditioner of the Newton systems (:class:`_TwoLevel`): strength threshold and largest
@@ -941,18 +1030,32 @@ class _TwoLevel:
         import scipy.sparse.linalg as spla
 
         self.A = A
-        self.lu, self.dg = _ic0(A.indptr, A.indices, A.data)
-        self.agg, nc = _aggregate(A.indptr, A.indices, A.data, _AGG_THETA, _AGG_SIZE)
+        lu, dg = _ic0(A.indptr, A.indices, A.data)
+        agg, nc = _aggregate(A.indptr, A.indices, A.data, _AGG_THETA, _AGG_SIZE)
         # the diagonal scaled by 1 + _COARSE_SHIFT: definite along each component's constant
-        cptr, cind, cdat = _galerkin(A.indptr, A.indices, A.data, self.agg, nc, _COARSE_SHIFT)
+        cptr, cind, cdat = _galerkin(A.indptr, A.indices, A.data, agg, nc, _COARSE_SHIFT)
         Ac = sp.csc_matrix((cdat, cind, cptr), shape=(nc, nc))  # symmetric: the CSR arrays are the CSC ones
-        self.coarse = spla.splu(Ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}).solve
+        clu = spla.splu(Ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        # Pr Ac Pc = L U: each factor as (the off-diagonal CSC arrays, the diagonal), solved by _coarse_solve
+        factors = []
+        for F, keep in ((clu.L, sp.tril), (clu.U, sp.triu)):
+            off = keep(F, -1 if keep is sp.tril else 1, format="csc")
+            factors += [off.indptr, off.indices, off.data, F.diagonal()]
+        self.arrays = (A.indptr, A.indices, A.data, lu, dg, agg, *factors, clu.perm_r.astype(np.int64),
+                       clu.perm_c.astype(np.int64))
         self.n_coarse = nc
 
+    @property
+    def agg(self) -> np.ndarray:
+        """The aggregate of each state."""
+        return self.arrays[5]
+
     def __call__(self, r: np.ndarray) -> np.ndarray:
-        A = self.A
-        z, rc = _smooth_restrict(A.indptr, A.indices, A.data, self.lu, self.dg, self.agg, self.n_coarse, r)
-        return _correct_smooth(A.indptr, A.indices, A.data, self.lu, self.dg, self.agg, self.coarse(rc), r, z)
+        n, nc = r.size, self.n_coarse
+        z = np.empty(n)
+        _cycle(self.arrays, np.ascontiguousarray(r, dtype=np.float64), z, np.empty(n), np.empty(n), np.empty(nc),
+               np.empty(nc), np.empty(nc))
+        return z
 
 
 class _NewtonSystem:
@@ -997,12 +1100,13 @@ class _NewtonSystem:
             self.solve = solve
         self.n_factor += 1
 
-    def direction(self, A, g: np.ndarray, rtol: float, matvec=None) -> np.ndarray:
+    def direction(self, A, g: np.ndarray, rtol: float, op: tuple | None = None) -> np.ndarray:
         """An approximate solution of ``A d = g`` (``A`` symmetric positive definite): residual at most ``rtol |g|``
         (``rtol = 0``: factorise ``A`` and solve exactly; the factors are kept for the next direct solve).
 
         ``A`` is the sparse matrix, or a function that assembles it, called only where a cycle is
-        built or a factorisation made; ``matvec`` (optional) computes ``A x`` without it."""
+        built or a factorisation made; ``op`` (optional) are the arguments of the matrix-free product
+        :func:`_hessian_times_into` that computes ``A x`` without it (:meth:`_Problem.hessian_op`)."""
         cache = {}
 
         def matrix():
@@ -1013,32 +1117,38 @@ class _NewtonSystem:
         if rtol <= 0:
             self._factor(matrix())
             return self.solve(g)
-        d, ok = self._pcg(matrix, matvec, g, rtol)
+        d, ok = self._pcg(matrix, op, g, rtol)
         if ok:
             return d
         self._factor(matrix())
         return self.solve(g)
 
-    def _pcg(self, matrix, matvec, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
-        """Conjugate gradients on ``A x = b`` (scipy's ``cg``) preconditioned by the kept two-level cycle, and
-        failing that by one built for ``A = matrix()`` (:class:`_TwoLevel`); ``(x, converged)``."""
-        import scipy.sparse.linalg as spla
-
-        def counted(_):
-            self.n_cg += 1
-
-        n = b.size
-        op = spla.LinearOperator((n, n), matvec=matvec, dtype=np.float64) if matvec is not None else None
+    def _pcg(self, matrix, op, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
+        """Conjugate gradients on ``A x = b`` (:func:`_pcg`) preconditioned by the kept two-level cycle, and failing
+        that by one built for ``A = matrix()`` (:class:`_TwoLevel`); ``(x, converged)``."""
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        free = op is not None
+        if free:
+            csr = _NO_CSR
+        else:
+            M = matrix().tocsr()  # symmetric: the CSC arrays of the assembled Hessian are its CSR arrays
+            csr = (M.indptr, M.indices, M.data.astype(np.float64))
+            op = _NO_OP
         for fresh in (False, True):
             if self.pre is None or fresh:
                 self.pre = _TwoLevel(matrix())
                 self.n_pre += 1
-            M = spla.LinearOperator((n, n), matvec=self.pre, dtype=np.float64)
-            x, info = spla.cg(op if op is not None else matrix(), b, rtol=rtol, atol=0.0,
-                              maxiter=_CG_REUSE_ITER if not fresh else _CG_MAX_ITER, M=M, callback=counted)
-            if info == 0:
+            x, it, ok = _pcg(free, op, csr, self.pre.arrays, b, float(rtol),
+                             _CG_REUSE_ITER if not fresh else _CG_MAX_ITER)
+            self.n_cg += it
+            if ok:
                 return x, True
         return x, False
+
+
+#: Placeholders for the product :func:`_pcg` does not use (matrix-free, or CSR).
+_NO_CSR = (np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0))
+_NO_OP = (np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), 0.0, 0.0)
 
 
 def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np.ndarray]:
@@ -1100,7 +1210,7 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
         if tol_abs is not None:
             rtol = max(rtol, 0.1 * tol_abs / float(np.linalg.norm(g)))
         d = prob._project(system.direction(lambda pi=pi: prob.hessian(pi, shifted=True), g, rtol,
-                                           matvec=prob.hessian_times(pi)))
+                                           op=prob.hessian_op(pi)))
         slope = float(g @ d)
         newton_slope = slope if slope > 0 else None  # the decrement lambda^2 (before any gradient fallback)
         done = decrement is not None and rtol <= 0.1 and 0 < slope <= decrement
