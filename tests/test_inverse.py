@@ -539,14 +539,24 @@ def test_two_level_cycle_is_symmetric_positive_definite():
     assert cond(Minv) < cond(Icinv)
 
 
-@pytest.mark.parametrize("dense", [False, True], ids=["short rows", "long rows"])
+@pytest.mark.parametrize("dense", [None, False, True], ids=["rows of at most 8 (padded table)", "short rows",
+                                                         "long rows"])
 def test_pair_counting_against_unique(dense):
-    from lmdp.inverse import _count_pairs
+    from lmdp.inverse import _PAD, _count_pairs
 
     rng = np.random.default_rng(2)
     n = 50
-    W = rng.random((n, n)) * (rng.random((n, n)) < (0.9 if dense else 0.08))
-    W[np.arange(n), np.arange(n)] += 0.1
+    if dense is None:  # 1 to _PAD entries a row (the diagonal among them), row 0 exactly _PAD: a full slot
+        W = np.zeros((n, n))
+        for i in range(n):
+            k = _PAD if i == 0 else int(rng.integers(1, _PAD + 1))
+            W[i, rng.permutation(np.delete(np.arange(n), i))[: k - 1]] = rng.random(k - 1) + 0.1
+        W[np.arange(n), np.arange(n)] += 0.1
+        assert (W > 0).sum(axis=1).max() == _PAD
+    else:
+        W = rng.random((n, n)) * (rng.random((n, n)) < (0.9 if dense else 0.08))
+        W[np.arange(n), np.arange(n)] += 0.1
+        assert (W > 0).sum(axis=1).max() > _PAD  # the scan and the binary search
     P = sp.csr_matrix(W / W.sum(axis=1, keepdims=True))
     P.sort_indices()
     rows = np.repeat(np.arange(n), np.diff(P.indptr))
@@ -555,9 +565,9 @@ def test_pair_counting_against_unique(dense):
     c, ok = _count_pairs(P.indptr, P.indices, src, dst)
     assert ok
     np.testing.assert_array_equal(c, np.bincount(pick, minlength=P.nnz))
-    absent = np.flatnonzero(W[0] == 0)
-    if absent.size:
-        assert not _count_pairs(P.indptr, P.indices, np.r_[src, 0], np.r_[dst, absent[0]])[1]
+    for row in range(n):  # a pair absent from P, below, between or above the row's entries, is reported
+        for d in np.flatnonzero(W[row] == 0):
+            assert not _count_pairs(P.indptr, P.indices, np.r_[src[:50], row], np.r_[dst[:50], d])[1]
     assert not _count_pairs(P.indptr, P.indices, np.r_[src, n], np.r_[dst, 0])[1]
     assert not _count_pairs(P.indptr, P.indices, np.r_[src, 0], np.r_[dst, -1])[1]
 

@@ -385,12 +385,27 @@ def _check_range(src: np.ndarray, dst: np.ndarray, n: int) -> None:
                              f"({int(src[bad[0]])}, {int(dst[bad[0]])})")
 
 
+#: Rows of at most this many entries are counted through a padded table (:func:`_count_pairs`).
+_PAD = 8
+
+
 @njit(cache=True, nogil=True)
 def _count_pairs(indptr, indices, src, dst):
-    """Counts of the pairs ``(src[i], dst[i])`` aligned with a CSR structure with sorted indices, in one pass
-    (a linear scan of short rows, a binary search of long ones); ``(counts, ok)``, ``ok`` False where a state
-    is out of range or a pair is not stored (then the counts are incomplete: the caller reports)."""
+    """Counts of the pairs ``(src[i], dst[i])`` aligned with a CSR structure with sorted indices, in one pass;
+    ``(counts, ok)``, ``ok`` False where a state is out of range or a pair is not stored (then the counts are
+    incomplete: the caller reports).
+
+    Where every row has at most ``_PAD`` entries (a grid's), each row is first copied into a slot of ``_PAD`` of a
+    table, padded with ``n`` (above every state), and each pair is found by a branch-free binary search of its slot
+    (three comparisons, one cache line) and counted there; otherwise by a linear scan of short rows and a binary
+    search of long ones.
+    """
     n = indptr.size - 1
+    width = 0
+    for s in range(n):
+        width = max(width, indptr[s + 1] - indptr[s])
+    if width <= _PAD and src.size < 2**31 and n < 2**31 - 1:
+        return _count_pairs_padded(indptr, indices, src, dst)
     c = np.zeros(indices.size)
     for i in range(src.size):
         s = src[i]
@@ -414,6 +429,37 @@ def _count_pairs(indptr, indices, src, dst):
             return c, False
         c[lo] += 1.0
     return c, True
+
+
+@njit(cache=True, nogil=True)
+def _count_pairs_padded(indptr, indices, src, dst):
+    """:func:`_count_pairs` for rows of at most ``_PAD`` (= 8) entries, through the padded table."""
+    n = indptr.size - 1
+    tab = np.full(n * _PAD, n, np.int32)
+    for s in range(n):
+        lo = indptr[s]
+        for k in range(lo, indptr[s + 1]):
+            tab[s * _PAD + k - lo] = indices[k]
+    cnt = np.zeros(n * _PAD, np.int32)
+    bad = False
+    for i in range(src.size):
+        s = src[i]
+        d = dst[i]
+        if s < 0 or s >= n or d < 0 or d >= n:
+            return np.zeros(indices.size), False
+        # the first slot position whose entry is >= d (entries sorted, padding n > d)
+        q = s * _PAD
+        q += 4 if tab[q + 3] < d else 0
+        q += 2 if tab[q + 1] < d else 0
+        q += 1 if tab[q] < d else 0
+        bad |= tab[q] != d
+        cnt[q] += 1
+    c = np.empty(indices.size)
+    for s in range(n):
+        lo = indptr[s]
+        for k in range(lo, indptr[s + 1]):
+            c[k] = cnt[s * _PAD + k - lo]
+    return c, not bad
 
 
 def _counts(P: sp.csr_matrix, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -755,6 +801,7 @@ _START_PRIOR = 0.5
 _START_RTOL = 1e-2
 #: The largest forcing term (relative residual) of an inexact Newton step.
 _FORCING = 0.5
+_EXPERIMENT_FORCING = None
 #: A Newton step whose predicted gain is below this times ``|f|`` (rounding) is accepted where it reduces the gradient.
 _ROUNDING = 1e-13
 
@@ -1194,6 +1241,7 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
     g = prob.gradient(v, pi)
     g0 = None
     k = 0
+    hist = []
     while True:
         gn = float(np.max(np.abs(g)))
         trace.append(gn)
@@ -1206,12 +1254,13 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
         # forcing term of the inexact step: superlinear (|g| / |g_start|), and no finer than the tolerance needs
         # (a residual of 2-norm tol_abs / 10 leaves the linear model's gradient within the tolerance, entrywise);
         # under the decrement rule at most 0.1 once the test may pass (CG's g'd approaches lambda^2 from below)
-        rtol = min(_FORCING, gn / g0)
+        rtol = _EXPERIMENT_FORCING(k, g, gn, g0, hist) if _EXPERIMENT_FORCING is not None else min(_FORCING, gn / g0)
         if tol_abs is not None:
             rtol = max(rtol, 0.1 * tol_abs / float(np.linalg.norm(g)))
         d = prob._project(system.direction(lambda pi=pi: prob.hessian(pi, shifted=True), g, rtol,
                                            op=prob.hessian_op(pi)))
         slope = float(g @ d)
+        hist.append((rtol, slope, float(np.linalg.norm(g))))
         newton_slope = slope if slope > 0 else None  # the decrement lambda^2 (before any gradient fallback)
         done = decrement is not None and rtol <= 0.1 and 0 < slope <= decrement
         if not slope > 0:  # no ascent (rounding at the optimum): take the gradient instead
