@@ -8,7 +8,7 @@ import pytest
 import scipy.sparse as sp
 
 import lmdp
-from lmdp.inverse import _counts, _laplacian, _pairs, _Problem, infer_rewards
+from lmdp.inverse import _counts, _laplacian, _pairs, _Problem, _row_softmax, infer_rewards
 
 
 def sample_pairs(policy: sp.csr_matrix, sources: np.ndarray, m: int, rng) -> np.ndarray:
@@ -99,6 +99,15 @@ def test_gradient_and_hessian_against_finite_differences():
     v = rng.normal(size=n)
     _, _, pi = prob.value(v)
     g = prob.gradient(v, pi)
+    f, lse, pi_e, g_e = prob.evaluate(v)  # the one-pass kernel against the separate numpy gradient and dense sums
+    np.testing.assert_allclose(g_e, g, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(pi_e, _row_softmax(P.indptr, P.indices, np.log(P.data), v)[1], rtol=1e-12, atol=1e-300)
+    with np.errstate(divide="ignore"):
+        X = np.log(P.toarray()) + v[None, :]
+    np.testing.assert_allclose(lse, np.log(np.exp(X).sum(axis=1)), rtol=1e-12)
+    assert prob.penalty(v) == pytest.approx(0.15 * float(v @ (_laplacian(P) @ v)), rel=1e-12)
+    a, nd = prob.a, prob.nd
+    assert f == pytest.approx(a @ v - nd @ lse - prob.penalty(v), rel=1e-12)
     H = prob.hessian(pi).toarray()
     h = 1e-6
     fd = np.array([(prob.value(v + h * e)[0] - prob.value(v - h * e)[0]) / (2 * h) for e in np.eye(n)])

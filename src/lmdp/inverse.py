@@ -522,6 +522,54 @@ def _row_softmax(indptr, indices, logp, v):
     return lse, pi
 
 
+@njit(cache=True, nogil=True)
+def _evaluate(indptr, indices, logp, pdata, a, nd, colsum1, lam, v):
+    """One pass over ``P`` for the penalised log-likelihood ``f(v) = a.v - n.lse - (lam / 2) v'Lv`` (module notes):
+    ``(f, lse, pi, g, v'Lv)``, with :func:`_row_softmax`'s ``lse`` and ``pi`` and the gradient
+    ``g = a - Pi^T n - lam L v`` (not projected), ``L = diag(colsum1) - P - P^T`` (:func:`_laplacian`) never
+    formed."""
+    n = indptr.size - 1
+    lse = np.empty(n)
+    pi = np.empty(indices.size)
+    g = a.copy()
+    Lv = colsum1 * v
+    nlse = 0.0
+    for s in range(n):
+        lo, hi = indptr[s], indptr[s + 1]
+        mx = -np.inf
+        for k in range(lo, hi):
+            x = logp[k] + v[indices[k]]
+            pi[k] = x
+            if x > mx:
+                mx = x
+        tot = 0.0
+        for k in range(lo, hi):
+            e = np.exp(pi[k] - mx)
+            pi[k] = e
+            tot += e
+        ls = mx + np.log(tot)
+        lse[s] = ls
+        ns = nd[s]
+        vs = v[s]
+        pv = 0.0
+        for k in range(lo, hi):
+            j = indices[k]
+            q = pi[k] / tot
+            pi[k] = q
+            g[j] -= ns * q
+            pd = pdata[k]
+            pv += pd * v[j]
+            Lv[j] -= pd * vs
+        Lv[s] -= pv
+        if ns != 0.0:
+            nlse += ns * ls
+    vlv = v @ Lv
+    f = a @ v - nlse - 0.5 * lam * vlv
+    for j in range(n):
+        g[j] -= lam * Lv[j]
+    return f, lse, pi, g, vlv
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _sort_row(idx, lo, hi, data, with_data):
     """Sort ``idx[lo:hi]`` (and ``data[lo:hi]`` alongside when ``with_data``): insertion sort for a short row."""
@@ -705,21 +753,38 @@ class _Problem:
     a: np.ndarray  #: arrivals
     nd: np.ndarray  #: departures
     lam: float
-    L: sp.csr_matrix  #: the Laplacian sum_s sum_k p(k|s) (v_s - v_k)^2 = v' L v
+    L: sp.csr_matrix | None  #: the Laplacian sum_s sum_k p(k|s) (v_s - v_k)^2 = v' L v (None: built on use)
     labels: np.ndarray  #: weak components of P
     n_comp: int
 
+    def evaluate(self, v: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """``(f, lse, pi, projected gradient)`` in one pass (:func:`_evaluate`)."""
+        P = self.P
+        f, lse, pi, g, _ = _evaluate(P.indptr, P.indices, self.logp, P.data, self.a, self.nd, self._colsum1,
+                                     float(self.lam), np.ascontiguousarray(v, dtype=np.float64))
+        return float(f), lse, pi, self._project(g)
+
     def value(self, v: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """``(f, lse, pi)``."""
-        lse, pi = _row_softmax(self.P.indptr, self.P.indices, self.logp, v)
-        Lv = self.L @ v
-        f = float(self.a @ v - self.nd @ lse - 0.5 * self.lam * (v @ Lv))
+        f, lse, pi, _ = self.evaluate(v)
         return f, lse, pi
 
     def gradient(self, v: np.ndarray, pi: np.ndarray) -> np.ndarray:
+        """The projected gradient at ``v``, ``pi`` the policy there (independent of :meth:`evaluate`)."""
         n = self.P.shape[0]
         pred = np.bincount(self.P.indices, weights=self.nd[self.rows] * pi, minlength=n)
-        return self._project(self.a - pred - self.lam * (self.L @ v))
+        return self._project(self.a - pred - self.lam * (self.laplacian @ v))
+
+    def penalty(self, v: np.ndarray) -> float:
+        """``(lam / 2) v'Lv = (lam / 2) (v' diag(1 + colsum P) v - 2 v'Pv)``."""
+        return 0.5 * self.lam * float(v @ (self._colsum1 * v) - 2.0 * (v @ (self.P @ v)))
+
+    @property
+    def laplacian(self) -> sp.csr_matrix:
+        """``L`` (:func:`_laplacian`), built on first use where not given."""
+        if self.L is None:
+            self.L = _laplacian(self.P)
+        return self.L
 
     def hessian(self, pi: np.ndarray, shifted: bool = False) -> sp.csc_matrix:
         """``-`` the Hessian of ``f``: ``diag(Pi^T n) - Pi^T diag(n) Pi + lam L`` (positive semi-definite);
@@ -1198,8 +1263,8 @@ _NO_CSR = (np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0))
 _NO_OP = (np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), 0.0, 0.0)
 
 
-def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np.ndarray]:
-    """The start of Newton's method, ``(v, f(v), policy at v)``: the Newton step from the smoothed empirical
+def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """The start of Newton's method, ``(v, f(v), policy at v, gradient at v)``: the Newton step from the smoothed empirical
     policy (CG to ``_START_RTOL``).
 
     Where the data are plentiful the maximum-likelihood policy is close to the observed
@@ -1223,9 +1288,9 @@ def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np
     b = prob._project(np.bincount(P.indices, weights=src * q * (y - ybar[rows]), minlength=n))
     v = prob._project(system.direction(prob.hessian(q, shifted=True), b, _START_RTOL))
     zero = np.zeros(n)
-    f, _, pi = prob.value(v)
-    f0, _, pi0 = prob.value(zero)
-    return (v, f, pi) if f >= f0 else (zero, f0, pi0)
+    f, _, pi, g = prob.evaluate(v)
+    f0, _, pi0, g0 = prob.evaluate(zero)
+    return (v, f, pi, g) if f >= f0 else (zero, f0, pi0, g0)
 
 
 def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, max_iter: int,
@@ -1237,8 +1302,7 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
     is then taken (so that the value returned is one Newton step past the test).
     """
     system = _NewtonSystem(prob.P.shape[0])
-    v, f, pi = _start(prob, system)
-    g = prob.gradient(v, pi)
+    v, f, pi, g = _start(prob, system)
     g0 = None
     k = 0
     hist = []
@@ -1268,19 +1332,18 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
         t = 1.0
         while True:
             v_new = v + t * d
-            f_new, _, pi_new = prob.value(v_new)
+            f_new, _, pi_new, g_new = prob.evaluate(v_new)
             if f_new >= f + 1e-4 * t * slope or t < 1e-12:
                 break
             if t == 1.0 and slope <= _ROUNDING * abs(f):  # the full step's gain is below f's rounding: judged
-                if np.max(np.abs(prob.gradient(v_new, pi_new))) < gn:  # by the gradient instead
+                if np.max(np.abs(g_new)) < gn:  # by the gradient instead
                     break
             t *= 0.5
         k += 1
         if not f_new >= f and t < 1e-12:  # stalled at rounding: converged if the Newton decrement passed
             trace.append(gn)
             return v, k, decrement is not None and newton_slope is not None and newton_slope <= decrement
-        v, f, pi = v_new, f_new, pi_new
-        g = prob.gradient(v, pi)
+        v, f, pi, g = v_new, f_new, pi_new, g_new
         if done:
             trace.append(float(np.max(np.abs(g))))
             return v, k, True
@@ -1293,18 +1356,16 @@ def _lbfgs(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tup
     scale = 1.0 / max(tol_abs, 1e-300)  # the objective in units of the tolerance: gtol = 1
 
     def fun(x):
-        f, _, pi = prob.value(x)
-        return -f * scale, -prob.gradient(x, pi) * scale
+        f, _, _, g = prob.evaluate(x)
+        return -f * scale, -g * scale
 
     def cb(xk):
-        _, _, pi = prob.value(xk)
-        trace.append(float(np.max(np.abs(prob.gradient(xk, pi)))))
+        trace.append(float(np.max(np.abs(prob.evaluate(xk)[3]))))
 
     res = minimize(fun, v, jac=True, method="L-BFGS-B", callback=cb,
                    options={"maxiter": max_iter, "gtol": 1.0, "ftol": 1e-15, "maxcor": 20, "maxls": 50})
     v = res.x
-    _, _, pi = prob.value(v)
-    return v, int(res.nit), bool(np.max(np.abs(prob.gradient(v, pi))) <= tol_abs)
+    return v, int(res.nit), bool(np.max(np.abs(prob.evaluate(v)[3])) <= tol_abs)
 
 
 # ---------------------------------------------------------------------------- the entry point
@@ -1430,7 +1491,7 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
     from scipy.sparse.csgraph import connected_components
 
     n_comp, labels = connected_components(M, directed=True, connection="weak")
-    prob = _Problem(M, logp, rows, c, a, nd, lam, _laplacian(M), labels, int(n_comp))
+    prob = _Problem(M, logp, rows, c, a, nd, lam, None, labels, int(n_comp))
     trace: list = []
     ident = np.zeros(n, dtype=bool)  # the possible successors of the observed sources: the states in l(v)
     ident[M.indices[nd[rows] > 0]] = True
@@ -1447,10 +1508,9 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
         mx = np.full(n_comp, -np.inf)
         np.maximum.at(mx, labels, v)
         v = v - mx[labels]
-    f, lse, pi = prob.value(v)
-    g = prob.gradient(v, pi)
+    f, lse, pi, g = prob.evaluate(v)
     gn = float(np.max(np.abs(g)))
-    penalty = 0.5 * lam * float(v @ (prob.L @ v))
+    penalty = prob.penalty(v)
     loglik = f + penalty + float(c @ logp)
     V = tau * v
     r = tau * (v - lse)
