@@ -1019,6 +1019,27 @@ def _residual(indptr, indices, data, r, z, out):
 
 
 @njit(cache=True, nogil=True)
+def _split_diagonal(indptr, indices, data):
+    """A triangular factor's CSC arrays as ``(indptr, indices, data)`` of its off-diagonal entries, and its diagonal."""
+    n = indptr.size - 1
+    ptr = np.zeros(n + 1, np.int64)
+    ind = np.empty(indices.size, np.int64)
+    dat = np.empty(indices.size)
+    diag = np.zeros(n)
+    cnt = 0
+    for j in range(n):
+        for k in range(indptr[j], indptr[j + 1]):
+            if indices[k] == j:
+                diag[j] = data[k]
+            else:
+                ind[cnt] = indices[k]
+                dat[cnt] = data[k]
+                cnt += 1
+        ptr[j + 1] = cnt
+    return ptr, ind[:cnt], dat[:cnt], diag
+
+
+@njit(cache=True, nogil=True)
 def _coarse_solve(pre, b, y, out):
     """``out = A_c^-1 b`` from SuperLU's factors of the coarse matrix, ``Pr A_c Pc = L U`` (CSC, each split into its
     diagonal and the rest: see :class:`_TwoLevel`); ``y`` is work space."""
@@ -1150,9 +1171,8 @@ class _TwoLevel:
         clu = spla.splu(Ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
         # Pr Ac Pc = L U: each factor as (the off-diagonal CSC arrays, the diagonal), solved by _coarse_solve
         factors = []
-        for F, keep in ((clu.L, sp.tril), (clu.U, sp.triu)):
-            off = keep(F, -1 if keep is sp.tril else 1, format="csc")
-            factors += [off.indptr, off.indices, off.data, F.diagonal()]
+        for F in (clu.L, clu.U):
+            factors += list(_split_diagonal(F.indptr, F.indices, F.data))
         self.arrays = (A.indptr, A.indices, A.data, lu, dg, agg, *factors, clu.perm_r.astype(np.int64),
                        clu.perm_c.astype(np.int64))
         self.n_coarse = nc
