@@ -485,28 +485,27 @@ def _m_matrix(n: int, rng, density: float = 0.15) -> sp.csr_matrix:
     return A
 
 
-def test_incomplete_cholesky_is_exact_without_fill_and_matches_on_its_pattern():
-    from lmdp.inverse import _ic0, _ic0_solve
+def test_two_level_cycle_against_its_dense_formula():
+    """The compiled cycle equals the two-level formula written densely with numpy: a forward Gauss-Seidel sweep
+    ``S = (D + L)^-1``, the coarse correction ``Q = R^T (R A R^T)^-1 R`` (the coarse diagonal scaled by
+    ``1 + _COARSE_SHIFT``), the backward sweep ``S^T``: ``B = S^T + (I - S^T A) [S + Q (I - A S)]``, the
+    operator of ``z = S r; z += Q (r - A z); z += S^T (r - A z)``."""
+    from lmdp.inverse import _COARSE_SHIFT, _TwoLevel
 
     rng = np.random.default_rng(3)
-    n = 30  # a tridiagonal matrix: no fill, so the incomplete factorisation is the exact one
-    off = -rng.random(n - 1)
-    T = sp.diags([off, np.r_[-off, 0] + np.r_[0, -off] + 0.1, off], [-1, 0, 1], format="csr")
-    T.sort_indices()
-    lu, dg = _ic0(T.indptr, T.indices, T.data)
-    b = rng.normal(size=n)
-    z = np.empty(n)
-    _ic0_solve(T.indptr, T.indices, lu, dg, b, z)
-    np.testing.assert_allclose(z, np.linalg.solve(T.toarray(), b), rtol=1e-10, atol=1e-12)
-    A = _m_matrix(40, rng)  # with fill dropped: L U equals A on A's pattern
-    lu, dg = _ic0(A.indptr, A.indices, A.data)
-    F = sp.csr_matrix((lu, A.indices, A.indptr), shape=A.shape).toarray()
-    L = np.tril(F, -1) + np.eye(40)
-    U = np.triu(F)
-    prod = L @ U
-    mask = A.toarray() != 0
-    np.testing.assert_allclose(prod[mask], A.toarray()[mask], rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(U, np.diag(np.diag(U)) @ L.T, rtol=1e-10, atol=1e-12)  # symmetric: U = D L^T
+    A = _m_matrix(60, rng, density=0.08)
+    pre = _TwoLevel(A)
+    Ad = A.toarray()
+    S = np.linalg.inv(np.tril(Ad))
+    R = np.zeros((pre.n_coarse, 60))
+    R[pre.agg, np.arange(60)] = 1.0
+    Ac = R @ Ad @ R.T
+    Ac[np.diag_indices_from(Ac)] *= 1.0 + _COARSE_SHIFT
+    Q = R.T @ np.linalg.solve(Ac, R)
+    eye = np.eye(60)
+    B = S.T + (eye - S.T @ Ad) @ (S + Q @ (eye - Ad @ S))
+    for r in (rng.normal(size=60), np.ones(60)):
+        np.testing.assert_allclose(pre(r), B @ r, rtol=1e-9, atol=1e-9 * np.abs(B @ r).max())
 
 
 def test_aggregates_and_their_galerkin_matrix():
@@ -527,8 +526,8 @@ def test_aggregates_and_their_galerkin_matrix():
 
 def test_two_level_cycle_is_symmetric_positive_definite():
     """The preconditioner as a dense matrix (applied to the unit vectors): symmetric, positive definite, and a
-    better approximation of A^-1 than the incomplete Cholesky alone (a smaller condition number of M A)."""
-    from lmdp.inverse import _ic0, _ic0_solve, _TwoLevel
+    better approximation of A^-1 than symmetric Gauss-Seidel alone (a smaller condition number of B A)."""
+    from lmdp.inverse import _TwoLevel
 
     rng = np.random.default_rng(9)
     A = _m_matrix(80, rng, density=0.06)
@@ -536,16 +535,15 @@ def test_two_level_cycle_is_symmetric_positive_definite():
     Minv = np.column_stack([pre(e) for e in np.eye(80)])
     np.testing.assert_allclose(Minv, Minv.T, rtol=1e-9, atol=1e-12)
     assert np.linalg.eigvalsh(0.5 * (Minv + Minv.T)).min() > 0
-    lu, dg = _ic0(A.indptr, A.indices, A.data)
-    Icinv = np.empty((80, 80))
-    for j, e in enumerate(np.eye(80)):
-        _ic0_solve(A.indptr, A.indices, lu, dg, e, Icinv[:, j])
+    Ad = A.toarray()
+    D = np.diag(np.diag(Ad))
+    sgs = np.linalg.inv(np.triu(Ad)) @ D @ np.linalg.inv(np.tril(Ad))  # ((D + L) D^-1 (D + U))^-1
 
     def cond(B):
-        ev = np.sort(np.abs(np.linalg.eigvals(B @ A.toarray())))
+        ev = np.sort(np.abs(np.linalg.eigvals(B @ Ad)))
         return ev[-1] / ev[0]
 
-    assert cond(Minv) < cond(Icinv)
+    assert cond(Minv) < cond(sgs)
 
 
 @pytest.mark.parametrize("dense", [None, False, True], ids=["rows of at most 8 (padded table)", "short rows",

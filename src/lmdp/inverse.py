@@ -63,13 +63,13 @@ source): a weighted least-squares fit of the value to the empirical log-ratios
 ``log(c(s, s') / (n(s) p(s'|s)))``, solved to a relative residual of ``1e-2``. Every system
 (the start's, each Newton step's, solved to the relative residual ``|g| / |g_start|``,
 superlinear) is solved by conjugate gradients preconditioned with a two-level cycle, no
-factorisation of the Hessian: an incomplete Cholesky factorisation without fill smooths, and a
-coarse correction on aggregates of strongly coupled states (the Hessian summed over each
-aggregate, factorised by SuperLU) removes the smooth error of the potential ``v`` across the
-graph that the incomplete factorisation leaves (on the 100 x 100 grid of
-``benchmarks/bench_inverse.py``: about 1400 aggregates of 9000 states, and 5 CG iterations per
-decade of residual against 30 to 45 with the incomplete factorisation alone). The cycle is kept
-for later steps while CG converges within 12 iterations with it, and a system on which CG stalls
+factorisation of the Hessian, the whole iteration one compiled loop: a Gauss-Seidel sweep
+smooths, and a coarse correction on aggregates of strongly coupled states (the Hessian summed over
+each aggregate, factorised by SuperLU) removes the smooth error of the potential ``v`` across the
+graph that the sweeps leave (on the 100 x 100 grid of ``benchmarks/bench_inverse.py``: about 1400
+aggregates of 9000 states, and 3 to 3.5 CG iterations per decade of residual against 24 to 27
+with symmetric Gauss-Seidel alone). The cycle is kept for later steps while CG converges within
+12 iterations with it, and a system on which CG stalls
 is factorised and solved directly. ``"lbfgs"``, scipy's L-BFGS-B with the analytic gradient.
 
 Stopping rule
@@ -872,54 +872,6 @@ _ROUNDING = 1e-13
 
 
 @njit(cache=True, nogil=True)
-def _ic0(indptr, indices, data):
-    """Incomplete Cholesky without fill, as ``L U`` (``U = D L^T``, IKJ order) on a symmetric CSR pattern with sorted
-    indices and a stored diagonal: ``(lu, diagonal positions)``. A pivot that is not positive (which an M-matrix,
-    such as the Newton system, does not produce) is replaced by the matrix's own diagonal entry."""
-    n = indptr.size - 1
-    lu = data.copy()
-    dg = np.empty(n, np.int64)
-    for i in range(n):
-        for k in range(indptr[i], indptr[i + 1]):
-            if indices[k] == i:
-                dg[i] = k
-    pos = np.full(n, -1, np.int64)
-    for i in range(n):
-        lo, hi = indptr[i], indptr[i + 1]
-        for k in range(lo, hi):
-            pos[indices[k]] = k
-        for kk in range(lo, dg[i]):
-            k = indices[kk]
-            lik = lu[kk] / lu[dg[k]]
-            lu[kk] = lik
-            for jj in range(dg[k] + 1, indptr[k + 1]):
-                pj = pos[indices[jj]]
-                if pj >= 0:
-                    lu[pj] -= lik * lu[jj]
-        if not lu[dg[i]] > 0.0:
-            lu[dg[i]] = data[dg[i]]
-        for k in range(lo, hi):
-            pos[indices[k]] = -1
-    return lu, dg
-
-
-@njit(cache=True, nogil=True)
-def _ic0_solve(indptr, indices, lu, dg, r, z):
-    """``z = (L U)^-1 r`` with the factors of :func:`_ic0`."""
-    n = indptr.size - 1
-    for i in range(n):
-        s = r[i]
-        for k in range(indptr[i], dg[i]):
-            s -= lu[k] * z[indices[k]]
-        z[i] = s
-    for i in range(n - 1, -1, -1):
-        s = z[i]
-        for k in range(dg[i] + 1, indptr[i + 1]):
-            s -= lu[k] * z[indices[k]]
-        z[i] = s / lu[dg[i]]
-
-
-@njit(cache=True, nogil=True)
 def _aggregate(indptr, indices, data, theta, max_size):
     """Aggregates of the graph of a symmetric matrix with non-positive off-diagonal entries: ``(labels, count)``.
 
@@ -1009,16 +961,6 @@ def _galerkin(indptr, indices, data, agg, nc, shift):
 
 
 @njit(cache=True, nogil=True)
-def _residual(indptr, indices, data, r, z, out):
-    """``out = r - A z`` (``A`` in CSR arrays)."""
-    for i in range(indptr.size - 1):
-        acc = r[i]
-        for k in range(indptr[i], indptr[i + 1]):
-            acc -= data[k] * z[indices[k]]
-        out[i] = acc
-
-
-@njit(cache=True, nogil=True)
 def _split_diagonal(indptr, indices, data):
     """A triangular factor's CSC arrays as ``(indptr, indices, data)`` of its off-diagonal entries, and its diagonal."""
     n = indptr.size - 1
@@ -1043,7 +985,7 @@ def _split_diagonal(indptr, indices, data):
 def _coarse_solve(pre, b, y, out):
     """``out = A_c^-1 b`` from SuperLU's factors of the coarse matrix, ``Pr A_c Pc = L U`` (CSC, each split into its
     diagonal and the rest: see :class:`_TwoLevel`); ``y`` is work space."""
-    lptr, lind, ldat, ldg, uptr, uind, udat, udg, perm_r, perm_c = pre[6:16]
+    lptr, lind, ldat, ldg, uptr, uind, udat, udg, perm_r, perm_c = pre[5:15]
     n = b.size
     for i in range(n):
         y[perm_r[i]] = b[i]
@@ -1062,24 +1004,45 @@ def _coarse_solve(pre, b, y, out):
 
 
 @njit(cache=True, nogil=True)
-def _cycle(pre, r, z, t, w, rc, yc, wc):
-    """``z = B r``, the symmetric two-level cycle of :class:`_TwoLevel` (``pre``, its arrays): ``z = M^-1 r`` (incomplete
-    Cholesky), ``z += R^T A_c^-1 R (r - A z)`` (the coarse correction), ``z += M^-1 (r - A z)``; ``t``, ``w`` (fine) and
-    ``rc``, ``yc``, ``wc`` (coarse) are work space."""
-    indptr, indices, data, lu, dg, agg = pre[0:6]
+def _diagonal_positions(indptr, indices):
+    """The position of each row's diagonal entry in CSR arrays, ``-1`` where a row stores none."""
+    n = indptr.size - 1
+    dg = np.full(n, -1, np.int64)
+    for i in range(n):
+        for k in range(indptr[i], indptr[i + 1]):
+            if indices[k] == i:
+                dg[i] = k
+    return dg
+
+
+@njit(cache=True, nogil=True)
+def _cycle(pre, r, z, rc, yc, wc):
+    """``z = B r``, the symmetric two-level cycle of :class:`_TwoLevel` (``pre``, its arrays), on ``A = D + L + U``
+    (diagonal, strictly lower and upper parts, CSR with sorted indices): a forward Gauss-Seidel sweep from
+    ``z = 0``, ``(D + L) z = r``; the coarse correction ``z += R^T A_c^-1 R (r - A z)``, where after that sweep
+    ``r - A z = -U z``; a backward Gauss-Seidel sweep, ``z += (D + U)^-1 (r - A z)``. The second sweep is the
+    transpose of the first, so that ``B`` is symmetric. ``rc``, ``yc`` and ``wc`` (coarse) are work space."""
+    indptr, indices, data, dg, agg = pre[0:5]
     n = r.size
-    _ic0_solve(indptr, indices, lu, dg, r, z)
-    _residual(indptr, indices, data, r, z, t)
+    for i in range(n):
+        acc = r[i]
+        for k in range(indptr[i], dg[i]):
+            acc -= data[k] * z[indices[k]]
+        z[i] = acc / data[dg[i]]
     rc[:] = 0.0
     for i in range(n):
-        rc[agg[i]] += t[i]
+        acc = 0.0
+        for k in range(dg[i] + 1, indptr[i + 1]):
+            acc -= data[k] * z[indices[k]]
+        rc[agg[i]] += acc
     _coarse_solve(pre, rc, wc, yc)
     for i in range(n):
         z[i] += yc[agg[i]]
-    _residual(indptr, indices, data, r, z, t)
-    _ic0_solve(indptr, indices, lu, dg, t, w)
-    for i in range(n):
-        z[i] += w[i]
+    for i in range(n - 1, -1, -1):
+        acc = r[i]
+        for k in range(indptr[i], indptr[i + 1]):
+            acc -= data[k] * z[indices[k]]
+        z[i] += acc / data[dg[i]]
 
 
 @njit(cache=True, nogil=True)
@@ -1092,20 +1055,18 @@ def _pcg(free, op, csr, pre, b, rtol, max_iter):
     is not positive (rounding in a system that is not definite).
     """
     n = b.size
-    nc = pre[6].size - 1
+    nc = pre[5].size - 1
     x = np.zeros(n)
     r = b.copy()
     z = np.empty(n)
     q = np.empty(n)
-    t = np.empty(n)
-    w = np.empty(n)
     rc = np.empty(nc)
     yc = np.empty(nc)
     wc = np.empty(nc)
     tol = rtol * np.sqrt(b @ b)
     if np.sqrt(r @ r) <= tol:
         return x, 0, True
-    _cycle(pre, r, z, t, w, rc, yc, wc)
+    _cycle(pre, r, z, rc, yc, wc)
     p = z.copy()
     rz = r @ z
     for it in range(1, max_iter + 1):
@@ -1129,7 +1090,7 @@ def _pcg(free, op, csr, pre, b, rtol, max_iter):
             rr += r[i] * r[i]
         if np.sqrt(rr) <= tol:
             return x, it, True
-        _cycle(pre, r, z, t, w, rc, yc, wc)
+        _cycle(pre, r, z, rc, yc, wc)
         rz_new = r @ z
         beta = rz_new / rz
         rz = rz_new
@@ -1140,7 +1101,7 @@ def _pcg(free, op, csr, pre, b, rtol, max_iter):
 
 #: The two-level preconditioner of the Newton systems (:class:`_TwoLevel`): strength threshold and largest
 #: aggregate (on the 100 x 100 grid of ``benchmarks/bench_inverse.py``: about 1400 aggregates of 9000 states,
-#: 5 preconditioned CG iterations per decade of residual against 30 to 45 with the incomplete Cholesky alone).
+#: 3 to 3.5 preconditioned CG iterations per decade of residual against 24 to 27 with symmetric Gauss-Seidel alone).
 _AGG_THETA = 0.05
 _AGG_SIZE = 9
 #: The coarse matrix's diagonal is scaled by ``1 + _COARSE_SHIFT``: the objective is flat along each
@@ -1151,19 +1112,23 @@ _COARSE_SHIFT = 1e-8
 class _TwoLevel:
     """A two-level preconditioner of a symmetric positive definite M-matrix ``A`` (the Newton system).
 
-    The smoother is the incomplete Cholesky factorisation of ``A`` without fill (:func:`_ic0`); the
-    coarse space is piecewise constant on aggregates of strongly coupled states (:func:`_aggregate`),
-    where ``R A R^T`` is factorised (SuperLU): the smooth, slowly converging error of the potential
-    ``v`` over the whole graph is what the incomplete factorisation leaves and the aggregates carry.
-    Applied as the symmetric multiplicative two-level cycle (smooth, coarse correction, smooth), it
-    is symmetric positive definite, a preconditioner for conjugate gradients.
+    The smoother is a Gauss-Seidel sweep, forward before the coarse correction and backward after it
+    (:func:`_cycle`); the coarse space is piecewise constant on aggregates of strongly coupled states
+    (:func:`_aggregate`), where ``R A R^T`` is factorised (SuperLU, its factors then solved by the
+    compiled :func:`_coarse_solve`): the smooth, slowly converging error of the potential ``v`` over
+    the whole graph is what the sweeps leave and the aggregates carry. Applied as the symmetric
+    multiplicative two-level cycle (smooth, coarse correction, smooth), it is symmetric positive
+    definite (Gauss-Seidel converges on a symmetric positive definite ``A``), a preconditioner for
+    conjugate gradients. ``A`` must store its diagonal (positive) and sort each row's indices.
     """
 
     def __init__(self, A: sp.csr_matrix):
         import scipy.sparse.linalg as spla
 
         self.A = A
-        lu, dg = _ic0(A.indptr, A.indices, A.data)
+        dg = _diagonal_positions(A.indptr, A.indices)
+        if dg.size and (dg.min() < 0 or not np.all(A.data[dg] > 0)):
+            raise ValueError("the two-level cycle needs a positive stored diagonal")
         agg, nc = _aggregate(A.indptr, A.indices, A.data, _AGG_THETA, _AGG_SIZE)
         # the diagonal scaled by 1 + _COARSE_SHIFT: definite along each component's constant
         cptr, cind, cdat = _galerkin(A.indptr, A.indices, A.data, agg, nc, _COARSE_SHIFT)
@@ -1173,20 +1138,19 @@ class _TwoLevel:
         factors = []
         for F in (clu.L, clu.U):
             factors += list(_split_diagonal(F.indptr, F.indices, F.data))
-        self.arrays = (A.indptr, A.indices, A.data, lu, dg, agg, *factors, clu.perm_r.astype(np.int64),
+        self.arrays = (A.indptr, A.indices, A.data, dg, agg, *factors, clu.perm_r.astype(np.int64),
                        clu.perm_c.astype(np.int64))
         self.n_coarse = nc
 
     @property
     def agg(self) -> np.ndarray:
         """The aggregate of each state."""
-        return self.arrays[5]
+        return self.arrays[4]
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
-        n, nc = r.size, self.n_coarse
-        z = np.empty(n)
-        _cycle(self.arrays, np.ascontiguousarray(r, dtype=np.float64), z, np.empty(n), np.empty(n), np.empty(nc),
-               np.empty(nc), np.empty(nc))
+        nc = self.n_coarse
+        z = np.empty(r.size)
+        _cycle(self.arrays, np.ascontiguousarray(r, dtype=np.float64), z, np.empty(nc), np.empty(nc), np.empty(nc))
         return z
 
 
