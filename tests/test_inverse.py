@@ -604,3 +604,27 @@ def test_data_that_fit_the_passive_dynamics_exactly_stop_at_once(tol):
     res = infer_rewards(P, [[0, 0], [0, 1]], tol=tol)
     assert res.converged and res.n_iter == 0
     np.testing.assert_array_equal(res.V, [0.0, 0.0])
+
+
+def test_weak_components_and_projection_against_scipy():
+    """The union-find components against scipy's connected_components (the same partition), and the projection off
+    each component's constant against a numpy mean per component."""
+    from scipy.sparse.csgraph import connected_components
+
+    from lmdp.inverse import _less_component_means, _weak_components
+
+    rng = np.random.default_rng(5)
+    for n, density in ((1, 1.0), (40, 0.01), (60, 0.03), (30, 0.3)):
+        G = sp.random(n, n, density=density, random_state=int(rng.integers(1 << 30)), format="csr")
+        G = (G + sp.identity(n)).tocsr()
+        G.sort_indices()
+        labels, count = _weak_components(G.indptr, G.indices)
+        ref_count, ref = connected_components(G, directed=True, connection="weak")
+        assert count == ref_count and labels.max() == count - 1
+        pairs = set(zip(labels.tolist(), ref.tolist()))
+        assert len(pairs) == count  # a bijection between the two labellings
+        assert labels[0] == 0 and np.all(np.diff(np.maximum.accumulate(labels)) <= 1)  # numbered in order
+        g = rng.normal(size=n)
+        out = _less_component_means(g, labels, np.bincount(labels).astype(float))
+        for c in range(count):
+            np.testing.assert_allclose(out[labels == c], g[labels == c] - g[labels == c].mean(), atol=1e-12)

@@ -843,8 +843,57 @@ class _Problem:
         """``g`` less its mean on each component (the objective is flat along their constants)."""
         if self.n_comp == 1:
             return g - g.mean()
-        means = np.bincount(self.labels, weights=g, minlength=self.n_comp) / np.bincount(self.labels)
-        return g - means[self.labels]
+        return _less_component_means(np.ascontiguousarray(g, dtype=np.float64), self.labels, self._comp_sizes)
+
+    @cached_property
+    def _comp_sizes(self) -> np.ndarray:
+        return np.bincount(self.labels, minlength=self.n_comp).astype(np.float64)
+
+
+@njit(cache=True, nogil=True)
+def _less_component_means(g, labels, sizes):
+    """``g`` less its mean over each component (``labels``, of ``sizes`` states)."""
+    sums = np.zeros(sizes.size)
+    for i in range(g.size):
+        sums[labels[i]] += g[i]
+    out = np.empty(g.size)
+    for i in range(g.size):
+        out[i] = g[i] - sums[labels[i]] / sizes[labels[i]]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _weak_components(indptr, indices):
+    """The weakly connected components of the graph of a CSR structure (union-find): ``(labels, count)``, the
+    labels numbered in the order of each component's first state."""
+    n = indptr.size - 1
+    parent = np.arange(n)
+    for s in range(n):
+        for k in range(indptr[s], indptr[s + 1]):
+            a, b = s, indices[k]
+            while parent[a] != a:  # the roots, halving the paths
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            while parent[b] != b:
+                parent[b] = parent[parent[b]]
+                b = parent[b]
+            if a != b:
+                if a < b:
+                    parent[b] = a
+                else:
+                    parent[a] = b
+    labels = np.empty(n, np.int64)
+    count = 0
+    for s in range(n):  # a root is the smallest state of its component: it comes first
+        r = s
+        while parent[r] != r:
+            r = parent[r]
+        if r == s:
+            labels[s] = count
+            count += 1
+        else:
+            labels[s] = labels[r]
+    return labels, count
 
 
 def _laplacian(P: sp.csr_matrix) -> sp.csr_matrix:
@@ -1023,12 +1072,13 @@ def _cycle(pre, r, z, rc, yc, wc):
     ``r - A z = -U z``; a backward Gauss-Seidel sweep, ``z += (D + U)^-1 (r - A z)``. The second sweep is the
     transpose of the first, so that ``B`` is symmetric. ``rc``, ``yc`` and ``wc`` (coarse) are work space."""
     indptr, indices, data, dg, agg = pre[0:5]
+    rdiag = pre[15]
     n = r.size
     for i in range(n):
         acc = r[i]
         for k in range(indptr[i], dg[i]):
             acc -= data[k] * z[indices[k]]
-        z[i] = acc / data[dg[i]]
+        z[i] = acc * rdiag[i]
     rc[:] = 0.0
     for i in range(n):
         acc = 0.0
@@ -1042,7 +1092,7 @@ def _cycle(pre, r, z, rc, yc, wc):
         acc = r[i]
         for k in range(indptr[i], indptr[i + 1]):
             acc -= data[k] * z[indices[k]]
-        z[i] += acc / data[dg[i]]
+        z[i] += acc * rdiag[i]
 
 
 @njit(cache=True, nogil=True)
@@ -1139,7 +1189,7 @@ class _TwoLevel:
         for F in (clu.L, clu.U):
             factors += list(_split_diagonal(F.indptr, F.indices, F.data))
         self.arrays = (A.indptr, A.indices, A.data, dg, agg, *factors, clu.perm_r.astype(np.int64),
-                       clu.perm_c.astype(np.int64))
+                       clu.perm_c.astype(np.int64), 1.0 / A.data[dg])
         self.n_coarse = nc
 
     @property
@@ -1472,9 +1522,7 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
     logp = np.log(M.data)
     a = np.bincount(M.indices, weights=c, minlength=n)
     nd = np.bincount(rows, weights=c, minlength=n)
-    from scipy.sparse.csgraph import connected_components
-
-    n_comp, labels = connected_components(M, directed=True, connection="weak")
+    labels, n_comp = _weak_components(M.indptr, M.indices)
     prob = _Problem(M, logp, rows, c, a, nd, lam, None, labels, int(n_comp))
     trace: list = []
     ident = np.zeros(n, dtype=bool)  # the possible successors of the observed sources: the states in l(v)
