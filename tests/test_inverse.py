@@ -628,3 +628,83 @@ def test_weak_components_and_projection_against_scipy():
         out = _less_component_means(g, labels, np.bincount(labels).astype(float))
         for c in range(count):
             np.testing.assert_allclose(out[labels == c], g[labels == c] - g[labels == c].mean(), atol=1e-12)
+
+
+@pytest.mark.parametrize("form", ["first-exit", "average"])
+def test_reported_quantities_recomputed_from_the_returned_value_on_several_components(form):
+    """Three weak components (two chains and an unobserved one): V is normalised to max 0 on each, and the
+    rewards, log-likelihood, penalty and gradient norm the result reports (kept from the last Newton evaluation,
+    before that normalisation) are those computed afresh, with numpy, from the returned V."""
+    rng = np.random.default_rng(12)
+    blocks, X, off = [], [], 0
+    for n in (9, 7, 5):
+        if form == "first-exit":
+            B, _ = _random_first_exit(n, rng)
+        else:
+            W = (rng.random((n, n)) < 0.4) * rng.random((n, n)) + np.eye(n) * 0.1
+            W[np.arange(n), (np.arange(n) + 1) % n] += 0.5
+            B = sp.csr_matrix(W / W.sum(axis=1, keepdims=True))
+        if n != 5:
+            policy = B.copy()
+            policy.data = policy.data * rng.random(policy.nnz)
+            policy = sp.csr_matrix(policy.multiply(1.0 / policy.sum(axis=1)))
+            X.append(sample_pairs(policy, np.arange(n - 2 if form == "first-exit" else n), 3000, rng=off) + off)
+        blocks.append(B)
+        off += n
+    P = sp.block_diag(blocks, format="csr")
+    P.sort_indices()
+    X = np.concatenate(X)
+    res = infer_rewards(P, X, form=form)
+    assert res.converged
+    v, D = res.log_z, P.toarray()
+    for lo, hi in ((0, 9), (9, 16), (16, 21)):
+        assert v[lo:hi].max() == 0.0
+    with np.errstate(divide="ignore"):
+        lse = np.log(D @ np.exp(v))
+    expected = v - lse
+    if form == "first-exit":
+        expected[res.terminal] = v[res.terminal]
+    np.testing.assert_allclose(res.rewards, expected, atol=1e-9)
+    lam = res.regularization
+    pen = 0.5 * lam * float(np.sum(D * (v[:, None] - v[None, :]) ** 2))
+    assert res.penalty == pytest.approx(pen, rel=1e-9, abs=1e-9)
+    pi = D * np.exp(v)[None, :] / np.exp(lse)[:, None]
+    assert res.log_likelihood == pytest.approx(float(np.sum(np.log(pi[X[:, 0], X[:, 1]]))), rel=1e-10)
+    c = np.zeros_like(D)
+    np.add.at(c, (X[:, 0], X[:, 1]), 1.0)
+    nd = c.sum(axis=1)
+    L = np.diag(1.0 + D.sum(axis=0)) - D - D.T
+    g = c.sum(axis=0) - pi.T @ nd - lam * (L @ v)
+    for lo, hi in ((0, 9), (9, 16), (16, 21)):
+        g[lo:hi] -= g[lo:hi].mean()
+    assert res.gradient_norm == pytest.approx(float(np.abs(g).max()), rel=1e-6, abs=1e-9)
+
+
+def test_start_falls_back_to_zero_where_worse_and_skips_that_evaluation_otherwise(monkeypatch):
+    """:func:`_start`: f(0) is evaluated only where the start could be below it (its bound: within rounding of
+    0); a start made worse than v = 0 (a direction replaced by a large random one) gives v = 0 and its exact
+    evaluation."""
+    import lmdp.inverse as inv
+
+    rng = np.random.default_rng(6)
+    n = 25
+    P, _ = _random_first_exit(n, rng)
+    src = rng.integers(0, n - 2, 400)
+    dst = np.array([rng.choice(P.indices[P.indptr[s]:P.indptr[s + 1]]) for s in src])
+    c = _counts(P, src, dst)
+    rows = np.repeat(np.arange(n), np.diff(P.indptr))
+    prob = _Problem(P, np.log(P.data), rows, c, np.bincount(P.indices, weights=c, minlength=n),
+                    np.bincount(rows, weights=c, minlength=n), 0.1, None, np.zeros(n, dtype=np.int64), 1)
+    calls = []
+    evaluate = inv._Problem.evaluate
+    monkeypatch.setattr(inv._Problem, "evaluate", lambda self, v: calls.append(v.copy()) or evaluate(self, v))
+    v, f, lse, pi, g = inv._start(prob, inv._NewtonSystem(n))
+    assert len(calls) == 1 and np.any(v != 0) and f > 0  # a good start: f(0) ~ 0 not evaluated
+    for got, ref in zip((f, lse, pi, g), evaluate(prob, v)):
+        np.testing.assert_array_equal(got, ref)
+    monkeypatch.setattr(inv._NewtonSystem, "direction", lambda self, A, b, rtol, op=None: 50.0 * rng.normal(size=n))
+    calls.clear()
+    v, f, lse, pi, g = inv._start(prob, inv._NewtonSystem(n))
+    assert len(calls) == 2 and not np.any(v) and not np.any(calls[1])
+    for got, ref in zip((f, lse, pi, g), evaluate(prob, np.zeros(n))):
+        np.testing.assert_array_equal(got, ref)

@@ -1297,8 +1297,8 @@ _NO_CSR = (np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0))
 _NO_OP = (np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), 0.0, 0.0)
 
 
-def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-    """The start of Newton's method, ``(v, f(v), policy at v, gradient at v)``: the Newton step from the smoothed empirical
+def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, np.ndarray]:
+    """The start of Newton's method, ``(v, f(v), lse, policy and gradient at v)`` (:meth:`_Problem.evaluate`): the Newton step from the smoothed empirical
     policy (CG to ``_START_RTOL``).
 
     Where the data are plentiful the maximum-likelihood policy is close to the observed
@@ -1321,22 +1321,27 @@ def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np
     ybar = np.bincount(rows, weights=q * y, minlength=n)  # the weighted mean per source (eliminates log Z)
     b = prob._project(np.bincount(P.indices, weights=src * q * (y - ybar[rows]), minlength=n))
     v = prob._project(system.direction(prob.hessian(q, shifted=True), b, _START_RTOL))
+    f, lse, pi, g = prob.evaluate(v)
+    # f(0) = -sum_s n(s) log(sum_k p(k|s)), within rounding of 0: evaluated only where it could exceed f(v)
+    f0_above = float(nd @ np.abs(np.log(np.bincount(rows, weights=P.data, minlength=n)))) + 1e-12 * float(nd.sum())
+    if f >= f0_above:
+        return v, f, lse, pi, g
     zero = np.zeros(n)
-    f, _, pi, g = prob.evaluate(v)
-    f0, _, pi0, g0 = prob.evaluate(zero)
-    return (v, f, pi, g) if f >= f0 else (zero, f0, pi0, g0)
+    f0, lse0, pi0, g0 = prob.evaluate(zero)
+    return (v, f, lse, pi, g) if f >= f0 else (zero, f0, lse0, pi0, g0)
 
 
 def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, max_iter: int,
-            trace: list) -> tuple[np.ndarray, int, bool]:
-    """Inexact Newton with a backtracking (Armijo) line search, from :func:`_start`; ``(v, steps, converged)``.
+            trace: list) -> tuple[np.ndarray, int, bool, tuple]:
+    """Inexact Newton with a backtracking (Armijo) line search, from :func:`_start`; ``(v, steps, converged,
+    evaluation)``, the last the :meth:`_Problem.evaluate` of ``v``.
 
     Two stopping rules: ``tol_abs``, the largest gradient entry; or ``decrement`` (the statistical rule of
     :func:`infer_rewards`), the Newton decrement ``lambda^2 = g' H^-1 g`` of the latest direction, which
     is then taken (so that the value returned is one Newton step past the test).
     """
     system = _NewtonSystem(prob.P.shape[0])
-    v, f, pi, g = _start(prob, system)
+    v, f, lse, pi, g = _start(prob, system)
     g0 = None
     k = 0
     hist = []
@@ -1344,9 +1349,9 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
         gn = float(np.max(np.abs(g)))
         trace.append(gn)
         if gn == 0.0 or (tol_abs is not None and gn <= tol_abs):  # exactly at the maximum: nothing to do
-            return v, k, True
+            return v, k, True, (f, lse, pi, g)
         if k >= max_iter:
-            return v, k, False
+            return v, k, False, (f, lse, pi, g)
         if g0 is None:
             g0 = gn
         # forcing term of the inexact step: superlinear (|g| / |g_start|), and no finer than the tolerance needs
@@ -1366,7 +1371,7 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
         t = 1.0
         while True:
             v_new = v + t * d
-            f_new, _, pi_new, g_new = prob.evaluate(v_new)
+            f_new, lse_new, pi_new, g_new = prob.evaluate(v_new)
             if f_new >= f + 1e-4 * t * slope or t < 1e-12:
                 break
             if t == 1.0 and slope <= _ROUNDING * abs(f):  # the full step's gain is below f's rounding: judged
@@ -1376,11 +1381,12 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
         k += 1
         if not f_new >= f and t < 1e-12:  # stalled at rounding: converged if the Newton decrement passed
             trace.append(gn)
-            return v, k, decrement is not None and newton_slope is not None and newton_slope <= decrement
-        v, f, pi, g = v_new, f_new, pi_new, g_new
+            return (v, k, decrement is not None and newton_slope is not None and newton_slope <= decrement,
+                    (f, lse, pi, g))
+        v, f, lse, pi, g = v_new, f_new, lse_new, pi_new, g_new
         if done:
             trace.append(float(np.max(np.abs(g))))
-            return v, k, True
+            return v, k, True, (f, lse, pi, g)
 
 
 def _lbfgs(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int, bool]:
@@ -1530,17 +1536,19 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
     tol_abs = None if tol is None else tol * m_total
     if method == "newton":
         decrement = _DECREMENT * max(int(ident.sum()), 1) if tol is None else None
-        v, k, ok = _newton(prob, tol_abs=tol_abs, decrement=decrement, max_iter=iters, trace=trace)
+        v, k, ok, (f, lse, pi, g) = _newton(prob, tol_abs=tol_abs, decrement=decrement, max_iter=iters, trace=trace)
     else:
         v, k, ok = _lbfgs(prob, tol_abs=tol_abs, max_iter=iters, trace=trace)
-    # the constant of each component: max V = 0
+        f, lse, pi, g = prob.evaluate(v)
+    # the constant of each component: max V = 0. The objective, the policy and the gradient do not change (the
+    # successors of a state share its component, and arrivals and departures balance on each), lse(s) moves with v
     if n_comp == 1:
-        v = v - v.max()
+        top = np.full(1, v.max())
     else:
-        mx = np.full(n_comp, -np.inf)
-        np.maximum.at(mx, labels, v)
-        v = v - mx[labels]
-    f, lse, pi, g = prob.evaluate(v)
+        top = np.full(n_comp, -np.inf)
+        np.maximum.at(top, labels, v)
+    v = v - top[labels]
+    lse = lse - top[labels]
     gn = float(np.max(np.abs(g)))
     penalty = prob.penalty(v)
     loglik = f + penalty + float(c @ logp)
