@@ -708,3 +708,30 @@ def test_start_falls_back_to_zero_where_worse_and_skips_that_evaluation_otherwis
     assert len(calls) == 2 and not np.any(v) and not np.any(calls[1])
     for got, ref in zip((f, lse, pi, g), evaluate(prob, np.zeros(n))):
         np.testing.assert_array_equal(got, ref)
+
+
+def test_conjugate_gradients_end_early_only_where_the_decrement_test_passes():
+    """_pcg's early end (the Newton decrement rule): at the first iterate within the early residual when b'x is
+    at most the given slope there, else on to the full tolerance; either way the residual is the one reported,
+    checked against the dense system."""
+    from lmdp.inverse import _NO_OP, _pcg, _TwoLevel
+
+    rng = np.random.default_rng(4)
+    A = _m_matrix(120, rng, density=0.05)
+    b = rng.normal(size=120)
+    pre = _TwoLevel(A).arrays
+    csr = (A.indptr, A.indices, A.data)
+    Ad = A.toarray()
+
+    def rel(x):
+        return np.linalg.norm(b - Ad @ x) / np.linalg.norm(b)
+
+    full, k_full, ok = _pcg(False, _NO_OP, csr, pre, b, 1e-10, 200, 0.0, 0.0)
+    assert ok and rel(full) <= 1e-9
+    early, k_early, ok = _pcg(False, _NO_OP, csr, pre, b, 1e-10, 200, 0.3, np.inf)
+    assert ok and rel(early) <= 0.3 + 1e-12 and k_early < k_full
+    prev, k_prev, _ = _pcg(False, _NO_OP, csr, pre, b, 0.3 * 1.0000001, 200, 0.0, 0.0)  # the first iterate within
+    np.testing.assert_array_equal(early, prev)
+    assert k_prev == k_early
+    refused, k, ok = _pcg(False, _NO_OP, csr, pre, b, 1e-10, 200, 0.3, b @ early - 1e-9)  # the test fails there
+    assert ok and k == k_full and rel(refused) <= 1e-9

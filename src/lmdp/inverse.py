@@ -82,12 +82,16 @@ and the iteration ends. ``lambda`` is the distance to the maximum in the metric 
 (``lambda^2 / 2`` the objective still to gain), and the sampling error of the
 maximum-likelihood ``v`` in that metric is about ``sqrt(d_id)`` (its square about a chi-square
 with ``d_id`` degrees of freedom): the test bounds the optimisation error by 1% of the sampling
-error before the last step, which (Newton's, quadratic) shrinks it further. Measured against a
-tight solve: ``1e-7`` to ``6e-4`` of the sampling error on small grids
-(``tests/test_inverse.py``), and on the 100 x 100 grid at 10^5 and 10^6 transitions a
-largest ``|V - V_tight|`` of 0.007 and 0.006 nats (value errors against the truth: 2.0 and 0.44
-nats) and the same policy KL to four digits, in 5 and 4 Newton steps against 7 and 6. A
-number ``tol`` stops on the gradient instead, for a tight solve (``tol=1e-12``).
+error before the last step, which (Newton's, quadratic) shrinks it further. The test is made
+on a direction solved to a relative residual of at most ``0.1`` (CG's ``g . d`` approaches
+``lambda^2`` from below): where the forcing term asks for a finer one, CG ends at ``0.1`` if
+its iterate there passes the test. Measured against a tight solve (the visit-weighted RMS of
+``v - v_tight`` over the sampling error of ``v_tight``): ``3e-5`` to ``2e-3`` on small grids
+(``tests/test_inverse.py``), and on the 100 x 100 grid at 10^5 and 10^6 transitions ``4e-3``
+and ``1.5e-3``, a largest ``|V - V_tight|`` of 0.07 and 0.02 nats (value errors against the
+truth: 2.0 and 0.44 nats), the objective within ``3e-7 d_id`` and the policy KL to the truth
+within ``2e-4`` (relative), in 5 Newton steps against 7 and 6. A number ``tol`` stops on the
+gradient instead, for a tight solve (``tol=1e-12``).
 
 References
 ----------
@@ -915,7 +919,9 @@ _START_PRIOR = 0.5
 _START_RTOL = 1e-2
 #: The largest forcing term (relative residual) of an inexact Newton step.
 _FORCING = 0.5
-_EXPERIMENT_FORCING = None
+#: The decrement rule is tested on a direction of relative residual at most this (CG's g'd approaches lambda^2
+#: from below); CG on a finer forcing term ends there where its iterate passes the test.
+_DECIDE = 0.1
 #: A Newton step whose predicted gain is below this times ``|f|`` (rounding) is accepted where it reduces the gradient.
 _ROUNDING = 1e-13
 
@@ -1096,13 +1102,15 @@ def _cycle(pre, r, z, rc, yc, wc):
 
 
 @njit(cache=True, nogil=True)
-def _pcg(free, op, csr, pre, b, rtol, max_iter):
+def _pcg(free, op, csr, pre, b, rtol, max_iter, early_rtol, early_slope):
     """Conjugate gradients on ``A x = b`` preconditioned by the two-level cycle ``pre`` (:func:`_cycle`), from ``x = 0``
     until ``|b - A x| <= rtol |b|`` (the recursive residual): ``(x, iterations, converged)``.
 
     ``A x`` is the matrix-free Newton product (:func:`_hessian_times_into` with the arguments ``op``) where ``free``,
     else the product with the CSR arrays ``csr``. Not converged after ``max_iter`` iterations, or where ``p' A p``
-    is not positive (rounding in a system that is not definite).
+    is not positive (rounding in a system that is not definite). An early end, converged: at the first iterate
+    with ``|b - A x| <= early_rtol |b|`` (``early_rtol > rtol``), if ``b'x <= early_slope`` there (the Newton
+    decrement rule: that iterate passes it, and is taken).
     """
     n = b.size
     nc = pre[5].size - 1
@@ -1113,7 +1121,9 @@ def _pcg(free, op, csr, pre, b, rtol, max_iter):
     rc = np.empty(nc)
     yc = np.empty(nc)
     wc = np.empty(nc)
-    tol = rtol * np.sqrt(b @ b)
+    bn = np.sqrt(b @ b)
+    tol = rtol * bn
+    early = early_rtol * bn if early_rtol > rtol else -1.0  # checked once, at the first iterate within it
     if np.sqrt(r @ r) <= tol:
         return x, 0, True
     _cycle(pre, r, z, rc, yc, wc)
@@ -1140,6 +1150,10 @@ def _pcg(free, op, csr, pre, b, rtol, max_iter):
             rr += r[i] * r[i]
         if np.sqrt(rr) <= tol:
             return x, it, True
+        if np.sqrt(rr) <= early:
+            if b @ x <= early_slope:
+                return x, it, True
+            early = -1.0
         _cycle(pre, r, z, rc, yc, wc)
         rz_new = r @ z
         beta = rz_new / rz
@@ -1246,13 +1260,16 @@ class _NewtonSystem:
             self.solve = solve
         self.n_factor += 1
 
-    def direction(self, A, g: np.ndarray, rtol: float, op: tuple | None = None) -> np.ndarray:
+    def direction(self, A, g: np.ndarray, rtol: float, op: tuple | None = None,
+                  early: tuple[float, float] | None = None) -> np.ndarray:
         """An approximate solution of ``A d = g`` (``A`` symmetric positive definite): residual at most ``rtol |g|``
         (``rtol = 0``: factorise ``A`` and solve exactly; the factors are kept for the next direct solve).
 
         ``A`` is the sparse matrix, or a function that assembles it, called only where a cycle is
         built or a factorisation made; ``op`` (optional) are the arguments of the matrix-free product
-        :func:`_hessian_times_into` that computes ``A x`` without it (:meth:`_Problem.hessian_op`)."""
+        :func:`_hessian_times_into` that computes ``A x`` without it (:meth:`_Problem.hessian_op`);
+        ``early = (early_rtol, early_slope)`` (optional) ends CG at the residual ``early_rtol |g|``
+        where ``g'd <= early_slope`` there (:func:`_pcg`)."""
         cache = {}
 
         def matrix():
@@ -1263,13 +1280,14 @@ class _NewtonSystem:
         if rtol <= 0:
             self._factor(matrix())
             return self.solve(g)
-        d, ok = self._pcg(matrix, op, g, rtol)
+        d, ok = self._pcg(matrix, op, g, rtol, early)
         if ok:
             return d
         self._factor(matrix())
         return self.solve(g)
 
-    def _pcg(self, matrix, op, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
+    def _pcg(self, matrix, op, b: np.ndarray, rtol: float,
+             early: tuple[float, float] | None = None) -> tuple[np.ndarray, bool]:
         """Conjugate gradients on ``A x = b`` (:func:`_pcg`) preconditioned by the kept two-level cycle, and failing
         that by one built for ``A = matrix()`` (:class:`_TwoLevel`); ``(x, converged)``."""
         b = np.ascontiguousarray(b, dtype=np.float64)
@@ -1280,12 +1298,13 @@ class _NewtonSystem:
             M = matrix().tocsr()  # symmetric: the CSC arrays of the assembled Hessian are its CSR arrays
             csr = (M.indptr, M.indices, M.data.astype(np.float64))
             op = _NO_OP
+        early_rtol, early_slope = (0.0, 0.0) if early is None else (float(early[0]), float(early[1]))
         for fresh in (False, True):
             if self.pre is None or fresh:
                 self.pre = _TwoLevel(matrix())
                 self.n_pre += 1
             x, it, ok = _pcg(free, op, csr, self.pre.arrays, b, float(rtol),
-                             _CG_REUSE_ITER if not fresh else _CG_MAX_ITER)
+                             _CG_REUSE_ITER if not fresh else _CG_MAX_ITER, early_rtol, early_slope)
             self.n_cg += it
             if ok:
                 return x, True
@@ -1344,7 +1363,6 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
     v, f, lse, pi, g = _start(prob, system)
     g0 = None
     k = 0
-    hist = []
     while True:
         gn = float(np.max(np.abs(g)))
         trace.append(gn)
@@ -1356,16 +1374,17 @@ def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, m
             g0 = gn
         # forcing term of the inexact step: superlinear (|g| / |g_start|), and no finer than the tolerance needs
         # (a residual of 2-norm tol_abs / 10 leaves the linear model's gradient within the tolerance, entrywise);
-        # under the decrement rule at most 0.1 once the test may pass (CG's g'd approaches lambda^2 from below)
-        rtol = _EXPERIMENT_FORCING(k, g, gn, g0, hist) if _EXPERIMENT_FORCING is not None else min(_FORCING, gn / g0)
+        # under the decrement rule at most _DECIDE once the test may pass (CG's g'd approaches lambda^2 from below)
+        rtol = min(_FORCING, gn / g0)
         if tol_abs is not None:
             rtol = max(rtol, 0.1 * tol_abs / float(np.linalg.norm(g)))
+        # under the decrement rule CG may end at the residual _DECIDE |g|, where that iterate passes the test
+        early = (_DECIDE, decrement) if decrement is not None and rtol < _DECIDE else None
         d = prob._project(system.direction(lambda pi=pi: prob.hessian(pi, shifted=True), g, rtol,
-                                           op=prob.hessian_op(pi)))
+                                           op=prob.hessian_op(pi), early=early))
         slope = float(g @ d)
-        hist.append((rtol, slope, float(np.linalg.norm(g))))
         newton_slope = slope if slope > 0 else None  # the decrement lambda^2 (before any gradient fallback)
-        done = decrement is not None and rtol <= 0.1 and 0 < slope <= decrement
+        done = decrement is not None and rtol <= _DECIDE and 0 < slope <= decrement
         if not slope > 0:  # no ascent (rounding at the optimum): take the gradient instead
             d, slope = g, float(g @ g)
         t = 1.0
