@@ -614,26 +614,28 @@ def _hessian_structure(pptr, pind, tptr, tind, observed):
     predecessors under ``P`` (``L``), and the successors of each observed predecessor (``Pi^T diag(n) Pi``).
     ``(tptr, tind)`` is the transpose of ``P``'s structure ``(pptr, pind)``."""
     n = pptr.size - 1
+    cap = 0  # an upper bound of the pattern's size: the visits below, repeats included
+    for i in range(n):
+        cap += 1 + pptr[i + 1] - pptr[i] + tptr[i + 1] - tptr[i]
+        for k in range(tptr[i], tptr[i + 1]):
+            if observed[tind[k]]:
+                cap += pptr[tind[k] + 1] - pptr[tind[k]]
+    buf = np.empty(cap, np.int64)
     indptr = np.zeros(n + 1, np.int64)
-    indices = np.empty(0, np.int64)
-    for fill in (False, True):  # count, then fill
-        mark = np.full(n, -1, np.int64)
-        if fill:
-            indices = np.empty(indptr[n], np.int64)
-        for i in range(n):
-            cnt = _visit(i, i, mark, indices, indptr[i] if fill else 0, fill)
-            for k in range(pptr[i], pptr[i + 1]):
-                cnt = _visit(pind[k], i, mark, indices, cnt, fill)
-            for k in range(tptr[i], tptr[i + 1]):
-                src = tind[k]
-                cnt = _visit(src, i, mark, indices, cnt, fill)
-                if observed[src]:
-                    for e in range(pptr[src], pptr[src + 1]):
-                        cnt = _visit(pind[e], i, mark, indices, cnt, fill)
-            if fill:
-                _sort_row(indices, indptr[i], cnt, indices, False)
-            else:
-                indptr[i + 1] = indptr[i] + cnt
+    mark = np.full(n, -1, np.int64)
+    for i in range(n):  # one pass: each row written once, each state once (mark), then sorted
+        cnt = _visit(i, i, mark, buf, indptr[i], True)
+        for k in range(pptr[i], pptr[i + 1]):
+            cnt = _visit(pind[k], i, mark, buf, cnt, True)
+        for k in range(tptr[i], tptr[i + 1]):
+            src = tind[k]
+            cnt = _visit(src, i, mark, buf, cnt, True)
+            if observed[src]:
+                for e in range(pptr[src], pptr[src + 1]):
+                    cnt = _visit(pind[e], i, mark, buf, cnt, True)
+        _sort_row(buf, indptr[i], cnt, buf, False)
+        indptr[i + 1] = cnt
+    indices = buf[:indptr[n]].copy()
     return indptr, indices
 
 
@@ -857,12 +859,14 @@ class _Problem:
 @njit(cache=True, nogil=True)
 def _less_component_means(g, labels, sizes):
     """``g`` less its mean over each component (``labels``, of ``sizes`` states)."""
-    sums = np.zeros(sizes.size)
+    means = np.zeros(sizes.size)
     for i in range(g.size):
-        sums[labels[i]] += g[i]
+        means[labels[i]] += g[i]
+    for c in range(sizes.size):
+        means[c] /= sizes[c]
     out = np.empty(g.size)
     for i in range(g.size):
-        out[i] = g[i] - sums[labels[i]] / sizes[labels[i]]
+        out[i] = g[i] - means[labels[i]]
     return out
 
 
