@@ -735,3 +735,37 @@ def test_conjugate_gradients_end_early_only_where_the_decrement_test_passes():
     assert k_prev == k_early
     refused, k, ok = _pcg(False, _NO_OP, csr, pre, b, 1e-10, 200, 0.3, b @ early - 1e-9)  # the test fails there
     assert ok and k == k_full and rel(refused) <= 1e-9
+
+
+@pytest.mark.parametrize("spread", [1.0, 300.0, 3000.0], ids=["shared exponentials", "mixed", "own maxima"])
+def test_evaluation_kernel_against_the_row_softmax_and_numpy_over_any_value_range(spread):
+    """_evaluate's softmax (one exponential per state from the largest value, each row on its own maximum where
+    its values lie more than _SHARED_EXP below) against _row_softmax and the dense log-sum-exp, for values
+    spreading over 1, 300 and 3000 nats (beyond the double range, where shared exponentials would underflow)."""
+    from lmdp.inverse import _SHARED_EXP, _evaluate
+
+    rng = np.random.default_rng(8)
+    n = 60
+    P, _ = _random_first_exit(n, rng)
+    v = -spread * rng.random(n)
+    v[0] = 0.0
+    logp = np.log(P.data)
+    a, nd = rng.random(n) * 5, rng.random(n) * 5
+    colsum1 = 1.0 + np.bincount(P.indices, weights=P.data, minlength=n)
+    f, lse, pi, g, vlv = _evaluate(P.indptr, P.indices, logp, P.data, a, nd, colsum1, 0.2, v)
+    ref_lse, ref_pi = _row_softmax(P.indptr, P.indices, logp, v)
+    # a shared row's successors 745 nats below max v underflow to 0: at most exp(745 - _SHARED_EXP) of its largest
+    np.testing.assert_allclose(pi, ref_pi, rtol=1e-12, atol=np.exp(-(745.0 - _SHARED_EXP)))
+    assert np.all((pi > 0) | (ref_pi < np.exp(-(745.0 - _SHARED_EXP))))
+    np.testing.assert_allclose(lse, ref_lse, rtol=1e-13, atol=1e-13)
+    X = np.where(P.toarray() > 0, np.log(np.maximum(P.toarray(), 1e-300)) + v[None, :], -np.inf)
+    mx = X.max(axis=1)
+    np.testing.assert_allclose(lse, mx + np.log(np.exp(X - mx[:, None]).sum(axis=1)), rtol=1e-13, atol=1e-13)
+    L = _laplacian(P)
+    assert vlv == pytest.approx(float(v @ (L @ v)), rel=1e-12)
+    assert f == pytest.approx(float(a @ v - nd @ lse - 0.1 * vlv), rel=1e-12)
+    Pi = sp.csr_matrix((pi, P.indices, P.indptr), shape=P.shape)
+    np.testing.assert_allclose(g, a - Pi.T @ nd - 0.2 * (L @ v), rtol=1e-10, atol=1e-10 * np.abs(a).max())
+    rows_max = np.maximum.reduceat(v[P.indices], P.indptr[:-1])
+    shared = rows_max - v.max() >= -_SHARED_EXP
+    assert shared.all() if spread < _SHARED_EXP else (shared.any() and not shared.all())

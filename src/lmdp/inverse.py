@@ -526,32 +526,63 @@ def _row_softmax(indptr, indices, logp, v):
     return lse, pi
 
 
+#: :func:`_evaluate` takes a row's softmax from the shared ``exp(v - max v)`` where the row's largest successor value
+#: is within this of ``max v`` (no underflow: ``exp(-500)`` is a normal number), else from the row's own maximum.
+_SHARED_EXP = 500.0
+
+
 @njit(cache=True, nogil=True)
 def _evaluate(indptr, indices, logp, pdata, a, nd, colsum1, lam, v):
     """One pass over ``P`` for the penalised log-likelihood ``f(v) = a.v - n.lse - (lam / 2) v'Lv`` (module notes):
     ``(f, lse, pi, g, v'Lv)``, with :func:`_row_softmax`'s ``lse`` and ``pi`` and the gradient
     ``g = a - Pi^T n - lam L v`` (not projected), ``L = diag(colsum1) - P - P^T`` (:func:`_laplacian`) never
-    formed."""
+    formed.
+
+    The exponentials are taken once per state, ``e = exp(v - max v)``, and each row's softmax is
+    ``p(k|s) e(k) / sum_k p(k|s) e(k)``, where the row's largest successor value is within ``_SHARED_EXP``
+    of ``max v``; a row further below takes its own maximum (as :func:`_row_softmax`), so that no row's
+    largest terms underflow (a shared row's entries more than 745 nats below ``max v``, at most
+    ``exp(-245)`` of the row's largest, are 0).
+    """
     n = indptr.size - 1
     lse = np.empty(n)
     pi = np.empty(indices.size)
     g = a.copy()
     Lv = colsum1 * v
+    top = -np.inf
+    for j in range(n):
+        if v[j] > top:
+            top = v[j]
+    ev = np.empty(n)
+    for j in range(n):
+        ev[j] = np.exp(v[j] - top)
     nlse = 0.0
     for s in range(n):
         lo, hi = indptr[s], indptr[s + 1]
-        mx = -np.inf
+        mv = -np.inf
         for k in range(lo, hi):
-            x = logp[k] + v[indices[k]]
-            pi[k] = x
-            if x > mx:
-                mx = x
-        tot = 0.0
-        for k in range(lo, hi):
-            e = np.exp(pi[k] - mx)
-            pi[k] = e
-            tot += e
-        ls = mx + np.log(tot)
+            if v[indices[k]] > mv:
+                mv = v[indices[k]]
+        if mv - top >= -_SHARED_EXP:
+            tot = 0.0
+            for k in range(lo, hi):
+                e = pdata[k] * ev[indices[k]]
+                pi[k] = e
+                tot += e
+            ls = top + np.log(tot)
+        else:
+            mx = -np.inf
+            for k in range(lo, hi):
+                x = logp[k] + v[indices[k]]
+                pi[k] = x
+                if x > mx:
+                    mx = x
+            tot = 0.0
+            for k in range(lo, hi):
+                e = np.exp(pi[k] - mx)
+                pi[k] = e
+                tot += e
+            ls = mx + np.log(tot)
         lse[s] = ls
         ns = nd[s]
         vs = v[s]
