@@ -611,7 +611,7 @@ def test_weak_components_and_projection_against_scipy():
     each component's constant against a numpy mean per component."""
     from scipy.sparse.csgraph import connected_components
 
-    from lmdp.inverse import _less_component_means, _weak_components
+    from lmdp.inverse import _component_max, _less_component_means, _weak_components
 
     rng = np.random.default_rng(5)
     for n, density in ((1, 1.0), (40, 0.01), (60, 0.03), (30, 0.3)):
@@ -625,6 +625,9 @@ def test_weak_components_and_projection_against_scipy():
         assert len(pairs) == count  # a bijection between the two labellings
         assert labels[0] == 0 and np.all(np.diff(np.maximum.accumulate(labels)) <= 1)  # numbered in order
         g = rng.normal(size=n)
+        top = np.full(count, -np.inf)
+        np.maximum.at(top, labels, g)
+        np.testing.assert_array_equal(_component_max(g, labels, count), top)
         out = _less_component_means(g, labels, np.bincount(labels).astype(float))
         for c in range(count):
             np.testing.assert_allclose(out[labels == c], g[labels == c] - g[labels == c].mean(), atol=1e-12)
@@ -769,3 +772,26 @@ def test_evaluation_kernel_against_the_row_softmax_and_numpy_over_any_value_rang
     rows_max = np.maximum.reduceat(v[P.indices], P.indptr[:-1])
     shared = rows_max - v.max() >= -_SHARED_EXP
     assert shared.all() if spread < _SHARED_EXP else (shared.any() and not shared.all())
+
+
+def test_start_system_against_its_numpy_formula():
+    """_start_system: the smoothed frequencies and the weighted residual arrivals, written with numpy (sources
+    never observed keep p and contribute nothing)."""
+    from lmdp.inverse import _start_system
+
+    rng = np.random.default_rng(10)
+    n = 30
+    P, _ = _random_first_exit(n, rng)
+    src = rng.integers(0, 15, 500)  # half the states never a source
+    dst = np.array([rng.choice(P.indices[P.indptr[s]:P.indptr[s + 1]]) for s in src])
+    c = _counts(P, src, dst)
+    rows = np.repeat(np.arange(n), np.diff(P.indptr))
+    nd = np.bincount(rows, weights=c, minlength=n)
+    q, b = _start_system(P.indptr, P.indices, P.data, np.log(P.data), c, nd, 0.5)
+    ns = nd[rows]
+    q_ref = np.where(ns > 0, (c + 0.5 * P.data) / (ns + 0.5), P.data)
+    y = np.log(q_ref) - np.log(P.data)
+    ybar = np.bincount(rows, weights=q_ref * y, minlength=n)
+    b_ref = np.bincount(P.indices, weights=ns * q_ref * (y - ybar[rows]), minlength=n)
+    np.testing.assert_allclose(q, q_ref, rtol=1e-14)
+    np.testing.assert_allclose(b, b_ref, rtol=1e-10, atol=1e-10)

@@ -902,6 +902,16 @@ def _less_component_means(g, labels, sizes):
 
 
 @njit(cache=True, nogil=True)
+def _component_max(v, labels, count):
+    """The largest ``v`` of each component (``labels``, ``count`` of them)."""
+    top = np.full(count, -np.inf)
+    for i in range(v.size):
+        if v[i] > top[labels[i]]:
+            top[labels[i]] = v[i]
+    return top
+
+
+@njit(cache=True, nogil=True)
 def _weak_components(indptr, indices):
     """The weakly connected components of the graph of a CSR structure (union-find): ``(labels, count)``, the
     labels numbered in the order of each component's first state."""
@@ -1351,6 +1361,30 @@ _NO_CSR = (np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0))
 _NO_OP = (np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), 0.0, 0.0)
 
 
+@njit(cache=True, nogil=True)
+def _start_system(indptr, indices, pdata, logp, c, nd, prior):
+    """The smoothed frequencies ``q(s'|s) = (c(s, s') + prior p(s'|s)) / (n(s) + prior)`` (``p`` where ``n(s) = 0``)
+    and the right-hand side of :func:`_start`'s normal equations, ``b(k) = sum_s n(s) q(k|s) (y(s, k) - ybar(s))``,
+    ``y = log(q / p)``, ``ybar(s) = sum_k q(k|s) y(s, k)`` (not projected)."""
+    n = indptr.size - 1
+    q = pdata.copy()
+    b = np.zeros(n)
+    for s in range(n):
+        ns = nd[s]
+        if ns == 0.0:  # q = p: y = 0, no contribution
+            continue
+        lo, hi = indptr[s], indptr[s + 1]
+        ybar = 0.0
+        for k in range(lo, hi):
+            qk = (c[k] + prior * pdata[k]) / (ns + prior)
+            q[k] = qk
+            ybar += qk * (np.log(qk) - logp[k])
+        for k in range(lo, hi):
+            qk = q[k]
+            b[indices[k]] += ns * qk * (np.log(qk) - logp[k] - ybar)
+    return q, b
+
+
 def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, np.ndarray]:
     """The start of Newton's method, ``(v, f(v), lse, policy and gradient at v)`` (:meth:`_Problem.evaluate`): the Newton step from the smoothed empirical
     policy (CG to ``_START_RTOL``).
@@ -1369,11 +1403,8 @@ def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np
     """
     P, rows, nd = prob.P, prob.rows, prob.nd
     n = P.shape[0]
-    src = nd[rows]
-    q = np.where(src > 0, (prob.c + _START_PRIOR * P.data) / (src + _START_PRIOR), P.data)
-    y = np.log(q) - prob.logp  # log(q / p), finite: q > 0 wherever p > 0
-    ybar = np.bincount(rows, weights=q * y, minlength=n)  # the weighted mean per source (eliminates log Z)
-    b = prob._project(np.bincount(P.indices, weights=src * q * (y - ybar[rows]), minlength=n))
+    q, b = _start_system(P.indptr, P.indices, P.data, prob.logp, prob.c, nd, _START_PRIOR)
+    b = prob._project(b)
     v = prob._project(system.direction(prob.hessian(q, shifted=True), b, _START_RTOL))
     f, lse, pi, g = prob.evaluate(v)
     # f(0) = -sum_s n(s) log(sum_k p(k|s)), within rounding of 0: evaluated only where it could exceed f(v)
@@ -1596,11 +1627,7 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
         f, lse, pi, g = prob.evaluate(v)
     # the constant of each component: max V = 0. The objective, the policy and the gradient do not change (the
     # successors of a state share its component, and arrivals and departures balance on each), lse(s) moves with v
-    if n_comp == 1:
-        top = np.full(1, v.max())
-    else:
-        top = np.full(n_comp, -np.inf)
-        np.maximum.at(top, labels, v)
+    top = _component_max(v, labels, n_comp)
     v = v - top[labels]
     lse = lse - top[labels]
     gn = float(np.max(np.abs(g)))
