@@ -500,6 +500,24 @@ def _counts_from_matrix(P: sp.csr_matrix, C) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- the objective
+@njit(cache=True, nogil=True, inline="always")
+def _row_exp(lo, hi, indices, logp, v, out):
+    """``out[k] = p(k|s) exp(v(k) - mx)`` over one row's entries ``lo:hi`` (``logp = log p``), ``mx`` the row's largest
+    ``log p(k|s) + v(k)``: ``(mx, sum of out)``."""
+    mx = -np.inf
+    for k in range(lo, hi):
+        x = logp[k] + v[indices[k]]
+        out[k] = x
+        if x > mx:
+            mx = x
+    tot = 0.0
+    for k in range(lo, hi):
+        e = np.exp(out[k] - mx)
+        out[k] = e
+        tot += e
+    return mx, tot
+
+
 @njit(cache=True, nogil=True)
 def _row_softmax(indptr, indices, logp, v):
     """``(lse, pi)``: per row ``log sum_k p(k|s) exp(v(k))`` and the policy ``p(k|s) exp(v(k) - lse(s))`` (3.1.13),
@@ -509,17 +527,7 @@ def _row_softmax(indptr, indices, logp, v):
     pi = np.empty(indices.size)
     for s in range(n):
         lo, hi = indptr[s], indptr[s + 1]
-        mx = -np.inf
-        for k in range(lo, hi):
-            x = logp[k] + v[indices[k]]
-            pi[k] = x
-            if x > mx:
-                mx = x
-        tot = 0.0
-        for k in range(lo, hi):
-            e = np.exp(pi[k] - mx)
-            pi[k] = e
-            tot += e
+        mx, tot = _row_exp(lo, hi, indices, logp, v, pi)
         for k in range(lo, hi):
             pi[k] /= tot
         lse[s] = mx + np.log(tot)
@@ -571,17 +579,7 @@ def _evaluate(indptr, indices, logp, pdata, a, nd, colsum1, lam, v):
                 tot += e
             ls = top + np.log(tot)
         else:
-            mx = -np.inf
-            for k in range(lo, hi):
-                x = logp[k] + v[indices[k]]
-                pi[k] = x
-                if x > mx:
-                    mx = x
-            tot = 0.0
-            for k in range(lo, hi):
-                e = np.exp(pi[k] - mx)
-                pi[k] = e
-                tot += e
+            mx, tot = _row_exp(lo, hi, indices, logp, v, pi)
             ls = mx + np.log(tot)
         lse[s] = ls
         ns = nd[s]
