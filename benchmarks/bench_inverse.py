@@ -11,7 +11,8 @@ The two estimators see the same trajectories:
   maximisation over ``V`` (inexact Newton, sparse Hessian, each system solved by compiled
   conjugate gradients with a two-level preconditioner: Gauss-Seidel sweeps and a coarse level on
   aggregates of states; stopped by the statistical rule of ``lmdp.inverse``: optimisation error
-  at most 1% of the sampling error), counting and checking of the pairs included. Median of ``--repeat`` runs; the printout also gives the largest ``|V - V_tight|``
+  at most 1% of the sampling error), counting and checking of the pairs included. Median of
+  ``--repeat`` runs; the printout also gives the largest ``|V - V_tight|``
   against a tight solve (``tol=1e-12``, not timed), which is what the rule leaves.
 - **Maximum-entropy IRL** (Ziebart et al. 2008) on the equivalent MDP: one deterministic action
   per passive successor, the passive probability its prior (so the MaxEnt trajectory

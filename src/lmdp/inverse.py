@@ -90,8 +90,8 @@ its iterate there passes the test. Measured against a tight solve (the visit-wei
 (``tests/test_inverse.py``), and on the 100 x 100 grid at 10^5 and 10^6 transitions ``4e-3``
 and ``1.5e-3``, a largest ``|V - V_tight|`` of 0.07 and 0.02 nats (value errors against the
 truth: 2.0 and 0.44 nats), the objective within ``3e-7 d_id`` and the policy KL to the truth
-within ``2e-4`` (relative), in 5 Newton steps against 7 and 6. A number ``tol`` stops on the
-gradient instead, for a tight solve (``tol=1e-12``).
+within ``2e-4`` (relative), in 5 Newton steps against the tight solve's 7. A number ``tol``
+stops on the gradient instead, for a tight solve (``tol=1e-12``).
 
 References
 ----------
@@ -1384,8 +1384,8 @@ def _start_system(indptr, indices, pdata, logp, c, nd, prior):
 
 
 def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, np.ndarray]:
-    """The start of Newton's method, ``(v, f(v), lse, policy and gradient at v)`` (:meth:`_Problem.evaluate`): the Newton step from the smoothed empirical
-    policy (CG to ``_START_RTOL``).
+    """The start of Newton's method, ``(v, f(v), lse, policy and gradient at v)`` (:meth:`_Problem.evaluate`): the
+    Newton step from the smoothed empirical policy (CG to ``_START_RTOL``).
 
     Where the data are plentiful the maximum-likelihood policy is close to the observed
     frequencies, smoothed here towards the passive dynamics by ``_START_PRIOR`` pseudo-observations
