@@ -8,7 +8,7 @@ import pytest
 import scipy.sparse as sp
 
 import lmdp
-from lmdp.inverse import _counts, _laplacian, _pairs, _Problem, infer_rewards
+from lmdp.inverse import _counts, _laplacian, _pairs, _Problem, _row_softmax, infer_rewards
 
 
 def sample_pairs(policy: sp.csr_matrix, sources: np.ndarray, m: int, rng) -> np.ndarray:
@@ -99,6 +99,15 @@ def test_gradient_and_hessian_against_finite_differences():
     v = rng.normal(size=n)
     _, _, pi = prob.value(v)
     g = prob.gradient(v, pi)
+    f, lse, pi_e, g_e = prob.evaluate(v)  # the one-pass kernel against the separate numpy gradient and dense sums
+    np.testing.assert_allclose(g_e, g, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(pi_e, _row_softmax(P.indptr, P.indices, np.log(P.data), v)[1], rtol=1e-12, atol=1e-300)
+    with np.errstate(divide="ignore"):
+        X = np.log(P.toarray()) + v[None, :]
+    np.testing.assert_allclose(lse, np.log(np.exp(X).sum(axis=1)), rtol=1e-12)
+    assert prob.penalty(v) == pytest.approx(0.15 * float(v @ (_laplacian(P) @ v)), rel=1e-12)
+    a, nd = prob.a, prob.nd
+    assert f == pytest.approx(a @ v - nd @ lse - prob.penalty(v), rel=1e-12)
     H = prob.hessian(pi).toarray()
     h = 1e-6
     fd = np.array([(prob.value(v + h * e)[0] - prob.value(v - h * e)[0]) / (2 * h) for e in np.eye(n)])
@@ -476,28 +485,27 @@ def _m_matrix(n: int, rng, density: float = 0.15) -> sp.csr_matrix:
     return A
 
 
-def test_incomplete_cholesky_is_exact_without_fill_and_matches_on_its_pattern():
-    from lmdp.inverse import _ic0, _ic0_solve
+def test_two_level_cycle_against_its_dense_formula():
+    """The compiled cycle equals the two-level formula written densely with numpy: a forward Gauss-Seidel sweep
+    ``S = (D + L)^-1``, the coarse correction ``Q = R^T (R A R^T)^-1 R`` (the coarse diagonal scaled by
+    ``1 + _COARSE_SHIFT``), the backward sweep ``S^T``: ``B = S^T + (I - S^T A) [S + Q (I - A S)]``, the
+    operator of ``z = S r; z += Q (r - A z); z += S^T (r - A z)``."""
+    from lmdp.inverse import _COARSE_SHIFT, _TwoLevel
 
     rng = np.random.default_rng(3)
-    n = 30  # a tridiagonal matrix: no fill, so the incomplete factorisation is the exact one
-    off = -rng.random(n - 1)
-    T = sp.diags([off, np.r_[-off, 0] + np.r_[0, -off] + 0.1, off], [-1, 0, 1], format="csr")
-    T.sort_indices()
-    lu, dg = _ic0(T.indptr, T.indices, T.data)
-    b = rng.normal(size=n)
-    z = np.empty(n)
-    _ic0_solve(T.indptr, T.indices, lu, dg, b, z)
-    np.testing.assert_allclose(z, np.linalg.solve(T.toarray(), b), rtol=1e-10, atol=1e-12)
-    A = _m_matrix(40, rng)  # with fill dropped: L U equals A on A's pattern
-    lu, dg = _ic0(A.indptr, A.indices, A.data)
-    F = sp.csr_matrix((lu, A.indices, A.indptr), shape=A.shape).toarray()
-    L = np.tril(F, -1) + np.eye(40)
-    U = np.triu(F)
-    prod = L @ U
-    mask = A.toarray() != 0
-    np.testing.assert_allclose(prod[mask], A.toarray()[mask], rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(U, np.diag(np.diag(U)) @ L.T, rtol=1e-10, atol=1e-12)  # symmetric: U = D L^T
+    A = _m_matrix(60, rng, density=0.08)
+    pre = _TwoLevel(A)
+    Ad = A.toarray()
+    S = np.linalg.inv(np.tril(Ad))
+    R = np.zeros((pre.n_coarse, 60))
+    R[pre.agg, np.arange(60)] = 1.0
+    Ac = R @ Ad @ R.T
+    Ac[np.diag_indices_from(Ac)] *= 1.0 + _COARSE_SHIFT
+    Q = R.T @ np.linalg.solve(Ac, R)
+    eye = np.eye(60)
+    B = S.T + (eye - S.T @ Ad) @ (S + Q @ (eye - Ad @ S))
+    for r in (rng.normal(size=60), np.ones(60)):
+        np.testing.assert_allclose(pre(r), B @ r, rtol=1e-9, atol=1e-9 * np.abs(B @ r).max())
 
 
 def test_aggregates_and_their_galerkin_matrix():
@@ -518,8 +526,8 @@ def test_aggregates_and_their_galerkin_matrix():
 
 def test_two_level_cycle_is_symmetric_positive_definite():
     """The preconditioner as a dense matrix (applied to the unit vectors): symmetric, positive definite, and a
-    better approximation of A^-1 than the incomplete Cholesky alone (a smaller condition number of M A)."""
-    from lmdp.inverse import _ic0, _ic0_solve, _TwoLevel
+    better approximation of A^-1 than symmetric Gauss-Seidel alone (a smaller condition number of B A)."""
+    from lmdp.inverse import _TwoLevel
 
     rng = np.random.default_rng(9)
     A = _m_matrix(80, rng, density=0.06)
@@ -527,26 +535,35 @@ def test_two_level_cycle_is_symmetric_positive_definite():
     Minv = np.column_stack([pre(e) for e in np.eye(80)])
     np.testing.assert_allclose(Minv, Minv.T, rtol=1e-9, atol=1e-12)
     assert np.linalg.eigvalsh(0.5 * (Minv + Minv.T)).min() > 0
-    lu, dg = _ic0(A.indptr, A.indices, A.data)
-    Icinv = np.empty((80, 80))
-    for j, e in enumerate(np.eye(80)):
-        _ic0_solve(A.indptr, A.indices, lu, dg, e, Icinv[:, j])
+    Ad = A.toarray()
+    D = np.diag(np.diag(Ad))
+    sgs = np.linalg.inv(np.triu(Ad)) @ D @ np.linalg.inv(np.tril(Ad))  # ((D + L) D^-1 (D + U))^-1
 
     def cond(B):
-        ev = np.sort(np.abs(np.linalg.eigvals(B @ A.toarray())))
+        ev = np.sort(np.abs(np.linalg.eigvals(B @ Ad)))
         return ev[-1] / ev[0]
 
-    assert cond(Minv) < cond(Icinv)
+    assert cond(Minv) < cond(sgs)
 
 
-@pytest.mark.parametrize("dense", [False, True], ids=["short rows", "long rows"])
+@pytest.mark.parametrize("dense", [None, False, True], ids=["rows of at most 8 (padded table)", "short rows",
+                                                         "long rows"])
 def test_pair_counting_against_unique(dense):
-    from lmdp.inverse import _count_pairs
+    from lmdp.inverse import _PAD, _count_pairs
 
     rng = np.random.default_rng(2)
     n = 50
-    W = rng.random((n, n)) * (rng.random((n, n)) < (0.9 if dense else 0.08))
-    W[np.arange(n), np.arange(n)] += 0.1
+    if dense is None:  # 1 to _PAD entries a row (the diagonal among them), row 0 exactly _PAD: a full slot
+        W = np.zeros((n, n))
+        for i in range(n):
+            k = _PAD if i == 0 else int(rng.integers(1, _PAD + 1))
+            W[i, rng.permutation(np.delete(np.arange(n), i))[: k - 1]] = rng.random(k - 1) + 0.1
+        W[np.arange(n), np.arange(n)] += 0.1
+        assert (W > 0).sum(axis=1).max() == _PAD
+    else:
+        W = rng.random((n, n)) * (rng.random((n, n)) < (0.9 if dense else 0.08))
+        W[np.arange(n), np.arange(n)] += 0.1
+        assert (W > 0).sum(axis=1).max() > _PAD  # the scan and the binary search
     P = sp.csr_matrix(W / W.sum(axis=1, keepdims=True))
     P.sort_indices()
     rows = np.repeat(np.arange(n), np.diff(P.indptr))
@@ -555,9 +572,9 @@ def test_pair_counting_against_unique(dense):
     c, ok = _count_pairs(P.indptr, P.indices, src, dst)
     assert ok
     np.testing.assert_array_equal(c, np.bincount(pick, minlength=P.nnz))
-    absent = np.flatnonzero(W[0] == 0)
-    if absent.size:
-        assert not _count_pairs(P.indptr, P.indices, np.r_[src, 0], np.r_[dst, absent[0]])[1]
+    for row in range(n):  # a pair absent from P, below, between or above the row's entries, is reported
+        for d in np.flatnonzero(W[row] == 0):
+            assert not _count_pairs(P.indptr, P.indices, np.r_[src[:50], row], np.r_[dst[:50], d])[1]
     assert not _count_pairs(P.indptr, P.indices, np.r_[src, n], np.r_[dst, 0])[1]
     assert not _count_pairs(P.indptr, P.indices, np.r_[src, 0], np.r_[dst, -1])[1]
 
@@ -587,3 +604,194 @@ def test_data_that_fit_the_passive_dynamics_exactly_stop_at_once(tol):
     res = infer_rewards(P, [[0, 0], [0, 1]], tol=tol)
     assert res.converged and res.n_iter == 0
     np.testing.assert_array_equal(res.V, [0.0, 0.0])
+
+
+def test_weak_components_and_projection_against_scipy():
+    """The union-find components against scipy's connected_components (the same partition), and the projection off
+    each component's constant against a numpy mean per component."""
+    from scipy.sparse.csgraph import connected_components
+
+    from lmdp.inverse import _component_max, _less_component_means, _weak_components
+
+    rng = np.random.default_rng(5)
+    for n, density in ((1, 1.0), (40, 0.01), (60, 0.03), (30, 0.3)):
+        G = sp.random(n, n, density=density, random_state=int(rng.integers(1 << 30)), format="csr")
+        G = (G + sp.identity(n)).tocsr()
+        G.sort_indices()
+        labels, count = _weak_components(G.indptr, G.indices)
+        ref_count, ref = connected_components(G, directed=True, connection="weak")
+        assert count == ref_count and labels.max() == count - 1
+        pairs = set(zip(labels.tolist(), ref.tolist()))
+        assert len(pairs) == count  # a bijection between the two labellings
+        assert labels[0] == 0 and np.all(np.diff(np.maximum.accumulate(labels)) <= 1)  # numbered in order
+        g = rng.normal(size=n)
+        top = np.full(count, -np.inf)
+        np.maximum.at(top, labels, g)
+        np.testing.assert_array_equal(_component_max(g, labels, count), top)
+        out = _less_component_means(g, labels, np.bincount(labels).astype(float))
+        for c in range(count):
+            np.testing.assert_allclose(out[labels == c], g[labels == c] - g[labels == c].mean(), atol=1e-12)
+
+
+@pytest.mark.parametrize("form", ["first-exit", "average"])
+def test_reported_quantities_recomputed_from_the_returned_value_on_several_components(form):
+    """Three weak components (two chains and an unobserved one): V is normalised to max 0 on each, and the
+    rewards, log-likelihood, penalty and gradient norm the result reports (kept from the last Newton evaluation,
+    before that normalisation) are those computed afresh, with numpy, from the returned V."""
+    rng = np.random.default_rng(12)
+    blocks, X, off = [], [], 0
+    for n in (9, 7, 5):
+        if form == "first-exit":
+            B, _ = _random_first_exit(n, rng)
+        else:
+            W = (rng.random((n, n)) < 0.4) * rng.random((n, n)) + np.eye(n) * 0.1
+            W[np.arange(n), (np.arange(n) + 1) % n] += 0.5
+            B = sp.csr_matrix(W / W.sum(axis=1, keepdims=True))
+        if n != 5:
+            policy = B.copy()
+            policy.data = policy.data * rng.random(policy.nnz)
+            policy = sp.csr_matrix(policy.multiply(1.0 / policy.sum(axis=1)))
+            X.append(sample_pairs(policy, np.arange(n - 2 if form == "first-exit" else n), 3000, rng=off) + off)
+        blocks.append(B)
+        off += n
+    P = sp.block_diag(blocks, format="csr")
+    P.sort_indices()
+    X = np.concatenate(X)
+    res = infer_rewards(P, X, form=form)
+    assert res.converged
+    v, D = res.log_z, P.toarray()
+    for lo, hi in ((0, 9), (9, 16), (16, 21)):
+        assert v[lo:hi].max() == 0.0
+    with np.errstate(divide="ignore"):
+        lse = np.log(D @ np.exp(v))
+    expected = v - lse
+    if form == "first-exit":
+        expected[res.terminal] = v[res.terminal]
+    np.testing.assert_allclose(res.rewards, expected, atol=1e-9)
+    lam = res.regularization
+    pen = 0.5 * lam * float(np.sum(D * (v[:, None] - v[None, :]) ** 2))
+    assert res.penalty == pytest.approx(pen, rel=1e-9, abs=1e-9)
+    pi = D * np.exp(v)[None, :] / np.exp(lse)[:, None]
+    assert res.log_likelihood == pytest.approx(float(np.sum(np.log(pi[X[:, 0], X[:, 1]]))), rel=1e-10)
+    c = np.zeros_like(D)
+    np.add.at(c, (X[:, 0], X[:, 1]), 1.0)
+    nd = c.sum(axis=1)
+    L = np.diag(1.0 + D.sum(axis=0)) - D - D.T
+    g = c.sum(axis=0) - pi.T @ nd - lam * (L @ v)
+    for lo, hi in ((0, 9), (9, 16), (16, 21)):
+        g[lo:hi] -= g[lo:hi].mean()
+    assert res.gradient_norm == pytest.approx(float(np.abs(g).max()), rel=1e-6, abs=1e-9)
+
+
+def test_start_falls_back_to_zero_where_worse_and_skips_that_evaluation_otherwise(monkeypatch):
+    """:func:`_start`: f(0) is evaluated only where the start could be below it (its bound: within rounding of
+    0); a start made worse than v = 0 (a direction replaced by a large random one) gives v = 0 and its exact
+    evaluation."""
+    import lmdp.inverse as inv
+
+    rng = np.random.default_rng(6)
+    n = 25
+    P, _ = _random_first_exit(n, rng)
+    src = rng.integers(0, n - 2, 400)
+    dst = np.array([rng.choice(P.indices[P.indptr[s]:P.indptr[s + 1]]) for s in src])
+    c = _counts(P, src, dst)
+    rows = np.repeat(np.arange(n), np.diff(P.indptr))
+    prob = _Problem(P, np.log(P.data), rows, c, np.bincount(P.indices, weights=c, minlength=n),
+                    np.bincount(rows, weights=c, minlength=n), 0.1, None, np.zeros(n, dtype=np.int64), 1)
+    calls = []
+    evaluate = inv._Problem.evaluate
+    monkeypatch.setattr(inv._Problem, "evaluate", lambda self, v: calls.append(v.copy()) or evaluate(self, v))
+    v, f, lse, pi, g = inv._start(prob, inv._NewtonSystem(n))
+    assert len(calls) == 1 and np.any(v != 0) and f > 0  # a good start: f(0) ~ 0 not evaluated
+    for got, ref in zip((f, lse, pi, g), evaluate(prob, v)):
+        np.testing.assert_array_equal(got, ref)
+    monkeypatch.setattr(inv._NewtonSystem, "direction", lambda self, A, b, rtol, op=None: 50.0 * rng.normal(size=n))
+    calls.clear()
+    v, f, lse, pi, g = inv._start(prob, inv._NewtonSystem(n))
+    assert len(calls) == 2 and not np.any(v) and not np.any(calls[1])
+    for got, ref in zip((f, lse, pi, g), evaluate(prob, np.zeros(n))):
+        np.testing.assert_array_equal(got, ref)
+
+
+def test_conjugate_gradients_end_early_only_where_the_decrement_test_passes():
+    """_pcg's early end (the Newton decrement rule): at the first iterate within the early residual when b'x is
+    at most the given slope there, else on to the full tolerance; either way the residual is the one reported,
+    checked against the dense system."""
+    from lmdp.inverse import _NO_OP, _pcg, _TwoLevel
+
+    rng = np.random.default_rng(4)
+    A = _m_matrix(120, rng, density=0.05)
+    b = rng.normal(size=120)
+    pre = _TwoLevel(A).arrays
+    csr = (A.indptr, A.indices, A.data)
+    Ad = A.toarray()
+
+    def rel(x):
+        return np.linalg.norm(b - Ad @ x) / np.linalg.norm(b)
+
+    full, k_full, ok = _pcg(False, _NO_OP, csr, pre, b, 1e-10, 200, 0.0, 0.0)
+    assert ok and rel(full) <= 1e-9
+    early, k_early, ok = _pcg(False, _NO_OP, csr, pre, b, 1e-10, 200, 0.3, np.inf)
+    assert ok and rel(early) <= 0.3 + 1e-12 and k_early < k_full
+    prev, k_prev, _ = _pcg(False, _NO_OP, csr, pre, b, 0.3 * 1.0000001, 200, 0.0, 0.0)  # the first iterate within
+    np.testing.assert_array_equal(early, prev)
+    assert k_prev == k_early
+    refused, k, ok = _pcg(False, _NO_OP, csr, pre, b, 1e-10, 200, 0.3, b @ early - 1e-9)  # the test fails there
+    assert ok and k == k_full and rel(refused) <= 1e-9
+
+
+@pytest.mark.parametrize("spread", [1.0, 300.0, 3000.0], ids=["shared exponentials", "mixed", "own maxima"])
+def test_evaluation_kernel_against_the_row_softmax_and_numpy_over_any_value_range(spread):
+    """_evaluate's softmax (one exponential per state from the largest value, each row on its own maximum where
+    its values lie more than _SHARED_EXP below) against _row_softmax and the dense log-sum-exp, for values
+    spreading over 1, 300 and 3000 nats (beyond the double range, where shared exponentials would underflow)."""
+    from lmdp.inverse import _SHARED_EXP, _evaluate
+
+    rng = np.random.default_rng(8)
+    n = 60
+    P, _ = _random_first_exit(n, rng)
+    v = -spread * rng.random(n)
+    v[0] = 0.0
+    logp = np.log(P.data)
+    a, nd = rng.random(n) * 5, rng.random(n) * 5
+    colsum1 = 1.0 + np.bincount(P.indices, weights=P.data, minlength=n)
+    f, lse, pi, g, vlv = _evaluate(P.indptr, P.indices, logp, P.data, a, nd, colsum1, 0.2, v)
+    ref_lse, ref_pi = _row_softmax(P.indptr, P.indices, logp, v)
+    # a shared row's successors 745 nats below max v underflow to 0: at most exp(745 - _SHARED_EXP) of its largest
+    np.testing.assert_allclose(pi, ref_pi, rtol=1e-12, atol=np.exp(-(745.0 - _SHARED_EXP)))
+    assert np.all((pi > 0) | (ref_pi < np.exp(-(745.0 - _SHARED_EXP))))
+    np.testing.assert_allclose(lse, ref_lse, rtol=1e-13, atol=1e-13)
+    X = np.where(P.toarray() > 0, np.log(np.maximum(P.toarray(), 1e-300)) + v[None, :], -np.inf)
+    mx = X.max(axis=1)
+    np.testing.assert_allclose(lse, mx + np.log(np.exp(X - mx[:, None]).sum(axis=1)), rtol=1e-13, atol=1e-13)
+    L = _laplacian(P)
+    assert vlv == pytest.approx(float(v @ (L @ v)), rel=1e-12)
+    assert f == pytest.approx(float(a @ v - nd @ lse - 0.1 * vlv), rel=1e-12)
+    Pi = sp.csr_matrix((pi, P.indices, P.indptr), shape=P.shape)
+    np.testing.assert_allclose(g, a - Pi.T @ nd - 0.2 * (L @ v), rtol=1e-10, atol=1e-10 * np.abs(a).max())
+    rows_max = np.maximum.reduceat(v[P.indices], P.indptr[:-1])
+    shared = rows_max - v.max() >= -_SHARED_EXP
+    assert shared.all() if spread < _SHARED_EXP else (shared.any() and not shared.all())
+
+
+def test_start_system_against_its_numpy_formula():
+    """_start_system: the smoothed frequencies and the weighted residual arrivals, written with numpy (sources
+    never observed keep p and contribute nothing)."""
+    from lmdp.inverse import _start_system
+
+    rng = np.random.default_rng(10)
+    n = 30
+    P, _ = _random_first_exit(n, rng)
+    src = rng.integers(0, 15, 500)  # half the states never a source
+    dst = np.array([rng.choice(P.indices[P.indptr[s]:P.indptr[s + 1]]) for s in src])
+    c = _counts(P, src, dst)
+    rows = np.repeat(np.arange(n), np.diff(P.indptr))
+    nd = np.bincount(rows, weights=c, minlength=n)
+    q, b = _start_system(P.indptr, P.indices, P.data, np.log(P.data), c, nd, 0.5)
+    ns = nd[rows]
+    q_ref = np.where(ns > 0, (c + 0.5 * P.data) / (ns + 0.5), P.data)
+    y = np.log(q_ref) - np.log(P.data)
+    ybar = np.bincount(rows, weights=q_ref * y, minlength=n)
+    b_ref = np.bincount(P.indices, weights=ns * q_ref * (y - ybar[rows]), minlength=n)
+    np.testing.assert_allclose(q, q_ref, rtol=1e-14)
+    np.testing.assert_allclose(b, b_ref, rtol=1e-10, atol=1e-10)

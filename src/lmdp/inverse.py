@@ -63,13 +63,13 @@ source): a weighted least-squares fit of the value to the empirical log-ratios
 ``log(c(s, s') / (n(s) p(s'|s)))``, solved to a relative residual of ``1e-2``. Every system
 (the start's, each Newton step's, solved to the relative residual ``|g| / |g_start|``,
 superlinear) is solved by conjugate gradients preconditioned with a two-level cycle, no
-factorisation of the Hessian: an incomplete Cholesky factorisation without fill smooths, and a
-coarse correction on aggregates of strongly coupled states (the Hessian summed over each
-aggregate, factorised by SuperLU) removes the smooth error of the potential ``v`` across the
-graph that the incomplete factorisation leaves (on the 100 x 100 grid of
-``benchmarks/bench_inverse.py``: about 1400 aggregates of 9000 states, and 5 CG iterations per
-decade of residual against 30 to 45 with the incomplete factorisation alone). The cycle is kept
-for later steps while CG converges within 12 iterations with it, and a system on which CG stalls
+factorisation of the Hessian, the whole iteration one compiled loop: a Gauss-Seidel sweep
+smooths, and a coarse correction on aggregates of strongly coupled states (the Hessian summed over
+each aggregate, factorised by SuperLU) removes the smooth error of the potential ``v`` across the
+graph that the sweeps leave (on the 100 x 100 grid of ``benchmarks/bench_inverse.py``: about 1400
+aggregates of 9000 states, and 3 to 3.5 CG iterations per decade of residual against 24 to 27
+with symmetric Gauss-Seidel alone). The cycle is kept for later steps while CG converges within
+12 iterations with it, and a system on which CG stalls
 is factorised and solved directly. ``"lbfgs"``, scipy's L-BFGS-B with the analytic gradient.
 
 Stopping rule
@@ -82,12 +82,16 @@ and the iteration ends. ``lambda`` is the distance to the maximum in the metric 
 (``lambda^2 / 2`` the objective still to gain), and the sampling error of the
 maximum-likelihood ``v`` in that metric is about ``sqrt(d_id)`` (its square about a chi-square
 with ``d_id`` degrees of freedom): the test bounds the optimisation error by 1% of the sampling
-error before the last step, which (Newton's, quadratic) shrinks it further. Measured against a
-tight solve: ``1e-7`` to ``6e-4`` of the sampling error on small grids
-(``tests/test_inverse.py``), and on the 100 x 100 grid at 10^5 and 10^6 transitions a
-largest ``|V - V_tight|`` of 0.007 and 0.006 nats (value errors against the truth: 2.0 and 0.44
-nats) and the same policy KL to four digits, in 5 and 4 Newton steps against 7 and 6. A
-number ``tol`` stops on the gradient instead, for a tight solve (``tol=1e-12``).
+error before the last step, which (Newton's, quadratic) shrinks it further. The test is made
+on a direction solved to a relative residual of at most ``0.1`` (CG's ``g . d`` approaches
+``lambda^2`` from below): where the forcing term asks for a finer one, CG ends at ``0.1`` if
+its iterate there passes the test. Measured against a tight solve (the visit-weighted RMS of
+``v - v_tight`` over the sampling error of ``v_tight``): ``3e-5`` to ``2e-3`` on small grids
+(``tests/test_inverse.py``), and on the 100 x 100 grid at 10^5 and 10^6 transitions ``4e-3``
+and ``1.5e-3``, a largest ``|V - V_tight|`` of 0.07 and 0.02 nats (value errors against the
+truth: 2.0 and 0.44 nats), the objective within ``3e-7 d_id`` and the policy KL to the truth
+within ``2e-4`` (relative), in 5 Newton steps against the tight solve's 7. A number ``tol``
+stops on the gradient instead, for a tight solve (``tol=1e-12``).
 
 References
 ----------
@@ -385,12 +389,27 @@ def _check_range(src: np.ndarray, dst: np.ndarray, n: int) -> None:
                              f"({int(src[bad[0]])}, {int(dst[bad[0]])})")
 
 
+#: Rows of at most this many entries are counted through a padded table (:func:`_count_pairs`).
+_PAD = 8
+
+
 @njit(cache=True, nogil=True)
 def _count_pairs(indptr, indices, src, dst):
-    """Counts of the pairs ``(src[i], dst[i])`` aligned with a CSR structure with sorted indices, in one pass
-    (a linear scan of short rows, a binary search of long ones); ``(counts, ok)``, ``ok`` False where a state
-    is out of range or a pair is not stored (then the counts are incomplete: the caller reports)."""
+    """Counts of the pairs ``(src[i], dst[i])`` aligned with a CSR structure with sorted indices, in one pass;
+    ``(counts, ok)``, ``ok`` False where a state is out of range or a pair is not stored (then the counts are
+    incomplete: the caller reports).
+
+    Where every row has at most ``_PAD`` entries (a grid's), each row is first copied into a slot of ``_PAD`` of a
+    table, padded with ``n`` (above every state), and each pair is found by a branch-free binary search of its slot
+    (three comparisons, one cache line) and counted there; otherwise by a linear scan of short rows and a binary
+    search of long ones.
+    """
     n = indptr.size - 1
+    width = 0
+    for s in range(n):
+        width = max(width, indptr[s + 1] - indptr[s])
+    if width <= _PAD and src.size < 2**31 and n < 2**31 - 1:
+        return _count_pairs_padded(indptr, indices, src, dst)
     c = np.zeros(indices.size)
     for i in range(src.size):
         s = src[i]
@@ -414,6 +433,37 @@ def _count_pairs(indptr, indices, src, dst):
             return c, False
         c[lo] += 1.0
     return c, True
+
+
+@njit(cache=True, nogil=True)
+def _count_pairs_padded(indptr, indices, src, dst):
+    """:func:`_count_pairs` for rows of at most ``_PAD`` (= 8) entries, through the padded table."""
+    n = indptr.size - 1
+    tab = np.full(n * _PAD, n, np.int32)
+    for s in range(n):
+        lo = indptr[s]
+        for k in range(lo, indptr[s + 1]):
+            tab[s * _PAD + k - lo] = indices[k]
+    cnt = np.zeros(n * _PAD, np.int32)
+    bad = False
+    for i in range(src.size):
+        s = src[i]
+        d = dst[i]
+        if s < 0 or s >= n or d < 0 or d >= n:
+            return np.zeros(indices.size), False
+        # the first slot position whose entry is >= d (entries sorted, padding n > d)
+        q = s * _PAD
+        q += 4 if tab[q + 3] < d else 0
+        q += 2 if tab[q + 1] < d else 0
+        q += 1 if tab[q] < d else 0
+        bad |= tab[q] != d
+        cnt[q] += 1
+    c = np.empty(indices.size)
+    for s in range(n):
+        lo = indptr[s]
+        for k in range(lo, indptr[s + 1]):
+            c[k] = cnt[s * _PAD + k - lo]
+    return c, not bad
 
 
 def _counts(P: sp.csr_matrix, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -450,6 +500,24 @@ def _counts_from_matrix(P: sp.csr_matrix, C) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- the objective
+@njit(cache=True, nogil=True, inline="always")
+def _row_exp(lo, hi, indices, logp, v, out):
+    """``out[k] = p(k|s) exp(v(k) - mx)`` over one row's entries ``lo:hi`` (``logp = log p``), ``mx`` the row's largest
+    ``log p(k|s) + v(k)``: ``(mx, sum of out)``."""
+    mx = -np.inf
+    for k in range(lo, hi):
+        x = logp[k] + v[indices[k]]
+        out[k] = x
+        if x > mx:
+            mx = x
+    tot = 0.0
+    for k in range(lo, hi):
+        e = np.exp(out[k] - mx)
+        out[k] = e
+        tot += e
+    return mx, tot
+
+
 @njit(cache=True, nogil=True)
 def _row_softmax(indptr, indices, logp, v):
     """``(lse, pi)``: per row ``log sum_k p(k|s) exp(v(k))`` and the policy ``p(k|s) exp(v(k) - lse(s))`` (3.1.13),
@@ -459,21 +527,80 @@ def _row_softmax(indptr, indices, logp, v):
     pi = np.empty(indices.size)
     for s in range(n):
         lo, hi = indptr[s], indptr[s + 1]
-        mx = -np.inf
-        for k in range(lo, hi):
-            x = logp[k] + v[indices[k]]
-            pi[k] = x
-            if x > mx:
-                mx = x
-        tot = 0.0
-        for k in range(lo, hi):
-            e = np.exp(pi[k] - mx)
-            pi[k] = e
-            tot += e
+        mx, tot = _row_exp(lo, hi, indices, logp, v, pi)
         for k in range(lo, hi):
             pi[k] /= tot
         lse[s] = mx + np.log(tot)
     return lse, pi
+
+
+#: :func:`_evaluate` takes a row's softmax from the shared ``exp(v - max v)`` where the row's largest successor value
+#: is within this of ``max v`` (no underflow: ``exp(-500)`` is a normal number), else from the row's own maximum.
+_SHARED_EXP = 500.0
+
+
+@njit(cache=True, nogil=True)
+def _evaluate(indptr, indices, logp, pdata, a, nd, colsum1, lam, v):
+    """One pass over ``P`` for the penalised log-likelihood ``f(v) = a.v - n.lse - (lam / 2) v'Lv`` (module notes):
+    ``(f, lse, pi, g, v'Lv)``, with :func:`_row_softmax`'s ``lse`` and ``pi`` and the gradient
+    ``g = a - Pi^T n - lam L v`` (not projected), ``L = diag(colsum1) - P - P^T`` (:func:`_laplacian`) never
+    formed.
+
+    The exponentials are taken once per state, ``e = exp(v - max v)``, and each row's softmax is
+    ``p(k|s) e(k) / sum_k p(k|s) e(k)``, where the row's largest successor value is within ``_SHARED_EXP``
+    of ``max v``; a row further below takes its own maximum (as :func:`_row_softmax`), so that no row's
+    largest terms underflow (a shared row's entries more than 745 nats below ``max v``, at most
+    ``exp(-245)`` of the row's largest, are 0).
+    """
+    n = indptr.size - 1
+    lse = np.empty(n)
+    pi = np.empty(indices.size)
+    g = a.copy()
+    Lv = colsum1 * v
+    top = -np.inf
+    for j in range(n):
+        if v[j] > top:
+            top = v[j]
+    ev = np.empty(n)
+    for j in range(n):
+        ev[j] = np.exp(v[j] - top)
+    nlse = 0.0
+    for s in range(n):
+        lo, hi = indptr[s], indptr[s + 1]
+        mv = -np.inf
+        for k in range(lo, hi):
+            if v[indices[k]] > mv:
+                mv = v[indices[k]]
+        if mv - top >= -_SHARED_EXP:
+            tot = 0.0
+            for k in range(lo, hi):
+                e = pdata[k] * ev[indices[k]]
+                pi[k] = e
+                tot += e
+            ls = top + np.log(tot)
+        else:
+            mx, tot = _row_exp(lo, hi, indices, logp, v, pi)
+            ls = mx + np.log(tot)
+        lse[s] = ls
+        ns = nd[s]
+        vs = v[s]
+        pv = 0.0
+        for k in range(lo, hi):
+            j = indices[k]
+            q = pi[k] / tot
+            pi[k] = q
+            g[j] -= ns * q
+            pd = pdata[k]
+            pv += pd * v[j]
+            Lv[j] -= pd * vs
+        Lv[s] -= pv
+        if ns != 0.0:
+            nlse += ns * ls
+    vlv = v @ Lv
+    f = a @ v - nlse - 0.5 * lam * vlv
+    for j in range(n):
+        g[j] -= lam * Lv[j]
+    return f, lse, pi, g, vlv
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -516,26 +643,28 @@ def _hessian_structure(pptr, pind, tptr, tind, observed):
     predecessors under ``P`` (``L``), and the successors of each observed predecessor (``Pi^T diag(n) Pi``).
     ``(tptr, tind)`` is the transpose of ``P``'s structure ``(pptr, pind)``."""
     n = pptr.size - 1
+    cap = 0  # an upper bound of the pattern's size: the visits below, repeats included
+    for i in range(n):
+        cap += 1 + pptr[i + 1] - pptr[i] + tptr[i + 1] - tptr[i]
+        for k in range(tptr[i], tptr[i + 1]):
+            if observed[tind[k]]:
+                cap += pptr[tind[k] + 1] - pptr[tind[k]]
+    buf = np.empty(cap, np.int64)
     indptr = np.zeros(n + 1, np.int64)
-    indices = np.empty(0, np.int64)
-    for fill in (False, True):  # count, then fill
-        mark = np.full(n, -1, np.int64)
-        if fill:
-            indices = np.empty(indptr[n], np.int64)
-        for i in range(n):
-            cnt = _visit(i, i, mark, indices, indptr[i] if fill else 0, fill)
-            for k in range(pptr[i], pptr[i + 1]):
-                cnt = _visit(pind[k], i, mark, indices, cnt, fill)
-            for k in range(tptr[i], tptr[i + 1]):
-                src = tind[k]
-                cnt = _visit(src, i, mark, indices, cnt, fill)
-                if observed[src]:
-                    for e in range(pptr[src], pptr[src + 1]):
-                        cnt = _visit(pind[e], i, mark, indices, cnt, fill)
-            if fill:
-                _sort_row(indices, indptr[i], cnt, indices, False)
-            else:
-                indptr[i + 1] = indptr[i] + cnt
+    mark = np.full(n, -1, np.int64)
+    for i in range(n):  # one pass: each row written once, each state once (mark), then sorted
+        cnt = _visit(i, i, mark, buf, indptr[i], True)
+        for k in range(pptr[i], pptr[i + 1]):
+            cnt = _visit(pind[k], i, mark, buf, cnt, True)
+        for k in range(tptr[i], tptr[i + 1]):
+            src = tind[k]
+            cnt = _visit(src, i, mark, buf, cnt, True)
+            if observed[src]:
+                for e in range(pptr[src], pptr[src + 1]):
+                    cnt = _visit(pind[e], i, mark, buf, cnt, True)
+        _sort_row(buf, indptr[i], cnt, buf, False)
+        indptr[i + 1] = cnt
+    indices = buf[:indptr[n]].copy()
     return indptr, indices
 
 
@@ -596,28 +725,41 @@ def _penalty_on_pattern(indptr, indices, pptr, pind, pdata, tptr, tind, lam):
 
 
 @njit(cache=True, nogil=True)
-def _hessian_times(pptr, pind, pdata, nd, pi, colsum1, lam, shift, x):
-    """``(diag(Pi^T n) - Pi^T diag(n) Pi + lam L + shift I) x``, row by row of ``P`` (``L`` as in
+def _hessian_times_into(pptr, pind, pdata, nd, pi, colsum1, lam, shift, x, out):
+    """``out = (diag(Pi^T n) - Pi^T diag(n) Pi + lam L + shift I) x``, row by row of ``P`` (``L`` as in
     :func:`_laplacian`, ``colsum1 = 1 + sum_s p(k|s)``)."""
     n = pptr.size - 1
-    out = np.empty(n)
     for j in range(n):
         out[j] = (lam * colsum1[j] + shift) * x[j]
     for s in range(n):
         lo, hi = pptr[s], pptr[s + 1]
         ns = nd[s]
-        mean = 0.0
+        xs = x[s]
+        acc = 0.0  # the penalty's -lam sum_k p(k|s) x_k of row s
         if ns > 0.0:
+            mean = 0.0
             for k in range(lo, hi):
                 mean += pi[k] * x[pind[k]]
-        xs = x[s]
-        for k in range(lo, hi):
-            j = pind[k]
-            lp = lam * pdata[k]
-            out[s] -= lp * x[j]
-            out[j] -= lp * xs
-            if ns > 0.0:
-                out[j] += ns * pi[k] * (x[j] - mean)
+            for k in range(lo, hi):
+                j = pind[k]
+                lp = lam * pdata[k]
+                xj = x[j]
+                acc += lp * xj
+                out[j] += ns * pi[k] * (xj - mean) - lp * xs
+        else:
+            for k in range(lo, hi):
+                j = pind[k]
+                lp = lam * pdata[k]
+                acc += lp * x[j]
+                out[j] -= lp * xs
+        out[s] -= acc
+
+
+@njit(cache=True, nogil=True)
+def _hessian_times(pptr, pind, pdata, nd, pi, colsum1, lam, shift, x):
+    """:func:`_hessian_times_into` into a new array."""
+    out = np.empty(pptr.size - 1)
+    _hessian_times_into(pptr, pind, pdata, nd, pi, colsum1, lam, shift, x, out)
     return out
 
 
@@ -646,21 +788,38 @@ class _Problem:
     a: np.ndarray  #: arrivals
     nd: np.ndarray  #: departures
     lam: float
-    L: sp.csr_matrix  #: the Laplacian sum_s sum_k p(k|s) (v_s - v_k)^2 = v' L v
+    L: sp.csr_matrix | None  #: the Laplacian sum_s sum_k p(k|s) (v_s - v_k)^2 = v' L v (None: built on use)
     labels: np.ndarray  #: weak components of P
     n_comp: int
 
+    def evaluate(self, v: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """``(f, lse, pi, projected gradient)`` in one pass (:func:`_evaluate`)."""
+        P = self.P
+        f, lse, pi, g, _ = _evaluate(P.indptr, P.indices, self.logp, P.data, self.a, self.nd, self._colsum1,
+                                     float(self.lam), np.ascontiguousarray(v, dtype=np.float64))
+        return float(f), lse, pi, self._project(g)
+
     def value(self, v: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """``(f, lse, pi)``."""
-        lse, pi = _row_softmax(self.P.indptr, self.P.indices, self.logp, v)
-        Lv = self.L @ v
-        f = float(self.a @ v - self.nd @ lse - 0.5 * self.lam * (v @ Lv))
+        f, lse, pi, _ = self.evaluate(v)
         return f, lse, pi
 
     def gradient(self, v: np.ndarray, pi: np.ndarray) -> np.ndarray:
+        """The projected gradient at ``v``, ``pi`` the policy there (independent of :meth:`evaluate`)."""
         n = self.P.shape[0]
         pred = np.bincount(self.P.indices, weights=self.nd[self.rows] * pi, minlength=n)
-        return self._project(self.a - pred - self.lam * (self.L @ v))
+        return self._project(self.a - pred - self.lam * (self.laplacian @ v))
+
+    def penalty(self, v: np.ndarray) -> float:
+        """``(lam / 2) v'Lv = (lam / 2) (v' diag(1 + colsum P) v - 2 v'Pv)``."""
+        return 0.5 * self.lam * float(v @ (self._colsum1 * v) - 2.0 * (v @ (self.P @ v)))
+
+    @property
+    def laplacian(self) -> sp.csr_matrix:
+        """``L`` (:func:`_laplacian`), built on first use where not given."""
+        if self.L is None:
+            self.L = _laplacian(self.P)
+        return self.L
 
     def hessian(self, pi: np.ndarray, shifted: bool = False) -> sp.csc_matrix:
         """``-`` the Hessian of ``f``: ``diag(Pi^T n) - Pi^T diag(n) Pi + lam L`` (positive semi-definite);
@@ -673,15 +832,21 @@ class _Problem:
         n = self.P.shape[0]
         return sp.csc_matrix((data, indices, indptr), shape=(n, n))
 
-    def hessian_times(self, pi: np.ndarray):
-        """The product with :meth:`hessian` ``(pi, shifted=True)``, computed from ``pi`` and ``P`` without
-        assembling it (``O(nnz(P))`` a product)."""
+    def hessian_op(self, pi: np.ndarray) -> tuple:
+        """The arguments of :func:`_hessian_times_into` for the product with :meth:`hessian` ``(pi, shifted=True)``,
+        computed from ``pi`` and ``P`` without assembling it (``O(nnz(P))`` a product)."""
         P, nd, lam = self.P, self.nd, self.lam
         colsum1 = self._colsum1
         shift = _SHIFT * max(1.0, _hessian_diag_max(P.indptr, P.indices, P.data, nd, pi, colsum1, lam))
+        return (P.indptr, P.indices, P.data, nd, pi, colsum1, float(lam), float(shift))
+
+    def hessian_times(self, pi: np.ndarray):
+        """The product with :meth:`hessian` ``(pi, shifted=True)``, computed from ``pi`` and ``P`` without
+        assembling it (``O(nnz(P))`` a product)."""
+        op = self.hessian_op(pi)
 
         def times(x):
-            return _hessian_times(P.indptr, P.indices, P.data, nd, pi, colsum1, lam, shift, np.ravel(x))
+            return _hessian_times(*op, np.ascontiguousarray(np.ravel(x), dtype=np.float64))
 
         return times
 
@@ -713,8 +878,69 @@ class _Problem:
         """``g`` less its mean on each component (the objective is flat along their constants)."""
         if self.n_comp == 1:
             return g - g.mean()
-        means = np.bincount(self.labels, weights=g, minlength=self.n_comp) / np.bincount(self.labels)
-        return g - means[self.labels]
+        return _less_component_means(np.ascontiguousarray(g, dtype=np.float64), self.labels, self._comp_sizes)
+
+    @cached_property
+    def _comp_sizes(self) -> np.ndarray:
+        return np.bincount(self.labels, minlength=self.n_comp).astype(np.float64)
+
+
+@njit(cache=True, nogil=True)
+def _less_component_means(g, labels, sizes):
+    """``g`` less its mean over each component (``labels``, of ``sizes`` states)."""
+    means = np.zeros(sizes.size)
+    for i in range(g.size):
+        means[labels[i]] += g[i]
+    for c in range(sizes.size):
+        means[c] /= sizes[c]
+    out = np.empty(g.size)
+    for i in range(g.size):
+        out[i] = g[i] - means[labels[i]]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _component_max(v, labels, count):
+    """The largest ``v`` of each component (``labels``, ``count`` of them)."""
+    top = np.full(count, -np.inf)
+    for i in range(v.size):
+        if v[i] > top[labels[i]]:
+            top[labels[i]] = v[i]
+    return top
+
+
+@njit(cache=True, nogil=True)
+def _weak_components(indptr, indices):
+    """The weakly connected components of the graph of a CSR structure (union-find): ``(labels, count)``, the
+    labels numbered in the order of each component's first state."""
+    n = indptr.size - 1
+    parent = np.arange(n)
+    for s in range(n):
+        for k in range(indptr[s], indptr[s + 1]):
+            a, b = s, indices[k]
+            while parent[a] != a:  # the roots, halving the paths
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            while parent[b] != b:
+                parent[b] = parent[parent[b]]
+                b = parent[b]
+            if a != b:
+                if a < b:
+                    parent[b] = a
+                else:
+                    parent[a] = b
+    labels = np.empty(n, np.int64)
+    count = 0
+    for s in range(n):  # a root is the smallest state of its component: it comes first
+        r = s
+        while parent[r] != r:
+            r = parent[r]
+        if r == s:
+            labels[s] = count
+            count += 1
+        else:
+            labels[s] = labels[r]
+    return labels, count
 
 
 def _laplacian(P: sp.csr_matrix) -> sp.csr_matrix:
@@ -736,56 +962,11 @@ _START_PRIOR = 0.5
 _START_RTOL = 1e-2
 #: The largest forcing term (relative residual) of an inexact Newton step.
 _FORCING = 0.5
+#: The decrement rule is tested on a direction of relative residual at most this (CG's g'd approaches lambda^2
+#: from below); CG on a finer forcing term ends there where its iterate passes the test.
+_DECIDE = 0.1
 #: A Newton step whose predicted gain is below this times ``|f|`` (rounding) is accepted where it reduces the gradient.
 _ROUNDING = 1e-13
-
-
-@njit(cache=True, nogil=True)
-def _ic0(indptr, indices, data):
-    """Incomplete Cholesky without fill, as ``L U`` (``U = D L^T``, IKJ order) on a symmetric CSR pattern with sorted
-    indices and a stored diagonal: ``(lu, diagonal positions)``. A pivot that is not positive (which an M-matrix,
-    such as the Newton system, does not produce) is replaced by the matrix's own diagonal entry."""
-    n = indptr.size - 1
-    lu = data.copy()
-    dg = np.empty(n, np.int64)
-    for i in range(n):
-        for k in range(indptr[i], indptr[i + 1]):
-            if indices[k] == i:
-                dg[i] = k
-    pos = np.full(n, -1, np.int64)
-    for i in range(n):
-        lo, hi = indptr[i], indptr[i + 1]
-        for k in range(lo, hi):
-            pos[indices[k]] = k
-        for kk in range(lo, dg[i]):
-            k = indices[kk]
-            lik = lu[kk] / lu[dg[k]]
-            lu[kk] = lik
-            for jj in range(dg[k] + 1, indptr[k + 1]):
-                pj = pos[indices[jj]]
-                if pj >= 0:
-                    lu[pj] -= lik * lu[jj]
-        if not lu[dg[i]] > 0.0:
-            lu[dg[i]] = data[dg[i]]
-        for k in range(lo, hi):
-            pos[indices[k]] = -1
-    return lu, dg
-
-
-@njit(cache=True, nogil=True)
-def _ic0_solve(indptr, indices, lu, dg, r, z):
-    """``z = (L U)^-1 r`` with the factors of :func:`_ic0`."""
-    n = indptr.size - 1
-    for i in range(n):
-        s = r[i]
-        for k in range(indptr[i], dg[i]):
-            s -= lu[k] * z[indices[k]]
-        z[i] = s
-    for i in range(n - 1, -1, -1):
-        s = z[i]
-        for k in range(dg[i] + 1, indptr[i + 1]):
-            s -= lu[k] * z[indices[k]]
-        z[i] = s / lu[dg[i]]
 
 
 @njit(cache=True, nogil=True)
@@ -878,47 +1059,156 @@ def _galerkin(indptr, indices, data, agg, nc, shift):
 
 
 @njit(cache=True, nogil=True)
-def _residual(indptr, indices, data, r, z, out):
-    """``out = r - A z`` (``A`` in CSR arrays)."""
-    for i in range(indptr.size - 1):
+def _split_diagonal(indptr, indices, data):
+    """A triangular factor's CSC arrays as ``(indptr, indices, data)`` of its off-diagonal entries, and its diagonal."""
+    n = indptr.size - 1
+    ptr = np.zeros(n + 1, np.int64)
+    ind = np.empty(indices.size, np.int64)
+    dat = np.empty(indices.size)
+    diag = np.zeros(n)
+    cnt = 0
+    for j in range(n):
+        for k in range(indptr[j], indptr[j + 1]):
+            if indices[k] == j:
+                diag[j] = data[k]
+            else:
+                ind[cnt] = indices[k]
+                dat[cnt] = data[k]
+                cnt += 1
+        ptr[j + 1] = cnt
+    return ptr, ind[:cnt], dat[:cnt], diag
+
+
+@njit(cache=True, nogil=True)
+def _coarse_solve(pre, b, y, out):
+    """``out = A_c^-1 b`` from SuperLU's factors of the coarse matrix, ``Pr A_c Pc = L U`` (CSC, each split into its
+    diagonal and the rest: see :class:`_TwoLevel`); ``y`` is work space."""
+    lptr, lind, ldat, ldg, uptr, uind, udat, udg, perm_r, perm_c = pre[5:15]
+    n = b.size
+    for i in range(n):
+        y[perm_r[i]] = b[i]
+    for j in range(n):  # L y' = y, column by column
+        yj = y[j] / ldg[j]
+        y[j] = yj
+        for k in range(lptr[j], lptr[j + 1]):
+            y[lind[k]] -= ldat[k] * yj
+    for j in range(n - 1, -1, -1):  # U y'' = y'
+        yj = y[j] / udg[j]
+        y[j] = yj
+        for k in range(uptr[j], uptr[j + 1]):
+            y[uind[k]] -= udat[k] * yj
+    for i in range(n):
+        out[i] = y[perm_c[i]]
+
+
+@njit(cache=True, nogil=True)
+def _diagonal_positions(indptr, indices):
+    """The position of each row's diagonal entry in CSR arrays, ``-1`` where a row stores none."""
+    n = indptr.size - 1
+    dg = np.full(n, -1, np.int64)
+    for i in range(n):
+        for k in range(indptr[i], indptr[i + 1]):
+            if indices[k] == i:
+                dg[i] = k
+    return dg
+
+
+@njit(cache=True, nogil=True)
+def _cycle(pre, r, z, rc, yc, wc):
+    """``z = B r``, the symmetric two-level cycle of :class:`_TwoLevel` (``pre``, its arrays), on ``A = D + L + U``
+    (diagonal, strictly lower and upper parts, CSR with sorted indices): a forward Gauss-Seidel sweep from
+    ``z = 0``, ``(D + L) z = r``; the coarse correction ``z += R^T A_c^-1 R (r - A z)``, where after that sweep
+    ``r - A z = -U z``; a backward Gauss-Seidel sweep, ``z += (D + U)^-1 (r - A z)``. The second sweep is the
+    transpose of the first, so that ``B`` is symmetric. ``rc``, ``yc`` and ``wc`` (coarse) are work space."""
+    indptr, indices, data, dg, agg = pre[0:5]
+    rdiag = pre[15]
+    n = r.size
+    for i in range(n):
+        acc = r[i]
+        for k in range(indptr[i], dg[i]):
+            acc -= data[k] * z[indices[k]]
+        z[i] = acc * rdiag[i]
+    rc[:] = 0.0
+    for i in range(n):
+        acc = 0.0
+        for k in range(dg[i] + 1, indptr[i + 1]):
+            acc -= data[k] * z[indices[k]]
+        rc[agg[i]] += acc
+    _coarse_solve(pre, rc, wc, yc)
+    for i in range(n):
+        z[i] += yc[agg[i]]
+    for i in range(n - 1, -1, -1):
         acc = r[i]
         for k in range(indptr[i], indptr[i + 1]):
             acc -= data[k] * z[indices[k]]
-        out[i] = acc
+        z[i] += acc * rdiag[i]
 
 
 @njit(cache=True, nogil=True)
-def _smooth_restrict(indptr, indices, data, lu, dg, agg, nc, r):
-    """The first half of the two-level cycle: ``z = M^-1 r`` (incomplete Cholesky) and ``R (r - A z)``."""
-    n = r.size
+def _pcg(free, op, csr, pre, b, rtol, max_iter, early_rtol, early_slope):
+    """Conjugate gradients on ``A x = b`` preconditioned by the two-level cycle ``pre`` (:func:`_cycle`), from ``x = 0``
+    until ``|b - A x| <= rtol |b|`` (the recursive residual): ``(x, iterations, converged)``.
+
+    ``A x`` is the matrix-free Newton product (:func:`_hessian_times_into` with the arguments ``op``) where ``free``,
+    else the product with the CSR arrays ``csr``. Not converged after ``max_iter`` iterations, or where ``p' A p``
+    is not positive (rounding in a system that is not definite). An early end, converged: at the first iterate
+    with ``|b - A x| <= early_rtol |b|`` (``early_rtol > rtol``), if ``b'x <= early_slope`` there (the Newton
+    decrement rule: that iterate passes it, and is taken).
+    """
+    n = b.size
+    nc = pre[5].size - 1
+    x = np.zeros(n)
+    r = b.copy()
     z = np.empty(n)
-    _ic0_solve(indptr, indices, lu, dg, r, z)
-    t = np.empty(n)
-    _residual(indptr, indices, data, r, z, t)
-    rc = np.zeros(nc)
-    for i in range(n):
-        rc[agg[i]] += t[i]
-    return z, rc
-
-
-@njit(cache=True, nogil=True)
-def _correct_smooth(indptr, indices, data, lu, dg, agg, y, r, z):
-    """The second half: ``z += R^T y`` (the coarse correction), then ``z += M^-1 (r - A z)``."""
-    n = r.size
-    for i in range(n):
-        z[i] += y[agg[i]]
-    t = np.empty(n)
-    _residual(indptr, indices, data, r, z, t)
-    w = np.empty(n)
-    _ic0_solve(indptr, indices, lu, dg, t, w)
-    for i in range(n):
-        z[i] += w[i]
-    return z
+    q = np.empty(n)
+    rc = np.empty(nc)
+    yc = np.empty(nc)
+    wc = np.empty(nc)
+    bn = np.sqrt(b @ b)
+    tol = rtol * bn
+    early = early_rtol * bn if early_rtol > rtol else -1.0  # checked once, at the first iterate within it
+    if np.sqrt(r @ r) <= tol:
+        return x, 0, True
+    _cycle(pre, r, z, rc, yc, wc)
+    p = z.copy()
+    rz = r @ z
+    for it in range(1, max_iter + 1):
+        if free:
+            _hessian_times_into(op[0], op[1], op[2], op[3], op[4], op[5], op[6], op[7], p, q)
+        else:
+            indptr, indices, data = csr
+            for i in range(n):
+                acc = 0.0
+                for k in range(indptr[i], indptr[i + 1]):
+                    acc += data[k] * p[indices[k]]
+                q[i] = acc
+        pq = p @ q
+        if not pq > 0.0:
+            return x, it, False
+        alpha = rz / pq
+        rr = 0.0
+        for i in range(n):
+            x[i] += alpha * p[i]
+            r[i] -= alpha * q[i]
+            rr += r[i] * r[i]
+        if np.sqrt(rr) <= tol:
+            return x, it, True
+        if np.sqrt(rr) <= early:
+            if b @ x <= early_slope:
+                return x, it, True
+            early = -1.0
+        _cycle(pre, r, z, rc, yc, wc)
+        rz_new = r @ z
+        beta = rz_new / rz
+        rz = rz_new
+        for i in range(n):
+            p[i] = z[i] + beta * p[i]
+    return x, max_iter, False
 
 
 #: The two-level preconditioner of the Newton systems (:class:`_TwoLevel`): strength threshold and largest
 #: aggregate (on the 100 x 100 grid of ``benchmarks/bench_inverse.py``: about 1400 aggregates of 9000 states,
-#: 5 preconditioned CG iterations per decade of residual against 30 to 45 with the incomplete Cholesky alone).
+#: 3 to 3.5 preconditioned CG iterations per decade of residual against 24 to 27 with symmetric Gauss-Seidel alone).
 _AGG_THETA = 0.05
 _AGG_SIZE = 9
 #: The coarse matrix's diagonal is scaled by ``1 + _COARSE_SHIFT``: the objective is flat along each
@@ -929,30 +1219,46 @@ _COARSE_SHIFT = 1e-8
 class _TwoLevel:
     """A two-level preconditioner of a symmetric positive definite M-matrix ``A`` (the Newton system).
 
-    The smoother is the incomplete Cholesky factorisation of ``A`` without fill (:func:`_ic0`); the
-    coarse space is piecewise constant on aggregates of strongly coupled states (:func:`_aggregate`),
-    where ``R A R^T`` is factorised (SuperLU): the smooth, slowly converging error of the potential
-    ``v`` over the whole graph is what the incomplete factorisation leaves and the aggregates carry.
-    Applied as the symmetric multiplicative two-level cycle (smooth, coarse correction, smooth), it
-    is symmetric positive definite, a preconditioner for conjugate gradients.
+    The smoother is a Gauss-Seidel sweep, forward before the coarse correction and backward after it
+    (:func:`_cycle`); the coarse space is piecewise constant on aggregates of strongly coupled states
+    (:func:`_aggregate`), where ``R A R^T`` is factorised (SuperLU, its factors then solved by the
+    compiled :func:`_coarse_solve`): the smooth, slowly converging error of the potential ``v`` over
+    the whole graph is what the sweeps leave and the aggregates carry. Applied as the symmetric
+    multiplicative two-level cycle (smooth, coarse correction, smooth), it is symmetric positive
+    definite (Gauss-Seidel converges on a symmetric positive definite ``A``), a preconditioner for
+    conjugate gradients. ``A`` must store its diagonal (positive) and sort each row's indices.
     """
 
     def __init__(self, A: sp.csr_matrix):
         import scipy.sparse.linalg as spla
 
         self.A = A
-        self.lu, self.dg = _ic0(A.indptr, A.indices, A.data)
-        self.agg, nc = _aggregate(A.indptr, A.indices, A.data, _AGG_THETA, _AGG_SIZE)
+        dg = _diagonal_positions(A.indptr, A.indices)
+        if dg.size and (dg.min() < 0 or not np.all(A.data[dg] > 0)):
+            raise ValueError("the two-level cycle needs a positive stored diagonal")
+        agg, nc = _aggregate(A.indptr, A.indices, A.data, _AGG_THETA, _AGG_SIZE)
         # the diagonal scaled by 1 + _COARSE_SHIFT: definite along each component's constant
-        cptr, cind, cdat = _galerkin(A.indptr, A.indices, A.data, self.agg, nc, _COARSE_SHIFT)
+        cptr, cind, cdat = _galerkin(A.indptr, A.indices, A.data, agg, nc, _COARSE_SHIFT)
         Ac = sp.csc_matrix((cdat, cind, cptr), shape=(nc, nc))  # symmetric: the CSR arrays are the CSC ones
-        self.coarse = spla.splu(Ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True}).solve
+        clu = spla.splu(Ac, permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        # Pr Ac Pc = L U: each factor as (the off-diagonal CSC arrays, the diagonal), solved by _coarse_solve
+        factors = []
+        for F in (clu.L, clu.U):
+            factors += list(_split_diagonal(F.indptr, F.indices, F.data))
+        self.arrays = (A.indptr, A.indices, A.data, dg, agg, *factors, clu.perm_r.astype(np.int64),
+                       clu.perm_c.astype(np.int64), 1.0 / A.data[dg])
         self.n_coarse = nc
 
+    @property
+    def agg(self) -> np.ndarray:
+        """The aggregate of each state."""
+        return self.arrays[4]
+
     def __call__(self, r: np.ndarray) -> np.ndarray:
-        A = self.A
-        z, rc = _smooth_restrict(A.indptr, A.indices, A.data, self.lu, self.dg, self.agg, self.n_coarse, r)
-        return _correct_smooth(A.indptr, A.indices, A.data, self.lu, self.dg, self.agg, self.coarse(rc), r, z)
+        nc = self.n_coarse
+        z = np.empty(r.size)
+        _cycle(self.arrays, np.ascontiguousarray(r, dtype=np.float64), z, np.empty(nc), np.empty(nc), np.empty(nc))
+        return z
 
 
 class _NewtonSystem:
@@ -997,12 +1303,16 @@ class _NewtonSystem:
             self.solve = solve
         self.n_factor += 1
 
-    def direction(self, A, g: np.ndarray, rtol: float, matvec=None) -> np.ndarray:
+    def direction(self, A, g: np.ndarray, rtol: float, op: tuple | None = None,
+                  early: tuple[float, float] | None = None) -> np.ndarray:
         """An approximate solution of ``A d = g`` (``A`` symmetric positive definite): residual at most ``rtol |g|``
         (``rtol = 0``: factorise ``A`` and solve exactly; the factors are kept for the next direct solve).
 
         ``A`` is the sparse matrix, or a function that assembles it, called only where a cycle is
-        built or a factorisation made; ``matvec`` (optional) computes ``A x`` without it."""
+        built or a factorisation made; ``op`` (optional) are the arguments of the matrix-free product
+        :func:`_hessian_times_into` that computes ``A x`` without it (:meth:`_Problem.hessian_op`);
+        ``early = (early_rtol, early_slope)`` (optional) ends CG at the residual ``early_rtol |g|``
+        where ``g'd <= early_slope`` there (:func:`_pcg`)."""
         cache = {}
 
         def matrix():
@@ -1013,37 +1323,69 @@ class _NewtonSystem:
         if rtol <= 0:
             self._factor(matrix())
             return self.solve(g)
-        d, ok = self._pcg(matrix, matvec, g, rtol)
+        d, ok = self._pcg(matrix, op, g, rtol, early)
         if ok:
             return d
         self._factor(matrix())
         return self.solve(g)
 
-    def _pcg(self, matrix, matvec, b: np.ndarray, rtol: float) -> tuple[np.ndarray, bool]:
-        """Conjugate gradients on ``A x = b`` (scipy's ``cg``) preconditioned by the kept two-level cycle, and
-        failing that by one built for ``A = matrix()`` (:class:`_TwoLevel`); ``(x, converged)``."""
-        import scipy.sparse.linalg as spla
-
-        def counted(_):
-            self.n_cg += 1
-
-        n = b.size
-        op = spla.LinearOperator((n, n), matvec=matvec, dtype=np.float64) if matvec is not None else None
+    def _pcg(self, matrix, op, b: np.ndarray, rtol: float,
+             early: tuple[float, float] | None = None) -> tuple[np.ndarray, bool]:
+        """Conjugate gradients on ``A x = b`` (:func:`_pcg`) preconditioned by the kept two-level cycle, and failing
+        that by one built for ``A = matrix()`` (:class:`_TwoLevel`); ``(x, converged)``."""
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        free = op is not None
+        if free:
+            csr = _NO_CSR
+        else:
+            M = matrix().tocsr()  # symmetric: the CSC arrays of the assembled Hessian are its CSR arrays
+            csr = (M.indptr, M.indices, M.data.astype(np.float64))
+            op = _NO_OP
+        early_rtol, early_slope = (0.0, 0.0) if early is None else (float(early[0]), float(early[1]))
         for fresh in (False, True):
             if self.pre is None or fresh:
                 self.pre = _TwoLevel(matrix())
                 self.n_pre += 1
-            M = spla.LinearOperator((n, n), matvec=self.pre, dtype=np.float64)
-            x, info = spla.cg(op if op is not None else matrix(), b, rtol=rtol, atol=0.0,
-                              maxiter=_CG_REUSE_ITER if not fresh else _CG_MAX_ITER, M=M, callback=counted)
-            if info == 0:
+            x, it, ok = _pcg(free, op, csr, self.pre.arrays, b, float(rtol),
+                             _CG_REUSE_ITER if not fresh else _CG_MAX_ITER, early_rtol, early_slope)
+            self.n_cg += it
+            if ok:
                 return x, True
         return x, False
 
 
-def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np.ndarray]:
-    """The start of Newton's method, ``(v, f(v), policy at v)``: the Newton step from the smoothed empirical
-    policy (CG to ``_START_RTOL``).
+#: Placeholders for the product :func:`_pcg` does not use (matrix-free, or CSR).
+_NO_CSR = (np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0))
+_NO_OP = (np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), 0.0, 0.0)
+
+
+@njit(cache=True, nogil=True)
+def _start_system(indptr, indices, pdata, logp, c, nd, prior):
+    """The smoothed frequencies ``q(s'|s) = (c(s, s') + prior p(s'|s)) / (n(s) + prior)`` (``p`` where ``n(s) = 0``)
+    and the right-hand side of :func:`_start`'s normal equations, ``b(k) = sum_s n(s) q(k|s) (y(s, k) - ybar(s))``,
+    ``y = log(q / p)``, ``ybar(s) = sum_k q(k|s) y(s, k)`` (not projected)."""
+    n = indptr.size - 1
+    q = pdata.copy()
+    b = np.zeros(n)
+    for s in range(n):
+        ns = nd[s]
+        if ns == 0.0:  # q = p: y = 0, no contribution
+            continue
+        lo, hi = indptr[s], indptr[s + 1]
+        ybar = 0.0
+        for k in range(lo, hi):
+            qk = (c[k] + prior * pdata[k]) / (ns + prior)
+            q[k] = qk
+            ybar += qk * (np.log(qk) - logp[k])
+        for k in range(lo, hi):
+            qk = q[k]
+            b[indices[k]] += ns * qk * (np.log(qk) - logp[k] - ybar)
+    return q, b
+
+
+def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, np.ndarray]:
+    """The start of Newton's method, ``(v, f(v), lse, policy and gradient at v)`` (:meth:`_Problem.evaluate`): the
+    Newton step from the smoothed empirical policy (CG to ``_START_RTOL``).
 
     Where the data are plentiful the maximum-likelihood policy is close to the observed
     frequencies, smoothed here towards the passive dynamics by ``_START_PRIOR`` pseudo-observations
@@ -1059,72 +1401,75 @@ def _start(prob: _Problem, system: _NewtonSystem) -> tuple[np.ndarray, float, np
     """
     P, rows, nd = prob.P, prob.rows, prob.nd
     n = P.shape[0]
-    src = nd[rows]
-    q = np.where(src > 0, (prob.c + _START_PRIOR * P.data) / (src + _START_PRIOR), P.data)
-    y = np.log(q) - prob.logp  # log(q / p), finite: q > 0 wherever p > 0
-    ybar = np.bincount(rows, weights=q * y, minlength=n)  # the weighted mean per source (eliminates log Z)
-    b = prob._project(np.bincount(P.indices, weights=src * q * (y - ybar[rows]), minlength=n))
+    q, b = _start_system(P.indptr, P.indices, P.data, prob.logp, prob.c, nd, _START_PRIOR)
+    b = prob._project(b)
     v = prob._project(system.direction(prob.hessian(q, shifted=True), b, _START_RTOL))
+    f, lse, pi, g = prob.evaluate(v)
+    # f(0) = -sum_s n(s) log(sum_k p(k|s)), within rounding of 0: evaluated only where it could exceed f(v)
+    f0_above = float(nd @ np.abs(np.log(np.bincount(rows, weights=P.data, minlength=n)))) + 1e-12 * float(nd.sum())
+    if f >= f0_above:
+        return v, f, lse, pi, g
     zero = np.zeros(n)
-    f, _, pi = prob.value(v)
-    f0, _, pi0 = prob.value(zero)
-    return (v, f, pi) if f >= f0 else (zero, f0, pi0)
+    f0, lse0, pi0, g0 = prob.evaluate(zero)
+    return (v, f, lse, pi, g) if f >= f0 else (zero, f0, lse0, pi0, g0)
 
 
 def _newton(prob: _Problem, *, tol_abs: float | None, decrement: float | None, max_iter: int,
-            trace: list) -> tuple[np.ndarray, int, bool]:
-    """Inexact Newton with a backtracking (Armijo) line search, from :func:`_start`; ``(v, steps, converged)``.
+            trace: list) -> tuple[np.ndarray, int, bool, tuple]:
+    """Inexact Newton with a backtracking (Armijo) line search, from :func:`_start`; ``(v, steps, converged,
+    evaluation)``, the last the :meth:`_Problem.evaluate` of ``v``.
 
     Two stopping rules: ``tol_abs``, the largest gradient entry; or ``decrement`` (the statistical rule of
     :func:`infer_rewards`), the Newton decrement ``lambda^2 = g' H^-1 g`` of the latest direction, which
     is then taken (so that the value returned is one Newton step past the test).
     """
     system = _NewtonSystem(prob.P.shape[0])
-    v, f, pi = _start(prob, system)
-    g = prob.gradient(v, pi)
+    v, f, lse, pi, g = _start(prob, system)
     g0 = None
     k = 0
     while True:
         gn = float(np.max(np.abs(g)))
         trace.append(gn)
         if gn == 0.0 or (tol_abs is not None and gn <= tol_abs):  # exactly at the maximum: nothing to do
-            return v, k, True
+            return v, k, True, (f, lse, pi, g)
         if k >= max_iter:
-            return v, k, False
+            return v, k, False, (f, lse, pi, g)
         if g0 is None:
             g0 = gn
         # forcing term of the inexact step: superlinear (|g| / |g_start|), and no finer than the tolerance needs
         # (a residual of 2-norm tol_abs / 10 leaves the linear model's gradient within the tolerance, entrywise);
-        # under the decrement rule at most 0.1 once the test may pass (CG's g'd approaches lambda^2 from below)
+        # under the decrement rule at most _DECIDE once the test may pass (CG's g'd approaches lambda^2 from below)
         rtol = min(_FORCING, gn / g0)
         if tol_abs is not None:
             rtol = max(rtol, 0.1 * tol_abs / float(np.linalg.norm(g)))
+        # under the decrement rule CG may end at the residual _DECIDE |g|, where that iterate passes the test
+        early = (_DECIDE, decrement) if decrement is not None and rtol < _DECIDE else None
         d = prob._project(system.direction(lambda pi=pi: prob.hessian(pi, shifted=True), g, rtol,
-                                           matvec=prob.hessian_times(pi)))
+                                           op=prob.hessian_op(pi), early=early))
         slope = float(g @ d)
         newton_slope = slope if slope > 0 else None  # the decrement lambda^2 (before any gradient fallback)
-        done = decrement is not None and rtol <= 0.1 and 0 < slope <= decrement
+        done = decrement is not None and rtol <= _DECIDE and 0 < slope <= decrement
         if not slope > 0:  # no ascent (rounding at the optimum): take the gradient instead
             d, slope = g, float(g @ g)
         t = 1.0
         while True:
             v_new = v + t * d
-            f_new, _, pi_new = prob.value(v_new)
+            f_new, lse_new, pi_new, g_new = prob.evaluate(v_new)
             if f_new >= f + 1e-4 * t * slope or t < 1e-12:
                 break
             if t == 1.0 and slope <= _ROUNDING * abs(f):  # the full step's gain is below f's rounding: judged
-                if np.max(np.abs(prob.gradient(v_new, pi_new))) < gn:  # by the gradient instead
+                if np.max(np.abs(g_new)) < gn:  # by the gradient instead
                     break
             t *= 0.5
         k += 1
         if not f_new >= f and t < 1e-12:  # stalled at rounding: converged if the Newton decrement passed
             trace.append(gn)
-            return v, k, decrement is not None and newton_slope is not None and newton_slope <= decrement
-        v, f, pi = v_new, f_new, pi_new
-        g = prob.gradient(v, pi)
+            return (v, k, decrement is not None and newton_slope is not None and newton_slope <= decrement,
+                    (f, lse, pi, g))
+        v, f, lse, pi, g = v_new, f_new, lse_new, pi_new, g_new
         if done:
             trace.append(float(np.max(np.abs(g))))
-            return v, k, True
+            return v, k, True, (f, lse, pi, g)
 
 
 def _lbfgs(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tuple[np.ndarray, int, bool]:
@@ -1134,18 +1479,16 @@ def _lbfgs(prob: _Problem, *, tol_abs: float, max_iter: int, trace: list) -> tup
     scale = 1.0 / max(tol_abs, 1e-300)  # the objective in units of the tolerance: gtol = 1
 
     def fun(x):
-        f, _, pi = prob.value(x)
-        return -f * scale, -prob.gradient(x, pi) * scale
+        f, _, _, g = prob.evaluate(x)
+        return -f * scale, -g * scale
 
     def cb(xk):
-        _, _, pi = prob.value(xk)
-        trace.append(float(np.max(np.abs(prob.gradient(xk, pi)))))
+        trace.append(float(np.max(np.abs(prob.evaluate(xk)[3]))))
 
     res = minimize(fun, v, jac=True, method="L-BFGS-B", callback=cb,
                    options={"maxiter": max_iter, "gtol": 1.0, "ftol": 1e-15, "maxcor": 20, "maxls": 50})
     v = res.x
-    _, _, pi = prob.value(v)
-    return v, int(res.nit), bool(np.max(np.abs(prob.gradient(v, pi))) <= tol_abs)
+    return v, int(res.nit), bool(np.max(np.abs(prob.evaluate(v)[3])) <= tol_abs)
 
 
 # ---------------------------------------------------------------------------- the entry point
@@ -1268,30 +1611,25 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
     logp = np.log(M.data)
     a = np.bincount(M.indices, weights=c, minlength=n)
     nd = np.bincount(rows, weights=c, minlength=n)
-    from scipy.sparse.csgraph import connected_components
-
-    n_comp, labels = connected_components(M, directed=True, connection="weak")
-    prob = _Problem(M, logp, rows, c, a, nd, lam, _laplacian(M), labels, int(n_comp))
+    labels, n_comp = _weak_components(M.indptr, M.indices)
+    prob = _Problem(M, logp, rows, c, a, nd, lam, None, labels, int(n_comp))
     trace: list = []
     ident = np.zeros(n, dtype=bool)  # the possible successors of the observed sources: the states in l(v)
     ident[M.indices[nd[rows] > 0]] = True
     tol_abs = None if tol is None else tol * m_total
     if method == "newton":
         decrement = _DECREMENT * max(int(ident.sum()), 1) if tol is None else None
-        v, k, ok = _newton(prob, tol_abs=tol_abs, decrement=decrement, max_iter=iters, trace=trace)
+        v, k, ok, (f, lse, pi, g) = _newton(prob, tol_abs=tol_abs, decrement=decrement, max_iter=iters, trace=trace)
     else:
         v, k, ok = _lbfgs(prob, tol_abs=tol_abs, max_iter=iters, trace=trace)
-    # the constant of each component: max V = 0
-    if n_comp == 1:
-        v = v - v.max()
-    else:
-        mx = np.full(n_comp, -np.inf)
-        np.maximum.at(mx, labels, v)
-        v = v - mx[labels]
-    f, lse, pi = prob.value(v)
-    g = prob.gradient(v, pi)
+        f, lse, pi, g = prob.evaluate(v)
+    # the constant of each component: max V = 0. The objective, the policy and the gradient do not change (the
+    # successors of a state share its component, and arrivals and departures balance on each), lse(s) moves with v
+    top = _component_max(v, labels, n_comp)
+    v = v - top[labels]
+    lse = lse - top[labels]
     gn = float(np.max(np.abs(g)))
-    penalty = 0.5 * lam * float(v @ (prob.L @ v))
+    penalty = prob.penalty(v)
     loglik = f + penalty + float(c @ logp)
     V = tau * v
     r = tau * (v - lse)
