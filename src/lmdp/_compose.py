@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 from llvmlite import ir
 from numba import njit, types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 from ._kernels import row_logsumexp
@@ -622,6 +623,140 @@ def odd_rows(rows, indptr, indices, logdata, rowfast, logb, s, shift, u, a, tot,
             worst = max(worst, d)
         beyond = max(beyond, d - rounding * abs(ui))
     return lo, hi, worst, beyond, lost
+
+
+@intrinsic
+def _take(typingctx, counters, i):
+    """``counters[i] += 1`` as one atomic step (sequentially consistent: every write before it is
+    seen by a thread that sees its result); the value before."""
+    def codegen(context, builder, sig, args):
+        ty = sig.args[0]
+        ptr = cgutils.get_item_pointer(context, builder, ty, context.make_array(ty)(context, builder, args[0]),
+                                       [args[1]])
+        return builder.atomic_rmw("add", ptr, context.get_constant(types.int64, 1), "seq_cst")
+    return types.int64(counters, types.intp), codegen
+
+
+@intrinsic
+def _seen(typingctx, counters, i):
+    """``counters[i]``, read as one atomic step (sequentially consistent)."""
+    def codegen(context, builder, sig, args):
+        ty = sig.args[0]
+        ptr = cgutils.get_item_pointer(context, builder, ty, context.make_array(ty)(context, builder, args[0]),
+                                       [args[1]])
+        return builder.load_atomic(ptr, "seq_cst", 8)
+    return types.int64(counters, types.intp), codegen
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A :class:`Composer`'s parts as flat arrays, for :func:`compose_parts` (one compiled call per
+    thread, the parts taken by an atomic ticket): ``bounds`` (part ``p`` is the rows
+    ``[bounds[p], bounds[p + 1])``), ``inner`` (``(k, 2)``, :attr:`Part.inner`), the blend's kind
+    (0 dense, 1 by runs, 2 by rows of a CSR basis) with its arrays (``dense``; ``indptr``,
+    ``indices``; ``data``; the parts' runs of :func:`blend_runs` one after another, ``ptrs[p]``
+    part ``p``'s ``task_ptr`` into them) and the composer's ``between`` rows."""
+
+    bounds: np.ndarray
+    inner: np.ndarray
+    kind: int
+    dense: np.ndarray
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+    ptrs: np.ndarray
+    row0: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    between: np.ndarray
+
+
+def plan(c: Composer) -> Plan:
+    """The :class:`Plan` of ``c``'s parts."""
+    parts = c.parts
+    k = len(parts)
+    bounds = np.array([p.lo for p in parts] + [parts[-1].hi if parts else 0], dtype=np.int64)
+    inner = np.ascontiguousarray(np.concatenate([p.inner for p in parts]) if parts else np.zeros((0, 2)),
+                                 dtype=np.int64)
+    empty_i = np.zeros(0, np.int64)
+    dense, indptr, indices = np.zeros((0, 0)), np.zeros(0, np.int32), np.zeros(0, np.int32)
+    ptrs, row0, start, length = np.zeros((k, 1), np.int64), empty_i, empty_i, empty_i
+    if isinstance(c.Zr, np.ndarray):
+        kind, dense, data = 0, c.Zr, np.zeros(0)
+    elif c.runs_by_task is not None:
+        kind, data = 1, c.runs_by_task[4]
+        sizes = np.array([p.by_task[1].size for p in parts], dtype=np.int64)
+        offs = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        ptrs = np.ascontiguousarray(np.stack([p.by_task[0] + o for p, o in zip(parts, offs)]), dtype=np.int64)
+        row0, start, length = (np.ascontiguousarray(np.concatenate([p.by_task[j] for p in parts]), dtype=np.int64)
+                               for j in (1, 2, 3))
+    else:
+        kind, data = 2, c.Zr.data
+        indptr, indices = c.Zr.indptr.astype(np.int32), c.Zr.indices.astype(np.int32)
+    return Plan(bounds, inner, kind, dense, indptr, indices, np.ascontiguousarray(data), ptrs, row0, start, length,
+                np.ascontiguousarray(c.between, dtype=np.int64))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def compose_parts(state, kind, bounds, inner, dense, indptr, indices, data, ptrs, row0, start, length, w, a, s, es,
+                  shift, eshift, tau, valued, runs, u, z, V, check, reach, offsets, mask, pc, odd, between, out, bout,
+                  summary):
+    """The blend of every part (:class:`Plan`) and its :func:`finish` (with ``check``:
+    :func:`finish_check`, the check in ``z`` of its inner rows), the parts taken one by one by
+    the atomic ticket ``state[0]``: called once by each thread (:func:`lmdp._threads.side_by_side`),
+    it returns when none is left. Part ``p``'s ``(redo, odd, n, low, high)`` go to ``out[p]``
+    (``n, low, high`` of its inner rows' check; 0, 1, 1 without it), ``state[1]`` counts the
+    parts done, and the thread that completes the last one checks the rows ``between`` the
+    parts (``bout``, as :func:`grid_ratios` gives them), writes ``summary = (redo, odd, n, low,
+    high)`` over all of them (``n``: rows left for :func:`odd_rows`) and then sets
+    ``state[2] = 1``: after that nothing more is written (what :func:`settle` waits for).
+
+    The results are bit for bit those of the passes by :class:`Part` (the same kernels on the
+    same rows)."""
+    k = bounds.size - 1
+    while True:
+        p = _take(state, 0)
+        if p >= k:
+            break
+        lo, hi = bounds[p], bounds[p + 1]
+        if kind == 0:
+            blend_dense(dense, w, a, lo, hi)
+        elif kind == 1:
+            blend_runs(ptrs[p], row0, start, length, data, w, a, lo, hi)
+        else:
+            blend_sparse(indptr, indices, data, w, a, lo, hi)
+        if check:
+            redo, nodd, n, low, high = finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi,
+                                                    inner[p:p + 1], reach, offsets, mask, pc, odd)
+        else:
+            redo, nodd = finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi)
+            n, low, high = 0, 1.0, 1.0
+        out[p, 0], out[p, 1], out[p, 2], out[p, 3], out[p, 4] = redo, nodd, n, low, high
+        if _take(state, 1) == k - 1:  # the last part: every part's values are written
+            if check and between.shape[0]:
+                grid_ratios(runs, offsets, mask, pc, z, valued, odd, between, bout)
+            tot = np.zeros(5)
+            tot[3] = tot[4] = 1.0
+            for q in range(k):
+                tot[0] += out[q, 0]
+                tot[1] += out[q, 1]
+                tot[2] += out[q, 2]
+                tot[3], tot[4] = min(tot[3], out[q, 3]), max(tot[4], out[q, 4])
+            if check:
+                for q in range(between.shape[0]):
+                    tot[2] += bout[q, 0]
+                    tot[3], tot[4] = min(tot[3], bout[q, 1]), max(tot[4], bout[q, 2])
+            summary[:] = tot
+            _take(state, 2)
+
+
+@njit(cache=True, nogil=True)
+def settle(state, spins):
+    """Whether :func:`compose_parts` has completed (``state[2]``), waiting up to ``spins`` reads of it."""
+    for _ in range(spins):
+        if _seen(state, 2):
+            return True
+    return _seen(state, 2) != 0
 
 
 class Scratch:

@@ -101,6 +101,46 @@ def each(fn: Callable[[_P], _T], parts: Sequence[_P], workers: int | None = None
     return out
 
 
+def side_by_side(fn: Callable[[], object], n: int, workers: int | None = None, *,
+                 meanwhile: Callable[[], object] | None = None, settled: Callable[[], bool] | None = None) -> None:
+    """``fn()`` in this thread and in up to ``n - 1`` of the pool's, where ``fn`` takes its work
+    itself (a compiled loop over a shared atomic ticket, :func:`lmdp._compose.compose_parts`):
+    a thread that starts late finds less left, or nothing. ``workers`` as :func:`each`'s.
+
+    The pool's threads are asked first, then ``meanwhile()`` runs here (work of this thread's
+    own, while theirs wake: tens to hundreds of microseconds on a virtual machine whose idle
+    core sleeps), then ``fn()``. When it returns, ``settled()`` (a short compiled spin on the
+    work's completion flag, True once every item is done) says whether the work is complete:
+    then the threads not started are cancelled and those running are not waited for (``fn``
+    must write nothing of the caller's after its last item is done: it only finds the ticket
+    spent). Otherwise, or without ``settled``, this returns when every thread's ``fn`` has
+    returned, raising the first error.
+    """
+    c = cores()
+    if workers is None:
+        workers = getattr(_local, "limit", None) or c
+    k = max(1, min(int(workers), c, n))
+    if k == 1:
+        if meanwhile is not None:
+            meanwhile()
+        fn()
+        return
+    helpers = [_the_pool().submit(fn) for _ in range(k - 1)]
+    done = False
+    try:
+        if meanwhile is not None:
+            meanwhile()
+        fn()
+        done = settled is not None and settled()
+    finally:
+        for f in helpers:
+            f.cancel()
+        errors = [] if done else [f.exception() for f in helpers if not f.cancelled()]
+    for err in errors:
+        if err is not None:
+            raise err
+
+
 @contextlib.contextmanager
 def limited(workers: int | None) -> Iterator[None]:
     """Within the block, :func:`each` called from this thread without ``workers`` uses at most

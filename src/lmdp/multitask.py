@@ -13,6 +13,7 @@ entries per task.
 
 from __future__ import annotations
 
+import math
 import mmap
 import threading
 import time
@@ -30,7 +31,7 @@ from ._presolve._common import task_sources  # noqa: F401  (imported from here b
 from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
 from . import _compose
-from ._threads import each
+from ._threads import each, side_by_side
 from .model import LMDP
 from ._kernels import sorted_segment_logsumexp
 from ._logspace import inverse_index, segment_logsumexp
@@ -42,6 +43,11 @@ __all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis", "T
 _CACHE_LOCK = threading.Lock()
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
+
+#: Reads of the completion flag :meth:`MultitaskLMDP._composed` spins on for the other threads' last
+#: parts (a part takes well under a millisecond) before it waits for them the ordinary way.
+SPINS = 200_000
+_NO_GRID = (np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(0))
 
 #: A blend whose relative residual ``||Q_T w - q_T|| / ||q_T||`` exceeds this is out of the span.
 SPAN_TOL = 1e-9
@@ -362,33 +368,71 @@ class MultitaskLMDP:
         return self._composed(w, shift, valued, None)[:4]
 
     def _composed(self, w: np.ndarray, shift: float, valued: np.ndarray | None,
-                  logb: np.ndarray | Callable[[], np.ndarray] | None, z_T: np.ndarray | None = None):
+                  logb: np.ndarray | Callable[[], np.ndarray] | None, z_T: np.ndarray | None = None, *,
+                  zV: tuple[np.ndarray, np.ndarray] | None = None, meanwhile: Callable[[], object] | None = None):
         """:meth:`_compose`'s ``(u, a, z, V)`` and ``checked``.
 
         With ``logb`` (the task's, as :meth:`_check` sets it, or a function that returns it, called
         only where rows need it; ``valued`` given too), ``checked`` is
         the residual check's ``(residual, beyond, lost)``, the same as :meth:`_check` afterwards:
         each thread checks the rows of its part whose check reads only that part's values
-        (:attr:`lmdp._compose.Part.inner`) in the same pass, this thread the rows left between
-        the parts after it; where a row needed the exact path (``redo``, ``odd``) the whole check
-        is made again afterwards. Without ``logb``, ``checked`` is None. With ``z_T`` too (the task's
-        ``exp(r_T / temperature)``, written into ``z`` first) and a grid layout
-        (:func:`lmdp._compose._grid_layout`), the check reads ``z`` itself
-        (:func:`lmdp._compose.grid_ratios`).
+        (:attr:`lmdp._compose.Part.inner`) in the same pass, the thread that completes the last
+        part the rows left between the parts; where a row needed the exact path (``redo``,
+        ``odd``) the whole check is made again afterwards. Without ``logb``, ``checked`` is None.
+        With ``z_T`` too (the task's ``exp(r_T / temperature)``, written into ``z`` first) and a
+        grid layout (:func:`lmdp._compose._grid_layout`), the check reads ``z`` itself
+        (:func:`lmdp._compose.grid_ratios`). ``zV``: the arrays ``z`` and ``V`` to fill (their
+        terminal entries already set, ``z_T`` among them), instead of new ones. ``meanwhile()``
+        runs in this thread while the pool's threads wake (:func:`lmdp._threads.side_by_side`).
+
+        Without the check, or with it in ``z``, the parts are one compiled call per thread
+        (:func:`lmdp._compose.compose_parts`); the check by the scaled sums (no grid layout)
+        takes the parts one call each (:func:`lmdp._threads.each`).
         """
         c = self._comp()
         m = self.model
         sc = self._scratch()
         a, u = sc.a, sc.u  # temporaries, kept: the next call overwrites them
-        z, V = np.empty(m.n_states), np.empty(m.n_states)
+        z, V = (np.empty(m.n_states), np.empty(m.n_states)) if zV is None else zV
         w = np.ascontiguousarray(w, dtype=np.float64)
         with np.errstate(over="ignore", under="ignore"):
-            eshift = float(np.exp(shift))
+            eshift = math.exp(shift) if shift < 709.0 else float(np.exp(shift))
         mask = c.every if valued is None else valued
-        zs = None
-        if logb is not None and z_T is not None and c.grid is not None:
+        in_z = logb is not None and (z_T is not None or zV is not None) and c.grid is not None
+        if in_z and zV is None:
             z[m.T] = z_T
-            zs = z
+        if c.parts and (logb is None or in_z):
+            pl = self._plan()
+            k = len(c.parts)
+            state, out, summary = np.zeros(3, np.int64), np.empty((k, 5)), np.empty(5)
+            bout = np.empty((pl.between.shape[0], 3))
+            offsets, gmask, pc = c.grid if c.grid is not None else _NO_GRID
+
+            def run() -> None:
+                _compose.compose_parts(state, pl.kind, pl.bounds, pl.inner, pl.dense, pl.indptr, pl.indices, pl.data,
+                                       pl.ptrs, pl.row0, pl.start, pl.length, w, a, c.s, c.es, shift, eshift,
+                                       m.temperature, mask, c.runs, u, z, V, in_z, c.reach, offsets, gmask, pc,
+                                       sc.rows, pl.between, out, bout, summary)
+
+            side_by_side(run, k, meanwhile=meanwhile, settled=lambda: _compose.settle(state, SPINS))
+            redo, odd, left, low, high = summary.tolist()
+            redo, odd = int(redo), int(odd)
+            self._finished(w, shift, u, a, z, V, redo, odd)
+            if logb is None:
+                return u, a, z, V, None
+            if redo or odd:  # rows filled in after the pass: their check again, whole
+                return u, a, z, V, _compose.residual(c, logb() if callable(logb) else logb, shift, u, a, valued,
+                                                     ROUNDING, sc)
+            if not left:  # every valued row within NEAR_ONE: conclude's result without its passes
+                res = max(0.0, math.log(high) if high < math.inf else math.inf, -math.log(low) if low > 0 else math.inf)
+                return u, a, z, V, (res, 0.0, 0)
+            done = [(int(i0), int(n), lo_r, hi_r) for (i0, _), (_, _, n, lo_r, hi_r) in
+                    zip(pl.inner.tolist(), out.tolist())]
+            done += [(int(b0), int(n), lo_r, hi_r) for (b0, _), (n, lo_r, hi_r) in zip(pl.between.tolist(),
+                                                                                   bout.tolist())]
+            return u, a, z, V, _compose.conclude(c, logb, shift, u, ROUNDING, sc, done, False)
+        if meanwhile is not None:
+            meanwhile()
 
         def part(p: _compose.Part) -> tuple:  # the blend and its logarithm, rows [lo, hi); their check inside
             if isinstance(c.Zr, np.ndarray):
@@ -397,27 +441,29 @@ class MultitaskLMDP:
                 _compose.blend_runs(*p.by_task, w, a, p.lo, p.hi)
             else:
                 _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a, p.lo, p.hi)
-            if zs is not None:  # finished and checked in one compiled pass
-                redo, odd, n, lo_r, hi_r = _compose.finish_check(a, c.s, c.es, shift, eshift, m.temperature, mask,
-                                                                 p.runs, u, z, V, p.lo, p.hi, p.inner, c.reach,
-                                                                 *c.grid, sc.rows)
-                return redo, odd, (int(p.inner[0, 0]), n, lo_r, hi_r)
             out = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
-            if logb is None:
-                return out
-            return out + (_compose.check_rows(c, sc, valued, p.inner, zs)[0],)
+            return out + (_compose.check_rows(c, sc, valued, p.inner)[0],)
 
-        done = each(part, c.parts)
+        done = each(part, c.parts) if logb is not None else []
         redo, odd = sum(d[0] for d in done), sum(d[1] for d in done)
         self._finished(w, shift, u, a, z, V, redo, odd)
-        checked = None
-        if logb is not None:
-            if redo or odd:  # rows filled in after the pass: their check again, whole
-                checked = _compose.residual(c, logb() if callable(logb) else logb, shift, u, a, valued, ROUNDING, sc)
-            else:
-                rest = _compose.check_rows(c, sc, valued, c.between, zs)
-                checked = _compose.conclude(c, logb, shift, u, ROUNDING, sc, [d[2] for d in done] + rest, zs is None)
+        if logb is None:  # no rows (no parts)
+            return u, a, z, V, None
+        if redo or odd:  # rows filled in after the pass: their check again, whole
+            checked = _compose.residual(c, logb() if callable(logb) else logb, shift, u, a, valued, ROUNDING, sc)
+        else:
+            rest = _compose.check_rows(c, sc, valued, c.between)
+            checked = _compose.conclude(c, logb, shift, u, ROUNDING, sc, [d[2] for d in done] + rest)
         return u, a, z, V, checked
+
+    def _plan(self) -> _compose.Plan:
+        """The composer's parts as flat arrays (:func:`lmdp._compose.plan`), made once per composer."""
+        c = self._comp()
+        held = self.__dict__.get("_plan_of")
+        if held is None or held[0] is not c:
+            held = (c, _compose.plan(c))
+            self._plan_of = held
+        return held[1]
 
     def _finished(self, w: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, z: np.ndarray, V: np.ndarray,
                   redo: int, odd: int) -> None:
@@ -481,6 +527,7 @@ class MultitaskLMDP:
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         del state["_local"]  # per-thread temporaries: not state
+        state.pop("_plan_of", None)  # the composer's parts as flat arrays: made again on first use
         return state
 
     def __setstate__(self, state: dict) -> None:
