@@ -625,6 +625,39 @@ def odd_rows(rows, indptr, indices, logdata, rowfast, logb, s, shift, u, a, tot,
     return lo, hi, worst, beyond, lost
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def terminal_weights(r, tau, T, z, V, w):
+    """A new task's terminal rewards ``r`` in one pass, for :meth:`lmdp.MultitaskLMDP.solve_task`
+    with one basis task per terminal state: the weights ``w = exp(u_T - shift)`` (``u_T = r /
+    tau``, ``shift`` its largest entry: (4.1.1) scaled so that huge or tiny rewards stay
+    representable), and the terminal entries of the Solution's arrays, ``z[T] = exp(u_T)`` and
+    ``V[T] = r`` exactly. Returns ``(status, shift, finite, logged)``: ``status`` 1 where an
+    entry is NaN or ``+inf``, 2 where every one is ``-inf`` (nothing written), else 0;
+    ``finite``: every reward is finite; ``logged``: a finite reward's weight underflows to 0
+    (the blend must then be made in log form)."""
+    top = _NEG_INF
+    for i in range(r.size):
+        x = r[i]
+        if not x < np.inf:  # NaN or +inf
+            return 1, 0.0, False, False
+        top = max(top, x / tau)
+    if top == _NEG_INF:
+        return 2, 0.0, False, False
+    finite, logged = True, False
+    for i in range(r.size):
+        x = r[i]
+        ut = x / tau
+        q = np.exp(ut - top)
+        w[i] = q
+        if ut > _NEG_INF:
+            logged |= q == 0.0
+        else:
+            finite = False
+        z[T[i]] = np.exp(ut)
+        V[T[i]] = x
+    return 0, top, finite, logged
+
+
 @intrinsic
 def _take(typingctx, counters, i):
     """``counters[i] += 1`` as one atomic step (sequentially consistent: every write before it is
@@ -750,9 +783,10 @@ def compose_parts(state, kind, bounds, inner, dense, indptr, indices, data, ptrs
             _take(state, 2)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def settle(state, spins):
-    """Whether :func:`compose_parts` has completed (``state[2]``), waiting up to ``spins`` reads of it."""
+    """Whether :func:`compose_parts` has completed (``state[2]``), waiting up to ``spins`` reads of it
+    (keeping the GIL: a helper whose call returns meanwhile cannot take it from the waiting caller)."""
     for _ in range(spins):
         if _seen(state, 2):
             return True

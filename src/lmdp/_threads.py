@@ -10,9 +10,11 @@ Gauss-Seidel sweeps by blocks side by side (the solvers' ``workers=``; :func:`li
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import itertools
 import os
+import queue
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -101,20 +103,70 @@ def each(fn: Callable[[_P], _T], parts: Sequence[_P], workers: int | None = None
     return out
 
 
+class _Job:
+    """One call of a :func:`side_by_side` function on a helper thread: ``done`` is released when it has
+    run (or was skipped: ``cancelled`` before it started), ``error`` what it raised."""
+
+    __slots__ = ("fn", "cancelled", "error", "done")
+
+    def __init__(self, fn: Callable[[], object]):
+        self.fn, self.cancelled, self.error = fn, False, None
+        self.done = _thread.allocate_lock()
+        self.done.acquire()
+
+    def run(self) -> None:
+        try:
+            if not self.cancelled:
+                self.fn()
+        except BaseException as err:  # noqa: BLE001 - handed to the caller
+            self.error = err
+        finally:
+            self.fn = None
+            self.done.release()
+
+
+_helpers: list[queue.SimpleQueue] = []
+
+
+def _helper_loop(jobs: queue.SimpleQueue) -> None:
+    while True:
+        jobs.get().run()
+
+
+def _the_helpers(k: int) -> list[queue.SimpleQueue]:
+    """The job queues of ``k`` helper threads of :func:`side_by_side` (started on first use, kept
+    for the process): a job is handed over by one call into C (``SimpleQueue.put``), where a
+    :class:`~concurrent.futures.ThreadPoolExecutor` runs tens of microseconds of Python on each
+    side."""
+    with _lock:
+        while len(_helpers) < k:
+            jobs: queue.SimpleQueue = queue.SimpleQueue()
+            threading.Thread(target=_helper_loop, args=(jobs,), name="lmdp-side", daemon=True).start()
+            _helpers.append(jobs)
+        return _helpers[:k]
+
+
+def _forget_helpers() -> None:  # a forked child has none of the parent's threads
+    _helpers.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_helpers)
+
+
 def side_by_side(fn: Callable[[], object], n: int, workers: int | None = None, *,
                  meanwhile: Callable[[], object] | None = None, settled: Callable[[], bool] | None = None) -> None:
-    """``fn()`` in this thread and in up to ``n - 1`` of the pool's, where ``fn`` takes its work
+    """``fn()`` in this thread and in up to ``n - 1`` helper threads, where ``fn`` takes its work
     itself (a compiled loop over a shared atomic ticket, :func:`lmdp._compose.compose_parts`):
     a thread that starts late finds less left, or nothing. ``workers`` as :func:`each`'s.
 
-    The pool's threads are asked first, then ``meanwhile()`` runs here (work of this thread's
-    own, while theirs wake: tens to hundreds of microseconds on a virtual machine whose idle
-    core sleeps), then ``fn()``. When it returns, ``settled()`` (a short compiled spin on the
-    work's completion flag, True once every item is done) says whether the work is complete:
-    then the threads not started are cancelled and those running are not waited for (``fn``
-    must write nothing of the caller's after its last item is done: it only finds the ticket
-    spent). Otherwise, or without ``settled``, this returns when every thread's ``fn`` has
-    returned, raising the first error.
+    The helpers are asked first, then ``meanwhile()`` runs here, then ``fn()``. When it returns,
+    ``settled()`` (a short compiled spin on the work's completion flag that keeps the GIL, so
+    that a helper's return cannot take it meanwhile; True once every item is done) says whether
+    the work is complete: then the helpers' calls not started are skipped and those running are
+    not waited for (``fn`` must write nothing of the caller's after its last item is done: it
+    only finds the ticket spent). Otherwise, or without ``settled``, this returns when every
+    helper's call has run, raising the first error.
     """
     c = cores()
     if workers is None:
@@ -125,20 +177,24 @@ def side_by_side(fn: Callable[[], object], n: int, workers: int | None = None, *
             meanwhile()
         fn()
         return
-    helpers = [_the_pool().submit(fn) for _ in range(k - 1)]
-    done = False
+    jobs = [_Job(fn) for _ in range(k - 1)]
+    for q, job in zip(_the_helpers(k - 1), jobs):
+        q.put(job)
+    complete = False
     try:
         if meanwhile is not None:
             meanwhile()
         fn()
-        done = settled is not None and settled()
+        complete = settled is not None and bool(settled())
     finally:
-        for f in helpers:
-            f.cancel()
-        errors = [] if done else [f.exception() for f in helpers if not f.cancelled()]
-    for err in errors:
-        if err is not None:
-            raise err
+        for job in jobs:
+            job.cancelled = True
+        if not complete:
+            for job in jobs:
+                job.done.acquire()
+    for job in jobs:
+        if not complete and job.error is not None:
+            raise job.error
 
 
 @contextlib.contextmanager

@@ -697,6 +697,10 @@ class MultitaskLMDP:
         """
         t0 = time.perf_counter()
         B = self._require()
+        if self._tasks is None and not B.on_cluster:
+            sol = self._solve_identity(r_T, method, check, t0)
+            if sol is not None:
+                return sol
         m = self.model
         r = self._check_rewards(r_T)
         task = m.with_terminal_rewards(r)
@@ -743,6 +747,47 @@ class MultitaskLMDP:
                 stacklevel=2,
             )
             return solve(task)
+        return sol
+
+    def _solve_identity(self, r_T: ArrayLike, method: str, check: bool, t0: float) -> Solution | None:
+        """:meth:`solve_task` for a local basis of one task per terminal state (``w = q_T``), with the
+        fewest steps outside compiled code: the rewards checked, the weights and the Solution's
+        terminal entries made in one pass (:func:`lmdp._compose.terminal_weights`), the task's
+        model made while the pool's threads wake; the same result as the general path. None where
+        a weight underflows (the general path blends those in log form)."""
+        m = self.model
+        r = np.array(r_T, dtype=np.float64)  # a copy: the caller's array may change afterwards
+        if r.shape != (m.T.size,):
+            raise ValueError(f"r_T must have shape ({m.T.size},), got {r.shape}")
+        z, V, w = np.empty(m.n_states), np.empty(m.n_states), np.empty(m.T.size)
+        status, shift, finite, logged = _compose.terminal_weights(r, m.temperature, m.T, z, V, w)
+        if status == 1:
+            raise ValueError("r_T must not be NaN or +inf")
+        if status == 2:
+            raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
+        if method not in ("pinv", "nnls"):
+            raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+        if logged:
+            return None
+        made: list[LMDP] = []
+        valued = None
+        if check:
+            valued = self._valued_masks.get(b"\x01" * m.T.size) if finite else None
+            if valued is None:  # a pattern of finite rewards not seen lately: its states by the task's model
+                made.append(m.with_terminal_rewards(r))
+                valued = self._valued(made[0], r)
+        logb = (lambda: self._logb(r)) if check else None  # read only for rows the check leaves
+        u, a, z, V, checked = self._composed(w, shift, valued, logb, zV=(z, V),
+                                             meanwhile=None if made else lambda: made.append(m.with_terminal_rewards(r)))
+        sol = _solution(made[0], r, z, V, checked, self._basis.converged, t0, terminal=False)
+        if check and not checked[1] <= ACCEPT_RESIDUAL and self._basis.truncated:
+            warnings.warn(
+                f"the truncated basis ({self._basis.description}) misses this task (blend residual {sol.residual:.3g}): "
+                "it puts little weight near some states; solving it flat instead",
+                BlendWarning,
+                stacklevel=3,
+            )
+            return solve(made[0])
         return sol
 
     def solve_tasks(self, R_T: ArrayLike, *, method: str = "pinv", check: bool = True,
@@ -1028,15 +1073,16 @@ def _overflow(model: LMDP):
 
 
 def _solution(task: LMDP, r_T: np.ndarray, z: np.ndarray, V: np.ndarray, checked, basis_converged: bool,
-              t0: float) -> Solution:
+              t0: float, terminal: bool = True) -> Solution:
     """The Solution ``Solution.from_log_z`` makes of a blend, from its ``z`` and ``V`` at N (filled
-    in here at T, the task's terminal rewards ``r_T``: ``V_T = r_T`` exactly) and the check's
-    ``(residual, beyond, lost)`` (or None); ``converged`` also says that the basis did,
-    ``seconds`` count from ``t0``."""
-    T = task.T
-    with np.errstate(under="ignore", over="ignore"):
-        z[T] = np.exp(r_T / task.temperature)
-    V[T] = r_T
+    in here at T, the task's terminal rewards ``r_T``: ``V_T = r_T`` exactly; ``terminal=False``:
+    they are already) and the check's ``(residual, beyond, lost)`` (or None); ``converged`` also
+    says that the basis did, ``seconds`` count from ``t0``."""
+    if terminal:
+        T = task.T
+        with np.errstate(under="ignore", over="ignore"):
+            z[T] = np.exp(r_T / task.temperature)
+        V[T] = r_T
     z.setflags(write=False)
     V.setflags(write=False)
     if checked is None:
