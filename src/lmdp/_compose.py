@@ -806,6 +806,24 @@ class Scratch:
         self.u, self.tot = np.empty(m), np.empty(m)
         self.rows = np.empty(m, dtype=np.int64)
         self._extra: Extra | None = None
+        self._results: tuple | None = None
+        self._w = np.empty(0)
+
+    def results(self, k: int, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(out, bout, summary)`` of :func:`compose_parts` for ``k`` parts and ``nb`` ranges between
+        them, one buffer kept between calls."""
+        held = self._results
+        if held is None or held[0].shape[0] != k or held[1].shape[0] != nb:
+            buf = np.empty(5 * k + 3 * nb + 5)
+            held = (buf[:5 * k].reshape(k, 5), buf[5 * k:5 * k + 3 * nb].reshape(nb, 3), buf[5 * k + 3 * nb:])
+            self._results = held
+        return held
+
+    def weights(self, K: int) -> np.ndarray:
+        """A buffer of ``K`` blend weights (one task's), kept between calls."""
+        if self._w.size != K:
+            self._w = np.empty(K)
+        return self._w
 
     def extra(self, n_states: int) -> Extra:
         """The further temporaries of a task of a batch (:class:`Extra`), made on first use."""

@@ -406,6 +406,11 @@ class LMDP:
             raise ValueError(f"r_T must have shape ({self.T.size},), got {r.shape}")
         if np.any(np.isnan(r)) or np.any(r == np.inf):
             raise ValueError("terminal rewards must not be NaN or +inf")
+        return self._with_checked_terminal_rewards(r)
+
+    def _with_checked_terminal_rewards(self, r: np.ndarray) -> LMDP:
+        """:meth:`with_terminal_rewards` of ``r``, already a float64 array of the caller's own of shape
+        ``(|T|,)`` without NaN or ``+inf`` (a composed task's, checked in one compiled pass)."""
         new = object.__new__(LMDP)
         keep = {"P", "n_states", "temperature", "terminal", "N", "T", "transition_rewards", "Lambda",
                 "log_Lambda_data", "_blocks", "reaches_terminal", "_terminal_edges"}

@@ -404,8 +404,8 @@ class MultitaskLMDP:
         if c.parts and (logb is None or in_z):
             pl = self._plan()
             k = len(c.parts)
-            state, out, summary = np.zeros(3, np.int64), np.empty((k, 5)), np.empty(5)
-            bout = np.empty((pl.between.shape[0], 3))
+            state = np.zeros(3, np.int64)  # a call's own: a helper's call that starts late only reads it
+            out, bout, summary = sc.results(k, pl.between.shape[0])
             offsets, gmask, pc = c.grid if c.grid is not None else _NO_GRID
 
             def run() -> None:
@@ -759,7 +759,8 @@ class MultitaskLMDP:
         r = np.array(r_T, dtype=np.float64)  # a copy: the caller's array may change afterwards
         if r.shape != (m.T.size,):
             raise ValueError(f"r_T must have shape ({m.T.size},), got {r.shape}")
-        z, V, w = np.empty(m.n_states), np.empty(m.n_states), np.empty(m.T.size)
+        z, V = np.empty(m.n_states), np.empty(m.n_states)
+        w = self._scratch().weights(m.T.size)
         status, shift, finite, logged = _compose.terminal_weights(r, m.temperature, m.T, z, V, w)
         if status == 1:
             raise ValueError("r_T must not be NaN or +inf")
@@ -774,11 +775,11 @@ class MultitaskLMDP:
         if check:
             valued = self._valued_masks.get(b"\x01" * m.T.size) if finite else None
             if valued is None:  # a pattern of finite rewards not seen lately: its states by the task's model
-                made.append(m.with_terminal_rewards(r))
+                made.append(m._with_checked_terminal_rewards(r))
                 valued = self._valued(made[0], r)
         logb = (lambda: self._logb(r)) if check else None  # read only for rows the check leaves
         u, a, z, V, checked = self._composed(w, shift, valued, logb, zV=(z, V),
-                                             meanwhile=None if made else lambda: made.append(m.with_terminal_rewards(r)))
+                                             meanwhile=None if made else lambda: made.append(m._with_checked_terminal_rewards(r)))
         sol = _solution(made[0], r, z, V, checked, self._basis.converged, t0, terminal=False)
         if check and not checked[1] <= ACCEPT_RESIDUAL and self._basis.truncated:
             warnings.warn(
