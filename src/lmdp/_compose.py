@@ -331,46 +331,48 @@ def _coefficients(indptr, indices, logdata, s, clip):
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def blend_dense(Zr, w, acc, lo, hi):
-    """``acc = Zr w`` on the rows ``[lo, hi)``: one streaming read of the C-ordered scaled basis."""
+def blend_dense(Zr, w, acc, lo, hi, base=0):
+    """``acc = Zr w`` on the rows ``[lo, hi)``: one streaming read of the C-ordered scaled basis (row
+    ``i`` into ``acc[i - base]``: ``base`` a buffer of these rows alone)."""
     K = w.size
     for i in range(lo, hi):
         x = 0.0
         for k in range(K):
             x += Zr[i, k] * w[k]
-        acc[i] = x
+        acc[i - base] = x
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def blend_sparse(indptr, indices, data, w, acc, lo, hi):
+def blend_sparse(indptr, indices, data, w, acc, lo, hi, base=0):
     """``acc = Zr w`` on the rows ``[lo, hi)`` of a CSR ``Zr`` (a truncated basis); also the check's
-    ``tot = C a`` by rows."""
+    ``tot = C a`` by rows. Row ``i`` into ``acc[i - base]``."""
     for i in range(lo, hi):
         x = 0.0
         for t in range(indptr[i], indptr[i + 1]):
             x += data[t] * w[indices[t]]
-        acc[i] = x
+        acc[i - base] = x
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def blend_runs(task_ptr, row0, start, length, data, w, acc, lo, hi):
+def blend_runs(task_ptr, row0, start, length, data, w, acc, lo, hi, base=0):
     """``acc = Zr w`` on the rows ``[lo, hi)``, task by task, one vectorised ``acc[rows] += w_k
     Zr[rows, k]`` per run of consecutive rows (a truncated basis of a grid: each task's region
-    is rows of cells); the runs given are those of these rows (:class:`Part`)."""
-    acc[lo:hi] = 0.0
+    is rows of cells); the runs given are those of these rows (:class:`Part`). Row ``i`` into
+    ``acc[i - base]``."""
+    acc[lo - base:hi - base] = 0.0
     for k in range(task_ptr.size - 1):
         wk = w[k]
         if wk == 0.0:
             continue
         for r in range(task_ptr[k], task_ptr[k + 1]):
-            dst = acc[row0[r]:row0[r] + length[r]]
+            dst = acc[row0[r] - base:row0[r] - base + length[r]]
             src = data[start[r]:start[r] + length[r]]
             for j in range(dst.size):
                 dst[j] += wk * src[j]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
+def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, base=0):
     """From the scaled blend ``a = Zr w`` on the rows ``[lo, hi)``: ``u = s + shift + log a`` and the
     Solution's ``z`` and ``V`` at their states (``z = a exp(s) exp(shift)``, ``V = tau u``), one
     vectorised pass over each run of consecutive non-terminal states (``runs``, rows ``[r0, r1)``
@@ -380,7 +382,9 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
     Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
     number by that product (the caller takes ``exp(u)`` there and checks ``V``). An empty ``z``:
-    ``V`` alone (a task of a batch), ``odd`` the rows whose ``V`` overflows.
+    ``V`` alone (a task of a batch), ``odd`` the rows whose ``V`` overflows. An empty ``u``: ``z``
+    and ``V`` alone, ``a`` read at ``i - base`` (a buffer of these rows: neither ``a`` nor ``u``
+    kept; the same ``z``, ``V`` and counts).
     """
     redo = 0
     odd = 0
@@ -390,8 +394,24 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
             continue
         k0 = runs[r, 2] + (r0 - runs[r, 0])
         n = r1 - r0
-        ar, sr, vr, ur, er = a[r0:r1], s[r0:r1], valued[r0:r1], u[r0:r1], es[r0:r1]  # slices: the loops vectorise
-        Vo = V[k0:k0 + n]
+        ar, sr, vr, ur, er = a[r0 - base:r1 - base], s[r0:r1], valued[r0:r1], u[r0:r1], es[r0:r1]  # slices: the
+        Vo = V[k0:k0 + n]                                                                          # loops vectorise
+        if u.size == 0:  # z and V alone (the same operations as below, without the stores to a and u)
+            zo = z[k0:k0 + n]
+            for j in range(n):
+                x = ar[j]
+                ui = sr[j] + shift + _log(x)
+                off = not vr[j]
+                ok = (x > TINY) & (x < np.inf)
+                redo += vr[j] & (not ok)
+                x = 0.0 if off else x
+                ui = _NEG_INF if off else (ui if ok else np.nan)
+                zi = x * (er[j] * eshift)
+                vi = ui * tau
+                odd += (ui > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
+                zo[j] = zi
+                Vo[j] = vi
+            continue
         if z.size == 0:
             for j in range(n):  # no branches (bitwise & and |, selects)
                 x = ar[j]
@@ -744,25 +764,37 @@ def compose_parts(state, kind, bounds, inner, dense, indptr, indices, data, ptrs
     high)`` over all of them (``n``: rows left for :func:`odd_rows`) and then sets
     ``state[2] = 1``: after that nothing more is written (what :func:`settle` waits for).
 
+    With an empty ``u`` (lean), ``z`` and ``V`` alone: each thread blends a part into a buffer
+    of its own, of the part's rows (it stays in the core's cache from part to part, where the
+    whole ``a`` would come from memory), and neither ``a`` nor ``u`` is written; a caller whose
+    summary shows rows that need more makes the passes again in full.
+
     The results are bit for bit those of the passes by :class:`Part` (the same kernels on the
     same rows)."""
     k = bounds.size - 1
+    lean = u.size == 0
+    width = 0
+    if lean:
+        for q in range(k):
+            width = max(width, bounds[q + 1] - bounds[q])
+    blk = np.empty(width)
     while True:
         p = _take(state, 0)
         if p >= k:
             break
         lo, hi = bounds[p], bounds[p + 1]
+        acc, base = (blk, lo) if lean else (a, 0)
         if kind == 0:
-            blend_dense(dense, w, a, lo, hi)
+            blend_dense(dense, w, acc, lo, hi, base)
         elif kind == 1:
-            blend_runs(ptrs[p], row0, start, length, data, w, a, lo, hi)
+            blend_runs(ptrs[p], row0, start, length, data, w, acc, lo, hi, base)
         else:
-            blend_sparse(indptr, indices, data, w, a, lo, hi)
+            blend_sparse(indptr, indices, data, w, acc, lo, hi, base)
         if check:
-            redo, nodd, n, low, high = finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi,
-                                                    inner[p:p + 1], reach, offsets, mask, pc, odd)
+            redo, nodd, n, low, high = finish_check(acc, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi,
+                                                    inner[p:p + 1], reach, offsets, mask, pc, odd, base)
         else:
-            redo, nodd = finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi)
+            redo, nodd = finish(acc, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, base)
             n, low, high = 0, 1.0, 1.0
         out[p, 0], out[p, 1], out[p, 2], out[p, 3], out[p, 4] = redo, nodd, n, low, high
         if _take(state, 1) == k - 1:  # the last part: every part's values are written
@@ -901,12 +933,14 @@ def _five_masked(z, at, w, mb, tb):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, odd):
+def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, odd,
+                 base=0):
     """:func:`finish` on the rows ``[lo, hi)`` and :func:`grid_ratios` on their inner rows ``inner =
     [[i0, i1)]`` in one pass, block by block: the check of a row follows as soon as every row it
     reads (within ``reach`` rows of it) is finished, so its ``z`` is still in the core's cache.
     Returns ``finish``'s ``(redo, odd)`` and the check's ``(n, low, high)``, the rows it left in
-    ``odd[i0:i0 + n]`` (as one :func:`grid_ratios` call on the inner rows would)."""
+    ``odd[i0:i0 + n]`` (as one :func:`grid_ratios` call on the inner rows would). ``base``, an
+    empty ``u``: as :func:`finish`'s."""
     redo = nodd = n = 0
     low = high = 1.0
     i0, i1 = inner[0, 0], inner[0, 1]
@@ -915,7 +949,7 @@ def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, in
     step = max(GRID_BLOCK, reach)
     for b0 in range(lo, hi, step):
         b1 = min(b0 + step, hi)
-        r, o = finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, b0, b1)
+        r, o = finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, b0, b1, base)
         redo += r
         nodd += o
         upto = i1 if b1 == hi else min(i1, b1 - reach)  # rows whose reads are all finished

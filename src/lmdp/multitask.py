@@ -48,6 +48,7 @@ _EMPTY.setflags(write=False)
 #: parts (a part takes well under a millisecond) before it waits for them the ordinary way.
 SPINS = 200_000
 _NO_GRID = (np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(0))
+_EMPTY_W = np.zeros(0)  # an empty u for compose_parts: z and V alone (written nowhere)
 
 #: A blend whose relative residual ``||Q_T w - q_T|| / ||q_T||`` exceeds this is out of the span.
 SPAN_TOL = 1e-9
@@ -369,7 +370,8 @@ class MultitaskLMDP:
 
     def _composed(self, w: np.ndarray, shift: float, valued: np.ndarray | None,
                   logb: np.ndarray | Callable[[], np.ndarray] | None, z_T: np.ndarray | None = None, *,
-                  zV: tuple[np.ndarray, np.ndarray] | None = None, meanwhile: Callable[[], object] | None = None):
+                  zV: tuple[np.ndarray, np.ndarray] | None = None, meanwhile: Callable[[], object] | None = None,
+                  lean: bool = False):
         """:meth:`_compose`'s ``(u, a, z, V)`` and ``checked``.
 
         With ``logb`` (the task's, as :meth:`_check` sets it, or a function that returns it, called
@@ -382,19 +384,27 @@ class MultitaskLMDP:
         With ``z_T`` too (the task's ``exp(r_T / temperature)``, written into ``z`` first) and a
         grid layout (:func:`lmdp._compose._grid_layout`), the check reads ``z`` itself
         (:func:`lmdp._compose.grid_ratios`). ``zV``: the arrays ``z`` and ``V`` to fill (their
-        terminal entries already set, ``z_T`` among them), instead of new ones. ``meanwhile()``
+        terminal entries already set, ``z_T`` among them; ``w`` then a C-contiguous float64 array),
+        instead of new ones. ``meanwhile()``
         runs in this thread while the pool's threads wake (:func:`lmdp._threads.side_by_side`).
 
         Without the check, or with it in ``z``, the parts are one compiled call per thread
         (:func:`lmdp._compose.compose_parts`); the check by the scaled sums (no grid layout)
-        takes the parts one call each (:func:`lmdp._threads.each`).
+        takes the parts one call each (:func:`lmdp._threads.each`). ``lean`` (what
+        :meth:`solve_task` wants: ``z``, ``V`` and ``checked``): there, ``u`` and ``a`` are not
+        kept (None is returned for them), unless a row needed more than the plain pass (a value
+        recomputed, a row left by the check): the pass is then made again in full (the same
+        result as without ``lean``).
         """
         c = self._comp()
         m = self.model
         sc = self._scratch()
         a, u = sc.a, sc.u  # temporaries, kept: the next call overwrites them
-        z, V = (np.empty(m.n_states), np.empty(m.n_states)) if zV is None else zV
-        w = np.ascontiguousarray(w, dtype=np.float64)
+        if zV is None:
+            z, V = np.empty(m.n_states), np.empty(m.n_states)
+            w = np.ascontiguousarray(w, dtype=np.float64)
+        else:  # solve_task's own arrays (w too)
+            z, V = zV
         with np.errstate(over="ignore", under="ignore"):
             eshift = math.exp(shift) if shift < 709.0 else float(np.exp(shift))
         mask = c.every if valued is None else valued
@@ -404,20 +414,28 @@ class MultitaskLMDP:
         if c.parts and (logb is None or in_z):
             pl = self._plan()
             k = len(c.parts)
-            state = np.zeros(3, np.int64)  # a call's own: a helper's call that starts late only reads it
             out, bout, summary = sc.results(k, pl.between.shape[0])
             offsets, gmask, pc = c.grid if c.grid is not None else _NO_GRID
+            for keep in ((False, True) if lean else (True,)):  # lean: again in full where rows need more
+                state = np.zeros(3, np.int64)  # a call's own: a helper's call that starts late only reads it
+                ua = (u, a) if keep else (_EMPTY_W, _EMPTY_W)
 
-            def run() -> None:
-                _compose.compose_parts(state, pl.kind, pl.bounds, pl.inner, pl.dense, pl.indptr, pl.indices, pl.data,
-                                       pl.ptrs, pl.row0, pl.start, pl.length, w, a, c.s, c.es, shift, eshift,
-                                       m.temperature, mask, c.runs, u, z, V, in_z, c.reach, offsets, gmask, pc,
-                                       sc.rows, pl.between, out, bout, summary)
+                def run() -> None:
+                    _compose.compose_parts(state, pl.kind, pl.bounds, pl.inner, pl.dense, pl.indptr, pl.indices,
+                                           pl.data, pl.ptrs, pl.row0, pl.start, pl.length, w, ua[1], c.s, c.es, shift,
+                                           eshift, m.temperature, mask, c.runs, ua[0], z, V, in_z, c.reach, offsets,
+                                           gmask, pc, sc.rows, pl.between, out, bout, summary)
 
-            side_by_side(run, k, meanwhile=meanwhile, settled=lambda: _compose.settle(state, SPINS))
-            redo, odd, left, low, high = summary.tolist()
+                side_by_side(run, k, meanwhile=meanwhile, settled=lambda: _compose.settle(state, SPINS))
+                meanwhile = None
+                redo, odd, left, low, high = summary.tolist()
+                if keep or not (redo or odd or (in_z and left)):
+                    break
             redo, odd = int(redo), int(odd)
-            self._finished(w, shift, u, a, z, V, redo, odd)
+            if not keep:
+                u = a = None
+            if redo or odd:
+                self._finished(w, shift, u, a, z, V, redo, odd)
             if logb is None:
                 return u, a, z, V, None
             if redo or odd:  # rows filled in after the pass: their check again, whole
@@ -521,8 +539,12 @@ class MultitaskLMDP:
     def _scratch(self) -> _compose.Scratch:
         """This thread's temporaries of a composition (:class:`lmdp._compose.Scratch`)."""
         local = self._local
-        local.scratch = _compose.scratch_for(self._comp(), getattr(local, "scratch", None))
-        return local.scratch
+        c = self._comp()
+        held = getattr(local, "held", None)
+        if held is None or held[0] is not c:  # checked for a composer once, not at every call
+            held = local.held = (c, _compose.scratch_for(c, getattr(local, "scratch", None)))
+            local.scratch = held[1]
+        return held[1]
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -697,7 +719,7 @@ class MultitaskLMDP:
         """
         t0 = time.perf_counter()
         B = self._require()
-        if self._tasks is None and not B.on_cluster:
+        if self._tasks is None and (self._composer is not None or not B.on_cluster):  # a composer: a local basis
             sol = self._solve_identity(r_T, method, check, t0)
             if sol is not None:
                 return sol
@@ -736,7 +758,7 @@ class MultitaskLMDP:
                     with np.errstate(under="ignore", over="ignore"):
                         z_T = np.exp(r / m.temperature)  # as _solution writes it
                 logb = (lambda: self._logb(r)) if check else None  # read only for rows the check leaves
-                u, a, z, V, checked = self._composed(w, shift, valued, logb, z_T)
+                u, a, z, V, checked = self._composed(w, shift, valued, logb, z_T, lean=True)
             missed = check and not checked[1] <= ACCEPT_RESIDUAL
             sol = _solution(task, r, z, V, checked, B.converged, t0)
         if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
@@ -778,7 +800,7 @@ class MultitaskLMDP:
                 made.append(m._with_checked_terminal_rewards(r))
                 valued = self._valued(made[0], r)
         logb = (lambda: self._logb(r)) if check else None  # read only for rows the check leaves
-        u, a, z, V, checked = self._composed(w, shift, valued, logb, zV=(z, V),
+        u, a, z, V, checked = self._composed(w, shift, valued, logb, zV=(z, V), lean=True,
                                              meanwhile=None if made else lambda: made.append(m._with_checked_terminal_rewards(r)))
         sol = _solution(made[0], r, z, V, checked, self._basis.converged, t0, terminal=False)
         if check and not checked[1] <= ACCEPT_RESIDUAL and self._basis.truncated:
