@@ -76,7 +76,8 @@ class Composer:
     span: tuple | None = None  # (first, last): the smallest and largest column of each row of the log system
     reach: int = 0  # the most rows between a row and a column of it (span's)
     between: np.ndarray | None = None  # (k, 2): the row ranges of the parts outside their inner rows
-    grid: tuple | None = None  # (offsets, mask, pc): the check in z over every state (:func:`_grid_layout`), or None
+    grid: tuple | None = None  # (offsets, mask, pc, table): the check in z over every state (:func:`_grid_layout`)
+    fused_parts: int = 0  # parts of :func:`compose_parts` (its dispatch is cheap: finer), 0: ``parts``'
 
 
 @dataclass(frozen=True)
@@ -129,7 +130,14 @@ def composer(model, L) -> Composer:
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast, runs,
                     np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span,
                     int(np.max(np.maximum(np.arange(N.size) - span[0], span[1] - np.arange(N.size)), initial=0)),
-                    _between(parts), _grid_layout(model, sysm))
+                    _between(parts), _grid_layout(model, sysm),
+                    row_parts(N.size, min_rows=FUSED_MIN_ROWS, per_core=FUSED_PARTS_PER_CORE).size - 1)
+
+
+#: Parts per core of :func:`compose_parts` at most (a part costs it an atomic step, not a dispatch: more
+#: of them balance the threads' load better), each of at least this many rows.
+FUSED_PARTS_PER_CORE = 8
+FUSED_MIN_ROWS = 4096
 
 
 #: The check in z over every state (:func:`grid_ratios`) where a row's entries lie at most at this
@@ -138,14 +146,17 @@ MAX_GRID_OFFSETS = 8
 
 
 def _grid_layout(model, sysm):
-    """``(offsets, mask, pc)`` where every row ``i`` of the task's system has one coefficient for all its
+    """``(offsets, mask, pc, table)`` where every row ``i`` of the task's system has one coefficient for all its
     entries, those into N and the terminal edges (``q_i Lambda_ij = pc_i`` for every ``j``: a grid's
     uniform passive dynamics), and its entries lie at a few offsets from its state in the full state
     numbering (``j = N_i + offsets[d]`` where bit ``d`` of ``mask[i]`` is set); None otherwise.
 
     Then ``(Q Lambda z)_i = pc_i sum_d z_{N_i + offsets[d]}`` over every state, terminal ones
     included (their ``z_T`` is the task's right-hand side, eq. 3.1.21): the check reads the
-    blend's ``z`` itself, one coefficient and a mask byte per row, not a coefficient per entry."""
+    blend's ``z`` itself, one coefficient and a mask byte per row, not a coefficient per entry.
+    Where the rows have at most ``2**CLASS_BITS`` distinct ``pc`` and the offsets leave the
+    mask's top :data:`CLASS_BITS` free, those bits hold the index of the row's ``pc`` in
+    ``table`` (the check reads the mask byte alone); else ``table`` is empty."""
     N, m = model.N, sysm.indptr.size - 1
     e = model.terminal_edges
     rows = np.concatenate([np.repeat(np.arange(m), np.diff(sysm.indptr)), e.rows])
@@ -161,7 +172,20 @@ def _grid_layout(model, sysm):
     mask = np.zeros(m, dtype=np.uint8)
     np.bitwise_or.at(mask, rows, (1 << np.searchsorted(offsets, off)).astype(np.uint8))
     with np.errstate(under="ignore"):
-        return offsets.astype(np.int64), mask, np.exp(lp)
+        pc = np.exp(lp)
+    table = np.zeros(0)
+    values, which = np.unique(pc, return_inverse=True)
+    if offsets.size <= 8 - CLASS_BITS and values.size <= 1 << CLASS_BITS:  # a grid's few coefficients
+        mask |= (which.reshape(-1).astype(np.uint8) << (8 - CLASS_BITS)).astype(np.uint8)
+        table = np.zeros(1 << CLASS_BITS)
+        table[:values.size] = values
+    return offsets.astype(np.int64), mask, pc, table
+
+
+#: Bits of a grid layout's mask byte above its offsets' that may hold the row's coefficient, as an
+#: index into a table of at most ``2**CLASS_BITS`` values (a grid's rows have a few: by their number of
+#: neighbours and their reward): the check then reads a byte per row where ``pc`` takes eight.
+CLASS_BITS = 3
 
 
 def _between(parts: tuple) -> np.ndarray:
@@ -196,7 +220,7 @@ def cut(c: Composer, k: int) -> Composer:
     """The composer ``c`` with its passes cut into ``k`` parts (whatever the machine's cores)."""
     edges = np.linspace(0, c.s.size, k + 1).astype(np.int64)
     parts = tuple(_part(int(lo), int(hi), c.runs, c.runs_by_task, c.span) for lo, hi in pairwise(edges))
-    return replace(c, parts=parts, between=_between(parts))
+    return replace(c, parts=parts, between=_between(parts), fused_parts=0)
 
 
 def _cut_runs(row0: np.ndarray, length: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -645,7 +669,7 @@ def odd_rows(rows, indptr, indices, logdata, rowfast, logb, s, shift, u, a, tot,
     return lo, hi, worst, beyond, lost
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")  # keeps the GIL: a helper returning from the last task takes it later
 def terminal_weights(r, tau, T, z, V, w):
     """A new task's terminal rewards ``r`` in one pass, for :meth:`lmdp.MultitaskLMDP.solve_task`
     with one basis task per terminal state: the weights ``w = exp(u_T - shift)`` (``u_T = r /
@@ -691,6 +715,17 @@ def _take(typingctx, counters, i):
 
 
 @intrinsic
+def _add(typingctx, counters, i, v):
+    """``counters[i] += v`` as one atomic step (as :func:`_take`); the value before."""
+    def codegen(context, builder, sig, args):
+        ty = sig.args[0]
+        ptr = cgutils.get_item_pointer(context, builder, ty, context.make_array(ty)(context, builder, args[0]),
+                                       [args[1]])
+        return builder.atomic_rmw("add", ptr, args[2], "seq_cst")
+    return types.int64(counters, types.intp, types.int64), codegen
+
+
+@intrinsic
 def _seen(typingctx, counters, i):
     """``counters[i]``, read as one atomic step (sequentially consistent)."""
     def codegen(context, builder, sig, args):
@@ -708,7 +743,11 @@ class Plan:
     ``[bounds[p], bounds[p + 1])``), ``inner`` (``(k, 2)``, :attr:`Part.inner`), the blend's kind
     (0 dense, 1 by runs, 2 by rows of a CSR basis) with its arrays (``dense``; ``indptr``,
     ``indices``; ``data``; the parts' runs of :func:`blend_runs` one after another, ``ptrs[p]``
-    part ``p``'s ``task_ptr`` into them) and the composer's ``between`` rows."""
+    part ``p``'s ``task_ptr`` into them) and the composer's ``between`` rows: ``owner[r]`` the
+    part whose rows range ``r`` is, ``by_part`` (``(k + 1,)``) the ranges of part ``p`` from
+    ``by_part[p]``, ``need[r]`` the parts (the owner and its neighbours) that must be done before
+    range ``r`` is checked, and ``local``: every range reads those parts' rows alone (else the
+    ranges wait for every part)."""
 
     bounds: np.ndarray
     inner: np.ndarray
@@ -722,10 +761,16 @@ class Plan:
     start: np.ndarray
     length: np.ndarray
     between: np.ndarray
+    owner: np.ndarray
+    by_part: np.ndarray
+    need: np.ndarray
+    local: bool
 
 
 def plan(c: Composer) -> Plan:
-    """The :class:`Plan` of ``c``'s parts."""
+    """The :class:`Plan` of ``c``'s parts (``c.fused_parts`` of them where it says so)."""
+    if c.fused_parts and c.fused_parts != len(c.parts):
+        c = cut(c, c.fused_parts)
     parts = c.parts
     k = len(parts)
     bounds = np.array([p.lo for p in parts] + [parts[-1].hi if parts else 0], dtype=np.int64)
@@ -746,23 +791,36 @@ def plan(c: Composer) -> Plan:
     else:
         kind, data = 2, c.Zr.data
         indptr, indices = c.Zr.indptr.astype(np.int32), c.Zr.indices.astype(np.int32)
+    between = np.ascontiguousarray(c.between, dtype=np.int64).reshape(-1, 2)
+    owner = (np.searchsorted(bounds, between[:, 0], side="right") - 1).astype(np.int64)
+    by_part = np.searchsorted(owner, np.arange(k + 1)).astype(np.int64)
+    need = (np.minimum(owner + 1, k - 1) - np.maximum(owner - 1, 0) + 1).astype(np.int64)
+    local = c.span is not None or not between.shape[0]
+    if between.shape[0] and c.span is not None:
+        first, last = c.span
+        for (r0, r1), p in zip(between.tolist(), owner.tolist()):
+            lo_ok, hi_ok = bounds[max(p - 1, 0)], bounds[min(p + 2, k)]
+            local &= bool(r1 <= r0 or (first[r0:r1].min() >= lo_ok and last[r0:r1].max() < hi_ok))
     return Plan(bounds, inner, kind, dense, indptr, indices, np.ascontiguousarray(data), ptrs, row0, start, length,
-                np.ascontiguousarray(c.between, dtype=np.int64))
+                between, owner, by_part, need, local)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def compose_parts(state, kind, bounds, inner, dense, indptr, indices, data, ptrs, row0, start, length, w, a, s, es,
-                  shift, eshift, tau, valued, runs, u, z, V, check, reach, offsets, mask, pc, odd, between, out, bout,
-                  summary):
+                  shift, eshift, tau, valued, runs, u, z, V, check, reach, offsets, mask, pc, table, odd, between, by_part,
+                  need, local, waits, out, bout, summary):
     """The blend of every part (:class:`Plan`) and its :func:`finish` (with ``check``:
     :func:`finish_check`, the check in ``z`` of its inner rows), the parts taken one by one by
     the atomic ticket ``state[0]``: called once by each thread (:func:`lmdp._threads.side_by_side`),
     it returns when none is left. Part ``p``'s ``(redo, odd, n, low, high)`` go to ``out[p]``
-    (``n, low, high`` of its inner rows' check; 0, 1, 1 without it), ``state[1]`` counts the
-    parts done, and the thread that completes the last one checks the rows ``between`` the
-    parts (``bout``, as :func:`grid_ratios` gives them), writes ``summary = (redo, odd, n, low,
-    high)`` over all of them (``n``: rows left for :func:`odd_rows`) and then sets
-    ``state[2] = 1``: after that nothing more is written (what :func:`settle` waits for).
+    (``n, low, high`` of its inner rows' check; 0, 1, 1 without it). The rows ``between`` the
+    parts (range ``r``'s check in ``bout[r]``, as :func:`grid_ratios` gives it) are checked by
+    the thread that completes the last part they read (``local``: of the owner and its
+    neighbours, ``need[r]`` of them, counted in ``waits[r]``, zeros on entry; else all of them,
+    by the thread that completes the last part). ``state[1]`` counts the units done (parts and
+    ranges); the thread that completes the last one writes ``summary = (redo, odd, n, low,
+    high)`` over all of them (``n``: rows left for :func:`odd_rows`) and then sets ``state[2] =
+    1``: after that nothing more is written (what :func:`settle` waits for).
 
     With an empty ``u`` (lean), ``z`` and ``V`` alone: each thread blends a part into a buffer
     of its own, of the part's rows (it stays in the core's cache from part to part, where the
@@ -792,14 +850,21 @@ def compose_parts(state, kind, bounds, inner, dense, indptr, indices, data, ptrs
             blend_sparse(indptr, indices, data, w, acc, lo, hi, base)
         if check:
             redo, nodd, n, low, high = finish_check(acc, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi,
-                                                    inner[p:p + 1], reach, offsets, mask, pc, odd, base)
+                                                    inner[p:p + 1], reach, offsets, mask, pc, table, odd, base)
         else:
             redo, nodd = finish(acc, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, base)
             n, low, high = 0, 1.0, 1.0
         out[p, 0], out[p, 1], out[p, 2], out[p, 3], out[p, 4] = redo, nodd, n, low, high
-        if _take(state, 1) == k - 1:  # the last part: every part's values are written
-            if check and between.shape[0]:
-                grid_ratios(runs, offsets, mask, pc, z, valued, odd, between, bout)
+        units = 1
+        if check and local:  # the ranges of this part and its neighbours whose last part this was
+            for r in range(by_part[max(p - 1, 0)], by_part[min(p + 2, k)]):
+                if _take(waits, r) == need[r] - 1:
+                    grid_ratios(runs, offsets, mask, pc, table, z, valued, odd, between[r:r + 1], bout[r:r + 1])
+                    units += 1
+        total = k + (between.shape[0] if check and local else 0)
+        if _add(state, 1, units) + units == total:  # the last unit: every value and check is written
+            if check and not local and between.shape[0]:
+                grid_ratios(runs, offsets, mask, pc, table, z, valued, odd, between, bout)
             tot = np.zeros(5)
             tot[3] = tot[4] = 1.0
             for q in range(k):
@@ -933,7 +998,7 @@ def _five_masked(z, at, w, mb, tb):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, odd,
+def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, table, odd,
                  base=0):
     """:func:`finish` on the rows ``[lo, hi)`` and :func:`grid_ratios` on their inner rows ``inner =
     [[i0, i1)]`` in one pass, block by block: the check of a row follows as soon as every row it
@@ -955,7 +1020,7 @@ def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, in
         upto = i1 if b1 == hi else min(i1, b1 - reach)  # rows whose reads are all finished
         if upto > done:
             rng[0, 0], rng[0, 1] = done, upto
-            grid_ratios(runs, offsets, mask, pc, z, valued, odd, rng, res)
+            grid_ratios(runs, offsets, mask, pc, table, z, valued, odd, rng, res)
             k = int(res[0, 0])
             for t in range(k):  # after the earlier blocks' rows (k rows from done: never overwritten)
                 odd[i0 + n + t] = odd[done + t]
@@ -966,15 +1031,17 @@ def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, in
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
-def grid_ratios(runs, offsets, mask, pc, z, valued, odd, ranges, out):
+def grid_ratios(runs, offsets, mask, pc, table, z, valued, odd, ranges, out):
     """The check in ``z`` over every state (:func:`_grid_layout`): on each row range ``ranges[r] =
     (lo, hi)``, ``ratio_i = z_i / (pc_i sum_d z_{N_i + offsets[d]})`` (the sum over the bits of
     ``mask[i]``, in the order of ``d``) for the valued rows where both are normal numbers, its
     extremes ``(n, low, high)`` in ``out[r]``; the valued rows that need more (the others, and
     those off by more than ``NEAR_ONE``) listed in ``odd[lo:lo + n]``. ``runs``: the rows' states
-    (:class:`Composer`), ``z`` the whole state space's (terminal states: the task's ``z_T``).
+    (:class:`Composer`), ``z`` the whole state space's (terminal states: the task's ``z_T``);
+    ``pc_i = table[mask_i >> 5]`` where ``table`` is not empty (:func:`_grid_layout`).
     Vectorised by blocks of :data:`GRID_BLOCK` rows of a run (masked sums, then the ratios)."""
     S = z.size
+    by_class = table.size > 0  # pc_i = table[mask_i >> 5]: one byte a row read, not pc's eight
     lo_off, hi_off = offsets[0], offsets[-1]
     t = np.empty(GRID_BLOCK)
     for r in range(ranges.shape[0]):
@@ -1012,7 +1079,7 @@ def grid_ratios(runs, offsets, mask, pc, z, valued, odd, ranges, out):
                                     tb[j] += z[kk]
                     count = 0
                     for j in range(w):  # no branches: the loop vectorises
-                        zi, g = zb[j], pb[j] * tb[j]
+                        zi, g = zb[j], (table[mb[j] >> 5] if by_class else pb[j]) * tb[j]
                         fine = vb[j] & (zi > 1e-300) & (zi < 1e300) & (g > 1e-300) & (g < 1e300)
                         ratio = _bits(zi / g if fine else 1.0)
                         low = min(low, ratio)

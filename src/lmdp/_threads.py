@@ -49,13 +49,13 @@ def cores() -> int:
     return _cores
 
 
-def row_parts(m: int, *, min_rows: int = MIN_PART_ROWS) -> np.ndarray:
+def row_parts(m: int, *, min_rows: int = MIN_PART_ROWS, per_core: int = PARTS_PER_CORE) -> np.ndarray:
     """Boundaries ``[0, b_1, ..., m]`` of the parts a pass over ``m`` rows is cut into: up to
-    :data:`PARTS_PER_CORE` per core, each of at least ``min_rows`` rows (one part for a small
-    model or a single core). More parts than cores let :func:`each` balance the load: a core
-    that another process keeps busy takes fewer of them."""
+    ``per_core`` per core, each of at least ``min_rows`` rows (one part for a small model or a
+    single core). More parts than cores let :func:`each` balance the load: a core that another
+    process keeps busy takes fewer of them."""
     c = cores()
-    k = 1 if c == 1 else max(1, min(PARTS_PER_CORE * c, m // max(min_rows, 1)))
+    k = 1 if c == 1 else max(1, min(per_core * c, m // max(min_rows, 1)))
     return np.linspace(0, m, k + 1).astype(np.int64)
 
 
