@@ -449,9 +449,7 @@ def test_the_grid_layout_is_the_bellman_right_hand_side(which):
         assert c.grid is None
         return
     assert c.grid is not None
-    offsets, mask, pc, table = c.grid
-    if table.size:  # the coefficient's index in the mask's top bits
-        np.testing.assert_array_equal(table[mask >> (8 - _compose.CLASS_BITS)], pc)
+    offsets, mask, pc = c.grid
     z = np.random.default_rng(0).uniform(0.1, 2.0, m.n_states)
     q = np.exp(m.rewards / m.temperature)
     ref = (q[:, None] * m.P.toarray() @ z)[m.N]  # Q Lambda z (uniform passive dynamics: Lambda = P)

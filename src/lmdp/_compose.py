@@ -76,7 +76,7 @@ class Composer:
     span: tuple | None = None  # (first, last): the smallest and largest column of each row of the log system
     reach: int = 0  # the most rows between a row and a column of it (span's)
     between: np.ndarray | None = None  # (k, 2): the row ranges of the parts outside their inner rows
-    grid: tuple | None = None  # (offsets, mask, pc, table): the check in z over every state (:func:`_grid_layout`)
+    grid: tuple | None = None  # (offsets, mask, pc): the check in z over every state (:func:`_grid_layout`), or None
     fused_parts: int = 0  # parts of :func:`compose_parts` (its dispatch is cheap: finer), 0: ``parts``'
 
 
@@ -146,17 +146,14 @@ MAX_GRID_OFFSETS = 8
 
 
 def _grid_layout(model, sysm):
-    """``(offsets, mask, pc, table)`` where every row ``i`` of the task's system has one coefficient for all its
+    """``(offsets, mask, pc)`` where every row ``i`` of the task's system has one coefficient for all its
     entries, those into N and the terminal edges (``q_i Lambda_ij = pc_i`` for every ``j``: a grid's
     uniform passive dynamics), and its entries lie at a few offsets from its state in the full state
     numbering (``j = N_i + offsets[d]`` where bit ``d`` of ``mask[i]`` is set); None otherwise.
 
     Then ``(Q Lambda z)_i = pc_i sum_d z_{N_i + offsets[d]}`` over every state, terminal ones
     included (their ``z_T`` is the task's right-hand side, eq. 3.1.21): the check reads the
-    blend's ``z`` itself, one coefficient and a mask byte per row, not a coefficient per entry.
-    Where the rows have at most ``2**CLASS_BITS`` distinct ``pc`` and the offsets leave the
-    mask's top :data:`CLASS_BITS` free, those bits hold the index of the row's ``pc`` in
-    ``table`` (the check reads the mask byte alone); else ``table`` is empty."""
+    blend's ``z`` itself, one coefficient and a mask byte per row, not a coefficient per entry."""
     N, m = model.N, sysm.indptr.size - 1
     e = model.terminal_edges
     rows = np.concatenate([np.repeat(np.arange(m), np.diff(sysm.indptr)), e.rows])
@@ -172,20 +169,7 @@ def _grid_layout(model, sysm):
     mask = np.zeros(m, dtype=np.uint8)
     np.bitwise_or.at(mask, rows, (1 << np.searchsorted(offsets, off)).astype(np.uint8))
     with np.errstate(under="ignore"):
-        pc = np.exp(lp)
-    table = np.zeros(0)
-    values, which = np.unique(pc, return_inverse=True)
-    if offsets.size <= 8 - CLASS_BITS and values.size <= 1 << CLASS_BITS:  # a grid's few coefficients
-        mask |= (which.reshape(-1).astype(np.uint8) << (8 - CLASS_BITS)).astype(np.uint8)
-        table = np.zeros(1 << CLASS_BITS)
-        table[:values.size] = values
-    return offsets.astype(np.int64), mask, pc, table
-
-
-#: Bits of a grid layout's mask byte above its offsets' that may hold the row's coefficient, as an
-#: index into a table of at most ``2**CLASS_BITS`` values (a grid's rows have a few: by their number of
-#: neighbours and their reward): the check then reads a byte per row where ``pc`` takes eight.
-CLASS_BITS = 3
+        return offsets.astype(np.int64), mask, np.exp(lp)
 
 
 def _between(parts: tuple) -> np.ndarray:
@@ -807,7 +791,7 @@ def plan(c: Composer) -> Plan:
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def compose_parts(state, kind, bounds, inner, dense, indptr, indices, data, ptrs, row0, start, length, w, a, s, es,
-                  shift, eshift, tau, valued, runs, u, z, V, check, reach, offsets, mask, pc, table, odd, between, by_part,
+                  shift, eshift, tau, valued, runs, u, z, V, check, reach, offsets, mask, pc, odd, between, by_part,
                   need, local, waits, out, bout, summary):
     """The blend of every part (:class:`Plan`) and its :func:`finish` (with ``check``:
     :func:`finish_check`, the check in ``z`` of its inner rows), the parts taken one by one by
@@ -850,7 +834,7 @@ def compose_parts(state, kind, bounds, inner, dense, indptr, indices, data, ptrs
             blend_sparse(indptr, indices, data, w, acc, lo, hi, base)
         if check:
             redo, nodd, n, low, high = finish_check(acc, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi,
-                                                    inner[p:p + 1], reach, offsets, mask, pc, table, odd, base)
+                                                    inner[p:p + 1], reach, offsets, mask, pc, odd, base)
         else:
             redo, nodd = finish(acc, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, base)
             n, low, high = 0, 1.0, 1.0
@@ -859,12 +843,12 @@ def compose_parts(state, kind, bounds, inner, dense, indptr, indices, data, ptrs
         if check and local:  # the ranges of this part and its neighbours whose last part this was
             for r in range(by_part[max(p - 1, 0)], by_part[min(p + 2, k)]):
                 if _take(waits, r) == need[r] - 1:
-                    grid_ratios(runs, offsets, mask, pc, table, z, valued, odd, between[r:r + 1], bout[r:r + 1])
+                    grid_ratios(runs, offsets, mask, pc, z, valued, odd, between[r:r + 1], bout[r:r + 1])
                     units += 1
         total = k + (between.shape[0] if check and local else 0)
         if _add(state, 1, units) + units == total:  # the last unit: every value and check is written
             if check and not local and between.shape[0]:
-                grid_ratios(runs, offsets, mask, pc, table, z, valued, odd, between, bout)
+                grid_ratios(runs, offsets, mask, pc, z, valued, odd, between, bout)
             tot = np.zeros(5)
             tot[3] = tot[4] = 1.0
             for q in range(k):
@@ -998,7 +982,7 @@ def _five_masked(z, at, w, mb, tb):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, table, odd,
+def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, odd,
                  base=0):
     """:func:`finish` on the rows ``[lo, hi)`` and :func:`grid_ratios` on their inner rows ``inner =
     [[i0, i1)]`` in one pass, block by block: the check of a row follows as soon as every row it
@@ -1020,7 +1004,7 @@ def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, in
         upto = i1 if b1 == hi else min(i1, b1 - reach)  # rows whose reads are all finished
         if upto > done:
             rng[0, 0], rng[0, 1] = done, upto
-            grid_ratios(runs, offsets, mask, pc, table, z, valued, odd, rng, res)
+            grid_ratios(runs, offsets, mask, pc, z, valued, odd, rng, res)
             k = int(res[0, 0])
             for t in range(k):  # after the earlier blocks' rows (k rows from done: never overwritten)
                 odd[i0 + n + t] = odd[done + t]
@@ -1031,17 +1015,15 @@ def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, in
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
-def grid_ratios(runs, offsets, mask, pc, table, z, valued, odd, ranges, out):
+def grid_ratios(runs, offsets, mask, pc, z, valued, odd, ranges, out):
     """The check in ``z`` over every state (:func:`_grid_layout`): on each row range ``ranges[r] =
     (lo, hi)``, ``ratio_i = z_i / (pc_i sum_d z_{N_i + offsets[d]})`` (the sum over the bits of
     ``mask[i]``, in the order of ``d``) for the valued rows where both are normal numbers, its
     extremes ``(n, low, high)`` in ``out[r]``; the valued rows that need more (the others, and
     those off by more than ``NEAR_ONE``) listed in ``odd[lo:lo + n]``. ``runs``: the rows' states
-    (:class:`Composer`), ``z`` the whole state space's (terminal states: the task's ``z_T``);
-    ``pc_i = table[mask_i >> 5]`` where ``table`` is not empty (:func:`_grid_layout`).
+    (:class:`Composer`), ``z`` the whole state space's (terminal states: the task's ``z_T``).
     Vectorised by blocks of :data:`GRID_BLOCK` rows of a run (masked sums, then the ratios)."""
     S = z.size
-    by_class = table.size > 0  # pc_i = table[mask_i >> 5]: one byte a row read, not pc's eight
     lo_off, hi_off = offsets[0], offsets[-1]
     t = np.empty(GRID_BLOCK)
     for r in range(ranges.shape[0]):
@@ -1079,7 +1061,7 @@ def grid_ratios(runs, offsets, mask, pc, table, z, valued, odd, ranges, out):
                                     tb[j] += z[kk]
                     count = 0
                     for j in range(w):  # no branches: the loop vectorises
-                        zi, g = zb[j], (table[mb[j] >> 5] if by_class else pb[j]) * tb[j]
+                        zi, g = zb[j], pb[j] * tb[j]
                         fine = vb[j] & (zi > 1e-300) & (zi < 1e300) & (g > 1e-300) & (g < 1e300)
                         ratio = _bits(zi / g if fine else 1.0)
                         low = min(low, ratio)

@@ -47,7 +47,7 @@ _EMPTY.setflags(write=False)
 #: Reads of the completion flag :meth:`MultitaskLMDP._composed` spins on for the other threads' last
 #: parts (a part takes well under a millisecond) before it waits for them the ordinary way.
 SPINS = 200_000
-_NO_GRID = (np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(0), np.zeros(0))
+_NO_GRID = (np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(0))
 _EMPTY_W = np.zeros(0)  # an empty u for compose_parts: z and V alone (written nowhere)
 
 #: A blend whose relative residual ``||Q_T w - q_T|| / ||q_T||`` exceeds this is out of the span.
@@ -415,7 +415,7 @@ class MultitaskLMDP:
             pl = self._plan()
             k = pl.bounds.size - 1
             out, bout, summary = sc.results(k, pl.between.shape[0])
-            offsets, gmask, pc, table = c.grid if c.grid is not None else _NO_GRID
+            offsets, gmask, pc = c.grid if c.grid is not None else _NO_GRID
             for keep in ((False, True) if lean else (True,)):  # lean: again in full where rows need more
                 state = np.zeros(3 + pl.between.shape[0], np.int64)  # a call's own: a helper's call that starts
                 ua = (u, a) if keep else (_EMPTY_W, _EMPTY_W)                   # late only reads it
@@ -424,7 +424,7 @@ class MultitaskLMDP:
                     _compose.compose_parts(state, pl.kind, pl.bounds, pl.inner, pl.dense, pl.indptr, pl.indices,
                                            pl.data, pl.ptrs, pl.row0, pl.start, pl.length, w, ua[1], c.s, c.es, shift,
                                            eshift, m.temperature, mask, c.runs, ua[0], z, V, in_z, c.reach, offsets,
-                                           gmask, pc, table, sc.rows, pl.between, pl.by_part, pl.need, pl.local,
+                                           gmask, pc, sc.rows, pl.between, pl.by_part, pl.need, pl.local,
                                            state[3:], out, bout, summary)
 
                 side_by_side(run, k, meanwhile=meanwhile, settled=lambda: _compose.settle(state, SPINS))
