@@ -406,6 +406,22 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, base=0):
         Vo = V[k0:k0 + n]                                                                          # loops vectorise
         if u.size == 0:  # z and V alone (the same operations as below, without the stores to a and u)
             zo = z[k0:k0 + n]
+            on = 0
+            for j in range(n):
+                on += vr[j]
+            if on == n:  # every row valued (the usual case): the same values without the mask's selects
+                for j in range(n):
+                    x = ar[j]
+                    ui = sr[j] + shift + _log(x)
+                    ok = (x > TINY) & (x < np.inf)
+                    redo += not ok
+                    ui = ui if ok else np.nan
+                    zi = x * (er[j] * eshift)
+                    vi = ui * tau
+                    odd += (ui > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
+                    zo[j] = zi
+                    Vo[j] = vi
+                continue
             for j in range(n):
                 x = ar[j]
                 ui = sr[j] + shift + _log(x)
