@@ -379,6 +379,25 @@ def blend_runs(task_ptr, row0, start, length, data, w, acc, lo, hi, base=0):
                 dst[j] += wk * src[j]
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _finish_row(x, si, on, ei, shift, eshift, tau):
+    """One row of :func:`finish` from its blend ``x``: ``(a_i, u_i, z_i, V_i, redo_i, odd_i)``, no
+    branches (bitwise ``&`` and ``|``, selects: its loops vectorise). ``u_i = -inf``, ``a_i = 0``
+    and ``z_i = 0`` off the valued rows (``on`` False), ``u_i`` NaN where ``x`` is not safely
+    positive (``redo_i``: the caller recomputes the row exactly), ``odd_i`` where ``z_i`` is not a
+    normal number or ``V_i`` overflows."""
+    ui = si + shift + _log(x)
+    off = not on
+    ok = (x > TINY) & (x < np.inf)
+    redo = on & (not ok)
+    x = 0.0 if off else x
+    ui = _NEG_INF if off else (ui if ok else np.nan)
+    zi = x * (ei * eshift)  # 0 off valued
+    vi = ui * tau  # -inf off valued
+    odd = (ui > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
+    return x, ui, zi, vi, redo, odd
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, base=0):
     """From the scaled blend ``a = Zr w`` on the rows ``[lo, hi)``: ``u = s + shift + log a`` and the
@@ -411,30 +430,12 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, base=0):
                 on += vr[j]
             if on == n:  # every row valued (the usual case): the same values without the mask's selects
                 for j in range(n):
-                    x = ar[j]
-                    ui = sr[j] + shift + _log(x)
-                    ok = (x > TINY) & (x < np.inf)
-                    redo += not ok
-                    ui = ui if ok else np.nan
-                    zi = x * (er[j] * eshift)
-                    vi = ui * tau
-                    odd += (ui > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
-                    zo[j] = zi
-                    Vo[j] = vi
-                continue
-            for j in range(n):
-                x = ar[j]
-                ui = sr[j] + shift + _log(x)
-                off = not vr[j]
-                ok = (x > TINY) & (x < np.inf)
-                redo += vr[j] & (not ok)
-                x = 0.0 if off else x
-                ui = _NEG_INF if off else (ui if ok else np.nan)
-                zi = x * (er[j] * eshift)
-                vi = ui * tau
-                odd += (ui > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
-                zo[j] = zi
-                Vo[j] = vi
+                    _, _, zo[j], Vo[j], r_, o_ = _finish_row(ar[j], sr[j], True, er[j], shift, eshift, tau)
+                    redo, odd = redo + r_, odd + o_
+            else:
+                for j in range(n):
+                    _, _, zo[j], Vo[j], r_, o_ = _finish_row(ar[j], sr[j], vr[j], er[j], shift, eshift, tau)
+                    redo, odd = redo + r_, odd + o_
             continue
         if z.size == 0:
             for j in range(n):  # no branches (bitwise & and |, selects)
@@ -452,20 +453,8 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, base=0):
             continue
         zo = z[k0:k0 + n]
         for j in range(n):
-            x = ar[j]
-            ui = sr[j] + shift + _log(x)
-            off = not vr[j]
-            ok = (x > TINY) & (x < np.inf)
-            redo += vr[j] & (not ok)
-            x = 0.0 if off else x
-            ar[j] = x
-            ui = _NEG_INF if off else (ui if ok else np.nan)
-            ur[j] = ui
-            zi = x * (er[j] * eshift)  # 0 off valued
-            vi = ui * tau  # -inf off valued
-            odd += (ui > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
-            zo[j] = zi
-            Vo[j] = vi
+            ar[j], ur[j], zo[j], Vo[j], r_, o_ = _finish_row(ar[j], sr[j], vr[j], er[j], shift, eshift, tau)
+            redo, odd = redo + r_, odd + o_
     return redo, odd
 
 

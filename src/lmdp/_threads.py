@@ -4,8 +4,11 @@ A pass over a model's rows (a blend, its residual check) is cut into :func:`row_
 :data:`PARTS_PER_CORE` per core, and :func:`each` runs them in the calling thread and on a small
 pool of threads kept for the process, each thread taking the next part left (a core that
 another process keeps busy takes fewer). A dispatch costs tens of microseconds, so a model is
-cut only where each part has at least :data:`MIN_PART_ROWS` rows. :func:`pipelined` runs
-Gauss-Seidel sweeps by blocks side by side (the solvers' ``workers=``; :func:`limited`).
+cut only where each part has at least :data:`MIN_PART_ROWS` rows. :func:`side_by_side` runs one
+compiled call per thread that takes its parts itself by an atomic ticket (a new task's
+composition: a part then costs an atomic step, not a dispatch), on helper threads of its own
+that a job reaches by one call into C. :func:`pipelined` runs Gauss-Seidel sweeps by blocks
+side by side (the solvers' ``workers=``; :func:`limited`).
 """
 
 from __future__ import annotations

@@ -405,8 +405,10 @@ class MultitaskLMDP:
             w = np.ascontiguousarray(w, dtype=np.float64)
         else:  # solve_task's own arrays (w too)
             z, V = zV
-        with np.errstate(over="ignore", under="ignore"):
-            eshift = math.exp(shift) if shift < 709.0 else float(np.exp(shift))
+        try:
+            eshift = math.exp(shift)  # 0.0 where it underflows
+        except OverflowError:
+            eshift = math.inf
         mask = c.every if valued is None else valued
         in_z = logb is not None and (z_T is not None or zV is not None) and c.grid is not None
         if in_z and zV is None:
@@ -721,10 +723,24 @@ class MultitaskLMDP:
         """
         t0 = time.perf_counter()
         B = self._require()
+        got = None
         if self._tasks is None and (self._composer is not None or not B.on_cluster):  # a composer: a local basis
-            sol = self._solve_identity(r_T, method, check, t0)
-            if sol is not None:
-                return sol
+            got = self._solve_identity(r_T, method, check, t0)
+        sol, task, missed = self._solve_general(r_T, method, check, t0) if got is None else got
+        if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
+            warnings.warn(
+                f"the truncated basis ({B.description}) misses this task (blend residual {sol.residual:.3g}): "
+                "it puts little weight near some states; solving it flat instead",
+                BlendWarning,
+                stacklevel=2,
+            )
+            return solve(task)
+        return sol
+
+    def _solve_general(self, r_T: ArrayLike, method: str, check: bool, t0: float) -> tuple[Solution, LMDP, bool]:
+        """:meth:`solve_task`'s ``(solution, task, missed)``: any basis (custom tasks, on a cluster,
+        weights that underflow); ``missed``: the check found the blend off (above ``ACCEPT_RESIDUAL``)."""
+        B = self._basis
         m = self.model
         r = self._check_rewards(r_T)
         task = m.with_terminal_rewards(r)
@@ -763,18 +779,11 @@ class MultitaskLMDP:
                 u, a, z, V, checked = self._composed(w, shift, valued, logb, z_T, lean=True)
             missed = check and not checked[1] <= ACCEPT_RESIDUAL
             sol = _solution(task, r, z, V, checked, B.converged, t0)
-        if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
-            warnings.warn(
-                f"the truncated basis ({B.description}) misses this task (blend residual {sol.residual:.3g}): "
-                "it puts little weight near some states; solving it flat instead",
-                BlendWarning,
-                stacklevel=2,
-            )
-            return solve(task)
-        return sol
+        return sol, task, missed
 
-    def _solve_identity(self, r_T: ArrayLike, method: str, check: bool, t0: float) -> Solution | None:
-        """:meth:`solve_task` for a local basis of one task per terminal state (``w = q_T``), with the
+    def _solve_identity(self, r_T: ArrayLike, method: str, check: bool,
+                        t0: float) -> tuple[Solution, LMDP, bool] | None:
+        """:meth:`_solve_general` for a local basis of one task per terminal state (``w = q_T``), with the
         fewest steps outside compiled code: the rewards checked, the weights and the Solution's
         terminal entries made in one pass (:func:`lmdp._compose.terminal_weights`), the task's
         model made while the pool's threads wake; the same result as the general path. None where
@@ -802,18 +811,10 @@ class MultitaskLMDP:
                 made.append(m._with_checked_terminal_rewards(r))
                 valued = self._valued(made[0], r)
         logb = (lambda: self._logb(r)) if check else None  # read only for rows the check leaves
-        u, a, z, V, checked = self._composed(w, shift, valued, logb, zV=(z, V), lean=True,
-                                             meanwhile=None if made else lambda: made.append(m._with_checked_terminal_rewards(r)))
+        meanwhile = None if made else lambda: made.append(m._with_checked_terminal_rewards(r))
+        u, a, z, V, checked = self._composed(w, shift, valued, logb, zV=(z, V), lean=True, meanwhile=meanwhile)
         sol = _solution(made[0], r, z, V, checked, self._basis.converged, t0, terminal=False)
-        if check and not checked[1] <= ACCEPT_RESIDUAL and self._basis.truncated:
-            warnings.warn(
-                f"the truncated basis ({self._basis.description}) misses this task (blend residual {sol.residual:.3g}): "
-                "it puts little weight near some states; solving it flat instead",
-                BlendWarning,
-                stacklevel=3,
-            )
-            return solve(made[0])
-        return sol
+        return sol, made[0], check and not checked[1] <= ACCEPT_RESIDUAL
 
     def solve_tasks(self, R_T: ArrayLike, *, method: str = "pinv", check: bool = True,
                     states: ArrayLike | None = None, chunk: int | None = None,
