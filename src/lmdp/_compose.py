@@ -1019,6 +1019,15 @@ def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, in
     return redo, nodd, n, low, high
 
 
+@njit(cache=True, inline="always", error_model="numpy", fastmath={"contract"})
+def _ratio(zi, g, on):
+    """A row of :func:`grid_ratios`: the bits of ``z_i / g_i`` where the row is valued (``on``) and
+    both are normal numbers (of 1 elsewhere), and whether the row needs more (valued, and not
+    both normal or off by more than ``NEAR_ONE``); no branches."""
+    fine = on & (zi > 1e-300) & (zi < 1e300) & (g > 1e-300) & (g < 1e300)
+    return _bits(zi / g if fine else 1.0), on & ((not fine) | (abs(zi - g) > NEAR_ONE * g))
+
+
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def grid_ratios(runs, offsets, mask, pc, z, valued, odd, ranges, out):
     """The check in ``z`` over every state (:func:`_grid_layout`): on each row range ``ranges[r] =
@@ -1047,33 +1056,44 @@ def grid_ratios(runs, offsets, mask, pc, z, valued, odd, ranges, out):
                     w = b1 - b0
                     tb, mb, pb, vb, zb = t[:w], mask[b0:b1], pc[b0:b1], valued[b0:b1], z[k:k + w]
                     inside = k + lo_off >= 0 and k + w - 1 + hi_off < S
-                    if inside and offsets.size == 5:  # a grid's: the five masked terms in one pass
-                        _five_masked(z, k + offsets, w, mb, tb)
-                    elif inside:
-                        tb[:] = 0.0
-                        for d in range(offsets.size):
-                            bit = np.uint8(1 << d)
-                            zd = z[k + offsets[d]:k + offsets[d] + w]
-                            for j in range(w):
-                                tb[j] += zd[j] if mb[j] & bit else 0.0
-                    else:  # a block at the ends of the state numbering: reads checked one by one
-                        tb[:] = 0.0
-                        for d in range(offsets.size):
-                            bit = np.uint8(1 << d)
-                            for j in range(w):
-                                kk = k + j + offsets[d]
-                                if mb[j] & bit and 0 <= kk < S:
-                                    tb[j] += z[kk]
-                    count = 0
-                    for j in range(w):  # no branches: the loop vectorises
-                        zi, g = zb[j], pb[j] * tb[j]
-                        fine = vb[j] & (zi > 1e-300) & (zi < 1e300) & (g > 1e-300) & (g < 1e300)
-                        ratio = _bits(zi / g if fine else 1.0)
-                        low = min(low, ratio)
-                        high = max(high, ratio)
-                        f = vb[j] & ((not fine) | (abs(zi - g) > NEAR_ONE * g))
-                        tb[j] = f
-                        count += f
+                    count = full = 0
+                    if inside and offsets.size == 5:
+                        for j in range(w):
+                            full += (mb[j] == 31) & vb[j]
+                    if full == w:  # every row valued, with all five terms (an open grid's): one pass
+                        at = k + offsets
+                        z0, z1, z2 = z[at[0]:at[0] + w], z[at[1]:at[1] + w], z[at[2]:at[2] + w]
+                        z3, z4 = z[at[3]:at[3] + w], z[at[4]:at[4] + w]
+                        for j in range(w):  # the sum in _five_masked's order: the same bits
+                            ratio, f = _ratio(zb[j], pb[j] * ((((z0[j] + z1[j]) + z2[j]) + z3[j]) + z4[j]), True)
+                            low = min(low, ratio)
+                            high = max(high, ratio)
+                            tb[j] = f
+                            count += f
+                    else:
+                        if inside and offsets.size == 5:  # a grid's: the five masked terms in one pass
+                            _five_masked(z, k + offsets, w, mb, tb)
+                        elif inside:
+                            tb[:] = 0.0
+                            for d in range(offsets.size):
+                                bit = np.uint8(1 << d)
+                                zd = z[k + offsets[d]:k + offsets[d] + w]
+                                for j in range(w):
+                                    tb[j] += zd[j] if mb[j] & bit else 0.0
+                        else:  # a block at the ends of the state numbering: reads checked one by one
+                            tb[:] = 0.0
+                            for d in range(offsets.size):
+                                bit = np.uint8(1 << d)
+                                for j in range(w):
+                                    kk = k + j + offsets[d]
+                                    if mb[j] & bit and 0 <= kk < S:
+                                        tb[j] += z[kk]
+                        for j in range(w):  # no branches: the loop vectorises
+                            ratio, f = _ratio(zb[j], pb[j] * tb[j], vb[j])
+                            low = min(low, ratio)
+                            high = max(high, ratio)
+                            tb[j] = f
+                            count += f
                     if count:
                         for j in range(w):
                             if tb[j] != 0.0:
