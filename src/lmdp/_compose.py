@@ -736,7 +736,8 @@ class Plan:
     part whose rows range ``r`` is, ``by_part`` (``(k + 1,)``) the ranges of part ``p`` from
     ``by_part[p]``, ``need[r]`` the parts (the owner and its neighbours) that must be done before
     range ``r`` is checked, and ``local``: every range reads those parts' rows alone (else the
-    ranges wait for every part)."""
+    ranges wait for every part); ``s``, ``es``, ``pc``: the composer's row scaling and grid
+    coefficients, with ``data`` in one allocation where they are large (:func:`_slab`)."""
 
     bounds: np.ndarray
     inner: np.ndarray
@@ -754,6 +755,9 @@ class Plan:
     by_part: np.ndarray
     need: np.ndarray
     local: bool
+    s: np.ndarray
+    es: np.ndarray
+    pc: np.ndarray
 
 
 def plan(c: Composer) -> Plan:
@@ -790,8 +794,35 @@ def plan(c: Composer) -> Plan:
         for (r0, r1), p in zip(between.tolist(), owner.tolist()):
             lo_ok, hi_ok = bounds[max(p - 1, 0)], bounds[min(p + 2, k)]
             local &= bool(r1 <= r0 or (first[r0:r1].min() >= lo_ok and last[r0:r1].max() < hi_ok))
-    return Plan(bounds, inner, kind, dense, indptr, indices, np.ascontiguousarray(data), ptrs, row0, start, length,
-                between, owner, by_part, need, local)
+    pc = c.grid[2] if c.grid is not None else np.zeros(0)
+    data, (s, es, pc) = _slab(data, [c.s, c.es, pc])
+    return Plan(bounds, inner, kind, dense, indptr, indices, data, ptrs, row0, start, length, between, owner, by_part,
+                need, local, s, es, pc)
+
+
+#: Bytes from which numpy asks the kernel for huge pages (``madvise``): a new task's passes read
+#: the plan's arrays once each, from memory when the cache is cold, and with 4 KiB pages each page
+#: is a miss of the address translation too.
+SLAB_BYTES = 4 << 20
+
+
+def _slab(first: np.ndarray, rest: list) -> tuple[np.ndarray, list]:
+    """Copies of float64 arrays side by side in one allocation where together they reach
+    :data:`SLAB_BYTES` (numpy's huge pages); the arrays themselves otherwise."""
+    arrays = [first] + rest
+    total = sum(a.size for a in arrays)
+    if 8 * total < SLAB_BYTES:
+        return np.ascontiguousarray(first), rest
+    huge = 1 << 18  # float64 entries of a 2 MiB page: the slab aligned and padded to whole pages
+    raw = np.empty(-(-total // huge) * huge + huge)
+    skip = (-raw.ctypes.data // 8) % huge
+    slab = raw[skip:skip + total]
+    out, at = [], 0
+    for a in arrays:
+        out.append(slab[at:at + a.size])
+        out[-1][:] = a
+        at += a.size
+    return out[0], out[1:]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")

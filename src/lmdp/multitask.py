@@ -424,9 +424,9 @@ class MultitaskLMDP:
 
                 def run() -> None:
                     _compose.compose_parts(state, pl.kind, pl.bounds, pl.inner, pl.dense, pl.indptr, pl.indices,
-                                           pl.data, pl.ptrs, pl.row0, pl.start, pl.length, w, ua[1], c.s, c.es, shift,
+                                           pl.data, pl.ptrs, pl.row0, pl.start, pl.length, w, ua[1], pl.s, pl.es, shift,
                                            eshift, m.temperature, mask, c.runs, ua[0], z, V, in_z, c.reach, offsets,
-                                           gmask, pc, sc.rows, pl.between, pl.by_part, pl.need, pl.local,
+                                           gmask, pl.pc if pl.pc.size else pc, sc.rows, pl.between, pl.by_part, pl.need, pl.local,
                                            state[3:], out, bout, summary)
 
                 side_by_side(run, k, meanwhile=meanwhile, settled=lambda: _compose.settle(state, SPINS))
