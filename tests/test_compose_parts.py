@@ -246,3 +246,22 @@ def test_threads_solve_tasks_side_by_side(strategy):
     for V in alone[:2]:  # and each is still right afterwards (no late write into a returned result)
         assert np.all(np.isfinite(V))
     np.testing.assert_allclose(alone[0], solve(m.with_terminal_rewards(R[0])).V, rtol=1e-9)
+
+
+def test_the_plans_large_arrays_share_one_allocation_aligned_to_huge_pages():
+    a, b, c = np.arange(400_000.0), np.linspace(0, 1, 300_000), np.zeros(0)
+    first, (second, third) = _compose._slab(a, [b, c])
+    np.testing.assert_array_equal(first, a)
+    np.testing.assert_array_equal(second, b)
+    assert third.size == 0 and first.base is second.base is not None
+    assert first.ctypes.data % (2 << 20) == 0 and second.ctypes.data == first.ctypes.data + a.nbytes
+    small, (same,) = _compose._slab(a[:10], [b[:10]])  # below SLAB_BYTES: the arrays themselves
+    assert same is b[:10].base or np.shares_memory(same, b)
+    np.testing.assert_array_equal(small, a[:10])
+    m = goals_model(30, 5, seed=1)  # a plan's copies are the composer's values
+    mt = MultitaskLMDP(presolve(m, Truncated(margin=50)))
+    pl, c = mt._plan(), mt._comp()
+    np.testing.assert_array_equal(pl.s, c.s)
+    np.testing.assert_array_equal(pl.es, c.es)
+    np.testing.assert_array_equal(pl.pc, c.grid[2])
+    np.testing.assert_array_equal(pl.data, c.runs_by_task[4])
