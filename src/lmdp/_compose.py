@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 from llvmlite import ir
 from numba import njit, types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 from ._kernels import row_logsumexp
@@ -76,6 +77,7 @@ class Composer:
     reach: int = 0  # the most rows between a row and a column of it (span's)
     between: np.ndarray | None = None  # (k, 2): the row ranges of the parts outside their inner rows
     grid: tuple | None = None  # (offsets, mask, pc): the check in z over every state (:func:`_grid_layout`), or None
+    fused_parts: int = 0  # parts of :func:`compose_parts` (its dispatch is cheap: finer), 0: ``parts``'
 
 
 @dataclass(frozen=True)
@@ -128,7 +130,14 @@ def composer(model, L) -> Composer:
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast, runs,
                     np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span,
                     int(np.max(np.maximum(np.arange(N.size) - span[0], span[1] - np.arange(N.size)), initial=0)),
-                    _between(parts), _grid_layout(model, sysm))
+                    _between(parts), _grid_layout(model, sysm),
+                    row_parts(N.size, min_rows=FUSED_MIN_ROWS, per_core=FUSED_PARTS_PER_CORE).size - 1)
+
+
+#: Parts per core of :func:`compose_parts` at most (a part costs it an atomic step, not a dispatch: more
+#: of them balance the threads' load better), each of at least this many rows.
+FUSED_PARTS_PER_CORE = 8
+FUSED_MIN_ROWS = 4096
 
 
 #: The check in z over every state (:func:`grid_ratios`) where a row's entries lie at most at this
@@ -195,7 +204,7 @@ def cut(c: Composer, k: int) -> Composer:
     """The composer ``c`` with its passes cut into ``k`` parts (whatever the machine's cores)."""
     edges = np.linspace(0, c.s.size, k + 1).astype(np.int64)
     parts = tuple(_part(int(lo), int(hi), c.runs, c.runs_by_task, c.span) for lo, hi in pairwise(edges))
-    return replace(c, parts=parts, between=_between(parts))
+    return replace(c, parts=parts, between=_between(parts), fused_parts=0)
 
 
 def _cut_runs(row0: np.ndarray, length: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -330,46 +339,67 @@ def _coefficients(indptr, indices, logdata, s, clip):
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def blend_dense(Zr, w, acc, lo, hi):
-    """``acc = Zr w`` on the rows ``[lo, hi)``: one streaming read of the C-ordered scaled basis."""
+def blend_dense(Zr, w, acc, lo, hi, base=0):
+    """``acc = Zr w`` on the rows ``[lo, hi)``: one streaming read of the C-ordered scaled basis (row
+    ``i`` into ``acc[i - base]``: ``base`` a buffer of these rows alone)."""
     K = w.size
     for i in range(lo, hi):
         x = 0.0
         for k in range(K):
             x += Zr[i, k] * w[k]
-        acc[i] = x
+        acc[i - base] = x
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def blend_sparse(indptr, indices, data, w, acc, lo, hi):
+def blend_sparse(indptr, indices, data, w, acc, lo, hi, base=0):
     """``acc = Zr w`` on the rows ``[lo, hi)`` of a CSR ``Zr`` (a truncated basis); also the check's
-    ``tot = C a`` by rows."""
+    ``tot = C a`` by rows. Row ``i`` into ``acc[i - base]``."""
     for i in range(lo, hi):
         x = 0.0
         for t in range(indptr[i], indptr[i + 1]):
             x += data[t] * w[indices[t]]
-        acc[i] = x
+        acc[i - base] = x
 
 
 @njit(cache=True, nogil=True, fastmath=_FM)
-def blend_runs(task_ptr, row0, start, length, data, w, acc, lo, hi):
+def blend_runs(task_ptr, row0, start, length, data, w, acc, lo, hi, base=0):
     """``acc = Zr w`` on the rows ``[lo, hi)``, task by task, one vectorised ``acc[rows] += w_k
     Zr[rows, k]`` per run of consecutive rows (a truncated basis of a grid: each task's region
-    is rows of cells); the runs given are those of these rows (:class:`Part`)."""
-    acc[lo:hi] = 0.0
+    is rows of cells); the runs given are those of these rows (:class:`Part`). Row ``i`` into
+    ``acc[i - base]``."""
+    acc[lo - base:hi - base] = 0.0
     for k in range(task_ptr.size - 1):
         wk = w[k]
         if wk == 0.0:
             continue
         for r in range(task_ptr[k], task_ptr[k + 1]):
-            dst = acc[row0[r]:row0[r] + length[r]]
+            dst = acc[row0[r] - base:row0[r] - base + length[r]]
             src = data[start[r]:start[r] + length[r]]
             for j in range(dst.size):
                 dst[j] += wk * src[j]
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _finish_row(x, si, on, ei, shift, eshift, tau):
+    """One row of :func:`finish` from its blend ``x``: ``(a_i, u_i, z_i, V_i, redo_i, odd_i)``, no
+    branches (bitwise ``&`` and ``|``, selects: its loops vectorise). ``u_i = -inf``, ``a_i = 0``
+    and ``z_i = 0`` off the valued rows (``on`` False), ``u_i`` NaN where ``x`` is not safely
+    positive (``redo_i``: the caller recomputes the row exactly), ``odd_i`` where ``z_i`` is not a
+    normal number or ``V_i`` overflows."""
+    ui = si + shift + _log(x)
+    off = not on
+    ok = (x > TINY) & (x < np.inf)
+    redo = on & (not ok)
+    x = 0.0 if off else x
+    ui = _NEG_INF if off else (ui if ok else np.nan)
+    zi = x * (ei * eshift)  # 0 off valued
+    vi = ui * tau  # -inf off valued
+    odd = (ui > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
+    return x, ui, zi, vi, redo, odd
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
-def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
+def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, base=0):
     """From the scaled blend ``a = Zr w`` on the rows ``[lo, hi)``: ``u = s + shift + log a`` and the
     Solution's ``z`` and ``V`` at their states (``z = a exp(s) exp(shift)``, ``V = tau u``), one
     vectorised pass over each run of consecutive non-terminal states (``runs``, rows ``[r0, r1)``
@@ -379,7 +409,9 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
     Returns ``(redo, odd)``: rows whose ``a`` is not safely positive (``u`` NaN there: the caller
     recomputes them exactly), and rows whose ``V`` overflows or whose ``z`` is not a normal
     number by that product (the caller takes ``exp(u)`` there and checks ``V``). An empty ``z``:
-    ``V`` alone (a task of a batch), ``odd`` the rows whose ``V`` overflows.
+    ``V`` alone (a task of a batch), ``odd`` the rows whose ``V`` overflows. An empty ``u``: ``z``
+    and ``V`` alone, ``a`` read at ``i - base`` (a buffer of these rows: neither ``a`` nor ``u``
+    kept; the same ``z``, ``V`` and counts).
     """
     redo = 0
     odd = 0
@@ -389,8 +421,22 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
             continue
         k0 = runs[r, 2] + (r0 - runs[r, 0])
         n = r1 - r0
-        ar, sr, vr, ur, er = a[r0:r1], s[r0:r1], valued[r0:r1], u[r0:r1], es[r0:r1]  # slices: the loops vectorise
-        Vo = V[k0:k0 + n]
+        ar, sr, vr, ur, er = a[r0 - base:r1 - base], s[r0:r1], valued[r0:r1], u[r0:r1], es[r0:r1]  # slices: the
+        Vo = V[k0:k0 + n]                                                                          # loops vectorise
+        if u.size == 0:  # z and V alone (the same operations as below, without the stores to a and u)
+            zo = z[k0:k0 + n]
+            on = 0
+            for j in range(n):
+                on += vr[j]
+            if on == n:  # every row valued (the usual case): the same values without the mask's selects
+                for j in range(n):
+                    _, _, zo[j], Vo[j], r_, o_ = _finish_row(ar[j], sr[j], True, er[j], shift, eshift, tau)
+                    redo, odd = redo + r_, odd + o_
+            else:
+                for j in range(n):
+                    _, _, zo[j], Vo[j], r_, o_ = _finish_row(ar[j], sr[j], vr[j], er[j], shift, eshift, tau)
+                    redo, odd = redo + r_, odd + o_
+            continue
         if z.size == 0:
             for j in range(n):  # no branches (bitwise & and |, selects)
                 x = ar[j]
@@ -407,20 +453,8 @@ def finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi):
             continue
         zo = z[k0:k0 + n]
         for j in range(n):
-            x = ar[j]
-            ui = sr[j] + shift + _log(x)
-            off = not vr[j]
-            ok = (x > TINY) & (x < np.inf)
-            redo += vr[j] & (not ok)
-            x = 0.0 if off else x
-            ar[j] = x
-            ui = _NEG_INF if off else (ui if ok else np.nan)
-            ur[j] = ui
-            zi = x * (er[j] * eshift)  # 0 off valued
-            vi = ui * tau  # -inf off valued
-            odd += (ui > _NEG_INF) & ((zi <= 1e-300) | (zi >= 1e300) | (np.abs(vi) == np.inf))
-            zo[j] = zi
-            Vo[j] = vi
+            ar[j], ur[j], zo[j], Vo[j], r_, o_ = _finish_row(ar[j], sr[j], vr[j], er[j], shift, eshift, tau)
+            redo, odd = redo + r_, odd + o_
     return redo, odd
 
 
@@ -624,6 +658,258 @@ def odd_rows(rows, indptr, indices, logdata, rowfast, logb, s, shift, u, a, tot,
     return lo, hi, worst, beyond, lost
 
 
+@njit(cache=True, error_model="numpy")  # keeps the GIL: a helper returning from the last task takes it later
+def terminal_weights(r, tau, T, z, V, w):
+    """A new task's terminal rewards ``r`` in one pass, for :meth:`lmdp.MultitaskLMDP.solve_task`
+    with one basis task per terminal state: the weights ``w = exp(u_T - shift)`` (``u_T = r /
+    tau``, ``shift`` its largest entry: (4.1.1) scaled so that huge or tiny rewards stay
+    representable), and the terminal entries of the Solution's arrays, ``z[T] = exp(u_T)`` and
+    ``V[T] = r`` exactly. Returns ``(status, shift, finite, logged)``: ``status`` 1 where an
+    entry is NaN or ``+inf``, 2 where every one is ``-inf`` (nothing written), else 0;
+    ``finite``: every reward is finite; ``logged``: a finite reward's weight underflows to 0
+    (the blend must then be made in log form)."""
+    top = _NEG_INF
+    for i in range(r.size):
+        x = r[i]
+        if not x < np.inf:  # NaN or +inf
+            return 1, 0.0, False, False
+        top = max(top, x / tau)
+    if top == _NEG_INF:
+        return 2, 0.0, False, False
+    finite, logged = True, False
+    for i in range(r.size):
+        x = r[i]
+        ut = x / tau
+        q = np.exp(ut - top)
+        w[i] = q
+        if ut > _NEG_INF:
+            logged |= q == 0.0
+        else:
+            finite = False
+        z[T[i]] = np.exp(ut)
+        V[T[i]] = x
+    return 0, top, finite, logged
+
+
+@intrinsic
+def _take(typingctx, counters, i):
+    """``counters[i] += 1`` as one atomic step (sequentially consistent: every write before it is
+    seen by a thread that sees its result); the value before."""
+    def codegen(context, builder, sig, args):
+        ty = sig.args[0]
+        ptr = cgutils.get_item_pointer(context, builder, ty, context.make_array(ty)(context, builder, args[0]),
+                                       [args[1]])
+        return builder.atomic_rmw("add", ptr, context.get_constant(types.int64, 1), "seq_cst")
+    return types.int64(counters, types.intp), codegen
+
+
+@intrinsic
+def _add(typingctx, counters, i, v):
+    """``counters[i] += v`` as one atomic step (as :func:`_take`); the value before."""
+    def codegen(context, builder, sig, args):
+        ty = sig.args[0]
+        ptr = cgutils.get_item_pointer(context, builder, ty, context.make_array(ty)(context, builder, args[0]),
+                                       [args[1]])
+        return builder.atomic_rmw("add", ptr, args[2], "seq_cst")
+    return types.int64(counters, types.intp, types.int64), codegen
+
+
+@intrinsic
+def _seen(typingctx, counters, i):
+    """``counters[i]``, read as one atomic step (sequentially consistent)."""
+    def codegen(context, builder, sig, args):
+        ty = sig.args[0]
+        ptr = cgutils.get_item_pointer(context, builder, ty, context.make_array(ty)(context, builder, args[0]),
+                                       [args[1]])
+        return builder.load_atomic(ptr, "seq_cst", 8)
+    return types.int64(counters, types.intp), codegen
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A :class:`Composer`'s parts as flat arrays, for :func:`compose_parts` (one compiled call per
+    thread, the parts taken by an atomic ticket): ``bounds`` (part ``p`` is the rows
+    ``[bounds[p], bounds[p + 1])``), ``inner`` (``(k, 2)``, :attr:`Part.inner`), the blend's kind
+    (0 dense, 1 by runs, 2 by rows of a CSR basis) with its arrays (``dense``; ``indptr``,
+    ``indices``; ``data``; the parts' runs of :func:`blend_runs` one after another, ``ptrs[p]``
+    part ``p``'s ``task_ptr`` into them) and the composer's ``between`` rows: ``owner[r]`` the
+    part whose rows range ``r`` is, ``by_part`` (``(k + 1,)``) the ranges of part ``p`` from
+    ``by_part[p]``, ``need[r]`` the parts (the owner and its neighbours) that must be done before
+    range ``r`` is checked, and ``local``: every range reads those parts' rows alone (else the
+    ranges wait for every part); ``s``, ``es``, ``pc``: the composer's row scaling and grid
+    coefficients, with ``data`` in one allocation where they are large (:func:`_slab`)."""
+
+    bounds: np.ndarray
+    inner: np.ndarray
+    kind: int
+    dense: np.ndarray
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+    ptrs: np.ndarray
+    row0: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+    between: np.ndarray
+    owner: np.ndarray
+    by_part: np.ndarray
+    need: np.ndarray
+    local: bool
+    s: np.ndarray
+    es: np.ndarray
+    pc: np.ndarray
+
+
+def plan(c: Composer) -> Plan:
+    """The :class:`Plan` of ``c``'s parts (``c.fused_parts`` of them where it says so)."""
+    if c.fused_parts and c.fused_parts != len(c.parts):
+        c = cut(c, c.fused_parts)
+    parts = c.parts
+    k = len(parts)
+    bounds = np.array([p.lo for p in parts] + [parts[-1].hi if parts else 0], dtype=np.int64)
+    inner = np.ascontiguousarray(np.concatenate([p.inner for p in parts]) if parts else np.zeros((0, 2)),
+                                 dtype=np.int64)
+    empty_i = np.zeros(0, np.int64)
+    dense, indptr, indices = np.zeros((0, 0)), np.zeros(0, np.int32), np.zeros(0, np.int32)
+    ptrs, row0, start, length = np.zeros((k, 1), np.int64), empty_i, empty_i, empty_i
+    if isinstance(c.Zr, np.ndarray):
+        kind, dense, data = 0, c.Zr, np.zeros(0)
+    elif c.runs_by_task is not None:
+        kind, data = 1, c.runs_by_task[4]
+        sizes = np.array([p.by_task[1].size for p in parts], dtype=np.int64)
+        offs = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        ptrs = np.ascontiguousarray(np.stack([p.by_task[0] + o for p, o in zip(parts, offs)]), dtype=np.int64)
+        row0, start, length = (np.ascontiguousarray(np.concatenate([p.by_task[j] for p in parts]), dtype=np.int64)
+                               for j in (1, 2, 3))
+    else:
+        kind, data = 2, c.Zr.data
+        indptr, indices = c.Zr.indptr.astype(np.int32), c.Zr.indices.astype(np.int32)
+    between = np.ascontiguousarray(c.between, dtype=np.int64).reshape(-1, 2)
+    owner = (np.searchsorted(bounds, between[:, 0], side="right") - 1).astype(np.int64)
+    by_part = np.searchsorted(owner, np.arange(k + 1)).astype(np.int64)
+    need = (np.minimum(owner + 1, k - 1) - np.maximum(owner - 1, 0) + 1).astype(np.int64)
+    local = c.span is not None or not between.shape[0]
+    if between.shape[0] and c.span is not None:
+        first, last = c.span
+        for (r0, r1), p in zip(between.tolist(), owner.tolist()):
+            lo_ok, hi_ok = bounds[max(p - 1, 0)], bounds[min(p + 2, k)]
+            local &= bool(r1 <= r0 or (first[r0:r1].min() >= lo_ok and last[r0:r1].max() < hi_ok))
+    pc = c.grid[2] if c.grid is not None else np.zeros(0)
+    data, (s, es, pc) = _slab(data, [c.s, c.es, pc])
+    return Plan(bounds, inner, kind, dense, indptr, indices, data, ptrs, row0, start, length, between, owner, by_part,
+                need, local, s, es, pc)
+
+
+#: Bytes from which numpy asks the kernel for huge pages (``madvise``): a new task's passes read
+#: the plan's arrays once each, from memory when the cache is cold, and with 4 KiB pages each page
+#: is a miss of the address translation too.
+SLAB_BYTES = 4 << 20
+
+
+def _slab(first: np.ndarray, rest: list) -> tuple[np.ndarray, list]:
+    """Copies of float64 arrays side by side in one allocation where together they reach
+    :data:`SLAB_BYTES` (numpy's huge pages); the arrays themselves otherwise."""
+    arrays = [first] + rest
+    total = sum(a.size for a in arrays)
+    if 8 * total < SLAB_BYTES:
+        return np.ascontiguousarray(first), rest
+    huge = 1 << 18  # float64 entries of a 2 MiB page: the slab aligned and padded to whole pages
+    raw = np.empty(-(-total // huge) * huge + huge)
+    skip = (-raw.ctypes.data // 8) % huge
+    slab = raw[skip:skip + total]
+    out, at = [], 0
+    for a in arrays:
+        out.append(slab[at:at + a.size])
+        out[-1][:] = a
+        at += a.size
+    return out[0], out[1:]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def compose_parts(state, kind, bounds, inner, dense, indptr, indices, data, ptrs, row0, start, length, w, a, s, es,
+                  shift, eshift, tau, valued, runs, u, z, V, check, reach, offsets, mask, pc, odd, between, by_part,
+                  need, local, waits, out, bout, summary):
+    """The blend of every part (:class:`Plan`) and its :func:`finish` (with ``check``:
+    :func:`finish_check`, the check in ``z`` of its inner rows), the parts taken one by one by
+    the atomic ticket ``state[0]``: called once by each thread (:func:`lmdp._threads.side_by_side`),
+    it returns when none is left. Part ``p``'s ``(redo, odd, n, low, high)`` go to ``out[p]``
+    (``n, low, high`` of its inner rows' check; 0, 1, 1 without it). The rows ``between`` the
+    parts (range ``r``'s check in ``bout[r]``, as :func:`grid_ratios` gives it) are checked by
+    the thread that completes the last part they read (``local``: of the owner and its
+    neighbours, ``need[r]`` of them, counted in ``waits[r]``, zeros on entry; else all of them,
+    by the thread that completes the last part). ``state[1]`` counts the units done (parts and
+    ranges); the thread that completes the last one writes ``summary = (redo, odd, n, low,
+    high)`` over all of them (``n``: rows left for :func:`odd_rows`) and then sets ``state[2] =
+    1``: after that nothing more is written (what :func:`settle` waits for).
+
+    With an empty ``u`` (lean), ``z`` and ``V`` alone: each thread blends a part into a buffer
+    of its own, of the part's rows (it stays in the core's cache from part to part, where the
+    whole ``a`` would come from memory), and neither ``a`` nor ``u`` is written; a caller whose
+    summary shows rows that need more makes the passes again in full.
+
+    The results are bit for bit those of the passes by :class:`Part` (the same kernels on the
+    same rows)."""
+    k = bounds.size - 1
+    lean = u.size == 0
+    width = 0
+    if lean:
+        for q in range(k):
+            width = max(width, bounds[q + 1] - bounds[q])
+    blk = np.empty(width)
+    while True:
+        p = _take(state, 0)
+        if p >= k:
+            break
+        lo, hi = bounds[p], bounds[p + 1]
+        acc, base = (blk, lo) if lean else (a, 0)
+        if kind == 0:
+            blend_dense(dense, w, acc, lo, hi, base)
+        elif kind == 1:
+            blend_runs(ptrs[p], row0, start, length, data, w, acc, lo, hi, base)
+        else:
+            blend_sparse(indptr, indices, data, w, acc, lo, hi, base)
+        if check:
+            redo, nodd, n, low, high = finish_check(acc, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi,
+                                                    inner[p:p + 1], reach, offsets, mask, pc, odd, base)
+        else:
+            redo, nodd = finish(acc, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, base)
+            n, low, high = 0, 1.0, 1.0
+        out[p, 0], out[p, 1], out[p, 2], out[p, 3], out[p, 4] = redo, nodd, n, low, high
+        units = 1
+        if check and local:  # the ranges of this part and its neighbours whose last part this was
+            for r in range(by_part[max(p - 1, 0)], by_part[min(p + 2, k)]):
+                if _take(waits, r) == need[r] - 1:
+                    grid_ratios(runs, offsets, mask, pc, z, valued, odd, between[r:r + 1], bout[r:r + 1])
+                    units += 1
+        total = k + (between.shape[0] if check and local else 0)
+        if _add(state, 1, units) + units == total:  # the last unit: every value and check is written
+            if check and not local and between.shape[0]:
+                grid_ratios(runs, offsets, mask, pc, z, valued, odd, between, bout)
+            tot = np.zeros(5)
+            tot[3] = tot[4] = 1.0
+            for q in range(k):
+                tot[0] += out[q, 0]
+                tot[1] += out[q, 1]
+                tot[2] += out[q, 2]
+                tot[3], tot[4] = min(tot[3], out[q, 3]), max(tot[4], out[q, 4])
+            if check:
+                for q in range(between.shape[0]):
+                    tot[2] += bout[q, 0]
+                    tot[3], tot[4] = min(tot[3], bout[q, 1]), max(tot[4], bout[q, 2])
+            summary[:] = tot
+            _take(state, 2)
+
+
+@njit(cache=True)
+def settle(state, spins):
+    """Whether :func:`compose_parts` has completed (``state[2]``), waiting up to ``spins`` reads of it
+    (keeping the GIL: a helper whose call returns meanwhile cannot take it from the waiting caller)."""
+    for _ in range(spins):
+        if _seen(state, 2):
+            return True
+    return _seen(state, 2) != 0
+
+
 class Scratch:
     """The temporaries of one composition, kept between calls (a thread's own: see
     :meth:`lmdp.MultitaskLMDP._scratch`): fresh arrays of ``|N|`` entries cost more in page
@@ -637,6 +923,24 @@ class Scratch:
         self.u, self.tot = np.empty(m), np.empty(m)
         self.rows = np.empty(m, dtype=np.int64)
         self._extra: Extra | None = None
+        self._results: tuple | None = None
+        self._w = np.empty(0)
+
+    def results(self, k: int, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(out, bout, summary)`` of :func:`compose_parts` for ``k`` parts and ``nb`` ranges between
+        them, one buffer kept between calls."""
+        held = self._results
+        if held is None or held[0].shape[0] != k or held[1].shape[0] != nb:
+            buf = np.empty(5 * k + 3 * nb + 5)
+            held = (buf[:5 * k].reshape(k, 5), buf[5 * k:5 * k + 3 * nb].reshape(nb, 3), buf[5 * k + 3 * nb:])
+            self._results = held
+        return held
+
+    def weights(self, K: int) -> np.ndarray:
+        """A buffer of ``K`` blend weights (one task's), kept between calls."""
+        if self._w.size != K:
+            self._w = np.empty(K)
+        return self._w
 
     def extra(self, n_states: int) -> Extra:
         """The further temporaries of a task of a batch (:class:`Extra`), made on first use."""
@@ -714,12 +1018,14 @@ def _five_masked(z, at, w, mb, tb):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, odd):
+def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, inner, reach, offsets, mask, pc, odd,
+                 base=0):
     """:func:`finish` on the rows ``[lo, hi)`` and :func:`grid_ratios` on their inner rows ``inner =
     [[i0, i1)]`` in one pass, block by block: the check of a row follows as soon as every row it
     reads (within ``reach`` rows of it) is finished, so its ``z`` is still in the core's cache.
     Returns ``finish``'s ``(redo, odd)`` and the check's ``(n, low, high)``, the rows it left in
-    ``odd[i0:i0 + n]`` (as one :func:`grid_ratios` call on the inner rows would)."""
+    ``odd[i0:i0 + n]`` (as one :func:`grid_ratios` call on the inner rows would). ``base``, an
+    empty ``u``: as :func:`finish`'s."""
     redo = nodd = n = 0
     low = high = 1.0
     i0, i1 = inner[0, 0], inner[0, 1]
@@ -728,7 +1034,7 @@ def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, in
     step = max(GRID_BLOCK, reach)
     for b0 in range(lo, hi, step):
         b1 = min(b0 + step, hi)
-        r, o = finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, b0, b1)
+        r, o = finish(a, s, es, shift, eshift, tau, valued, runs, u, z, V, b0, b1, base)
         redo += r
         nodd += o
         upto = i1 if b1 == hi else min(i1, b1 - reach)  # rows whose reads are all finished
@@ -742,6 +1048,15 @@ def finish_check(a, s, es, shift, eshift, tau, valued, runs, u, z, V, lo, hi, in
             low, high = min(low, res[0, 1]), max(high, res[0, 2])
             done = upto
     return redo, nodd, n, low, high
+
+
+@njit(cache=True, inline="always", error_model="numpy", fastmath={"contract"})
+def _ratio(zi, g, on):
+    """A row of :func:`grid_ratios`: the bits of ``z_i / g_i`` where the row is valued (``on``) and
+    both are normal numbers (of 1 elsewhere), and whether the row needs more (valued, and not
+    both normal or off by more than ``NEAR_ONE``); no branches."""
+    fine = on & (zi > 1e-300) & (zi < 1e300) & (g > 1e-300) & (g < 1e300)
+    return _bits(zi / g if fine else 1.0), on & ((not fine) | (abs(zi - g) > NEAR_ONE * g))
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
@@ -772,33 +1087,44 @@ def grid_ratios(runs, offsets, mask, pc, z, valued, odd, ranges, out):
                     w = b1 - b0
                     tb, mb, pb, vb, zb = t[:w], mask[b0:b1], pc[b0:b1], valued[b0:b1], z[k:k + w]
                     inside = k + lo_off >= 0 and k + w - 1 + hi_off < S
-                    if inside and offsets.size == 5:  # a grid's: the five masked terms in one pass
-                        _five_masked(z, k + offsets, w, mb, tb)
-                    elif inside:
-                        tb[:] = 0.0
-                        for d in range(offsets.size):
-                            bit = np.uint8(1 << d)
-                            zd = z[k + offsets[d]:k + offsets[d] + w]
-                            for j in range(w):
-                                tb[j] += zd[j] if mb[j] & bit else 0.0
-                    else:  # a block at the ends of the state numbering: reads checked one by one
-                        tb[:] = 0.0
-                        for d in range(offsets.size):
-                            bit = np.uint8(1 << d)
-                            for j in range(w):
-                                kk = k + j + offsets[d]
-                                if mb[j] & bit and 0 <= kk < S:
-                                    tb[j] += z[kk]
-                    count = 0
-                    for j in range(w):  # no branches: the loop vectorises
-                        zi, g = zb[j], pb[j] * tb[j]
-                        fine = vb[j] & (zi > 1e-300) & (zi < 1e300) & (g > 1e-300) & (g < 1e300)
-                        ratio = _bits(zi / g if fine else 1.0)
-                        low = min(low, ratio)
-                        high = max(high, ratio)
-                        f = vb[j] & ((not fine) | (abs(zi - g) > NEAR_ONE * g))
-                        tb[j] = f
-                        count += f
+                    count = full = 0
+                    if inside and offsets.size == 5:
+                        for j in range(w):
+                            full += (mb[j] == 31) & vb[j]
+                    if full == w:  # every row valued, with all five terms (an open grid's): one pass
+                        at = k + offsets
+                        z0, z1, z2 = z[at[0]:at[0] + w], z[at[1]:at[1] + w], z[at[2]:at[2] + w]
+                        z3, z4 = z[at[3]:at[3] + w], z[at[4]:at[4] + w]
+                        for j in range(w):  # the sum in _five_masked's order: the same bits
+                            ratio, f = _ratio(zb[j], pb[j] * ((((z0[j] + z1[j]) + z2[j]) + z3[j]) + z4[j]), True)
+                            low = min(low, ratio)
+                            high = max(high, ratio)
+                            tb[j] = f
+                            count += f
+                    else:
+                        if inside and offsets.size == 5:  # a grid's: the five masked terms in one pass
+                            _five_masked(z, k + offsets, w, mb, tb)
+                        elif inside:
+                            tb[:] = 0.0
+                            for d in range(offsets.size):
+                                bit = np.uint8(1 << d)
+                                zd = z[k + offsets[d]:k + offsets[d] + w]
+                                for j in range(w):
+                                    tb[j] += zd[j] if mb[j] & bit else 0.0
+                        else:  # a block at the ends of the state numbering: reads checked one by one
+                            tb[:] = 0.0
+                            for d in range(offsets.size):
+                                bit = np.uint8(1 << d)
+                                for j in range(w):
+                                    kk = k + j + offsets[d]
+                                    if mb[j] & bit and 0 <= kk < S:
+                                        tb[j] += z[kk]
+                        for j in range(w):  # no branches: the loop vectorises
+                            ratio, f = _ratio(zb[j], pb[j] * tb[j], vb[j])
+                            low = min(low, ratio)
+                            high = max(high, ratio)
+                            tb[j] = f
+                            count += f
                     if count:
                         for j in range(w):
                             if tb[j] != 0.0:

@@ -4,15 +4,20 @@ A pass over a model's rows (a blend, its residual check) is cut into :func:`row_
 :data:`PARTS_PER_CORE` per core, and :func:`each` runs them in the calling thread and on a small
 pool of threads kept for the process, each thread taking the next part left (a core that
 another process keeps busy takes fewer). A dispatch costs tens of microseconds, so a model is
-cut only where each part has at least :data:`MIN_PART_ROWS` rows. :func:`pipelined` runs
-Gauss-Seidel sweeps by blocks side by side (the solvers' ``workers=``; :func:`limited`).
+cut only where each part has at least :data:`MIN_PART_ROWS` rows. :func:`side_by_side` runs one
+compiled call per thread that takes its parts itself by an atomic ticket (a new task's
+composition: a part then costs an atomic step, not a dispatch), on helper threads of its own
+that a job reaches by one call into C. :func:`pipelined` runs Gauss-Seidel sweeps by blocks
+side by side (the solvers' ``workers=``; :func:`limited`).
 """
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import itertools
 import os
+import queue
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -47,13 +52,13 @@ def cores() -> int:
     return _cores
 
 
-def row_parts(m: int, *, min_rows: int = MIN_PART_ROWS) -> np.ndarray:
+def row_parts(m: int, *, min_rows: int = MIN_PART_ROWS, per_core: int = PARTS_PER_CORE) -> np.ndarray:
     """Boundaries ``[0, b_1, ..., m]`` of the parts a pass over ``m`` rows is cut into: up to
-    :data:`PARTS_PER_CORE` per core, each of at least ``min_rows`` rows (one part for a small
-    model or a single core). More parts than cores let :func:`each` balance the load: a core
-    that another process keeps busy takes fewer of them."""
+    ``per_core`` per core, each of at least ``min_rows`` rows (one part for a small model or a
+    single core). More parts than cores let :func:`each` balance the load: a core that another
+    process keeps busy takes fewer of them."""
     c = cores()
-    k = 1 if c == 1 else max(1, min(PARTS_PER_CORE * c, m // max(min_rows, 1)))
+    k = 1 if c == 1 else max(1, min(per_core * c, m // max(min_rows, 1)))
     return np.linspace(0, m, k + 1).astype(np.int64)
 
 
@@ -99,6 +104,100 @@ def each(fn: Callable[[_P], _T], parts: Sequence[_P], workers: int | None = None
         if err is not None:
             raise err
     return out
+
+
+class _Job:
+    """One call of a :func:`side_by_side` function on a helper thread: ``done`` is released when it has
+    run (or was skipped: ``cancelled`` before it started), ``error`` what it raised."""
+
+    __slots__ = ("fn", "cancelled", "error", "done")
+
+    def __init__(self, fn: Callable[[], object]):
+        self.fn, self.cancelled, self.error = fn, False, None
+        self.done = _thread.allocate_lock()
+        self.done.acquire()
+
+    def run(self) -> None:
+        try:
+            if not self.cancelled:
+                self.fn()
+        except BaseException as err:  # noqa: BLE001 - handed to the caller
+            self.error = err
+        finally:
+            self.fn = None
+            self.done.release()
+
+
+_helpers: list[queue.SimpleQueue] = []
+
+
+def _helper_loop(jobs: queue.SimpleQueue) -> None:
+    while True:
+        jobs.get().run()
+
+
+def _the_helpers(k: int) -> list[queue.SimpleQueue]:
+    """The job queues of ``k`` helper threads of :func:`side_by_side` (started on first use, kept
+    for the process): a job is handed over by one call into C (``SimpleQueue.put``), where a
+    :class:`~concurrent.futures.ThreadPoolExecutor` runs tens of microseconds of Python on each
+    side."""
+    with _lock:
+        while len(_helpers) < k:
+            jobs: queue.SimpleQueue = queue.SimpleQueue()
+            threading.Thread(target=_helper_loop, args=(jobs,), name="lmdp-side", daemon=True).start()
+            _helpers.append(jobs)
+        return _helpers[:k]
+
+
+def _forget_helpers() -> None:  # a forked child has none of the parent's threads
+    _helpers.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_helpers)
+
+
+def side_by_side(fn: Callable[[], object], n: int, workers: int | None = None, *,
+                 meanwhile: Callable[[], object] | None = None, settled: Callable[[], bool] | None = None) -> None:
+    """``fn()`` in this thread and in up to ``n - 1`` helper threads, where ``fn`` takes its work
+    itself (a compiled loop over a shared atomic ticket, :func:`lmdp._compose.compose_parts`):
+    a thread that starts late finds less left, or nothing. ``workers`` as :func:`each`'s.
+
+    The helpers are asked first, then ``meanwhile()`` runs here, then ``fn()``. When it returns,
+    ``settled()`` (a short compiled spin on the work's completion flag that keeps the GIL, so
+    that a helper's return cannot take it meanwhile; True once every item is done) says whether
+    the work is complete: then the helpers' calls not started are skipped and those running are
+    not waited for (``fn`` must write nothing of the caller's after its last item is done: it
+    only finds the ticket spent). Otherwise, or without ``settled``, this returns when every
+    helper's call has run, raising the first error.
+    """
+    c = cores()
+    if workers is None:
+        workers = getattr(_local, "limit", None) or c
+    k = max(1, min(int(workers), c, n))
+    if k == 1:
+        if meanwhile is not None:
+            meanwhile()
+        fn()
+        return
+    jobs = [_Job(fn) for _ in range(k - 1)]
+    for q, job in zip(_the_helpers(k - 1), jobs):
+        q.put(job)
+    complete = False
+    try:
+        if meanwhile is not None:
+            meanwhile()
+        fn()
+        complete = settled is not None and bool(settled())
+    finally:
+        for job in jobs:
+            job.cancelled = True
+        if not complete:
+            for job in jobs:
+                job.done.acquire()
+    for job in jobs:
+        if not complete and job.error is not None:
+            raise job.error
 
 
 @contextlib.contextmanager

@@ -13,6 +13,7 @@ entries per task.
 
 from __future__ import annotations
 
+import math
 import mmap
 import threading
 import time
@@ -30,7 +31,7 @@ from ._presolve._common import task_sources  # noqa: F401  (imported from here b
 from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
 from . import _compose
-from ._threads import each
+from ._threads import each, side_by_side
 from .model import LMDP
 from ._kernels import sorted_segment_logsumexp
 from ._logspace import inverse_index, segment_logsumexp
@@ -42,6 +43,12 @@ __all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis", "T
 _CACHE_LOCK = threading.Lock()
 _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
+
+#: Reads of the completion flag :meth:`MultitaskLMDP._composed` spins on for the other threads' last
+#: parts (a part takes well under a millisecond) before it waits for them the ordinary way.
+SPINS = 200_000
+_NO_GRID = (np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(0))
+_EMPTY_W = np.zeros(0)  # an empty u for compose_parts: z and V alone (written nowhere)
 
 #: A blend whose relative residual ``||Q_T w - q_T|| / ||q_T||`` exceeds this is out of the span.
 SPAN_TOL = 1e-9
@@ -362,33 +369,91 @@ class MultitaskLMDP:
         return self._composed(w, shift, valued, None)[:4]
 
     def _composed(self, w: np.ndarray, shift: float, valued: np.ndarray | None,
-                  logb: np.ndarray | Callable[[], np.ndarray] | None, z_T: np.ndarray | None = None):
+                  logb: np.ndarray | Callable[[], np.ndarray] | None, z_T: np.ndarray | None = None, *,
+                  zV: tuple[np.ndarray, np.ndarray] | None = None, meanwhile: Callable[[], object] | None = None,
+                  lean: bool = False):
         """:meth:`_compose`'s ``(u, a, z, V)`` and ``checked``.
 
         With ``logb`` (the task's, as :meth:`_check` sets it, or a function that returns it, called
         only where rows need it; ``valued`` given too), ``checked`` is
         the residual check's ``(residual, beyond, lost)``, the same as :meth:`_check` afterwards:
         each thread checks the rows of its part whose check reads only that part's values
-        (:attr:`lmdp._compose.Part.inner`) in the same pass, this thread the rows left between
-        the parts after it; where a row needed the exact path (``redo``, ``odd``) the whole check
-        is made again afterwards. Without ``logb``, ``checked`` is None. With ``z_T`` too (the task's
-        ``exp(r_T / temperature)``, written into ``z`` first) and a grid layout
-        (:func:`lmdp._compose._grid_layout`), the check reads ``z`` itself
-        (:func:`lmdp._compose.grid_ratios`).
+        (:attr:`lmdp._compose.Part.inner`) in the same pass, the thread that completes the last
+        part the rows left between the parts; where a row needed the exact path (``redo``,
+        ``odd``) the whole check is made again afterwards. Without ``logb``, ``checked`` is None.
+        With ``z_T`` too (the task's ``exp(r_T / temperature)``, written into ``z`` first) and a
+        grid layout (:func:`lmdp._compose._grid_layout`), the check reads ``z`` itself
+        (:func:`lmdp._compose.grid_ratios`). ``zV``: the arrays ``z`` and ``V`` to fill (their
+        terminal entries already set, ``z_T`` among them; ``w`` then a C-contiguous float64 array),
+        instead of new ones. ``meanwhile()``
+        runs in this thread while the pool's threads wake (:func:`lmdp._threads.side_by_side`).
+
+        Without the check, or with it in ``z``, the parts are one compiled call per thread
+        (:func:`lmdp._compose.compose_parts`); the check by the scaled sums (no grid layout)
+        takes the parts one call each (:func:`lmdp._threads.each`). ``lean`` (what
+        :meth:`solve_task` wants: ``z``, ``V`` and ``checked``): there, ``u`` and ``a`` are not
+        kept (None is returned for them), unless a row needed more than the plain pass (a value
+        recomputed, a row left by the check): the pass is then made again in full (the same
+        result as without ``lean``).
         """
         c = self._comp()
         m = self.model
         sc = self._scratch()
         a, u = sc.a, sc.u  # temporaries, kept: the next call overwrites them
-        z, V = np.empty(m.n_states), np.empty(m.n_states)
-        w = np.ascontiguousarray(w, dtype=np.float64)
-        with np.errstate(over="ignore", under="ignore"):
-            eshift = float(np.exp(shift))
+        if zV is None:
+            z, V = np.empty(m.n_states), np.empty(m.n_states)
+            w = np.ascontiguousarray(w, dtype=np.float64)
+        else:  # solve_task's own arrays (w too)
+            z, V = zV
+        try:
+            eshift = math.exp(shift)  # 0.0 where it underflows
+        except OverflowError:
+            eshift = math.inf
         mask = c.every if valued is None else valued
-        zs = None
-        if logb is not None and z_T is not None and c.grid is not None:
+        in_z = logb is not None and (z_T is not None or zV is not None) and c.grid is not None
+        if in_z and zV is None:
             z[m.T] = z_T
-            zs = z
+        if c.parts and (logb is None or in_z):
+            pl = self._plan()
+            k = pl.bounds.size - 1
+            out, bout, summary = sc.results(k, pl.between.shape[0])
+            offsets, gmask, pc = c.grid if c.grid is not None else _NO_GRID
+            for keep in ((False, True) if lean else (True,)):  # lean: again in full where rows need more
+                state = np.zeros(3 + pl.between.shape[0], np.int64)  # a call's own: a helper's call that starts
+                ua = (u, a) if keep else (_EMPTY_W, _EMPTY_W)                   # late only reads it
+
+                def run() -> None:
+                    _compose.compose_parts(state, pl.kind, pl.bounds, pl.inner, pl.dense, pl.indptr, pl.indices,
+                                           pl.data, pl.ptrs, pl.row0, pl.start, pl.length, w, ua[1], pl.s, pl.es, shift,
+                                           eshift, m.temperature, mask, c.runs, ua[0], z, V, in_z, c.reach, offsets,
+                                           gmask, pl.pc if pl.pc.size else pc, sc.rows, pl.between, pl.by_part, pl.need, pl.local,
+                                           state[3:], out, bout, summary)
+
+                side_by_side(run, k, meanwhile=meanwhile, settled=lambda: _compose.settle(state, SPINS))
+                meanwhile = None
+                redo, odd, left, low, high = summary.tolist()
+                if keep or not (redo or odd or (in_z and left)):
+                    break
+            redo, odd = int(redo), int(odd)
+            if not keep:
+                u = a = None
+            if redo or odd:
+                self._finished(w, shift, u, a, z, V, redo, odd)
+            if logb is None:
+                return u, a, z, V, None
+            if redo or odd:  # rows filled in after the pass: their check again, whole
+                return u, a, z, V, _compose.residual(c, logb() if callable(logb) else logb, shift, u, a, valued,
+                                                     ROUNDING, sc)
+            if not left:  # every valued row within NEAR_ONE: conclude's result without its passes
+                res = max(0.0, math.log(high) if high < math.inf else math.inf, -math.log(low) if low > 0 else math.inf)
+                return u, a, z, V, (res, 0.0, 0)
+            done = [(int(i0), int(n), lo_r, hi_r) for (i0, _), (_, _, n, lo_r, hi_r) in
+                    zip(pl.inner.tolist(), out.tolist())]
+            done += [(int(b0), int(n), lo_r, hi_r) for (b0, _), (n, lo_r, hi_r) in zip(pl.between.tolist(),
+                                                                                   bout.tolist())]
+            return u, a, z, V, _compose.conclude(c, logb, shift, u, ROUNDING, sc, done, False)
+        if meanwhile is not None:
+            meanwhile()
 
         def part(p: _compose.Part) -> tuple:  # the blend and its logarithm, rows [lo, hi); their check inside
             if isinstance(c.Zr, np.ndarray):
@@ -397,27 +462,29 @@ class MultitaskLMDP:
                 _compose.blend_runs(*p.by_task, w, a, p.lo, p.hi)
             else:
                 _compose.blend_sparse(c.Zr.indptr, c.Zr.indices, c.Zr.data, w, a, p.lo, p.hi)
-            if zs is not None:  # finished and checked in one compiled pass
-                redo, odd, n, lo_r, hi_r = _compose.finish_check(a, c.s, c.es, shift, eshift, m.temperature, mask,
-                                                                 p.runs, u, z, V, p.lo, p.hi, p.inner, c.reach,
-                                                                 *c.grid, sc.rows)
-                return redo, odd, (int(p.inner[0, 0]), n, lo_r, hi_r)
             out = _compose.finish(a, c.s, c.es, shift, eshift, m.temperature, mask, p.runs, u, z, V, p.lo, p.hi)
-            if logb is None:
-                return out
-            return out + (_compose.check_rows(c, sc, valued, p.inner, zs)[0],)
+            return out + (_compose.check_rows(c, sc, valued, p.inner)[0],)
 
-        done = each(part, c.parts)
+        done = each(part, c.parts) if logb is not None else []
         redo, odd = sum(d[0] for d in done), sum(d[1] for d in done)
         self._finished(w, shift, u, a, z, V, redo, odd)
-        checked = None
-        if logb is not None:
-            if redo or odd:  # rows filled in after the pass: their check again, whole
-                checked = _compose.residual(c, logb() if callable(logb) else logb, shift, u, a, valued, ROUNDING, sc)
-            else:
-                rest = _compose.check_rows(c, sc, valued, c.between, zs)
-                checked = _compose.conclude(c, logb, shift, u, ROUNDING, sc, [d[2] for d in done] + rest, zs is None)
+        if logb is None:  # no rows (no parts)
+            return u, a, z, V, None
+        if redo or odd:  # rows filled in after the pass: their check again, whole
+            checked = _compose.residual(c, logb() if callable(logb) else logb, shift, u, a, valued, ROUNDING, sc)
+        else:
+            rest = _compose.check_rows(c, sc, valued, c.between)
+            checked = _compose.conclude(c, logb, shift, u, ROUNDING, sc, [d[2] for d in done] + rest)
         return u, a, z, V, checked
+
+    def _plan(self) -> _compose.Plan:
+        """The composer's parts as flat arrays (:func:`lmdp._compose.plan`), made once per composer."""
+        c = self._comp()
+        held = self.__dict__.get("_plan_of")
+        if held is None or held[0] is not c:
+            held = (c, _compose.plan(c))
+            self._plan_of = held
+        return held[1]
 
     def _finished(self, w: np.ndarray, shift: float, u: np.ndarray, a: np.ndarray, z: np.ndarray, V: np.ndarray,
                   redo: int, odd: int) -> None:
@@ -475,19 +542,25 @@ class MultitaskLMDP:
     def _scratch(self) -> _compose.Scratch:
         """This thread's temporaries of a composition (:class:`lmdp._compose.Scratch`)."""
         local = self._local
-        local.scratch = _compose.scratch_for(self._comp(), getattr(local, "scratch", None))
-        return local.scratch
+        c = self._comp()
+        held = getattr(local, "held", None)
+        if held is None or held[0] is not c:  # checked for a composer once, not at every call
+            held = local.held = (c, _compose.scratch_for(c, getattr(local, "scratch", None)))
+            local.scratch = held[1]
+        return held[1]
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         del state["_local"]  # per-thread temporaries: not state
+        state.pop("_plan_of", None)  # the composer's parts as flat arrays: made again on first use
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._local = threading.local()
         c = self.__dict__.get("_composer")
-        if c is not None and getattr(c, "between", None) is None:  # pickled by an older version: built again
+        if c is not None and (getattr(c, "between", None) is None or not hasattr(c, "fused_parts")):  # pickled by
+            # an older version: built again
             self._composer = None
         if self.__dict__.get("_brow") is not None and len(self._brow) != 4:
             self._brow = None
@@ -650,6 +723,24 @@ class MultitaskLMDP:
         """
         t0 = time.perf_counter()
         B = self._require()
+        got = None
+        if self._tasks is None and (self._composer is not None or not B.on_cluster):  # a composer: a local basis
+            got = self._solve_identity(r_T, method, check, t0)
+        sol, task, missed = self._solve_general(r_T, method, check, t0) if got is None else got
+        if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
+            warnings.warn(
+                f"the truncated basis ({B.description}) misses this task (blend residual {sol.residual:.3g}): "
+                "it puts little weight near some states; solving it flat instead",
+                BlendWarning,
+                stacklevel=2,
+            )
+            return solve(task)
+        return sol
+
+    def _solve_general(self, r_T: ArrayLike, method: str, check: bool, t0: float) -> tuple[Solution, LMDP, bool]:
+        """:meth:`solve_task`'s ``(solution, task, missed)``: any basis (custom tasks, on a cluster,
+        weights that underflow); ``missed``: the check found the blend off (above ``ACCEPT_RESIDUAL``)."""
+        B = self._basis
         m = self.model
         r = self._check_rewards(r_T)
         task = m.with_terminal_rewards(r)
@@ -685,18 +776,45 @@ class MultitaskLMDP:
                     with np.errstate(under="ignore", over="ignore"):
                         z_T = np.exp(r / m.temperature)  # as _solution writes it
                 logb = (lambda: self._logb(r)) if check else None  # read only for rows the check leaves
-                u, a, z, V, checked = self._composed(w, shift, valued, logb, z_T)
+                u, a, z, V, checked = self._composed(w, shift, valued, logb, z_T, lean=True)
             missed = check and not checked[1] <= ACCEPT_RESIDUAL
             sol = _solution(task, r, z, V, checked, B.converged, t0)
-        if missed and B.truncated:  # a relative residual above ACCEPT_RESIDUAL
-            warnings.warn(
-                f"the truncated basis ({B.description}) misses this task (blend residual {sol.residual:.3g}): "
-                "it puts little weight near some states; solving it flat instead",
-                BlendWarning,
-                stacklevel=2,
-            )
-            return solve(task)
-        return sol
+        return sol, task, missed
+
+    def _solve_identity(self, r_T: ArrayLike, method: str, check: bool,
+                        t0: float) -> tuple[Solution, LMDP, bool] | None:
+        """:meth:`_solve_general` for a local basis of one task per terminal state (``w = q_T``), with the
+        fewest steps outside compiled code: the rewards checked, the weights and the Solution's
+        terminal entries made in one pass (:func:`lmdp._compose.terminal_weights`), the task's
+        model made while the pool's threads wake; the same result as the general path. None where
+        a weight underflows (the general path blends those in log form)."""
+        m = self.model
+        r = np.array(r_T, dtype=np.float64)  # a copy: the caller's array may change afterwards
+        if r.shape != (m.T.size,):
+            raise ValueError(f"r_T must have shape ({m.T.size},), got {r.shape}")
+        z, V = np.empty(m.n_states), np.empty(m.n_states)
+        w = self._scratch().weights(m.T.size)
+        status, shift, finite, logged = _compose.terminal_weights(r, m.temperature, m.T, z, V, w)
+        if status == 1:
+            raise ValueError("r_T must not be NaN or +inf")
+        if status == 2:
+            raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
+        if method not in ("pinv", "nnls"):
+            raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+        if logged:
+            return None
+        made: list[LMDP] = []
+        valued = None
+        if check:
+            valued = self._valued_masks.get(b"\x01" * m.T.size) if finite else None
+            if valued is None:  # a pattern of finite rewards not seen lately: its states by the task's model
+                made.append(m._with_checked_terminal_rewards(r))
+                valued = self._valued(made[0], r)
+        logb = (lambda: self._logb(r)) if check else None  # read only for rows the check leaves
+        meanwhile = None if made else lambda: made.append(m._with_checked_terminal_rewards(r))
+        u, a, z, V, checked = self._composed(w, shift, valued, logb, zV=(z, V), lean=True, meanwhile=meanwhile)
+        sol = _solution(made[0], r, z, V, checked, self._basis.converged, t0, terminal=False)
+        return sol, made[0], check and not checked[1] <= ACCEPT_RESIDUAL
 
     def solve_tasks(self, R_T: ArrayLike, *, method: str = "pinv", check: bool = True,
                     states: ArrayLike | None = None, chunk: int | None = None,
@@ -981,15 +1099,16 @@ def _overflow(model: LMDP):
 
 
 def _solution(task: LMDP, r_T: np.ndarray, z: np.ndarray, V: np.ndarray, checked, basis_converged: bool,
-              t0: float) -> Solution:
+              t0: float, terminal: bool = True) -> Solution:
     """The Solution ``Solution.from_log_z`` makes of a blend, from its ``z`` and ``V`` at N (filled
-    in here at T, the task's terminal rewards ``r_T``: ``V_T = r_T`` exactly) and the check's
-    ``(residual, beyond, lost)`` (or None); ``converged`` also says that the basis did,
-    ``seconds`` count from ``t0``."""
-    T = task.T
-    with np.errstate(under="ignore", over="ignore"):
-        z[T] = np.exp(r_T / task.temperature)
-    V[T] = r_T
+    in here at T, the task's terminal rewards ``r_T``: ``V_T = r_T`` exactly; ``terminal=False``:
+    they are already) and the check's ``(residual, beyond, lost)`` (or None); ``converged`` also
+    says that the basis did, ``seconds`` count from ``t0``."""
+    if terminal:
+        T = task.T
+        with np.errstate(under="ignore", over="ignore"):
+            z[T] = np.exp(r_T / task.temperature)
+        V[T] = r_T
     z.setflags(write=False)
     V.setflags(write=False)
     if checked is None:
