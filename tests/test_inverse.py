@@ -774,6 +774,43 @@ def test_evaluation_kernel_against_the_row_softmax_and_numpy_over_any_value_rang
     assert shared.all() if spread < _SHARED_EXP else (shared.any() and not shared.all())
 
 
+def test_evaluation_kernel_on_rows_whose_largest_term_is_a_tiny_passive_probability():
+    """A row whose highest successor value carries a tiny passive probability (its largest term
+    log p + v far below max v) takes its own maximum: finite, and equal to _row_softmax (the shared
+    exponentials would underflow its every term to 0 and divide by zero)."""
+    from lmdp.inverse import _evaluate
+
+    P = sp.csr_matrix(np.array([[0.5, 0.5, 0.0], [0.0, 1e-200, 1.0 - 1e-200], [0.0, 0.0, 1.0]]))
+    v = np.array([0.0, -400.0, -1000.0])
+    logp = np.log(P.data)
+    a, nd = np.ones(3), np.ones(3)
+    colsum1 = 1.0 + np.bincount(P.indices, weights=P.data, minlength=3)
+    f, lse, pi, g, vlv = _evaluate(P.indptr, P.indices, logp, P.data, a, nd, colsum1, 0.0, v)
+    ref_lse, ref_pi = _row_softmax(P.indptr, P.indices, logp, v)
+    assert np.isfinite(lse).all() and np.isfinite(pi).all() and np.isfinite(f)
+    np.testing.assert_allclose(lse, ref_lse, rtol=1e-13)
+    np.testing.assert_allclose(lse[1], np.log(1e-200) - 400.0, rtol=1e-13)  # exp(-600) of the other term is lost
+    np.testing.assert_allclose(pi, ref_pi, rtol=1e-12, atol=1e-300)
+
+
+def test_hessian_pattern_of_a_dense_model_against_scipy():
+    """_hessian_structure on a dense P (every row reaching every state: its bound on the pattern's size
+    must stay within n per row, not the visits' n^3): the pattern of L + Pi^T diag(n) Pi, from scipy."""
+    from lmdp.inverse import _hessian_structure
+
+    rng = np.random.default_rng(3)
+    n = 40
+    D = rng.random((n, n)) + 0.1
+    P = sp.csr_matrix(D / D.sum(axis=1, keepdims=True))
+    observed = rng.random(n) < 0.5
+    T = P.T.tocsr()
+    indptr, indices = _hessian_structure(P.indptr, P.indices, T.indptr, T.indices, observed)
+    S = (abs(P) + abs(P.T) + sp.eye(n) + abs(P.T @ sp.diags(observed.astype(float)) @ P)).tocsr()
+    S.sort_indices()
+    np.testing.assert_array_equal(indptr, S.indptr)
+    np.testing.assert_array_equal(indices, S.indices)
+
+
 def test_start_system_against_its_numpy_formula():
     """_start_system: the smoothed frequencies and the weighted residual arrivals, written with numpy (sources
     never observed keep p and contribute nothing)."""

@@ -547,9 +547,9 @@ def _evaluate(indptr, indices, logp, pdata, a, nd, colsum1, lam, v):
     formed.
 
     The exponentials are taken once per state, ``e = exp(v - max v)``, and each row's softmax is
-    ``p(k|s) e(k) / sum_k p(k|s) e(k)``, where the row's largest successor value is within ``_SHARED_EXP``
-    of ``max v``; a row further below takes its own maximum (as :func:`_row_softmax`), so that no row's
-    largest terms underflow (a shared row's entries more than 745 nats below ``max v``, at most
+    ``p(k|s) e(k) / sum_k p(k|s) e(k)``, where the row's largest term ``log p(k|s) + v(k)`` is within
+    ``_SHARED_EXP`` of ``max v``; a row further below takes its own maximum (as :func:`_row_softmax`), so that
+    no row's largest term underflows (a shared row's terms more than 745 nats below ``max v``, at most
     ``exp(-245)`` of the row's largest, are 0).
     """
     n = indptr.size - 1
@@ -569,8 +569,9 @@ def _evaluate(indptr, indices, logp, pdata, a, nd, colsum1, lam, v):
         lo, hi = indptr[s], indptr[s + 1]
         mv = -np.inf
         for k in range(lo, hi):
-            if v[indices[k]] > mv:
-                mv = v[indices[k]]
+            t = logp[k] + v[indices[k]]
+            if t > mv:
+                mv = t
         if mv - top >= -_SHARED_EXP:
             tot = 0.0
             for k in range(lo, hi):
@@ -643,12 +644,13 @@ def _hessian_structure(pptr, pind, tptr, tind, observed):
     predecessors under ``P`` (``L``), and the successors of each observed predecessor (``Pi^T diag(n) Pi``).
     ``(tptr, tind)`` is the transpose of ``P``'s structure ``(pptr, pind)``."""
     n = pptr.size - 1
-    cap = 0  # an upper bound of the pattern's size: the visits below, repeats included
+    cap = 0  # an upper bound of the pattern's size: each row's visits below, repeats included, and at most n
     for i in range(n):
-        cap += 1 + pptr[i + 1] - pptr[i] + tptr[i + 1] - tptr[i]
+        visits = 1 + pptr[i + 1] - pptr[i] + tptr[i + 1] - tptr[i]
         for k in range(tptr[i], tptr[i + 1]):
             if observed[tind[k]]:
-                cap += pptr[tind[k] + 1] - pptr[tind[k]]
+                visits += pptr[tind[k] + 1] - pptr[tind[k]]
+        cap += min(visits, n)
     buf = np.empty(cap, np.int64)
     indptr = np.zeros(n + 1, np.int64)
     mark = np.full(n, -1, np.int64)
@@ -950,7 +952,7 @@ def _laplacian(P: sp.csr_matrix) -> sp.csr_matrix:
 
 
 #: Inexact Newton (module notes): CG with a fresh two-level cycle may take at most this many iterations before
-#: the Newton system is factorised and solved directly (5 iterations per decade of residual on the 100 x 100
+#: the Newton system is factorised and solved directly (3 to 3.5 iterations per decade of residual on the 100 x 100
 #: grid of ``benchmarks/bench_inverse.py``).
 _CG_MAX_ITER = 40
 #: ... and with the kept preconditioner (built for an earlier system) at most this many, before one is built
@@ -1338,8 +1340,9 @@ class _NewtonSystem:
         if free:
             csr = _NO_CSR
         else:
-            M = matrix().tocsr()  # symmetric: the CSC arrays of the assembled Hessian are its CSR arrays
-            csr = (M.indptr, M.indices, M.data.astype(np.float64))
+            M = matrix()  # symmetric: the CSC arrays of the assembled Hessian are its CSR arrays
+            M = M if M.format in ("csr", "csc") else M.tocsr()
+            csr = (M.indptr, M.indices, np.ascontiguousarray(M.data, dtype=np.float64))
             op = _NO_OP
         early_rtol, early_slope = (0.0, 0.0) if early is None else (float(early[0]), float(early[1]))
         for fresh in (False, True):
