@@ -230,11 +230,14 @@ def test_a_lean_pass_whose_rows_need_more_is_made_again_in_full():
 
 
 @pytest.mark.parametrize("strategy", [Exact(), Truncated(margin=50)])
-def test_threads_solve_tasks_side_by_side(strategy):
+def test_threads_solve_tasks_side_by_side(strategy, monkeypatch):
     """Callers in several threads share the helper threads: each task is still its own (a helper's
-    call that starts late finds its call's ticket spent and writes nothing)."""
+    call that starts late finds its call's ticket spent and writes nothing). Parts of 64 rows, so
+    that the small model is cut as a large one is and the helpers take parts."""
+    monkeypatch.setattr(_compose, "FUSED_MIN_ROWS", 64)
     m = goals_model(30, 5, seed=7)
     mt = MultitaskLMDP(presolve(m, strategy))
+    assert mt._plan().bounds.size - 1 == min(_compose.FUSED_PARTS_PER_CORE * _threads.cores(), m.N.size // 64)
     R = np.random.default_rng(3).uniform(-5, 10, (24, m.T.size))
     alone = [mt.solve_task(r).V for r in R]
     with warnings.catch_warnings():
@@ -265,3 +268,45 @@ def test_the_plans_large_arrays_share_one_allocation_aligned_to_huge_pages():
     np.testing.assert_array_equal(pl.es, c.es)
     np.testing.assert_array_equal(pl.pc, c.grid[2])
     np.testing.assert_array_equal(pl.data, c.runs_by_task[4])
+
+
+def test_the_plan_shares_the_composers_arrays():
+    """The plan reads the composer's own arrays (the basis by runs, the scalings, the grid's
+    coefficients): no second copy of the truncated basis."""
+    mt = MultitaskLMDP(presolve(goals_model(40, 6, seed=2), Truncated(margin=20)))
+    c, pl = mt._comp(), mt._plan()
+    assert c.runs_by_task is not None and pl.data is c.runs_by_task[4]
+    assert pl.s is c.s and pl.es is c.es
+    assert c.grid is not None and pl.pc is c.grid[2]
+
+
+def test_a_reset_basis_frees_the_old_composer():
+    """presolve() (the deprecated form) forgets the previous composer, its plan and the threads'
+    temporaries that hold it: the old scaled basis is freed at once."""
+    import gc
+    import weakref
+
+    m = goals_model(20, 4, seed=5)
+    mt = MultitaskLMDP(presolve(m, Truncated(margin=20)))
+    mt.solve_task(np.zeros(m.T.size))
+    old = weakref.ref(mt._comp())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        mt.presolve(method="stable")
+    gc.collect()
+    assert old() is None
+    np.testing.assert_allclose(mt.solve_task(np.ones(m.T.size)).V, solve(m.with_terminal_rewards(np.ones(m.T.size))).V,
+                               rtol=1e-9)
+
+
+@pytest.mark.parametrize("strategy", [Exact(), Truncated(margin=20)])
+def test_rewards_overflowing_over_the_temperature_are_refused(strategy):
+    """A finite reward whose r / temperature overflows is a clear error in both paths, not NaN values."""
+    m = goals_model(12, 3, seed=4)
+    hot = LMDP(m.P, m.rewards, m.terminal, temperature=0.1)
+    mt = MultitaskLMDP(presolve(hot, strategy))
+    r = np.array([1e308, 0.0, -1.0])
+    with pytest.raises(ValueError, match="overflows the double range"):
+        mt.solve_task(r)
+    with pytest.raises(ValueError, match="overflows the double range"):
+        mt._solve_general(r, "pinv", True, 0.0)

@@ -124,13 +124,22 @@ def composer(model, L) -> Composer:
     plain[model.terminal_edges.rows] = False
     runs = np.ascontiguousarray(runs, dtype=np.int64)
     by_task = None if isinstance(Zr, np.ndarray) else _runs_by_task(Zr)
+    grid = _grid_layout(model, sysm)
+    # what a new task's pass reads once each, side by side on huge pages (:func:`_slab`): the
+    # composer's own arrays, which every path (and the plan) shares, not copies of them
+    first, rest = _slab(np.zeros(0) if by_task is None else by_task[4], [s, es] + ([] if grid is None else [grid[2]]))
+    s, es = rest[0], rest[1]
+    if by_task is not None:
+        by_task = (*by_task[:4], first)
+    if grid is not None:
+        grid = (grid[0], grid[1], rest[2])
     dia = _diagonals(sysm.indptr, sysm.indices, C)
     span = _span(sysm.indptr, sysm.indices, None if dia is None else dia[0])
     parts = tuple(_part(int(lo), int(hi), runs, by_task, span) for lo, hi in pairwise(row_parts(N.size)))
     return Composer(s, es, Zr, C, sysm.indptr, sysm.indices.astype(np.int32), sysm.logdata, rowfast, runs,
                     np.ones(N.size, dtype=bool), plain, by_task, dia, parts, span,
                     int(np.max(np.maximum(np.arange(N.size) - span[0], span[1] - np.arange(N.size)), initial=0)),
-                    _between(parts), _grid_layout(model, sysm),
+                    _between(parts), grid,
                     row_parts(N.size, min_rows=FUSED_MIN_ROWS, per_core=FUSED_PARTS_PER_CORE).size - 1)
 
 
@@ -665,7 +674,8 @@ def terminal_weights(r, tau, T, z, V, w):
     tau``, ``shift`` its largest entry: (4.1.1) scaled so that huge or tiny rewards stay
     representable), and the terminal entries of the Solution's arrays, ``z[T] = exp(u_T)`` and
     ``V[T] = r`` exactly. Returns ``(status, shift, finite, logged)``: ``status`` 1 where an
-    entry is NaN or ``+inf``, 2 where every one is ``-inf`` (nothing written), else 0;
+    entry is NaN or ``+inf``, 2 where every one is ``-inf``, 3 where ``r / tau`` overflows
+    (nothing written in these three), else 0;
     ``finite``: every reward is finite; ``logged``: a finite reward's weight underflows to 0
     (the blend must then be made in log form)."""
     top = _NEG_INF
@@ -676,6 +686,8 @@ def terminal_weights(r, tau, T, z, V, w):
         top = max(top, x / tau)
     if top == _NEG_INF:
         return 2, 0.0, False, False
+    if top == np.inf:  # a finite reward over the temperature beyond the double range
+        return 3, 0.0, False, False
     finite, logged = True, False
     for i in range(r.size):
         x = r[i]
@@ -781,9 +793,9 @@ def plan(c: Composer) -> Plan:
         ptrs = np.ascontiguousarray(np.stack([p.by_task[0] + o for p, o in zip(parts, offs)]), dtype=np.int64)
         row0, start, length = (np.ascontiguousarray(np.concatenate([p.by_task[j] for p in parts]), dtype=np.int64)
                                for j in (1, 2, 3))
-    else:
+    else:  # the composer's arrays themselves (their index type: no copy, and no wrap past 2**31 entries)
         kind, data = 2, c.Zr.data
-        indptr, indices = c.Zr.indptr.astype(np.int32), c.Zr.indices.astype(np.int32)
+        indptr, indices = c.Zr.indptr, c.Zr.indices
     between = np.ascontiguousarray(c.between, dtype=np.int64).reshape(-1, 2)
     owner = (np.searchsorted(bounds, between[:, 0], side="right") - 1).astype(np.int64)
     by_part = np.searchsorted(owner, np.arange(k + 1)).astype(np.int64)
@@ -795,9 +807,8 @@ def plan(c: Composer) -> Plan:
             lo_ok, hi_ok = bounds[max(p - 1, 0)], bounds[min(p + 2, k)]
             local &= bool(r1 <= r0 or (first[r0:r1].min() >= lo_ok and last[r0:r1].max() < hi_ok))
     pc = c.grid[2] if c.grid is not None else np.zeros(0)
-    data, (s, es, pc) = _slab(data, [c.s, c.es, pc])
     return Plan(bounds, inner, kind, dense, indptr, indices, data, ptrs, row0, start, length, between, owner, by_part,
-                need, local, s, es, pc)
+                need, local, c.s, c.es, pc)
 
 
 #: Bytes from which numpy asks the kernel for huge pages (``madvise``): a new task's passes read
@@ -807,8 +818,9 @@ SLAB_BYTES = 4 << 20
 
 
 def _slab(first: np.ndarray, rest: list) -> tuple[np.ndarray, list]:
-    """Copies of float64 arrays side by side in one allocation where together they reach
-    :data:`SLAB_BYTES` (numpy's huge pages); the arrays themselves otherwise."""
+    """Copies of float64 arrays side by side in one allocation, aligned to 2 MiB pages, where
+    together they reach :data:`SLAB_BYTES` (numpy's huge pages); the arrays themselves otherwise
+    (the caller keeps what it is given back, not the originals: :func:`composer`)."""
     arrays = [first] + rest
     total = sum(a.size for a in arrays)
     if 8 * total < SLAB_BYTES:

@@ -141,20 +141,29 @@ def _the_helpers(k: int) -> list[queue.SimpleQueue]:
     for the process): a job is handed over by one call into C (``SimpleQueue.put``), where a
     :class:`~concurrent.futures.ThreadPoolExecutor` runs tens of microseconds of Python on each
     side."""
-    with _lock:
-        while len(_helpers) < k:
+    started = []
+    with _lock:  # the queues listed under the lock, their threads started after it (a fork meanwhile
+        while len(_helpers) < k:  # must not find the lock held)
             jobs: queue.SimpleQueue = queue.SimpleQueue()
-            threading.Thread(target=_helper_loop, args=(jobs,), name="lmdp-side", daemon=True).start()
             _helpers.append(jobs)
-        return _helpers[:k]
+            started.append(jobs)
+        out = _helpers[:k]
+    for jobs in started:  # a job put before its thread runs waits in the queue
+        threading.Thread(target=_helper_loop, args=(jobs,), name="lmdp-side", daemon=True).start()
+    return out
 
 
-def _forget_helpers() -> None:  # a forked child has none of the parent's threads
+def _forget_threads() -> None:
+    """In a forked child, which has none of the parent's threads: no helpers, no pool, a new lock
+    (one the parent held at the fork would stay held)."""
+    global _lock, _pool
     _helpers.clear()
+    _pool = None
+    _lock = threading.Lock()
 
 
 if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_helpers)
+    os.register_at_fork(after_in_child=_forget_threads)
 
 
 def side_by_side(fn: Callable[[], object], n: int, workers: int | None = None, *,
@@ -180,11 +189,13 @@ def side_by_side(fn: Callable[[], object], n: int, workers: int | None = None, *
             meanwhile()
         fn()
         return
-    jobs = [_Job(fn) for _ in range(k - 1)]
-    for q, job in zip(_the_helpers(k - 1), jobs):
-        q.put(job)
+    jobs: list[_Job] = []
     complete = False
     try:
+        for q in _the_helpers(k - 1):  # inside the try: an interruption here still waits for those handed out
+            job = _Job(fn)
+            q.put(job)
+            jobs.append(job)
         if meanwhile is not None:
             meanwhile()
         fn()

@@ -293,7 +293,7 @@ class MultitaskLMDP:
         notify = None if callback is None else notifier(callback, "presolve")
         self._basis = presolve_with(self.model, strategy, Q_T=self._tasks, tol=tol,
                                     workers=None if client is not None else workers, notify=notify)
-        self._scaled = self._composer = None
+        self._drop_composer()
         return self
 
     def update(self, model: LMDP, *, states: ArrayLike | None = None, workers: int | None = None) -> MultitaskLMDP:
@@ -344,8 +344,15 @@ class MultitaskLMDP:
         """
         if self.on_cluster:
             self._basis = self._basis.gather()
-            self._scaled = self._composer = None
+            self._drop_composer()
         return self
+
+    def _drop_composer(self) -> None:
+        """Forget the composer of the previous basis and all that holds it (its plan, each
+        thread's temporaries), so that the old scaled basis is freed now."""
+        self._scaled = self._composer = None
+        self.__dict__.pop("_plan_of", None)
+        self._local = threading.local()
 
     def _comp(self) -> _compose.Composer:
         """The row-scaled basis and the check's coefficients (built on first use, for a local basis)."""
@@ -386,7 +393,8 @@ class MultitaskLMDP:
         (:func:`lmdp._compose.grid_ratios`). ``zV``: the arrays ``z`` and ``V`` to fill (their
         terminal entries already set, ``z_T`` among them; ``w`` then a C-contiguous float64 array),
         instead of new ones. ``meanwhile()``
-        runs in this thread while the pool's threads wake (:func:`lmdp._threads.side_by_side`).
+        runs in this thread after the helper threads are handed their calls
+        (:func:`lmdp._threads.side_by_side`), before this thread's own.
 
         Without the check, or with it in ``z``, the parts are one compiled call per thread
         (:func:`lmdp._compose.compose_parts`); the check by the scaled sums (no grid layout)
@@ -419,10 +427,10 @@ class MultitaskLMDP:
             out, bout, summary = sc.results(k, pl.between.shape[0])
             offsets, gmask, pc = c.grid if c.grid is not None else _NO_GRID
             for keep in ((False, True) if lean else (True,)):  # lean: again in full where rows need more
-                state = np.zeros(3 + pl.between.shape[0], np.int64)  # a call's own: a helper's call that starts
-                ua = (u, a) if keep else (_EMPTY_W, _EMPTY_W)                   # late only reads it
+                state = np.zeros(3 + pl.between.shape[0], np.int64)  # a pass's own (bound below): a helper's call
+                ua = (u, a) if keep else (_EMPTY_W, _EMPTY_W)                   # that starts late finds it spent
 
-                def run() -> None:
+                def run(state: np.ndarray = state, ua: tuple = ua) -> None:
                     _compose.compose_parts(state, pl.kind, pl.bounds, pl.inner, pl.dense, pl.indptr, pl.indices,
                                            pl.data, pl.ptrs, pl.row0, pl.start, pl.length, w, ua[1], pl.s, pl.es, shift,
                                            eshift, m.temperature, mask, c.runs, ua[0], z, V, in_z, c.reach, offsets,
@@ -559,8 +567,8 @@ class MultitaskLMDP:
         self.__dict__.update(state)
         self._local = threading.local()
         c = self.__dict__.get("_composer")
-        if c is not None and (getattr(c, "between", None) is None or not hasattr(c, "fused_parts")):  # pickled by
-            # an older version: built again
+        if c is not None and getattr(c, "between", None) is None:  # pickled by an older version: built again
+            # (one pickled before ``fused_parts`` reads its default, 0: the parts as they are)
             self._composer = None
         if self.__dict__.get("_brow") is not None and len(self._brow) != 4:
             self._brow = None
@@ -745,8 +753,11 @@ class MultitaskLMDP:
         r = self._check_rewards(r_T)
         task = m.with_terminal_rewards(r)
         # scale q_T by its largest entry so that huge or tiny rewards stay representable
-        u_T = r / m.temperature
+        with np.errstate(over="ignore"):
+            u_T = r / m.temperature
         shift = float(np.max(u_T))
+        if shift == np.inf:  # a finite reward over the temperature beyond the double range
+            _overflow(m)
         with np.errstate(under="ignore"):
             q = np.exp(u_T - shift)
         if method not in ("pinv", "nnls"):
@@ -786,19 +797,22 @@ class MultitaskLMDP:
         """:meth:`_solve_general` for a local basis of one task per terminal state (``w = q_T``), with the
         fewest steps outside compiled code: the rewards checked, the weights and the Solution's
         terminal entries made in one pass (:func:`lmdp._compose.terminal_weights`), the task's
-        model made while the pool's threads wake; the same result as the general path. None where
+        model made once the helper threads have their calls; the same result as the general path. None where
         a weight underflows (the general path blends those in log form)."""
         m = self.model
         r = np.array(r_T, dtype=np.float64)  # a copy: the caller's array may change afterwards
         if r.shape != (m.T.size,):
             raise ValueError(f"r_T must have shape ({m.T.size},), got {r.shape}")
         z, V = np.empty(m.n_states), np.empty(m.n_states)
-        w = self._scratch().weights(m.T.size)
+        # the weights in this thread's scratch once a composer is made (not made for rewards refused)
+        w = self._scratch().weights(m.T.size) if self._composer is not None else np.empty(m.T.size)
         status, shift, finite, logged = _compose.terminal_weights(r, m.temperature, m.T, z, V, w)
         if status == 1:
             raise ValueError("r_T must not be NaN or +inf")
         if status == 2:
             raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
+        if status == 3:
+            _overflow(m)
         if method not in ("pinv", "nnls"):
             raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
         if logged:
