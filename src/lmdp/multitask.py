@@ -45,7 +45,8 @@ _EMPTY = np.zeros(0)
 _EMPTY.setflags(write=False)
 
 #: Reads of the completion flag :meth:`MultitaskLMDP._composed` spins on for the other threads' last
-#: parts (a part takes well under a millisecond) before it waits for them the ordinary way.
+#: parts (about 0.2 ms at most; a part of a truncated or small basis takes less, a longer one is then
+#: waited for the ordinary way).
 SPINS = 200_000
 _NO_GRID = (np.zeros(0, np.int64), np.zeros(0, np.uint8), np.zeros(0))
 _EMPTY_W = np.zeros(0)  # an empty u for compose_parts: z and V alone (written nowhere)
