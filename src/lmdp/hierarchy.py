@@ -45,7 +45,7 @@ from ._positive import solve_positive_system, support_order
 from ._validate import check_count, check_state, resolve_rng
 from .basis import Basis, Exact, OnDask, Truncated, presolve_with
 from ._presolve._update import _shrunk
-from .model import LMDP, LogSystem, TerminalEdges
+from .model import LMDP, LogSystem, TerminalEdges, _contracts
 from .multitask import MultitaskLMDP
 from .policy import controlled_policy
 
@@ -989,7 +989,10 @@ class _RowPatch(NamedTuple):
     ``rep_at[s]`` (CSR ``r_ptr``, ``r_ind``, ``r_val``, columns in the new numbering) of the new
     states ``rows`` (sorted), else old state ``old_of_new[s]``'s row, its columns through
     ``new_of_old`` (a monotone map over the kept states, so the rows stay sorted). ``indptr``
-    (of the index type of the model's ``P``), ``rewards`` and ``terminal`` are the new model's."""
+    (of the index type of the model's ``P``), ``rewards``, ``terminal``, ``N`` and ``T`` are the
+    new model's; ``r_abs`` its largest finite ``|r|``, ``r_max_N`` its largest non-terminal
+    reward and ``longest`` its longest row (at least 1): what the constructor's checks read
+    (:func:`_patch_layout`)."""
 
     old_of_new: np.ndarray
     new_of_old: np.ndarray
@@ -1001,6 +1004,11 @@ class _RowPatch(NamedTuple):
     indptr: np.ndarray
     rewards: np.ndarray
     terminal: np.ndarray
+    N: np.ndarray
+    T: np.ndarray
+    r_abs: float
+    r_max_N: float
+    longest: int
 
 
 def _grid_patch(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld, new_of_old: np.ndarray) -> _RowPatch | None:
@@ -1074,22 +1082,32 @@ def _grid_patch(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld, new_of
         rows = np.zeros(0, np.int64)
         r_ptr, r_ind, r_val = np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0)
         r_rew, r_term = np.zeros(0), np.zeros(0, bool)
-    # each new state's row length, reward and terminal flag: the built row's where built, else
-    # the old state's (one compiled pass)
-    lens = np.empty(n, np.int64)
+    # each new state's row, reward and terminal flag: the built row's where built, else the old
+    # state's (one compiled pass); the index type scipy gives to_lmdp's matrix (int32 where it
+    # fits), so that it takes these arrays as they are, without a scan of their contents and a copy
+    layout = _layout(n, P0.indptr, old_base.rewards, old_base.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
+                     lambda nnz: max(n, nnz) < 2**31 - 1)
+    if layout is None:
+        return None  # pragma: no cover - a new state whose row was not built: never for a grid
+    return _RowPatch(old_of_new, np.ascontiguousarray(new_of_old, dtype=np.int64), rep_at, rows, r_ptr, r_ind, r_val,
+                     *layout)
+
+
+def _layout(n: int, o_ptr, o_rew, o_term, old_of_new, rep_at, r_ptr, r_rew, r_term, fits32) -> tuple | None:
+    """:func:`_patch_layout` of ``n`` new states, ``indptr`` of int32 where ``fits32(nnz)`` (the
+    rule of the model built whole), else int64: the fields of :class:`_RowPatch` from ``indptr``
+    on, or None where a new state has no row."""
+    wide = not fits32(int(o_ptr[-1]) + int(r_ptr[-1]))  # the entries are at most the old ones and the built ones
+    indptr = np.empty(n + 1, np.int64 if wide else np.int32)
     rewards = np.empty(n)
     terminal = np.empty(n, bool)
-    if not _patch_layout(P0.indptr, old_base.rewards, old_base.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
-                         lens, rewards, terminal):
-        return None  # pragma: no cover - a new state whose row was not built: never for a grid
-    nnz = int(lens.sum())
-    # the index type scipy gives to_lmdp's matrix (int32 where it fits), so that it takes these
-    # arrays as they are, without a scan of their contents and a copy
-    itype = np.int32 if max(n, nnz) < 2**31 - 1 else np.int64
-    indptr = np.zeros(n + 1, itype)
-    np.cumsum(lens, out=indptr[1:])
-    return _RowPatch(old_of_new, np.ascontiguousarray(new_of_old, dtype=np.int64), rep_at, rows, r_ptr, r_ind, r_val,
-                     indptr, rewards, terminal)
+    ok, N, T, r_abs, r_max_N, longest = _patch_layout(o_ptr, o_rew, o_term, old_of_new, rep_at, r_ptr, r_rew, r_term,
+                                                      indptr, rewards, terminal)
+    if not ok:
+        return None
+    if wide and fits32(int(indptr[-1])):  # pragma: no cover - 2**31 entries or states
+        indptr = indptr.astype(np.int32)
+    return indptr, rewards, terminal, N, T, float(r_abs), float(r_max_N), int(longest)
 
 
 class _PatchedLMDP(LMDP):
@@ -1121,9 +1139,8 @@ class _PatchedLMDP(LMDP):
         patch.rewards.setflags(write=False)
         patch.terminal.setflags(write=False)
         self.rewards, self.terminal = patch.rewards, patch.terminal
-        self._check_scale()
-        self.N = np.flatnonzero(~patch.terminal)
-        self.T = np.flatnonzero(patch.terminal)
+        self._check_scale(patch.r_abs)
+        self.N, self.T = patch.N, patch.T
         self.transition_rewards = None
         self.__dict__["_patch"] = (old, patch, bool(carry))
         self._check_nonsingular()
@@ -1162,10 +1179,8 @@ class _PatchedLMDP(LMDP):
         """:meth:`LMDP._rows_contract` from the patch's row lengths (``P`` not written)."""
         if "P" in self.__dict__:
             return super()._rows_contract()
-        r_max = float(np.max(self.rewards, where=~self.terminal, initial=-np.inf))
-        longest = int(np.max(np.diff(self.__dict__["_patch"][1].indptr), initial=1))
-        tol = max(1e-9, 8.0 * longest * float(np.finfo(np.float64).eps))
-        return bool(r_max / self.temperature <= np.log1p(-1e-9) - np.log1p(2.0 * tol))
+        p = self.__dict__["_patch"][1]
+        return _contracts(p.r_max_N, p.longest, self.temperature)
 
     def __reduce__(self):
         self.P  # noqa: B018 - written first
@@ -1211,38 +1226,64 @@ def _aug_patch(old_base: LMDP, old_aug: LMDP, old_sites: np.ndarray, base: LMDP,
     r_term[base_row] = base.terminal[rows[base_row]]
     rep_at = np.full(n, -1, np.int64)
     rep_at[rows] = np.arange(rows.size)
-    lens = np.empty(n, np.int64)
-    rewards = np.empty(n)
-    terminal = np.empty(n, bool)
-    if not _patch_layout(old_aug.P.indptr, old_aug.rewards, old_aug.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
-                         lens, rewards, terminal):
+    layout = _layout(n, old_aug.P.indptr, old_aug.rewards, old_aug.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
+                     lambda nnz: n < 2**31 and nnz < 2**31)  # the index type of _augment
+    if layout is None:
         return None  # pragma: no cover - a new state without a row: never for a patch
-    nnz = int(lens.sum())
-    itype = np.int32 if n < 2**31 and nnz < 2**31 else np.int64  # as _augment
-    indptr = np.zeros(n + 1, itype)
-    np.cumsum(lens, out=indptr[1:])
-    return _RowPatch(old_of_new, aug_states, rep_at, rows, r_ptr, r_ind, r_val, indptr, rewards, terminal)
+    return _RowPatch(old_of_new, aug_states, rep_at, rows, r_ptr, r_ind, r_val, *layout)
 
 
 @njit(cache=True, nogil=True)
-def _patch_layout(o_ptr, o_rew, o_term, old_of_new, rep_at, r_ptr, r_rew, r_term, lens, rewards, terminal):
-    """Row length, reward and terminal flag of every new state of :func:`_patched_grid_model`:
-    of the built row ``rep_at[s]`` where built, else of old state ``old_of_new[s]``; False if a
-    state has neither."""
-    for s in range(lens.size):
+def _patch_layout(o_ptr, o_rew, o_term, old_of_new, rep_at, r_ptr, r_rew, r_term, indptr, rewards, terminal):
+    """Row pointer, reward and terminal flag of every new state of a :class:`_RowPatch`: of the
+    built row ``rep_at[s]`` where built, else of old state ``old_of_new[s]``, into ``indptr``,
+    ``rewards`` and ``terminal``. Returns ``(ok, N, T, r_abs, r_max_N, longest)``: ``ok`` False
+    if a state has neither; the non-terminal and terminal states; what the constructor's checks
+    read (the largest finite ``|r|``, from 0; the largest non-terminal reward, from ``-inf``;
+    the longest row, from 1)."""
+    n = rewards.size
+    indptr[0] = 0
+    w = 0
+    n_T = 0
+    r_abs = 0.0
+    r_max_N = -np.inf
+    longest = 1
+    for s in range(n):
         k = rep_at[s]
         if k >= 0:
-            lens[s] = r_ptr[k + 1] - r_ptr[k]
-            rewards[s] = r_rew[k]
-            terminal[s] = r_term[k]
-            continue
-        o = old_of_new[s]
-        if o < 0:
-            return False
-        lens[s] = o_ptr[o + 1] - o_ptr[o]
-        rewards[s] = o_rew[o]
-        terminal[s] = o_term[o]
-    return True
+            c = r_ptr[k + 1] - r_ptr[k]
+            r = r_rew[k]
+            t = r_term[k]
+        else:
+            o = old_of_new[s]
+            if o < 0:
+                return False, np.empty(0, np.int64), np.empty(0, np.int64), r_abs, r_max_N, longest
+            c = o_ptr[o + 1] - o_ptr[o]
+            r = o_rew[o]
+            t = o_term[o]
+        w += c
+        indptr[s + 1] = w
+        rewards[s] = r
+        terminal[s] = t
+        if c > longest:
+            longest = c
+        if abs(r) < np.inf and abs(r) > r_abs:
+            r_abs = abs(r)
+        if t:
+            n_T += 1
+        elif r > r_max_N:
+            r_max_N = r
+    N = np.empty(n - n_T, np.int64)
+    T = np.empty(n_T, np.int64)
+    a = b = 0
+    for s in range(n):
+        if terminal[s]:
+            T[b] = s
+            b += 1
+        else:
+            N[a] = s
+            a += 1
+    return True, N, T, r_abs, r_max_N, longest
 
 
 @njit(cache=True, nogil=True)

@@ -151,14 +151,16 @@ class LMDP:
             raise ValueError(f"temperature must be a positive finite number, got {temperature!r}")
         return t
 
-    def _check_scale(self) -> None:
+    def _check_scale(self, r_max: float | None = None) -> None:
         """Reject rewards that overflow, or are lost to underflow, once divided by the temperature.
 
-        Both depend on the largest finite ``|r|`` only (division is monotone), found in one pass;
-        the states that overflow are looked for only when the largest one does.
+        Both depend on the largest finite ``|r|`` only (division is monotone), found in one pass
+        (``r_max``, where the caller has it); the states that overflow are looked for only when
+        the largest one does.
         """
         r = self.rewards
-        r_max = float(np.max(np.abs(r), where=np.isfinite(r), initial=0.0))
+        if r_max is None:
+            r_max = float(np.max(np.abs(r), where=np.isfinite(r), initial=0.0))
         with np.errstate(over="ignore"):
             overflows = not np.isfinite(r_max / self.temperature)
         if overflows:
@@ -278,9 +280,7 @@ class LMDP:
         if R is not None and bool(np.any(R.data > 0)):
             return False
         r_max = float(np.max(self.rewards, where=~self.terminal, initial=-np.inf))
-        longest = int(np.max(np.diff(self.P.indptr), initial=1))
-        tol = max(1e-9, 8.0 * longest * float(np.finfo(np.float64).eps))
-        return bool(r_max / self.temperature <= np.log1p(-1e-9) - np.log1p(2.0 * tol))  # log q_max, no overflow
+        return _contracts(r_max, int(np.max(np.diff(self.P.indptr), initial=1)), self.temperature)
 
     @cached_property
     def _has_positive_rewards(self) -> bool:
@@ -532,6 +532,14 @@ class LMDP:
             f"LMDP(n_states={self.n_states}, n_terminal={self.T.size}, nnz={self.P.nnz}, "
             f"temperature={self.temperature:g}, transition_rewards={self.transition_rewards is not None})"
         )
+
+
+
+def _contracts(r_max: float, longest: int, temperature: float) -> bool:
+    """:meth:`LMDP._rows_contract`'s test from the largest non-terminal reward ``r_max`` and the
+    longest row ``longest`` (entries) of a model without positive transition rewards."""
+    tol = max(1e-9, 8.0 * longest * float(np.finfo(np.float64).eps))
+    return bool(r_max / temperature <= np.log1p(-1e-9) - np.log1p(2.0 * tol))  # log q_max, no overflow
 
 
 def _log(data: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ from typing import Optional
 import numpy as np
 from numba import njit
 
-from .. import _kernels
+from .. import _kernels, _threads
 from .._positive import default_workers, solve_basis, solve_positive_system
 from ..model import LMDP
 from ._common import Notify, Raw, sources
@@ -317,11 +317,9 @@ def radius_columns(s, src_ptr: np.ndarray, src_rows: np.ndarray, src_logb: np.nd
             raise ValueError("the value is unbounded: some state has q_i * P_ii >= 1 (a rewarding self-loop)")
         return out
 
-    if workers > 1:
-        with ThreadPoolExecutor(workers) as pool:
-            results = list(pool.map(solve, range(workers)))
-    else:
-        results = [solve(0)]
+    # the process's pool (lmdp._threads.each): an update solves a few tasks, and starting threads
+    # for them cost a tenth of their solves' CPU time
+    results = _threads.each(solve, range(workers), workers)
     row_count = counts[0]
     for c in counts[1:]:
         row_count += c
