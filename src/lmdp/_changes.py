@@ -104,15 +104,32 @@ def compare(old: LMDP, new: LMDP, states: ArrayLike | None = None, *,
         changed_new = _changed_states(old.P.indptr, old.P.indices, o_val, new.P.indptr, new.P.indices, n_val,
                                       old.rewards, new.rewards, old.terminal, new.terminal, new_of_old, old_of_new,
                                       identity, which)
-        if rows is not None:
-            changed_new |= old_of_new < 0
-    kept = new_of_old >= 0
-    changed_old = ~kept
-    changed_old[kept] = changed_new[new_of_old[kept]]
-    return Change(new_of_old, old_of_new, changed_old, changed_new)
+    return _change_of(new_of_old, old_of_new, changed_new)
+
+
+def _change_of(new_of_old: np.ndarray, old_of_new: np.ndarray, changed_new: np.ndarray) -> Change:
+    """The :class:`Change` of the maps and the mask of the new states compared and found changed
+    (``changed_new``, written in place: every new state without an old one is changed too):
+    ``changed_old`` the removed old states and those whose new state changed (one compiled pass
+    over each)."""
+    return Change(new_of_old, old_of_new, _change_masks(new_of_old, old_of_new, changed_new), changed_new)
 
 
 # ---------------------------------------------------------------------------- compiled loops
+@njit(cache=True, nogil=True)
+def _change_masks(new_of_old, old_of_new, changed_new):
+    """:func:`_change_of`'s pass: ``changed_new[s] |= old_of_new[s] < 0``, then the old mask
+    (removed, or mapped onto a changed new state)."""
+    for s in range(changed_new.size):
+        if old_of_new[s] < 0:
+            changed_new[s] = True
+    changed_old = np.empty(new_of_old.size, np.bool_)
+    for o in range(new_of_old.size):
+        s = new_of_old[o]
+        changed_old[o] = s < 0 or changed_new[s]
+    return changed_old
+
+
 @njit(cache=True, nogil=True)
 def _invert(states, n_new):
     """``inv[s]``: the old state that became new state ``s`` (-1: a new state); ``(inv, -1)``, or

@@ -40,7 +40,7 @@ from numpy.typing import ArrayLike
 
 from . import _kernels
 from ._callbacks import notifier
-from ._changes import Change, _changed_states, _invert
+from ._changes import Change, _change_of, _changed_states, _invert
 from ._positive import solve_positive_system, support_order
 from ._validate import check_count, check_state, resolve_rng
 from .basis import Basis, Exact, OnDask, Truncated, presolve_with
@@ -1324,11 +1324,7 @@ def _patch_change(old: LMDP, new: LMDP, p: _RowPatch) -> Change:
     P0 = old.P
     changed_new = _changed_states(P0.indptr, P0.indices, P0.data, nptr, p.r_ind, p.r_val, old.rewards, new.rewards,
                                   old.terminal, new.terminal, p.new_of_old, p.old_of_new, False, p.rows)
-    changed_new |= p.old_of_new < 0
-    kept = p.new_of_old >= 0
-    changed_old = ~kept
-    changed_old[kept] = changed_new[p.new_of_old[kept]]
-    return Change(p.new_of_old, p.old_of_new, changed_old, changed_new)
+    return _change_of(p.new_of_old, p.old_of_new, changed_new)
 
 
 @njit(cache=True, nogil=True)
@@ -1647,6 +1643,9 @@ class LocalHierarchicalLMDP(_Hierarchy):
         #: whether ``base`` is ``grid.to_lmdp()`` (from_grid and update make it so): then update
         #: may build the changed model from this one's rows
         self._grid_model = False
+        #: whether ``sites`` are known to be the states of ``grid.subtasks`` (from_grid with the map's
+        #: ``S`` cells, and update from such a hierarchy): update need not compare them
+        self._sites_of_S = False
 
     @classmethod
     def from_grid(cls, grid: GridWorld, *, subtasks: Sequence[tuple[int, int]] | None = None,
@@ -1679,6 +1678,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
             radius = 2 * int(max(d.max(), 1))
         h = cls(base, sites, radius=radius, grid=grid, **params)
         h._grid_model = True
+        h._sites_of_S = subtasks is None and len(grid.subtasks) > 0  # _grid_sites took the S cells
         return h
 
     def update(self, change: GridWorld | LMDP, *, states: ArrayLike | None = None,
@@ -1801,7 +1801,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
 
         # the grid's own state map needs no check (a patch is made only from it)
         new_of_old = check_states(states, old_base.n_states, base.n_states) if patch is None else patch.new_of_old
-        sites = self._updated_sites(grid, base, new_of_old, subtasks)
+        sites, sites_of_S = self._updated_sites(grid, base, new_of_old, subtasks)
         new = object.__new__(LocalHierarchicalLMDP)
         # the augmented states: base states as new_of_old, subtask k to its new subtask (or -1)
         site_pos = np.full(base.n_states, -1, np.int64)
@@ -1820,6 +1820,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
         elif patch is not None:
             aug = _augment(base, sites, self.exit_probability, _trusted=True)
         new._setup(base, sites, self.radius, self.exit_probability, grid, aug)
+        new._sites_of_S = sites_of_S
         new._grid_model = grid is not None  # its base is to_lmdp of the grid (built, or made from rows bit for bit)
         if ap is not None:
             # only the rows given can differ; the solves read the changed system through them
@@ -1844,20 +1845,21 @@ class LocalHierarchicalLMDP(_Hierarchy):
         new.presolve_seconds = time.perf_counter() - t0
         return new
 
-    def _updated_sites(self, grid, base: LMDP, new_of_old: np.ndarray, subtasks) -> np.ndarray:
-        """The sites of :meth:`update`'s hierarchy (see there)."""
+    def _updated_sites(self, grid, base: LMDP, new_of_old: np.ndarray, subtasks) -> tuple[np.ndarray, bool]:
+        """The sites of :meth:`update`'s hierarchy (see there), and whether they are the changed
+        grid's ``S`` cells (then the next update need not compare them)."""
         if subtasks is not None:
             if grid is not None:
-                return _grid_sites(grid, base, subtasks, None)
-            return np.asarray(subtasks, dtype=np.int64).reshape(-1)
-        if grid is not None and self.grid is not None and grid.subtasks:
-            old_cells = self.grid.subtasks
-            if len(old_cells) == self.sites.size and np.array_equal(_s_states(self.grid), self.sites):
-                return _s_states(grid)
+                return _grid_sites(grid, base, subtasks, None), False
+            return np.asarray(subtasks, dtype=np.int64).reshape(-1), False
+        if grid is not None and self.grid is not None and grid._subtasks:
+            if getattr(self, "_sites_of_S", False) or (len(self.grid._subtasks) == self.sites.size
+                                    and np.array_equal(_s_states(self.grid), self.sites)):
+                return _s_states(grid), True
         to = new_of_old[self.sites]
         keep = to >= 0
         keep[keep] = ~base.terminal[to[keep]]
-        return to[keep]
+        return to[keep], False
 
     @property
     def bases(self) -> tuple[Basis, ...]:

@@ -125,7 +125,9 @@ def updated_basis(basis, model: LMDP, states: ArrayLike | None = None, *, worker
         old_pos = inverse_index(old.N, old.n_states)
         from_old = ch.old_of_new[model.N]
         row_src = np.where(from_old >= 0, old_pos[np.maximum(from_old, 0)], -1)  # old row of each new row, or -1
-    kept = np.setdiff1d(np.flatnonzero(src >= 0), todo)
+    kept = src >= 0  # the old tasks not solved again, in order
+    kept[todo] = False
+    kept = np.flatnonzero(kept)
     L = basis.log_Z_N
     if isinstance(L, SparseLogBasis):
         log_Z = _assemble_entries(L, sub, row_src, src, kept, todo, (model.N.size, K))
@@ -246,8 +248,8 @@ def _assemble_entries(L, sub, row_src: np.ndarray, src: np.ndarray, kept: np.nda
         S = sub.log_Z_N
         if not isinstance(S, SparseLogBasis):
             S = SparseLogBasis.from_dense(S)
-    row_src = row_src.astype(np.int64)
-    todo = todo.astype(np.int64)
+    row_src = row_src.astype(np.int64, copy=False)
+    todo = todo.astype(np.int64, copy=False)
     # the kept tasks keep their order and the solved ones come sorted: each row is a merge of
     # two sorted runs (else, never for the updates of this module, an insertion sort)
     in_order = bool(np.all(np.diff(kept) > 0) and np.all(np.diff(src[kept]) > 0) and np.all(np.diff(todo) > 0))
@@ -288,9 +290,7 @@ class MergedLogBasis(SparseLogBasis):
         out = object.__new__(cls)
         object.__setattr__(out, "shape", shape)
         object.__setattr__(out, "_parts", (old, row_src, col_of_old, solved, todo))
-        gone = np.ones(old.shape[0], bool)  # old rows without a new row
-        gone[row_src[row_src >= 0]] = False
-        gone = np.flatnonzero(gone)
+        gone = _unmapped(row_src, old.shape[0])  # old rows without a new row
         g_ptr, g_ind, _ = old.row_entries(gone)
         lost = np.bincount(g_ind, minlength=old.shape[1]) if g_ind.size else np.zeros(old.shape[1], np.int64)
         counts = np.zeros(shape[1], np.int64)
@@ -380,6 +380,26 @@ def _shrunk(a: np.ndarray, n: int) -> np.ndarray:
         return a
     except ValueError:  # pragma: no cover - another reference holds it
         return a[:n].copy()
+
+
+@njit(cache=True, nogil=True)
+def _unmapped(row_src, n_old):
+    """The old rows (of ``n_old``) that no new row comes from (``row_src[i]``: new row ``i``'s old
+    row, -1 for none), in order."""
+    hit = np.zeros(n_old, np.bool_)
+    m = n_old
+    for i in range(row_src.size):
+        o = row_src[i]
+        if o >= 0 and not hit[o]:
+            hit[o] = True
+            m -= 1
+    out = np.empty(m, np.int64)
+    w = 0
+    for o in range(n_old):
+        if not hit[o]:
+            out[w] = o
+            w += 1
+    return out
 
 
 @njit(cache=True, nogil=True)
