@@ -1014,19 +1014,19 @@ class _RowPatch(NamedTuple):
 def _grid_patch(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld, new_of_old: np.ndarray) -> _RowPatch | None:
     """The :class:`_RowPatch` of ``new_grid.to_lmdp()`` from ``old_base = old_grid.to_lmdp()``
     where the grids differ in a few cells; None where this does not apply (another shape or
-    parameters, changed cells whose window is more than an eighth of the map and 1,024 cells,
-    a window that is not a valid grid).
+    parameters, changed cells whose window is more than an eighth of the map and 1,024 cells).
 
     A row of ``to_lmdp`` depends on its cell and its four neighbours only, a reward and a
     terminal flag on the cell alone. So the states within one step of a changed cell take their
-    rows, rewards and flags from ``to_lmdp`` of a window of ``new_grid`` around the changed cells
-    (two cells wider on each side, so that every neighbour of those states is in it; the same
-    computation, so the same numbers), the columns renumbered into the new states; every other
+    rows, rewards and flags from the arrays of ``to_lmdp`` of a window of ``new_grid`` around the
+    changed cells (``GridWorld._passive_arrays``; two cells wider on each side, so that every
+    neighbour of those states is in it; the same computation, so the same numbers), the columns
+    renumbered into the new states; every other
     state keeps its old row, the columns renumbered through ``new_of_old``. The model skips the
     constructor's passes over its entries (:meth:`LMDP._trusted`, which still checks the reward
     scale and that the system is nonsingular).
     """
-    from .domains import GridWorld
+    from .domains.gridworld import _states_of
     from .domains.maps import GOAL, OBSTACLE
 
     if old_grid.shape != new_grid.shape or old_grid._params() != new_grid._params():
@@ -1045,39 +1045,30 @@ def _grid_patch(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld, new_of
         r1, c1 = min(int(hi[0]) + 3, H), min(int(hi[1]) + 3, W)
         if (r1 - r0) * (c1 - c0) > max(1024, codes1.size // 8):
             return None
-        # the window, then a column of walls (a wall and the border are alike to to_lmdp) and one
-        # with the goal a map needs, next to the walls only. The passable cells of its outer ring
-        # (beyond one step of the changed cells) become goals: to the rows built, a neighbour is
-        # passable or not, whatever it holds, and with an exit from every region the window's
-        # model is checked at once (no closed classes to look into)
-        cut = np.array(np.asarray(new_grid.cells)[r0:r1, c0:c1])
+        # the window's to_lmdp arrays (GridWorld._passive_arrays, the border of the window being
+        # alike to a wall), its outer ring's passable cells (beyond one step of the changed cells)
+        # made goals: to the rows built, a neighbour is passable or not, whatever it holds. No
+        # model of the window is checked: the changed model is, as the constructor checks it
+        cut = codes1[r0:r1, c0:c1].copy()
         gr, gc = np.ogrid[r0:r1, c0:c1]
         outer = (gr < lo[0] - 1) | (gr > hi[0] + 1) | (gc < lo[1] - 1) | (gc > hi[1] + 1)
-        cut[outer & (cut != OBSTACLE)] = GOAL
-        pad = np.full((r1 - r0, 2), OBSTACLE, dtype=cut.dtype)
-        pad[0, 1] = GOAL
-        try:
-            window = GridWorld(np.concatenate([cut, pad], axis=1), **new_grid._params())
-            wm = window.to_lmdp()
-        except ValueError:  # e.g. a closed region of the window with reward 0: the whole map decides
-            return None
-        wr, wc = np.divmod(window._cell_index, c1 - c0 + 2)
-        inside = wc < c1 - c0
+        cut[outer & (cut != ord(OBSTACLE))] = ord(GOAL)
+        w_index, w_cells = _states_of(cut)
+        w_ptr, w_ind, w_val, w_rew, w_term = new_grid._passive_arrays(cut, w_index, w_cells)
+        wr, wc = np.divmod(w_cells, c1 - c0)
         wr, wc = wr + r0, wc + c0
-        full = np.full(wr.size, -1, np.int64)  # window state -> new state (-1: the padding's goal)
-        full[inside] = new_grid._state_index[wr[inside], wc[inside]]
-        near = inside & (wr >= lo[0] - 1) & (wr <= hi[0] + 1) & (wc >= lo[1] - 1) & (wc <= hi[1] + 1)
+        full = new_grid._state_index[wr, wc].astype(np.int64)  # window state -> new state
+        near = (wr >= lo[0] - 1) & (wr <= hi[0] + 1) & (wc >= lo[1] - 1) & (wc <= hi[1] + 1)
         rows_w = np.flatnonzero(near)  # window states of the rows built again, in the new states' order
         rows = full[rows_w]
         rep_at[rows] = np.arange(rows.size)
-        WP = wm.P
-        lens_w = np.diff(WP.indptr)[rows_w]
+        lens_w = np.diff(w_ptr)[rows_w]
         r_ptr = np.zeros(rows.size + 1, np.int64)
         np.cumsum(lens_w, out=r_ptr[1:])
-        at = np.repeat(WP.indptr[rows_w] - r_ptr[:-1], lens_w) + np.arange(int(r_ptr[-1]))
-        r_ind = full[WP.indices[at]]
-        r_val = WP.data[at]
-        r_rew, r_term = wm.rewards[rows_w], wm.terminal[rows_w]
+        at = np.repeat(w_ptr[rows_w] - r_ptr[:-1], lens_w) + np.arange(int(r_ptr[-1]))
+        r_ind = full[w_ind[at]]
+        r_val = w_val[at]
+        r_rew, r_term = w_rew[rows_w], w_term[rows_w]
     else:
         rows = np.zeros(0, np.int64)
         r_ptr, r_ind, r_val = np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0)

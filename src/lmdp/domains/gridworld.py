@@ -122,10 +122,7 @@ class GridWorld:
             m = Map(cells, () if comments is None else comments, "<array>" if source is None else source)
         self._map = m
         codes = m.cells.view("<u4")
-        h, w = m.shape
-        passable = codes != ord(OBSTACLE)
-        self._state_index = np.where(passable, np.cumsum(passable).reshape(h, w) - 1, -1)
-        self._cell_index = np.flatnonzero(passable)
+        self._state_index, self._cell_index = _states_of(codes)
         flat_codes = codes.ravel()[self._cell_index]  # the code of every state
         x = np.flatnonzero(flat_codes == ord(START))
         self._start = int(x[0]) if x.size else None
@@ -727,10 +724,22 @@ class GridWorld:
         >>> m.n_states, m.T.tolist()
         (9, [4, 8])
         """
+        indptr, indices, data, rewards, terminal = self._passive_arrays(self._map.cells.view("<u4"), self._state_index,
+                                                                        self._cell_index)
+        n = rewards.size
+        P = sp.csr_matrix((data, indices, indptr), shape=(n, n))
+        P.has_canonical_format = True  # sorted (up, left, stay, right, down), no duplicates, no zeros
+        # right by construction: rows sum to one, terminals absorbing, rewards checked numbers
+        # (LMDP._trusted skips those passes; tests/domains/test_gridworld_build.py compares)
+        return LMDP._trusted(P, rewards, terminal, temperature=self._temperature)
+
+    def _passive_arrays(self, codes: np.ndarray, state_index: np.ndarray, cells: np.ndarray) -> tuple:
+        """The arrays of :meth:`to_lmdp` of the map of ``codes`` (its cells' characters as
+        ``<u4``; ``state_index`` and ``cells`` as :func:`_states_of` gives them) with this grid's
+        parameters: ``(indptr, indices, data, rewards, terminal)``. A changed map's few rows
+        (:meth:`lmdp.LocalHierarchicalLMDP.update`) are built by it from a window of the map."""
         from .._kernels import grid_entries, grid_passive
 
-        codes = self._map.cells.view("<u4")
-        cells = self._cell_index
         n = cells.size
         # the CSR arrays in one compiled pass over the cells, 32-bit indices where they fit
         # (at most 5 entries a row): no (h, w, 5) temporaries, no copy in scipy's constructor
@@ -738,19 +747,15 @@ class GridWorld:
         # 2-3x the time of the pass at 10^6 cells)
         itype = np.int32 if 5 * n < 2**31 else np.int64
         terminal = (codes == ord(HOLE)) | (codes == ord(GOAL))
-        nnz = grid_entries(self._state_index, terminal, self._stay_weight)
+        nnz = grid_entries(state_index, terminal, self._stay_weight)
         indptr, indices, data = np.empty(n + 1, itype), np.empty(nnz, itype), np.empty(nnz)
-        grid_passive(self._state_index, terminal, self._stay_weight, indptr, indices, data)
-        P = sp.csr_matrix((data, indices, indptr), shape=(n, n))
-        P.has_canonical_format = True  # sorted (up, left, stay, right, down), no duplicates, no zeros
+        grid_passive(state_index, terminal, self._stay_weight, indptr, indices, data)
         flat = codes.ravel()[cells]
         goal, hole = flat == ord(GOAL), flat == ord(HOLE)
         rewards = np.full(n, self._step_reward)
         rewards[goal] = self._goal_reward
         rewards[hole] = self._hole_reward
-        # right by construction: rows sum to one, terminals absorbing, rewards checked numbers
-        # (LMDP._trusted skips those passes; tests/domains/test_gridworld_build.py compares)
-        return LMDP._trusted(P, rewards, goal | hole, temperature=self._temperature)
+        return indptr, indices, data, rewards, goal | hole
 
     def _neighbours(self) -> np.ndarray:
         """State index (or -1) of each cell's neighbours in CSR column order: up, left, self, right, down."""
@@ -895,3 +900,11 @@ class GridWorld:
         h, w = self.shape
         return (f"GridWorld({h} x {w}, n_states={self.n_states}, goals={self._goals.size}, "
                 f"holes={self._holes.size}, source={self.source!r})")
+
+
+def _states_of(codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(state_index, cell_index)`` of a map's codes (``<u4``, ``(h, w)``): each cell's state in
+    row-major order of the passable cells (-1 for an obstacle), and each state's flat cell."""
+    h, w = codes.shape
+    passable = codes != ord(OBSTACLE)
+    return np.where(passable, np.cumsum(passable).reshape(h, w) - 1, -1), np.flatnonzero(passable)
