@@ -87,7 +87,8 @@ def _augment(model: LMDP, sites: ArrayLike, exit_probability: float, _trusted: b
     n, K = model.n_states, sites.size
     if K == 0:
         raise ValueError("a layer needs at least one subtask site")
-    if np.unique(sites).size != K or sites.min() < 0 or sites.max() >= n:
+    increasing = K == 1 or bool(np.all(sites[1:] > sites[:-1]))  # distinct without a sort (the S cells' order)
+    if (not increasing and np.unique(sites).size != K) or sites.min() < 0 or sites.max() >= n:
         raise ValueError(f"sites must be {K} distinct states in [0, {n})")
     if model.terminal[sites].any():
         raise ValueError(f"subtask sites must be non-terminal, got terminal states {sites[model.terminal[sites]][:5].tolist()}")
@@ -1198,14 +1199,19 @@ def _aug_patch(old_base: LMDP, old_aug: LMDP, old_sites: np.ndarray, base: LMDP,
     them (the same products, so the same numbers)."""
     n0, n1, K1 = old_base.n_states, base.n_states, sites.size
     n = n1 + K1
-    old_of_new, _ = _invert(aug_states, n)
+    # the inverse of aug_states: the base states' (bp.old_of_new), then the subtasks'
+    sub_of_new, _ = _invert(aug_states[n0:] - n1, K1)
+    old_of_new = np.concatenate([bp.old_of_new, np.where(sub_of_new >= 0, sub_of_new + n0, -1)])
     changed, ok = _site_changes(old_sites, sites, bp.new_of_old, aug_states, old_of_new, n0, n1)
     if not ok:
         return None
     rows = np.unique(np.concatenate([bp.rows, changed]))
     # the old base's rows are read only for a state whose site changed but not its base row
     # (else the old base, maybe itself a patch, is not written)
-    P0 = old_base.P if np.setdiff1d(changed[changed < n1], bp.rows).size else sp.csr_matrix((n0, n0))
+    extra = changed[changed < n1]
+    at = np.minimum(np.searchsorted(bp.rows, extra), max(bp.rows.size - 1, 0))
+    built = bp.rows.size > 0 and bool(np.all(bp.rows[at] == extra))
+    P0 = old_base.P if extra.size and not built else sp.csr_matrix((n0, n0))
     r_ptr, r_ind, r_val, ok = _aug_rows(rows, n1, bp.rep_at, bp.r_ptr, bp.r_ind, bp.r_val, P0.indptr, P0.indices,
                                         P0.data, bp.old_of_new, bp.new_of_old, sites, float(exit_probability))
     if not ok:

@@ -70,10 +70,8 @@ class PatchedSystem:
         s = old.log_system
         self.o_ptr, self.o_ind, self.o_log = s.indptr, s.indices, s.logdata
         self.o_tptr, self.o_tind = log_transpose(old)
-        e = old.terminal_edges  # by row (terminal_edge_entries writes them row by row)
-        self.ot_ptr = np.zeros(old.N.size + 1, np.int64)
-        np.cumsum(np.bincount(e.rows, minlength=old.N.size), out=self.ot_ptr[1:])
-        self.ot_col, self.ot_logc = e.cols, e.logc
+        e = old.terminal_edges  # by row (terminal_edge_entries writes them row by row): searched, not indexed
+        self.ot_row, self.ot_col, self.ot_logc = e.rows, e.cols, e.logc
         self.n_N, self.n_T = new.N.size, new.T.size
         maps = _state_maps(np.ascontiguousarray(new_of_old, dtype=np.int64), old.terminal, new.terminal, old.N.size,
                            old.T.size, self.n_N, self.n_T)
@@ -119,7 +117,7 @@ class PatchedSystem:
         """Mask over the new terminals: those that a row within ``hops`` steps (-1: any) of the new
         non-terminal states ``start`` (positions in N) steps into with ``q P > 0``."""
         hit, ok = _forward_hits(np.asarray(start, np.int64), int(hops), self.o_ptr, self.o_ind, self.nN_of_oN,
-                                self.oN_of_nN, self.rd_at, self.r_ptr, self.r_ind, self.ot_ptr, self.ot_col,
+                                self.oN_of_nN, self.rd_at, self.r_ptr, self.r_ind, self.ot_row, self.ot_col,
                                 self.ot_logc, self.nT_of_oT, self.rt_ptr, self.rt_col, self.rt_logc, self.n_T)
         if not ok:
             raise RuntimeError(_INCOMPLETE)  # pragma: no cover - a caller's mistake
@@ -217,12 +215,13 @@ def _state_maps(new_of_old, o_term, n_term, o_nN, o_nT, n_nN, n_nT):
 
 
 @njit(cache=True, nogil=True)
-def _forward_hits(start, hops, o_ptr, o_ind, nN_of_oN, oN_of_nN, rd_at, r_ptr, r_ind, ot_ptr, ot_col, ot_logc,
+def _forward_hits(start, hops, o_ptr, o_ind, nN_of_oN, oN_of_nN, rd_at, r_ptr, r_ind, ot_row, ot_col, ot_logc,
                   nT_of_oT, rt_ptr, rt_col, rt_logc, n_T):
     """Breadth-first from ``start`` along the rows of the patched system (a row given, else the
     old row renumbered), ``hops`` steps at most (-1: any): ``(hit, ok)``, the terminals that a
     reached row steps into with a finite coefficient, ``ok`` False if a kept row steps into a
-    state that is gone (its row should have been given)."""
+    state that is gone (its row should have been given). The old terminal edges
+    (``ot_row``, sorted) are found by binary search."""
     n = oN_of_nN.size
     dist = np.full(n, -1, np.int64)
     queue = np.empty(n, np.int64)
@@ -252,7 +251,7 @@ def _forward_hits(start, hops, o_ptr, o_ind, nN_of_oN, oN_of_nN, rd_at, r_ptr, r
                         tail += 1
             continue
         o = oN_of_nN[i]
-        for t in range(ot_ptr[o], ot_ptr[o + 1]):
+        for t in range(np.searchsorted(ot_row, o), np.searchsorted(ot_row, o, side="right")):
             c = nT_of_oT[ot_col[t]]
             if c < 0:
                 return hit, False
