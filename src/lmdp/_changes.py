@@ -156,8 +156,8 @@ def _changed_states(optr, oind, oval, nptr, nind, nval, o_r, n_r, o_term, n_term
     """
     n_new = nptr.size - 1
     changed = np.zeros(n_new, np.bool_)
-    stamp = np.full(0 if identity else n_new, -1, np.int64)
-    val = np.empty(0 if identity else n_new)
+    stamp = np.full(0, -1, np.int64)  # for the comparison as sets: made at its first use
+    val = np.empty(0)
     for s in rows:
         o = s if identity else inv[s]
         if o < 0 or n_term[s] != o_term[o] or n_r[s] != o_r[o]:
@@ -180,6 +180,9 @@ def _changed_states(optr, oind, oval, nptr, nind, nval, o_r, n_r, o_term, n_term
             changed[s] = not same
             continue
         same = True  # the numbering reorders the columns: compare as sets
+        if stamp.size == 0:
+            stamp = np.full(n_new, -1, np.int64)
+            val = np.empty(n_new)
         for e in range(lo, hi):
             j = states[oind[e]]
             if j < 0:  # a successor was removed

@@ -168,9 +168,7 @@ class PatchedSystem:
         sub = LogSystem(indptr, indices, logdata, np.zeros(0))
         # no hop limit beyond the whole system's (no path within the union has more hops than it has states)
         L, sweeps, missed = radius_columns(sub, ptr, loc[rows], logb, hops, tol=tol, workers=workers)
-        full_ptr = np.zeros(self.n_N + 1, np.int64)
-        full_ptr[ball + 1] = np.diff(L.indptr)
-        np.cumsum(full_ptr, out=full_ptr)
+        full_ptr = _spread_ptr(ball, L.indptr, self.n_N)
         out = SparseLogBasis._trusted(full_ptr, L.indices, L.data, (self.n_N, L.shape[1]), L.column_counts())
         return out, sweeps, missed
 
@@ -303,6 +301,22 @@ def _reverse_ball(sources, hops, n, o_tptr, o_tind, nN_of_oN, oN_of_nN, rd_at, r
                 queue[tail] = p
                 tail += 1
     return queue[:tail].copy()
+
+
+@njit(cache=True, nogil=True)
+def _spread_ptr(ball, ptr, n):
+    """The row pointer over ``n`` rows of a CSR whose rows ``ball`` (sorted) are those of ``ptr``
+    in order and the others empty."""
+    out = np.empty(n + 1, np.int64)
+    out[0] = 0
+    a = 0
+    for i in range(n):
+        if a < ball.size and ball[a] == i:
+            out[i + 1] = out[i] + ptr[a + 1] - ptr[a]
+            a += 1
+        else:
+            out[i + 1] = out[i]
+    return out
 
 
 @njit(cache=True, nogil=True)

@@ -199,7 +199,7 @@ def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, 
     if moved_Q.size:
         moved[: moved_Q.size] |= moved_Q
     # (a) the old support meets a changed old state
-    rows = np.searchsorted(old.N, np.flatnonzero(ch.changed_old & ~old.terminal))  # their positions in N
+    rows = _positions_in_N(ch.changed_old, old.terminal)
     if rows.size:
         L = basis.log_Z_N
         if isinstance(L, SparseLogBasis):
@@ -209,7 +209,7 @@ def _moved(basis, model: LMDP, ch, src: np.ndarray, Q_new, moved_Q: np.ndarray, 
             touched = np.isfinite(L[rows]).any(axis=0)
         moved[src >= 0] |= touched[src[src >= 0]]
     # (b) a changed new state reaches a task's sources in the new system (within the radius)
-    C = np.searchsorted(model.N, np.flatnonzero(ch.changed_new & ~model.terminal))
+    C = _positions_in_N(ch.changed_new, model.terminal)
     if C.size:
         hops = -1
         if isinstance(strategy, Truncated) and strategy.radius is not None:
@@ -380,6 +380,25 @@ def _shrunk(a: np.ndarray, n: int) -> np.ndarray:
         return a
     except ValueError:  # pragma: no cover - another reference holds it
         return a[:n].copy()
+
+
+@njit(cache=True, nogil=True)
+def _positions_in_N(mask, terminal):
+    """The positions among the non-terminal states (``N``) of the non-terminal states in ``mask``,
+    in order (one pass; ``searchsorted(N, flatnonzero(mask & ~terminal))``)."""
+    m = 0
+    for s in range(mask.size):
+        m += mask[s] and not terminal[s]
+    out = np.empty(m, np.int64)
+    a = w = 0
+    for s in range(mask.size):
+        if terminal[s]:
+            continue
+        if mask[s]:
+            out[w] = a
+            w += 1
+        a += 1
+    return out
 
 
 @njit(cache=True, nogil=True)
