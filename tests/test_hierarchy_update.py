@@ -8,7 +8,8 @@ from hypothesis import strategies as st
 
 from lmdp import GridWorld, LMDP
 from lmdp._changes import compare
-from lmdp.hierarchy import LocalHierarchicalLMDP, _cell_states, _patched_grid_model, _s_states, composed_layer
+from lmdp.hierarchy import (LocalHierarchicalLMDP, _cell_states, _grid_patch, _patched_grid_model, _s_states,
+                            composed_layer)
 from lmdp.model import LMDP as _LMDP
 
 
@@ -300,6 +301,13 @@ def test_the_changed_model_from_the_old_rows_is_to_lmdp(n, size, seed, data, sta
     assert out is not None
     model, rows = out
     assert_same_model(model, fresh)
+    # what the constructor's checks read, from the patch's one pass: as computed from the fresh model
+    p = _grid_patch(g, g.to_lmdp(), new, g.state_map(new))
+    r, term = fresh.rewards, fresh.terminal
+    assert p.r_abs == float(np.max(np.abs(r), where=np.isfinite(r), initial=0.0))
+    assert p.r_max_N == float(np.max(r, where=~term, initial=-np.inf))
+    assert p.longest == int(np.max(np.diff(fresh.P.indptr), initial=1))
+    assert p.indptr.dtype == fresh.P.indptr.dtype
     # every state whose row differs was built again
     states = g.state_map(new)
     ch = compare(g.to_lmdp(), fresh, states)
@@ -550,3 +558,43 @@ def test_an_updated_hierarchy_pickles_and_runs_as_the_fresh_one(rooms):
     a, b = back.run(rng=5), fresh.run(rng=5)
     assert np.array_equal(a.trajectory, b.trajectory) and a.reached_goal
     assert_same_hierarchy(back, fresh)
+
+
+# ---------------------------------------------------------------------------- the update's compiled passes
+@given(n_old=st.integers(1, 40), seed=st.integers(0, 2**16), p_keep=st.floats(0.0, 1.0))
+@settings(max_examples=60, deadline=None)
+def test_the_update_passes_are_their_numpy_forms(n_old, seed, p_keep):
+    from lmdp._changes import _change_masks
+    from lmdp._presolve._local import _spread_ptr
+    from lmdp._presolve._update import _positions_in_N, _unmapped
+
+    rng = np.random.default_rng(seed)
+    # a monotone map of the old states onto new ones, some removed, some new states inserted
+    keep = rng.random(n_old) < p_keep
+    gaps = rng.integers(0, 3, n_old)
+    new_of_old = np.where(keep, np.cumsum(gaps + keep) - 1, -1).astype(np.int64)
+    n_new = int(max(new_of_old.max(initial=-1) + 1 + rng.integers(0, 3), 1))
+    old_of_new = np.full(n_new, -1, np.int64)
+    old_of_new[new_of_old[keep]] = np.flatnonzero(keep)
+    changed = rng.random(n_new) < 0.3
+    terminal = rng.random(n_new) < 0.3
+    # _change_masks: new states without an old one changed, old ones removed or mapped onto a changed one
+    c_new = changed.copy()
+    c_old = _change_masks(new_of_old, old_of_new, c_new)
+    assert np.array_equal(c_new, changed | (old_of_new < 0))
+    expect_old = ~keep
+    expect_old[keep] = c_new[new_of_old[keep]]
+    assert np.array_equal(c_old, expect_old)
+    # _positions_in_N: searchsorted(N, flatnonzero(mask & ~terminal))
+    N = np.flatnonzero(~terminal)
+    assert np.array_equal(_positions_in_N(changed, terminal), np.searchsorted(N, np.flatnonzero(changed & ~terminal)))
+    # _unmapped: the old rows no new row comes from
+    gone = np.ones(n_old, bool)
+    gone[old_of_new[old_of_new >= 0]] = False
+    assert np.array_equal(_unmapped(old_of_new, n_old), np.flatnonzero(gone))
+    # _spread_ptr: the rows ``ball`` of a small CSR spread over all rows, the others empty
+    ball = np.flatnonzero(changed)
+    ptr = np.concatenate([[0], np.cumsum(rng.integers(0, 4, ball.size))]).astype(np.int64)
+    full = np.zeros(n_new + 1, np.int64)
+    full[ball + 1] = np.diff(ptr)
+    assert np.array_equal(_spread_ptr(ball, ptr, n_new), np.cumsum(full))
