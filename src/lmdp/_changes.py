@@ -104,15 +104,32 @@ def compare(old: LMDP, new: LMDP, states: ArrayLike | None = None, *,
         changed_new = _changed_states(old.P.indptr, old.P.indices, o_val, new.P.indptr, new.P.indices, n_val,
                                       old.rewards, new.rewards, old.terminal, new.terminal, new_of_old, old_of_new,
                                       identity, which)
-        if rows is not None:
-            changed_new |= old_of_new < 0
-    kept = new_of_old >= 0
-    changed_old = ~kept
-    changed_old[kept] = changed_new[new_of_old[kept]]
-    return Change(new_of_old, old_of_new, changed_old, changed_new)
+    return _change_of(new_of_old, old_of_new, changed_new)
+
+
+def _change_of(new_of_old: np.ndarray, old_of_new: np.ndarray, changed_new: np.ndarray) -> Change:
+    """The :class:`Change` of the maps and the mask of the new states compared and found changed
+    (``changed_new``, written in place: every new state without an old one is changed too):
+    ``changed_old`` the removed old states and those whose new state changed (one compiled pass
+    over each)."""
+    return Change(new_of_old, old_of_new, _change_masks(new_of_old, old_of_new, changed_new), changed_new)
 
 
 # ---------------------------------------------------------------------------- compiled loops
+@njit(cache=True, nogil=True)
+def _change_masks(new_of_old, old_of_new, changed_new):
+    """:func:`_change_of`'s pass: ``changed_new[s] |= old_of_new[s] < 0``, then the old mask
+    (removed, or mapped onto a changed new state)."""
+    for s in range(changed_new.size):
+        if old_of_new[s] < 0:
+            changed_new[s] = True
+    changed_old = np.empty(new_of_old.size, np.bool_)
+    for o in range(new_of_old.size):
+        s = new_of_old[o]
+        changed_old[o] = s < 0 or changed_new[s]
+    return changed_old
+
+
 @njit(cache=True, nogil=True)
 def _invert(states, n_new):
     """``inv[s]``: the old state that became new state ``s`` (-1: a new state); ``(inv, -1)``, or
@@ -139,8 +156,8 @@ def _changed_states(optr, oind, oval, nptr, nind, nval, o_r, n_r, o_term, n_term
     """
     n_new = nptr.size - 1
     changed = np.zeros(n_new, np.bool_)
-    stamp = np.full(0 if identity else n_new, -1, np.int64)
-    val = np.empty(0 if identity else n_new)
+    stamp = np.full(0, -1, np.int64)  # for the comparison as sets: made at its first use
+    val = np.empty(0)
     for s in rows:
         o = s if identity else inv[s]
         if o < 0 or n_term[s] != o_term[o] or n_r[s] != o_r[o]:
@@ -163,6 +180,9 @@ def _changed_states(optr, oind, oval, nptr, nind, nval, o_r, n_r, o_term, n_term
             changed[s] = not same
             continue
         same = True  # the numbering reorders the columns: compare as sets
+        if stamp.size == 0:
+            stamp = np.full(n_new, -1, np.int64)
+            val = np.empty(n_new)
         for e in range(lo, hi):
             j = states[oind[e]]
             if j < 0:  # a successor was removed

@@ -40,12 +40,12 @@ from numpy.typing import ArrayLike
 
 from . import _kernels
 from ._callbacks import notifier
-from ._changes import Change, _changed_states, _invert
+from ._changes import Change, _change_of, _changed_states, _invert
 from ._positive import solve_positive_system, support_order
 from ._validate import check_count, check_state, resolve_rng
 from .basis import Basis, Exact, OnDask, Truncated, presolve_with
 from ._presolve._update import _shrunk
-from .model import LMDP, LogSystem, TerminalEdges
+from .model import LMDP, LogSystem, TerminalEdges, _contracts
 from .multitask import MultitaskLMDP
 from .policy import controlled_policy
 
@@ -87,7 +87,8 @@ def _augment(model: LMDP, sites: ArrayLike, exit_probability: float, _trusted: b
     n, K = model.n_states, sites.size
     if K == 0:
         raise ValueError("a layer needs at least one subtask site")
-    if np.unique(sites).size != K or sites.min() < 0 or sites.max() >= n:
+    increasing = K == 1 or bool(np.all(sites[1:] > sites[:-1]))  # distinct without a sort (the S cells' order)
+    if (not increasing and np.unique(sites).size != K) or sites.min() < 0 or sites.max() >= n:
         raise ValueError(f"sites must be {K} distinct states in [0, {n})")
     if model.terminal[sites].any():
         raise ValueError(f"subtask sites must be non-terminal, got terminal states {sites[model.terminal[sites]][:5].tolist()}")
@@ -989,7 +990,10 @@ class _RowPatch(NamedTuple):
     ``rep_at[s]`` (CSR ``r_ptr``, ``r_ind``, ``r_val``, columns in the new numbering) of the new
     states ``rows`` (sorted), else old state ``old_of_new[s]``'s row, its columns through
     ``new_of_old`` (a monotone map over the kept states, so the rows stay sorted). ``indptr``
-    (of the index type of the model's ``P``), ``rewards`` and ``terminal`` are the new model's."""
+    (of the index type of the model's ``P``), ``rewards``, ``terminal``, ``N`` and ``T`` are the
+    new model's; ``r_abs`` its largest finite ``|r|``, ``r_max_N`` its largest non-terminal
+    reward and ``longest`` its longest row (at least 1): what the constructor's checks read
+    (:func:`_patch_layout`)."""
 
     old_of_new: np.ndarray
     new_of_old: np.ndarray
@@ -1001,24 +1005,29 @@ class _RowPatch(NamedTuple):
     indptr: np.ndarray
     rewards: np.ndarray
     terminal: np.ndarray
+    N: np.ndarray
+    T: np.ndarray
+    r_abs: float
+    r_max_N: float
+    longest: int
 
 
 def _grid_patch(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld, new_of_old: np.ndarray) -> _RowPatch | None:
     """The :class:`_RowPatch` of ``new_grid.to_lmdp()`` from ``old_base = old_grid.to_lmdp()``
     where the grids differ in a few cells; None where this does not apply (another shape or
-    parameters, changed cells whose window is more than an eighth of the map and 1,024 cells,
-    a window that is not a valid grid).
+    parameters, changed cells whose window is more than an eighth of the map and 1,024 cells).
 
     A row of ``to_lmdp`` depends on its cell and its four neighbours only, a reward and a
     terminal flag on the cell alone. So the states within one step of a changed cell take their
-    rows, rewards and flags from ``to_lmdp`` of a window of ``new_grid`` around the changed cells
-    (two cells wider on each side, so that every neighbour of those states is in it; the same
-    computation, so the same numbers), the columns renumbered into the new states; every other
+    rows, rewards and flags from the arrays of ``to_lmdp`` of a window of ``new_grid`` around the
+    changed cells (``GridWorld._passive_arrays``; two cells wider on each side, so that every
+    neighbour of those states is in it; the same computation, so the same numbers), the columns
+    renumbered into the new states; every other
     state keeps its old row, the columns renumbered through ``new_of_old``. The model skips the
     constructor's passes over its entries (:meth:`LMDP._trusted`, which still checks the reward
     scale and that the system is nonsingular).
     """
-    from .domains import GridWorld
+    from .domains.gridworld import _states_of
     from .domains.maps import GOAL, OBSTACLE
 
     if old_grid.shape != new_grid.shape or old_grid._params() != new_grid._params():
@@ -1037,59 +1046,60 @@ def _grid_patch(old_grid: GridWorld, old_base: LMDP, new_grid: GridWorld, new_of
         r1, c1 = min(int(hi[0]) + 3, H), min(int(hi[1]) + 3, W)
         if (r1 - r0) * (c1 - c0) > max(1024, codes1.size // 8):
             return None
-        # the window, then a column of walls (a wall and the border are alike to to_lmdp) and one
-        # with the goal a map needs, next to the walls only. The passable cells of its outer ring
-        # (beyond one step of the changed cells) become goals: to the rows built, a neighbour is
-        # passable or not, whatever it holds, and with an exit from every region the window's
-        # model is checked at once (no closed classes to look into)
-        cut = np.array(np.asarray(new_grid.cells)[r0:r1, c0:c1])
+        # the window's to_lmdp arrays (GridWorld._passive_arrays, the border of the window being
+        # alike to a wall), its outer ring's passable cells (beyond one step of the changed cells)
+        # made goals: to the rows built, a neighbour is passable or not, whatever it holds. No
+        # model of the window is checked: the changed model is, as the constructor checks it
+        cut = codes1[r0:r1, c0:c1].copy()
         gr, gc = np.ogrid[r0:r1, c0:c1]
         outer = (gr < lo[0] - 1) | (gr > hi[0] + 1) | (gc < lo[1] - 1) | (gc > hi[1] + 1)
-        cut[outer & (cut != OBSTACLE)] = GOAL
-        pad = np.full((r1 - r0, 2), OBSTACLE, dtype=cut.dtype)
-        pad[0, 1] = GOAL
-        try:
-            window = GridWorld(np.concatenate([cut, pad], axis=1), **new_grid._params())
-            wm = window.to_lmdp()
-        except ValueError:  # e.g. a closed region of the window with reward 0: the whole map decides
-            return None
-        wr, wc = np.divmod(window._cell_index, c1 - c0 + 2)
-        inside = wc < c1 - c0
+        cut[outer & (cut != ord(OBSTACLE))] = ord(GOAL)
+        w_index, w_cells = _states_of(cut)
+        w_ptr, w_ind, w_val, w_rew, w_term = new_grid._passive_arrays(cut, w_index, w_cells)
+        wr, wc = np.divmod(w_cells, c1 - c0)
         wr, wc = wr + r0, wc + c0
-        full = np.full(wr.size, -1, np.int64)  # window state -> new state (-1: the padding's goal)
-        full[inside] = new_grid._state_index[wr[inside], wc[inside]]
-        near = inside & (wr >= lo[0] - 1) & (wr <= hi[0] + 1) & (wc >= lo[1] - 1) & (wc <= hi[1] + 1)
+        full = new_grid._state_index[wr, wc].astype(np.int64)  # window state -> new state
+        near = (wr >= lo[0] - 1) & (wr <= hi[0] + 1) & (wc >= lo[1] - 1) & (wc <= hi[1] + 1)
         rows_w = np.flatnonzero(near)  # window states of the rows built again, in the new states' order
         rows = full[rows_w]
         rep_at[rows] = np.arange(rows.size)
-        WP = wm.P
-        lens_w = np.diff(WP.indptr)[rows_w]
+        lens_w = np.diff(w_ptr)[rows_w]
         r_ptr = np.zeros(rows.size + 1, np.int64)
         np.cumsum(lens_w, out=r_ptr[1:])
-        at = np.repeat(WP.indptr[rows_w] - r_ptr[:-1], lens_w) + np.arange(int(r_ptr[-1]))
-        r_ind = full[WP.indices[at]]
-        r_val = WP.data[at]
-        r_rew, r_term = wm.rewards[rows_w], wm.terminal[rows_w]
+        at = np.repeat(w_ptr[rows_w] - r_ptr[:-1], lens_w) + np.arange(int(r_ptr[-1]))
+        r_ind = full[w_ind[at]]
+        r_val = w_val[at]
+        r_rew, r_term = w_rew[rows_w], w_term[rows_w]
     else:
         rows = np.zeros(0, np.int64)
         r_ptr, r_ind, r_val = np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0)
         r_rew, r_term = np.zeros(0), np.zeros(0, bool)
-    # each new state's row length, reward and terminal flag: the built row's where built, else
-    # the old state's (one compiled pass)
-    lens = np.empty(n, np.int64)
+    # each new state's row, reward and terminal flag: the built row's where built, else the old
+    # state's (one compiled pass); the index type scipy gives to_lmdp's matrix (int32 where it
+    # fits), so that it takes these arrays as they are, without a scan of their contents and a copy
+    layout = _layout(n, P0.indptr, old_base.rewards, old_base.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
+                     lambda nnz: max(n, nnz) < 2**31 - 1)
+    if layout is None:
+        return None  # pragma: no cover - a new state whose row was not built: never for a grid
+    return _RowPatch(old_of_new, np.ascontiguousarray(new_of_old, dtype=np.int64), rep_at, rows, r_ptr, r_ind, r_val,
+                     *layout)
+
+
+def _layout(n: int, o_ptr, o_rew, o_term, old_of_new, rep_at, r_ptr, r_rew, r_term, fits32) -> tuple | None:
+    """:func:`_patch_layout` of ``n`` new states, ``indptr`` of int32 where ``fits32(nnz)`` (the
+    rule of the model built whole), else int64: the fields of :class:`_RowPatch` from ``indptr``
+    on, or None where a new state has no row."""
+    wide = not fits32(int(o_ptr[-1]) + int(r_ptr[-1]))  # the entries are at most the old ones and the built ones
+    indptr = np.empty(n + 1, np.int64 if wide else np.int32)
     rewards = np.empty(n)
     terminal = np.empty(n, bool)
-    if not _patch_layout(P0.indptr, old_base.rewards, old_base.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
-                         lens, rewards, terminal):
-        return None  # pragma: no cover - a new state whose row was not built: never for a grid
-    nnz = int(lens.sum())
-    # the index type scipy gives to_lmdp's matrix (int32 where it fits), so that it takes these
-    # arrays as they are, without a scan of their contents and a copy
-    itype = np.int32 if max(n, nnz) < 2**31 - 1 else np.int64
-    indptr = np.zeros(n + 1, itype)
-    np.cumsum(lens, out=indptr[1:])
-    return _RowPatch(old_of_new, np.ascontiguousarray(new_of_old, dtype=np.int64), rep_at, rows, r_ptr, r_ind, r_val,
-                     indptr, rewards, terminal)
+    ok, N, T, r_abs, r_max_N, longest = _patch_layout(o_ptr, o_rew, o_term, old_of_new, rep_at, r_ptr, r_rew, r_term,
+                                                      indptr, rewards, terminal)
+    if not ok:
+        return None
+    if wide and fits32(int(indptr[-1])):  # pragma: no cover - 2**31 entries or states
+        indptr = indptr.astype(np.int32)
+    return indptr, rewards, terminal, N, T, float(r_abs), float(r_max_N), int(longest)
 
 
 class _PatchedLMDP(LMDP):
@@ -1121,9 +1131,8 @@ class _PatchedLMDP(LMDP):
         patch.rewards.setflags(write=False)
         patch.terminal.setflags(write=False)
         self.rewards, self.terminal = patch.rewards, patch.terminal
-        self._check_scale()
-        self.N = np.flatnonzero(~patch.terminal)
-        self.T = np.flatnonzero(patch.terminal)
+        self._check_scale(patch.r_abs)
+        self.N, self.T = patch.N, patch.T
         self.transition_rewards = None
         self.__dict__["_patch"] = (old, patch, bool(carry))
         self._check_nonsingular()
@@ -1162,10 +1171,8 @@ class _PatchedLMDP(LMDP):
         """:meth:`LMDP._rows_contract` from the patch's row lengths (``P`` not written)."""
         if "P" in self.__dict__:
             return super()._rows_contract()
-        r_max = float(np.max(self.rewards, where=~self.terminal, initial=-np.inf))
-        longest = int(np.max(np.diff(self.__dict__["_patch"][1].indptr), initial=1))
-        tol = max(1e-9, 8.0 * longest * float(np.finfo(np.float64).eps))
-        return bool(r_max / self.temperature <= np.log1p(-1e-9) - np.log1p(2.0 * tol))
+        p = self.__dict__["_patch"][1]
+        return _contracts(p.r_max_N, p.longest, self.temperature)
 
     def __reduce__(self):
         self.P  # noqa: B018 - written first
@@ -1192,14 +1199,19 @@ def _aug_patch(old_base: LMDP, old_aug: LMDP, old_sites: np.ndarray, base: LMDP,
     them (the same products, so the same numbers)."""
     n0, n1, K1 = old_base.n_states, base.n_states, sites.size
     n = n1 + K1
-    old_of_new, _ = _invert(aug_states, n)
+    # the inverse of aug_states: the base states' (bp.old_of_new), then the subtasks'
+    sub_of_new, _ = _invert(aug_states[n0:] - n1, K1)
+    old_of_new = np.concatenate([bp.old_of_new, np.where(sub_of_new >= 0, sub_of_new + n0, -1)])
     changed, ok = _site_changes(old_sites, sites, bp.new_of_old, aug_states, old_of_new, n0, n1)
     if not ok:
         return None
     rows = np.unique(np.concatenate([bp.rows, changed]))
     # the old base's rows are read only for a state whose site changed but not its base row
     # (else the old base, maybe itself a patch, is not written)
-    P0 = old_base.P if np.setdiff1d(changed[changed < n1], bp.rows).size else sp.csr_matrix((n0, n0))
+    extra = changed[changed < n1]
+    at = np.minimum(np.searchsorted(bp.rows, extra), max(bp.rows.size - 1, 0))
+    built = bp.rows.size > 0 and bool(np.all(bp.rows[at] == extra))
+    P0 = old_base.P if extra.size and not built else sp.csr_matrix((n0, n0))
     r_ptr, r_ind, r_val, ok = _aug_rows(rows, n1, bp.rep_at, bp.r_ptr, bp.r_ind, bp.r_val, P0.indptr, P0.indices,
                                         P0.data, bp.old_of_new, bp.new_of_old, sites, float(exit_probability))
     if not ok:
@@ -1211,38 +1223,64 @@ def _aug_patch(old_base: LMDP, old_aug: LMDP, old_sites: np.ndarray, base: LMDP,
     r_term[base_row] = base.terminal[rows[base_row]]
     rep_at = np.full(n, -1, np.int64)
     rep_at[rows] = np.arange(rows.size)
-    lens = np.empty(n, np.int64)
-    rewards = np.empty(n)
-    terminal = np.empty(n, bool)
-    if not _patch_layout(old_aug.P.indptr, old_aug.rewards, old_aug.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
-                         lens, rewards, terminal):
+    layout = _layout(n, old_aug.P.indptr, old_aug.rewards, old_aug.terminal, old_of_new, rep_at, r_ptr, r_rew, r_term,
+                     lambda nnz: n < 2**31 and nnz < 2**31)  # the index type of _augment
+    if layout is None:
         return None  # pragma: no cover - a new state without a row: never for a patch
-    nnz = int(lens.sum())
-    itype = np.int32 if n < 2**31 and nnz < 2**31 else np.int64  # as _augment
-    indptr = np.zeros(n + 1, itype)
-    np.cumsum(lens, out=indptr[1:])
-    return _RowPatch(old_of_new, aug_states, rep_at, rows, r_ptr, r_ind, r_val, indptr, rewards, terminal)
+    return _RowPatch(old_of_new, aug_states, rep_at, rows, r_ptr, r_ind, r_val, *layout)
 
 
 @njit(cache=True, nogil=True)
-def _patch_layout(o_ptr, o_rew, o_term, old_of_new, rep_at, r_ptr, r_rew, r_term, lens, rewards, terminal):
-    """Row length, reward and terminal flag of every new state of :func:`_patched_grid_model`:
-    of the built row ``rep_at[s]`` where built, else of old state ``old_of_new[s]``; False if a
-    state has neither."""
-    for s in range(lens.size):
+def _patch_layout(o_ptr, o_rew, o_term, old_of_new, rep_at, r_ptr, r_rew, r_term, indptr, rewards, terminal):
+    """Row pointer, reward and terminal flag of every new state of a :class:`_RowPatch`: of the
+    built row ``rep_at[s]`` where built, else of old state ``old_of_new[s]``, into ``indptr``,
+    ``rewards`` and ``terminal``. Returns ``(ok, N, T, r_abs, r_max_N, longest)``: ``ok`` False
+    if a state has neither; the non-terminal and terminal states; what the constructor's checks
+    read (the largest finite ``|r|``, from 0; the largest non-terminal reward, from ``-inf``;
+    the longest row, from 1)."""
+    n = rewards.size
+    indptr[0] = 0
+    w = 0
+    n_T = 0
+    r_abs = 0.0
+    r_max_N = -np.inf
+    longest = 1
+    for s in range(n):
         k = rep_at[s]
         if k >= 0:
-            lens[s] = r_ptr[k + 1] - r_ptr[k]
-            rewards[s] = r_rew[k]
-            terminal[s] = r_term[k]
-            continue
-        o = old_of_new[s]
-        if o < 0:
-            return False
-        lens[s] = o_ptr[o + 1] - o_ptr[o]
-        rewards[s] = o_rew[o]
-        terminal[s] = o_term[o]
-    return True
+            c = r_ptr[k + 1] - r_ptr[k]
+            r = r_rew[k]
+            t = r_term[k]
+        else:
+            o = old_of_new[s]
+            if o < 0:
+                return False, np.empty(0, np.int64), np.empty(0, np.int64), r_abs, r_max_N, longest
+            c = o_ptr[o + 1] - o_ptr[o]
+            r = o_rew[o]
+            t = o_term[o]
+        w += c
+        indptr[s + 1] = w
+        rewards[s] = r
+        terminal[s] = t
+        if c > longest:
+            longest = c
+        if abs(r) < np.inf and abs(r) > r_abs:
+            r_abs = abs(r)
+        if t:
+            n_T += 1
+        elif r > r_max_N:
+            r_max_N = r
+    N = np.empty(n - n_T, np.int64)
+    T = np.empty(n_T, np.int64)
+    a = b = 0
+    for s in range(n):
+        if terminal[s]:
+            T[b] = s
+            b += 1
+        else:
+            N[a] = s
+            a += 1
+    return True, N, T, r_abs, r_max_N, longest
 
 
 @njit(cache=True, nogil=True)
@@ -1283,11 +1321,7 @@ def _patch_change(old: LMDP, new: LMDP, p: _RowPatch) -> Change:
     P0 = old.P
     changed_new = _changed_states(P0.indptr, P0.indices, P0.data, nptr, p.r_ind, p.r_val, old.rewards, new.rewards,
                                   old.terminal, new.terminal, p.new_of_old, p.old_of_new, False, p.rows)
-    changed_new |= p.old_of_new < 0
-    kept = p.new_of_old >= 0
-    changed_old = ~kept
-    changed_old[kept] = changed_new[p.new_of_old[kept]]
-    return Change(p.new_of_old, p.old_of_new, changed_old, changed_new)
+    return _change_of(p.new_of_old, p.old_of_new, changed_new)
 
 
 @njit(cache=True, nogil=True)
@@ -1606,6 +1640,9 @@ class LocalHierarchicalLMDP(_Hierarchy):
         #: whether ``base`` is ``grid.to_lmdp()`` (from_grid and update make it so): then update
         #: may build the changed model from this one's rows
         self._grid_model = False
+        #: whether ``sites`` are known to be the states of ``grid.subtasks`` (from_grid with the map's
+        #: ``S`` cells, and update from such a hierarchy): update need not compare them
+        self._sites_of_S = False
 
     @classmethod
     def from_grid(cls, grid: GridWorld, *, subtasks: Sequence[tuple[int, int]] | None = None,
@@ -1638,6 +1675,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
             radius = 2 * int(max(d.max(), 1))
         h = cls(base, sites, radius=radius, grid=grid, **params)
         h._grid_model = True
+        h._sites_of_S = subtasks is None and len(grid.subtasks) > 0  # _grid_sites took the S cells
         return h
 
     def update(self, change: GridWorld | LMDP, *, states: ArrayLike | None = None,
@@ -1760,7 +1798,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
 
         # the grid's own state map needs no check (a patch is made only from it)
         new_of_old = check_states(states, old_base.n_states, base.n_states) if patch is None else patch.new_of_old
-        sites = self._updated_sites(grid, base, new_of_old, subtasks)
+        sites, sites_of_S = self._updated_sites(grid, base, new_of_old, subtasks)
         new = object.__new__(LocalHierarchicalLMDP)
         # the augmented states: base states as new_of_old, subtask k to its new subtask (or -1)
         site_pos = np.full(base.n_states, -1, np.int64)
@@ -1779,6 +1817,7 @@ class LocalHierarchicalLMDP(_Hierarchy):
         elif patch is not None:
             aug = _augment(base, sites, self.exit_probability, _trusted=True)
         new._setup(base, sites, self.radius, self.exit_probability, grid, aug)
+        new._sites_of_S = sites_of_S
         new._grid_model = grid is not None  # its base is to_lmdp of the grid (built, or made from rows bit for bit)
         if ap is not None:
             # only the rows given can differ; the solves read the changed system through them
@@ -1803,20 +1842,21 @@ class LocalHierarchicalLMDP(_Hierarchy):
         new.presolve_seconds = time.perf_counter() - t0
         return new
 
-    def _updated_sites(self, grid, base: LMDP, new_of_old: np.ndarray, subtasks) -> np.ndarray:
-        """The sites of :meth:`update`'s hierarchy (see there)."""
+    def _updated_sites(self, grid, base: LMDP, new_of_old: np.ndarray, subtasks) -> tuple[np.ndarray, bool]:
+        """The sites of :meth:`update`'s hierarchy (see there), and whether they are the changed
+        grid's ``S`` cells (then the next update need not compare them)."""
         if subtasks is not None:
             if grid is not None:
-                return _grid_sites(grid, base, subtasks, None)
-            return np.asarray(subtasks, dtype=np.int64).reshape(-1)
-        if grid is not None and self.grid is not None and grid.subtasks:
-            old_cells = self.grid.subtasks
-            if len(old_cells) == self.sites.size and np.array_equal(_s_states(self.grid), self.sites):
-                return _s_states(grid)
+                return _grid_sites(grid, base, subtasks, None), False
+            return np.asarray(subtasks, dtype=np.int64).reshape(-1), False
+        if grid is not None and self.grid is not None and grid._subtasks:
+            if getattr(self, "_sites_of_S", False) or (len(self.grid._subtasks) == self.sites.size
+                                    and np.array_equal(_s_states(self.grid), self.sites)):
+                return _s_states(grid), True
         to = new_of_old[self.sites]
         keep = to >= 0
         keep[keep] = ~base.terminal[to[keep]]
-        return to[keep]
+        return to[keep], False
 
     @property
     def bases(self) -> tuple[Basis, ...]:
