@@ -560,6 +560,37 @@ def test_an_updated_hierarchy_pickles_and_runs_as_the_fresh_one(rooms):
     assert_same_hierarchy(back, fresh)
 
 
+def test_an_updated_hierarchy_lets_the_old_models_go_once_its_own_are_written():
+    """A patched model holds the old one only until its own P is written (the augmented layer,
+    which carries its log system over, then only the old row pointer and log Lambda), and two
+    threads reading P at once get the one written matrix."""
+    import gc
+    import threading
+    import weakref
+
+    g = GridWorld.rooms(6, 4, rng=1)  # its own (the module's fixture keeps its hierarchy)
+    h = LocalHierarchicalLMDP.from_grid(g).presolve()
+    up = h.update(g.edit(block=[(14, 16)]))
+    old_aug, old_base = weakref.ref(up.aug.__dict__["_patch"][0]), weakref.ref(up.base.__dict__["_patch"][0])
+    assert old_aug() is h.aug and old_base() is h.base
+    seen = []
+    threads = [threading.Thread(target=lambda: seen.append(up.aug.P)) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(seen) == 4 and all(P is seen[0] for P in seen)
+    up.base.P  # noqa: B018 - written
+    fresh = fresh_of(g.edit(block=[(14, 16)]), h)
+    del h
+    gc.collect()
+    assert old_base() is None and old_aug() is None
+    assert_same_model(up.aug, fresh.aug)
+    a, b = up.aug.log_system, fresh.aug.log_system  # carried over from what was kept
+    for name in ("indptr", "indices", "logdata", "logb"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
 # ---------------------------------------------------------------------------- the update's compiled passes
 @given(n_old=st.integers(1, 40), seed=st.integers(0, 2**16), p_keep=st.floats(0.0, 1.0))
 @settings(max_examples=60, deadline=None)

@@ -26,10 +26,12 @@ start=None, rng=None, max_steps=100_000)`` samples one episode, only once presol
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
+from types import SimpleNamespace
 from typing import TYPE_CHECKING, NamedTuple, Optional
 
 import numpy as np
@@ -1115,8 +1117,9 @@ class _PatchedLMDP(LMDP):
     rewards decide it, else on ``P``, written then). ``P`` is the one
     :func:`_patch_rows` writes (the same arrays as the model built whole); with ``carry``, the
     log system is then carried over from the old model's (:func:`_carry_log_system`, the same
-    numbers) instead of computed from ``P``. The old model is kept until ``P`` (and, with
-    ``carry``, the log system) are written. A pickle holds the written model.
+    numbers) instead of computed from ``P``. The old model is kept until ``P`` is written; with
+    ``carry``, only its row pointer and ``log Lambda`` entries after that (where it has them),
+    until the log system is written. A pickle holds the written model.
     """
 
     def __init__(self, *args, **kwargs):  # pragma: no cover - made by _make only
@@ -1141,31 +1144,43 @@ class _PatchedLMDP(LMDP):
     @cached_property
     def P(self) -> sp.csr_matrix:
         """Passive dynamics (see :class:`LMDP`), written from the old model's rows at the first read."""
-        old, p, carry = self.__dict__["_patch"]
-        P0 = old.P
-        ind = np.empty(int(p.indptr[-1]), p.indptr.dtype)
-        val = np.empty(ind.size, np.float64)
-        if not _patch_rows(P0.indptr, P0.indices, P0.data, p.old_of_new, p.new_of_old, p.rep_at, p.r_ptr, p.r_ind,
-                           p.r_val, p.indptr, ind, val):
-            raise RuntimeError("a kept row steps into a removed state")  # pragma: no cover - never for a patch
-        n = self.n_states
-        P = sp.csr_matrix((val, ind, p.indptr), shape=(n, n))  # the index types of the model built whole
-        if not carry:
-            del self.__dict__["_patch"]  # the old model let go
-        return P
+        with _PATCH_LOCK:  # one writer (cached_property takes no lock from Python 3.12)
+            done = self.__dict__.get("P")
+            if done is not None:
+                return done
+            old, p, carry = self.__dict__["_patch"]
+            P0 = old.P
+            ind = np.empty(int(p.indptr[-1]), p.indptr.dtype)
+            val = np.empty(ind.size, np.float64)
+            if not _patch_rows(P0.indptr, P0.indices, P0.data, p.old_of_new, p.new_of_old, p.rep_at, p.r_ptr,
+                               p.r_ind, p.r_val, p.indptr, ind, val):
+                raise RuntimeError("a kept row steps into a removed state")  # pragma: no cover - never for a patch
+            n = self.n_states
+            P = sp.csr_matrix((val, ind, p.indptr), shape=(n, n))  # the index types of the model built whole
+            self.__dict__["P"] = P
+            if not carry:
+                self.__dict__.pop("_patch", None)  # the old model let go
+            elif "log_Lambda_data" in old.__dict__:  # the carry reads only these of the old model: it is let go
+                light = SimpleNamespace(P=SimpleNamespace(indptr=P0.indptr), log_Lambda_data=old.log_Lambda_data)
+                self.__dict__["_patch"] = (light, p, True)
+            return P
 
     @cached_property
     def log_system(self) -> LogSystem:
         """See :attr:`LMDP.log_system`; carried over from the old model's where made with ``carry``."""
-        patch = self.__dict__.get("_patch")
-        if patch is None or not patch[2]:
-            return LMDP.log_system.func(self)
-        old, p, _ = patch
-        redo = np.zeros(self.n_states, bool)
-        redo[p.rows] = True
-        _carry_log_system(old, self, p.old_of_new, redo)
-        del self.__dict__["_patch"]
-        return self.__dict__["log_system"]
+        with _PATCH_LOCK:
+            done = self.__dict__.get("log_system")
+            if done is not None:
+                return done
+            patch = self.__dict__.get("_patch")
+            if patch is None or not patch[2]:
+                return LMDP.log_system.func(self)
+            old, p, _ = patch
+            redo = np.zeros(self.n_states, bool)
+            redo[p.rows] = True
+            _carry_log_system(old, self, p.old_of_new, redo)
+            self.__dict__.pop("_patch", None)
+            return self.__dict__["log_system"]
 
     def _rows_contract(self) -> bool:
         """:meth:`LMDP._rows_contract` from the patch's row lengths (``P`` not written)."""
@@ -1177,6 +1192,11 @@ class _PatchedLMDP(LMDP):
     def __reduce__(self):
         self.P  # noqa: B018 - written first
         return _plain_lmdp, ({k: v for k, v in self.__dict__.items() if k != "_patch"},)
+
+
+#: Taken by the first reads of a :class:`_PatchedLMDP`'s ``P`` and log system (re-entrant: the log
+#: system reads ``P``).
+_PATCH_LOCK = threading.RLock()
 
 
 def _plain_lmdp(state: dict) -> LMDP:

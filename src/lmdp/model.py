@@ -539,7 +539,6 @@ class LMDP:
         )
 
 
-
 def _contracts(r_max: float, longest: int, temperature: float) -> bool:
     """:meth:`LMDP._rows_contract`'s test from the largest non-terminal reward ``r_max`` and the
     longest row ``longest`` (entries) of a model without positive transition rewards."""
