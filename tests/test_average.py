@@ -237,3 +237,20 @@ def test_lmdp_without_terminals_equals_matrix_input():
     c = solve_average_cost(P, rewards=r + 5.0, temperature=2.0)
     assert c.average_reward == pytest.approx(b.average_reward + 5.0, abs=1e-9)
     np.testing.assert_allclose(c.policy.toarray(), b.policy.toarray(), atol=1e-12)
+
+
+def test_auto_hands_a_slowly_mixing_small_chain_to_krylov():
+    """A ring of 30 states whose power steps stall (still 4.7e-9 after 10^6 steps): ``auto`` goes on by
+    ``krylov`` from their vector after AUTO_POWER_STEPS, converged, and matches a dense eigensolve."""
+    from lmdp.average import AUTO_POWER_STEPS
+
+    n = 30
+    P = np.zeros((n, n))
+    for i in range(n):
+        P[i, [i - 1, i, (i + 1) % n]] = 1.0 / 3.0
+    r = np.sin(np.arange(n) / 3.0)
+    sol = lmdp.solve_average_cost(P, rewards=r, temperature=0.7)
+    assert sol.converged and sol.method.startswith("power+krylov") and sol.n_iter > AUTO_POWER_STEPS
+    lam = np.max(np.linalg.eigvals(P * np.exp(r / 0.7)[:, None]).real)
+    assert sol.average_reward == pytest.approx(0.7 * np.log(lam), abs=1e-12)
+    assert sol.residual <= 1e-10

@@ -37,7 +37,11 @@ The methods (``method=``):
   products it saves on the grids measured (``benchmarks/bench_average.py``).
 - ``"auto"`` (default): ``power``, the faster of the two on every torus grid measured (90,000
   to 10^6 states: ARPACK's restarts at the tolerance that element-wise accuracy needs cost
-  more than the products they save).
+  more than the products they save). On a small model (at most ``AUTO_SMALL`` live states),
+  where power steps have not converged after ``AUTO_POWER_STEPS``, ``krylov`` goes on from
+  their vector (``method`` then says ``"power+krylov"``): a slowly mixing small chain (a ring
+  of 30 states: power steps were still at 4.7e-9 after 10^6 steps, 50 s) is then solved in
+  well under a second.
 
 Every method reports the same measure. For any positive ``z`` the Collatz-Wielandt bounds
 ``min_i (M z)_i / z_i <= lambda <= max_i (M z)_i / z_i`` hold, so the returned
@@ -89,6 +93,10 @@ LAZY_CHECK = 1000
 #: Rescaled eigensolves of ``krylov`` before it polishes by power steps.
 KRYLOV_PASSES = 4
 _DEFAULT_MAX_ITER = {"power": 1_000_000, "krylov": 100_000, "auto": 1_000_000}
+#: ``auto`` on at most this many live states hands power steps that have not converged ...
+AUTO_SMALL = 10_000
+#: ... after this many to ``krylov``.
+AUTO_POWER_STEPS = 5_000
 
 
 @dataclass(frozen=True)
@@ -559,9 +567,16 @@ def solve_average_cost(model: LMDP | sp.spmatrix | ArrayLike, rewards: ArrayLike
     notify_ = notifier(callback, "average_cost", detail=chosen)
     notify = lambda k, value: notify_(k, iters, value)  # noqa: E731
     trace: list = []
+    small = chosen == "auto" and L.live.size <= AUTO_SMALL and iters > AUTO_POWER_STEPS
     if chosen in ("power", "auto"):
-        u, ok, k = _power(L, np.zeros(L.live.size), tol=tol, max_iter=iters, notify=notify, trace=trace)
+        u, ok, k = _power(L, np.zeros(L.live.size), tol=tol, max_iter=AUTO_POWER_STEPS if small else iters,
+                          notify=notify, trace=trace)
         raw = _Raw(u, ok, k, trace, "power")
+        if small and not ok and np.isfinite(trace[-1] if trace else 0.0):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                more = _krylov(L, tol=tol, max_iter=iters - k, notify=notify, trace=trace, u=u)
+            raw = _Raw(more.u, more.converged, k + more.n_iter, trace, "power+" + more.method)
     else:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
