@@ -212,6 +212,21 @@ def _state_maps(new_of_old, o_term, n_term, o_nN, o_nT, n_nN, n_nT):
     return nN_of_oN, oN_of_nN, nT_of_oT, oT_of_nT
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _seeded(states, n):
+    """A breadth-first search over ``n`` states begun at ``states`` (repeats once):
+    ``(dist, queue, tail)``, ``dist`` 0 at them and -1 elsewhere, ``queue[:tail]`` them."""
+    dist = np.full(n, -1, np.int64)
+    queue = np.empty(n, np.int64)
+    tail = 0
+    for s in states:
+        if dist[s] < 0:
+            dist[s] = 0
+            queue[tail] = s
+            tail += 1
+    return dist, queue, tail
+
+
 @njit(cache=True, nogil=True)
 def _forward_hits(start, hops, o_ptr, o_ind, nN_of_oN, oN_of_nN, rd_at, r_ptr, r_ind, ot_row, ot_col, ot_logc,
                   nT_of_oT, rt_ptr, rt_col, rt_logc, n_T):
@@ -221,14 +236,7 @@ def _forward_hits(start, hops, o_ptr, o_ind, nN_of_oN, oN_of_nN, rd_at, r_ptr, r
     state that is gone (its row should have been given). The old terminal edges
     (``ot_row``, sorted) are found by binary search."""
     n = oN_of_nN.size
-    dist = np.full(n, -1, np.int64)
-    queue = np.empty(n, np.int64)
-    tail = 0
-    for s in start:
-        if dist[s] < 0:
-            dist[s] = 0
-            queue[tail] = s
-            tail += 1
+    dist, queue, tail = _seeded(start, n)
     hit = np.zeros(n_T, np.bool_)
     head = 0
     while head < tail:
@@ -272,14 +280,7 @@ def _reverse_ball(sources, hops, n, o_tptr, o_tind, nN_of_oN, oN_of_nN, rd_at, r
     """The states within ``hops`` hops (-1: any) of ``sources`` along the reversed edges of the
     patched system: the predecessors of a state are the old ones renumbered whose rows were
     kept, and the rows given that step into it (``rp_row[e]`` into ``rp_col[e]``, sorted by it)."""
-    dist = np.full(n, -1, np.int64)
-    queue = np.empty(n, np.int64)
-    tail = 0
-    for s in sources:
-        if dist[s] < 0:
-            dist[s] = 0
-            queue[tail] = s
-            tail += 1
+    dist, queue, tail = _seeded(sources, n)
     head = 0
     while head < tail:
         i = queue[head]
