@@ -685,8 +685,7 @@ class MultitaskLMDP:
             raise ValueError(f"q_T must have shape ({self.Q_T.shape[0]},), got {q.shape}")
         if not np.all(np.isfinite(q)) or np.any(q < 0):
             raise ValueError("q_T must be finite and non-negative (it is exp(r_T))")
-        if method not in ("pinv", "nnls"):
-            raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+        _check_blend_method(method)
         if self._tasks is None:  # Q_T = I: both methods give w = q_T exactly
             return q.copy(), 0.0
         w = np.linalg.lstsq(self.Q_T, q, rcond=None)[0] if method == "pinv" else sopt.nnls(self.Q_T, q)[0]
@@ -761,8 +760,7 @@ class MultitaskLMDP:
             _overflow(m)
         with np.errstate(under="ignore"):
             q = np.exp(u_T - shift)
-        if method not in ("pinv", "nnls"):
-            raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+        _check_blend_method(method)
         logged = self.identity and float(np.min(u_T - shift)) < -700.0 and bool(np.any(np.isfinite(u_T) & (q == 0.0)))
         w = None if logged else (q if self.identity else self.blend(q, method=method)[0])  # Q_T = I: w = q_T
         if B.on_cluster:  # the generic path: the blend comes back, the check is solve()'s own
@@ -808,14 +806,9 @@ class MultitaskLMDP:
         # the weights in this thread's scratch once a composer is made (not made for rewards refused)
         w = self._scratch().weights(m.T.size) if self._composer is not None else np.empty(m.T.size)
         status, shift, finite, logged = _compose.terminal_weights(r, m.temperature, m.T, z, V, w)
-        if status == 1:
-            raise ValueError("r_T must not be NaN or +inf")
-        if status == 2:
-            raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
-        if status == 3:
-            _overflow(m)
-        if method not in ("pinv", "nnls"):
-            raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+        if status:
+            _refuse_rewards(status, m)
+        _check_blend_method(method)
         if logged:
             return None
         made: list[LMDP] = []
@@ -888,8 +881,7 @@ class MultitaskLMDP:
         if R.shape[0] and not np.all(np.any(R > -np.inf, axis=1)):
             raise ValueError(f"tasks {np.flatnonzero(~np.any(R > -np.inf, axis=1))[:5].tolist()} reward no "
                              "terminal state (all -inf): every value would be -inf")
-        if method not in ("pinv", "nnls"):
-            raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+        _check_blend_method(method)
         if chunk is not None:
             chunk = check_count("chunk", chunk, 1)
         cols = None if states is None else self._state_columns(states)
@@ -1074,9 +1066,9 @@ class MultitaskLMDP:
             raise ValueError(f"r_T must have shape ({m.T.size},), got {r.shape}")
         top = r.max()  # NaN if any is (one pass, not three)
         if np.isnan(top) or top == np.inf:
-            raise ValueError("r_T must not be NaN or +inf")
+            _refuse_rewards(1, m)
         if top == -np.inf:
-            raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
+            _refuse_rewards(2, m)
         return r
 
     def _log_blend_identity(self, u_T: np.ndarray) -> np.ndarray:
@@ -1106,6 +1098,21 @@ def _fresh(shape: tuple) -> np.ndarray:
 
 #: float64 entries per memory page (:func:`_fresh`).
 PAGE_DOUBLES = max(1, mmap.PAGESIZE // 8)
+
+
+def _check_blend_method(method: str) -> None:
+    if method not in ("pinv", "nnls"):
+        raise ValueError(f"unknown blend method {method!r}; choose pinv or nnls")
+
+
+def _refuse_rewards(status: int, model: LMDP) -> None:
+    """The error of terminal rewards refused, by :func:`lmdp._compose.terminal_weights`'
+    ``status``: 1 NaN or ``+inf``, 2 all ``-inf``, 3 ``r / temperature`` overflows."""
+    if status == 1:
+        raise ValueError("r_T must not be NaN or +inf")
+    if status == 2:
+        raise ValueError("r_T rewards no terminal state (all -inf): every value would be -inf")
+    _overflow(model)
 
 
 def _overflow(model: LMDP):
