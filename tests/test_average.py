@@ -254,3 +254,15 @@ def test_auto_hands_a_slowly_mixing_small_chain_to_krylov():
     lam = np.max(np.linalg.eigvals(P * np.exp(r / 0.7)[:, None]).real)
     assert sol.average_reward == pytest.approx(0.7 * np.log(lam), abs=1e-12)
     assert sol.residual <= 1e-10
+
+
+def test_auto_stopped_by_its_callback_does_not_go_on_by_krylov():
+    """A callback's stop ends ``auto`` where it stops, unconverged: the small-model hand-over to krylov
+    is only for power steps that ran out."""
+    n = 30
+    P = np.zeros((n, n))
+    for i in range(n):
+        P[i, [i - 1, i, (i + 1) % n]] = 1.0 / 3.0
+    sol = lmdp.solve_average_cost(P, rewards=np.sin(np.arange(n) / 3.0), temperature=0.7,
+                                  callback=lambda p: p.done >= 10)
+    assert not sol.converged and sol.method == "power" and sol.n_iter == 10

@@ -277,6 +277,13 @@ def _rescaled(L: _LogMatrix, u: np.ndarray, shift: float) -> sp.csr_matrix:
     return sp.csr_matrix((data, L.indices, L.indptr), shape=(m, m))
 
 
+def _quiet_krylov(L: _LogMatrix, **kw) -> _Raw:
+    """:func:`_krylov` with ARPACK's RuntimeWarnings silenced (its outcome is judged by the bracket)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _krylov(L, **kw)
+
+
 def _krylov(L: _LogMatrix, *, tol: float, max_iter: int, notify, trace: list, u: np.ndarray | None = None) -> _Raw:
     m = L.live.size
     n_iter = 0
@@ -572,15 +579,11 @@ def solve_average_cost(model: LMDP | sp.spmatrix | ArrayLike, rewards: ArrayLike
         u, ok, k = _power(L, np.zeros(L.live.size), tol=tol, max_iter=AUTO_POWER_STEPS if small else iters,
                           notify=notify, trace=trace)
         raw = _Raw(u, ok, k, trace, "power")
-        if small and not ok and np.isfinite(trace[-1] if trace else 0.0):
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                more = _krylov(L, tol=tol, max_iter=iters - k, notify=notify, trace=trace, u=u)
+        if small and not ok and k >= AUTO_POWER_STEPS:  # out of steps (not stopped by the callback)
+            more = _quiet_krylov(L, tol=tol, max_iter=iters - k, notify=notify, trace=trace, u=u)
             raw = _Raw(more.u, more.converged, k + more.n_iter, trace, "power+" + more.method)
     else:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            raw = _krylov(L, tol=tol, max_iter=iters, notify=notify, trace=trace)
+        raw = _quiet_krylov(L, tol=tol, max_iter=iters, notify=notify, trace=trace)
     G = np.empty(L.live.size)
     u = raw.u - np.max(raw.u)
     lo, hi = _ratios(L, u, G)
