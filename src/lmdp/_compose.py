@@ -812,8 +812,8 @@ def plan(c: Composer) -> Plan:
 
 
 #: Bytes from which numpy asks the kernel for huge pages (``madvise``): a new task's passes read
-#: the composer's arrays (the plan shares them) once each, from memory when the cache is cold, and with 4 KiB pages each page
-#: is a miss of the address translation too.
+#: the composer's arrays (the plan shares them) once each, from memory when the cache is cold,
+#: and with 4 KiB pages each page is a miss of the address translation too.
 SLAB_BYTES = 4 << 20
 
 
