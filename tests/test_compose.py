@@ -248,6 +248,32 @@ def test_solve_tasks_solves_what_a_truncated_basis_misses_flat():
     assert batch.converged.all()
 
 
+def test_solve_tasks_checks_in_z_on_a_grid_and_concludes_the_rows_it_leaves(monkeypatch):
+    """On a grid's uniform dynamics a batch task's values and check are one pass in ``z``
+    (:func:`lmdp._compose.finish_check`), as :meth:`solve_task`'s; where rows are off by more than
+    NEAR_ONE but the task is still accepted (a margin-25 basis: residuals 9e-8 to 2e-7), those
+    rows are concluded exactly, and every task is its own solve_task (the flat ones too)."""
+    rng = np.random.default_rng(5)
+    cells = np.full((30, 30), ".")
+    cells.flat[rng.choice(900, size=6, replace=False)] = "$"
+    m = GridWorld.from_text("\n".join("".join(r) for r in cells)).to_lmdp()
+    mt = MultitaskLMDP(presolve(m, Truncated(margin=25)))
+    assert mt._comp().grid is not None
+    R = np.random.default_rng(0).uniform(-5, 10, (6, m.T.size))
+    passes, concluded = [], []
+    fc, cc = _compose.finish_check, _compose.conclude
+    monkeypatch.setattr(_compose, "finish_check", lambda *a: passes.append(1) or fc(*a))
+    monkeypatch.setattr(_compose, "conclude", lambda *a: concluded.append(a[-1]) or cc(*a))
+    with pytest.warns(BlendWarning, match="misses"):
+        batch = mt.solve_tasks(R)
+    assert len(passes) == 6 and False in concluded  # rows left by the pass in z: concluded from its sums
+    ok = [i for i in range(6) if batch.methods[i] == "multitask"]
+    assert len(ok) >= 3 and np.max(batch.residual[ok]) > _compose.NEAR_ONE
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BlendWarning)
+        assert_batch_is_solve_task(mt, batch, R)
+
+
 @pytest.mark.parametrize(
     "kw, match",
     [

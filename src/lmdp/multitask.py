@@ -992,8 +992,11 @@ class MultitaskLMDP:
         entries of each row), else into ``work``'s buffer. Then each task is finished on its own,
         the tasks side by side on the machine's cores: its row copied into the thread's scratch
         (:meth:`_scratch`), the logarithm and the values written into its row of ``out``
-        (:func:`lmdp._compose.finish`, as :meth:`solve_task`), and its residual check
-        (:func:`lmdp._compose.residual`) while the row is still in the core's cache.
+        (:func:`lmdp._compose.finish`, as :meth:`solve_task`), and its residual check while the
+        row is still in the core's cache: on a grid's uniform dynamics in ``z`` itself, in the same
+        pass (:func:`lmdp._compose.finish_check`, ``z`` in the thread's scratch), as
+        :meth:`solve_task` checks; else, or where a row needs the exact path, by the scaled sums
+        (:func:`lmdp._compose.residual`).
         """
         c = self._comp()
         m = self.model
@@ -1011,9 +1014,15 @@ class MultitaskLMDP:
             prod[:] = (c.Zr @ W).T
         tau = m.temperature
         mask = c.every if valued is None else valued
+        in_z = False
         if valued is not None:
             rows = self._terminal_rows()[0]
             logB = self._terminal_logb(R)
+            in_z = c.grid is not None  # the check in z itself, as solve_task's (its z over every state)
+            if in_z:
+                with np.errstate(over="ignore", under="ignore"):
+                    Z_T = np.exp(R / tau)  # as _solution writes a task's z_T
+                whole = np.array([[0, n]], dtype=np.int64)
         with np.errstate(over="ignore", under="ignore"):
             eshifts = np.exp(shifts)
         one = (_compose.whole(c),)  # a task's check in one pass, by its thread: the tasks are side by side already
@@ -1024,18 +1033,36 @@ class MultitaskLMDP:
             a[:] = prod[b]
             extra = sc.extra(m.n_states)
             row = out[b] if direct else extra.row
-            redo, over = _compose.finish(a, c.s, c.es, shifts[b], eshifts[b], tau, mask, c.runs, u, _compose.NO_Z, row,
-                                         0, n)
-            if over:
-                _overflow(m)
-            self._finished(W[:, b], float(shifts[b]), u, a, extra.z, row, redo, 0)  # z is not kept
+            shift = float(shifts[b])
+            checked = None
+            if valued is not None and in_z:  # z, V and the check in one pass (z not kept: the thread's scratch)
+                extra.z[m.T] = Z_T[b]
+                redo, odd, left, low, high = _compose.finish_check(
+                    a, c.s, c.es, shift, eshifts[b], tau, mask, c.runs, _EMPTY_W, extra.z, row, 0, n, whole,
+                    c.reach, *c.grid, sc.rows)
+                if not (redo or odd or left):  # every valued row within NEAR_ONE (the usual case)
+                    checked = (max(0.0, math.log(high) if high < math.inf else math.inf,
+                                   -math.log(low) if low > 0 else math.inf), 0.0, 0)
+                elif not (redo or odd):  # rows left: u and a too, then those rows (as solve_task's)
+                    _compose.finish(a, c.s, c.es, shift, eshifts[b], tau, mask, c.runs, u, extra.z, row, 0, n)
+                    extra.logb[rows] = logB[:, b]
+                    checked = _compose.conclude(c, extra.logb, shift, u, ROUNDING, sc, [(0, int(left), low, high)],
+                                                False)
+            if checked is None:
+                redo, over = _compose.finish(a, c.s, c.es, shift, eshifts[b], tau, mask, c.runs, u, _compose.NO_Z,
+                                             row, 0, n)
+                if over:
+                    _overflow(m)
+                self._finished(W[:, b], shift, u, a, extra.z, row, redo, 0)  # z is not kept
             row[m.T] = R[b]
             if not direct:
                 out[b] = row if cols is None else row[cols[0]]
             if valued is None:
                 return None
-            extra.logb[rows] = logB[:, b]
-            return _compose.residual(c, extra.logb, float(shifts[b]), u, a, valued, ROUNDING, sc, one)
+            if checked is None:
+                extra.logb[rows] = logB[:, b]
+                checked = _compose.residual(c, extra.logb, shift, u, a, valued, ROUNDING, sc, one)
+            return checked
 
         done = each(task, range(width))
         if valued is None:
