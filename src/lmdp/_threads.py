@@ -88,10 +88,13 @@ def each(fn: Callable[[_P], _T], parts: Sequence[_P], workers: int | None = None
         return [fn(p) for p in parts]
     out: list = [None] * n
     ticket = itertools.count()  # next() on a count is atomic under the GIL
+    job = [fn, parts]  # emptied on return: a pool thread drops its work item (take) a moment after
+                       # its future is done, and must not keep the caller's arrays alive meanwhile
 
     def take() -> None:
+        f, ps = job
         while (i := next(ticket)) < n:
-            out[i] = fn(parts[i])
+            out[i] = f(ps[i])
 
     helpers = [_the_pool().submit(take) for _ in range(min(w - 1, n - 1))]
     try:
@@ -100,6 +103,7 @@ def each(fn: Callable[[_P], _T], parts: Sequence[_P], workers: int | None = None
         for f in helpers:  # not started yet: nothing left for it (and a pool busy with callers of
             f.cancel()     # each() from its own threads cannot deadlock on it)
         errors = [f.exception() for f in helpers if not f.cancelled()]  # waits for every part
+        job.clear()
     for err in errors:
         if err is not None:
             raise err

@@ -14,7 +14,6 @@ entries per task.
 from __future__ import annotations
 
 import math
-import mmap
 import threading
 import time
 import warnings
@@ -30,7 +29,7 @@ from numpy.typing import ArrayLike
 from ._presolve._common import task_sources  # noqa: F401  (imported from here by the hierarchy and tests)
 from ._callbacks import Callback, notifier
 from .basis import Basis, Exact, OnDask, SparseLogBasis, Truncated, check_tasks, presolve_with
-from . import _compose
+from . import _buffers, _compose
 from ._threads import each, side_by_side
 from .model import LMDP
 from ._kernels import sorted_segment_logsumexp
@@ -57,6 +56,9 @@ SPAN_TOL = 1e-9
 #: efficient from about a hundred), and the most bytes of a block's product (one row per task).
 CHUNK = 256
 CHUNK_BYTES = 128 << 20
+#: Seconds the memory of a dropped :meth:`MultitaskLMDP.solve_tasks` result is kept for the next
+#: result of the same size (:mod:`lmdp._buffers`; at most two kept); 0: none kept.
+RESULT_DECAY_S = 5.0
 
 
 from .errors import BlendWarning  # noqa: E402,F401  (defined in lmdp.errors)
@@ -869,6 +871,14 @@ class MultitaskLMDP:
         BlendWarning
             Once, for the tasks outside the span of the basis, and once for the tasks a truncated
             basis missed.
+
+        Notes
+        -----
+        Without ``out``, the memory of a dropped result is kept for :data:`RESULT_DECAY_S`
+        seconds (5; at most two results) and the next result of the same shape takes it
+        (:mod:`lmdp._buffers`): on a virtual machine that reports free memory to its host, new
+        memory costs more to first touch than the batch's products (0.4-0.8 s for 762 MiB on the
+        benchmarks' VM). Set ``lmdp.multitask.RESULT_DECAY_S = 0`` to give it back at once.
         """
         t0 = time.perf_counter()
         B = self._require()
@@ -889,7 +899,7 @@ class MultitaskLMDP:
         n_tasks = R.shape[0]
         shape = (n_tasks, m.n_states if cols is None else cols[0].size)
         if out is None:
-            V = _fresh(shape)
+            V = _buffers.take(shape, RESULT_DECAY_S)
         elif not (isinstance(out, np.ndarray) and out.shape == shape and out.dtype == np.float64
                   and out.flags.c_contiguous and out.flags.writeable):
             raise ValueError(f"out must be a writeable C-contiguous float64 array of shape {shape}")
@@ -1110,21 +1120,6 @@ class MultitaskLMDP:
             acc = E.row_reduce(np.add, np.nan_to_num(np.exp(x - safe[E.rows()]), nan=0.0), 0.0)
         with np.errstate(divide="ignore"):
             return np.where(acc > 0, safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
-
-
-def _fresh(shape: tuple) -> np.ndarray:
-    """A new float64 array for a batch's values, its pages faulted in by one write per page
-    before the products fill it. Left to the threads of the matrix product, the first touch of
-    a large result costs about half again the batch's time (1,000 tasks on 99,856 states: 1.25 s
-    against 0.84 s with this pass, 0.78 s into a reused buffer, on the 2-core machine of the
-    benchmarks); numpy's own allocation keeps its huge pages."""
-    V = np.empty(shape)
-    V.reshape(-1)[::PAGE_DOUBLES] = 0.0
-    return V
-
-
-#: float64 entries per memory page (:func:`_fresh`).
-PAGE_DOUBLES = max(1, mmap.PAGESIZE // 8)
 
 
 def _check_blend_method(method: str) -> None:
