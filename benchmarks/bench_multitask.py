@@ -131,7 +131,8 @@ def main() -> None:
           f"{int(batch.converged.sum())} of {a.batch} converged, max residual "
           f"{np.max(batch.residual):.1e}; V against solve_task max relative {worst:.1e}, against a flat solve "
           f"{max_rel(chk.V, flat0.V):.1e}; the batches with a new result, in turn: "
-          f"{', '.join(f'{x:.2f}' for x in many)} s (the first times this process maps that much memory are slower)")
+          f"{', '.join(f'{x:.2f}' for x in many)} s (the first two map memory this process never had; from the "
+          f"third on a result takes a dropped one's memory, kept {lmdp.multitask.RESULT_DECAY_S:g} s by lmdp._buffers)")
     print(f"targets: check <= 30% of the composition -> {check_cost:.0%} {ok(check_cost <= 0.3)}; composition "
           f"(with check) <= 1.5x the floor -> {t['check'] / t['floor']:.2f}x {ok(t['check'] <= 1.5 * t['floor'])}; "
           f"margin-50 composition (with check) >= 50x the flat solve -> {t['flat'] / t['margin']:.1f}x "
