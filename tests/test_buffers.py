@@ -3,6 +3,9 @@ it is left, and is given back after its decay."""
 
 from __future__ import annotations
 
+import gc
+import math
+import threading
 import time
 
 import numpy as np
@@ -16,7 +19,8 @@ import lmdp.multitask as multitask
 
 
 @pytest.fixture(autouse=True)
-def empty():
+def empty(monkeypatch):
+    monkeypatch.setattr(_buffers, "MIN_BYTES", 0)  # the arrays here are small
     _buffers.release()
     yield
     _buffers.release()
@@ -90,3 +94,62 @@ def test_batches_of_a_stream_reuse_the_memory_and_keep_their_values(monkeypatch)
     assert address(fourth.V) == where and _buffers.kept_bytes() == block
     del fourth
     assert _buffers.kept_bytes() == block
+    multitask.release_kept_results()
+    assert _buffers.kept_bytes() == 0
+
+
+def test_memory_whose_buffer_is_still_held_is_not_kept():
+    """A memoryview (or an array) made from the view's own memoryview holds the buffer, not that
+    memoryview: the memory must not come back while it lives."""
+    a = _buffers.take((4, 1000), 5.0)
+    a[:] = 1.0
+    held = [np.asarray(a.base.base), memoryview(a.base.base)[8:], np.frombuffer(a.base.base)]
+    del a
+    assert _buffers.kept_bytes() == 0
+    b = _buffers.take((4, 1000), 5.0)
+    b[:] = 7.0
+    assert all(np.all(np.asarray(h, dtype=np.uint8 if isinstance(h, memoryview) else None) != 7.0) for h in held[::2])
+    assert np.all(held[0] == 1.0)
+
+
+def test_small_arrays_are_plain_and_an_infinite_decay_keeps_until_release(monkeypatch):
+    monkeypatch.setattr(_buffers, "MIN_BYTES", 8000)
+    small = _buffers.take((999,), 5.0)
+    assert small.base is None or not isinstance(small.base.base, memoryview)
+    del small
+    assert _buffers.kept_bytes() == 0
+    big = _buffers.take((1000,), math.inf)
+    del big
+    time.sleep(0.05)  # the reaper woke and found nothing due
+    assert _buffers.kept_bytes() == 8000 and _buffers._reaper.is_alive()
+    _buffers.release()
+    assert _buffers.kept_bytes() == 0
+
+
+def test_a_collection_in_the_new_reaper_thread_that_drops_a_result_does_not_deadlock(monkeypatch):
+    """A new thread may collect garbage before it signals that it started; a result in that
+    garbage comes back through the module's lock: the reaper is started outside it."""
+
+    class Collecting(threading.Thread):
+        def _bootstrap_inner(self):  # before the thread tells start() it runs
+            gc.collect()
+            super()._bootstrap_inner()
+
+    def drop() -> None:
+        gc.disable()
+        try:
+            cycle = [_buffers.take((1000,), 5.0)]
+            cycle.append(cycle)
+            del cycle  # garbage in a cycle, for the new thread's collection
+            monkeypatch.setattr(_buffers, "_reaper", None)
+            monkeypatch.setattr(threading, "Thread", Collecting)
+            a = _buffers.take((2000,), 5.0)  # starts a reaper
+            del a
+        finally:
+            gc.enable()
+
+    worker = threading.Thread(target=drop, daemon=True)
+    worker.start()
+    worker.join(10.0)
+    assert not worker.is_alive()
+    assert _buffers.kept_bytes() == 3000 * 8

@@ -37,7 +37,7 @@ from ._logspace import inverse_index, segment_logsumexp
 from ._validate import check_count
 from .solve import ACCEPT_RESIDUAL, ROUNDING, Solution, solve
 
-__all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis", "TaskBatch"]
+__all__ = ["BlendWarning", "MultitaskLMDP", "PresolveInfo", "SparseLogBasis", "TaskBatch", "release_kept_results"]
 
 _CACHE_LOCK = threading.Lock()
 _EMPTY = np.zeros(0)
@@ -59,6 +59,12 @@ CHUNK_BYTES = 128 << 20
 #: Seconds the memory of a dropped :meth:`MultitaskLMDP.solve_tasks` result is kept for the next
 #: result of the same size (:mod:`lmdp._buffers`; at most two kept); 0: none kept.
 RESULT_DECAY_S = 5.0
+
+
+def release_kept_results() -> None:
+    """Give back now the memory kept from dropped :meth:`MultitaskLMDP.solve_tasks` results
+    (:data:`RESULT_DECAY_S`)."""
+    _buffers.release()
 
 
 from .errors import BlendWarning  # noqa: E402,F401  (defined in lmdp.errors)
@@ -874,11 +880,12 @@ class MultitaskLMDP:
 
         Notes
         -----
-        Without ``out``, the memory of a dropped result is kept for :data:`RESULT_DECAY_S`
-        seconds (5; at most two results) and the next result of the same shape takes it
-        (:mod:`lmdp._buffers`): on a virtual machine that reports free memory to its host, new
-        memory costs more to first touch than the batch's products (0.4-0.8 s for 762 MiB on the
-        benchmarks' VM). Set ``lmdp.multitask.RESULT_DECAY_S = 0`` to give it back at once.
+        Without ``out``, the memory of a dropped result of 16 MiB or more is kept for
+        :data:`RESULT_DECAY_S` seconds (5; at most two results) and the next result of the same
+        shape takes it (:mod:`lmdp._buffers`): on a virtual machine that reports free memory to
+        its host, new memory costs more to first touch than the batch's products (0.4-0.8 s for
+        762 MiB on the benchmarks' VM). ``lmdp.multitask.RESULT_DECAY_S = 0`` keeps none of the
+        results made from then on; :func:`release_kept_results` gives back what is kept now.
         """
         t0 = time.perf_counter()
         B = self._require()
