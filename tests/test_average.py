@@ -12,6 +12,8 @@ from scipy.special import logsumexp
 import lmdp
 from lmdp.average import solve_average_cost
 
+from toy_models import ring
+
 METHODS = ("auto", "power", "krylov")
 
 
@@ -245,9 +247,7 @@ def test_auto_hands_a_slowly_mixing_small_chain_to_krylov():
     from lmdp.average import AUTO_POWER_STEPS
 
     n = 30
-    P = np.zeros((n, n))
-    for i in range(n):
-        P[i, [i - 1, i, (i + 1) % n]] = 1.0 / 3.0
+    P = ring(n)
     r = np.sin(np.arange(n) / 3.0)
     sol = lmdp.solve_average_cost(P, rewards=r, temperature=0.7)
     assert sol.converged and sol.method.startswith("power+krylov") and sol.n_iter > AUTO_POWER_STEPS
@@ -260,9 +260,7 @@ def test_auto_stopped_by_its_callback_does_not_go_on_by_krylov():
     """A callback's stop ends ``auto`` where it stops, unconverged: the small-model hand-over to krylov
     is only for power steps that ran out."""
     n = 30
-    P = np.zeros((n, n))
-    for i in range(n):
-        P[i, [i - 1, i, (i + 1) % n]] = 1.0 / 3.0
+    P = ring(n)
     sol = lmdp.solve_average_cost(P, rewards=np.sin(np.arange(n) / 3.0), temperature=0.7,
                                   callback=lambda p: p.done >= 10)
     assert not sol.converged and sol.method == "power" and sol.n_iter == 10

@@ -10,6 +10,8 @@ import scipy.sparse as sp
 import lmdp
 from lmdp.inverse import _counts, _laplacian, _pairs, _Problem, _row_softmax, infer_rewards
 
+from toy_models import ring
+
 
 def sample_pairs(policy: sp.csr_matrix, sources: np.ndarray, m: int, rng) -> np.ndarray:
     """``m`` transitions ``(s, s')``: ``s`` uniform over ``sources``, ``s' ~ policy(.|s)`` (inverse CDF per row)."""
@@ -196,9 +198,7 @@ def test_trajectories_from_solution_sample():
 
 def test_average_cost_form_round_trip():
     n = 12
-    P = np.zeros((n, n))
-    for i in range(n):
-        P[i, [i - 1, i, (i + 1) % n]] = 1.0 / 3.0
+    P = ring(n)
     r = np.sin(np.arange(n) / 2.0)
     truth = lmdp.solve_average_cost(P, rewards=r, temperature=0.7)
     # sources uniform (a long path of the chain would leave the low-reward states nearly unvisited)

@@ -1,4 +1,4 @@
-"""Small models shared by the multitask, strategy, composition and cluster tests."""
+"""Small models shared by the multitask, strategy, composition, cluster, average-cost and inverse tests."""
 
 from __future__ import annotations
 
@@ -51,3 +51,12 @@ def flat_columns(model: LMDP, Q_T: np.ndarray | None = None) -> np.ndarray:
             r_T = np.log(q) * model.temperature
         out[:, k] = solve(model.with_terminal_rewards(r_T), method="newton", tol=1e-14).V[model.N] / model.temperature
     return out
+
+
+def ring(n: int) -> np.ndarray:
+    """Dense passive dynamics of a ring of ``n`` states: each one stays or steps to either
+    neighbour with probability 1/3 (irreducible, slowly mixing for large ``n``)."""
+    P = np.zeros((n, n))
+    for i in range(n):
+        P[i, [i - 1, i, (i + 1) % n]] = 1.0 / 3.0
+    return P
