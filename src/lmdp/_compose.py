@@ -703,37 +703,32 @@ def terminal_weights(r, tau, T, z, V, w):
     return 0, top, finite, logged
 
 
-@intrinsic
-def _take(typingctx, counters, i):
-    """``counters[i] += 1`` as one atomic step (sequentially consistent: every write before it is
-    seen by a thread that sees its result); the value before."""
-    def codegen(context, builder, sig, args):
-        ty = sig.args[0]
-        ptr = cgutils.get_item_pointer(context, builder, ty, context.make_array(ty)(context, builder, args[0]),
-                                       [args[1]])
-        return builder.atomic_rmw("add", ptr, context.get_constant(types.int64, 1), "seq_cst")
-    return types.int64(counters, types.intp), codegen
+def _item_pointer(context, builder, sig, args):
+    """The address of ``counters[i]`` (the intrinsics' first two arguments)."""
+    ty = sig.args[0]
+    return cgutils.get_item_pointer(context, builder, ty, context.make_array(ty)(context, builder, args[0]), [args[1]])
 
 
 @intrinsic
 def _add(typingctx, counters, i, v):
-    """``counters[i] += v`` as one atomic step (as :func:`_take`); the value before."""
+    """``counters[i] += v`` as one atomic step (sequentially consistent: every write before it is
+    seen by a thread that sees its result); the value before."""
     def codegen(context, builder, sig, args):
-        ty = sig.args[0]
-        ptr = cgutils.get_item_pointer(context, builder, ty, context.make_array(ty)(context, builder, args[0]),
-                                       [args[1]])
-        return builder.atomic_rmw("add", ptr, args[2], "seq_cst")
+        return builder.atomic_rmw("add", _item_pointer(context, builder, sig, args), args[2], "seq_cst")
     return types.int64(counters, types.intp, types.int64), codegen
+
+
+@njit(cache=True, inline="always")
+def _take(counters, i):
+    """``counters[i] += 1`` as one atomic step (:func:`_add`); the value before."""
+    return _add(counters, i, np.int64(1))
 
 
 @intrinsic
 def _seen(typingctx, counters, i):
     """``counters[i]``, read as one atomic step (sequentially consistent)."""
     def codegen(context, builder, sig, args):
-        ty = sig.args[0]
-        ptr = cgutils.get_item_pointer(context, builder, ty, context.make_array(ty)(context, builder, args[0]),
-                                       [args[1]])
-        return builder.load_atomic(ptr, "seq_cst", 8)
+        return builder.load_atomic(_item_pointer(context, builder, sig, args), "seq_cst", 8)
     return types.int64(counters, types.intp), codegen
 
 
