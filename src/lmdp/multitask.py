@@ -462,8 +462,7 @@ class MultitaskLMDP:
                 return u, a, z, V, _compose.residual(c, logb() if callable(logb) else logb, shift, u, a, valued,
                                                      ROUNDING, sc)
             if not left:  # every valued row within NEAR_ONE: conclude's result without its passes
-                res = max(0.0, math.log(high) if high < math.inf else math.inf, -math.log(low) if low > 0 else math.inf)
-                return u, a, z, V, (res, 0.0, 0)
+                return u, a, z, V, _within(low, high)
             done = [(int(i0), int(n), lo_r, hi_r) for (i0, _), (_, _, n, lo_r, hi_r) in
                     zip(pl.inner.tolist(), out.tolist())]
             done += [(int(b0), int(n), lo_r, hi_r) for (b0, _), (n, lo_r, hi_r) in zip(pl.between.tolist(),
@@ -1058,8 +1057,7 @@ class MultitaskLMDP:
                     a, c.s, c.es, shift, eshifts[b], tau, mask, c.runs, _EMPTY_W, extra.z, row, 0, n, whole,
                     c.reach, *c.grid, sc.rows)
                 if not (redo or odd or left):  # every valued row within NEAR_ONE (the usual case)
-                    checked = (max(0.0, math.log(high) if high < math.inf else math.inf,
-                                   -math.log(low) if low > 0 else math.inf), 0.0, 0)
+                    checked = _within(low, high)
                 elif not (redo or odd):  # rows left: u and a too, then those rows (as solve_task's)
                     _compose.finish(a, c.s, c.es, shift, eshifts[b], tau, mask, c.runs, u, extra.z, row, 0, n)
                     extra.logb[rows] = logB[:, b]
@@ -1127,6 +1125,12 @@ class MultitaskLMDP:
             acc = E.row_reduce(np.add, np.nan_to_num(np.exp(x - safe[E.rows()]), nan=0.0), 0.0)
         with np.errstate(divide="ignore"):
             return np.where(acc > 0, safe + np.log(np.where(acc > 0, acc, 1.0)), -np.inf)
+
+
+def _within(low: float, high: float) -> tuple[float, float, int]:
+    """The check's ``(residual, beyond, lost)`` from the extremes ``[low, high]`` of the valued rows'
+    ratios ``z_i / g_i`` where the pass left no row (:func:`lmdp._compose.conclude`'s result then)."""
+    return max(0.0, math.log(high) if high < math.inf else math.inf, -math.log(low) if low > 0 else math.inf), 0.0, 0
 
 
 def _check_blend_method(method: str) -> None:
