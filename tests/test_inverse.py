@@ -607,7 +607,7 @@ def test_data_that_fit_the_passive_dynamics_exactly_stop_at_once(tol):
 
 
 def test_weak_components_and_projection_against_scipy():
-    """The union-find components against scipy's connected_components (the same partition), and the projection off
+    """The components against scipy's connected_components (the same partition, numbered in order), and the projection off
     each component's constant against a numpy mean per component."""
     from scipy.sparse.csgraph import connected_components
 
@@ -618,7 +618,7 @@ def test_weak_components_and_projection_against_scipy():
         G = sp.random(n, n, density=density, random_state=int(rng.integers(1 << 30)), format="csr")
         G = (G + sp.identity(n)).tocsr()
         G.sort_indices()
-        labels, count = _weak_components(G.indptr, G.indices)
+        labels, count = _weak_components(G)
         ref_count, ref = connected_components(G, directed=True, connection="weak")
         assert count == ref_count and labels.max() == count - 1
         pairs = set(zip(labels.tolist(), ref.tolist()))

@@ -111,6 +111,7 @@ from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 from numba import njit
 from numpy.typing import ArrayLike
 
@@ -911,38 +912,11 @@ def _component_max(v, labels, count):
     return top
 
 
-@njit(cache=True, nogil=True)
-def _weak_components(indptr, indices):
-    """The weakly connected components of the graph of a CSR structure (union-find): ``(labels, count)``, the
-    labels numbered in the order of each component's first state."""
-    n = indptr.size - 1
-    parent = np.arange(n)
-    for s in range(n):
-        for k in range(indptr[s], indptr[s + 1]):
-            a, b = s, indices[k]
-            while parent[a] != a:  # the roots, halving the paths
-                parent[a] = parent[parent[a]]
-                a = parent[a]
-            while parent[b] != b:
-                parent[b] = parent[parent[b]]
-                b = parent[b]
-            if a != b:
-                if a < b:
-                    parent[b] = a
-                else:
-                    parent[a] = b
-    labels = np.empty(n, np.int64)
-    count = 0
-    for s in range(n):  # a root is the smallest state of its component: it comes first
-        r = s
-        while parent[r] != r:
-            r = parent[r]
-        if r == s:
-            labels[s] = count
-            count += 1
-        else:
-            labels[s] = labels[r]
-    return labels, count
+def _weak_components(G: sp.csr_matrix) -> tuple[np.ndarray, int]:
+    """The weakly connected components of the graph of ``G`` (scipy's ``connected_components``):
+    ``(labels, count)``, the labels numbered in the order of each component's first state."""
+    count, labels = connected_components(G, directed=True, connection="weak")
+    return labels.astype(np.int64, copy=False), int(count)
 
 
 def _laplacian(P: sp.csr_matrix) -> sp.csr_matrix:
@@ -1614,7 +1588,7 @@ def infer_rewards(P: LMDP | sp.spmatrix | ArrayLike, transitions: ArrayLike | Se
     logp = np.log(M.data)
     a = np.bincount(M.indices, weights=c, minlength=n)
     nd = np.bincount(rows, weights=c, minlength=n)
-    labels, n_comp = _weak_components(M.indptr, M.indices)
+    labels, n_comp = _weak_components(M)
     prob = _Problem(M, logp, rows, c, a, nd, lam, None, labels, int(n_comp))
     trace: list = []
     ident = np.zeros(n, dtype=bool)  # the possible successors of the observed sources: the states in l(v)
